@@ -1,0 +1,1 @@
+"""dipa: robust imitation learning under partial automation (DIPA) over LeRobot datasets."""

@@ -1,0 +1,56 @@
+"""The ``dipa`` command line. Each command turns its options into a config and calls one
+library function; errors become one line on stderr and exit status 2, here and only here."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from dipa_cli.errors import DipaError
+
+
+class DipaGroup(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except DipaError as err:
+            click.echo(f"error: {err}", err=True)
+            sys.exit(2)
+        except OSError as err:
+            click.echo(f"error: {err.strerror or err}{f': {err.filename}' if err.filename else ''}", err=True)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted; every completed episode is kept", err=True)
+            sys.exit(130)
+
+
+@click.group(cls=DipaGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="dipa")
+def cli():
+    """dipa — robust imitation learning under partial automation (DIPA).
+
+    Learns an operator's manual actions and mode switching from demonstrations recorded
+    in LeRobot v3.0 datasets, with disturbance injected into the manual actions.
+
+    \b
+    Typical loop:
+      dipa collect --task pick_place --iter 1
+      dipa train --iter 1
+      dipa update-disturbance --iter 1
+      dipa collect --task pick_place --iter 2
+      dipa evaluate --iter 2
+    """
+
+
+def main() -> None:
+    cli(prog_name="dipa")
+
+
+def _add_commands() -> None:
+    from dipa_cli.cli.dataset_cmds import dataset
+
+    cli.add_command(dataset)
+
+
+_add_commands()

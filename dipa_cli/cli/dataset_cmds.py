@@ -1,0 +1,51 @@
+"""``dipa dataset ...``: look at, check and convert datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+DIR = click.Path(path_type=Path)
+
+
+@click.group()
+def dataset():
+    """Inspect and check dipa datasets."""
+
+
+@dataset.command(name="info")
+@click.argument("root", type=DIR)
+def info_cmd(root: Path):
+    """Episodes and frames per iteration, manual steps, operators and the Σ history.
+
+    \b
+    Example:
+      dipa dataset info datasets/sample
+    """
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.report.tables import dataset_summary
+
+    click.echo(dataset_summary(DipaDataset.open(root)))
+
+
+@dataset.command(name="validate")
+@click.argument("root", type=DIR)
+@click.option("--all", "show_all", is_flag=True, help="List every problem, not only the first.")
+def validate_cmd(root: Path, show_all: bool):
+    """Check schema, parquet columns and dtypes, modes and index continuity.
+
+    Exits 0 when the dataset is valid, 2 otherwise.
+    """
+    from dipa_cli.dataset.validate import validate
+    from dipa_cli.errors import DatasetError
+
+    problems = validate(root)
+    if not problems:
+        click.echo(f"{root}: valid")
+        return
+    if show_all:
+        for p in problems[1:]:
+            click.echo(f"  {p}", err=True)
+    more = f" (and {len(problems) - 1} more; --all lists them)" if len(problems) > 1 and not show_all else ""
+    raise DatasetError(f"{root} is not valid: {problems[0]}{more}")

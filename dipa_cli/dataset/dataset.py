@@ -1,0 +1,511 @@
+"""``DipaDataset``: create, open, append to and read a dipa dataset (see ``layout``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dipa_cli.dataset import layout, sidecar, stats
+from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, needs_recovery, roll_forward
+from dipa_cli.errors import DatasetError
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What a new dataset is for: the task, its mode table and the vector layouts."""
+
+    task_name: str
+    task_config: dict[str, Any]
+    modes: list[dict[str, Any]]
+    cycle: list[int]
+    state_names: list[str]
+    action_names: list[str]
+    fps: int
+    method: str | None = None
+
+    @classmethod
+    def from_task(cls, task, method: str | None = None) -> "DatasetSpec":
+        return cls(task_name=task.name, task_config=task.config, modes=[m.to_dict() for m in task.modes],
+                   cycle=list(task.cycle), state_names=list(task.state_names),
+                   action_names=list(task.action_names), fps=int(task.fps), method=method)
+
+
+def dipa_features(state_names: Sequence[str], action_names: Sequence[str]) -> dict[str, dict]:
+    vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
+    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    return {
+        layout.STATE: vec(state_names),
+        layout.ACTION: vec(action_names),
+        layout.DISTURBANCE: vec(action_names),
+        layout.MODE: scalar("int64"),
+        layout.ITERATION: scalar("int64"),
+        "timestamp": scalar("float32"),
+        "frame_index": scalar("int64"),
+        "episode_index": scalar("int64"),
+        "index": scalar("int64"),
+        "task_index": scalar("int64"),
+    }
+
+
+def _vector_column(values: np.ndarray, dtype) -> pa.Array:
+    values = np.ascontiguousarray(values)
+    return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), dtype), values.shape[1])
+
+
+def column_to_numpy(column: pa.ChunkedArray | pa.Array, width: int | None) -> np.ndarray:
+    """A parquet column as numpy: (T,) for scalars, (T, width) for list columns."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
+        flat = column.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(column), width)
+    return column.to_numpy(zero_copy_only=False)
+
+
+class DipaDataset:
+    """A LeRobot v3.0 dataset with DIPA's per-step fields and ``meta/dipa.json``.
+
+    Open with ``DipaDataset.open(root)`` (read-only) or ``DipaDataset.open(root, write=True)``;
+    make a new one with ``DipaDataset.create(root, spec)``. Writers hold an exclusive lock
+    until ``close()``; every append is one atomic commit (see ``storage``).
+    """
+
+    def __init__(self, root: Path, info: dict, meta: dict, lock: WriterLock | None):
+        self.root = root
+        self.info = info
+        self.meta = meta
+        self._lock = lock
+
+    # -- construction -----------------------------------------------------------------
+
+    @classmethod
+    def create(cls, root: str | Path, spec: DatasetSpec, *, task_string: str | None = None) -> "DipaDataset":
+        root = Path(root)
+        if (root / layout.INFO).exists() or (root.exists() and any(root.iterdir())):
+            raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
+        if spec.fps <= 0:
+            raise DatasetError(f"fps must be positive, got {spec.fps}")
+        meta = sidecar.new_sidecar(spec)
+        sidecar.validate_sidecar(meta)
+        info = {
+            "codebase_version": layout.CODEBASE_VERSION,
+            "robot_type": None,
+            "total_episodes": 0,
+            "total_frames": 0,
+            "total_tasks": 1,
+            "chunks_size": layout.CHUNKS_SIZE,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200,
+            "fps": spec.fps,
+            "splits": {},
+            "data_path": layout.DATA_PATH,
+            "video_path": None,
+            "features": dipa_features(spec.state_names, spec.action_names),
+        }
+        root.mkdir(parents=True, exist_ok=True)
+        lock = WriterLock(root)
+        lock.acquire()
+        try:
+            tx = Transaction(root)
+            _write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.stage_bytes(layout.INFO, dumps_json(info))  # info.json last: it marks a dataset
+            tx.commit()
+        except BaseException:
+            lock.release()
+            raise
+        return cls(root, info, meta, lock)
+
+    @classmethod
+    def open(cls, root: str | Path, *, write: bool = False) -> "DipaDataset":
+        root = Path(root)
+        check_is_dipa_dataset(root)
+        lock = None
+        if write:
+            lock = WriterLock(root)
+            lock.acquire()
+            roll_forward(root)
+        elif needs_recovery(root):
+            _recover_if_unlocked(root)
+        try:
+            info = json.loads((root / layout.INFO).read_text())
+            meta = sidecar.load_sidecar(root)
+        except BaseException:
+            if lock:
+                lock.release()
+            raise
+        return cls(root, info, meta, lock)
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> "DipaDataset":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- metadata ---------------------------------------------------------------------
+
+    @property
+    def fps(self) -> int:
+        return int(self.info["fps"])
+
+    @property
+    def task_name(self) -> str:
+        return self.meta["task"]["name"]
+
+    @property
+    def task_config(self) -> dict:
+        return self.meta["task"]["config"]
+
+    @property
+    def method(self) -> str | None:
+        return self.meta["method"]
+
+    @property
+    def modes(self) -> list[dict]:
+        return self.meta["modes"]
+
+    @property
+    def manual_modes(self) -> list[int]:
+        return [m["id"] for m in self.modes if m["manual"]]
+
+    @property
+    def cycle(self) -> list[int]:
+        return self.meta["cycle"]
+
+    @property
+    def state_names(self) -> list[str]:
+        return self.meta["state_names"]
+
+    @property
+    def action_names(self) -> list[str]:
+        return self.meta["action_names"]
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.info["total_episodes"])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.info["total_frames"])
+
+    @property
+    def episodes_meta(self) -> list[dict]:
+        return self.meta["episodes"]
+
+    @property
+    def sigma_history(self) -> list[dict]:
+        return self.meta["sigma_history"]
+
+    @property
+    def iterations(self) -> list[int]:
+        """Iterations that have at least one episode, ascending."""
+        return sorted({e["iteration"] for e in self.episodes_meta})
+
+    def sigma(self, iteration: int) -> np.ndarray | None:
+        """Σ_k for collecting iteration k, or None when it has not been estimated yet."""
+        for entry in self.sigma_history:
+            if entry["iteration"] == iteration:
+                return np.asarray(entry["sigma"], np.float64)
+        return None
+
+    # -- writing ----------------------------------------------------------------------
+
+    def _require_writer(self, call: str) -> None:
+        if self._lock is None:
+            raise DatasetError(f"{self.root} was opened read-only; use DipaDataset.open(root, write=True) to {call}")
+
+    def append_episode(self, episode: Episode) -> int:
+        """Append one episode atomically; returns its episode index."""
+        return self.append_episodes([episode])[0]
+
+    def append_episodes(self, episodes: Sequence[Episode]) -> list[int]:
+        """Append episodes in one atomic commit (one data file); returns their indices."""
+        self._require_writer("append episodes")
+        if not episodes:
+            return []
+        for ep in episodes:
+            self._check_episode(ep)
+        first_episode, first_frame = self.num_episodes, self.num_frames
+        number = self._next_file_number()
+        chunk, file = layout.chunk_and_file(number)
+        tables, rows, entries, ep_stats = [], [], [], []
+        frame = first_frame
+        for i, ep in enumerate(episodes):
+            index = first_episode + i
+            table = self._frames_table(ep, index, frame)
+            cols = {name: column_to_numpy(table.column(name), self._width(name)) for name in table.column_names}
+            ep_stats.append(stats.episode_stats(cols))
+            rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1]))
+            entries.append(self._sidecar_entry(ep, index))
+            tables.append(table)
+            frame += len(ep)
+
+        info = dict(self.info, total_episodes=first_episode + len(episodes), total_frames=frame,
+                    splits={"train": f"0:{first_episode + len(episodes)}"})
+        meta = dict(self.meta, episodes=self.meta["episodes"] + entries)
+        old = self._load_stats()
+        new_stats = stats.aggregate(([old] if old else []) + ep_stats)
+
+        tx = Transaction(self.root)
+        try:
+            pq.write_table(pa.concat_tables(tables), tx.stage_path(layout.data_path(number)),
+                           compression="snappy", row_group_size=None)
+            pq.write_table(_episodes_table(rows), tx.stage_path(layout.episodes_path(number)), compression="snappy")
+            tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats)))
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.stage_bytes(layout.INFO, dumps_json(info))
+        except BaseException:
+            tx.abort()
+            raise
+        tx.commit()
+        self.info, self.meta = info, meta
+        return list(range(first_episode, first_episode + len(episodes)))
+
+    def set_sigma(self, iteration: int, sigma, *, full_covariance: bool, provenance: dict) -> None:
+        """Record Σ_k (replacing an earlier estimate for the same k)."""
+        self._require_writer("record a disturbance level")
+        sigma = np.asarray(sigma, np.float64)
+        if not np.all(np.isfinite(sigma)):
+            raise DatasetError("Σ has non-finite entries; nothing recorded")
+        a = len(self.action_names)
+        if sigma.shape != ((a, a) if full_covariance else (a,)):
+            raise DatasetError(f"Σ has shape {sigma.shape}, expected {(a, a) if full_covariance else (a,)}")
+        last = max((e["iteration"] for e in self.sigma_history), default=0)
+        if iteration > last + 1:
+            raise DatasetError(f"Σ_{iteration} cannot be recorded before Σ_{last + 1}")
+        entry = {"iteration": iteration, "sigma": sigma.tolist(), "full_covariance": full_covariance,
+                 "provenance": {"created": utc_now(), "host": socket.gethostname(), **provenance}}
+        history = [e for e in self.sigma_history if e["iteration"] != iteration] + [entry]
+        history.sort(key=lambda e: e["iteration"])
+        meta = dict(self.meta, sigma_history=history)
+        sidecar.validate_sidecar(meta)
+        tx = Transaction(self.root)
+        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+        tx.commit()
+        self.meta = meta
+
+    def compact(self) -> None:
+        """Merge the data and episodes files into one of each, as LeRobot's own writer
+        leaves them; one atomic commit."""
+        self._require_writer("compact")
+        data_files = layout.parquet_files(self.root, layout.DATA_DIR)
+        if len(data_files) <= 1:
+            return
+        data = pa.concat_tables([read_parquet(p) for p in data_files])
+        episodes = pa.concat_tables([read_parquet(p) for p in layout.parquet_files(self.root, layout.EPISODES_DIR)],
+                                    promote_options="default")
+        zeros = pa.array(np.zeros(episodes.num_rows, np.int64))
+        for col in ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index"):
+            episodes = episodes.set_column(episodes.schema.get_field_index(col), col, zeros)
+        tx = Transaction(self.root)
+        pq.write_table(data, tx.stage_path(layout.data_path(0)), compression="snappy")
+        pq.write_table(episodes, tx.stage_path(layout.episodes_path(0)), compression="snappy")
+        for path in data_files[1:] + layout.parquet_files(self.root, layout.EPISODES_DIR)[1:]:
+            tx.stage_delete(path.relative_to(self.root))
+        tx.commit()
+
+    def _check_episode(self, ep: Episode) -> None:
+        s, a = len(self.state_names), len(self.action_names)
+        t = len(ep.mode)
+        problems = []
+        if t == 0:
+            problems.append("it has no steps")
+        for name, arr, width in (("state", ep.state, s), ("action", ep.action, a), ("disturbance", ep.disturbance, a)):
+            if arr.shape != (t, width):
+                problems.append(f"{name} has shape {arr.shape}, expected ({t}, {width})")
+            elif not np.all(np.isfinite(arr)):
+                problems.append(f"{name} has NaN or infinite values")
+        valid = {m["id"] for m in self.modes}
+        bad = sorted(set(np.unique(ep.mode).tolist()) - valid)
+        if bad:
+            problems.append(f"modes {bad} are not in the mode table {sorted(valid)}")
+        elif ep.disturbance.shape == (t, a):
+            auto = ~np.isin(ep.mode, self.manual_modes)
+            if np.any(ep.disturbance[auto] != 0):
+                problems.append("disturbance is non-zero on automatic steps")
+        if ep.iteration < 1:
+            problems.append(f"iteration {ep.iteration} is not ≥ 1")
+        if ep.images:
+            problems.append("camera streams are not supported by this writer")
+        if problems:
+            raise DatasetError("episode refused, nothing written: " + "; ".join(problems))
+
+    def _width(self, name: str) -> int | None:
+        shape = self.info["features"][name]["shape"]
+        return shape[0] if self.info["features"][name]["names"] else None
+
+    def _frames_table(self, ep: Episode, episode_index: int, first_frame: int) -> pa.Table:
+        t = len(ep)
+        frame_index = np.arange(t, dtype=np.int64)
+        return pa.table({
+            layout.STATE: _vector_column(ep.state, pa.float32()),
+            layout.ACTION: _vector_column(ep.action, pa.float32()),
+            layout.DISTURBANCE: _vector_column(ep.disturbance, pa.float32()),
+            layout.MODE: pa.array(ep.mode, pa.int64()),
+            layout.ITERATION: pa.array(np.full(t, ep.iteration, np.int64)),
+            "timestamp": pa.array((frame_index / self.fps).astype(np.float32)),
+            "frame_index": pa.array(frame_index),
+            "episode_index": pa.array(np.full(t, episode_index, np.int64)),
+            "index": pa.array(first_frame + frame_index),
+            "task_index": pa.array(np.zeros(t, np.int64)),
+        })
+
+    def _episode_row(self, index, length, chunk, file, first_frame, ep_stats) -> dict:
+        row = {"episode_index": index, "tasks": [self._task_string()], "length": length,
+               "data/chunk_index": chunk, "data/file_index": file,
+               "dataset_from_index": first_frame, "dataset_to_index": first_frame + length}
+        for feature, values in ep_stats.items():
+            for name, v in values.items():
+                row[f"stats/{feature}/{name}"] = v.tolist()
+        row["meta/episodes/chunk_index"] = chunk
+        row["meta/episodes/file_index"] = file
+        return row
+
+    def _sidecar_entry(self, ep: Episode, index: int) -> dict:
+        return {
+            "episode_index": index, "iteration": int(ep.iteration), "length": len(ep),
+            "operator": {"kind": ep.operator_kind, "id": ep.operator_id},
+            "seed": None if ep.seed is None else int(ep.seed), "success": bool(ep.success),
+            "manual_steps": ep.manual_steps(self.manual_modes), "mode_switches": ep.mode_switches,
+            "duration_s": None if ep.duration_s is None else round(float(ep.duration_s), 6),
+            "host": socket.gethostname(), "created": utc_now(),
+        }
+
+    def _task_string(self) -> str:
+        if not hasattr(self, "_task_str"):
+            self._task_str = pq.read_table(self.root / layout.TASKS, columns=["task"]).column("task")[0].as_py()
+        return self._task_str
+
+    def _next_file_number(self) -> int:
+        numbers = [layout.file_number(int(p.parent.name.split("-")[1]), int(p.stem.split("-")[1]))
+                   for folder in (layout.DATA_DIR, layout.EPISODES_DIR)
+                   for p in layout.parquet_files(self.root, folder)]
+        return max(numbers, default=-1) + 1
+
+    def _load_stats(self) -> dict | None:
+        path = self.root / layout.STATS
+        return stats.from_json(json.loads(path.read_text())) if path.exists() else None
+
+    # -- reading ----------------------------------------------------------------------
+
+    def iter_episodes(self, iterations: Sequence[int] | None = None) -> Iterator[Episode]:
+        """Episodes as numpy arrays, in episode order, optionally only some iterations."""
+        by_index = {e["episode_index"]: e for e in self.episodes_meta}
+        wanted = None if iterations is None else set(int(k) for k in iterations)
+        s, a = len(self.state_names), len(self.action_names)
+        for path in layout.parquet_files(self.root, layout.DATA_DIR):
+            table = read_parquet(path, columns=[layout.STATE, layout.ACTION, layout.DISTURBANCE,
+                                                layout.MODE, layout.ITERATION, "episode_index"])
+            ep_index = column_to_numpy(table.column("episode_index"), None)
+            iteration = column_to_numpy(table.column(layout.ITERATION), None)
+            bounds = np.flatnonzero(np.diff(ep_index)) + 1
+            for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
+                if wanted is not None and int(iteration[lo]) not in wanted:
+                    continue
+                part = table.slice(lo, hi - lo)
+                meta = by_index.get(int(ep_index[lo]), {})
+                operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
+                yield Episode(
+                    state=column_to_numpy(part.column(layout.STATE), s),
+                    action=column_to_numpy(part.column(layout.ACTION), a),
+                    disturbance=column_to_numpy(part.column(layout.DISTURBANCE), a),
+                    mode=column_to_numpy(part.column(layout.MODE), None),
+                    iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
+                    seed=meta.get("seed"), success=bool(meta.get("success", False)),
+                    duration_s=meta.get("duration_s"), index=int(ep_index[lo]),
+                )
+
+    def episodes(self, iterations: Sequence[int] | None = None) -> list[Episode]:
+        return list(self.iter_episodes(iterations))
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """``pq.read_table`` with unreadable or incomplete files reported as a ``DatasetError``."""
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
+
+
+def _write_tasks(path: Path, task: str) -> None:
+    """``meta/tasks.parquet`` as LeRobot writes it: the task string is the pandas index."""
+    import pandas as pd
+
+    pd.DataFrame({"task_index": [0]}, index=pd.Index([task], name="task")).to_parquet(path)
+
+
+def _episodes_table(rows: list[dict]) -> pa.Table:
+    table = pa.Table.from_pylist(rows)
+    fields = []
+    for field in table.schema:
+        if field.name.startswith("stats/") and pa.types.is_list(field.type):
+            value_type = pa.int64() if field.name.endswith("/count") else pa.float64()
+            field = pa.field(field.name, pa.list_(value_type))
+        fields.append(field)
+    return table.cast(pa.schema(fields))
+
+
+def _recover_if_unlocked(root: Path) -> None:
+    """A reader that finds a half-finished commit completes it when no writer is active,
+    and otherwise waits briefly for the writer to finish its commit."""
+    lock = WriterLock(root)
+    deadline = time.monotonic() + 5.0
+    while True:
+        try:
+            lock.acquire()
+        except DatasetError:
+            if not (root / layout.JOURNAL).exists() or time.monotonic() > deadline:
+                return
+            time.sleep(0.01)
+            continue
+        try:
+            roll_forward(root)
+        finally:
+            lock.release()
+        return
+
+
+def check_is_dipa_dataset(root: Path) -> None:
+    """Raise a one-line ``DatasetError`` saying what ``root`` is when it is not a dipa dataset."""
+    if not root.exists():
+        raise DatasetError(f"{root} does not exist")
+    if not root.is_dir():
+        raise DatasetError(f"{root} is not a folder")
+    info_path = root / layout.INFO
+    if not info_path.exists():
+        if (root / "meta" / "info.json").exists() or (root / "meta").exists():
+            raise DatasetError(f"{root} has no meta/info.json: not a LeRobot dataset")
+        raise DatasetError(f"{root} is not a dataset (no meta/info.json)")
+    try:
+        info = json.loads(info_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{info_path} is not valid JSON: {err}") from None
+    version = info.get("codebase_version") if isinstance(info, dict) else None
+    if version != layout.CODEBASE_VERSION:
+        raise DatasetError(f"{root} is a LeRobot {version or 'unknown-version'} dataset; dipa reads "
+                           f"{layout.CODEBASE_VERSION} (convert it with lerobot's v30 converter first)")
+    missing = [k for k in (layout.MODE, layout.ITERATION, layout.DISTURBANCE) if k not in info.get("features", {})]
+    if missing or not (root / layout.SIDECAR).exists():
+        what = f"no {', '.join(missing)} feature{'s' if len(missing) > 1 else ''}" if missing else "no meta/dipa.json"
+        raise DatasetError(f"{root} is a plain LeRobot dataset ({what}); "
+                           f"bring it in with `dipa dataset import-lerobot {root} --out DIR`")

@@ -1,0 +1,65 @@
+"""Paths and feature keys of a dipa dataset: a LeRobot v3.0 folder plus ``meta/dipa.json``.
+
+```
+root/
+├── data/chunk-000/file-000.parquet        per-step frames (LeRobot v3.0)
+├── meta/info.json                         features, fps, totals (LeRobot)
+├── meta/stats.json                        aggregate feature statistics (LeRobot)
+├── meta/tasks.parquet                     task strings (LeRobot)
+├── meta/episodes/chunk-000/file-000.parquet  episode index and per-episode stats (LeRobot)
+├── meta/dipa.json                         DIPA metadata: task config, modes, Σ history, provenance
+└── dipa/                                  checkpoints, evaluations (ignored by LeRobot)
+```
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+
+STATE = "observation.state"
+ACTION = "action"
+DISTURBANCE = "disturbance"
+MODE = "mode"
+ITERATION = "iteration"
+DIPA_FEATURES = (STATE, ACTION, DISTURBANCE, MODE, ITERATION)
+LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+INFO = Path("meta/info.json")
+STATS = Path("meta/stats.json")
+TASKS = Path("meta/tasks.parquet")
+SIDECAR = Path("meta/dipa.json")
+JOURNAL = Path("meta/.dipa-journal.json")
+LOCK = Path("meta/.dipa.lock")
+DATA_DIR = Path("data")
+EPISODES_DIR = Path("meta/episodes")
+ARTIFACTS_DIR = Path("dipa")
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+TMP_MARK = ".tmp-"
+
+
+def chunk_and_file(number: int) -> tuple[int, int]:
+    """The (chunk_index, file_index) of the ``number``-th file, LeRobot's numbering."""
+    return number // CHUNKS_SIZE, number % CHUNKS_SIZE
+
+
+def file_number(chunk_index: int, file_index: int) -> int:
+    return chunk_index * CHUNKS_SIZE + file_index
+
+
+def data_path(number: int) -> Path:
+    c, f = chunk_and_file(number)
+    return Path(DATA_PATH.format(chunk_index=c, file_index=f))
+
+
+def episodes_path(number: int) -> Path:
+    c, f = chunk_and_file(number)
+    return Path(EPISODES_PATH.format(chunk_index=c, file_index=f))
+
+
+def parquet_files(root: Path, folder: Path) -> list[Path]:
+    """The parquet files LeRobot reads from ``folder``, in its order (sorted glob)."""
+    return sorted((root / folder).glob("*/*.parquet"))

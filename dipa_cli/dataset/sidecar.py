@@ -1,0 +1,63 @@
+"""``meta/dipa.json``: load, build and check it against ``schema/dipa-dataset.schema.json``."""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+from dipa_cli.dataset import layout
+from dipa_cli.errors import DatasetError
+
+SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schema" / "dipa-dataset.schema.json"
+
+
+@lru_cache(maxsize=1)
+def _validator():
+    import jsonschema
+
+    schema = json.loads(SCHEMA_PATH.read_text())
+    return jsonschema.Draft202012Validator(schema)
+
+
+def schema_errors(meta) -> list[str]:
+    """Every schema violation of ``meta``, each as ``path: message``."""
+    errors = sorted(_validator().iter_errors(meta), key=lambda e: list(e.absolute_path))
+    return [f"{'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors]
+
+
+def validate_sidecar(meta) -> None:
+    errors = schema_errors(meta)
+    if errors:
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise DatasetError(f"meta/dipa.json does not match its schema: {errors[0]}{more}")
+
+
+def load_sidecar(root: Path) -> dict:
+    path = root / layout.SIDECAR
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path} is not valid JSON: {err}") from None
+    validate_sidecar(meta)
+    return meta
+
+
+def new_sidecar(spec) -> dict:
+    return {
+        "format": "dipa",
+        "format_version": 1,
+        "task": {"name": spec.task_name, "config": spec.task_config},
+        "method": spec.method,
+        "modes": spec.modes,
+        "cycle": spec.cycle,
+        "state_names": spec.state_names,
+        "action_names": spec.action_names,
+        "sigma_history": [{
+            "iteration": 1,
+            "sigma": [0.0] * len(spec.action_names),
+            "full_covariance": False,
+            "provenance": {"source": "initial"},
+        }],
+        "episodes": [],
+    }

@@ -1,0 +1,57 @@
+"""Feature statistics in LeRobot's layout: per episode, and aggregated over episodes.
+
+Keys and the aggregation rule (count-weighted means and quantiles, pooled variance) follow
+lerobot's ``compute_stats``; quantiles here are exact per episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+def episode_stats(columns: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+    """Stats of every column of one episode; each column is (T,) or (T, D)."""
+    out = {}
+    for key, values in columns.items():
+        x = np.asarray(values, np.float64)
+        x = x.reshape(len(x), -1)
+        q = np.quantile(x, list(QUANTILES.values()), axis=0)
+        out[key] = {
+            "min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0),
+            "count": np.array([len(x)], np.int64),
+            **{name: q[i] for i, name in enumerate(QUANTILES)},
+        }
+    return out
+
+
+def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
+    """Combine per-episode (or per-dataset) stats into one, feature by feature."""
+    keys = {k for s in stats_list for k in s}
+    out = {}
+    for key in keys:
+        parts = [s[key] for s in stats_list if key in s]
+        counts = np.array([p["count"][0] for p in parts], np.float64)[:, None]
+        total = counts.sum()
+        means = np.stack([p["mean"] for p in parts])
+        mean = (means * counts).sum(axis=0) / total
+        var = ((np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2) * counts).sum(axis=0) / total
+        agg = {
+            "min": np.min(np.stack([p["min"] for p in parts]), axis=0),
+            "max": np.max(np.stack([p["max"] for p in parts]), axis=0),
+            "mean": mean, "std": np.sqrt(var), "count": np.array([int(total)], np.int64),
+        }
+        for name in QUANTILES:
+            if all(name in p for p in parts):
+                agg[name] = (np.stack([p[name] for p in parts]) * counts).sum(axis=0) / total
+        out[key] = agg
+    return out
+
+
+def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
+    return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
+
+
+def from_json(raw: dict) -> dict[str, dict[str, np.ndarray]]:
+    return {k: {s: np.atleast_1d(np.asarray(v)) for s, v in d.items()} for k, d in raw.items()}

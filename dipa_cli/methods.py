@@ -1,0 +1,69 @@
+"""The six methods of the paper, each a declarative row of the comparison table.
+
+The collection loop reads ``partial_automation`` and ``disturbance``; training reads
+``action_policy_per_mode``; the Σ update reads ``sigma_mask`` and ``sigma_uses_mode_policy``.
+Nothing else in dipa branches on a method's name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+SIGMA_MASKS = ("union", "predicted", "demonstrated", "all")
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    summary: str
+    partial_automation: bool
+    """Learn a mode-switching policy over the task's modes; without it one policy does all."""
+    disturbance: bool
+    """Inject ε ~ N(0, Σ_k) into manual actions while collecting, and re-estimate Σ."""
+    sigma_mask: str | None
+    """Which steps the Σ estimate averages over (see ``SIGMA_MASKS``); None without disturbance."""
+    sigma_uses_mode_policy: bool
+    """Compare the operator's action with what the learned *system* does (mode policy included)."""
+    action_policy_per_mode: bool
+    """One action network per manual mode instead of one shared network."""
+
+    def with_mask(self, mask: str | None) -> "Method":
+        if mask is None or mask == self.sigma_mask:
+            return self
+        if not self.disturbance:
+            raise ValueError(f"method {self.name!r} injects no disturbance; a Σ mask does not apply")
+        if mask not in SIGMA_MASKS:
+            raise ValueError(f"unknown Σ mask {mask!r}; choose from {', '.join(SIGMA_MASKS)}")
+        return replace(self, sigma_mask=mask)
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("dipa", "DIPA: PA, Σ from the learned system's errors incl. wrong mode predictions",
+               partial_automation=True, disturbance=True, sigma_mask="union",
+               sigma_uses_mode_policy=True, action_policy_per_mode=False),
+        Method("dipa-minus", "DIPA(-): PA, Σ from action errors on demonstrated manual steps only",
+               partial_automation=True, disturbance=True, sigma_mask="demonstrated",
+               sigma_uses_mode_policy=False, action_policy_per_mode=False),
+        Method("s-dipa-minus", "S-DIPA(-): as DIPA(-) with one action policy per manual mode",
+               partial_automation=True, disturbance=True, sigma_mask="demonstrated",
+               sigma_uses_mode_policy=False, action_policy_per_mode=True),
+        Method("bcpa", "BCPA: behaviour cloning under PA, no disturbance",
+               partial_automation=True, disturbance=False, sigma_mask=None,
+               sigma_uses_mode_policy=False, action_policy_per_mode=False),
+        Method("dart", "DART: no PA, one policy, Σ from its errors on every step",
+               partial_automation=False, disturbance=True, sigma_mask="all",
+               sigma_uses_mode_policy=False, action_policy_per_mode=False),
+        Method("bc", "BC: no PA, one policy, no disturbance",
+               partial_automation=False, disturbance=False, sigma_mask=None,
+               sigma_uses_mode_policy=False, action_policy_per_mode=False),
+    )
+}
+
+
+def get_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None

@@ -1,0 +1,42 @@
+"""The operator interface: whoever gives manual actions and switches modes.
+
+Scripted controllers, a person at a keyboard and a replay of a recording are all operators;
+the collection loop sees only this interface.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar
+
+import numpy as np
+
+
+class Operator(abc.ABC):
+    """Gives the clean manual action and decides the mode, one control step at a time.
+
+    ``kind`` is ``"scripted"``, ``"human"`` or ``"replay"``; ``id`` names the individual
+    operator (a controller version, a person, a recording).
+    """
+
+    kind: ClassVar[str]
+
+    def __init__(self, task, *, operator_id: str | None = None):
+        self.task = task
+        self.id = operator_id or f"{self.kind}-{task.name}"
+
+    def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
+        """Called once at the start of each episode with the initial state."""
+
+    @abc.abstractmethod
+    def next_mode(self, state: np.ndarray, mode: int) -> int:
+        """The mode for this step given the state and the previous step's mode: either
+        ``mode`` (stay) or ``task.next_mode(mode)`` (advance). Called before ``act``."""
+
+    @abc.abstractmethod
+    def act(self, state: np.ndarray, mode: int) -> np.ndarray:
+        """The operator's clean action in a manual ``mode`` (float32, shape (A,))."""
+
+    def done(self) -> bool:
+        """True when the operator wants to end the episode early (a person pressing quit)."""
+        return False

@@ -1,0 +1,56 @@
+"""Plain-text tables of what a dataset holds (no torch, no plotting)."""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+
+import numpy as np
+
+
+def format_table(header: list[str], rows: list[list]) -> str:
+    cells = [header] + [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    line = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+
+
+def format_sigma(entry: dict) -> str:
+    sigma = np.asarray(entry["sigma"], np.float64)
+    diag = np.diag(sigma) if entry["full_covariance"] else sigma
+    return "[" + ", ".join(f"{v:.3g}" for v in diag) + "]" + (" (full)" if entry["full_covariance"] else "")
+
+
+def dataset_summary(ds) -> str:
+    per_iter = defaultdict(list)
+    for e in ds.episodes_meta:
+        per_iter[e["iteration"]].append(e)
+    rows = []
+    for it in sorted(per_iter):
+        eps = per_iter[it]
+        frames = sum(e["length"] for e in eps)
+        manual = sum(e["manual_steps"] for e in eps)
+        ops = Counter(f"{e['operator']['kind']}:{e['operator']['id']}" for e in eps)
+        rows.append([it, len(eps), frames, manual, f"{sum(e['success'] for e in eps) / len(eps):.0%}",
+                     f"{np.mean([e['mode_switches'] for e in eps]):.1f}",
+                     ", ".join(f"{k}×{v}" for k, v in sorted(ops.items()))])
+    modes = ", ".join(f"{m['id']} {m['name']} ({'manual' if m['manual'] else 'auto'})" for m in ds.modes)
+    head = [
+        f"dataset   {ds.root}",
+        f"task      {ds.task_name}  {ds.task_config}",
+        f"method    {ds.method or '-'}",
+        f"modes     {modes}; cycle {' → '.join(map(str, ds.cycle))}",
+        f"state     {len(ds.state_names)} dims: {', '.join(ds.state_names)}",
+        f"action    {len(ds.action_names)} dims: {', '.join(ds.action_names)}",
+        f"totals    {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps",
+        "",
+    ]
+    episodes = format_table(["iteration", "episodes", "frames", "manual steps", "success", "switches/ep", "operators"],
+                            rows) if rows else "(no episodes yet)"
+    sigma_rows = []
+    for s in ds.sigma_history:
+        p = s["provenance"]
+        sigma_rows.append([s["iteration"], format_sigma(s), p.get("source", "-"), p.get("method", "-"),
+                           p.get("mask") or "-", p.get("steps", "-"), p.get("estimate", "-")])
+    sigma = format_table(["Σ for iter", "Σ (variance per action dim)", "source", "method", "mask", "steps", "estimate"],
+                         sigma_rows)
+    return "\n".join(head) + episodes + "\n\n" + sigma

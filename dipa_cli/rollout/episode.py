@@ -1,0 +1,80 @@
+"""One operator-driven episode: where a task, an operator and the disturbance meet.
+
+The operator decides the mode and gives clean manual actions; on manual steps ε ~ N(0, Σ) is
+added to the executed action; automatic steps run the task's automatic policy undisturbed.
+Both the clean action and ε are recorded, so the label stays clean.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from dipa_cli.dataset.episode import Episode
+
+
+class Disturbance:
+    """Zero-mean Gaussian disturbance with a diagonal (variances) or full covariance Σ."""
+
+    def __init__(self, sigma, action_dim: int):
+        sigma = np.zeros(action_dim) if sigma is None else np.asarray(sigma, np.float64)
+        if sigma.ndim == 1:
+            if sigma.shape != (action_dim,) or np.any(sigma < 0):
+                raise ValueError(f"Σ must be {action_dim} non-negative variances, got {sigma.tolist()}")
+            self._factor = np.diag(np.sqrt(sigma))
+        else:
+            if sigma.shape != (action_dim, action_dim):
+                raise ValueError(f"Σ must be {action_dim}×{action_dim}, got shape {sigma.shape}")
+            eigval, eigvec = np.linalg.eigh((sigma + sigma.T) / 2)
+            if eigval.min() < -1e-12 * max(1.0, eigval.max()):
+                raise ValueError("Σ is not positive semi-definite")
+            self._factor = eigvec * np.sqrt(np.clip(eigval, 0, None))
+        self.action_dim = action_dim
+        self.is_zero = not np.any(self._factor)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        z = rng.standard_normal(self.action_dim)
+        return (self._factor @ z).astype(np.float32)
+
+
+def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturbance,
+                         rng: np.random.Generator, iteration: int) -> Episode:
+    """Run one episode of ``operator`` on ``env`` (made by ``task.make_env()``).
+
+    ``seed`` seeds the env's reset; ``rng`` drives the operator's and the disturbance's
+    randomness. Runs until the env reports success (``terminated``), ``truncated``, the
+    operator quits, or ``task.max_steps``.
+    """
+    n, a_dim = task.max_steps, len(task.action_names)
+    states = np.empty((n, len(task.state_names)), np.float32)
+    actions = np.empty((n, a_dim), np.float32)
+    eps = np.zeros((n, a_dim), np.float32)
+    modes = np.empty(n, np.int64)
+    manual = [m.manual for m in task.modes]
+
+    state, _ = env.reset(seed=seed)
+    operator.reset(state, rng=rng)
+    mode = task.cycle[0]
+    success = False
+    started = time.perf_counter()
+    t = 0
+    while t < n:
+        mode = operator.next_mode(state, mode)
+        if manual[mode]:
+            clean = operator.act(state, mode)
+            if not disturbance.is_zero:
+                eps[t] = disturbance.sample(rng)
+        else:
+            clean = task.auto_action(mode, state)
+        states[t], actions[t], modes[t] = state, clean, mode
+        state, _, terminated, truncated, _ = env.step(actions[t] + eps[t])
+        t += 1
+        if terminated:
+            success = True
+            break
+        if truncated or operator.done():
+            break
+    return Episode(state=states[:t], action=actions[:t], disturbance=eps[:t], mode=modes[:t],
+                   iteration=iteration, operator_kind=operator.kind, operator_id=operator.id,
+                   seed=seed, success=success, duration_s=time.perf_counter() - started)

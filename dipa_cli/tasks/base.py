@@ -1,0 +1,120 @@
+"""What every dipa task declares: its modes, cycle, state/action layout and automatic actions.
+
+A task class is pure description plus an env factory; it imports nothing else of dipa, and
+mujoco only inside ``make_env``. The collection and evaluation loops, the learning code and
+the Σ estimate all work from a ``Task`` alone.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Mode:
+    id: int
+    name: str
+    manual: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "name": self.name, "manual": self.manual}
+
+
+class TaskConfigError(ValueError):
+    """A task option has a value the task does not accept."""
+
+
+class Task(abc.ABC):
+    """One configured task variant (for example pick-and-place, N = 2, threshold X_M, with PA).
+
+    Subclasses set ``name`` and implement the abstract members. ``config`` must be a
+    JSON-serialisable dict from which ``type(task)(**config)`` rebuilds an identical task.
+    """
+
+    name: ClassVar[str]
+
+    @property
+    @abc.abstractmethod
+    def config(self) -> dict[str, Any]:
+        """The full configuration, JSON-serialisable; ``type(self)(**config)`` rebuilds the task."""
+
+    @property
+    @abc.abstractmethod
+    def modes(self) -> tuple[Mode, ...]:
+        """The mode table; ``modes[i].id == i``. Without partial automation: one manual mode."""
+
+    @property
+    @abc.abstractmethod
+    def cycle(self) -> tuple[int, ...]:
+        """The mode cycle, starting with the mode an episode begins in."""
+
+    @property
+    @abc.abstractmethod
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the state vector's dimensions (``observation.state``)."""
+
+    @property
+    @abc.abstractmethod
+    def action_names(self) -> tuple[str, ...]:
+        """Names of the action vector's dimensions."""
+
+    @property
+    @abc.abstractmethod
+    def action_policy_inputs(self) -> tuple[str, ...]:
+        """State dimensions the learned action policy sees (pick-and-place with PA drops θ)."""
+
+    @property
+    def mode_policy_inputs(self) -> tuple[str, ...]:
+        """State dimensions the learned mode-switching policy sees."""
+        return self.state_names
+
+    @property
+    @abc.abstractmethod
+    def fps(self) -> int:
+        """Control steps per second of simulated time."""
+
+    @property
+    @abc.abstractmethod
+    def max_steps(self) -> int:
+        """Episode step limit."""
+
+    @abc.abstractmethod
+    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
+        """The automatic policy's action for ``mode`` at ``state`` (float32, shape (A,))."""
+
+    @abc.abstractmethod
+    def make_env(self, render_mode: str | None = None):
+        """A Gymnasium env of this variant; observations are the state vector."""
+
+    # Derived helpers -----------------------------------------------------------------
+
+    @property
+    def partial_automation(self) -> bool:
+        return len(self.modes) > 1
+
+    @property
+    def manual_modes(self) -> tuple[int, ...]:
+        return tuple(m.id for m in self.modes if m.manual)
+
+    def is_manual(self, mode: int) -> bool:
+        return self.modes[mode].manual
+
+    def next_mode(self, mode: int) -> int:
+        """The mode after ``mode`` in the cycle."""
+        i = self.cycle.index(mode)
+        return self.cycle[(i + 1) % len(self.cycle)]
+
+    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Batch form of ``auto_action``: zeros on manual modes. Override when vectorisable."""
+        out = np.zeros((len(modes), len(self.action_names)), np.float32)
+        for t, (m, s) in enumerate(zip(modes, states)):
+            if not self.is_manual(int(m)):
+                out[t] = self.auto_action(int(m), s)
+        return out
+
+    def mode_table(self) -> dict[str, Any]:
+        return {"modes": [m.to_dict() for m in self.modes], "cycle": list(self.cycle)}
