@@ -38,6 +38,11 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def episode_ids(episodes) -> list[int]:
+    """Each episode's dataset index, or its position in ``episodes`` when it has none."""
+    return [i if ep.index is None else int(ep.index) for i, ep in enumerate(episodes)]
+
+
 def choose_modes(probs: np.ndarray, current: np.ndarray, cycle: tuple[int, ...],
                  constrained: bool = True) -> np.ndarray:
     """The mode-decoding rule, shared by rollouts and the Σ estimate.
@@ -121,8 +126,10 @@ class LearnedSystem:
         self.action_names: list[str] = meta["action_names"]
         self.seed: int = meta["training"]["seed"]
         self.checkpoint_sha256 = {e["file"]: e["sha256"] for e in meta["networks"].values()}
-        self._action_network = {m: networks[name] for name, e in meta["networks"].items()
-                                if name != MODE_NETWORK for m in e["modes"]}
+        # An action network trained on every step (no partial automation) serves the one mode.
+        self._action_groups = [(networks[name], tuple(e["modes"] or self.manual_modes))
+                               for name, e in meta["networks"].items() if name != MODE_NETWORK]
+        self._action_network = {m: net for net, served in self._action_groups for m in served}
         self._mode_network = networks.get(MODE_NETWORK)
 
     @classmethod
@@ -197,8 +204,8 @@ class LearnedSystem:
             raise ValueError(f"modes {unknown} are not manual modes of this system "
                              f"(manual: {list(self.manual_modes)})")
         out = np.empty((len(states), len(self.action_names)), np.float32)
-        for network in {id(n): n for n in self._action_network.values()}.values():
-            rows = np.isin(modes, [m for m, n in self._action_network.items() if n is network])
+        for network, served in self._action_groups:
+            rows = np.isin(modes, served)
             if rows.any():
                 out[rows] = network(states[rows])
         return out

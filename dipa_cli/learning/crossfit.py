@@ -1,0 +1,84 @@
+"""A held-out Σ estimate: cross-fitted by episode.
+
+The paper's Σ is in-sample (the policies are scored on data they were trained on) and so
+understates the errors a learned system makes on states it has not seen. Here the scored
+episodes (those of ``score_iteration``) are cut into folds; each fold is scored by systems
+trained on every other episode, so each step's â comes from a system that never saw it.
+
+Fold systems are written to ``out_dir/seed{s}/fold{f}/``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from dipa_cli.dataset.episode import Episode
+from dipa_cli.errors import DipaError
+from dipa_cli.learning.disturbance import (POOLING, SigmaEstimate, check_system_fits,
+                                           pooled_sigma, resolve_sigma_mask, sigma_inputs)
+from dipa_cli.learning.system import LearnedSystem, episode_ids
+from dipa_cli.learning.train import TrainConfig, train_system
+from dipa_cli.methods import Method
+from dipa_cli.tasks.base import Task
+
+
+def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
+                   out_dir: Path, *, seeds: Sequence[int] | None = None, folds: int = 5,
+                   score_iteration: int | None = None, fold_seed: int = 0,
+                   mask: str | None = None, full_covariance: bool = False,
+                   constrained: bool = True) -> SigmaEstimate:
+    """Σ scored on the episodes of ``score_iteration`` (default: the latest) by fold systems
+    trained on all other ``episodes`` (all iterations), one per fold and seed (default:
+    ``config.seed``), pooled as ``update_disturbance`` pools seeds."""
+    mask = resolve_sigma_mask(method, mask)
+    seeds = (config.seed,) if seeds is None else tuple(seeds)
+    if not seeds:
+        raise DipaError("no seeds to train fold systems with")
+    if score_iteration is None:
+        score_iteration = max(int(ep.iteration) for ep in episodes)
+    scored = [i for i, ep in enumerate(episodes) if ep.iteration == score_iteration]
+    k = min(folds, len(scored))
+    if k < 2:
+        raise DipaError(f"cross-fitting needs at least 2 episodes of iteration {score_iteration} "
+                        f"and folds ≥ 2; have {len(scored)} episode(s), folds={folds}")
+    order = np.random.default_rng(fold_seed).permutation(scored)
+    fold_positions = [sorted(order[f::k].tolist()) for f in range(k)]
+
+    out_dir = Path(out_dir)
+    ids = episode_ids(episodes)
+    inputs, checkpoints = [], []
+    for seed in seeds:
+        per_fold = []
+        for f, held_out in enumerate(fold_positions):
+            run_dir = out_dir / f"seed{seed}" / f"fold{f}"
+            kept = [ep for i, ep in enumerate(episodes) if i not in set(held_out)]
+            train_system(kept, task, method, replace(config, seed=seed), run_dir)
+            system = LearnedSystem.load(run_dir)
+            check_system_fits(system, task, method)
+            per_fold.append(sigma_inputs(system, [episodes[i] for i in held_out], task, method,
+                                         constrained=constrained))
+            checkpoints.append({"dir": str(run_dir), "seed": seed, "fold": f,
+                                "sha256": system.checkpoint_sha256})
+        inputs.append({key: np.concatenate([p[key] for p in per_fold]) for key in per_fold[0]})
+
+    estimate, per_seed = pooled_sigma(inputs, manual_modes=task.manual_modes, mask=mask,
+                                      uses_mode_policy=method.sigma_uses_mode_policy,
+                                      full_covariance=full_covariance)
+    estimate.provenance = {
+        "method": method.name,
+        "estimate": "cross-fitted by episode",
+        "constrained_modes": constrained,
+        "pooling": POOLING,
+        "score_iteration": score_iteration,
+        "folds": [[ids[i] for i in fold] for fold in fold_positions],
+        "fold_seed": fold_seed,
+        "episodes": [ids[i] for i in scored],
+        "seeds": list(seeds),
+        "checkpoints": checkpoints,
+        "per_seed": [e.to_dict() for e in per_seed],
+    }
+    return estimate

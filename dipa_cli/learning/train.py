@@ -1,0 +1,395 @@
+"""Train a learned system on recorded episodes: the action policy (or one per manual mode) and,
+with partial automation, the mode-switching policy.
+
+    from dipa_cli.learning import LearnedSystem, TrainConfig, train_system
+    result = train_system(episodes, task, get_method("dipa"), TrainConfig(seed=1), Path("k3/seed1"))
+    system = LearnedSystem.load(result.out_dir)
+
+What trains on which steps (``network_specs``):
+- with partial automation: the action policy on manual steps only, inputs
+  ``task.action_policy_inputs`` (one network per manual mode for S-DIPA(-)); the mode policy,
+  a classifier over ``task.modes``, on every step, inputs ``task.mode_policy_inputs``;
+- without: one action policy on every step, inputs all state dimensions.
+Labels are always the operator's clean action.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save as save_safetensors
+
+from dipa_cli.dataset.episode import Episode
+from dipa_cli.errors import DipaError
+from dipa_cli.learning.networks import MLP
+from dipa_cli.learning.normalize import Normalizer
+from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
+                                      SYSTEM_FORMAT_VERSION, episode_ids, sha256_hex)
+from dipa_cli.methods import Method
+from dipa_cli.tasks.base import Task
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of every network (paper, after DART: two layers of 64)."""
+    epochs: int = 300
+    """Maximum passes over the training steps (paper: 300, with early stopping)."""
+    batch_size: int = 256
+    """Steps per minibatch."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    patience: int | None = 20
+    """Stop after this many epochs without a lower validation loss; None never stops early.
+    Either way the weights of the best validation epoch are kept."""
+    val_fraction: float = 0.2
+    """Share of *episodes* held out for early stopping (never a split of steps: neighbouring
+    steps are near-duplicates). 0 trains on every episode for ``epochs``, keeping the last
+    weights."""
+    seed: int = 0
+    """Seeds the episode split, the weight initialisation and the minibatch order."""
+    device: str = "auto"
+    """"auto" (CUDA when available, else CPU), "cpu" or "cuda"."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        problems = []
+        if not self.hidden or min(self.hidden) < 1:
+            problems.append(f"hidden sizes must be positive, got {list(self.hidden)}")
+        if self.epochs < 1:
+            problems.append(f"epochs must be ≥ 1, got {self.epochs}")
+        if self.batch_size < 1:
+            problems.append(f"batch_size must be ≥ 1, got {self.batch_size}")
+        if not self.lr > 0:
+            problems.append(f"lr must be > 0, got {self.lr}")
+        if self.patience is not None and self.patience < 1:
+            problems.append(f"patience must be ≥ 1 or None, got {self.patience}")
+        if not 0 <= self.val_fraction < 1:
+            problems.append(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.device not in DEVICES:
+            problems.append(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if problems:
+            raise DipaError("invalid training configuration: " + "; ".join(problems))
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """One network of a learned system: which steps train it, what it reads and predicts."""
+
+    name: str
+    modes: tuple[int, ...] | None
+    """The modes whose steps train it (and that it serves at inference); None: every step."""
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    classifier: bool
+
+    @property
+    def file(self) -> str:
+        return f"{self.name}.safetensors"
+
+
+@dataclass(frozen=True)
+class NetworkFit:
+    name: str
+    file: str
+    train_steps: int
+    val_steps: int
+    epochs_run: int
+    best_epoch: int
+    """1-based epoch whose weights were kept (the last epoch when there is no validation)."""
+    best_val_loss: float | None
+    final_train_loss: float
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    out_dir: Path
+    method: str
+    seed: int
+    device: str
+    train_episodes: list[int]
+    val_episodes: list[int]
+    validation: str
+    """How early stopping was validated, in words (including any fallback taken)."""
+    networks: dict[str, NetworkFit]
+    seconds: float
+
+
+def network_specs(task: Task, method: Method) -> list[NetworkSpec]:
+    actions = tuple(task.action_names)
+    if not method.partial_automation:
+        return [NetworkSpec("action", None, tuple(task.state_names), actions, classifier=False)]
+    inputs = tuple(task.action_policy_inputs)
+    if method.action_policy_per_mode:
+        specs = [NetworkSpec(f"action-mode{m}", (m,), inputs, actions, classifier=False)
+                 for m in task.manual_modes]
+    else:
+        specs = [NetworkSpec("action", task.manual_modes, inputs, actions, classifier=False)]
+    mode_names = tuple(m.name for m in task.modes)
+    return specs + [NetworkSpec(MODE_NETWORK, None, tuple(task.mode_policy_inputs), mode_names,
+                                classifier=True)]
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int], str]:
+    """Positions of training and validation episodes, and the split in words."""
+    everything = list(range(n))
+    if val_fraction == 0:
+        return everything, [], "none (val_fraction 0): all epochs, last weights kept"
+    if n < 2:
+        return everything, [], ("none: a single episode cannot be split by episode; "
+                                "trained on it for all epochs, last weights kept")
+    n_val = min(n - 1, max(1, round(val_fraction * n)))
+    order = np.random.default_rng(seed).permutation(n)
+    return (sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist()),
+            f"{n_val} of {n} episodes held out")
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise DipaError("device 'cuda' requested but torch sees no CUDA device")
+    return torch.device(device)
+
+
+def train_system(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
+                 out_dir: Path) -> TrainResult:
+    """Train ``method``'s networks on ``episodes`` (all data of iterations 1..k) and write the
+    checkpoint folder ``out_dir`` (layout in ``system.py``)."""
+    started = time.perf_counter()
+    _check_inputs(episodes, task, method)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(config.device)
+    ids = episode_ids(episodes)
+    train_pos, val_pos, validation = split_episodes(len(episodes), config.val_fraction,
+                                                    config.seed)
+    steps = _Steps.stack(episodes, train_pos, val_pos)
+
+    entries: dict[str, dict[str, Any]] = {}
+    losses: dict[str, dict[str, Any]] = {}
+    fits: dict[str, NetworkFit] = {}
+    with _deterministic_torch():
+        for spec in network_specs(task, method):
+            fit, entry, curves, data = _train_network(spec, task, steps, config, device)
+            _write_atomic(out_dir / spec.file, data)
+            entries[spec.name], losses[spec.name], fits[spec.name] = entry, curves, fit
+
+    meta = {
+        "format": SYSTEM_FORMAT,
+        "version": SYSTEM_FORMAT_VERSION,
+        "method": method.name,
+        "task": {"name": task.name, "config": task.config},
+        **task.mode_table(),
+        "state_names": list(task.state_names),
+        "action_names": list(task.action_names),
+        "networks": entries,
+        "training": {
+            "seed": config.seed,
+            "config": asdict(config),
+            "device": device.type,
+            "torch": torch.__version__,
+            "validation": validation,
+            "train_episodes": [ids[i] for i in train_pos],
+            "val_episodes": [ids[i] for i in val_pos],
+            "iterations": sorted({int(ep.iteration) for ep in episodes}),
+        },
+    }
+    _write_atomic(out_dir / LOSSES_FILE, _json_bytes(losses))
+    # Written last: a folder with a system.json is a complete checkpoint.
+    _write_atomic(out_dir / SYSTEM_FILE, _json_bytes(meta))
+    return TrainResult(out_dir=out_dir, method=method.name, seed=config.seed,
+                       device=device.type, train_episodes=meta["training"]["train_episodes"],
+                       val_episodes=meta["training"]["val_episodes"], validation=validation,
+                       networks=fits, seconds=time.perf_counter() - started)
+
+
+# Data ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Steps:
+    state: np.ndarray
+    action: np.ndarray
+    mode: np.ndarray
+    in_train: np.ndarray
+    in_val: np.ndarray
+
+    @classmethod
+    def stack(cls, episodes: Sequence[Episode], train_pos: list[int],
+              val_pos: list[int]) -> "_Steps":
+        owner = np.repeat(np.arange(len(episodes)), [len(ep) for ep in episodes])
+        return cls(state=np.concatenate([ep.state for ep in episodes]),
+                   action=np.concatenate([ep.action for ep in episodes]),
+                   mode=np.concatenate([ep.mode for ep in episodes]),
+                   in_train=np.isin(owner, train_pos), in_val=np.isin(owner, val_pos))
+
+
+def _check_inputs(episodes: Sequence[Episode], task: Task, method: Method) -> None:
+    if not episodes:
+        raise DipaError("no episodes to train on")
+    if method.partial_automation != task.partial_automation:
+        raise DipaError(
+            f"method {method.name!r} {'needs' if method.partial_automation else 'excludes'} "
+            f"partial automation, but task {task.name!r} has {len(task.modes)} mode(s); "
+            f"configure the task {'with' if method.partial_automation else 'without'} it")
+    s_dim, a_dim, n_modes = len(task.state_names), len(task.action_names), len(task.modes)
+    problems = []
+    for i, ep in zip(episode_ids(episodes), episodes):
+        if ep.state.ndim != 2 or ep.state.shape[1] != s_dim:
+            problems.append(f"episode {i}: state shape {ep.state.shape}, expected (T, {s_dim})")
+        if ep.action.shape != (len(ep), a_dim):
+            problems.append(f"episode {i}: action shape {ep.action.shape}, "
+                            f"expected ({len(ep)}, {a_dim})")
+        if len(ep) and (ep.mode.min() < 0 or ep.mode.max() >= n_modes):
+            problems.append(f"episode {i}: modes outside 0..{n_modes - 1}")
+    if problems:
+        shown = problems[:10] + ([f"… and {len(problems) - 10} more"] if len(problems) > 10 else [])
+        raise DipaError("episodes do not fit the task:\n  " + "\n  ".join(shown))
+
+
+# Training --------------------------------------------------------------------------------
+
+def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
+                   device: torch.device):
+    """Fit one network; returns its NetworkFit, system.json entry, loss curves and file bytes."""
+    rows = (np.ones(len(steps.mode), bool) if spec.modes is None
+            else np.isin(steps.mode, spec.modes))
+    train_rows, val_rows = rows & steps.in_train, rows & steps.in_val
+    if not train_rows.any():
+        raise DipaError(f"network {spec.name!r}: no training steps"
+                        + (f" in modes {list(spec.modes)}" if spec.modes else ""))
+    columns = [task.state_names.index(name) for name in spec.inputs]
+    x = steps.state[:, columns]
+    input_norm = Normalizer.fit(x[train_rows])
+    x = input_norm.normalize(x)
+    if spec.classifier:
+        y, output_norm = steps.mode, None
+    else:
+        output_norm = Normalizer.fit(steps.action[train_rows])
+        y = output_norm.normalize(steps.action)
+
+    def tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+    has_val = bool(val_rows.any())
+    seed = zlib.crc32(f"{config.seed}/{spec.name}".encode())
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = MLP(len(spec.inputs), len(spec.outputs), config.hidden).to(device)
+    curves = _fit(net, tensor(x[train_rows]), tensor(y[train_rows]),
+                  tensor(x[val_rows]) if has_val else None,
+                  tensor(y[val_rows]) if has_val else None,
+                  F.cross_entropy if spec.classifier else F.mse_loss,
+                  config, torch.Generator().manual_seed(seed))
+
+    data = save_safetensors({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
+    best_val = curves["val"][curves["best_epoch"] - 1] if has_val else None
+    fit = NetworkFit(name=spec.name, file=spec.file, train_steps=int(train_rows.sum()),
+                     val_steps=int(val_rows.sum()), epochs_run=len(curves["train"]),
+                     best_epoch=curves["best_epoch"], best_val_loss=best_val,
+                     final_train_loss=curves["train"][-1])
+    entry = {
+        "file": spec.file,
+        "sha256": sha256_hex(data),
+        "modes": None if spec.modes is None else list(spec.modes),
+        "inputs": list(spec.inputs),
+        "outputs": list(spec.outputs),
+        "hidden": list(config.hidden),
+        "classifier": spec.classifier,
+        "input_norm": input_norm.to_dict(),
+        "output_norm": None if output_norm is None else output_norm.to_dict(),
+        "train_steps": fit.train_steps,
+        "val_steps": fit.val_steps,
+        "epochs_run": fit.epochs_run,
+        "best_epoch": fit.best_epoch,
+    }
+    curves["loss"] = ("cross-entropy (nats)" if spec.classifier
+                      else "MSE of the normalised action, mean over dimensions")
+    return fit, entry, curves, data
+
+
+def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
+         y_val: torch.Tensor | None, loss_fn: Callable, config: TrainConfig,
+         generator: torch.Generator) -> dict[str, Any]:
+    """Adam on shuffled minibatches of tensors already on the device; early stopping on the
+    validation loss, restoring the best weights. The train loss of an epoch is the mean
+    minibatch loss during it."""
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    n, batch = len(x), config.batch_size
+    train_curve: list[float] = []
+    val_curve: list[float] = []
+    best_loss, best_epoch, best_state = math.inf, 0, None
+    for epoch in range(1, config.epochs + 1):
+        order = torch.randperm(n, generator=generator).to(x.device)
+        xs, ys = x[order], y[order]
+        total = torch.zeros((), device=x.device)
+        for start in range(0, n, batch):
+            xb, yb = xs[start:start + batch], ys[start:start + batch]
+            loss = loss_fn(net(xb), yb)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += loss.detach() * len(xb)
+        train_curve.append(total.item() / n)
+        if x_val is None:
+            continue
+        with torch.no_grad():
+            val_curve.append(loss_fn(net(x_val), y_val).item())
+        if val_curve[-1] < best_loss:
+            best_loss, best_epoch = val_curve[-1], epoch
+            best_state = {k: t.clone() for k, t in net.state_dict().items()}
+        elif config.patience is not None and epoch - best_epoch >= config.patience:
+            break
+    if best_state is None:
+        best_epoch = len(train_curve)
+    else:
+        net.load_state_dict(best_state)
+    return {"train": train_curve, "val": val_curve if x_val is not None else None,
+            "best_epoch": best_epoch}
+
+
+@contextlib.contextmanager
+def _deterministic_torch():
+    """Deterministic kernels while training, restoring the caller's setting afterwards.
+    warn_only: on CUDA some kernels have no deterministic variant (and cuBLAS needs
+    CUBLAS_WORKSPACE_CONFIG); that should warn, not stop a training run."""
+    enabled = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
+
+
+# Files -----------------------------------------------------------------------------------
+
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=2) + "\n").encode()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,42 @@
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dipa_cli.dataset import DatasetSpec, Episode
+
+MODES = [{"id": 0, "name": "approach", "manual": False}, {"id": 1, "name": "reach", "manual": True},
+         {"id": 2, "name": "lift", "manual": False}, {"id": 3, "name": "place", "manual": True}]
+
+
+@pytest.fixture
+def spec() -> DatasetSpec:
+    return DatasetSpec(task_name="toy", task_config={"n_objects": 1}, modes=MODES, cycle=[0, 1, 2, 3],
+                       state_names=[f"s{i}" for i in range(7)], action_names=["dx", "dy", "dz", "dtheta"],
+                       fps=10, method="dipa")
+
+
+def make_episode(rng: np.random.Generator, length: int = 40, iteration: int = 1, seed: int = 0) -> Episode:
+    mode = (np.arange(length) * 4 // length).astype(np.int64)
+    manual = np.isin(mode, [1, 3])[:, None]
+    return Episode(state=rng.normal(size=(length, 7)), action=rng.normal(size=(length, 4)),
+                   disturbance=rng.normal(scale=0.01, size=(length, 4)) * manual, mode=mode,
+                   iteration=iteration, seed=seed, success=bool(seed % 2), operator_id="test-op")
+
+
+@pytest.fixture
+def episodes() -> list[Episode]:
+    rng = np.random.default_rng(7)
+    return [make_episode(rng, length=30 + 5 * i, seed=i) for i in range(4)]
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root`` (the lock file aside), to prove nothing changed."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".dipa.lock"}
