@@ -90,6 +90,7 @@ class DipaDataset:
         self.info = info
         self.meta = meta
         self._lock = lock
+        self._written: list[tuple[int, pa.Table, pa.Table]] = []  # (file number, data, episodes) this session
 
     # -- construction -----------------------------------------------------------------
 
@@ -266,19 +267,20 @@ class DipaDataset:
         old = self._load_stats()
         new_stats = stats.aggregate(([old] if old else []) + ep_stats)
 
+        data_table, episodes_table = pa.concat_tables(tables), _episodes_table(rows)
         tx = Transaction(self.root)
         try:
-            pq.write_table(pa.concat_tables(tables), tx.stage_path(layout.data_path(number)),
-                           compression="snappy", row_group_size=None)
-            pq.write_table(_episodes_table(rows), tx.stage_path(layout.episodes_path(number)), compression="snappy")
-            tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats)))
-            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            _write_data_file(data_table, tx.stage_path(layout.data_path(number)))
+            _write_episodes_file(episodes_table, tx.stage_path(layout.episodes_path(number)))
+            tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
             tx.stage_bytes(layout.INFO, dumps_json(info))
         except BaseException:
             tx.abort()
             raise
         tx.commit()
         self.info, self.meta = info, meta
+        self._written.append((number, data_table, episodes_table))
         return list(range(first_episode, first_episode + len(episodes)))
 
     def set_sigma(self, iteration: int, sigma, *, full_covariance: bool, provenance: dict) -> None:
@@ -305,24 +307,27 @@ class DipaDataset:
         self.meta = meta
 
     def compact(self) -> None:
-        """Merge the data and episodes files into one of each, as LeRobot's own writer
-        leaves them; one atomic commit."""
+        """Merge the files this writer appended into one data and one episodes file, as
+        LeRobot's own writer leaves them; one atomic commit. Collection calls it at the end."""
         self._require_writer("compact")
-        data_files = layout.parquet_files(self.root, layout.DATA_DIR)
-        if len(data_files) <= 1:
+        if len(self._written) <= 1:
             return
-        data = pa.concat_tables([read_parquet(p) for p in data_files])
-        episodes = pa.concat_tables([read_parquet(p) for p in layout.parquet_files(self.root, layout.EPISODES_DIR)],
-                                    promote_options="default")
-        zeros = pa.array(np.zeros(episodes.num_rows, np.int64))
-        for col in ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index"):
-            episodes = episodes.set_column(episodes.schema.get_field_index(col), col, zeros)
+        number = self._written[0][0]
+        chunk, file = layout.chunk_and_file(number)
+        data = pa.concat_tables([d for _, d, _ in self._written])
+        episodes = pa.concat_tables([e for _, _, e in self._written])
+        for col, value in (("data/chunk_index", chunk), ("data/file_index", file),
+                           ("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
+            episodes = episodes.set_column(episodes.schema.get_field_index(col), col,
+                                           pa.array(np.full(episodes.num_rows, value, np.int64)))
         tx = Transaction(self.root)
-        pq.write_table(data, tx.stage_path(layout.data_path(0)), compression="snappy")
-        pq.write_table(episodes, tx.stage_path(layout.episodes_path(0)), compression="snappy")
-        for path in data_files[1:] + layout.parquet_files(self.root, layout.EPISODES_DIR)[1:]:
-            tx.stage_delete(path.relative_to(self.root))
+        _write_data_file(data, tx.stage_path(layout.data_path(number)))
+        _write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
+        for other, _, _ in self._written[1:]:
+            tx.stage_delete(layout.data_path(other))
+            tx.stage_delete(layout.episodes_path(other))
         tx.commit()
+        self._written = [(number, data, episodes)]
 
     def _check_episode(self, ep: Episode) -> None:
         s, a = len(self.state_names), len(self.action_names)
@@ -447,22 +452,47 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
 
 
+# pandas' own metadata, so that ``pd.read_parquet`` (LeRobot's ``load_tasks``) restores the
+# task string as the index without dipa importing pandas.
+_TASKS_PANDAS_METADATA = json.dumps({
+    "index_columns": ["task"],
+    "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                        "metadata": {"encoding": "UTF-8"}}],
+    "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                 "metadata": None},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+                 "metadata": None}],
+    "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.3.3",
+})
+
+
 def _write_tasks(path: Path, task: str) -> None:
     """``meta/tasks.parquet`` as LeRobot writes it: the task string is the pandas index."""
-    import pandas as pd
+    table = pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([task], pa.string())})
+    pq.write_table(table.replace_schema_metadata({"pandas": _TASKS_PANDAS_METADATA}), path)
 
-    pd.DataFrame({"task_index": [0]}, index=pd.Index([task], name="task")).to_parquet(path)
+
+def _write_data_file(table: pa.Table, path: Path) -> None:
+    # column statistics only where LeRobot filters (episode_index): the others cost time
+    pq.write_table(table, path, write_statistics=["episode_index", "index"], use_dictionary=False)
+
+
+def _write_episodes_file(table: pa.Table, path: Path) -> None:
+    pq.write_table(table, path, write_statistics=False, use_dictionary=False)
 
 
 def _episodes_table(rows: list[dict]) -> pa.Table:
-    table = pa.Table.from_pylist(rows)
+    """Rows of ``meta/episodes`` with LeRobot's column types (stats as lists of float64)."""
     fields = []
-    for field in table.schema:
-        if field.name.startswith("stats/") and pa.types.is_list(field.type):
-            value_type = pa.int64() if field.name.endswith("/count") else pa.float64()
-            field = pa.field(field.name, pa.list_(value_type))
-        fields.append(field)
-    return table.cast(pa.schema(fields))
+    for name, value in rows[0].items():
+        if name == "tasks":
+            typ = pa.list_(pa.string())
+        elif name.startswith("stats/"):
+            typ = pa.list_(pa.int64() if name.endswith("/count") else pa.float64())
+        else:
+            typ = pa.int64()
+        fields.append(pa.field(name, typ))
+    return pa.Table.from_pydict({f.name: [r[f.name] for r in rows] for f in fields}, schema=pa.schema(fields))
 
 
 def _recover_if_unlocked(root: Path) -> None:

@@ -13,16 +13,17 @@ QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
 def episode_stats(columns: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
     """Stats of every column of one episode; each column is (T,) or (T, D)."""
-    out = {}
-    for key, values in columns.items():
-        x = np.asarray(values, np.float64)
-        x = x.reshape(len(x), -1)
-        q = np.quantile(x, list(QUANTILES.values()), axis=0)
-        out[key] = {
-            "min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0),
-            "count": np.array([len(x)], np.int64),
-            **{name: q[i] for i, name in enumerate(QUANTILES)},
-        }
+    blocks = [np.asarray(v, np.float64).reshape(len(v), -1) for v in columns.values()]
+    x = np.concatenate(blocks, axis=1)  # one reduction per statistic for all columns at once
+    summary = {"min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0)}
+    for name, q in zip(QUANTILES, np.quantile(x, list(QUANTILES.values()), axis=0)):
+        summary[name] = q
+    out, start = {}, 0
+    for key, block in zip(columns, blocks):
+        stop = start + block.shape[1]
+        out[key] = {name: v[start:stop] for name, v in summary.items()}
+        out[key]["count"] = np.array([len(x)], np.int64)
+        start = stop
     return out
 
 

@@ -32,8 +32,9 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def dumps_json(obj) -> bytes:
-    return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
+def dumps_json(obj, indent: int | None = 2) -> bytes:
+    """JSON as written to disk; files rewritten on every append pass ``indent=None``."""
+    return (json.dumps(obj, indent=indent, allow_nan=False) + "\n").encode()
 
 
 class Transaction:

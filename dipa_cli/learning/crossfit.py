@@ -55,7 +55,8 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
         per_fold = []
         for f, held_out in enumerate(fold_positions):
             run_dir = out_dir / f"seed{seed}" / f"fold{f}"
-            kept = [ep for i, ep in enumerate(episodes) if i not in set(held_out)]
+            held = set(held_out)
+            kept = [ep for i, ep in enumerate(episodes) if i not in held]
             train_system(kept, task, method, replace(config, seed=seed), run_dir)
             system = LearnedSystem.load(run_dir)
             check_system_fits(system, task, method)

@@ -64,6 +64,10 @@ class TrainConfig:
     """Seeds the episode split, the weight initialisation and the minibatch order."""
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu" or "cuda"."""
+    threads: int | None = 1
+    """torch CPU threads while training (restored afterwards); None keeps torch's setting.
+    One is the fastest for these small networks on a shared machine, and float results can
+    depend on the thread count."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -80,6 +84,8 @@ class TrainConfig:
             problems.append(f"patience must be ≥ 1 or None, got {self.patience}")
         if not 0 <= self.val_fraction < 1:
             problems.append(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.threads is not None and self.threads < 1:
+            problems.append(f"threads must be ≥ 1 or None, got {self.threads}")
         if self.device not in DEVICES:
             problems.append(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if problems:
@@ -183,7 +189,8 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
     entries: dict[str, dict[str, Any]] = {}
     losses: dict[str, dict[str, Any]] = {}
     fits: dict[str, NetworkFit] = {}
-    with _deterministic_torch():
+    with _training_torch(config.threads):
+        threads = torch.get_num_threads()
         for spec in network_specs(task, method):
             fit, entry, curves, data = _train_network(spec, task, steps, config, device)
             _write_atomic(out_dir / spec.file, data)
@@ -202,6 +209,7 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
             "seed": config.seed,
             "config": asdict(config),
             "device": device.type,
+            "threads": threads,
             "torch": torch.__version__,
             "validation": validation,
             "train_episodes": [ids[i] for i in train_pos],
@@ -363,17 +371,21 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
 
 
 @contextlib.contextmanager
-def _deterministic_torch():
-    """Deterministic kernels while training, restoring the caller's setting afterwards.
-    warn_only: on CUDA some kernels have no deterministic variant (and cuBLAS needs
-    CUBLAS_WORKSPACE_CONFIG); that should warn, not stop a training run."""
+def _training_torch(threads: int | None):
+    """Deterministic kernels and the thread count while training, restoring the caller's
+    settings afterwards. warn_only: on CUDA some kernels have no deterministic variant (and
+    cuBLAS needs CUBLAS_WORKSPACE_CONFIG); that should warn, not stop a training run."""
     enabled = torch.are_deterministic_algorithms_enabled()
     warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    previous_threads = torch.get_num_threads()
     torch.use_deterministic_algorithms(True, warn_only=True)
+    if threads is not None:
+        torch.set_num_threads(threads)
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
+        torch.set_num_threads(previous_threads)
 
 
 # Files -----------------------------------------------------------------------------------
