@@ -179,3 +179,19 @@ def test_create_refuses_a_non_empty_folder(tmp_path, spec):
     with pytest.raises(DatasetError, match="not empty"):
         DipaDataset.create(tmp_path / "ds", spec)
     assert (tmp_path / "ds" / "notes.txt").read_text() == "keep me"
+
+
+def test_compact_all_merges_files_of_earlier_sessions(tmp_path, spec, episodes):
+    root = tmp_path / "ds"
+    DipaDataset.create(root, spec).close()
+    for ep in episodes:  # one writer session per episode, as interrupted collections leave it
+        with DipaDataset.open(root, write=True) as ds:
+            ds.append_episode(ep)
+            ds.compact()  # nothing to merge within one session
+    assert len(list((root / "data").rglob("*.parquet"))) == 4
+    with DipaDataset.open(root, write=True) as ds:
+        assert ds.compact_all() == 4
+    assert len(list((root / "data").rglob("*.parquet"))) == 1
+    assert validate(root) == []
+    for a, b in zip(episodes, DipaDataset.open(root).episodes()):
+        assert_same_episode(a, b)

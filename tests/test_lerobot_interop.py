@@ -96,3 +96,22 @@ def test_plain_lerobot_dataset_is_reported_clearly(tmp_path, spec, episodes):
     write_with_lerobot(root, spec, episodes[:1], with_dipa_fields=False)
     with pytest.raises(DatasetError, match=r"plain LeRobot dataset \(no mode, iteration, disturbance features\)"):
         DipaDataset.open(root)
+
+
+def test_plain_lerobot_dataset_imports_with_one_manual_mode(tmp_path, spec, episodes):
+    from click.testing import CliRunner
+
+    from dipa_cli.cli import cli
+
+    src = tmp_path / "plain"
+    write_with_lerobot(src, spec, episodes[:2], with_dipa_fields=False)
+    result = CliRunner().invoke(cli, ["dataset", "import-lerobot", str(src), "--out", str(tmp_path / "dipa")])
+    assert result.exit_code == 0, result.output
+    ds = DipaDataset.open(tmp_path / "dipa")
+    assert validate(tmp_path / "dipa") == []
+    assert ds.modes == [{"id": 0, "name": "manual", "manual": True}] and ds.cycle == [0]
+    back = ds.episodes()
+    assert [len(e) for e in back] == [len(e) for e in episodes[:2]]
+    np.testing.assert_array_equal(back[1].action, episodes[1].action)
+    assert not back[0].disturbance.any() and not back[0].mode.any()
+    assert ds.episodes_meta[0]["manual_steps"] == len(episodes[0])

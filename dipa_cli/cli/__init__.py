@@ -48,8 +48,10 @@ def main() -> None:
 
 
 def _add_commands() -> None:
+    from dipa_cli.cli.collect_cmd import collect
     from dipa_cli.cli.dataset_cmds import dataset
 
+    cli.add_command(collect)
     cli.add_command(dataset)
 
 

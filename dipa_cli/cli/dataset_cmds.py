@@ -49,3 +49,31 @@ def validate_cmd(root: Path, show_all: bool):
             click.echo(f"  {p}", err=True)
     more = f" (and {len(problems) - 1} more; --all lists them)" if len(problems) > 1 and not show_all else ""
     raise DatasetError(f"{root} is not valid: {problems[0]}{more}")
+
+
+@dataset.command(name="import-lerobot")
+@click.argument("source", type=DIR)
+@click.option("--out", type=DIR, required=True, help="New dipa dataset folder.")
+@click.option("--mode-name", default="manual", show_default=True, help="Name of the single mode every step gets.")
+@click.option("--task-name", help="Task name to record [default: imported].")
+def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str | None):
+    """Copy a plain LeRobot v3.0 dataset into a new dipa dataset.
+
+    Every step is labelled with one manual mode, iteration 1 and zero disturbance: the
+    setting DART and BC learn from. The source is not modified.
+    """
+    from dipa_cli.dataset.importing import import_lerobot
+
+    ds = import_lerobot(source, out, mode_name=mode_name, task_name=task_name)
+    click.echo(f"{out}: imported {ds.num_episodes} episodes, {ds.num_frames} frames from {source}")
+
+
+@dataset.command(name="compact")
+@click.argument("root", type=DIR)
+def compact_cmd(root: Path):
+    """Merge a dataset's data and episode files into one of each (atomic)."""
+    from dipa_cli.dataset import DipaDataset
+
+    with DipaDataset.open(root, write=True) as ds:
+        before = ds.compact_all()
+    click.echo(f"{root}: merged {before} data files into 1")

@@ -310,12 +310,32 @@ class DipaDataset:
         """Merge the files this writer appended into one data and one episodes file, as
         LeRobot's own writer leaves them; one atomic commit. Collection calls it at the end."""
         self._require_writer("compact")
-        if len(self._written) <= 1:
-            return
-        number = self._written[0][0]
+        if len(self._written) > 1:
+            self._merge(self._written)
+
+    def compact_all(self) -> int:
+        """Merge every data and episodes file of the dataset into one of each (for folders
+        left with many files, e.g. by interrupted collections); returns the former file count."""
+        self._require_writer("compact")
+        data_files = layout.parquet_files(self.root, layout.DATA_DIR)
+        episode_files = {p.relative_to(self.root / layout.EPISODES_DIR): p
+                         for p in layout.parquet_files(self.root, layout.EPISODES_DIR)}
+        files = []
+        for path in data_files:
+            rel = path.relative_to(self.root / layout.DATA_DIR)
+            if rel not in episode_files:
+                raise DatasetError(f"{path} has no matching file under meta/episodes; run `dipa dataset validate`")
+            number = layout.file_number(int(rel.parent.name.split("-")[1]), int(rel.stem.split("-")[1]))
+            files.append((number, read_parquet(path), read_parquet(episode_files[rel])))
+        if len(files) > 1:
+            self._merge(files)
+        return len(files)
+
+    def _merge(self, files: list[tuple[int, pa.Table, pa.Table]]) -> None:
+        number = files[0][0]
         chunk, file = layout.chunk_and_file(number)
-        data = pa.concat_tables([d for _, d, _ in self._written])
-        episodes = pa.concat_tables([e for _, _, e in self._written])
+        data = pa.concat_tables([d for _, d, _ in files])
+        episodes = pa.concat_tables([e for _, _, e in files], promote_options="default")
         for col, value in (("data/chunk_index", chunk), ("data/file_index", file),
                            ("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
             episodes = episodes.set_column(episodes.schema.get_field_index(col), col,
@@ -323,7 +343,7 @@ class DipaDataset:
         tx = Transaction(self.root)
         _write_data_file(data, tx.stage_path(layout.data_path(number)))
         _write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
-        for other, _, _ in self._written[1:]:
+        for other, _, _ in files[1:]:
             tx.stage_delete(layout.data_path(other))
             tx.stage_delete(layout.episodes_path(other))
         tx.commit()

@@ -1,0 +1,78 @@
+"""``dipa collect``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from dipa_cli.cli.options import default_dataset, method_option, parse_task_options, task_options
+
+
+@click.command()
+@click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
+@click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k to collect (uses Σ_k).")
+@click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to add.")
+@click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
+@method_option()
+@task_options
+@click.option("--dataset", type=click.Path(path_type=Path),
+              help="Dataset folder [default: datasets/<task>-<method>[-n<N>][-<threshold>]].")
+@click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
+@click.option("--commit-every", type=float, default=2.0, show_default=True,
+              help="Seconds between commits of finished episodes (human operators commit each one).")
+def collect(task, iteration, episodes, operator, method, objects, threshold, extra_options, dataset, seed,
+            commit_every):
+    """Record demonstrations for iteration k, disturbing manual actions with Σ_k.
+
+    ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
+    partial automation; never for bc/bcpa); the clean action and ε are stored separately and
+    every frame is tagged with the iteration. The dataset is created on first use.
+
+    \b
+    Example:
+      dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
+    """
+    from dipa_cli.rollout.collect import CollectConfig
+    from dipa_cli.rollout.collect import collect as run_collect
+
+    options = parse_task_options(objects, threshold, extra_options)
+    config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
+                           episodes=episodes, operator=operator, method=method, task_options=options, seed=seed,
+                           commit_every_s=commit_every)
+    with ProgressLine(episodes, f"collect iter {iteration}") as bar:
+        summary = run_collect(config, progress=bar.episode_done)
+    click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "
+               f"{summary.frames} frames, success {summary.successes}/{summary.episodes}, "
+               f"{summary.manual_steps} manual steps, Σ_{summary.iteration} = "
+               f"{[round(v, 6) for v in summary.sigma] if not isinstance(summary.sigma[0], list) else 'full'}, "
+               f"{summary.steps_per_s:.0f} steps/s")
+
+
+class ProgressLine:
+    """A progress bar on stderr with episodes, steps/s and the success rate so far."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.label = total, label
+        self.steps = self.successes = 0
+
+    def __enter__(self):
+        import time
+
+        from tqdm import tqdm
+
+        self._start = time.perf_counter()
+        self._bar = tqdm(total=self.total, desc=self.label, unit="ep", leave=True, dynamic_ncols=True)
+        return self
+
+    def episode_done(self, ep) -> None:
+        import time
+
+        self.steps += len(ep)
+        self.successes += bool(ep.success)
+        self._bar.update(1)
+        rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
+        self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}")
+
+    def __exit__(self, *exc):
+        self._bar.close()

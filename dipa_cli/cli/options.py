@@ -1,0 +1,56 @@
+"""Options shared by several commands, and their conversion into library configs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from dipa_cli.methods import METHODS
+
+DEFAULT_DATASETS = Path("datasets")
+
+METHOD_HELP = "Method: " + "; ".join(f"{m.name} = {m.summary}" for m in METHODS.values())
+
+
+def method_option(**kw):
+    return click.option("--method", type=click.Choice(list(METHODS)), default="dipa", show_default=True,
+                        help=METHOD_HELP, **kw)
+
+
+def task_options(f):
+    """--objects, --threshold and --option KEY=VALUE, collected into ``task_options``."""
+    f = click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
+                     help="Any other task option (repeatable); VALUE is parsed as JSON when it can be.")(f)
+    f = click.option("--threshold", type=click.Choice(["xl", "xm", "xs"]),
+                     help="Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm).")(f)
+    f = click.option("--objects", type=click.IntRange(1, 3), help="Pick-and-place: number of objects N.")(f)
+    return f
+
+
+def parse_task_options(objects: int | None, threshold: str | None, extra: tuple[str, ...]) -> dict:
+    options = {}
+    if objects is not None:
+        options["n_objects"] = objects
+    if threshold is not None:
+        options["threshold"] = threshold
+    for item in extra:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise click.BadParameter(f"{item!r} is not KEY=VALUE", param_hint="--option")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def default_dataset(task: str, method: str, options: dict) -> Path:
+    """``datasets/<task>-<method>[-n<N>][-<threshold>]`` under the current folder."""
+    name = f"{task}-{method}"
+    if "n_objects" in options:
+        name += f"-n{options['n_objects']}"
+    if "threshold" in options:
+        name += f"-{options['threshold']}"
+    return DEFAULT_DATASETS / name

@@ -1,0 +1,155 @@
+"""``collect``: record operator demonstrations for DIPA iteration k into a dataset.
+
+    dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
+from dipa_cli.errors import DipaError
+from dipa_cli.methods import Method, get_method
+from dipa_cli.rollout.episode import Disturbance, run_operator_episode
+from dipa_cli.rollout.seeding import episode_seed
+
+
+@dataclass
+class CollectConfig:
+    task: str
+    """Task name (see ``dipa tasks``)."""
+    iteration: int
+    """DIPA iteration k; its episodes are collected with Σ_k."""
+    dataset: Path
+    """Dataset folder; created on first use."""
+    episodes: int = 10
+    """Episodes to add to iteration k."""
+    operator: str = "scripted"
+    """Operator backend (see ``dipa operators``)."""
+    method: str = "dipa"
+    """Method the data is for: decides partial automation and disturbance."""
+    task_options: dict[str, Any] = field(default_factory=dict)
+    """Task options such as ``n_objects`` and ``threshold``."""
+    seed: int = 0
+    """Root seed; the same seed gives the same dataset."""
+    commit_every_s: float = 2.0
+    """Commit finished episodes at least this often (seconds); human operators commit every episode."""
+
+    def __post_init__(self):
+        if self.iteration < 1:
+            raise DipaError(f"--iter must be ≥ 1, got {self.iteration}")
+        if self.episodes < 1:
+            raise DipaError(f"--episodes must be ≥ 1, got {self.episodes}")
+
+
+@dataclass
+class CollectSummary:
+    dataset: Path
+    iteration: int
+    episodes: int
+    frames: int
+    successes: int
+    manual_steps: int
+    sigma: list
+    seconds: float
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds else float("nan")
+
+
+def resolve_task(name: str, options: dict[str, Any], method: Method):
+    """The configured task for ``method`` (partial automation on or off)."""
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import load_task
+
+    try:
+        return load_task(name, **options, partial_automation=method.partial_automation)
+    except TaskConfigError as err:
+        raise DipaError(str(err)) from None
+
+
+def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
+    """Open ``root`` for writing, creating it for ``task`` and ``method`` when it does not exist;
+    refuses a dataset recorded for another task configuration or method."""
+    if not (root / "meta" / "info.json").exists():
+        return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name))
+    ds = DipaDataset.open(root, write=True)
+    wanted = json.loads(json.dumps(task.config))
+    problem = None
+    if ds.task_name != task.name or ds.task_config != wanted:
+        problem = (f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)}, "
+                   f"not {task.name} {json.dumps(wanted, sort_keys=True)}")
+    elif ds.method != method.name:
+        problem = f"{root} was collected for method {ds.method}, not {method.name}; use another --dataset"
+    if problem:
+        ds.close()
+        raise DipaError(problem)
+    return ds
+
+
+def sigma_for_iteration(ds: DipaDataset, k: int, method: Method) -> np.ndarray:
+    """Σ_k from the dataset's history, checking that iteration k may be collected now."""
+    last = max(ds.iterations, default=0)
+    if k > last + 1:
+        raise DipaError(f"iteration {k} cannot be collected: the dataset's last iteration is {last}; "
+                        f"collect --iter {last + 1} first")
+    sigma = ds.sigma(k)
+    if sigma is not None:
+        return sigma
+    if method.disturbance:
+        raise DipaError(f"Σ_{k} has not been estimated; run `dipa train --iter {k - 1}` and "
+                        f"`dipa update-disturbance --iter {k - 1}` first")
+    zero = np.zeros(len(ds.action_names))
+    ds.set_sigma(k, zero, full_covariance=False, provenance={"source": "initial", "method": method.name})
+    return zero
+
+
+def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = None) -> CollectSummary:
+    """Run ``config.episodes`` operator episodes with Σ_k on manual steps and append them."""
+    from dipa_cli.operators.registry import load_operator
+
+    method = get_method(config.method)
+    task = resolve_task(config.task, config.task_options, method)
+    with open_for_collection(Path(config.dataset), task, method) as ds:
+        sigma = sigma_for_iteration(ds, config.iteration, method)
+        disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
+        operator = load_operator(config.operator, task)
+        commit_each = operator.kind == "human"
+        already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
+        env = task.make_env()
+        pending: list[Episode] = []
+        frames = successes = manual = 0
+        started = last_commit = time.perf_counter()
+        try:
+            for j in range(already, already + config.episodes):
+                env_seed, rng = episode_seed(config.seed, "collect", config.iteration, j)
+                ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
+                                          rng=rng, iteration=config.iteration)
+                pending.append(ep)
+                frames += len(ep)
+                successes += ep.success
+                manual += ep.manual_steps(task.manual_modes)
+                if commit_each or time.perf_counter() - last_commit >= config.commit_every_s:
+                    batch, pending = pending, []
+                    ds.append_episodes(batch)
+                    last_commit = time.perf_counter()
+                if progress:
+                    progress(ep)
+                if operator.done():
+                    break
+        finally:
+            if pending:
+                batch, pending = pending, []
+                ds.append_episodes(batch)
+            env.close()
+        ds.compact()
+        return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already + 1,
+                              frames=frames, successes=successes, manual_steps=manual,
+                              sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started)
