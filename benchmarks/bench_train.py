@@ -82,7 +82,7 @@ def bare_loop(episodes, train_pos, task, epochs, batch, lr, seed):
     for x, y, out_dim, loss_fn in jobs:
         x, y = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y)
         net = MLP(x.shape[1], out_dim, (64, 64))
-        optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+        optimizer = torch.optim.Adam(net.parameters(), lr=lr, fused=True)  # as train_system
         for _ in range(epochs):
             order = torch.randperm(len(x))
             xs, ys = x[order], y[order]

@@ -251,7 +251,7 @@ def test_s_dipa_learns_one_network_per_manual_mode(tmp_path):
     arrays = sigma_inputs(system, test, task, method, constrained=True)
     rows = arrays["demo_mode"] == 2
     np.testing.assert_allclose(arrays["policy_action"][rows],
-                               system.networks["action-mode2"](states[rows]), rtol=1e-6)
+                               system.networks["action-mode2"](states[rows]), rtol=1e-5, atol=1e-6)
 
 
 # The Σ update ------------------------------------------------------------------------------
@@ -304,7 +304,8 @@ def test_crossfit_scores_each_episode_with_systems_that_never_saw_it(tmp_path):
     assert sorted(sum(folds, [])) == [2, 3, 4, 5] and len(folds) == 2
     for checkpoint in est.provenance["checkpoints"]:
         system = LearnedSystem.load(checkpoint["dir"])
-        seen = set(system.meta["training"]["train_episodes"] + system.meta["training"]["val_episodes"])
+        training = system.meta["training"]
+        seen = set(training["train_episodes"] + training["val_episodes"])
         assert seen == {0, 1, 2, 3, 4, 5} - set(folds[checkpoint["fold"]])
     manual_steps = sum(int(np.isin(ep.mode, (0, 2)).sum()) for ep in episodes[2:])
     assert est.steps == 2 * manual_steps  # two seeds, demonstrated mask

@@ -51,8 +51,12 @@ def _add_commands() -> None:
     from dipa_cli.cli.collect_cmd import collect
     from dipa_cli.cli.dataset_cmds import dataset
 
-    cli.add_command(collect)
-    cli.add_command(dataset)
+    from dipa_cli.cli.learn_cmds import evaluate, train, update_disturbance
+
+    from dipa_cli.cli.list_cmds import methods, operators, tasks
+
+    for command in (collect, train, update_disturbance, evaluate, dataset, methods, tasks, operators):
+        cli.add_command(command)
 
 
 _add_commands()

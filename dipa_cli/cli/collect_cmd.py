@@ -52,7 +52,7 @@ def collect(task, iteration, episodes, operator, method, objects, threshold, ext
 class ProgressLine:
     """A progress bar on stderr with episodes, steps/s and the success rate so far."""
 
-    def __init__(self, total: int, label: str):
+    def __init__(self, total: int | None, label: str):
         self.total, self.label = total, label
         self.steps = self.successes = 0
 
@@ -73,6 +73,13 @@ class ProgressLine:
         self._bar.update(1)
         rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
         self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}")
+
+    def result_done(self, result: dict) -> None:
+        """An evaluation episode (a ``metrics['per_episode']`` row) finished."""
+        self.steps += result["steps"]
+        self.successes += bool(result["success"])
+        self._bar.update(1)
+        self._bar.set_postfix_str(f"success {self.successes}/{self._bar.n}")
 
     def __exit__(self, *exc):
         self._bar.close()

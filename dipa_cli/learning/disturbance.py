@@ -140,7 +140,8 @@ def check_system_fits(system: LearnedSystem, task: Task, method: Method) -> None
         problems.append(f"trained on task {system.task_name!r} with modes "
                         f"{[m.name for m in system.modes]}, not {task.name!r} with "
                         f"{[m.name for m in task.modes]}")
-    if system.state_names != list(task.state_names) or system.action_names != list(task.action_names):
+    if (system.state_names != list(task.state_names)
+            or system.action_names != list(task.action_names)):
         problems.append("its state/action names differ from the task's")
     if problems:
         raise DipaError(f"{system.directory}: " + "; ".join(problems))

@@ -14,6 +14,13 @@ def format_table(header: list[str], rows: list[list]) -> str:
     return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
 
 
+def format_vector(values) -> str:
+    values = np.asarray(values, np.float64)
+    if values.ndim == 2:
+        return "diag " + format_vector(np.diag(values))
+    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
+
+
 def format_sigma(entry: dict) -> str:
     sigma = np.asarray(entry["sigma"], np.float64)
     diag = np.diag(sigma) if entry["full_covariance"] else sigma

@@ -1,0 +1,21 @@
+"""Tasks: what each task declares (``Task``), discovery by name, and the Gymnasium env ids.
+
+Importing this package registers the env ids with string entry points, so neither a task
+module nor mujoco is imported until an env is made:
+
+    dipa/PickPlace1-v0, dipa/PickPlace2-v0, dipa/PickPlace3-v0   (N boxes; kwarg ``threshold``)
+    dipa/Reach-v0
+"""
+
+import gymnasium
+
+from dipa_cli.tasks.base import Mode, Task, TaskConfigError
+from dipa_cli.tasks.registry import available_tasks, load_task, task_from_config
+
+__all__ = ["Mode", "Task", "TaskConfigError", "available_tasks", "load_task", "task_from_config"]
+
+# The registered step limits are the tasks' default ``max_steps``.
+for _n_objects in (1, 2, 3):
+    gymnasium.register(id=f"dipa/PickPlace{_n_objects}-v0", entry_point="dipa_cli.tasks.pick_place:PickPlaceEnv",
+                       kwargs={"n_objects": _n_objects}, max_episode_steps=100 * _n_objects + 50)
+gymnasium.register(id="dipa/Reach-v0", entry_point="dipa_cli.tasks.reach:ReachEnv", max_episode_steps=40)

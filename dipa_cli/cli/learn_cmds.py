@@ -1,0 +1,122 @@
+"""``dipa train``, ``dipa update-disturbance``, ``dipa evaluate``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from dipa_cli.cli.options import parse_task_options, task_options
+from dipa_cli.methods import METHODS, SIGMA_MASKS
+
+DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
+
+
+@click.command()
+@DATASET
+@click.option("--iter", "iteration", type=int, required=True, help="Train on iterations 1..k.")
+@click.option("--seeds", type=int, default=3, show_default=True, help="Number of training seeds.")
+@click.option("--first-seed", type=int, default=0, show_default=True)
+@click.option("--epochs", type=int, default=300, show_default=True, help="At most this many epochs.")
+@click.option("--patience", type=int, default=20, show_default=True, help="Early-stopping patience (epochs).")
+@click.option("--hidden", default="64,64", show_default=True, help="Hidden layer widths.")
+@click.option("--batch-size", type=int, default=256, show_default=True)
+@click.option("--lr", type=float, default=1e-3, show_default=True)
+@click.option("--val-fraction", type=float, default=0.2, show_default=True,
+              help="Share of episodes held out for early stopping.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--method", type=click.Choice(list(METHODS)), help="Default: the dataset's method.")
+def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch_size, lr, val_fraction, device,
+          method):
+    """Train the action and mode-switching policies on iterations 1..k.
+
+    Action policy: manual steps only, clean action as the label (one network for all manual
+    modes, one per manual mode for s-dipa-minus). Mode policy: a classifier over modes on
+    every step. Without partial automation: one policy on every step. Checkpoints
+    (safetensors + JSON) go to <dataset>/dipa/policies/iter-<k>/seed-<s>/.
+
+    \b
+    Example:
+      dipa train --dataset datasets/pick_place-dipa-n1 --iter 1 --seeds 3
+    """
+    from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
+
+    try:
+        widths = tuple(int(h) for h in hidden.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{hidden!r} is not a comma-separated list of integers", param_hint="--hidden")
+    config = TrainIterationConfig(dataset=dataset, iteration=iteration, seeds=seeds, first_seed=first_seed,
+                                  method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
+                                                            batch_size=batch_size, lr=lr,
+                                                            val_fraction=val_fraction, device=device))
+
+    def report(result):
+        nets = ", ".join(f"{name}: {fit.epochs_run} epochs (best {fit.best_epoch}, val "
+                         f"{'-' if fit.best_val_loss is None else f'{fit.best_val_loss:.4g}'})"
+                         for name, fit in result.networks.items())
+        click.echo(f"seed {result.seed}: {nets} [{result.seconds:.1f} s, {result.device}]")
+
+    results = train_iteration(config, progress=report)
+    click.echo(f"trained {len(results)} seed(s) on iterations 1..{iteration}: {results[0].out_dir.parent}")
+
+
+@click.command(name="update-disturbance")
+@DATASET
+@click.option("--iter", "iteration", type=int, required=True, help="Use iteration k's policies and data; writes Σ_{k+1}.")
+@click.option("--mask", type=click.Choice(list(SIGMA_MASKS)),
+              help="Steps Σ averages over [default: the method's: dipa union, dipa-minus demonstrated, dart all].")
+@click.option("--full-covariance", is_flag=True, help="A full covariance instead of per-dimension variances.")
+@click.option("--held-out", is_flag=True, help="Cross-fit by episode instead of the paper's in-sample estimate.")
+@click.option("--folds", type=int, default=5, show_default=True, help="Folds for --held-out.")
+@click.option("--free-modes", is_flag=True, help="Predict modes by free arg-max instead of the cycle-bound rule.")
+def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, free_modes):
+    """Estimate Σ_{k+1} from the iteration-k policies' errors and record it.
+
+    Σ = mean over the masked steps of (â − a*)², where a* is the operator's clean action and
+    â what the learned system does there (for dipa, including wrong mode predictions). The
+    estimate's split into action-error and mode-error parts is recorded with it.
+    """
+    from dipa_cli.loop.steps import DisturbanceConfig, update_disturbance_iteration
+    from dipa_cli.report.tables import format_vector
+
+    est = update_disturbance_iteration(DisturbanceConfig(dataset=dataset, iteration=iteration, mask=mask,
+                                                         full_covariance=full_covariance, held_out=held_out,
+                                                         folds=folds, constrained=not free_modes))
+    click.echo(f"Σ_{iteration + 1} = {format_vector(est.sigma)}  ({est.mask} mask, {est.steps} steps, "
+               f"{est.mode_error_steps} with a wrong mode)")
+    click.echo(f"  action-error part {format_vector(est.action_error_part)}")
+    click.echo(f"  mode-error part   {format_vector(est.mode_error_part)}")
+
+
+@click.command()
+@DATASET
+@click.option("--iter", "iteration", type=int, required=True, help="Evaluate the iteration-k policies.")
+@click.option("--episodes", type=int, default=10, show_default=True, help="Test episodes per training seed.")
+@task_options
+@click.option("--free-modes", is_flag=True, help="Unconstrained mode decoding (arg-max over all modes).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Root seed of the test episodes.")
+@click.option("--workers", type=int, help="Worker processes [default: CPU count].")
+@click.option("--name", help="Name of the stored evaluation [default: from the options].")
+def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name):
+    """Run the learned system alone on held-out seeds and store metrics and rollouts.
+
+    The mode policy picks the mode (bound to the task's cycle unless --free-modes), the action
+    policy acts in manual modes, the automatic policy in automatic ones; no operator, no
+    disturbance. --objects/--threshold evaluate under another configuration than collected.
+    """
+    from dipa_cli.cli.collect_cmd import ProgressLine
+    from dipa_cli.rollout.evaluate import EvaluateConfig
+    from dipa_cli.rollout.evaluate import evaluate as run_evaluate
+
+    config = EvaluateConfig(dataset=dataset, iteration=iteration, episodes=episodes,
+                            task_options=parse_task_options(objects, threshold, extra_options),
+                            constrained=not free_modes, seed=seed, workers=workers, name=name)
+
+    with ProgressLine(None, f"evaluate iter {iteration}") as bar:
+        m = run_evaluate(config, progress=bar.result_done)
+    click.echo(f"success {m['success_rate']:.0%} ± {m['success_rate_std']:.0%} over seeds "
+               f"{m['training_seeds']} ({m['episodes']} episodes); steps to success "
+               f"{'-' if m['steps_to_success'] is None else round(m['steps_to_success'])}; "
+               f"mode switches {m['mode_switches']:.1f}; episodes with a wrong switch "
+               f"{m['episodes_with_wrong_switch']} {m['first_wrong_switches'] or ''}")
+    click.echo(f"stored in {m['stored_in']}")

@@ -1,0 +1,34 @@
+"""``dipa methods``, ``dipa tasks``, ``dipa operators``: what is available."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command()
+def methods():
+    """The six methods and what each one does."""
+    from dipa_cli.methods import METHODS
+    from dipa_cli.report.tables import format_table
+
+    rows = [[m.name, "yes" if m.partial_automation else "-", "yes" if m.disturbance else "-", m.sigma_mask or "-",
+             "per manual mode" if m.action_policy_per_mode else "one", m.summary] for m in METHODS.values()]
+    click.echo(format_table(["method", "PA", "disturbance", "Σ mask", "action policy", "summary"], rows))
+
+
+@click.command()
+def tasks():
+    """Installed tasks (entry points in the group ``dipa.tasks``)."""
+    from dipa_cli.tasks.registry import available_tasks
+
+    for name in available_tasks():
+        click.echo(name)
+
+
+@click.command()
+def operators():
+    """Installed operator backends (entry points in the group ``dipa.operators``)."""
+    from dipa_cli.operators.registry import available_operators
+
+    for name in available_operators():
+        click.echo(name)

@@ -1,0 +1,257 @@
+"""``evaluate``: run the learned system alone on the task from held-out seeds.
+
+The mode policy picks the mode, the action policy acts in manual modes and the task's
+automatic policy in automatic ones: no operator, no disturbance. A scripted operator, where
+the task has one, only watches: in every visited state it says which mode it would choose, so
+each episode's first wrong switch (from, to, step) is recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from dipa_cli.dataset import layout
+from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
+from dipa_cli.errors import DipaError
+from dipa_cli.rollout.seeding import episode_seed
+
+
+@dataclass
+class EvaluateConfig:
+    dataset: Path
+    """Dataset whose iteration-k policies are evaluated."""
+    iteration: int
+    """Iteration k of the trained policies (``dipa train --iter k``)."""
+    episodes: int = 10
+    """Test episodes per training seed."""
+    task_options: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the dataset's task configuration (e.g. another threshold or N)."""
+    constrained: bool = True
+    """Mode decoding bound to the task's cycle (stay or advance); False: free arg-max."""
+    seed: int = 0
+    """Root seed of the held-out test episodes (distinct from every collection seed)."""
+    workers: int | None = None
+    """Worker processes; default: the CPU count."""
+    name: str | None = None
+    """Name of the stored evaluation [default: derived from the options]."""
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise DipaError(f"--episodes must be ≥ 1, got {self.episodes}")
+
+    @property
+    def label(self) -> str:
+        if self.name:
+            return self.name
+        parts = [f"iter-{self.iteration:03d}"]
+        parts += [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
+        if not self.constrained:
+            parts.append("free")
+        return "_".join(parts)
+
+
+@dataclass
+class EpisodeResult:
+    training_seed: int
+    episode: int
+    env_seed: int
+    success: bool
+    steps: int
+    mode_switches: int
+    steps_per_mode: list[int]
+    first_wrong_switch: dict | None
+    """{from, to, step} of the first switch the scripted operator would not have made."""
+    disagreement_steps: int | None
+    """Steps whose learned mode differs from the operator's choice in the same state."""
+
+
+def policies_dir(dataset: Path, iteration: int) -> Path:
+    return Path(dataset) / layout.ARTIFACTS_DIR / "policies" / f"iter-{iteration:03d}"
+
+
+def evaluations_dir(dataset: Path) -> Path:
+    return Path(dataset) / layout.ARTIFACTS_DIR / "evaluations"
+
+
+def trained_systems(dataset: Path, iteration: int) -> list[Path]:
+    root = policies_dir(dataset, iteration)
+    found = sorted(p for p in root.glob("seed-*") if (p / "system.json").exists())
+    if not found:
+        raise DipaError(f"no trained policies for iteration {iteration} in {dataset}; "
+                        f"run `dipa train --dataset {dataset} --iter {iteration}` first")
+    return found
+
+
+def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool) -> tuple[dict, dict]:
+    n, a_dim = task.max_steps, len(task.action_names)
+    states = np.empty((n, len(task.state_names)), np.float32)
+    actions = np.empty((n, a_dim), np.float32)
+    modes = np.empty(n, np.int64)
+    judged = np.full(n, -1, np.int64)
+    manual = [m.manual for m in task.modes]
+    state, _ = env.reset(seed=env_seed)
+    if judge is not None:
+        judge.reset(state, rng=rng)
+    mode, first_wrong, success, t = task.cycle[0], None, False, 0
+    while t < n:
+        new_mode = system.decide_mode(state, mode, constrained) if len(task.modes) > 1 else mode
+        if judge is not None:
+            judged[t] = judge.next_mode(state, mode)
+            if first_wrong is None and new_mode != mode and judged[t] != new_mode:
+                first_wrong = {"from": int(mode), "to": int(new_mode), "step": t}
+        mode = new_mode
+        action = system.manual_action(state, mode) if manual[mode] else task.auto_action(mode, state)
+        states[t], actions[t], modes[t] = state, action, mode
+        state, _, terminated, truncated, _ = env.step(action)
+        t += 1
+        if terminated:
+            success = True
+            break
+        if truncated:
+            break
+    m = modes[:t]
+    result = {"success": success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
+              "steps_per_mode": np.bincount(m, minlength=len(task.modes)).tolist(),
+              "first_wrong_switch": first_wrong,
+              "disagreement_steps": int(np.count_nonzero(judged[:t] != m)) if judge is not None else None}
+    return result, {"state": states[:t], "action": actions[:t], "mode": m, "operator_mode": judged[:t]}
+
+
+def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
+    """One training seed's test episodes (runs in a worker process)."""
+    from dipa_cli.learning.system import LearnedSystem
+    from dipa_cli.operators.registry import load_operator
+    from dipa_cli.tasks.registry import load_task
+
+    system = LearnedSystem.load(job["system"])
+    task = load_task(job["task"], **job["task_config"])
+    try:
+        judge = load_operator("scripted", task)
+    except Exception:  # a task without a scripted operator is evaluated without judging switches
+        judge = None
+    env = task.make_env()
+    results, rollouts = [], []
+    for e in job["episodes"]:
+        env_seed, rng = episode_seed(job["seed"], "evaluate", e)
+        result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
+                                       constrained=job["constrained"])
+        results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
+        rollouts.append(rollout)
+    env.close()
+    return results, rollouts
+
+
+def summarize(results: list[dict]) -> dict:
+    by_seed: dict[int, list[dict]] = {}
+    for r in results:
+        by_seed.setdefault(r["training_seed"], []).append(r)
+    rates = [np.mean([r["success"] for r in rs]) for rs in by_seed.values()]
+    ok = [r for r in results if r["success"]]
+    wrong = [r for r in results if r["first_wrong_switch"]]
+    return {
+        "success_rate": float(np.mean(rates)),
+        "success_rate_std": float(np.std(rates)),
+        "success_rate_per_seed": {str(s): float(v) for s, v in zip(by_seed, rates)},
+        "episodes": len(results),
+        "steps_to_success": float(np.mean([r["steps"] for r in ok])) if ok else None,
+        "mode_switches": float(np.mean([r["mode_switches"] for r in results])),
+        "steps_per_mode": np.mean([r["steps_per_mode"] for r in results], axis=0).tolist(),
+        "episodes_with_wrong_switch": len(wrong),
+        "first_wrong_switches": {f"{a}->{b}": sum(1 for r in wrong if (r["first_wrong_switch"]["from"],
+                                                                       r["first_wrong_switch"]["to"]) == (a, b))
+                                 for a, b in sorted({(r["first_wrong_switch"]["from"], r["first_wrong_switch"]["to"])
+                                                     for r in wrong})},
+    }
+
+
+def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = None) -> dict:
+    """Evaluate every training seed's system; store metrics and rollouts; return the metrics."""
+    from dipa_cli.dataset import DipaDataset
+
+    ds = DipaDataset.open(config.dataset)
+    systems = trained_systems(config.dataset, config.iteration)
+    task_config = {**ds.task_config, **config.task_options}
+    workers = config.workers or os.cpu_count() or 1
+    # a few episodes per job: fine-grained progress, and both cores busy even with one seed
+    per_job = max(1, config.episodes // (2 * workers))
+    jobs = [{"system": str(p), "task": ds.task_name, "task_config": task_config,
+             "episodes": list(range(lo, min(lo + per_job, config.episodes))),
+             "seed": config.seed, "constrained": config.constrained}
+            for p in systems for lo in range(0, config.episodes, per_job)]
+    started = time.perf_counter()
+    results, rollouts = [], []
+    with _pool(min(workers, len(jobs))) as pool:
+        for res, rolls in pool.map(_evaluate_system, jobs):
+            results += res
+            rollouts += rolls
+            if progress:
+                for r in res:
+                    progress(r)
+    metrics = {"dataset": str(config.dataset), "iteration": config.iteration, "method": ds.method,
+               "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
+               "test_seed": config.seed, "training_seeds": sorted({r["training_seed"] for r in results}),
+               "seconds": time.perf_counter() - started, **summarize(results), "per_episode": results}
+    out = evaluations_dir(config.dataset) / config.label
+    _store(out, metrics, results, rollouts)
+    metrics["stored_in"] = str(out)
+    return metrics
+
+
+class _InProcess:
+    """The ``map`` of a pool, run in this process (one worker: no start-up cost)."""
+
+    def map(self, fn, jobs):
+        return map(fn, jobs)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+def _pool(workers: int):
+    if workers <= 1:
+        return _InProcess()
+    import multiprocessing
+
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+
+
+def _store(out: Path, metrics: dict, results: list[dict], rollouts: list[dict]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from dipa_cli.dataset.storage import tmp_name
+
+    out.mkdir(parents=True, exist_ok=True)
+    cols: dict[str, list] = {k: [] for k in ("training_seed", "episode", "step", "state", "action", "mode",
+                                            "operator_mode")}
+    for r, roll in zip(results, rollouts):
+        t = len(roll["mode"])
+        cols["training_seed"].append(np.full(t, r["training_seed"]))
+        cols["episode"].append(np.full(t, r["episode"]))
+        cols["step"].append(np.arange(t))
+        for k in ("state", "action", "mode", "operator_mode"):
+            cols[k].append(roll[k])
+    table = pa.table({
+        k: (pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(v).reshape(-1).astype(np.float32)),
+                                              v[0].shape[1]) if k in ("state", "action")
+            else pa.array(np.concatenate(v).astype(np.int64)))
+        for k, v in cols.items()})
+    tmp = tmp_name(out / "rollouts.parquet")
+    pq.write_table(table, tmp)
+    os.replace(tmp, out / "rollouts.parquet")
+    write_bytes_atomic(out / "metrics.json", dumps_json(metrics))
+
+
+def load_metrics(path: Path) -> dict:
+    return json.loads((Path(path) / "metrics.json").read_text())

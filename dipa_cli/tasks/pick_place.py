@@ -1,0 +1,394 @@
+"""Multi-object pick-and-place (paper: "Multi-object pick-and-place simulation").
+
+Units. Every position in the state and the action is in centimetres of the task frame, which is
+the MuJoCo world frame (whose unit is the metre): one unit is 1 cm = 0.01 m of the scene, at
+real scale, so the paper's figures (5 cm per step, thresholds at +15/0/−15 cm, U(−2 cm, 2 cm)
+noise) are used as they are. θ is the gripper opening in radians of a rack-and-pinion drive
+that moves each finger 3 cm per radian: θ = 0 closed, θ = 1 fully open (8 cm between the pads);
+a held 4 cm box keeps θ ≈ 0.33. One control step is 0.1 s (10 Hz).
+
+The task class is pure description (no mujoco import); ``PickPlaceEnv`` builds the MuJoCo
+scene when it is constructed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from dipa_cli.tasks.base import Mode, Task, TaskConfigError
+
+# Scene geometry, in task units (cm) ---------------------------------------------------------
+UNIT_M = 0.01
+"""Metres of the MuJoCo scene per position unit of the state and the action."""
+BOX_HALF = 2.0
+ROW_SPACING = 12.0
+"""Object i starts and ends in row y_i; rows this far apart keep an open finger clear of the
+neighbouring row's box while the gripper travels along its own row."""
+PICK_X = -25.0
+PLACE_X = 30.0
+INITIAL_NOISE = 2.0
+WHITE_AREA = (-35.0, -15.0, -20.0, 20.0)
+BLUE_AREA = (20.0, 40.0, -20.0, 20.0)
+"""(x_min, x_max, y_min, y_max) of the start and goal areas."""
+REST_TOLERANCE = 0.3
+"""A box rests on the floor when its centre is at most this far above BOX_HALF."""
+THRESHOLDS = {"xl": 15.0, "xm": 0.0, "xs": -15.0}
+GRIPPER_START = (30.0, 0.0, 8.0)
+GRIPPER_LIMITS = ((-45.0, 45.0), (-25.0, 25.0), (0.5, 30.0))
+"""Reach of the gripper reference point, the centre between the fingertips; z ≥ 0.5 keeps the
+fingertips off the floor, whose friction would stop them closing."""
+FINGER_TRAVEL = 3.0
+"""cm each finger moves per radian of θ."""
+FINGER_CLOSED_HALF_GAP = 1.0
+FINGER_LENGTH = 6.0
+ACTION_LIMIT = np.array([5.0, 5.0, 5.0, 1.0], np.float32)
+
+MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
+MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
+
+# Control step: 50 physics steps of 2 ms. The finger targets change first and get 20 ms alone,
+# so a grasp closes before the arm lifts and a release opens before the arm moves away; then the
+# arm targets move linearly to their new values over 50 ms (a jump would fling a box); 30 ms let
+# the arm settle, so each state is nearly at rest.
+TIMESTEP = 0.002
+FINGER_SUBSTEPS = 10
+RAMP_CHUNKS = 5
+RAMP_CHUNK_SUBSTEPS = 5
+SETTLE_SUBSTEPS = 15
+SUBSTEPS = FINGER_SUBSTEPS + RAMP_CHUNKS * RAMP_CHUNK_SUBSTEPS + SETTLE_SUBSTEPS
+
+MAX_OBJECTS = 3
+
+
+def row_y(n_objects: int) -> np.ndarray:
+    """Y of each object's row (start and target), centred on y = 0."""
+    return (np.arange(n_objects) - (n_objects - 1) / 2) * ROW_SPACING
+
+
+def resting_in_blue_area(objects: np.ndarray) -> np.ndarray:
+    """Which boxes rest on the floor with their centre inside the blue area.
+
+    ``objects`` has shape (..., N, 3) in task units; held against the floor counts as resting.
+    """
+    x, y, z = objects[..., 0], objects[..., 1], objects[..., 2]
+    x0, x1, y0, y1 = BLUE_AREA
+    return (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z <= BOX_HALF + REST_TOLERANCE)
+
+
+class PickPlaceTask(Task):
+    """Move N boxes from the white area to the blue area; see the module docstring for units.
+
+    With partial automation the modes are 0 "move_left_open" (automatic, ΔX,ΔY,ΔZ,Δθ =
+    −5, 0, 0, +1), 1 "reach" (manual), 2 "move_up_right_close" (automatic, +5, 0, +3, −1) and
+    3 "place" (manual), cycle 0→1→2→3→0; the operator ends mode 2 once the gripper X passes the
+    threshold (``xl`` +15 cm, ``xm`` 0, ``xs`` −15 cm) and the action policy does not see θ.
+    Without it there is one manual mode and the operator does every segment by hand.
+    An episode succeeds when every box rests in the blue area (``resting_in_blue_area``).
+    """
+
+    name = "pick_place"
+
+    def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
+                 max_steps: int | None = None):
+        if isinstance(n_objects, bool) or n_objects not in range(1, MAX_OBJECTS + 1):
+            raise TaskConfigError(f"n_objects must be 1, 2 or 3, got {n_objects!r}")
+        if threshold not in THRESHOLDS:
+            raise TaskConfigError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
+        if not isinstance(partial_automation, bool):
+            raise TaskConfigError(f"partial_automation must be true or false, got {partial_automation!r}")
+        self.env_id = f"dipa/PickPlace{n_objects}-v0"
+        if max_steps is None:
+            max_steps = gymnasium.spec(self.env_id).max_episode_steps
+        elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise TaskConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
+        self.n_objects = n_objects
+        self.threshold = threshold
+        self._partial_automation = partial_automation
+        self._max_steps = max_steps
+        self.threshold_x = THRESHOLDS[threshold]
+        self.targets = np.stack([np.full(n_objects, PLACE_X), row_y(n_objects)], axis=1)
+        """(N, 2) X, Y where the scripted operator puts each box."""
+
+        if partial_automation:
+            self._modes = (Mode(0, "move_left_open", False), Mode(1, "reach", True),
+                           Mode(2, "move_up_right_close", False), Mode(3, "place", True))
+            self._cycle = (0, 1, 2, 3)
+        else:
+            self._modes = (Mode(0, "manual", True),)
+            self._cycle = (0,)
+        self._auto_table = np.zeros((len(self._modes), len(ACTION_LIMIT)), np.float32)
+        if partial_automation:
+            self._auto_table[0], self._auto_table[2] = MOVE_LEFT_OPEN, MOVE_UP_RIGHT_CLOSE
+        objects = [f"object{i}.{axis}" for i in range(n_objects) for axis in "xyz"]
+        self._state_names = ("gripper.x", "gripper.y", "gripper.z", "gripper.theta", *objects, "n_moved")
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return {"n_objects": self.n_objects, "threshold": self.threshold,
+                "partial_automation": self._partial_automation, "max_steps": self._max_steps}
+
+    @property
+    def modes(self) -> tuple[Mode, ...]:
+        return self._modes
+
+    @property
+    def cycle(self) -> tuple[int, ...]:
+        return self._cycle
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self._state_names
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return ("delta.x", "delta.y", "delta.z", "delta.theta")
+
+    @property
+    def action_policy_inputs(self) -> tuple[str, ...]:
+        if self._partial_automation:
+            return tuple(n for n in self._state_names if n != "gripper.theta")
+        return self._state_names
+
+    @property
+    def fps(self) -> int:
+        return round(1 / (TIMESTEP * SUBSTEPS))
+
+    @property
+    def max_steps(self) -> int:
+        return self._max_steps
+
+    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
+        if self.is_manual(mode):
+            raise ValueError(f"mode {mode} ({self._modes[mode].name}) is manual")
+        return self._auto_table[mode].copy()
+
+    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
+        return self._auto_table[np.asarray(modes, np.int64)]
+
+    def make_env(self, render_mode: str | None = None):
+        return gymnasium.make(self.env_id, threshold=self.threshold,
+                              render_mode=render_mode, max_episode_steps=self._max_steps)
+
+    # State layout, for operators and analysis ------------------------------------------------
+
+    def gripper(self, state: np.ndarray) -> np.ndarray:
+        """(..., 4): X, Y, Z, θ."""
+        return state[..., :4]
+
+    def objects(self, state: np.ndarray) -> np.ndarray:
+        """(..., N, 3): each box's centre."""
+        return state[..., 4:4 + 3 * self.n_objects].reshape(*state.shape[:-1], self.n_objects, 3)
+
+
+def _scene_xml(n_objects: int, threshold_x: float) -> str:
+    """MJCF of the scene in metres; the threshold line is drawn only (it has no physics)."""
+    u = UNIT_M
+    r = FINGER_TRAVEL * u
+    hand_mass, finger_mass = 0.1, 0.05
+    arm_mass = hand_mass + 2 * finger_mass
+    omega_arm, finger_stiffness = 150.0, 4000.0  # rad/s; N/m at each finger
+    arm_kp, arm_kv = arm_mass * omega_arm**2, 2 * arm_mass * omega_arm
+    finger_kv = 2 * np.sqrt(finger_stiffness * finger_mass)
+    # The finger actuators act on θ (gear 1/r), so gains scale by r² and force by r.
+    finger_kp_theta, finger_kv_theta, finger_force_theta = finger_stiffness * r**2, finger_kv * r**2, 10.0 * r
+
+    def area(name, bounds, rgba):
+        x0, x1, y0, y1 = (b * u for b in bounds)
+        return (f'<geom name="{name}" type="box" size="{(x1 - x0) / 2} {(y1 - y0) / 2} 0.0005" '
+                f'pos="{(x0 + x1) / 2} {(y0 + y1) / 2} 0.0005" rgba="{rgba}" class="visual"/>')
+
+    colours = ("0.85 0.3 0.1 1", "0.1 0.6 0.3 1", "0.8 0.7 0.1 1")
+    boxes = "\n".join(
+        f'<body name="object{i}" pos="{PICK_X * u} {y * u} {BOX_HALF * u}"><freejoint name="object{i}"/>'
+        f'<geom name="object{i}" type="box" size="{BOX_HALF * u} {BOX_HALF * u} {BOX_HALF * u}" '
+        f'mass="0.05" friction="0.5 0.005 0.0001" rgba="{colours[i]}"/></body>'
+        for i, y in enumerate(row_y(n_objects)))
+    wall_x, wall_y = 0.5, 0.32
+    walls = "\n".join(
+        f'<geom type="box" size="{sx} {sy} 0.025" pos="{px} {py} 0.025" rgba="0.5 0.5 0.5 1"/>'
+        for sx, sy, px, py in ((0.005, wall_y, -wall_x - 0.005, 0), (0.005, wall_y, wall_x + 0.005, 0),
+                               (wall_x, 0.005, 0, -wall_y - 0.005), (wall_x, 0.005, 0, wall_y + 0.005)))
+    half_gap, length = FINGER_CLOSED_HALF_GAP * u, FINGER_LENGTH * u
+    fingers = "\n".join(
+        f'<body name="finger_{side}" gravcomp="1">'
+        f'<joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {r}"/>'
+        f'<geom name="finger_{side}" type="box" size="0.02 0.005 {length / 2}" '
+        f'pos="0 {sign * (half_gap + 0.005)} {length / 2}" condim="4" friction="1.5 0.005 0.0001" '
+        f'mass="{finger_mass}" rgba="0.2 0.2 0.25 1"/></body>'
+        for side, sign in (("left", -1), ("right", 1)))
+    (x0, x1), (y0, y1), (z0, z1) = ((lo * u, hi * u) for lo, hi in GRIPPER_LIMITS)
+    arm = f'kp="{arm_kp}" kv="{arm_kv}" forcerange="-30 30"'
+    finger = (f'gear="{1 / r}" kp="{finger_kp_theta}" kv="{finger_kv_theta}" '
+              f'forcerange="{-finger_force_theta} {finger_force_theta}" ctrlrange="0 1"')
+    return f"""
+<mujoco model="dipa_pick_place_{n_objects}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/></visual>
+  <default>
+    <geom solref="0.004 1"/>
+    <default class="visual"><geom contype="0" conaffinity="0"/></default>
+  </default>
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
+    <camera name="overview" pos="0 -0.85 0.75" xyaxes="1 0 0 0 0.66 0.75"/>
+    <geom name="floor" type="plane" size="0.6 0.4 0.01" friction="0.5 0.005 0.0001" rgba="0.55 0.55 0.5 1"/>
+    {area("white_area", WHITE_AREA, "1 1 1 1")}
+    {area("blue_area", BLUE_AREA, "0.2 0.35 0.85 1")}
+    <geom name="threshold" type="box" size="0.001 {wall_y} 0.0006" pos="{threshold_x * u} 0 0.0006"
+          rgba="0.1 0.1 0.1 1" class="visual"/>
+    {walls}
+    <body name="hand" gravcomp="1">
+      <joint name="x" type="slide" axis="1 0 0" range="{x0} {x1}"/>
+      <joint name="y" type="slide" axis="0 1 0" range="{y0} {y1}"/>
+      <joint name="z" type="slide" axis="0 0 1" range="{z0} {z1}"/>
+      <geom name="palm" type="box" size="0.02 0.06 0.01" pos="0 0 {length + 0.01}" mass="{hand_mass}"
+            rgba="0.6 0.6 0.65 1"/>
+      {fingers}
+    </body>
+    {boxes}
+  </worldbody>
+  <actuator>
+    <position name="x" joint="x" {arm} ctrlrange="{x0} {x1}"/>
+    <position name="y" joint="y" {arm} ctrlrange="{y0} {y1}"/>
+    <position name="z" joint="z" {arm} ctrlrange="{z0} {z1}"/>
+    <position name="finger_left" joint="finger_left" {finger}/>
+    <position name="finger_right" joint="finger_right" {finger}/>
+  </actuator>
+</mujoco>"""
+
+
+class PickPlaceEnv(gymnasium.Env):
+    """## Description
+    A parallel gripper on X/Y/Z slide joints moves N boxes (4 cm cubes, 50 g) from a white
+    area on the left (x ∈ [−35, −15] cm) to a blue area on the right (x ∈ [20, 40] cm). Box i
+    starts at (−25, yᵢ) cm and is meant for (30, yᵢ), with rows yᵢ 12 cm apart centred on
+    y = 0. Every joint is position-controlled. One step is 0.1 s: the finger target changes
+    first (20 ms), then the arm targets move linearly to their new values (50 ms) and the arm
+    settles (30 ms). Units: 1 position unit = 1 cm; θ in rad, each finger moving 3 cm per rad.
+
+    ## Action Space
+    ``Box(-limit, limit, (4,), float32)``, limit = (5, 5, 5, 1); actions are clipped to it.
+
+    | Num | Action        | Unit | New target                                 |
+    |-----|---------------|------|--------------------------------------------|
+    | 0   | `delta.x`     | cm   | gripper X now + ΔX, clipped to [−45, 45]   |
+    | 1   | `delta.y`     | cm   | gripper Y now + ΔY, clipped to [−25, 25]   |
+    | 2   | `delta.z`     | cm   | gripper Z now + ΔZ, clipped to [0.5, 30]   |
+    | 3   | `delta.theta` | rad  | previous θ target + Δθ, clipped to [0, 1]  |
+
+    The arm's targets start from where the gripper is (no wind-up); θ's target accumulates, so
+    Δθ = −1 once keeps squeezing a held box with the fingers' force limit (10 N).
+
+    ## Observation Space
+    ``Box(low, high, (4 + 3N + 1,), float32)``, the task's state vector:
+
+    | Num       | Observation                     | Unit | Range        |
+    |-----------|---------------------------------|------|--------------|
+    | 0–2       | `gripper.x/y/z`: fingertip centre | cm   | joint limits |
+    | 3         | `gripper.theta`: opening        | rad  | [0, 1]       |
+    | 4+3i…6+3i | `object{i}.x/y/z`: box centre   | cm   | inside walls |
+    | 4+3N      | `n_moved`: boxes resting in the blue area | – | 0…N |
+
+    ## Starting State
+    Gripper at (30, 0, 8) cm, closed. Box i at (−25, yᵢ, 2) cm plus U(−2, 2) cm on X and Y,
+    drawn from ``self.np_random``.
+
+    ## Episode End
+    Terminated (reward 1) when every box rests in the blue area: its centre inside the area's
+    rectangle and at most 3 mm above its resting height (a box held against the floor counts).
+    Truncated by the registered time limit, 100·N + 50 steps.
+
+    ## Arguments
+    ``gymnasium.make("dipa/PickPlace{N}-v0", threshold="xl", render_mode=None)``, N = 1, 2, 3.
+    ``threshold`` only draws the mode-2 threshold line in renders; the mode logic lives in the
+    task and the operator. ``render_mode="rgb_array"`` renders the ``overview`` camera.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, n_objects: int = 1, threshold: str = "xl", render_mode: str | None = None,
+                 width: int = 320, height: int = 240):
+        import mujoco
+
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self._mujoco = mujoco
+        self.n_objects = n_objects
+        self.render_mode = render_mode
+        self._render_size = (height, width)
+        self._renderer = None
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml(n_objects, THRESHOLDS[threshold]))
+        self.data = mujoco.MjData(self.model)
+
+        # Views into MjData: the hand's joints come first in the tree, then the fingers', then
+        # one free joint (7 numbers) per box, in order.
+        qpos, ctrl = self.data.qpos, self.data.ctrl
+        arm, fingers = self.model.joint("x").qposadr[0], self.model.joint("finger_left").qposadr[0]
+        boxes = self.model.joint("object0").qposadr[0]
+        self._arm_qpos, self._finger_qpos = qpos[arm:arm + 3], qpos[fingers:fingers + 2]
+        self._box_qpos = qpos[boxes:boxes + 7 * n_objects].reshape(n_objects, 7)
+        self._arm_ctrl, self._finger_ctrl = ctrl[0:3], ctrl[3:5]
+        self._arm_low, self._arm_high = self.model.actuator_ctrlrange[:3].T.copy()
+        self._ramp = np.arange(1, RAMP_CHUNKS + 1) / RAMP_CHUNKS
+        self._initial_boxes = np.stack([np.full(n_objects, PICK_X), row_y(n_objects)], axis=1)
+
+        self.action_space = gymnasium.spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, dtype=np.float32)
+        (gx, gy, gz) = GRIPPER_LIMITS
+        low = [gx[0] - 1, gy[0] - 1, 0.0, -0.05] + [-50.0, -32.0, 0.0] * n_objects + [0.0]
+        high = [gx[1] + 1, gy[1] + 1, gz[1] + 1, 1.05] + [50.0, 32.0, 40.0] * n_objects + [n_objects]
+        self.observation_space = gymnasium.spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
+                                                      dtype=np.float32)
+
+    def _observation(self) -> np.ndarray:
+        obs = np.empty(4 + 3 * self.n_objects + 1, np.float32)
+        obs[0:3] = self._arm_qpos / UNIT_M
+        obs[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL * UNIT_M)
+        boxes = self._box_qpos[:, :3] / UNIT_M
+        obs[4:-1] = boxes.ravel()
+        obs[-1] = np.count_nonzero(resting_in_blue_area(boxes))
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        mujoco = self._mujoco
+        mujoco.mj_resetData(self.model, self.data)
+        self._arm_qpos[:] = np.array(GRIPPER_START) * UNIT_M
+        self._arm_ctrl[:] = self._arm_qpos
+        noise = self.np_random.uniform(-INITIAL_NOISE, INITIAL_NOISE, size=(self.n_objects, 2))
+        self._box_qpos[:, :2] = (self._initial_boxes + noise) * UNIT_M
+        self._box_qpos[:, 2] = BOX_HALF * UNIT_M
+        self._box_qpos[:, 3:] = (1.0, 0.0, 0.0, 0.0)
+        mujoco.mj_forward(self.model, self.data)
+        return self._observation(), {"is_success": False}
+
+    def step(self, action):
+        mujoco, model, data = self._mujoco, self.model, self.data
+        a = np.clip(np.asarray(action, np.float64), -ACTION_LIMIT, ACTION_LIMIT)
+        self._finger_ctrl[:] = min(max(self._finger_ctrl[0] + a[3], 0.0), 1.0)
+        mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
+        start = self._arm_ctrl.copy()
+        goal = np.clip(self._arm_qpos + a[:3] * UNIT_M, self._arm_low, self._arm_high)
+        for fraction in self._ramp:
+            self._arm_ctrl[:] = start + fraction * (goal - start)
+            mujoco.mj_step(model, data, nstep=RAMP_CHUNK_SUBSTEPS)
+        mujoco.mj_step(model, data, nstep=SETTLE_SUBSTEPS)
+        obs = self._observation()
+        success = bool(obs[-1] == self.n_objects)
+        return obs, float(success), success, False, {"is_success": success}
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            self._renderer = self._mujoco.Renderer(self.model, *self._render_size)
+        self._renderer.update_scene(self.data, camera="overview")
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,42 @@
+"""Find tasks by name through the ``dipa.tasks`` entry-point group, loading only the one asked for."""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from importlib.metadata import entry_points
+from typing import Any
+
+from dipa_cli.tasks.base import Task, TaskConfigError
+
+GROUP = "dipa.tasks"
+
+
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def available_tasks() -> list[str]:
+    """Names of the installed tasks, sorted."""
+    return sorted(_entry_points())
+
+
+def load_task(name: str, **options: Any) -> Task:
+    """The task ``name`` configured with ``options``; ``TaskConfigError`` if either is wrong."""
+    found = _entry_points()
+    if name not in found:
+        raise TaskConfigError(f"unknown task {name!r}; available: {', '.join(sorted(found)) or 'none'}")
+    task_class = found[name].load()
+    try:
+        inspect.signature(task_class).bind(**options)
+    except TypeError as err:
+        accepted = ", ".join(inspect.signature(task_class).parameters)
+        raise TaskConfigError(f"task {name!r}: {err}; its options are {accepted}") from None
+    return task_class(**options)
+
+
+def task_from_config(name: str, config: Mapping[str, Any]) -> Task:
+    """Rebuild a task from its name and a stored ``Task.config``."""
+    if not isinstance(config, Mapping):
+        raise TaskConfigError(f"task {name!r}: config must be a mapping, got {type(config).__name__}")
+    return load_task(name, **config)
