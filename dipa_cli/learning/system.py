@@ -14,6 +14,7 @@ forward pass of a 64×64 MLP is far cheaper than a torch call. The checkpoint fo
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -55,11 +56,17 @@ def choose_modes(probs: np.ndarray, current: np.ndarray, cycle: tuple[int, ...],
     if not constrained:
         return probs.argmax(axis=1)
     current = np.asarray(current, np.int64)
-    following = np.arange(probs.shape[1])
-    following[list(cycle)] = np.roll(cycle, -1)
-    nxt = following[current]
+    nxt = _following(tuple(cycle), probs.shape[1])[current]
     rows = np.arange(len(current))
     return np.where(probs[rows, nxt] > probs[rows, current], nxt, current)
+
+
+@functools.lru_cache(maxsize=None)
+def _following(cycle: tuple[int, ...], n_modes: int) -> np.ndarray:
+    """mode → the next mode of ``cycle`` (cached: decided once per control step)."""
+    following = np.arange(n_modes)
+    following[list(cycle)] = cycle[1:] + cycle[:1]
+    return following
 
 
 @dataclass(frozen=True)
@@ -115,8 +122,8 @@ class LearnedSystem:
     def __init__(self, directory: Path, meta: dict[str, Any], networks: dict[str, NumpyMLP]):
         self.directory = directory
         self.meta = meta
+        # network name (action, action-mode{m}, mode) → its numpy forward pass
         self.networks = networks
-        """Network name (``action``, ``action-mode{m}``, ``mode``) → its numpy forward pass."""
         self.method: str = meta["method"]
         self.task_name: str = meta["task"]["name"]
         self.modes = tuple(Mode(**m) for m in meta["modes"])
@@ -145,9 +152,12 @@ class LearnedSystem:
                             f"version {meta.get('version')}")
         networks = {}
         for name, entry in meta["networks"].items():
-            data = (directory / entry["file"]).read_bytes()
+            file = directory / entry["file"]
+            if not file.is_file():
+                raise DipaError(f"{file} is missing; {SYSTEM_FILE} names it")
+            data = file.read_bytes()
             if sha256_hex(data) != entry["sha256"]:
-                raise DipaError(f"{directory / entry['file']}: sha256 does not match {SYSTEM_FILE}")
+                raise DipaError(f"{file}: sha256 does not match {SYSTEM_FILE}")
             networks[name] = NumpyMLP.from_checkpoint(entry, load_safetensors(data),
                                                       meta["state_names"])
         return cls(directory, meta, networks)

@@ -7,11 +7,22 @@ from collections import Counter, defaultdict
 import numpy as np
 
 
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell.rstrip("%").replace("±", "").split()[0])
+        return True
+    except (ValueError, IndexError):
+        return False
+
+
 def format_table(header: list[str], rows: list[list]) -> str:
-    cells = [header] + [[str(c) for c in r] for r in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    line = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
-    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+    """A plain-text table; columns whose cells are all numbers are right-aligned."""
+    body = [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
+    numeric = [bool(body) and all(_is_number(r[i]) or r[i] == "-" for r in body) for i in range(len(header))]
+    line = lambda r: "  ".join(c.rjust(w) if num else c.ljust(w)  # noqa: E731
+                               for c, w, num in zip(r, widths, numeric)).rstrip()
+    return "\n".join([line(header), "  ".join("-" * w for w in widths)] + [line(r) for r in body])
 
 
 def format_vector(values) -> str:

@@ -1,0 +1,239 @@
+"""``run_experiment``: Alg. 1 for every (method, task variant, seed), resumable and parallel.
+
+    dipa run --task pick_place --methods dipa,bc --iters 5 --episodes 10 --seeds 3 --objects 1,2,3
+
+Each run is one normal dipa dataset under the experiment folder, so the single commands can
+inspect or continue it. Every step's output marks it done (a collected iteration's episode
+count, a checkpoint's ``system.json``, a Σ entry, an evaluation's ``metrics.json``), so a run
+killed and started again redoes nothing that completed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
+from dipa_cli.errors import DipaError
+from dipa_cli.methods import SIGMA_MASKS, get_method
+
+STEPS = ("collect", "train", "disturbance", "evaluate")
+EXPERIMENT_FILE = "experiment.json"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One (method variant, task variant, seed) run; its name is its folder."""
+
+    task: str
+    method: str
+    mask: str | None
+    task_options: dict[str, Any]
+    seed: int
+
+    @property
+    def name(self) -> str:
+        parts = [self.task, self.method + (f"+{self.mask}" if self.mask else "")]
+        parts += [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
+        return "_".join(parts + [f"seed-{self.seed}"])
+
+    @property
+    def label(self) -> str:
+        """The method variant as reports show it."""
+        return self.method + (f" ({self.mask})" if self.mask else "")
+
+
+@dataclass
+class RunConfig:
+    task: str
+    methods: list[str]
+    """Method names, each optionally with a Σ mask: ``dipa``, ``dipa:predicted``."""
+    out: Path
+    iterations: int = 5
+    episodes: int = 10
+    seeds: int = 3
+    first_seed: int = 0
+    task_grid: dict[str, list] = field(default_factory=dict)
+    """Task option → values; runs cover the product (e.g. n_objects: [1, 2, 3])."""
+    test_episodes: int = 10
+    decodings: list[str] = field(default_factory=lambda: ["constrained"])
+    """Mode decodings to evaluate each iteration with: constrained and/or free."""
+    train: dict = field(default_factory=dict)
+    """``TrainConfig`` fields for every run."""
+    workers: int | None = None
+
+    def __post_init__(self):
+        for m in self.methods:
+            name, _, mask = m.partition(":")
+            try:
+                method = get_method(name)
+                if mask:
+                    method.with_mask(mask)
+            except ValueError as err:
+                raise DipaError(str(err)) from None
+        if set(self.decodings) - {"constrained", "free"} or not self.decodings:
+            raise DipaError(f"decodings must be constrained and/or free, got {self.decodings}")
+        if self.iterations < 1 or self.episodes < 1 or self.seeds < 1 or self.test_episodes < 1:
+            raise DipaError("iterations, episodes, seeds and test episodes must all be ≥ 1")
+
+    def runs(self) -> list[RunSpec]:
+        keys = sorted(self.task_grid)
+        grid = [dict(zip(keys, values)) for values in itertools.product(*(self.task_grid[k] for k in keys))]
+        out = []
+        for m, options, seed in itertools.product(self.methods, grid, range(self.first_seed,
+                                                                          self.first_seed + self.seeds)):
+            name, _, mask = m.partition(":")
+            out.append(RunSpec(task=self.task, method=name, mask=mask or None, task_options=options, seed=seed))
+        return out
+
+
+def _evaluation_name(iteration: int, decoding: str) -> str:
+    return f"iter-{iteration:03d}" + ("_free" if decoding == "free" else "")
+
+
+def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[int, str]]:
+    """The (iteration, step) pairs of ``run`` whose outputs are already complete."""
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.rollout.evaluate import evaluations_dir, policies_dir
+
+    done = []
+    if not (root / "meta" / "info.json").exists():
+        return done
+    ds = DipaDataset.open(root)
+    method = get_method(run.method)
+    for k in range(1, config.iterations + 1):
+        if sum(1 for e in ds.episodes_meta if e["iteration"] == k) >= config.episodes:
+            done.append((k, "collect"))
+        if (policies_dir(root, k) / f"seed-{run.seed}" / "system.json").exists():
+            done.append((k, "train"))
+        if not method.disturbance or ds.sigma(k + 1) is not None or k == config.iterations:
+            done.append((k, "disturbance"))
+        if all((evaluations_dir(root) / _evaluation_name(k, d) / "metrics.json").exists() for d in config.decodings):
+            done.append((k, "evaluate"))
+    return done
+
+
+def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[str], None]) -> dict:
+    """Every missing step of one run, in Alg. 1's order; returns the run's timing per step."""
+    from dipa_cli.loop.steps import DisturbanceConfig, TrainIterationConfig, train_iteration, update_disturbance_iteration
+    from dipa_cli.rollout.collect import CollectConfig, collect
+    from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
+
+    done = set(run_steps_done(root, run, config))
+    seconds = {step: 0.0 for step in STEPS}
+    for k in range(1, config.iterations + 1):
+        for step in STEPS:
+            if (k, step) in done:
+                continue
+            start = time.perf_counter()
+            if step == "collect":
+                collect(CollectConfig(task=run.task, iteration=k, dataset=root, episodes=config.episodes
+                                      - _episodes_in(root, k), method=run.method, task_options=run.task_options,
+                                      seed=run.seed))
+            elif step == "train":
+                train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed,
+                                                     train=dict(config.train)))
+            elif step == "disturbance":
+                update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
+            else:
+                for decoding in config.decodings:
+                    evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.test_episodes,
+                                            constrained=decoding == "constrained", seed=run.seed, workers=1,
+                                            name=_evaluation_name(k, decoding)))
+            seconds[step] += time.perf_counter() - start
+            report(f"{run.name} iter {k} {step}")
+    return seconds
+
+
+def _episodes_in(root: Path, k: int) -> int:
+    if not (root / "meta" / "info.json").exists():
+        return 0
+    from dipa_cli.dataset import DipaDataset
+
+    return sum(1 for e in DipaDataset.open(root).episodes_meta if e["iteration"] == k)
+
+
+def _worker(run: RunSpec, config: RunConfig, root: Path, queue) -> tuple[str, dict]:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    return run.name, execute_run(run, config, root, queue.put)
+
+
+def record_experiment(config: RunConfig) -> None:
+    """Add this invocation's configuration to ``experiment.json`` (an experiment folder can
+    gather several grids, e.g. the N sweep and the threshold sweep)."""
+    path = Path(config.out) / EXPERIMENT_FILE
+    existing = json.loads(path.read_text()) if path.exists() else {"format": "dipa-experiment", "invocations": []}
+    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "workers"}
+    entry["runs"] = [r.name for r in config.runs()]
+    if entry not in existing["invocations"]:
+        existing["invocations"].append(entry)
+    Path(config.out).mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, dumps_json(existing))
+
+
+def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Run (or resume) every run of the grid; returns wall time and per-step time totals."""
+    out = Path(config.out)
+    record_experiment(config)
+    runs = config.runs()
+    total = len(runs) * config.iterations * len(STEPS)
+    already = sum(len(run_steps_done(out / r.name, r, config)) for r in runs)
+    count = already
+    if progress:
+        progress("resumed" if already else "started", count, total)
+    started = time.perf_counter()
+    seconds = {step: 0.0 for step in STEPS}
+    failures = []
+    workers = max(1, min(len(runs), config.workers or os.cpu_count() or 1))
+    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            pending = {pool.submit(_worker, r, config, out / r.name, queue): r.name for r in runs}
+            while pending:
+                finished = {f for f in pending if f.done()}
+                while not queue.empty():
+                    count += 1
+                    message = queue.get()
+                    if progress:
+                        progress(message, count, total)
+                for f in finished:
+                    try:
+                        _, run_seconds = f.result()
+                    except Exception as err:  # the other runs go on; this one resumes next time
+                        failures.append(f"{pending[f]}: {err}")
+                        continue
+                    for step, s in run_seconds.items():
+                        seconds[step] += s
+                for f in finished:
+                    del pending[f]
+                time.sleep(0.1)
+            while not queue.empty():
+                count += 1
+                message = queue.get()
+                if progress:
+                    progress(message, count, total)
+    summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(runs),
+               "steps_done_before": already, "steps_total": total, "workers": workers}
+    timing = out / "timing.json"
+    history = json.loads(timing.read_text()) if timing.exists() else []
+    write_bytes_atomic(timing, dumps_json(history + [summary]))
+    if failures:
+        raise DipaError(f"{len(failures)} of {len(runs)} runs failed (run again to resume): {failures[0]}")
+    return summary
+
+
+def parse_methods(spec: str) -> list[str]:
+    methods = [m.strip() for m in spec.split(",") if m.strip()]
+    for m in methods:
+        name, _, mask = m.partition(":")
+        if mask and mask not in SIGMA_MASKS:
+            raise DipaError(f"unknown Σ mask {mask!r} in {m!r}; choose from {', '.join(SIGMA_MASKS)}")
+    return methods

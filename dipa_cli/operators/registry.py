@@ -1,0 +1,38 @@
+"""Find operators by name through the ``dipa.operators`` entry-point group, loading lazily."""
+
+from __future__ import annotations
+
+import inspect
+from importlib.metadata import entry_points
+from typing import Any
+
+from dipa_cli.errors import DipaError
+
+GROUP = "dipa.operators"
+
+
+class OperatorConfigError(DipaError, ValueError):
+    """No operator of that name, an option it does not take, or a task it cannot operate."""
+
+
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+def available_operators() -> list[str]:
+    """Names of the installed operators, sorted."""
+    return sorted(_entry_points())
+
+
+def load_operator(name: str, task, **options: Any):
+    """The operator ``name`` for ``task``, constructed with ``options``."""
+    found = _entry_points()
+    if name not in found:
+        raise OperatorConfigError(f"unknown operator {name!r}; available: {', '.join(sorted(found)) or 'none'}")
+    operator_class = found[name].load()
+    try:
+        inspect.signature(operator_class).bind(task, **options)
+    except TypeError as err:
+        accepted = ", ".join(list(inspect.signature(operator_class).parameters)[1:])
+        raise OperatorConfigError(f"operator {name!r}: {err}; its options are {accepted}") from None
+    return operator_class(task, **options)

@@ -1,0 +1,191 @@
+"""Scripted "algorithmic operators" (the paper's heuristic PID-based operator), one per task.
+
+Each task's controller splits an episode into the segments that are the modes of the task's
+partially automated variant, and provides two things for them:
+
+- ``finished(segment, state)``: whether the segment is over — a pure function of the state,
+  so that a learned mode switch can be judged against what this operator would decide there;
+- ``manual_action(segment, state)``: a saturated proportional controller on the current state
+  (it corrects whatever a disturbance did; nothing is replayed). The decision to go down for a
+  grasp or a release has hysteresis: start lowering only when well aligned, abandon only when
+  clearly off. This memory is the one piece of state kept between steps, and it shapes
+  actions only, never the mode switches.
+
+With partial automation the operator switches modes with ``finished`` and acts in manual modes.
+Without it there is one manual mode, and the operator walks the same segments itself, giving
+in the segments that are automatic under PA exactly the automatic action.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dipa_cli.operators.base import Operator
+from dipa_cli.operators.registry import OperatorConfigError
+from dipa_cli.tasks import pick_place, reach
+
+
+def _saturated(gain: float, error: np.ndarray, limit: float) -> np.ndarray:
+    return np.clip(gain * error, -limit, limit)
+
+
+class PickPlaceController:
+    """Segments 0 move left & open, 1 reach, 2 move up-right & close, 3 place. Lengths in cm.
+
+    The object to move is always the lowest-numbered one not yet resting in the blue area, and
+    it goes to ``task.targets[i]``.
+    """
+
+    GAIN, MAX_STEP = 0.7, 3.0
+    HOVER_Z = 7.0          # fingertips 3 cm above the box tops
+    CLEAR_Z = 5.0          # below this, a long sideways move could push a box: rise first
+    GRASP_Z = 1.5          # fingertips 1.5 cm above the floor, 2.5 cm up the box's sides
+    RELEASE_BOTTOM = 0.5   # box bottom height at which it is let go
+    CARRY_Z = 6.0
+    REACH_LOWER, REACH_ABANDON = 0.6, 1.5
+    PLACE_LOWER, PLACE_ABANDON = 1.0, 3.0
+    ARRIVED_X = 2.5        # half a mode-0 step: the gripper is over the object's X
+    GRASP_TOLERANCE = (1.0, 1.2, 2.5)  # |dx|, |dy| to the box and fingertip height at the switch
+    RELEASE_XY, RELEASE_BOTTOM_MAX = 1.5, 1.0
+    OPEN_THETA = 0.9
+    HELD_THETA = (0.15, 0.6)  # the fingers stopped by a box (≈ 0.33), not closed on nothing (0)
+
+    def __init__(self, task: pick_place.PickPlaceTask):
+        self.task = task
+        self.segment: int | None = None
+        self._lowering = False
+
+    def start(self, segment: int) -> None:
+        self.segment = segment
+        self._lowering = False
+
+    def _current(self, state: np.ndarray) -> int | None:
+        unplaced = np.flatnonzero(~pick_place.resting_in_blue_area(self.task.objects(state)))
+        return int(unplaced[0]) if len(unplaced) else None
+
+    def _holds(self, gripper: np.ndarray, box: np.ndarray) -> bool:
+        lo, hi = self.HELD_THETA
+        return bool(lo <= gripper[3] <= hi and np.all(np.abs(box[:2] - gripper[:2]) < 2.5)
+                    and -2.0 <= box[2] - gripper[2] <= 3.0)
+
+    def finished(self, segment: int, state: np.ndarray) -> bool:
+        gripper, current = self.task.gripper(state), self._current(state)
+        if segment == 2:
+            return bool(gripper[0] > self.task.threshold_x)
+        if current is None:
+            return False
+        box = self.task.objects(state)[current]
+        if segment == 0:
+            return bool(gripper[0] <= box[0] + self.ARRIVED_X and gripper[3] >= self.OPEN_THETA)
+        if segment == 1:
+            dx, dy, z = self.GRASP_TOLERANCE
+            return bool(abs(box[0] - gripper[0]) < dx and abs(box[1] - gripper[1]) < dy
+                        and gripper[2] <= z and gripper[3] >= self.OPEN_THETA)
+        # Segment 3 ends with the box low over its target, or at once if there is no box to
+        # place (a missed grasp), so that the cycle comes round to a new reach.
+        over_target = (np.max(np.abs(self.task.targets[current] - box[:2])) < self.RELEASE_XY
+                       and box[2] - pick_place.BOX_HALF <= self.RELEASE_BOTTOM_MAX)
+        return bool(over_target or not self._holds(gripper, box))
+
+    def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
+        gripper, current = self.task.gripper(state), self._current(state)
+        action = np.zeros(4, np.float32)
+        if current is None:
+            return action
+        box = self.task.objects(state)[current]
+        if segment == 1:
+            error = box[:2] - gripper[:2]
+            self._update_lowering(np.max(np.abs(error)), self.REACH_LOWER, self.REACH_ABANDON)
+            z_goal = self.GRASP_Z if self._lowering else self.HOVER_Z
+            if np.max(np.abs(error)) > 2 * self.ARRIVED_X and gripper[2] < self.CLEAR_Z:
+                error = np.zeros(2)
+            action[3] = 1.0  # keep open
+        else:
+            error = self.task.targets[current] - box[:2]
+            self._update_lowering(np.max(np.abs(error)), self.PLACE_LOWER, self.PLACE_ABANDON)
+            if self._lowering:
+                z_goal = gripper[2] + self.RELEASE_BOTTOM - (box[2] - pick_place.BOX_HALF)
+            else:
+                z_goal = max(gripper[2], self.CARRY_Z)
+            action[3] = -1.0  # keep squeezing
+        action[:2] = _saturated(self.GAIN, error, self.MAX_STEP)
+        action[2] = _saturated(self.GAIN, z_goal - gripper[2], self.MAX_STEP)
+        return action
+
+    def _update_lowering(self, misalignment: float, lower_below: float, abandon_above: float) -> None:
+        if misalignment < lower_below:
+            self._lowering = True
+        elif misalignment > abandon_above:
+            self._lowering = False
+
+
+class ReachController:
+    """Segments 0 reach (hover over the button), 1 press. Lengths in cm."""
+
+    GAIN, MAX_STEP = 0.6, 2.0
+    HOVER_Z = 5.0
+    OVER_BUTTON = 1.0      # XY distance at which to press
+    PRESS_FROM_Z = 3.0
+    MISSED_Z = 0.8         # below the button's top: the press came down beside it
+
+    def __init__(self, task: reach.ReachTask):
+        self.task = task
+        self.segment: int | None = None
+
+    def start(self, segment: int) -> None:
+        self.segment = segment
+
+    def finished(self, segment: int, state: np.ndarray) -> bool:
+        if segment == 0:
+            return bool(np.linalg.norm(state[3:5] - state[0:2]) < self.OVER_BUTTON
+                        and state[2] >= self.PRESS_FROM_Z)
+        return bool(state[2] <= self.MISSED_Z)
+
+    def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
+        error = np.array([state[3] - state[0], state[4] - state[1], self.HOVER_Z - state[2]])
+        return _saturated(self.GAIN, error, self.MAX_STEP).astype(np.float32)
+
+
+CONTROLLERS = {"pick_place": PickPlaceController, "reach": ReachController}
+
+
+class ScriptedOperator(Operator):
+    """The algorithmic operator of ``task`` (one of ``CONTROLLERS``); see the module docstring.
+
+    ``next_mode`` depends only on (state, mode). Without partial automation ``act`` tracks the
+    segment itself, so it must be called once per step, in order, after ``reset``.
+    """
+
+    kind = "scripted"
+
+    def __init__(self, task, *, operator_id: str | None = None):
+        if task.name not in CONTROLLERS:
+            raise OperatorConfigError(f"no scripted operator for task {task.name!r}; "
+                                      f"it knows {', '.join(CONTROLLERS)}")
+        super().__init__(task, operator_id=operator_id)
+        self._segments = (task if task.partial_automation
+                          else type(task)(**{**task.config, "partial_automation": True}))
+        self._controller = CONTROLLERS[task.name](self._segments)
+        self._segment = self._segments.cycle[0]
+
+    def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
+        self._segment = self._segments.cycle[0]
+        self._controller.start(self._segment)
+
+    def next_mode(self, state: np.ndarray, mode: int) -> int:
+        if not self.task.partial_automation:
+            return mode
+        return self.task.next_mode(mode) if self._controller.finished(mode, state) else mode
+
+    def act(self, state: np.ndarray, mode: int) -> np.ndarray:
+        if self.task.partial_automation:
+            segment = mode
+        else:
+            if self._controller.finished(self._segment, state):
+                self._segment = self._segments.next_mode(self._segment)
+            segment = self._segment
+        if segment != self._controller.segment:
+            self._controller.start(segment)
+        if self._segments.is_manual(segment):
+            return self._controller.manual_action(segment, state)
+        return self._segments.auto_action(segment, state)
