@@ -54,9 +54,10 @@ def _add_commands() -> None:
     from dipa_cli.cli.learn_cmds import evaluate, train, update_disturbance
 
     from dipa_cli.cli.list_cmds import methods, operators, tasks
+    from dipa_cli.cli.report_cmd import report
     from dipa_cli.cli.run_cmd import run
 
-    for command in (collect, train, update_disturbance, evaluate, run, dataset, methods, tasks, operators):
+    for command in (collect, train, update_disturbance, evaluate, run, report, dataset, methods, tasks, operators):
         cli.add_command(command)
 
 

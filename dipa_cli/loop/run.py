@@ -148,8 +148,17 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
                                             constrained=decoding == "constrained", seed=run.seed, workers=1,
                                             name=_evaluation_name(k, decoding)))
             seconds[step] += time.perf_counter() - start
+            _add_run_time(root, step, time.perf_counter() - start)
             report(f"{run.name} iter {k} {step}")
     return seconds
+
+
+def _add_run_time(root: Path, step: str, seconds: float) -> None:
+    """Accumulate wall time per step in ``<run>/dipa/timing.json`` (read by the report)."""
+    path = root / "dipa" / "timing.json"
+    timing = json.loads(path.read_text()) if path.exists() else {s: 0.0 for s in STEPS}
+    timing[step] = timing.get(step, 0.0) + seconds
+    write_bytes_atomic(path, dumps_json(timing))
 
 
 def _episodes_in(root: Path, k: int) -> int:

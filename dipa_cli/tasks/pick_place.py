@@ -192,7 +192,9 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     omega_arm, finger_stiffness = 150.0, 4000.0  # rad/s; N/m at each finger
     arm_kp, arm_kv = arm_mass * omega_arm**2, 2 * arm_mass * omega_arm
     finger_kv = 2 * np.sqrt(finger_stiffness * finger_mass)
-    # The finger actuators act on θ (gear 1/r), so gains scale by r² and force by r.
+    # The θ actuator drives the left finger through gear 1/r, so its gains scale by r² and its
+    # force by r; the right finger mirrors the left through a joint equality, which centres a
+    # held box (two separately force-limited fingers would let it float sideways).
     finger_kp_theta, finger_kv_theta, finger_force_theta = finger_stiffness * r**2, finger_kv * r**2, 10.0 * r
 
     def area(name, bounds, rgba):
@@ -255,9 +257,9 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     <position name="x" joint="x" {arm} ctrlrange="{x0} {x1}"/>
     <position name="y" joint="y" {arm} ctrlrange="{y0} {y1}"/>
     <position name="z" joint="z" {arm} ctrlrange="{z0} {z1}"/>
-    <position name="finger_left" joint="finger_left" {finger}/>
-    <position name="finger_right" joint="finger_right" {finger}/>
+    <position name="theta" joint="finger_left" {finger}/>
   </actuator>
+  <equality><joint joint1="finger_right" joint2="finger_left" solref="0.004 1"/></equality>
 </mujoco>"""
 
 
@@ -331,7 +333,7 @@ class PickPlaceEnv(gymnasium.Env):
         boxes = self.model.joint("object0").qposadr[0]
         self._arm_qpos, self._finger_qpos = qpos[arm:arm + 3], qpos[fingers:fingers + 2]
         self._box_qpos = qpos[boxes:boxes + 7 * n_objects].reshape(n_objects, 7)
-        self._arm_ctrl, self._finger_ctrl = ctrl[0:3], ctrl[3:5]
+        self._arm_ctrl, self._theta_ctrl = ctrl[0:3], ctrl[3:4]
         self._arm_low, self._arm_high = self.model.actuator_ctrlrange[:3].T.copy()
         self._ramp = np.arange(1, RAMP_CHUNKS + 1) / RAMP_CHUNKS
         self._initial_boxes = np.stack([np.full(n_objects, PICK_X), row_y(n_objects)], axis=1)
@@ -368,7 +370,7 @@ class PickPlaceEnv(gymnasium.Env):
     def step(self, action):
         mujoco, model, data = self._mujoco, self.model, self.data
         a = np.clip(np.asarray(action, np.float64), -ACTION_LIMIT, ACTION_LIMIT)
-        self._finger_ctrl[:] = min(max(self._finger_ctrl[0] + a[3], 0.0), 1.0)
+        self._theta_ctrl[0] = min(max(self._theta_ctrl[0] + a[3], 0.0), 1.0)
         mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
         start = self._arm_ctrl.copy()
         goal = np.clip(self._arm_qpos + a[:3] * UNIT_M, self._arm_low, self._arm_high)

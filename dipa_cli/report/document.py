@@ -1,0 +1,179 @@
+"""``write_report``: a Markdown and a self-contained HTML report of an experiment or a dataset.
+
+    dipa report datasets/pick_place-study --out reports/pick_place
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from dipa_cli.dataset.storage import write_bytes_atomic
+from dipa_cli.report import figures
+from dipa_cli.report.results import RunResult, load_results, load_rollouts
+
+
+def _mean_std(values) -> str:
+    values = [v for v in values if v is not None and not np.isnan(v)]
+    if not values:
+        return "-"
+    return f"{np.mean(values):.0f} ± {np.std(values):.0f}"
+
+
+def summary_rows(runs: list[RunResult]) -> list[list[str]]:
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r.label, figures._variant_title(r.variant()))].append(r)
+    rows = []
+    for (label, variant) in sorted(groups, key=lambda k: (figures._order([k[0]]).__len__(), k[1],
+                                                          figures.METHOD_ORDER.index(k[0].split(" ")[0])
+                                                          if k[0].split(" ")[0] in figures.METHOD_ORDER else 99)):
+        rs = groups[(label, variant)]
+        finals, free, switches, wrong, tests = [], [], [], [], 0
+        for r in rs:
+            curve = r.success_by_iteration()
+            if curve:
+                finals.append(curve[max(curve)] * 100)
+                last = [m for m in r.evaluations_with() if m["iteration"] == max(curve)][0]
+                switches.append(last["mode_switches"])
+                wrong.append(last["episodes_with_wrong_switch"] / last["episodes"] * 100)
+                tests += last["episodes"]
+            free_curve = r.success_by_iteration("free")
+            if free_curve:
+                free.append(free_curve[max(free_curve)] * 100)
+        masks = sorted({e["provenance"].get("mask") or "-" for r in rs for e in r.sigma_history
+                        if e["provenance"].get("source") == "estimate"}) or ["-"]
+        frames = np.mean([sum(e["length"] for e in r.episodes) for r in rs])
+        wall = np.mean([sum(r.timing.values()) for r in rs]) if any(r.timing for r in rs) else None
+        rows.append([label, variant, str(len(rs)), _mean_std(finals), _mean_std(free) if free else "-",
+                     f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
+                     f"{np.mean(switches):.1f}" if switches else "-", _mean_std(wrong) if wrong else "-",
+                     ", ".join(masks), f"{frames:.0f}", "-" if wall is None else f"{wall:.0f}"])
+    return rows
+
+
+SUMMARY_HEADER = ["method", "variant", "runs", "final success %", "free decoding %", "manual steps/ep",
+                  "test mode switches", "episodes with a wrong switch %", "Σ mask", "frames/run", "wall s/run"]
+
+
+def _md_table(header, rows) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _html_table(header, rows) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
+    rows = []
+    by_label = defaultdict(list)
+    for r in runs:
+        by_label[(r.label, figures._variant_title(r.variant()))].append(r.sigma_trace())
+    for (label, variant), traces in sorted(by_label.items()):
+        iters = sorted(set().union(*traces))
+        cells = []
+        for k in iters:
+            vals = [t[k] for t in traces if k in t]
+            trace = np.mean([v[0] for v in vals])
+            shares = [v[1] for v in vals if not np.isnan(v[1])]
+            cells.append(f"{trace:.3g}" + (f" ({np.mean(shares) * 100:.0f}%)" if shares else ""))
+        rows.append([label, variant] + cells)
+    return rows
+
+
+def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, Path]:
+    """Write ``report.md``, ``report.html`` and ``figures/*.png`` for the runs under ``path``."""
+    path = Path(path)
+    runs, info = load_results(path)
+    out = Path(out) if out else path / "report"
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+
+    made: list[tuple[str, Path]] = []
+
+    def add(title, fig):
+        if fig is not None:
+            made.append((title, fig))
+
+    add("Test success against iteration (mean ± std over seeds) — cf. paper Fig. 3(b) / 4(b)",
+        figures.success_vs_iteration(runs, fig_dir / "success_vs_iteration.png"))
+    add("Final success per method at each N", figures.final_success_bars(
+        runs, fig_dir / "success_by_n.png", "n_objects", "final-iteration success by N"))
+    add("Threshold comparison X_L / X_M / X_S — cf. paper Fig. 3(c)", figures.final_success_bars(
+        runs, fig_dir / "success_by_threshold.png", "threshold", "final-iteration success by threshold"))
+    add("Disturbance level trace Σ_k and its mode-error share — cf. paper Fig. 3(f) / 4(c)",
+        figures.sigma_vs_iteration(runs, fig_dir / "sigma_vs_iteration.png"))
+    for r in _trajectory_runs(runs):
+        last = max(r.success_by_iteration())
+        evaluation = [name for name, m in r.evaluations.items() if m in r.evaluations_with() and m["iteration"] == last][0]
+        add(f"A test trajectory of {r.label} ({figures._variant_title(r.variant())}, iteration {last}) with the "
+            f"modes it chose — cf. paper Fig. 3(d), 3(e)",
+            figures.trajectory_xy(r, load_rollouts(r, evaluation), fig_dir / f"trajectory_{r.name}.png",
+                                  f"{r.name}, iteration {last}"))
+
+    rows = summary_rows(runs)
+    max_iter = max((len(r.sigma_history) for r in runs), default=1)
+    sigma_header = ["method", "variant"] + [f"Σ_{k}" for k in range(1, max_iter + 1)]
+    sigma_rows = _sigma_rows(runs)
+    timing = info.get("timing", [])
+    timing_text = ""
+    if timing:
+        last = timing[-1]
+        steps = ", ".join(f"{k} {v:.0f} s" for k, v in last["step_seconds"].items())
+        timing_text = (f"Last `dipa run`: {last['wall_seconds']:.0f} s wall on {last['workers']} workers; "
+                       f"worker time by step: {steps}.")
+    title = f"dipa report: {path.name}"
+    intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
+             f"final iteration's policies (mean ± std over runs/seeds). Σ cells give trace Σ_k and, in "
+             f"brackets, the share of it that comes from steps with a wrong mode prediction.")
+
+    md = [f"# {title}", "", intro, ""]
+    if timing_text:
+        md += [timing_text, ""]
+    md += ["## Summary", "", _md_table(SUMMARY_HEADER, rows), "", "## Disturbance level per iteration", "",
+           _md_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]), ""]
+    for caption, fig in made:
+        md += [f"## {caption}", "", f"![{caption}](figures/{fig.name})", ""]
+    write_bytes_atomic(out / "report.md", "\n".join(md).encode())
+
+    page = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+            "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+            "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
+            "th{background:#f3f3f3}img{max-width:100%}</style></head><body>",
+            f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p>",
+            f"<p>{html.escape(timing_text)}</p>" if timing_text else "",
+            "<h2>Summary</h2>", _html_table(SUMMARY_HEADER, rows),
+            "<h2>Disturbance level per iteration</h2>",
+            _html_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows])]
+    for caption, fig in made:
+        data = base64.b64encode(fig.read_bytes()).decode()
+        page.append(f"<h2>{html.escape(caption)}</h2><img alt='{html.escape(caption)}' "
+                    f"src='data:image/png;base64,{data}'>")
+    page.append("</body></html>")
+    write_bytes_atomic(out / "report.html", "".join(page).encode())
+    return {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir}
+
+
+def _trajectory_runs(runs: list[RunResult]) -> list[RunResult]:
+    """For the trajectory figure: the first run of DIPA and of one ablation with PA, at the
+    largest N present (where the paper shows them)."""
+    with_eval = [r for r in runs if r.success_by_iteration() and len(r.modes) > 1]
+    if not with_eval:
+        return []
+    largest = max((r.task_config.get("n_objects") or 0) for r in with_eval)
+    chosen = []
+    for method in ("dipa", "dipa-minus", "s-dipa-minus", "bcpa"):
+        for r in with_eval:
+            if r.label == method and (r.task_config.get("n_objects") or 0) == largest:
+                chosen.append(r)
+                break
+        if len(chosen) == 2:
+            break
+    return chosen or with_eval[:1]

@@ -1,0 +1,121 @@
+"""Load what the commands stored — datasets' metadata, evaluations, rollouts — into plain
+records for tables and figures. Reads JSON and parquet only (no torch, no simulator)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dipa_cli.errors import DipaError
+
+
+@dataclass
+class RunResult:
+    """One dataset (one run of Alg. 1) and everything stored with it."""
+
+    name: str
+    root: Path
+    task: str
+    task_config: dict
+    method: str
+    mask: str | None
+    seed: int | None
+    state_names: list[str]
+    modes: list[dict]
+    sigma_history: list[dict]
+    episodes: list[dict]
+    evaluations: dict[str, dict] = field(default_factory=dict)
+    """Evaluation name (``iter-001``, ``iter-001_free``, ...) → its metrics."""
+    timing: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return self.method + (f" ({self.mask})" if self.mask and self.mask != default_mask(self.method) else "")
+
+    def variant(self, keys=("n_objects", "threshold")) -> tuple:
+        return tuple(self.task_config.get(k) for k in keys)
+
+    def success_by_iteration(self, decoding: str = "constrained") -> dict[int, float]:
+        """Iteration k → success rate of k's policies, on the task configuration collected with."""
+        out = {int(m["iteration"]): float(m["success_rate"]) for m in self.evaluations_with(decoding)}
+        return dict(sorted(out.items()))
+
+    def evaluations_with(self, decoding: str = "constrained") -> list[dict]:
+        return [m for m in self.evaluations.values()
+                if m.get("constrained_decoding", True) == (decoding == "constrained")
+                and m.get("task_config") == self.task_config]
+
+    def sigma_trace(self) -> dict[int, tuple[float, float]]:
+        """Iteration k → (trace Σ_k, share of it from wrong mode predictions)."""
+        out = {}
+        for entry in self.sigma_history:
+            sigma = np.asarray(entry["sigma"], np.float64)
+            trace = float(np.trace(sigma) if sigma.ndim == 2 else sigma.sum())
+            mode_part = entry["provenance"].get("mode_error_part")
+            share = float("nan")
+            if mode_part is not None and trace > 0:
+                mp = np.asarray(mode_part, np.float64)
+                share = float((np.trace(mp) if mp.ndim == 2 else mp.sum()) / trace)
+            out[int(entry["iteration"])] = (trace, share)
+        return dict(sorted(out.items()))
+
+    def manual_steps_per_episode(self) -> float:
+        return float(np.mean([e["manual_steps"] for e in self.episodes])) if self.episodes else float("nan")
+
+
+def default_mask(method: str) -> str | None:
+    from dipa_cli.methods import METHODS
+
+    return METHODS[method].sigma_mask if method in METHODS else None
+
+
+def load_run(root: Path) -> RunResult:
+    meta_path = root / "meta" / "dipa.json"
+    if not meta_path.exists():
+        raise DipaError(f"{root} is not a dipa dataset (no meta/dipa.json)")
+    meta = json.loads(meta_path.read_text())
+    masks = {e["provenance"].get("mask") for e in meta["sigma_history"] if e["provenance"].get("source") == "estimate"}
+    seed = None
+    if "seed-" in root.name:
+        try:
+            seed = int(root.name.rsplit("seed-", 1)[1])
+        except ValueError:
+            seed = None
+    evaluations = {}
+    for metrics in sorted((root / "dipa" / "evaluations").glob("*/metrics.json")):
+        evaluations[metrics.parent.name] = json.loads(metrics.read_text())
+    timing_path = root / "dipa" / "timing.json"
+    return RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
+                     method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
+                     state_names=meta["state_names"], modes=meta["modes"], sigma_history=meta["sigma_history"],
+                     episodes=meta["episodes"], evaluations=evaluations,
+                     timing=json.loads(timing_path.read_text()) if timing_path.exists() else {})
+
+
+def load_results(path: Path) -> tuple[list[RunResult], dict]:
+    """The runs under an experiment folder (or the one dataset ``path``) and the experiment's
+    recorded configuration and timing."""
+    path = Path(path)
+    if not path.exists():
+        raise DipaError(f"{path} does not exist")
+    if (path / "meta" / "dipa.json").exists():
+        return [load_run(path)], {}
+    runs = [load_run(p.parent.parent) for p in sorted(path.glob("*/meta/dipa.json"))]
+    if not runs:
+        raise DipaError(f"{path} holds no dipa datasets")
+    info = {}
+    for name in ("experiment.json", "timing.json"):
+        if (path / name).exists():
+            info[name.removesuffix(".json")] = json.loads((path / name).read_text())
+    return runs, info
+
+
+def load_rollouts(run: RunResult, evaluation: str):
+    """The stored test rollouts of one evaluation as a pyarrow table."""
+    import pyarrow.parquet as pq
+
+    path = run.root / "dipa" / "evaluations" / evaluation / "rollouts.parquet"
+    return pq.read_table(path) if path.exists() else None
