@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from dipa_cli.errors import DipaError
+
 SIGMA_MASKS = ("union", "predicted", "demonstrated", "all")
 
 
@@ -31,9 +33,9 @@ class Method:
         if mask is None or mask == self.sigma_mask:
             return self
         if not self.disturbance:
-            raise ValueError(f"method {self.name!r} injects no disturbance; a Σ mask does not apply")
+            raise DipaError(f"method {self.name!r} injects no disturbance; a Σ mask does not apply")
         if mask not in SIGMA_MASKS:
-            raise ValueError(f"unknown Σ mask {mask!r}; choose from {', '.join(SIGMA_MASKS)}")
+            raise DipaError(f"unknown Σ mask {mask!r}; choose from {', '.join(SIGMA_MASKS)}")
         return replace(self, sigma_mask=mask)
 
 
@@ -66,4 +68,4 @@ def get_method(name: str) -> Method:
     try:
         return METHODS[name]
     except KeyError:
-        raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None
+        raise DipaError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None

@@ -50,36 +50,38 @@ def collect(task, iteration, episodes, operator, method, objects, threshold, ext
 
 
 class ProgressLine:
-    """A progress bar on stderr with episodes, steps/s and the success rate so far."""
+    """A progress bar on stderr with episodes, steps/s and the success rate so far. It appears
+    with the first finished episode, so a refused command prints only its error."""
 
     def __init__(self, total: int | None, label: str):
         self.total, self.label = total, label
         self.steps = self.successes = 0
+        self._bar = None
 
     def __enter__(self):
-        import time
-
-        from tqdm import tqdm
-
-        self._start = time.perf_counter()
-        self._bar = tqdm(total=self.total, desc=self.label, unit="ep", leave=True, dynamic_ncols=True)
         return self
 
-    def episode_done(self, ep) -> None:
+    def _tick(self, steps: int, success: bool) -> None:
         import time
 
-        self.steps += len(ep)
-        self.successes += bool(ep.success)
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._start = time.perf_counter()
+            self._bar = tqdm(total=self.total, desc=self.label, unit="ep", dynamic_ncols=True)
+        self.steps += steps
+        self.successes += bool(success)
         self._bar.update(1)
         rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
         self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}")
 
+    def episode_done(self, ep) -> None:
+        self._tick(len(ep), ep.success)
+
     def result_done(self, result: dict) -> None:
         """An evaluation episode (a ``metrics['per_episode']`` row) finished."""
-        self.steps += result["steps"]
-        self.successes += bool(result["success"])
-        self._bar.update(1)
-        self._bar.set_postfix_str(f"success {self.successes}/{self._bar.n}")
+        self._tick(result["steps"], result["success"])
 
     def __exit__(self, *exc):
-        self._bar.close()
+        if self._bar is not None:
+            self._bar.close()

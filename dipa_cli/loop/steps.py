@@ -54,7 +54,7 @@ def dataset_task_and_method(ds: DipaDataset, method_name: str | None) -> tuple[o
     try:
         method = get_method(name)
         task = load_task(ds.task_name, **ds.task_config)
-    except (TaskConfigError, ValueError) as err:
+    except TaskConfigError as err:
         raise DipaError(str(err)) from None
     return task, method
 
@@ -142,6 +142,7 @@ def update_disturbance_iteration(config: DisturbanceConfig):
             "action_error_part": np.asarray(estimate.action_error_part).tolist(),
             "mode_error_part": np.asarray(estimate.mode_error_part).tolist(),
             "constrained_modes": config.constrained,
+            "estimator": {k: v for k, v in estimate.provenance.items() if k != "episodes"},
         }
         ds.set_sigma(config.iteration + 1, estimate.sigma, full_covariance=config.full_covariance,
                      provenance=provenance)

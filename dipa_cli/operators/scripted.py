@@ -42,8 +42,11 @@ class PickPlaceController:
     GRASP_Z = 1.5          # fingertips 1.5 cm above the floor, 2.5 cm up the box's sides
     RELEASE_BOTTOM = 0.5   # box bottom height at which it is let go
     CARRY_Z = 6.0
-    REACH_LOWER, REACH_ABANDON = 0.6, 1.5
-    PLACE_LOWER, PLACE_ABANDON = 1.0, 3.0
+    # Start lowering once the misalignment (max of |dx|, |dy|) is within the switch tolerance,
+    # abandon (rise again) only at twice that: without the band, the grasp succeeds in 9 of 20
+    # episodes at σ = 2 cm per step instead of 15 (N = 2).
+    REACH_LOWER, REACH_ABANDON = 1.0, 2.0
+    PLACE_LOWER, PLACE_ABANDON = 1.5, 3.0
     ARRIVED_X = 2.5        # half a mode-0 step: the gripper is over the object's X
     GRASP_TOLERANCE = (1.0, 1.2, 2.5)  # |dx|, |dy| to the box and fingertip height at the switch
     RELEASE_XY, RELEASE_BOTTOM_MAX = 1.5, 1.0

@@ -29,9 +29,7 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     for r in runs:
         groups[(r.label, figures._variant_title(r.variant()))].append(r)
     rows = []
-    for (label, variant) in sorted(groups, key=lambda k: (figures._order([k[0]]).__len__(), k[1],
-                                                          figures.METHOD_ORDER.index(k[0].split(" ")[0])
-                                                          if k[0].split(" ")[0] in figures.METHOD_ORDER else 99)):
+    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
         rs = groups[(label, variant)]
         finals, free, switches, wrong, tests = [], [], [], [], 0
         for r in rs:

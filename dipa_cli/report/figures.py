@@ -21,11 +21,14 @@ def _plt():
     return plt
 
 
+def method_rank(label: str) -> int:
+    """Position of a method label (``dipa``, ``dipa (predicted)``) in the paper's order."""
+    base = label.split(" ")[0]
+    return METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER)
+
+
 def _order(labels):
-    def key(label):
-        base = label.split(" ")[0]
-        return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), label)
-    return sorted(labels, key=key)
+    return sorted(labels, key=lambda label: (method_rank(label), label))
 
 
 def _color(label: str, i: int = 0):

@@ -83,11 +83,11 @@ def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
     problem = None
-    if ds.task_name != task.name or ds.task_config != wanted:
+    if ds.method != method.name:
+        problem = f"{root} was collected for method {ds.method}, not {method.name}; use another --dataset"
+    elif ds.task_name != task.name or ds.task_config != wanted:
         problem = (f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)}, "
                    f"not {task.name} {json.dumps(wanted, sort_keys=True)}")
-    elif ds.method != method.name:
-        problem = f"{root} was collected for method {ds.method}, not {method.name}; use another --dataset"
     if problem:
         ds.close()
         raise DipaError(problem)

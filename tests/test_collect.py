@@ -1,0 +1,107 @@
+"""``dipa collect``: disturbance on manual steps only, determinism, refusals."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import tree_digest
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.errors import DipaError
+from dipa_cli.rollout.collect import CollectConfig, collect
+from dipa_cli.tasks.registry import load_task
+
+
+def run(*args):
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def collect_with_sigma(root, method, sigma, task="reach", episodes=4, seed=0, options=None):
+    collect(CollectConfig(task=task, iteration=1, dataset=root, episodes=episodes, method=method, seed=seed,
+                          task_options=options or {}))
+    with DipaDataset.open(root, write=True) as ds:
+        ds.set_sigma(2, sigma, full_covariance=False, provenance={"source": "manual"})
+    collect(CollectConfig(task=task, iteration=2, dataset=root, episodes=episodes, method=method, seed=seed,
+                          task_options=options or {}))
+    return DipaDataset.open(root)
+
+
+@pytest.mark.parametrize("task, options", [("reach", {}), ("pick_place", {"n_objects": 1})])
+def test_disturbance_only_on_manual_steps(tmp_path, task, options):
+    a_dim = len(load_task(task, **options).action_names)
+    ds = collect_with_sigma(tmp_path / "ds", "dipa", [1e-4] * a_dim, task=task, episodes=3, options=options)
+    manual = ds.manual_modes
+    first, second = ds.episodes([1]), ds.episodes([2])
+    assert all(not e.disturbance.any() for e in first)  # Σ_1 = 0
+    eps = np.concatenate([e.disturbance for e in second])
+    modes = np.concatenate([e.mode for e in second])
+    is_manual = np.isin(modes, manual)
+    assert is_manual.any() and (~is_manual).any()
+    assert np.all(eps[~is_manual] == 0)
+    assert np.all(np.abs(eps[is_manual]).sum(axis=1) > 0)
+    assert np.std(eps[is_manual]) == pytest.approx(1e-2, rel=0.35)
+
+
+def test_no_disturbance_for_bc_and_bcpa(tmp_path):
+    for method in ("bc", "bcpa"):
+        root = tmp_path / method
+        for k in (1, 2):
+            collect(CollectConfig(task="reach", iteration=k, dataset=root, episodes=2, method=method))
+        ds = DipaDataset.open(root)
+        assert [e["iteration"] for e in ds.sigma_history] == [1, 2]
+        assert all(not e.disturbance.any() for e in ds.episodes())
+    assert DipaDataset.open(tmp_path / "bc").modes == [{"id": 0, "name": "manual", "manual": True}]
+
+
+def test_dart_disturbs_every_step(tmp_path):
+    ds = collect_with_sigma(tmp_path / "ds", "dart", [1e-4, 1e-4, 1e-4], episodes=2)
+    eps = np.concatenate([e.disturbance for e in ds.episodes([2])])
+    assert np.all(np.abs(eps).sum(axis=1) > 0)
+
+
+def test_same_seed_same_dataset(tmp_path):
+    for name in ("a", "b"):
+        collect_with_sigma(tmp_path / name, "dipa", [1e-3, 1e-3, 1e-3], episodes=3, seed=5)
+    a, b = DipaDataset.open(tmp_path / "a").episodes(), DipaDataset.open(tmp_path / "b").episodes()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.state, y.state)
+        np.testing.assert_array_equal(x.disturbance, y.disturbance)
+    collect_with_sigma(tmp_path / "c", "dipa", [1e-3, 1e-3, 1e-3], episodes=3, seed=6)
+    c = DipaDataset.open(tmp_path / "c").episodes()
+    assert not np.array_equal(a[0].state, c[0].state)
+
+
+def test_collecting_in_two_calls_equals_one(tmp_path):
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "one", episodes=4))
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "two", episodes=2))
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "two", episodes=2))
+    for x, y in zip(DipaDataset.open(tmp_path / "one").episodes(), DipaDataset.open(tmp_path / "two").episodes(),
+                    strict=True):
+        np.testing.assert_array_equal(x.state, y.state)
+
+
+def test_refusals_leave_the_dataset_unchanged(tmp_path):
+    root = tmp_path / "ds"
+    assert run("collect", "--task", "reach", "--iter", "1", "--episodes", "2", "--dataset", root)[0] == 0
+    before = tree_digest(root)
+    cases = [
+        (["--iter", "3"], "last iteration is 1; collect --iter 2 first"),
+        (["--iter", "2"], "Σ_2 has not been estimated"),
+        (["--iter", "1", "--method", "bc"], "was collected for method dipa, not bc"),
+        (["--iter", "1", "--option", "max_steps=77"], "holds task reach"),
+        (["--iter", "1", "--option", "target_radius=0.5"], "unexpected keyword argument 'target_radius'"),
+        (["--iter", "1", "--operator", "nobody"], "unknown operator"),
+    ]
+    for extra, message in cases:
+        code, _, err = run("collect", "--task", "reach", "--episodes", "1", "--dataset", root, *extra)
+        assert code == 2, (extra, err)
+        assert message in err and err.count("\n") == 1, (extra, err)
+        assert tree_digest(root) == before
+    code, _, err = run("collect", "--task", "nosuch", "--iter", "1", "--dataset", tmp_path / "new")
+    assert code == 2 and "unknown task 'nosuch'" in err and not (tmp_path / "new").exists()
+
+
+def test_iteration_must_be_positive():
+    with pytest.raises(DipaError, match="≥ 1"):
+        CollectConfig(task="reach", iteration=0, dataset="x")
