@@ -55,9 +55,10 @@ def _add_commands() -> None:
 
     from dipa_cli.cli.list_cmds import methods, operators, tasks
     from dipa_cli.cli.report_cmd import report
-    from dipa_cli.cli.run_cmd import run
+    from dipa_cli.cli.run_cmd import demo, run
 
-    for command in (collect, train, update_disturbance, evaluate, run, report, dataset, methods, tasks, operators):
+    for command in (collect, train, update_disturbance, evaluate, run, report, demo, dataset, methods, tasks,
+                    operators):
         cli.add_command(command)
 
 

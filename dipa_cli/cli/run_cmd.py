@@ -94,3 +94,30 @@ def run_and_show(config) -> dict:
         return run_experiment(config, progress=progress)
     finally:
         bar.close()
+
+
+@click.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("datasets/demo"), show_default=True,
+              help="Experiment folder.")
+@click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
+def demo(out: Path, workers: int | None):
+    """A small DIPA-vs-BC study on pick-and-place (N = 1), ending in a report.
+
+    Two methods, three iterations of four episodes, one seed each: a few minutes on two
+    cores. The same as:
+
+    \b
+      dipa run --task pick_place --methods dipa,bc --iters 3 --episodes 4 --seeds 1 \\
+               --objects 1 --test-episodes 4 --epochs 100 --out datasets/demo
+      dipa report datasets/demo
+    """
+    from dipa_cli.loop.run import RunConfig
+    from dipa_cli.report.document import write_report
+
+    config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=4, seeds=1,
+                       task_grid={"n_objects": [1]}, test_episodes=4, train={"epochs": 100, "patience": 20},
+                       workers=workers)
+    summary = run_and_show(config)
+    paths = write_report(out)
+    click.echo(f"{out}: {summary['runs']} runs in {summary['wall_seconds']:.0f} s")
+    click.echo(f"report: {paths['markdown']} and {paths['html']}")

@@ -113,7 +113,7 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
             done.append((k, "collect"))
         if (policies_dir(root, k) / f"seed-{run.seed}" / "system.json").exists():
             done.append((k, "train"))
-        if not method.disturbance or ds.sigma(k + 1) is not None or k == config.iterations:
+        if not method.disturbance or ds.sigma(k + 1) is not None:
             done.append((k, "disturbance"))
         if all((evaluations_dir(root) / _evaluation_name(k, d) / "metrics.json").exists() for d in config.decodings):
             done.append((k, "evaluate"))
@@ -127,10 +127,14 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
     from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 
     done = set(run_steps_done(root, run, config))
+    disturbance = get_method(run.method).disturbance
     seconds = {step: 0.0 for step in STEPS}
     for k in range(1, config.iterations + 1):
         for step in STEPS:
             if (k, step) in done:
+                continue
+            if step == "disturbance" and not disturbance:
+                report(f"{run.name} iter {k} {step} (none for {run.method})")
                 continue
             start = time.perf_counter()
             if step == "collect":

@@ -74,7 +74,8 @@ def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
     by_label = defaultdict(list)
     for r in runs:
         by_label[(r.label, figures._variant_title(r.variant()))].append(r.sigma_trace())
-    for (label, variant), traces in sorted(by_label.items()):
+    for (label, variant), traces in sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]),
+                                                                           kv[0][0])):
         iters = sorted(set().union(*traces))
         cells = []
         for k in iters:
@@ -123,10 +124,10 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     timing = info.get("timing", [])
     timing_text = ""
     if timing:
-        last = timing[-1]
-        steps = ", ".join(f"{k} {v:.0f} s" for k, v in last["step_seconds"].items())
-        timing_text = (f"Last `dipa run`: {last['wall_seconds']:.0f} s wall on {last['workers']} workers; "
-                       f"worker time by step: {steps}.")
+        wall = sum(t["wall_seconds"] for t in timing)
+        steps = ", ".join(f"{k} {sum(t['step_seconds'][k] for t in timing):.0f} s" for k in timing[0]["step_seconds"])
+        timing_text = (f"`dipa run`: {wall:.0f} s wall over {len(timing)} invocation(s) on "
+                       f"{timing[-1]['workers']} workers; worker time by step: {steps}.")
     title = f"dipa report: {path.name}"
     intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
              f"final iteration's policies (mean ± std over runs/seeds). Σ cells give trace Σ_k and, in "

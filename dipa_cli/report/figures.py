@@ -127,8 +127,10 @@ def sigma_vs_iteration(runs, path: Path) -> Path | None:
             values = np.array([[t.get(k, (np.nan, np.nan))[0] for k in iters] for t in traces])
             shares = np.array([[t.get(k, (np.nan, np.nan))[1] for k in iters] for t in traces]) * 100
             axes[0][col].plot(iters, np.nanmean(values, 0), marker="o", label=label, color=_color(label, i))
-            if not np.all(np.isnan(shares)):
-                axes[1][col].plot(iters, np.nanmean(shares, 0), marker="o", label=label, color=_color(label, i))
+            has_share = ~np.all(np.isnan(shares), axis=0)
+            if has_share.any():
+                axes[1][col].plot(np.asarray(iters)[has_share], np.nanmean(shares[:, has_share], 0), marker="o",
+                                  label=label, color=_color(label, i))
         axes[0][col].set_title(_variant_title(variant))
         axes[0][col].set_yscale("symlog", linthresh=1e-6)
         axes[1][col].set_xlabel("iteration k")

@@ -68,14 +68,16 @@ def row_y(n_objects: int) -> np.ndarray:
     return (np.arange(n_objects) - (n_objects - 1) / 2) * ROW_SPACING
 
 
+_RESTING_LOW = np.array([BLUE_AREA[0], BLUE_AREA[2], -np.inf], np.float32)
+_RESTING_HIGH = np.array([BLUE_AREA[1], BLUE_AREA[3], BOX_HALF + REST_TOLERANCE], np.float32)
+
+
 def resting_in_blue_area(objects: np.ndarray) -> np.ndarray:
     """Which boxes rest on the floor with their centre inside the blue area.
 
     ``objects`` has shape (..., N, 3) in task units; held against the floor counts as resting.
     """
-    x, y, z = objects[..., 0], objects[..., 1], objects[..., 2]
-    x0, x1, y0, y1 = BLUE_AREA
-    return (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z <= BOX_HALF + REST_TOLERANCE)
+    return np.all((objects >= _RESTING_LOW) & (objects <= _RESTING_HIGH), axis=-1)
 
 
 class PickPlaceTask(Task):
@@ -335,7 +337,7 @@ class PickPlaceEnv(gymnasium.Env):
         self._box_qpos = qpos[boxes:boxes + 7 * n_objects].reshape(n_objects, 7)
         self._arm_ctrl, self._theta_ctrl = ctrl[0:3], ctrl[3:4]
         self._arm_low, self._arm_high = self.model.actuator_ctrlrange[:3].T.copy()
-        self._ramp = np.arange(1, RAMP_CHUNKS + 1) / RAMP_CHUNKS
+        self._ramp = (np.arange(1, RAMP_CHUNKS + 1) / RAMP_CHUNKS)[:, None]
         self._initial_boxes = np.stack([np.full(n_objects, PICK_X), row_y(n_objects)], axis=1)
 
         self.action_space = gymnasium.spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, dtype=np.float32)
@@ -347,10 +349,11 @@ class PickPlaceEnv(gymnasium.Env):
 
     def _observation(self) -> np.ndarray:
         obs = np.empty(4 + 3 * self.n_objects + 1, np.float32)
-        obs[0:3] = self._arm_qpos / UNIT_M
-        obs[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL * UNIT_M)
-        boxes = self._box_qpos[:, :3] / UNIT_M
-        obs[4:-1] = boxes.ravel()
+        obs[0:3] = self._arm_qpos
+        obs[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL)
+        boxes = obs[4:-1].reshape(self.n_objects, 3)
+        boxes[:] = self._box_qpos[:, :3]
+        obs[:-1] /= UNIT_M
         obs[-1] = np.count_nonzero(resting_in_blue_area(boxes))
         return obs
 
@@ -369,13 +372,13 @@ class PickPlaceEnv(gymnasium.Env):
 
     def step(self, action):
         mujoco, model, data = self._mujoco, self.model, self.data
-        a = np.clip(np.asarray(action, np.float64), -ACTION_LIMIT, ACTION_LIMIT)
+        a = np.minimum(np.maximum(action, -ACTION_LIMIT), ACTION_LIMIT)
         self._theta_ctrl[0] = min(max(self._theta_ctrl[0] + a[3], 0.0), 1.0)
         mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
         start = self._arm_ctrl.copy()
-        goal = np.clip(self._arm_qpos + a[:3] * UNIT_M, self._arm_low, self._arm_high)
-        for fraction in self._ramp:
-            self._arm_ctrl[:] = start + fraction * (goal - start)
+        goal = np.minimum(np.maximum(self._arm_qpos + a[:3] * UNIT_M, self._arm_low), self._arm_high)
+        for targets in start + self._ramp * (goal - start):
+            self._arm_ctrl[:] = targets
             mujoco.mj_step(model, data, nstep=RAMP_CHUNK_SUBSTEPS)
         mujoco.mj_step(model, data, nstep=SETTLE_SUBSTEPS)
         obs = self._observation()

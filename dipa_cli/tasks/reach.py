@@ -34,10 +34,10 @@ TIMESTEP = 0.005
 SUBSTEPS = 20
 
 
-def pressing(finger: np.ndarray, button: np.ndarray) -> np.ndarray:
-    """Whether the fingertip (…, 3) presses the button whose centre is ``button`` (…, 2)."""
-    return ((np.linalg.norm(finger[..., :2] - button, axis=-1) < BUTTON_RADIUS)
-            & (finger[..., 2] <= BUTTON_TOP + PRESS_TOLERANCE))
+def pressing(x, y, z, button_x, button_y):
+    """Whether the fingertip at (x, y, z) presses the button; floats or arrays of the state's
+    columns (``pressing(*state.T)``)."""
+    return ((x - button_x) ** 2 + (y - button_y) ** 2 < BUTTON_RADIUS**2) & (z <= BUTTON_TOP + PRESS_TOLERANCE)
 
 
 class ReachTask(Task):
@@ -205,8 +205,9 @@ class ReachEnv(gymnasium.Env):
 
     def _observation(self) -> np.ndarray:
         obs = np.empty(5, np.float32)
-        obs[0:3] = self._finger_qpos / UNIT_M
-        obs[3:5] = self._button_pos[:2] / UNIT_M
+        obs[0:3] = self._finger_qpos
+        obs[3:5] = self._button_pos[:2]
+        obs /= UNIT_M
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -220,11 +221,11 @@ class ReachEnv(gymnasium.Env):
         return self._observation(), {"is_success": False}
 
     def step(self, action):
-        a = np.clip(np.asarray(action, np.float64), -ACTION_LIMIT, ACTION_LIMIT)
-        self._ctrl[:] = np.clip(self._finger_qpos + a * UNIT_M, self._low, self._high)
+        a = np.minimum(np.maximum(action, -ACTION_LIMIT), ACTION_LIMIT)
+        np.minimum(np.maximum(self._finger_qpos + a * UNIT_M, self._low), self._high, out=self._ctrl)
         self._mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         obs = self._observation()
-        success = bool(pressing(obs[:3], obs[3:5]))
+        success = bool(pressing(*obs.tolist()))
         return obs, float(success), success, False, {"is_success": success}
 
     def render(self):

@@ -1,0 +1,118 @@
+"""Env steps/s against a bare ``mj_step`` loop of the same model, measured side by side.
+
+    python benchmarks/bench_env.py
+    python benchmarks/bench_env.py --repeats 7 --episodes 3
+
+For each variant a few scripted-operator episodes are recorded once, together with every
+``mj_step`` call the env made (the actuator targets at the call and its ``nstep``; a control
+step is a few calls, the targets ramping, ``substeps`` physics steps in all). The env then
+replays the actions open loop; the bare loop starts from the same reset state and makes the same
+calls with the same targets. Both therefore compute the identical trajectory, and the ratio is
+what the env's Python costs. Both run on ``env.unwrapped``, alternating; medians of the repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+VARIANTS = [("pick_place", {"n_objects": 1}), ("pick_place", {"n_objects": 3}), ("reach", {})]
+
+
+class StepRecorder:
+    """Stands in for the mujoco module inside an env and logs each ``mj_step`` call."""
+
+    def __init__(self, mujoco):
+        self._mujoco = mujoco
+        self.calls: list[tuple[np.ndarray, int]] = []
+
+    def __getattr__(self, name):
+        return getattr(self._mujoco, name)
+
+    def mj_step(self, model, data, nstep=1):
+        self.calls.append((data.ctrl.copy(), nstep))
+        self._mujoco.mj_step(model, data, nstep=nstep)
+
+
+def record(task, env, episodes: int) -> list[tuple[int, np.ndarray, list, np.ndarray]]:
+    """(seed, executed actions, the env's mj_step calls, final qpos) of undisturbed scripted
+    episodes."""
+    from dipa_cli.operators import load_operator
+    from dipa_cli.rollout.episode import Disturbance, run_operator_episode
+
+    operator = load_operator("scripted", task)
+    none = Disturbance(None, len(task.action_names))
+    recorded = []
+    for seed in range(episodes):
+        ep = run_operator_episode(task, env, operator, seed=seed, disturbance=none,
+                                  rng=np.random.default_rng(seed), iteration=1)
+        mujoco, env._mujoco = env._mujoco, StepRecorder(env._mujoco)
+        env.reset(seed=seed)
+        for a in ep.executed_action:
+            env.step(a)
+        recorded.append((seed, ep.executed_action, env._mujoco.calls, env.data.qpos.copy()))
+        env._mujoco = mujoco
+    return recorded
+
+
+def env_rate(env, episodes) -> float:
+    steps, elapsed = 0, 0.0
+    for seed, actions, _, _ in episodes:
+        env.reset(seed=seed)
+        started = time.perf_counter()
+        for a in actions:
+            env.step(a)
+        elapsed += time.perf_counter() - started
+        steps += len(actions)
+    return steps / elapsed
+
+
+def bare_rate(env, episodes) -> float:
+    import mujoco
+
+    model, data = env.model, env.data
+    steps, elapsed = 0, 0.0
+    for seed, actions, calls, final_qpos in episodes:
+        env.reset(seed=seed)
+        started = time.perf_counter()
+        for ctrl, nstep in calls:
+            data.ctrl[:] = ctrl
+            mujoco.mj_step(model, data, nstep=nstep)
+        elapsed += time.perf_counter() - started
+        steps += len(actions)
+        if not np.array_equal(data.qpos, final_qpos):
+            raise RuntimeError(f"the bare replay of seed {seed} left the env's trajectory")
+    return steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=4, help="recorded episodes per variant")
+    args = parser.parse_args()
+
+    from dipa_cli.tasks import load_task
+
+    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6}")
+    for name, options in VARIANTS:
+        task = load_task(name, **options)
+        env = task.make_env().unwrapped
+        episodes = record(task, env, args.episodes)
+        env_rates, bare_rates = [], []
+        for _ in range(args.repeats):
+            env_rates.append(env_rate(env, episodes))
+            bare_rates.append(bare_rate(env, episodes))
+        e, b = statistics.median(env_rates), statistics.median(bare_rates)
+        label = f"{name} {' '.join(f'{k}={v}' for k, v in options.items())}"
+        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f}")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,3 @@
+from dipa_cli.cli import main
+
+main()

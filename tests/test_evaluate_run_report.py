@@ -1,0 +1,138 @@
+"""evaluate, the resumable ``dipa run`` and the report, on the fast reach task."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.loop.run import RunConfig, run_experiment, run_steps_done
+from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
+from dipa_cli.report.document import write_report
+from dipa_cli.rollout.collect import CollectConfig, collect
+from dipa_cli.rollout.evaluate import EvaluateConfig, _run_episode, evaluate
+from dipa_cli.tasks.registry import load_task
+
+TINY_TRAIN = {"epochs": 5, "patience": 5}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval") / "ds"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=4))
+    train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=2, train=TINY_TRAIN))
+    return root
+
+
+def test_evaluate_stores_metrics_and_rollouts(trained):
+    m = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=3, workers=2))
+    assert m["episodes"] == 6 and m["training_seeds"] == [0, 1]
+    assert 0 <= m["success_rate"] <= 1 and set(m["success_rate_per_seed"]) == {"0", "1"}
+    stored = json.loads((trained / "dipa/evaluations/iter-001/metrics.json").read_text())
+    assert stored["success_rate"] == m["success_rate"]
+    import pyarrow.parquet as pq
+
+    rollouts = pq.read_table(trained / "dipa/evaluations/iter-001/rollouts.parquet")
+    assert rollouts.num_rows == sum(r["steps"] for r in m["per_episode"])
+    assert set(rollouts.column_names) >= {"state", "action", "mode", "operator_mode", "episode", "training_seed"}
+    again = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=3, workers=1, name="again"))
+    assert [r["steps"] for r in again["per_episode"]] == [r["steps"] for r in m["per_episode"]]
+
+
+def test_evaluate_under_another_configuration_and_free_decoding(trained):
+    m = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=2, task_options={"max_steps": 10},
+                                constrained=False, workers=1))
+    assert m["task_config"]["max_steps"] == 10 and not m["constrained_decoding"]
+    assert all(r["steps"] <= 10 for r in m["per_episode"])
+    assert (trained / "dipa/evaluations/iter-001_max_steps-10_free/metrics.json").exists()
+
+
+class AlwaysAdvance:
+    """A stand-in learned system that switches mode at every step."""
+
+    def decide_mode(self, state, mode, constrained=True):
+        return (mode + 1) % 2
+
+    def manual_action(self, state, mode):
+        return np.zeros(3, np.float32)
+
+
+class StayOperator:
+    def reset(self, state, rng):
+        pass
+
+    def next_mode(self, state, mode):
+        return mode
+
+
+def test_first_wrong_switch_is_judged_against_the_operator():
+    task = load_task("reach", max_steps=6)
+    env = task.make_env()
+    result, rollout = _run_episode(task, env, AlwaysAdvance(), StayOperator(), env_seed=1,
+                                   rng=np.random.default_rng(0), constrained=True)
+    assert result["first_wrong_switch"] == {"from": 0, "to": 1, "step": 0}
+    assert result["disagreement_steps"] == result["steps"]
+    assert result["mode_switches"] == result["steps"] - 1
+    # the operator, asked in each visited state, always stays in the previous step's mode
+    np.testing.assert_array_equal(rollout["operator_mode"][1:], rollout["mode"][:-1])
+
+
+def test_evaluate_without_policies_is_a_clear_error(tmp_path):
+    root = tmp_path / "ds"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=1))
+    result = CliRunner().invoke(cli, ["evaluate", "--dataset", str(root), "--iter", "1"])
+    assert result.exit_code == 2 and "run `dipa train" in result.stderr
+
+
+def small_run(out, **kw):
+    return RunConfig(task="reach", methods=["dipa", "bc"], out=out, iterations=2, episodes=2, seeds=1,
+                     test_episodes=2, train=TINY_TRAIN, workers=2, **kw)
+
+
+def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
+    config = small_run(tmp_path / "exp")
+    summary = run_experiment(config)
+    assert summary["steps_done_before"] == 0
+    for run in config.runs():
+        assert len(run_steps_done(tmp_path / "exp" / run.name, run, config)) == 2 * 4
+    marks = {p: p.stat().st_mtime_ns for p in (tmp_path / "exp").rglob("*") if p.is_file()
+             and "timing" not in p.name and "experiment" not in p.name}
+    again = run_experiment(config)
+    assert again["steps_done_before"] == again["steps_total"]
+    assert all(p.stat().st_mtime_ns == t for p, t in marks.items())
+    paths = write_report(tmp_path / "exp")
+    md = paths["markdown"].read_text()
+    assert "| dipa |" in md and "| bc |" in md and "Disturbance level" in md
+    assert (paths["figures"] / "success_vs_iteration.png").stat().st_size > 1000
+    assert "data:image/png;base64," in paths["html"].read_text()
+
+
+def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):
+    args = ["run", "--task", "reach", "--methods", "dipa", "--iters", "2", "--episodes", "2", "--seeds", "1",
+            "--test-episodes", "2", "--epochs", "5", "--patience", "5", "--workers", "1"]
+    env = dict(os.environ, HF_HUB_OFFLINE="1")
+    proc = subprocess.Popen([sys.executable, "-m", "dipa_cli", *args, "--out", str(tmp_path / "killed")],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    marker = tmp_path / "killed" / "reach_dipa_seed-0" / "dipa" / "policies" / "iter-001"
+    deadline = time.time() + 120
+    while not any(marker.glob("seed-*/system.json")) and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    result = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "killed")])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "clean")])
+    assert result.exit_code == 0, result.output
+    for name in ("iter-001", "iter-002"):
+        a = json.loads((tmp_path / "killed/reach_dipa_seed-0/dipa/evaluations" / name / "metrics.json").read_text())
+        b = json.loads((tmp_path / "clean/reach_dipa_seed-0/dipa/evaluations" / name / "metrics.json").read_text())
+        assert a["per_episode"] == b["per_episode"]
+    sigma = [json.loads((tmp_path / d / "reach_dipa_seed-0/meta/dipa.json").read_text())["sigma_history"][-1]["sigma"]
+             for d in ("killed", "clean")]
+    assert sigma[0] == sigma[1]
