@@ -12,6 +12,7 @@ converted with the tasks' unit (1 position unit = 1 cm).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -20,13 +21,14 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def success_rate(name: str, options: dict, episodes: int, sigma_mm: float) -> tuple[float, float]:
-    """(success fraction, mean steps) over env seeds 0..episodes-1."""
+@functools.cache
+def success_rate(name: str, options: tuple, episodes: int, sigma_mm: float) -> tuple[float, float]:
+    """(success fraction, mean steps) over env seeds 0..episodes-1; ``options`` as sorted items."""
     from dipa_cli.operators import load_operator
     from dipa_cli.rollout.episode import Disturbance, run_operator_episode
     from dipa_cli.tasks import load_task
 
-    task = load_task(name, **options)
+    task = load_task(name, **dict(options))
     env, operator = task.make_env(), load_operator("scripted", task)
     sigma = sigma_mm / 10
     variances = [sigma**2 if n in ("delta.x", "delta.y", "delta.z") else 0.0 for n in task.action_names]
@@ -38,6 +40,10 @@ def success_rate(name: str, options: dict, episodes: int, sigma_mm: float) -> tu
     return np.mean([e.success for e in results]), np.mean([len(e) for e in results])
 
 
+def options_key(**options) -> tuple:
+    return tuple(sorted(options.items()))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=100)
@@ -45,30 +51,28 @@ def main() -> None:
     args = parser.parse_args()
     started = time.perf_counter()
 
-    print(f"Undisturbed, {args.episodes} episodes: success % (mean steps)\n")
+    print(f"Undisturbed, with PA, {args.episodes} episodes: success % (mean steps)\n")
     print("| variant | X_L | X_M | X_S |\n|---|---|---|---|")
-    for pa in (True, False):
-        for n in (1, 2, 3):
-            cells = []
-            for threshold in ("xl", "xm", "xs"):
-                rate, steps = success_rate("pick_place", {"n_objects": n, "threshold": threshold,
-                                                          "partial_automation": pa}, args.episodes, 0)
-                cells.append(f"{100 * rate:.0f} ({steps:.0f})")
-            print(f"| pick_place N={n} {'PA' if pa else 'no PA'} | {' | '.join(cells)} |", flush=True)
+    for n in (1, 2, 3):
+        cells = []
+        for threshold in ("xl", "xm", "xs"):
+            rate, steps = success_rate("pick_place", options_key(n_objects=n, threshold=threshold,
+                                                                 partial_automation=True), args.episodes, 0)
+            cells.append(f"{100 * rate:.0f} ({steps:.0f})")
+        print(f"| pick_place N={n} | {' | '.join(cells)} |", flush=True)
 
     print(f"\nDisturbed (σ per step on ΔX, ΔY, ΔZ), X_L, {args.episodes} episodes: success % (mean steps)\n")
     print("| variant | " + " | ".join(f"σ = {s:g} mm" for s in args.sigma_mm) + " |")
     print("|---" * (len(args.sigma_mm) + 1) + "|")
-    variants = [("pick_place", {"n_objects": n, "partial_automation": pa}) for pa in (True, False) for n in (1, 2, 3)]
-    variants += [("reach", {"partial_automation": pa}) for pa in (True, False)]
-    for name, options in variants:
+    variants = [(f"pick_place N={n}", "pick_place", options_key(n_objects=n, threshold="xl", partial_automation=pa), pa)
+                for pa in (True, False) for n in (1, 2, 3)]
+    variants += [("reach", "reach", options_key(partial_automation=pa), pa) for pa in (True, False)]
+    for label, name, options, pa in variants:
         cells = []
         for sigma_mm in args.sigma_mm:
             rate, steps = success_rate(name, options, args.episodes, sigma_mm)
             cells.append(f"{100 * rate:.0f} ({steps:.0f})")
-        label = f"{name}{' N=' + str(options['n_objects']) if 'n_objects' in options else ''} " \
-                f"{'PA' if options['partial_automation'] else 'no PA'}"
-        print(f"| {label} | {' | '.join(cells)} |", flush=True)
+        print(f"| {label} {'PA' if pa else 'no PA'} | {' | '.join(cells)} |", flush=True)
     print(f"\n{time.perf_counter() - started:.0f} s")
 
 
