@@ -1,0 +1,169 @@
+import itertools
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from dipa_cli.operators import Operator, OperatorConfigError, available_operators, load_operator
+from dipa_cli.operators.scripted import PickPlaceController, ScriptedOperator
+from dipa_cli.rollout.episode import Disturbance, run_operator_episode
+from dipa_cli.tasks import load_task, pick_place
+
+
+def run(task, operator=None, seed=0, sigma_cm=0.0):
+    """One operator episode with σ per step on the position dimensions."""
+    operator = operator or ScriptedOperator(task)
+    variances = [sigma_cm**2 if n in ("delta.x", "delta.y", "delta.z") else 0.0 for n in task.action_names]
+    return run_operator_episode(task, task.make_env(), operator, seed=seed,
+                                disturbance=Disturbance(variances, len(variances)),
+                                rng=np.random.default_rng(seed), iteration=1)
+
+
+def runs_of(modes):
+    return [int(m) for m, _ in itertools.groupby(modes)]
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_scripted_operator_moves_every_box_following_the_mode_cycle(n):
+    task = load_task("pick_place", n_objects=n)
+    for seed in range(3):
+        ep = run(task, seed=seed)
+        assert ep.success, f"N={n} seed={seed} failed after {len(ep)} steps"
+        assert runs_of(ep.mode) == [0, 1, 2, 3] * n + [0]
+        assert ep.state[-1, -1] == n - 1 and len(ep) < task.max_steps / 2
+
+
+@pytest.mark.parametrize("threshold", ["xm", "xs"])
+def test_mode_two_ends_where_the_threshold_is(threshold):
+    task = load_task("pick_place", n_objects=2, threshold=threshold)
+    for seed in range(2):
+        ep = run(task, seed=seed)
+        assert ep.success
+        entering_place = np.flatnonzero((ep.mode[1:] == 3) & (ep.mode[:-1] == 2)) + 1
+        x = ep.state[entering_place, 0]
+        assert np.all(x > task.threshold_x) and np.all(x <= task.threshold_x + 5.1)
+
+
+def test_next_mode_is_a_function_of_state_and_previous_mode_only():
+    task = load_task("pick_place", n_objects=2)
+    ep = run(task, seed=4, sigma_cm=0.5)
+    judge = ScriptedOperator(task)  # fresh: no memory of the episode
+    previous = np.r_[task.cycle[0], ep.mode[:-1]]
+    for t in np.random.default_rng(0).permutation(len(ep)):
+        assert judge.next_mode(ep.state[t], int(previous[t])) == ep.mode[t]
+
+
+def test_without_partial_automation_it_does_the_automatic_segments_by_hand_identically():
+    with_pa = run(load_task("pick_place", n_objects=2), seed=1)
+    by_hand = run(load_task("pick_place", n_objects=2, partial_automation=False), seed=1)
+    assert by_hand.success and set(by_hand.mode.tolist()) == {0}
+    np.testing.assert_array_equal(by_hand.state, with_pa.state)
+    np.testing.assert_array_equal(by_hand.action, with_pa.action)
+    assert (by_hand.action == pick_place.MOVE_UP_RIGHT_CLOSE).all(axis=1).sum() >= 2
+
+
+@pytest.mark.parametrize("partial_automation", [True, False])
+def test_recovers_from_a_moderate_disturbance_by_feedback(partial_automation):
+    task = load_task("pick_place", n_objects=2, partial_automation=partial_automation)
+    clean = run(task, seed=2)
+    for seed in (2, 3, 4):
+        ep = run(task, seed=seed, sigma_cm=0.5)
+        assert ep.success, f"seed {seed} failed under 5 mm disturbance"
+        manual = np.isin(ep.mode, task.manual_modes)
+        assert np.all(ep.disturbance[~manual] == 0) and np.abs(ep.disturbance[manual, :3]).mean() > 0.2
+    disturbed = run(task, seed=2, sigma_cm=0.5)
+    steps = min(len(clean), len(disturbed))
+    assert not np.allclose(disturbed.action[:steps], clean.action[:steps], atol=0.05)  # not a replay
+
+
+def _reach_state(task, dx, z=4.0):
+    """A state in which the gripper is open, dx cm to the side of box 0, at height z."""
+    state = np.zeros(len(task.state_names), np.float32)
+    state[4:7] = (-25.0, 0.0, pick_place.BOX_HALF)
+    state[0:4] = (-25.0 + dx, 0.0, z, 1.0)
+    return state
+
+
+def test_the_decision_to_lower_for_a_grasp_has_hysteresis():
+    task = load_task("pick_place", n_objects=1)
+    controller = PickPlaceController(task)
+    between = _reach_state(task, dx=1.5)  # inside the band (lower below 1.0, abandon above 2.0)
+    controller.start(1)
+    assert controller.manual_action(1, between)[2] > 0  # not yet aligned: rise to hover
+    controller.manual_action(1, _reach_state(task, dx=0.5))
+    assert controller.manual_action(1, between)[2] < 0  # once lowering, a small slip does not stop it
+    controller.manual_action(1, _reach_state(task, dx=2.5))
+    assert controller.manual_action(1, between)[2] > 0
+
+
+def test_switch_decisions_grasp_only_around_the_box_and_retry_after_a_missed_grasp():
+    task = load_task("pick_place", n_objects=1)
+    operator = ScriptedOperator(task)
+    assert operator.next_mode(_reach_state(task, dx=0.3, z=2.0), 1) == 2
+    assert operator.next_mode(_reach_state(task, dx=3.0, z=2.0), 1) == 1
+    assert operator.next_mode(_reach_state(task, dx=0.3, z=6.0), 1) == 1
+    empty_handed = _reach_state(task, dx=40.0, z=20.0)
+    empty_handed[3] = 0.0
+    assert operator.next_mode(empty_handed, 3) == 0
+
+
+class PrematureGrasp(Operator):
+    """A scripted operator that makes the fatal mode error once: grasping before the reach."""
+
+    kind = "scripted"
+
+    def __init__(self, task, mistaken_mode, mistake_at):
+        super().__init__(task)
+        self.inner, self.mistaken_mode, self.mistake_at, self.t = ScriptedOperator(task), mistaken_mode, mistake_at, 0
+
+    def reset(self, state, *, rng):
+        self.inner.reset(state, rng=rng)
+        self.t = 0
+
+    def next_mode(self, state, mode):
+        self.t += 1
+        if self.t == self.mistake_at and mode == self.mistaken_mode:
+            return self.task.next_mode(mode)
+        return self.inner.next_mode(state, mode)
+
+    def act(self, state, mode):
+        return self.inner.act(state, mode)
+
+
+def test_the_cycle_comes_round_to_a_new_reach_after_a_missed_grasp():
+    task = load_task("pick_place", n_objects=1)
+    ep = run(task, PrematureGrasp(task, mistaken_mode=1, mistake_at=13), seed=0)
+    assert ep.success and runs_of(ep.mode)[:9] == [0, 1, 2, 3, 0, 1, 2, 3, 0]
+
+
+def test_reach_operator_is_fast_and_recovers_from_a_missed_press():
+    for pa in (True, False):
+        task = load_task("reach", partial_automation=pa)
+        env, operator = task.make_env(), ScriptedOperator(task)
+        started = time.perf_counter()
+        episodes = [run_operator_episode(task, env, operator, seed=s, disturbance=Disturbance(None, 3),
+                                         rng=np.random.default_rng(s), iteration=1) for s in range(30)]
+        assert time.perf_counter() - started < 5
+        assert all(e.success for e in episodes) and max(len(e) for e in episodes) <= 15
+    task = load_task("reach")
+    missed = run(task, PrematureGrasp(task, mistaken_mode=0, mistake_at=1), seed=3)
+    assert missed.success and runs_of(missed.mode) == [1, 0, 1]
+
+
+def test_reach_operator_holds_up_under_one_centimetre_disturbance():
+    task = load_task("reach")
+    assert all(run(task, seed=s, sigma_cm=1.0).success for s in range(10))
+
+
+def test_discovery_and_clear_errors():
+    assert "scripted" in available_operators()
+    task = load_task("reach")
+    assert isinstance(load_operator("scripted", task), ScriptedOperator)
+    assert load_operator("scripted", task, operator_id="pid-v1").id == "pid-v1"
+    with pytest.raises(OperatorConfigError, match="unknown operator 'joystick'; available: .*scripted"):
+        load_operator("joystick", task)
+    with pytest.raises(OperatorConfigError, match="operator 'scripted': .*speed.*; its options are operator_id"):
+        load_operator("scripted", task, speed=2)
+    with pytest.raises(OperatorConfigError, match="no scripted operator for task 'soil'; it knows pick_place, reach"):
+        ScriptedOperator(SimpleNamespace(name="soil"))
