@@ -61,10 +61,12 @@ def main() -> None:
             cells.append(f"{100 * rate:.0f} ({steps:.0f})")
         print(f"| pick_place N={n} | {' | '.join(cells)} |", flush=True)
 
-    print(f"\nDisturbed (σ per step on ΔX, ΔY, ΔZ), X_L, {args.episodes} episodes: success % (mean steps)\n")
+    print(f"\nDisturbed (σ per step on ΔX, ΔY, ΔZ), X_L, {args.episodes} episodes: "
+          "success % (mean steps)\n")
     print("| variant | " + " | ".join(f"σ = {s:g} mm" for s in args.sigma_mm) + " |")
     print("|---" * (len(args.sigma_mm) + 1) + "|")
-    variants = [(f"pick_place N={n}", "pick_place", options_key(n_objects=n, threshold="xl", partial_automation=pa), pa)
+    variants = [(f"pick_place N={n}", "pick_place",
+                 options_key(n_objects=n, threshold="xl", partial_automation=pa), pa)
                 for pa in (True, False) for n in (1, 2, 3)]
     variants += [("reach", "reach", options_key(partial_automation=pa), pa) for pa in (True, False)]
     for label, name, options, pa in variants:

@@ -103,8 +103,13 @@ def test_switch_decisions_grasp_only_around_the_box_and_retry_after_a_missed_gra
     assert operator.next_mode(_reach_state(task, dx=0.3, z=2.0), 1) == 2
     assert operator.next_mode(_reach_state(task, dx=3.0, z=2.0), 1) == 1
     assert operator.next_mode(_reach_state(task, dx=0.3, z=6.0), 1) == 1
-    empty_handed = _reach_state(task, dx=40.0, z=20.0)
-    empty_handed[3] = 0.0
+    carrying = np.array([0.0, 0.0, 10.0, 0.33, 0.0, 0.0, 10.5, 0.0], np.float32)
+    assert operator.next_mode(carrying, 3) == 3
+    over_target = carrying.copy()
+    over_target[[0, 2, 4, 6]] = (30.0, 1.5, 30.4, 2.6)
+    assert operator.next_mode(over_target, 3) == 0
+    empty_handed = carrying.copy()
+    empty_handed[3] = 0.0  # the fingers closed on nothing
     assert operator.next_mode(empty_handed, 3) == 0
 
 
@@ -115,7 +120,8 @@ class PrematureGrasp(Operator):
 
     def __init__(self, task, mistaken_mode, mistake_at):
         super().__init__(task)
-        self.inner, self.mistaken_mode, self.mistake_at, self.t = ScriptedOperator(task), mistaken_mode, mistake_at, 0
+        self.inner = ScriptedOperator(task)
+        self.mistaken_mode, self.mistake_at, self.t = mistaken_mode, mistake_at, 0
 
     def reset(self, state, *, rng):
         self.inner.reset(state, rng=rng)
@@ -142,7 +148,8 @@ def test_reach_operator_is_fast_and_recovers_from_a_missed_press():
         task = load_task("reach", partial_automation=pa)
         env, operator = task.make_env(), ScriptedOperator(task)
         started = time.perf_counter()
-        episodes = [run_operator_episode(task, env, operator, seed=s, disturbance=Disturbance(None, 3),
+        none = Disturbance(None, 3)
+        episodes = [run_operator_episode(task, env, operator, seed=s, disturbance=none,
                                          rng=np.random.default_rng(s), iteration=1) for s in range(30)]
         assert time.perf_counter() - started < 5
         assert all(e.success for e in episodes) and max(len(e) for e in episodes) <= 15
@@ -163,7 +170,7 @@ def test_discovery_and_clear_errors():
     assert load_operator("scripted", task, operator_id="pid-v1").id == "pid-v1"
     with pytest.raises(OperatorConfigError, match="unknown operator 'joystick'; available: .*scripted"):
         load_operator("joystick", task)
-    with pytest.raises(OperatorConfigError, match="operator 'scripted': .*speed.*; its options are operator_id"):
+    with pytest.raises(OperatorConfigError, match="'scripted': .*speed.*; its options are operator_id"):
         load_operator("scripted", task, speed=2)
-    with pytest.raises(OperatorConfigError, match="no scripted operator for task 'soil'; it knows pick_place, reach"):
+    with pytest.raises(OperatorConfigError, match="no scripted operator for task 'soil'; it knows"):
         ScriptedOperator(SimpleNamespace(name="soil"))

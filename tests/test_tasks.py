@@ -53,7 +53,8 @@ def test_importing_tasks_and_building_specs_does_not_import_mujoco():
 def test_same_seed_same_actions_give_identical_trajectories(name, options):
     task = load_task(name, **options)
     env = task.make_env()
-    actions = np.random.default_rng(0).uniform(env.action_space.low, env.action_space.high, (25, env.action_space.shape[0]))
+    space = env.action_space
+    actions = np.random.default_rng(0).uniform(space.low, space.high, (25, space.shape[0]))
 
     def rollout(seed):
         obs, _ = env.reset(seed=seed)
@@ -111,7 +112,8 @@ def test_pick_place_modes_cycle_and_automatic_actions_follow_the_paper():
         task.auto_action(1, state)
     modes = np.array([0, 1, 2, 3, 0])
     states = np.random.default_rng(0).normal(size=(5, len(task.state_names)))
-    expected = [task.auto_action(int(m), s) if not task.is_manual(int(m)) else np.zeros(4) for m, s in zip(modes, states)]
+    expected = [np.zeros(4) if task.is_manual(int(m)) else task.auto_action(int(m), s)
+                for m, s in zip(modes, states)]
     np.testing.assert_array_equal(task.auto_actions(modes, states), expected)
 
 
@@ -143,9 +145,10 @@ def test_reach_is_a_two_mode_task():
     assert not reach.pressing(12.0, 0.0, 1.0, 12.0, 3.0)
 
 
-@pytest.mark.parametrize("name,options", [("pick_place", {}), ("pick_place", {"n_objects": 3, "threshold": "xs"}),
-                                          ("pick_place", {"partial_automation": False, "max_steps": 90}),
-                                          ("reach", {}), ("reach", {"partial_automation": False, "max_steps": 12})])
+@pytest.mark.parametrize("name,options", [
+    ("pick_place", {}), ("pick_place", {"n_objects": 3, "threshold": "xs"}),
+    ("pick_place", {"partial_automation": False, "max_steps": 90}),
+    ("reach", {}), ("reach", {"partial_automation": False, "max_steps": 12})])
 def test_config_round_trips(name, options):
     task = load_task(name, **options)
     config = json.loads(json.dumps(task.config))

@@ -117,6 +117,8 @@ def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, fr
     click.echo(f"success {m['success_rate']:.0%} ± {m['success_rate_std']:.0%} over seeds "
                f"{m['training_seeds']} ({m['episodes']} episodes); steps to success "
                f"{'-' if m['steps_to_success'] is None else round(m['steps_to_success'])}; "
-               f"mode switches {m['mode_switches']:.1f}; episodes with a wrong switch "
-               f"{m['episodes_with_wrong_switch']} {m['first_wrong_switches'] or ''}")
+               f"mode switches {m['mode_switches']:.1f}")
+    click.echo(f"first switch the scripted operator would not have made: {m['episodes_with_wrong_switch']} "
+               f"episodes {m['first_wrong_switches'] or ''}; in the {m['failed_episodes']} failed episodes: "
+               f"{m['failed_with_wrong_switch']} {m['first_wrong_switches_in_failures'] or ''}")
     click.echo(f"stored in {m['stored_in']}")

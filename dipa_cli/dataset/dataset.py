@@ -95,13 +95,17 @@ class DipaDataset:
     # -- construction -----------------------------------------------------------------
 
     @classmethod
-    def create(cls, root: str | Path, spec: DatasetSpec, *, task_string: str | None = None) -> "DipaDataset":
+    def create(cls, root: str | Path, spec: DatasetSpec, *, task_string: str | None = None,
+               sigma_history: list[dict] | None = None) -> "DipaDataset":
+        """A new, empty dataset; ``sigma_history`` replaces the initial Σ_1 = 0 (a merge keeps its sources')."""
         root = Path(root)
         if (root / layout.INFO).exists() or (root.exists() and any(root.iterdir())):
             raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
         if spec.fps <= 0:
             raise DatasetError(f"fps must be positive, got {spec.fps}")
         meta = sidecar.new_sidecar(spec)
+        if sigma_history is not None:
+            meta["sigma_history"] = sigma_history
         sidecar.validate_sidecar(meta)
         info = {
             "codebase_version": layout.CODEBASE_VERSION,
@@ -239,11 +243,16 @@ class DipaDataset:
         """Append one episode atomically; returns its episode index."""
         return self.append_episodes([episode])[0]
 
-    def append_episodes(self, episodes: Sequence[Episode]) -> list[int]:
-        """Append episodes in one atomic commit (one data file); returns their indices."""
+    def append_episodes(self, episodes: Sequence[Episode], *, provenance: Sequence[dict] | None = None) -> list[int]:
+        """Append episodes in one atomic commit (one data file); returns their indices.
+
+        ``provenance``: the episodes' ``meta/dipa.json`` entries from another dataset (a merge),
+        kept but for the new ``episode_index``; by default they are made here and now."""
         self._require_writer("append episodes")
         if not episodes:
             return []
+        if provenance is not None and len(provenance) != len(episodes):
+            raise DatasetError(f"{len(provenance)} provenance entries for {len(episodes)} episodes")
         for ep in episodes:
             self._check_episode(ep)
         first_episode, first_frame = self.num_episodes, self.num_frames
@@ -257,7 +266,8 @@ class DipaDataset:
             cols = {name: column_to_numpy(table.column(name), self._width(name)) for name in table.column_names}
             ep_stats.append(stats.episode_stats(cols))
             rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1]))
-            entries.append(self._sidecar_entry(ep, index))
+            entries.append(self._sidecar_entry(ep, index) if provenance is None
+                           else {**provenance[i], "episode_index": index})
             tables.append(table)
             frame += len(ep)
 
@@ -305,6 +315,14 @@ class DipaDataset:
         tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
         tx.commit()
         self.meta = meta
+
+    def record_artifacts(self, folder: Path) -> None:
+        """List the files now under ``folder`` (in ``dipa/``, written outside commits, e.g. by
+        training) in the content manifest, in one commit."""
+        self._require_writer("record artifacts")
+        tx = Transaction(self.root)
+        tx.record(Path(folder).relative_to(self.root))
+        tx.commit()
 
     def compact(self) -> None:
         """Merge the files this writer appended into one data and one episodes file, as
@@ -396,7 +414,7 @@ class DipaDataset:
         })
 
     def _episode_row(self, index, length, chunk, file, first_frame, ep_stats) -> dict:
-        row = {"episode_index": index, "tasks": [self._task_string()], "length": length,
+        row = {"episode_index": index, "tasks": [self.task_string()], "length": length,
                "data/chunk_index": chunk, "data/file_index": file,
                "dataset_from_index": first_frame, "dataset_to_index": first_frame + length}
         for feature, values in ep_stats.items():
@@ -416,7 +434,8 @@ class DipaDataset:
             "host": socket.gethostname(), "created": utc_now(),
         }
 
-    def _task_string(self) -> str:
+    def task_string(self) -> str:
+        """LeRobot's task string (``meta/tasks.parquet``)."""
         if not hasattr(self, "_task_str"):
             self._task_str = pq.read_table(self.root / layout.TASKS, columns=["task"]).column("task")[0].as_py()
         return self._task_str

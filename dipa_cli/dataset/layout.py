@@ -8,6 +8,7 @@ root/
 ├── meta/tasks.parquet                     task strings (LeRobot)
 ├── meta/episodes/chunk-000/file-000.parquet  episode index and per-episode stats (LeRobot)
 ├── meta/dipa.json                         DIPA metadata: task config, modes, Σ history, provenance
+├── meta/manifest.json                     size and sha256 of every file (see ``manifest``)
 └── dipa/                                  checkpoints, evaluations (ignored by LeRobot)
 ```
 """
@@ -31,6 +32,7 @@ INFO = Path("meta/info.json")
 STATS = Path("meta/stats.json")
 TASKS = Path("meta/tasks.parquet")
 SIDECAR = Path("meta/dipa.json")
+MANIFEST = Path("meta/manifest.json")
 JOURNAL = Path("meta/.dipa-journal.json")
 LOCK = Path("meta/.dipa.lock")
 DATA_DIR = Path("data")

@@ -80,6 +80,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
             results.append(result)
             if progress:
                 progress(result)
+        ds.record_artifacts(policies_dir(config.dataset, config.iteration))
         return results
 
 
@@ -128,6 +129,7 @@ def update_disturbance_iteration(config: DisturbanceConfig):
                                       seeds=[s.seed for s in systems], folds=config.folds,
                                       score_iteration=config.iteration, mask=config.mask,
                                       full_covariance=config.full_covariance, constrained=config.constrained)
+            ds.record_artifacts(policies_dir(config.dataset, config.iteration) / "crossfit")
         else:
             estimate = update_disturbance(systems, ds.episodes([config.iteration]), task, method,
                                           mask=config.mask, full_covariance=config.full_covariance,

@@ -28,7 +28,8 @@ def load_operator(name: str, task, **options: Any):
     """The operator ``name`` for ``task``, constructed with ``options``."""
     found = _entry_points()
     if name not in found:
-        raise OperatorConfigError(f"unknown operator {name!r}; available: {', '.join(sorted(found)) or 'none'}")
+        raise OperatorConfigError(f"unknown operator {name!r}; "
+                                  f"available: {', '.join(sorted(found)) or 'none'}")
     operator_class = found[name].load()
     try:
         inspect.signature(operator_class).bind(task, **options)

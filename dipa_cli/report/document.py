@@ -31,7 +31,7 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
     for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
         rs = groups[(label, variant)]
-        finals, free, switches, wrong, tests = [], [], [], [], 0
+        finals, free, switches, wrong, failed, failed_wrong = [], [], [], [], 0, 0
         for r in rs:
             curve = r.success_by_iteration()
             if curve:
@@ -39,7 +39,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
                 last = [m for m in r.evaluations_with() if m["iteration"] == max(curve)][0]
                 switches.append(last["mode_switches"])
                 wrong.append(last["episodes_with_wrong_switch"] / last["episodes"] * 100)
-                tests += last["episodes"]
+                failed += last.get("failed_episodes", 0)
+                failed_wrong += last.get("failed_with_wrong_switch", 0)
             free_curve = r.success_by_iteration("free")
             if free_curve:
                 free.append(free_curve[max(free_curve)] * 100)
@@ -50,12 +51,14 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
         rows.append([label, variant, str(len(rs)), _mean_std(finals), _mean_std(free) if free else "-",
                      f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
                      f"{np.mean(switches):.1f}" if switches else "-", _mean_std(wrong) if wrong else "-",
+                     f"{failed_wrong}/{failed}" if finals else "-",
                      ", ".join(masks), f"{frames:.0f}", "-" if wall is None else f"{wall:.0f}"])
     return rows
 
 
 SUMMARY_HEADER = ["method", "variant", "runs", "final success %", "free decoding %", "manual steps/ep",
-                  "test mode switches", "episodes with a wrong switch %", "Σ mask", "frames/run", "wall s/run"]
+                  "test mode switches", "episodes with a wrong switch %", "failures with a wrong switch",
+                  "Σ mask", "frames/run", "wall s/run"]
 
 
 def _md_table(header, rows) -> str:

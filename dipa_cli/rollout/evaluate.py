@@ -156,6 +156,11 @@ def summarize(results: list[dict]) -> dict:
     rates = [np.mean([r["success"] for r in rs]) for rs in by_seed.values()]
     ok = [r for r in results if r["success"]]
     wrong = [r for r in results if r["first_wrong_switch"]]
+
+    def switch_counts(rows):
+        pairs = [(r["first_wrong_switch"]["from"], r["first_wrong_switch"]["to"]) for r in rows]
+        return {f"{a}->{b}": pairs.count((a, b)) for a, b in sorted(set(pairs))}
+
     return {
         "success_rate": float(np.mean(rates)),
         "success_rate_std": float(np.std(rates)),
@@ -165,10 +170,10 @@ def summarize(results: list[dict]) -> dict:
         "mode_switches": float(np.mean([r["mode_switches"] for r in results])),
         "steps_per_mode": np.mean([r["steps_per_mode"] for r in results], axis=0).tolist(),
         "episodes_with_wrong_switch": len(wrong),
-        "first_wrong_switches": {f"{a}->{b}": sum(1 for r in wrong if (r["first_wrong_switch"]["from"],
-                                                                       r["first_wrong_switch"]["to"]) == (a, b))
-                                 for a, b in sorted({(r["first_wrong_switch"]["from"], r["first_wrong_switch"]["to"])
-                                                     for r in wrong})},
+        "first_wrong_switches": switch_counts(wrong),
+        "failed_episodes": len(results) - len(ok),
+        "failed_with_wrong_switch": sum(1 for r in wrong if not r["success"]),
+        "first_wrong_switches_in_failures": switch_counts([r for r in wrong if not r["success"]]),
     }
 
 

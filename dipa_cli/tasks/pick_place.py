@@ -51,8 +51,8 @@ MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
 
 # Control step: 50 physics steps of 2 ms. The finger targets change first and get 20 ms alone,
 # so a grasp closes before the arm lifts and a release opens before the arm moves away; then the
-# arm targets move linearly to their new values over 50 ms (a jump would fling a box); 30 ms let
-# the arm settle, so each state is nearly at rest.
+# arm targets move linearly to their new values over 50 ms (a 5 cm jump of a stiff servo's target
+# whips the arm and whatever it holds); 30 ms let the arm settle, so each state is nearly at rest.
 TIMESTEP = 0.002
 FINGER_SUBSTEPS = 10
 RAMP_CHUNKS = 5
@@ -320,6 +320,8 @@ class PickPlaceEnv(gymnasium.Env):
 
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if threshold not in THRESHOLDS:
+            raise ValueError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
         self._mujoco = mujoco
         self.n_objects = n_objects
         self.render_mode = render_mode
@@ -344,12 +346,14 @@ class PickPlaceEnv(gymnasium.Env):
         (gx, gy, gz) = GRIPPER_LIMITS
         low = [gx[0] - 1, gy[0] - 1, 0.0, -0.05] + [-50.0, -32.0, 0.0] * n_objects + [0.0]
         high = [gx[1] + 1, gy[1] + 1, gz[1] + 1, 1.05] + [50.0, 32.0, 40.0] * n_objects + [n_objects]
-        self.observation_space = gymnasium.spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
-                                                      dtype=np.float32)
+        self.observation_space = gymnasium.spaces.Box(np.array(low, np.float32),
+                                                      np.array(high, np.float32), dtype=np.float32)
 
     def _observation(self) -> np.ndarray:
         obs = np.empty(4 + 3 * self.n_objects + 1, np.float32)
         obs[0:3] = self._arm_qpos
+        # mean finger travel (m) / FINGER_TRAVEL (cm per rad): the division by UNIT_M below
+        # turns it into rad, as it turns the positions into cm.
         obs[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL)
         boxes = obs[4:-1].reshape(self.n_objects, 3)
         boxes[:] = self._box_qpos[:, :3]

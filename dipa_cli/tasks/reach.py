@@ -37,7 +37,8 @@ SUBSTEPS = 20
 def pressing(x, y, z, button_x, button_y):
     """Whether the fingertip at (x, y, z) presses the button; floats or arrays of the state's
     columns (``pressing(*state.T)``)."""
-    return ((x - button_x) ** 2 + (y - button_y) ** 2 < BUTTON_RADIUS**2) & (z <= BUTTON_TOP + PRESS_TOLERANCE)
+    over = (x - button_x) ** 2 + (y - button_y) ** 2 < BUTTON_RADIUS**2
+    return over & (z <= BUTTON_TOP + PRESS_TOLERANCE)
 
 
 class ReachTask(Task):
@@ -216,7 +217,8 @@ class ReachEnv(gymnasium.Env):
         self._finger_qpos[:] = np.array(FINGER_START) * UNIT_M
         self._ctrl[:] = self._finger_qpos
         x0, x1, y0, y1 = BUTTON_AREA
-        self._button_pos[:] = (self.np_random.uniform(x0, x1) * UNIT_M, self.np_random.uniform(y0, y1) * UNIT_M, 0)
+        self._button_pos[:] = (self.np_random.uniform(x0, x1) * UNIT_M,
+                               self.np_random.uniform(y0, y1) * UNIT_M, 0.0)
         self._mujoco.mj_forward(self.model, self.data)
         return self._observation(), {"is_success": False}
 

@@ -1,0 +1,97 @@
+"""``merge``: the episodes of two datasets of the same task configuration, in a new dataset.
+
+Typical use: two machines or two operators collected the same iteration(s). The new dataset
+holds A's episodes, then B's, renumbered; each keeps its ``meta/dipa.json`` entry (operator,
+seed, host, time, burden figures) plus ``origin`` (source folder and former index). Σ
+histories must agree on every iteration both have; the merged history is their union.
+Checkpoints and evaluations under ``dipa/`` are not carried over: they were trained on
+neither dataset's full data.
+
+The new folder is built under a temporary name beside ``out`` and renamed into place at the
+end, so a refused or interrupted merge leaves no ``out`` at all.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+from dipa_cli.dataset import layout
+from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
+from dipa_cli.errors import DatasetError
+
+# Where and when an entry was recorded says nothing about the Σ that was used.
+_SIGMA_BOOKKEEPING = ("created", "host")
+
+
+def _describe(value) -> str:
+    return json.dumps(value, sort_keys=True)
+
+
+def _same_sigma(a: dict, b: dict) -> bool:
+    strip = lambda e: {**e, "provenance": {k: v for k, v in e["provenance"].items()  # noqa: E731
+                                             if k not in _SIGMA_BOOKKEEPING}}
+    return strip(a) == strip(b)
+
+
+def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:
+    """Every way ``a`` and ``b`` were not recorded for the same task configuration."""
+    conflicts = []
+    for what, get in (("task", lambda d: d.task_name), ("task configuration", lambda d: d.task_config),
+                      ("method", lambda d: d.method), ("mode table", lambda d: d.modes),
+                      ("mode cycle", lambda d: d.cycle), ("state names", lambda d: d.state_names),
+                      ("action names", lambda d: d.action_names), ("fps", lambda d: d.fps),
+                      ("task string", lambda d: d.task_string())):
+        if get(a) != get(b):
+            conflicts.append(f"the {what} differs ({_describe(get(a))} vs {_describe(get(b))})")
+    return conflicts
+
+
+def merged_sigma_history(a: DipaDataset, b: DipaDataset) -> list[dict]:
+    """The union of both Σ histories; refuses when a common iteration has different entries."""
+    ours = {e["iteration"]: e for e in a.sigma_history}
+    for theirs in b.sigma_history:
+        k = theirs["iteration"]
+        if k in ours and not _same_sigma(ours[k], theirs):
+            raise DatasetError(f"cannot merge {a.root} and {b.root}: their Σ_{k} entries differ "
+                               f"({_describe(ours[k]['sigma'])} vs {_describe(theirs['sigma'])}); the episodes "
+                               f"of iteration {k} were collected under different disturbances")
+    merged = {e["iteration"]: e for e in b.sigma_history} | ours
+    return [merged[k] for k in sorted(merged)]
+
+
+def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> DipaDataset:
+    """Write the merge of ``a_root`` and ``b_root`` to the new folder ``out``; returns it read-only."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"{out} already exists; merge writes a new dataset")
+    a, b = DipaDataset.open(a_root), DipaDataset.open(b_root)
+    if a.root.resolve() == b.root.resolve():
+        raise DatasetError(f"{a.root} and {b.root} are the same dataset")
+    conflicts = configuration_conflicts(a, b)
+    if conflicts:
+        more = f" (and {len(conflicts) - 1} more differences)" if len(conflicts) > 1 else ""
+        raise DatasetError(f"cannot merge {a.root} and {b.root}: {conflicts[0]}{more}")
+    history = merged_sigma_history(a, b)
+    episodes, provenance = [], []
+    for source in (a, b):
+        entries = {e["episode_index"]: e for e in source.episodes_meta}
+        for ep in source.iter_episodes():
+            entry = entries[ep.index]
+            origin = entry.get("origin") or {"dataset": str(source.root.resolve()), "episode_index": ep.index}
+            episodes.append(ep)
+            provenance.append({**entry, "origin": origin})
+
+    spec = DatasetSpec(task_name=a.task_name, task_config=a.task_config, modes=a.modes, cycle=a.cycle,
+                       state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method)
+    staging = out.with_name(f".{out.name}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}")
+    try:
+        with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
+            merged.append_episodes(episodes, provenance=provenance)
+        os.rename(staging, out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return DipaDataset.open(out)
