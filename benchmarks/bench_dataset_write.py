@@ -89,7 +89,7 @@ def main() -> None:
         writers = {"lerobot add_frame + save_episode + finalize": write_lerobot,
                    "dipa, one atomic commit per episode + compact": dipa_writer(1),
                    f"dipa, one atomic commit per {args.batch} episodes + compact": dipa_writer(args.batch)}
-        for name, writer in writers.items():
+        for writer in writers.values():
             timed(writer, episodes[:2], scratch, "warm")
         times = {name: [] for name in writers}
         for _ in range(args.repeats):  # interleaved, so machine load hits every writer alike

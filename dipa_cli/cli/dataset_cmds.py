@@ -77,3 +77,52 @@ def compact_cmd(root: Path):
     with DipaDataset.open(root, write=True) as ds:
         before = ds.compact_all()
     click.echo(f"{root}: merged {before} data files into 1")
+
+
+@dataset.command(name="verify")
+@click.argument("root", type=DIR)
+def verify_cmd(root: Path):
+    """Check every file against the content manifest (sha256 and size per file), e.g. after
+    copying the folder to another machine.
+
+    Prints one line per missing, truncated, altered or unlisted file and exits 2 if there is
+    any. Files under dipa/ that the manifest does not cover (evaluations, reports) are listed
+    as notes and do not fail the check.
+
+    \b
+    Example:
+      rsync -a robot-pc:datasets/pick_place-dipa-n1 datasets/ && dipa dataset verify datasets/pick_place-dipa-n1
+    """
+    from dipa_cli.dataset.manifest import verify
+    from dipa_cli.errors import DatasetError
+
+    report = verify(root)
+    for line in report.problems + report.notes:
+        click.echo(line)
+    if report.problems:
+        count = len(report.problems)
+        raise DatasetError(f"{root} does not match its manifest ({report.checked} files listed): "
+                           f"{count} problem{'s' if count > 1 else ''}")
+    click.echo(f"{root}: {report.checked} files match the manifest")
+
+
+@dataset.command(name="merge")
+@click.argument("a", type=DIR)
+@click.argument("b", type=DIR)
+@click.option("--out", type=DIR, required=True, help="New dataset folder (must not exist).")
+def merge_cmd(a: Path, b: Path, out: Path):
+    """Merge the episodes of two datasets of the same task configuration into a new one.
+
+    A's episodes come first, then B's, renumbered; each keeps its provenance (operator, host,
+    time, seed) and notes where it came from. The Σ histories must agree on every iteration
+    both have. Refused merges write nothing. Checkpoints and evaluations are not copied.
+
+    \b
+    Example:
+      dipa dataset merge robot-a/reach-dipa robot-b/reach-dipa --out datasets/reach-dipa
+    """
+    from dipa_cli.dataset.merge import merge_datasets
+
+    merged = merge_datasets(a, b, out)
+    click.echo(f"{out}: {merged.num_episodes} episodes, {merged.num_frames} frames, "
+               f"iterations {merged.iterations}, Σ history 1..{len(merged.sigma_history)}")

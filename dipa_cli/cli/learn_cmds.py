@@ -44,7 +44,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     try:
         widths = tuple(int(h) for h in hidden.split(","))
     except ValueError:
-        raise click.BadParameter(f"{hidden!r} is not a comma-separated list of integers", param_hint="--hidden")
+        raise click.BadParameter(f"{hidden!r} is not a comma-separated list of integers",
+                                 param_hint="--hidden") from None
     config = TrainIterationConfig(dataset=dataset, iteration=iteration, seeds=seeds, first_seed=first_seed,
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import socket
 import time
 from dataclasses import dataclass
@@ -523,7 +522,7 @@ def _write_episodes_file(table: pa.Table, path: Path) -> None:
 def _episodes_table(rows: list[dict]) -> pa.Table:
     """Rows of ``meta/episodes`` with LeRobot's column types (stats as lists of float64)."""
     fields = []
-    for name, value in rows[0].items():
+    for name in rows[0]:
         if name == "tasks":
             typ = pa.list_(pa.string())
         elif name.startswith("stats/"):

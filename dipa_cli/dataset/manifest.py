@@ -106,15 +106,15 @@ class VerifyReport:
 
 
 def verify(root: str | Path) -> VerifyReport:
-    """Compare every file under ``root`` with the manifest, one line per difference."""
-    from dipa_cli.dataset.dataset import check_is_dipa_dataset
-
+    """Compare every file under ``root`` with the manifest, one line per difference. Reads
+    nothing but the manifest and the bytes, so it works on a copy too damaged to open."""
     root = Path(root)
-    check_is_dipa_dataset(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root} is not a folder" if root.exists() else f"{root} does not exist")
     files = load(root)
     if files is None:
-        raise DatasetError(f"{root} has no {layout.MANIFEST.as_posix()}; any commit to the dataset (e.g. "
-                           f"`dipa dataset compact {root}`) writes one")
+        raise DatasetError(f"{root} has no {layout.MANIFEST.as_posix()} (written before dipa kept one); "
+                           f"the next collect, train or update-disturbance on it writes one")
     report = VerifyReport(checked=len(files))
     present = set(files_under(root, Path(".")))
     for rel, want in files.items():

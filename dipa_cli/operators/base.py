@@ -25,6 +25,13 @@ class Operator(abc.ABC):
         self.task = task
         self.id = operator_id or f"{self.kind}-{task.name}"
 
+    def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
+        """Called once before a collection with its env, the iteration k and Σ_k; an operator
+        that shows the scene to a person opens its window here."""
+
+    def close(self) -> None:
+        """Called once when the collection ends, however it ends."""
+
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
         """Called once at the start of each episode with the initial state."""
 

@@ -8,7 +8,6 @@ each episode's first wrong switch (from, to, step) is recorded.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -256,7 +255,3 @@ def _store(out: Path, metrics: dict, results: list[dict], rollouts: list[dict]) 
     pq.write_table(table, tmp)
     os.replace(tmp, out / "rollouts.parquet")
     write_bytes_atomic(out / "metrics.json", dumps_json(metrics))
-
-
-def load_metrics(path: Path) -> dict:
-    return json.loads((Path(path) / "metrics.json").read_text())

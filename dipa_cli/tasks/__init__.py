@@ -5,6 +5,7 @@ module nor mujoco is imported until an env is made:
 
     dipa/PickPlace1-v0, dipa/PickPlace2-v0, dipa/PickPlace3-v0   (N boxes; kwarg ``threshold``)
     dipa/Reach-v0
+    dipa/SoilFlatten-v0, dipa/SoilFill-v0                        (kwarg ``height_map``)
 """
 
 import gymnasium
@@ -20,3 +21,7 @@ for _n_objects in (1, 2, 3):
                        entry_point="dipa_cli.tasks.pick_place:PickPlaceEnv",
                        kwargs={"n_objects": _n_objects}, max_episode_steps=100 * _n_objects + 50)
 gymnasium.register(id="dipa/Reach-v0", entry_point="dipa_cli.tasks.reach:ReachEnv", max_episode_steps=40)
+gymnasium.register(id="dipa/SoilFlatten-v0", entry_point="dipa_cli.tasks.soil_flatten:SoilFlattenEnv",
+                   max_episode_steps=400)
+gymnasium.register(id="dipa/SoilFill-v0", entry_point="dipa_cli.tasks.soil_fill:SoilFillEnv",
+                   max_episode_steps=400)

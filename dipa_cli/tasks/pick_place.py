@@ -95,7 +95,7 @@ class PickPlaceTask(Task):
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  max_steps: int | None = None):
-        if isinstance(n_objects, bool) or n_objects not in range(1, MAX_OBJECTS + 1):
+        if type(n_objects) is not int or not 1 <= n_objects <= MAX_OBJECTS:
             raise TaskConfigError(f"n_objects must be 1, 2 or 3, got {n_objects!r}")
         if threshold not in THRESHOLDS:
             raise TaskConfigError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
@@ -104,7 +104,7 @@ class PickPlaceTask(Task):
         self.env_id = f"dipa/PickPlace{n_objects}-v0"
         if max_steps is None:
             max_steps = gymnasium.spec(self.env_id).max_episode_steps
-        elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        elif type(max_steps) is not int or max_steps < 1:
             raise TaskConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
         self.n_objects = n_objects
         self.threshold = threshold

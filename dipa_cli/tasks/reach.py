@@ -53,7 +53,7 @@ class ReachTask(Task):
         self.env_id = "dipa/Reach-v0"
         if max_steps is None:
             max_steps = gymnasium.spec(self.env_id).max_episode_steps
-        elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        elif type(max_steps) is not int or max_steps < 1:
             raise TaskConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
         self._partial_automation = partial_automation
         self._max_steps = max_steps

@@ -1,0 +1,271 @@
+"""A person as the operator: keys for motion, one key for "next mode", one to stop.
+
+    dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+    dipa collect --task reach --iter 1 --operator human --operator-option events=presses.json
+
+In manual modes the person's command is executed, plus the injected disturbance; in automatic
+modes the automation drives and the person only watches and presses "next mode" when it is
+time. Key presses come from an input source:
+
+- ``ViewerKeyboard`` (default): MuJoCo's passive viewer window; the loop runs in real time at
+  the task's fps and the window shows the mode, the iteration and the disturbance level.
+- ``ScriptedEvents`` (``events=FILE``): a JSON list of presses, for tests and headless runs,
+  ``[{"episode": 0, "step": 3, "key": "RIGHT", "repeat": 4}, {"step": 9, "key": "ENTER"}]``
+  (``episode`` defaults to 0, ``repeat`` presses the key on that many consecutive steps).
+
+Both go through the same key map. The default map suits tasks whose actions are position
+deltas (names ending in x, y, z, theta): each press moves ``step`` action units along an
+axis, presses between two control steps add up, and the sum is clipped to the action space.
+``keys=FILE`` replaces it: ``{"RIGHT": {"delta.x": 1.0}, ...}``.
+
+| key                   | command                      |
+|-----------------------|------------------------------|
+| RIGHT / LEFT          | +x / −x                      |
+| UP / DOWN             | +y / −y                      |
+| PAGE_UP / PAGE_DOWN   | +z / −z                      |
+| INSERT / DELETE       | +theta / −theta (open/close) |
+| ENTER                 | next mode of the cycle       |
+| END (or close window) | end the episode and the collection |
+"""
+
+from __future__ import annotations
+
+import abc
+import getpass
+import json
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dipa_cli.operators.base import Operator
+from dipa_cli.operators.registry import OperatorConfigError
+
+NEXT_MODE, END = "ENTER", "END"
+AXIS_KEYS = {"x": ("RIGHT", "LEFT"), "y": ("UP", "DOWN"), "z": ("PAGE_UP", "PAGE_DOWN"),
+             "theta": ("INSERT", "DELETE")}
+# GLFW key codes, as MuJoCo's viewer passes them to ``key_callback``.
+GLFW_KEYS = {257: "ENTER", 260: "INSERT", 261: "DELETE", 262: "RIGHT", 263: "LEFT", 264: "DOWN",
+             265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 269: "END"}
+KEY_NAMES = frozenset(GLFW_KEYS.values())
+
+
+def _axis(action_name: str) -> str | None:
+    name = action_name.lower()
+    for prefix in ("delta.", "delta_", "d"):
+        if name.startswith(prefix) and name[len(prefix):] in AXIS_KEYS:
+            return name[len(prefix):]
+    return None
+
+
+def default_key_map(task, step: float) -> dict[str, np.ndarray]:
+    """Key name → action vector of one press, for position-delta actions."""
+    keys = {}
+    for i, name in enumerate(task.action_names):
+        axis = _axis(name)
+        if axis is None:
+            raise OperatorConfigError(f"human operator: no default key for action {name!r} of task "
+                                      f"{task.name}; give a key map with keys=FILE")
+        plus, minus = AXIS_KEYS[axis]
+        for key, sign in ((plus, 1.0), (minus, -1.0)):
+            keys.setdefault(key, np.zeros(len(task.action_names), np.float32))[i] = sign * step
+    return keys
+
+
+def load_key_map(path: str | Path, task) -> dict[str, np.ndarray]:
+    """A key map file: ``{"KEY": {"action name": amount, ...}, ...}``."""
+    raw = _read_json(path, "key map")
+    names = list(task.action_names)
+    if not isinstance(raw, dict):
+        raise OperatorConfigError(f"key map {path}: expected an object of KEY: {{action: amount}}")
+    keys = {}
+    for key, command in raw.items():
+        if key not in KEY_NAMES - {NEXT_MODE, END}:
+            raise OperatorConfigError(f"key map {path}: {key!r} is not a motion key; "
+                                      f"use {', '.join(sorted(KEY_NAMES - {NEXT_MODE, END}))}")
+        unknown = sorted(set(command) - set(names)) if isinstance(command, dict) else ["(not an object)"]
+        if unknown:
+            raise OperatorConfigError(f"key map {path}: {key} names {unknown}, not actions of "
+                                      f"{task.name} ({', '.join(names)})")
+        vector = np.zeros(len(names), np.float32)
+        for action, amount in command.items():
+            vector[names.index(action)] = float(amount)
+        keys[key] = vector
+    return keys
+
+
+def _read_json(path: str | Path, what: str):
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as err:
+        raise OperatorConfigError(f"{what} {path}: {err.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise OperatorConfigError(f"{what} {path} is not valid JSON: {err}") from None
+
+
+class InputSource(abc.ABC):
+    """Where a person's key presses come from."""
+
+    def open(self, env, status: str) -> None:
+        """Called before the first episode with the env and the status text to show."""
+
+    @abc.abstractmethod
+    def poll(self, episode: int, step: int, status: str) -> list[str]:
+        """Key names pressed since the previous control step of this episode."""
+
+    @property
+    def closed(self) -> bool:
+        """True once the person has closed the window."""
+        return False
+
+    def close(self) -> None:
+        pass
+
+
+class ScriptedEvents(InputSource):
+    """Key presses read from a list of ``{"episode", "step", "key", "repeat"}`` events."""
+
+    def __init__(self, events: str | Path | list):
+        raw = _read_json(events, "events file") if isinstance(events, (str, Path)) else events
+        if not isinstance(raw, list):
+            raise OperatorConfigError("events: expected a JSON list of {episode, step, key} objects")
+        self._presses: dict[tuple[int, int], list[str]] = {}
+        for n, event in enumerate(raw):
+            try:
+                key, step = event["key"], int(event["step"])
+                episode, repeat = int(event.get("episode", 0)), int(event.get("repeat", 1))
+            except (TypeError, KeyError, ValueError):
+                raise OperatorConfigError(f"events[{n}]: expected {{\"step\": int, \"key\": name}}, "
+                                          f"got {event!r}") from None
+            if key not in KEY_NAMES:
+                raise OperatorConfigError(f"events[{n}]: unknown key {key!r}; keys: {', '.join(sorted(KEY_NAMES))}")
+            for t in range(step, step + repeat):
+                self._presses.setdefault((episode, t), []).append(key)
+
+    def poll(self, episode: int, step: int, status: str) -> list[str]:
+        return self._presses.get((episode, step), [])
+
+
+class ViewerKeyboard(InputSource):
+    """Presses from MuJoCo's passive viewer; ``poll`` shows the latest state and waits for
+    the next control tick, so the person sees and acts in real time."""
+
+    def __init__(self, fps: int):
+        self.period = 1.0 / fps
+        self._presses: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._viewer = None
+        self._next_tick = 0.0
+
+    def on_key(self, keycode: int) -> None:
+        """The viewer's ``key_callback`` (runs in the viewer's thread)."""
+        if keycode in GLFW_KEYS:
+            self._presses.put(GLFW_KEYS[keycode])
+
+    def open(self, env, status: str) -> None:
+        import mujoco
+        import mujoco.viewer
+
+        try:
+            self._viewer = mujoco.viewer.launch_passive(env.unwrapped.model, env.unwrapped.data,
+                                                        key_callback=self.on_key)
+        except Exception as err:  # no display, no OpenGL: say so in one line
+            raise OperatorConfigError(f"human operator: cannot open MuJoCo's viewer ({err}); "
+                                      f"on a machine without a screen use events=FILE") from None
+        self._status_grid = mujoco.mjtGridPos.mjGRID_TOPLEFT
+        self._show(status)
+
+    def _show(self, status: str) -> None:
+        left, _, right = status.partition("\t")
+        self._viewer.set_texts((None, self._status_grid, left, right))
+        self._viewer.sync()
+
+    def poll(self, episode: int, step: int, status: str) -> list[str]:
+        self._show(status)
+        now = time.monotonic()
+        if step == 0 or now > self._next_tick + self.period:  # a slow step does not make the next ones rush
+            self._next_tick = now
+        time.sleep(max(0.0, self._next_tick - now))
+        self._next_tick += self.period
+        presses = []
+        while not self._presses.empty():
+            presses.append(self._presses.get())
+        return presses
+
+    @property
+    def closed(self) -> bool:
+        return self._viewer is not None and not self._viewer.is_running()
+
+    def close(self) -> None:
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+
+def _login_name() -> str:
+    try:
+        return getpass.getuser()
+    except (OSError, KeyError):
+        return "human"
+
+
+class HumanOperator(Operator):
+    """A person at the keyboard; see the module docstring.
+
+    ``events``: a JSON file (or list) of scripted presses instead of the viewer;
+    ``keys``: a key map file; ``step``: action units per press for the default key map;
+    ``operator_id``: who demonstrates (default: the login name).
+    """
+
+    kind = "human"
+
+    def __init__(self, task, *, events: str | Path | list | None = None, keys: str | Path | None = None,
+                 step: float = 1.0, operator_id: str | None = None):
+        super().__init__(task, operator_id=operator_id or _login_name())
+        self.key_map = load_key_map(keys, task) if keys is not None else default_key_map(task, float(step))
+        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(task.fps)
+        self._low = self._high = None
+        self._iteration, self._sigma_std = None, None
+        self._episode = -1
+        self._step = 0
+        self._command = np.zeros(len(task.action_names), np.float32)
+        self._stop = False
+
+    def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
+        self._low, self._high = env.action_space.low, env.action_space.high
+        sigma = np.asarray(sigma, np.float64)
+        self._iteration = iteration
+        self._sigma_std = np.sqrt(np.diag(sigma) if sigma.ndim == 2 else sigma)
+        self.source.open(env, self._status(self.task.cycle[0]))
+
+    def close(self) -> None:
+        self.source.close()
+
+    def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
+        self._episode += 1
+        self._step = 0
+
+    def _status(self, mode: int) -> str:
+        m = self.task.modes[mode]
+        role = "manual: you drive" if m.manual else "automatic: watch"
+        sigma = "-" if self._sigma_std is None else ", ".join(f"{v:.3g}" for v in self._sigma_std)
+        labels = "mode\nrole\niteration\ndisturbance σ\nepisode / step\nkeys"
+        values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n"
+                  f"{self._episode} / {self._step}\narrows, PgUp/PgDn, Ins/Del move; Enter next mode; End stop")
+        return f"{labels}\t{values}"
+
+    def next_mode(self, state: np.ndarray, mode: int) -> int:
+        presses = self.source.poll(self._episode, self._step, self._status(mode))
+        self._step += 1
+        self._command = sum((self.key_map[k] for k in presses if k in self.key_map),
+                            np.zeros(len(self.task.action_names), np.float32))
+        if self._low is not None:
+            self._command = np.clip(self._command, self._low, self._high)
+        self._stop |= END in presses or self.source.closed
+        return self.task.next_mode(mode) if NEXT_MODE in presses else mode
+
+    def act(self, state: np.ndarray, mode: int) -> np.ndarray:
+        return self._command.astype(np.float32)
+
+    def done(self) -> bool:
+        return self._stop
