@@ -88,11 +88,16 @@ def test_not_a_dataset(tmp_path, make, message):
 
 
 def test_help_imports_no_heavy_library():
-    code = ("import sys; from dipa_cli.cli import cli\n"
-            "try:\n    cli(['--help'], standalone_mode=False)\nexcept SystemExit: pass\n"
-            "for sub in list(cli.commands):\n"
-            "    try:\n        cli([sub, '--help'], standalone_mode=False)\n    except SystemExit: pass\n"
+    code = ("import sys, click; from dipa_cli.cli import cli\n"
+            "def paths(group, prefix):\n"
+            "    for name, cmd in group.commands.items():\n"
+            "        yield prefix + [name]\n"
+            "        if isinstance(cmd, click.Group):\n"
+            "            yield from paths(cmd, prefix + [name])\n"
+            "for args in [[]] + list(paths(cli, [])):\n"
+            "    try:\n        cli(args + ['--help'], standalone_mode=False)\n    except SystemExit: pass\n"
             "heavy = [m for m in ('torch', 'lerobot', 'mujoco', 'pandas', 'matplotlib') if m in sys.modules]\n"
             "print('HEAVY=' + ','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.count("Usage:") >= 14  # the group, every command and every dataset subcommand
     assert out.strip().splitlines()[-1] == "HEAVY="

@@ -1,4 +1,5 @@
-"""A writer killed with SIGKILL at any moment leaves a valid dataset with every committed episode."""
+"""A writer killed with SIGKILL at any moment leaves a valid dataset with every committed episode
+and a manifest that matches its files."""
 
 import os
 import signal
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from dipa_cli.dataset import DipaDataset
+from dipa_cli.dataset.manifest import verify
 from dipa_cli.dataset.validate import validate
 
 CHILD = textwrap.dedent("""
@@ -47,6 +49,7 @@ def run_child(root, start, kill_at_replace=0):
 
 
 def check_after_kill(root, committed):
+    assert verify(root).problems == []  # the manifest landed with the files, or not at all
     assert validate(root) == []
     ds = DipaDataset.open(root)
     # every episode reported committed is there; at most the one in flight beyond it

@@ -54,11 +54,12 @@ def _add_commands() -> None:
     from dipa_cli.cli.learn_cmds import evaluate, train, update_disturbance
 
     from dipa_cli.cli.list_cmds import methods, operators, tasks
+    from dipa_cli.cli.mcap_cmds import export_mcap_cmd, import_mcap_cmd
     from dipa_cli.cli.report_cmd import report
     from dipa_cli.cli.run_cmd import demo, run
 
-    for command in (collect, train, update_disturbance, evaluate, run, report, demo, dataset, methods, tasks,
-                    operators):
+    for command in (collect, train, update_disturbance, evaluate, run, report, demo, dataset, export_mcap_cmd,
+                    import_mcap_cmd, methods, tasks, operators):
         cli.add_command(command)
 
 

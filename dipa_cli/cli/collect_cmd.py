@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from dipa_cli.cli.options import default_dataset, method_option, parse_task_options, task_options
+from dipa_cli.cli.options import default_dataset, method_option, parse_key_values, parse_task_options, task_options
 
 
 @click.command()
@@ -14,6 +14,8 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_task_opti
 @click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k to collect (uses Σ_k).")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to add.")
 @click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
+@click.option("--operator-option", "operator_options", multiple=True, metavar="KEY=VALUE",
+              help="An option of the operator (repeatable), e.g. events=FILE or operator_id=alice for human.")
 @method_option()
 @task_options
 @click.option("--dataset", type=click.Path(path_type=Path),
@@ -21,8 +23,8 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_task_opti
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
 @click.option("--commit-every", type=float, default=2.0, show_default=True,
               help="Seconds between commits of finished episodes (human operators commit each one).")
-def collect(task, iteration, episodes, operator, method, objects, threshold, extra_options, dataset, seed,
-            commit_every):
+def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
+            dataset, seed, commit_every):
     """Record demonstrations for iteration k, disturbing manual actions with Σ_k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -30,16 +32,18 @@ def collect(task, iteration, episodes, operator, method, objects, threshold, ext
     every frame is tagged with the iteration. The dataset is created on first use.
 
     \b
-    Example:
+    Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
+      dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
     """
     from dipa_cli.rollout.collect import CollectConfig
     from dipa_cli.rollout.collect import collect as run_collect
 
     options = parse_task_options(objects, threshold, extra_options)
     config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
-                           episodes=episodes, operator=operator, method=method, task_options=options, seed=seed,
-                           commit_every_s=commit_every)
+                           episodes=episodes, operator=operator,
+                           operator_options=parse_key_values(operator_options, "--operator-option"),
+                           method=method, task_options=options, seed=seed, commit_every_s=commit_every)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         summary = run_collect(config, progress=bar.episode_done)
     click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "

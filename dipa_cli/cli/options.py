@@ -35,10 +35,16 @@ def parse_task_options(objects: int | None, threshold: str | None, extra: tuple[
         options["n_objects"] = objects
     if threshold is not None:
         options["threshold"] = threshold
-    for item in extra:
+    return options | parse_key_values(extra, "--option")
+
+
+def parse_key_values(items: tuple[str, ...], param_hint: str) -> dict:
+    """``KEY=VALUE`` items as a dict, each VALUE parsed as JSON when it can be."""
+    options = {}
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise click.BadParameter(f"{item!r} is not KEY=VALUE", param_hint="--option")
+            raise click.BadParameter(f"{item!r} is not KEY=VALUE", param_hint=param_hint)
         try:
             options[key] = json.loads(value)
         except json.JSONDecodeError:

@@ -145,7 +145,7 @@ class DipaDataset:
             lock.acquire()
             roll_forward(root)
         elif needs_recovery(root):
-            _recover_if_unlocked(root)
+            recover_if_unlocked(root)
         try:
             info = json.loads((root / layout.INFO).read_text())
             meta = sidecar.load_sidecar(root)
@@ -533,7 +533,7 @@ def _episodes_table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_pydict({f.name: [r[f.name] for r in rows] for f in fields}, schema=pa.schema(fields))
 
 
-def _recover_if_unlocked(root: Path) -> None:
+def recover_if_unlocked(root: Path) -> None:
     """A reader that finds a half-finished commit completes it when no writer is active,
     and otherwise waits briefly for the writer to finish its commit."""
     lock = WriterLock(root)

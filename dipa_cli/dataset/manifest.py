@@ -108,9 +108,14 @@ class VerifyReport:
 def verify(root: str | Path) -> VerifyReport:
     """Compare every file under ``root`` with the manifest, one line per difference. Reads
     nothing but the manifest and the bytes, so it works on a copy too damaged to open."""
+    from dipa_cli.dataset.dataset import recover_if_unlocked
+    from dipa_cli.dataset.storage import needs_recovery
+
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root} is not a folder" if root.exists() else f"{root} does not exist")
+    if needs_recovery(root):  # a commit was interrupted: finish it first, as any reader does
+        recover_if_unlocked(root)
     files = load(root)
     if files is None:
         raise DatasetError(f"{root} has no {layout.MANIFEST.as_posix()} (written before dipa kept one); "

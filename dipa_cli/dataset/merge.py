@@ -14,13 +14,10 @@ end, so a refused or interrupted merge leaves no ``out`` at all.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import uuid
 from pathlib import Path
 
-from dipa_cli.dataset import layout
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
+from dipa_cli.dataset.storage import new_folder
 from dipa_cli.errors import DatasetError
 
 # Where and when an entry was recorded says nothing about the Σ that was used.
@@ -87,11 +84,7 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
 
     spec = DatasetSpec(task_name=a.task_name, task_config=a.task_config, modes=a.modes, cycle=a.cycle,
                        state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method)
-    staging = out.with_name(f".{out.name}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}")
-    try:
+    with new_folder(out) as staging:
         with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
             merged.append_episodes(episodes, provenance=provenance)
-        os.rename(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
     return DipaDataset.open(out)

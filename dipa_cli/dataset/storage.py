@@ -11,11 +11,14 @@ The content manifest (``manifest``) is one more staged file of every commit.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
+import shutil
 import uuid
 from pathlib import Path
+from typing import Iterator
 
 from dipa_cli.dataset import layout, manifest
 from dipa_cli.errors import DatasetLockedError
@@ -31,6 +34,19 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
     tmp = tmp_name(path)
     tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def new_folder(final: Path) -> Iterator[Path]:
+    """Build a new folder under a temporary name beside ``final`` and rename it into place
+    when the block succeeds: a failed or interrupted build leaves no ``final``."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = final.with_name(f".{final.name}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}")
+    try:
+        yield staging
+        os.rename(staging, final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def dumps_json(obj, indent: int | None = 2) -> bytes:

@@ -6,7 +6,8 @@
 The j-th episode of a collection replays episode ``episode + j`` of ``dataset``, step by step,
 whatever the state; the collection adds Σ_k's disturbance as usual. With the same env seed
 (same ``--seed``, iteration and episode number as the recording) an undisturbed replay
-reproduces the recording exactly. The episode ends where the recording does.
+reproduces the recording exactly. When the recording ends before the env does (another seed,
+a disturbance), the episode ends there, and so does the collection (``done()``).
 """
 
 from __future__ import annotations
@@ -54,4 +55,4 @@ class ReplayOperator(Operator):
         return self._episode.action[self._t - 1].copy()
 
     def done(self) -> bool:
-        return self._t >= len(self._episode)
+        return self._episode is not None and self._t >= len(self._episode)

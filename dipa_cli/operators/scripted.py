@@ -22,6 +22,7 @@ import numpy as np
 
 from dipa_cli.operators.base import Operator
 from dipa_cli.operators.registry import OperatorConfigError
+from dipa_cli.operators.scripted_soil import SoilFillController, SoilFlattenController
 from dipa_cli.tasks import pick_place, reach
 
 
@@ -149,7 +150,8 @@ class ReachController:
         return _saturated(self.GAIN, error, self.MAX_STEP).astype(np.float32)
 
 
-CONTROLLERS = {"pick_place": PickPlaceController, "reach": ReachController}
+CONTROLLERS = {"pick_place": PickPlaceController, "reach": ReachController,
+               "soil_flatten": SoilFlattenController, "soil_fill": SoilFillController}
 
 
 class ScriptedOperator(Operator):

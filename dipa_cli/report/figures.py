@@ -21,6 +21,12 @@ def _plt():
     return plt
 
 
+def _integer_x(ax) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def method_rank(label: str) -> int:
     """Position of a method label (``dipa``, ``dipa (predicted)``) in the paper's order."""
     base = label.split(" ")[0]
@@ -68,6 +74,7 @@ def success_vs_iteration(runs, path: Path) -> Path | None:
             ax.fill_between(iters, mean - std, mean + std, alpha=0.15, color=_color(label, i))
         ax.set_title(_variant_title(variant))
         ax.set_xlabel("iteration")
+        _integer_x(ax)
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("test success [%]")
@@ -110,7 +117,8 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
 
 
 def sigma_vs_iteration(runs, path: Path) -> Path | None:
-    """trace Σ_k per method (mean over seeds), and the share of Σ from wrong mode predictions."""
+    """trace Σ_k per method (mean over seeds) for the estimated Σ_2, Σ_3, ... (Σ_1 = 0), and the
+    share of Σ from wrong mode predictions."""
     by_variant = defaultdict(lambda: defaultdict(list))
     for r in runs:
         if any(e["provenance"].get("source") == "estimate" for e in r.sigma_history):
@@ -123,7 +131,7 @@ def sigma_vs_iteration(runs, path: Path) -> Path | None:
     for col, variant in enumerate(variants):
         for i, label in enumerate(_order(by_variant[variant])):
             traces = by_variant[variant][label]
-            iters = sorted(set().union(*traces))
+            iters = sorted(set().union(*traces) - {1})
             values = np.array([[t.get(k, (np.nan, np.nan))[0] for k in iters] for t in traces])
             shares = np.array([[t.get(k, (np.nan, np.nan))[1] for k in iters] for t in traces]) * 100
             axes[0][col].plot(iters, np.nanmean(values, 0), marker="o", label=label, color=_color(label, i))
@@ -132,11 +140,12 @@ def sigma_vs_iteration(runs, path: Path) -> Path | None:
                 axes[1][col].plot(np.asarray(iters)[has_share], np.nanmean(shares[:, has_share], 0), marker="o",
                                   label=label, color=_color(label, i))
         axes[0][col].set_title(_variant_title(variant))
-        axes[0][col].set_yscale("symlog", linthresh=1e-6)
+        axes[0][col].set_yscale("log")
         axes[1][col].set_xlabel("iteration k")
         axes[1][col].set_ylim(-5, 105)
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
+            _integer_x(ax)
     axes[0][0].set_ylabel("trace Σ_k")
     axes[1][0].set_ylabel("mode-error share of Σ [%]")
     axes[0][-1].legend(fontsize=8)

@@ -32,6 +32,8 @@ class CollectConfig:
     """Episodes to add to iteration k."""
     operator: str = "scripted"
     """Operator backend (see ``dipa operators``)."""
+    operator_options: dict[str, Any] = field(default_factory=dict)
+    """Keyword options of the operator, e.g. ``{"events": "presses.json"}`` for ``human``."""
     method: str = "dipa"
     """Method the data is for: decides partial automation and disturbance."""
     task_options: dict[str, Any] = field(default_factory=dict)
@@ -117,10 +119,10 @@ def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = 
 
     method = get_method(config.method)
     task = resolve_task(config.task, config.task_options, method)
+    operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
     with open_for_collection(Path(config.dataset), task, method) as ds:
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
-        operator = load_operator(config.operator, task)
         commit_each = operator.kind == "human"
         already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
         env = task.make_env()
@@ -128,6 +130,7 @@ def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = 
         frames = successes = manual = 0
         started = last_commit = time.perf_counter()
         try:
+            operator.attach(env, iteration=config.iteration, sigma=np.asarray(sigma))
             for j in range(already, already + config.episodes):
                 env_seed, rng = episode_seed(config.seed, "collect", config.iteration, j)
                 ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
@@ -148,6 +151,7 @@ def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = 
             if pending:
                 batch, pending = pending, []
                 ds.append_episodes(batch)
+            operator.close()
             env.close()
         ds.compact()
         return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already + 1,

@@ -187,26 +187,29 @@ def site_xml(site: SoilSite) -> str:
   <asset><hfield name="soil" nrow="{g.ny}" ncol="{g.nx}" size="{rx} {ry} {z_high - z_low} {0.05 * span}"/></asset>
   <default><geom contype="0" conaffinity="0"/></default>
   <worldbody>
-    <light pos="{cx} {cy} {2 * span}" dir="0 0 -1" directional="true"/>
+    <light pos="{cx} {cy} {2 * span}" dir="0.5 0.3 -1" directional="true"/>
     <camera name="overview" pos="{cx} {cy - 1.1 * span} {0.9 * span}" xyaxes="1 0 0 0 0.63 0.77"/>
     <camera name="top" pos="{cx} {cy} {1.5 * span}" xyaxes="1 0 0 0 1 0" fovy="45"/>
     <geom name="soil" type="hfield" hfield="soil" pos="{cx} {cy} {z_low}" rgba="0.55 0.42 0.28 1"/>
     {site.markers}
-    <body name="bucket">
+    <body name="carriage">
       {slide("x", "1 0 0", x0, x1)}
       {slide("y", "0 1 0", y0, y1)}
       {slide("z", "0 0 1", z0, z1)}
-      <joint name="theta" type="hinge" axis="0 1 0" range="{t0} {t1}" armature="0.1"/>
-      <geom name="bucket_floor" type="box" size="{b.length / 2} {b.width / 2} {wall / 2}"
-            pos="0 0 {wall / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
-      <geom name="bucket_back" type="box" size="{wall / 2} {b.width / 2} {depth / 2}"
-            pos="{b.length / 2} 0 {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
-      <geom name="bucket_side_l" type="box" size="{b.length / 2} {wall / 2} {depth / 2}"
-            pos="0 {-b.width / 2} {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
-      <geom name="bucket_side_r" type="box" size="{b.length / 2} {wall / 2} {depth / 2}"
-            pos="0 {b.width / 2} {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
       <geom name="arm" type="capsule" fromto="{b.length / 2} 0 {depth} {b.length / 2} 0 {depth + 0.5 * span}"
             size="{wall}" mass="0.01" rgba="0.9 0.75 0.2 1"/>
+      <body name="bucket">
+        <joint name="theta" type="hinge" axis="0 1 0" pos="{b.length / 2} 0 {depth}" range="{t0} {t1}"
+               armature="0.1"/>
+        <geom name="bucket_floor" type="box" size="{b.length / 2} {b.width / 2} {wall / 2}"
+              pos="0 0 {wall / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
+        <geom name="bucket_back" type="box" size="{wall / 2} {b.width / 2} {depth / 2}"
+              pos="{b.length / 2} 0 {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
+        <geom name="bucket_side_l" type="box" size="{b.length / 2} {wall / 2} {depth / 2}"
+              pos="0 {-b.width / 2} {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
+        <geom name="bucket_side_r" type="box" size="{b.length / 2} {wall / 2} {depth / 2}"
+              pos="0 {b.width / 2} {depth / 2}" mass="0.01" rgba="0.85 0.6 0.1 1"/>
+      </body>
     </body>
   </worldbody>
   <actuator>

@@ -1,0 +1,523 @@
+"""MCAP in and out: datasets as recordings Foxglove can play, and robot teleop recordings as
+dataset episodes.
+
+Export: every selected episode on JSON-schema channels with JSON messages, one message per
+frame on each of
+
+| topic              | message                                                        |
+|--------------------|----------------------------------------------------------------|
+| /dipa/state        | {episode_index, frame_index, values: [state]}                   |
+| /dipa/action       | {episode_index, frame_index, values: [clean action]}            |
+| /dipa/disturbance  | {episode_index, frame_index, values: [ε]}                       |
+| /dipa/mode         | {episode_index, frame_index, mode, name, manual}                |
+| /dipa/iteration    | {episode_index, frame_index, iteration}                         |
+| /dipa/success      | {episode_index, frame_index, success: true}, at the last frame of a successful episode |
+
+Frame t of an episode is logged ``t / fps`` after the episode's start; the first episode
+starts at time 0 and each next one a second after the previous one ends. Metadata records
+``dipa.task`` (task, configuration, method, mode table, names, fps), ``dipa.sigma_history`` and
+``dipa.episodes`` (the exported episodes' provenance) hold the rest, as JSON strings.
+
+Import: a mapping (JSON, see ``load_mapping``) names the topic and field(s) of the state, the
+commanded action and the mode, optionally the disturbance, success events and an episode
+counter. Messages are JSON (``json``) or ROS 2 CDR (``ros2``, decoded by mcap-ros2-support).
+Each episode is resampled to the dataset's fps on a grid that starts when state, action and
+mode have all been received and ends at the last of them to end: the mode, the episode and
+the action are held (zero-order hold: a command holds until the next one), the state is
+interpolated linearly by default; ``"interpolation": "hold" | "linear"`` per vector stream
+overrides. The disturbance is zero on automatic steps (the automation drives there). A
+recording of dipa's own export comes back with the same values.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from dipa_cli.dataset import layout
+from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
+from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.storage import new_folder, tmp_name
+from dipa_cli.errors import DatasetError, DipaError
+
+STATE_TOPIC, ACTION_TOPIC, DISTURBANCE_TOPIC = "/dipa/state", "/dipa/action", "/dipa/disturbance"
+MODE_TOPIC, ITERATION_TOPIC, SUCCESS_TOPIC = "/dipa/mode", "/dipa/iteration", "/dipa/success"
+EPISODE_GAP_NS = 1_000_000_000
+ENCODINGS = {"json": "json", "ros2": "cdr"}
+"""Mapping encoding → MCAP message encoding."""
+INTERPOLATIONS = ("hold", "linear")
+OPERATOR_KINDS = ("human", "scripted", "replay", "imported")
+
+
+class RecordingError(DipaError):
+    """An MCAP recording or its mapping cannot be turned into episodes."""
+
+
+def frame_time_ns(frame: int | np.ndarray, fps: int):
+    """Nanoseconds from an episode's start to its frame ``frame``, rounded to the nanosecond."""
+    return (np.asarray(frame, np.int64) * 1_000_000_000 + fps // 2) // fps
+
+
+# Export ----------------------------------------------------------------------------------
+
+def _schema(title: str, value: dict) -> bytes:
+    return json.dumps({"title": title, "type": "object", "properties": {
+        "episode_index": {"type": "integer"}, "frame_index": {"type": "integer"}, **value}}).encode()
+
+
+def _vector(names: list[str], what: str) -> dict:
+    return {"values": {"type": "array", "items": {"type": "number"},
+                       "description": f"{what}: {', '.join(names)}"}}
+
+
+def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | None = None) -> int:
+    """Write episodes of the dataset at ``root`` (default: all) to the MCAP file ``out``
+    (replaced atomically); returns the number of episodes written."""
+    from mcap.writer import CompressionType, Writer
+
+    import dipa_cli
+
+    ds = DipaDataset.open(root)
+    wanted = None if episodes is None else sorted(set(int(e) for e in episodes))
+    if wanted is not None:
+        missing = [e for e in wanted if not 0 <= e < ds.num_episodes]
+        if missing:
+            raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {missing[0]}")
+    modes = {m["id"]: m for m in ds.modes}
+    entries = {e["episode_index"]: e for e in ds.episodes_meta}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_name(out)
+    count = 0
+    try:
+        with open(tmp, "wb") as f:
+            writer = Writer(f, compression=CompressionType.ZSTD)
+            writer.start(profile="", library=f"dipa {getattr(dipa_cli, '__version__', '')}".strip())
+            channels = {}
+            for topic, title, value in (
+                    (STATE_TOPIC, "dipa.State", _vector(ds.state_names, "observation.state")),
+                    (ACTION_TOPIC, "dipa.Action", _vector(ds.action_names, "the operator's clean action")),
+                    (DISTURBANCE_TOPIC, "dipa.Disturbance", _vector(ds.action_names, "ε added on manual steps")),
+                    (MODE_TOPIC, "dipa.Mode", {"mode": {"type": "integer"}, "name": {"type": "string"},
+                                               "manual": {"type": "boolean"}}),
+                    (ITERATION_TOPIC, "dipa.Iteration", {"iteration": {"type": "integer"}}),
+                    (SUCCESS_TOPIC, "dipa.Success", {"success": {"type": "boolean"}})):
+                schema = writer.register_schema(name=title, encoding="jsonschema", data=_schema(title, value))
+                channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
+
+            def put(topic: str, time_ns: int, message: dict) -> None:
+                writer.add_message(channel_id=channels[topic], log_time=time_ns, publish_time=time_ns,
+                                   data=json.dumps(message).encode())
+
+            start, exported = 0, []
+            for ep in ds.iter_episodes():
+                if wanted is not None and ep.index not in wanted:
+                    continue
+                times = (start + frame_time_ns(np.arange(len(ep)), ds.fps)).tolist()
+                state, action, eps = ep.state.tolist(), ep.action.tolist(), ep.disturbance.tolist()
+                for t, time_ns in enumerate(times):
+                    head = {"episode_index": ep.index, "frame_index": t}
+                    mode = modes[int(ep.mode[t])]
+                    put(STATE_TOPIC, time_ns, {**head, "values": state[t]})
+                    put(ACTION_TOPIC, time_ns, {**head, "values": action[t]})
+                    put(DISTURBANCE_TOPIC, time_ns, {**head, "values": eps[t]})
+                    put(MODE_TOPIC, time_ns, {**head, "mode": mode["id"], "name": mode["name"],
+                                              "manual": mode["manual"]})
+                    put(ITERATION_TOPIC, time_ns, {**head, "iteration": ep.iteration})
+                if ep.success:
+                    put(SUCCESS_TOPIC, times[-1], {"episode_index": ep.index, "frame_index": len(ep) - 1,
+                                                   "success": True})
+                exported.append(entries.get(ep.index))
+                start = times[-1] + EPISODE_GAP_NS
+                count += 1
+            as_json = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731
+            writer.add_metadata("dipa.task", {
+                "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
+                "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
+                "action_names": as_json(ds.action_names), "fps": str(ds.fps)})
+            writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})
+            writer.add_metadata("dipa.episodes", {"json": as_json(exported)})
+            writer.finish()
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return count
+
+
+# Mapping ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Stream:
+    """Where one per-step quantity is in the recording."""
+
+    topic: str
+    fields: tuple[str, ...] | None
+    """Dotted paths into a message (``pose.position.x``, ``values.0``); one path may hold a
+    list; several paths are scalars put together. None: the message itself (press events)."""
+    interpolation: str = "hold"
+    presses: bool = False
+    """Mode only: each press (a message, or a rise of ``fields`` from false to true) advances
+    the mode along the cycle, instead of the field holding the mode id."""
+
+
+@dataclass(frozen=True)
+class Mapping:
+    encoding: str
+    state: Stream
+    action: Stream
+    mode: Stream
+    disturbance: Stream | None = None
+    success: Stream | None = None
+    episode: Stream | None = None
+    task: dict | None = None
+    """``{"name", "config", "method"}``: the dataset to create when it does not exist."""
+    operator_kind: str = "human"
+    operator_id: str | None = None
+
+    @property
+    def streams(self) -> dict[str, Stream]:
+        return {name: s for name in ("state", "action", "mode", "disturbance", "success", "episode")
+                if (s := getattr(self, name)) is not None}
+
+
+_STREAM_DEFAULTS = {"state": "linear", "action": "hold", "disturbance": "hold"}
+
+
+def _stream(where: str, name: str, raw) -> Stream:
+    if not isinstance(raw, dict) or not isinstance(raw.get("topic"), str):
+        raise RecordingError(f"{where}: {name} needs {{\"topic\": ..., \"field\": ...}}")
+    allowed = {"topic", "field", "fields"} | ({"interpolation"} if name in _STREAM_DEFAULTS else set()) \
+        | ({"as"} if name == "mode" else set())
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise RecordingError(f"{where}: {name} has unknown keys {unknown}; it takes {sorted(allowed)}")
+    presses = raw.get("as", "value") == "presses"
+    if raw.get("as", "value") not in ("value", "presses"):
+        raise RecordingError(f"{where}: mode \"as\" must be \"value\" or \"presses\", not {raw['as']!r}")
+    if "field" in raw and "fields" in raw:
+        raise RecordingError(f"{where}: {name} has both \"field\" and \"fields\"; give one")
+    fields = [raw["field"]] if "field" in raw else raw.get("fields")
+    if fields is None and not presses:
+        raise RecordingError(f"{where}: {name} names no \"field\"")
+    if fields is not None and (not isinstance(fields, list) or not fields
+                               or not all(isinstance(f, str) and f for f in fields)):
+        raise RecordingError(f"{where}: {name} fields must be non-empty strings")
+    interpolation = raw.get("interpolation", _STREAM_DEFAULTS.get(name, "hold"))
+    if interpolation not in INTERPOLATIONS:
+        raise RecordingError(f"{where}: {name} interpolation must be one of {INTERPOLATIONS}, not {interpolation!r}")
+    return Stream(topic=raw["topic"], fields=None if fields is None else tuple(fields),
+                  interpolation=interpolation, presses=presses)
+
+
+def load_mapping(path: str | Path) -> Mapping:
+    """Read and check a mapping file::
+
+        {"encoding": "json",
+         "state":  {"topic": "/robot/state", "field": "position"},
+         "action": {"topic": "/teleop/cmd", "fields": ["linear.x", "linear.y", "linear.z"]},
+         "mode":   {"topic": "/teleop/mode_button", "field": "pressed", "as": "presses"},
+         "disturbance": {"topic": ..., "field": ...},      optional
+         "success": {"topic": ..., "field": ...},          optional: a true value ends in success
+         "episode": {"topic": ..., "field": ...},          optional: a new value starts an episode
+         "task": {"name": "reach", "config": {}, "method": "dipa"},   to create the dataset
+         "operator": {"kind": "human", "id": "alice"}}
+    """
+    try:
+        raw = json.loads(Path(path).read_text())
+    except OSError as err:
+        raise RecordingError(f"mapping {path}: {err.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RecordingError(f"mapping {path} is not valid JSON: {err}") from None
+    where = f"mapping {path}"
+    if not isinstance(raw, dict):
+        raise RecordingError(f"{where}: expected a JSON object")
+    known = {"encoding", "state", "action", "mode", "disturbance", "success", "episode", "task", "operator"}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise RecordingError(f"{where}: unknown keys {unknown}; it takes {sorted(known)}")
+    missing = [k for k in ("encoding", "state", "action", "mode") if k not in raw]
+    if missing:
+        raise RecordingError(f"{where}: {', '.join(missing)} missing")
+    if raw["encoding"] not in ENCODINGS:
+        raise RecordingError(f"{where}: unknown encoding {raw['encoding']!r}; dipa reads {', '.join(ENCODINGS)}")
+    task = raw.get("task")
+    if task is not None and (not isinstance(task, dict) or not isinstance(task.get("name"), str)
+                             or not isinstance(task.get("config", {}), dict) or set(task) - {"name", "config", "method"}):
+        raise RecordingError(f"{where}: task must be {{\"name\": str, \"config\": {{...}}, \"method\": str}}")
+    operator = raw.get("operator", {})
+    if not isinstance(operator, dict) or operator.get("kind", "human") not in OPERATOR_KINDS \
+            or not isinstance(operator.get("id", ""), str):
+        raise RecordingError(f"{where}: operator must be {{\"kind\": one of {list(OPERATOR_KINDS)}, \"id\": str}}")
+    streams = {name: _stream(where, name, raw[name]) for name in ("state", "action", "mode") + tuple(
+        n for n in ("disturbance", "success", "episode") if n in raw)}
+    return Mapping(encoding=raw["encoding"], task=task, operator_kind=operator.get("kind", "human"),
+                   operator_id=operator.get("id"), **streams)
+
+
+def dipa_export_mapping() -> Mapping:
+    """The mapping that reads back a file written by ``export_mcap``."""
+    field = lambda topic, name: Stream(topic=topic, fields=(name,))  # noqa: E731
+    return Mapping(encoding="json", state=replace(field(STATE_TOPIC, "values"), interpolation="linear"),
+                   action=field(ACTION_TOPIC, "values"), mode=field(MODE_TOPIC, "mode"),
+                   disturbance=field(DISTURBANCE_TOPIC, "values"), success=field(SUCCESS_TOPIC, "success"),
+                   episode=field(STATE_TOPIC, "episode_index"), operator_kind="imported")
+
+
+# Reading ---------------------------------------------------------------------------------
+
+class _JsonDecoderFactory:
+    def decoder_for(self, message_encoding: str, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def _field_names(message) -> list[str]:
+    if isinstance(message, dict):
+        return list(message)
+    return list(getattr(message, "__dict__", {}))
+
+
+def _get(message, path: str):
+    value = message
+    for part in path.split("."):
+        if isinstance(value, dict):
+            value = value[part]
+        elif isinstance(value, (list, tuple)) or (hasattr(value, "__getitem__") and part.isdigit()):
+            value = value[int(part)]
+        else:
+            value = getattr(value, part)
+    return value
+
+
+@dataclass
+class _Samples:
+    times: np.ndarray   # (n,) int64 ns, ascending
+    values: np.ndarray  # (n,) or (n, width)
+
+
+def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]], dict[str, dict]]:
+    """Decoded messages per mapped topic as (log time, message) in log-time order, and the
+    metadata records."""
+    from mcap.reader import make_reader
+
+    topics = sorted({s.topic for s in mapping.streams.values()})
+    factories: list = [_JsonDecoderFactory()]
+    if mapping.encoding == "ros2":
+        try:
+            from mcap_ros2.decoder import DecoderFactory
+        except ImportError:
+            raise RecordingError("ROS 2 recordings need mcap-ros2-support: pip install mcap-ros2-support") from None
+        factories.append(DecoderFactory())
+    damaged = f"{path} is not a complete MCAP file (truncated or damaged"
+    messages: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=factories)
+            summary = reader.get_summary()
+            if summary is None:
+                raise RecordingError(f"{damaged}: it has no summary section)")
+            channels = {c.topic: c for c in summary.channels.values()}
+            absent = [t for t in topics if t not in channels]
+            if absent:
+                have = ", ".join(sorted(channels)[:12]) or "none"
+                raise RecordingError(f"{path} has no topic {absent[0]} (its topics: {have})")
+            want = ENCODINGS[mapping.encoding]
+            for topic in topics:
+                got = channels[topic].message_encoding
+                if got != want:
+                    raise RecordingError(f"{path}: topic {topic} has message encoding {got!r}, but the mapping "
+                                         f"says {mapping.encoding} ({want}); dipa reads "
+                                         + ", ".join(f"{k} ({v})" for k, v in ENCODINGS.items()))
+            for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+                messages[channel.topic].append((message.log_time, decoded))
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except (RecordingError, OSError):
+        raise
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RecordingError(f"{path}: a message is not valid JSON: {err}") from None
+    # A foreign, possibly truncated file makes the reader fail in many ways (McapError,
+    # struct.error, decompression errors): each one means the file cannot be read.
+    except Exception as err:
+        detail = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise RecordingError(f"{damaged}: {detail}); `mcap recover` from the mcap CLI can salvage "
+                             f"the complete part of a recording cut short") from None
+    return messages, metadata
+
+
+def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
+    """The dataset layout a dipa export records in its ``dipa.task`` metadata."""
+    task = metadata.get("dipa.task")
+    if task is None:
+        raise RecordingError(f"{path} was not written by `dipa export-mcap` (no dipa.task metadata); "
+                             f"give a mapping with --map")
+    try:
+        return DatasetSpec(task_name=task["name"], task_config=json.loads(task["config"]),
+                           modes=json.loads(task["modes"]), cycle=json.loads(task["cycle"]),
+                           state_names=json.loads(task["state_names"]),
+                           action_names=json.loads(task["action_names"]), fps=int(task["fps"]),
+                           method=json.loads(task["method"]))
+    except (KeyError, ValueError) as err:
+        raise RecordingError(f"{path}: its dipa.task metadata is incomplete ({err})") from None
+
+
+def _extract(name: str, stream: Stream, messages: list[tuple[int, Any]]) -> _Samples:
+    rows = []
+    for n, (_, message) in enumerate(messages):
+        if stream.fields is None:
+            rows.append(1.0)
+            continue
+        parts = []
+        for f in stream.fields:
+            try:
+                parts.append(_get(message, f))
+            except (KeyError, IndexError, AttributeError, TypeError, ValueError):
+                raise RecordingError(f"mapping: {name}: field {f!r} is not in the messages on {stream.topic} "
+                                     f"(message {n} has fields {', '.join(_field_names(message)) or 'none'})"
+                                     ) from None
+        rows.append(parts[0] if len(parts) == 1 else parts)
+    times = np.array([t for t, _ in messages], np.int64)
+    try:
+        values = np.array(rows, dtype=object if name == "episode" else np.float64)
+    except (ValueError, TypeError):
+        raise RecordingError(f"mapping: {name}: the values on {stream.topic} are not numbers of one width") from None
+    if name in ("state", "action", "disturbance"):
+        values = values.reshape(len(rows), -1 if rows else 0)
+    elif values.ndim != 1:
+        raise RecordingError(f"mapping: {name}: the field on {stream.topic} holds a list, not one value")
+    return _Samples(times, values)
+
+
+def _sample(samples: _Samples, grid: np.ndarray, interpolation: str, before=0.0) -> np.ndarray:
+    """Values at ``grid`` (int64 ns): zero-order hold or linear, holding the ends; ``before``
+    where the grid precedes every sample."""
+    index = np.searchsorted(samples.times, grid, side="right") - 1
+    if interpolation == "hold" or len(samples.times) < 2:
+        held = samples.values[np.clip(index, 0, None)]
+        if samples.values.ndim > 1:
+            held[index < 0] = before
+        else:
+            held = np.where(index < 0, before, held)
+        return held
+    origin = grid[0]
+    x, xp = (grid - origin).astype(np.float64), (samples.times - origin).astype(np.float64)
+    return np.stack([np.interp(x, xp, samples.values[:, d]) for d in range(samples.values.shape[1])], axis=1)
+
+
+def _window(samples: _Samples, lo: int, hi: int) -> _Samples:
+    keep = (samples.times >= lo) & (samples.times < hi)
+    return _Samples(samples.times[keep], samples.values[keep])
+
+
+def _steps(duration_ns: int, fps: int) -> int:
+    """How many frames, at ``frame_time_ns`` offsets, fit in ``duration_ns`` (ends included)."""
+    whole = duration_ns * fps // 10**9
+    return whole + 1 + int(frame_time_ns(whole + 1, fps) <= duration_ns)
+
+
+def episodes_from(path: Path, messages: dict[str, list[tuple[int, Any]]], mapping: Mapping,
+                  target: DatasetSpec, iteration: int) -> list[Episode]:
+    """The recording's episodes, resampled to the target dataset's fps and checked against its layout."""
+    samples = {name: _extract(name, s, messages[s.topic]) for name, s in mapping.streams.items()}
+    widths = {"state": len(target.state_names), "action": len(target.action_names),
+              "disturbance": len(target.action_names)}
+    for name, width in widths.items():
+        if name in samples and len(samples[name].times) and samples[name].values.shape[1] != width:
+            raise RecordingError(f"mapping: {name}: messages on {mapping.streams[name].topic} give "
+                                 f"{samples[name].values.shape[1]} values, the dataset's "
+                                 f"{'state' if name == 'state' else 'action'} has {width}")
+    mode_ids = {m["id"] for m in target.modes}
+    manual = [m["id"] for m in target.modes if m["manual"]]
+    if not mapping.mode.presses:
+        bad = sorted(set(samples["mode"].values.tolist()) - mode_ids)
+        if bad:
+            raise RecordingError(f"mapping: mode: the values on {mapping.mode.topic} include {bad[0]:g}, "
+                                 f"not a mode of the dataset ({sorted(mode_ids)})")
+
+    never = np.iinfo(np.int64)
+    if "episode" in samples and len(samples["episode"].times):
+        ep_times, ep_values = samples["episode"].times, samples["episode"].values
+        starts = ep_times[np.r_[True, ep_values[1:] != ep_values[:-1]]]
+        windows = list(zip(starts.tolist(), starts[1:].tolist() + [never.max]))
+    else:
+        windows = [(never.min, never.max)]
+    required = ["state", "action"] + ([] if mapping.mode.presses else ["mode"])
+    operator_id = mapping.operator_id or f"mcap:{path.stem}"
+    episodes = []
+    for number, (lo, hi) in enumerate(windows):
+        part = {name: _window(s, lo, hi) for name, s in samples.items()}
+        for name in required:
+            if len(part[name].times) == 0:
+                raise RecordingError(f"{path}: episode {number} has no {name} messages "
+                                     f"(on {mapping.streams[name].topic})")
+        start = max(int(part[name].times[0]) for name in required)
+        end = min(int(part[name].times[-1]) for name in required)
+        if end < start:
+            raise RecordingError(f"{path}: in episode {number}, {' and '.join(required)} are never all "
+                                 f"received at once")
+        grid = start + frame_time_ns(np.arange(_steps(end - start, target.fps)), target.fps)
+        if mapping.mode.presses:
+            pressed = part["mode"].values.astype(bool)
+            rises = part["mode"].times[pressed & ~np.r_[False, pressed[:-1]]]
+            mode = np.asarray(target.cycle)[np.searchsorted(rises, grid, side="right") % len(target.cycle)]
+        else:
+            mode = _sample(part["mode"], grid, "hold").astype(np.int64)
+        eps = (_sample(part["disturbance"], grid, mapping.disturbance.interpolation)
+               if "disturbance" in part and len(part["disturbance"].times)
+               else np.zeros((len(grid), len(target.action_names))))
+        eps[~np.isin(mode, manual)] = 0.0
+        episodes.append(Episode(
+            state=_sample(part["state"], grid, mapping.state.interpolation),
+            action=_sample(part["action"], grid, mapping.action.interpolation),
+            disturbance=eps, mode=mode, iteration=iteration, operator_kind=mapping.operator_kind,
+            operator_id=operator_id, duration_s=(end - start) / 1e9,
+            success="success" in part and bool(np.any(part["success"].values.astype(bool)))))
+    return episodes
+
+
+def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapping: Mapping | None = None,
+                spec: DatasetSpec | None = None) -> list[int]:
+    """Append the recording's episodes as iteration ``iteration`` of the dataset at ``root``, in
+    one commit or not at all; returns their indices.
+
+    Without ``mapping`` the recording must be a dipa export (``dipa_export_mapping``). A missing
+    dataset is created from ``spec`` (the mapping's task), or from a dipa export's metadata.
+    """
+    recording, root = Path(recording), Path(root)
+    if iteration < 1:
+        raise RecordingError(f"--iter must be ≥ 1, got {iteration}")
+    messages, metadata = _read(recording, mapping or dipa_export_mapping())
+    exists = (root / layout.INFO).exists()
+    if exists:
+        ds = DipaDataset.open(root)
+        if spec is not None and (ds.task_name, ds.task_config, ds.method) != (
+                spec.task_name, json.loads(json.dumps(spec.task_config)), spec.method):
+            raise RecordingError(f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)} "
+                                 f"({ds.method}), the mapping names {spec.task_name} "
+                                 f"{json.dumps(spec.task_config, sort_keys=True)} ({spec.method})")
+        last = max(ds.iterations, default=0)
+        if iteration > last + 1:
+            raise RecordingError(f"{root}'s last iteration is {last}; import as iteration {last + 1} at most")
+        if ds.sigma(iteration) is None:
+            raise RecordingError(f"Σ_{iteration} is not in {root}'s history; run `dipa update-disturbance "
+                                 f"--iter {iteration - 1}` first, so the iteration has its disturbance level")
+        target = DatasetSpec(ds.task_name, ds.task_config, ds.modes, ds.cycle, ds.state_names,
+                             ds.action_names, ds.fps, ds.method)
+    else:
+        if spec is None and mapping is not None:
+            raise RecordingError(f"{root} does not exist and the mapping names no task to create it with "
+                                 f"(add \"task\": {{\"name\": ..., \"config\": {{...}}}})")
+        if iteration != 1:
+            raise RecordingError(f"{root} does not exist yet; a new dataset starts at iteration 1, not {iteration}")
+        target = spec or recording_spec(metadata, recording)
+    episodes = episodes_from(recording, messages, mapping or dipa_export_mapping(), target, iteration)
+    if exists:
+        with DipaDataset.open(root, write=True) as ds:
+            return ds.append_episodes(episodes)
+    with new_folder(root) as staging:
+        with DipaDataset.create(staging, target) as ds:
+            indices = ds.append_episodes(episodes)
+    return indices
