@@ -103,19 +103,19 @@ def run_and_show(config) -> dict:
 def demo(out: Path, workers: int | None):
     """A small DIPA-vs-BC study on pick-and-place (N = 1), ending in a report.
 
-    Two methods, three iterations of four episodes, one seed each: a few minutes on two
+    Two methods, three iterations of eight episodes, one seed each: a few minutes on two
     cores. The same as:
 
     \b
-      dipa run --task pick_place --methods dipa,bc --iters 3 --episodes 4 --seeds 1 \\
-               --objects 1 --test-episodes 4 --epochs 100 --out datasets/demo
+      dipa run --task pick_place --methods dipa,bc --iters 3 --episodes 8 --seeds 1 \\
+               --objects 1 --test-episodes 8 --out datasets/demo
       dipa report datasets/demo
     """
     from dipa_cli.loop.run import RunConfig
     from dipa_cli.report.document import write_report
 
-    config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=4, seeds=1,
-                       task_grid={"n_objects": [1]}, test_episodes=4, train={"epochs": 100, "patience": 20},
+    config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=8, seeds=1,
+                       task_grid={"n_objects": [1]}, test_episodes=8, train={"epochs": 300, "patience": 20},
                        workers=workers)
     summary = run_and_show(config)
     paths = write_report(out)
