@@ -10,7 +10,13 @@ from gymnasium.utils.env_checker import check_env
 
 from dipa_cli.operators.scripted import ScriptedOperator
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
-from dipa_cli.tasks import load_task, soil_env, soil_fill, soil_flatten, task_from_config
+from dipa_cli.tasks import (
+    load_task,
+    soil_env,
+    soil_fill,
+    soil_flatten,
+    task_from_config,
+)
 from dipa_cli.tasks.soil import Bucket, SoilGrid, SoilModel, cut_fraction
 
 GRID = SoilGrid(nx=24, ny=20, cell=0.05, x0=-0.6, y0=-0.5)
@@ -138,7 +144,7 @@ def test_seeded_and_deterministic(name):
         states += [env.step(a)[0] for a in actions]
         return np.array(states), env.unwrapped.density
 
-    (a, density_a), (b, density_b), (c, density_c) = rollout(5), rollout(5), rollout(6)
+    (a, density_a), (b, density_b), (_, density_c) = rollout(5), rollout(5), rollout(6)
     np.testing.assert_array_equal(a, b)
     assert density_a == density_b != density_c
     assert 0.6 <= density_c <= 0.7
@@ -147,7 +153,7 @@ def test_seeded_and_deterministic(name):
 def test_automatic_actions_are_the_papers_velocities_applied_over_the_control_period():
     flatten, fill = load_task("soil_flatten"), load_task("soil_fill")
     state = np.zeros(len(flatten.state_names), np.float32)
-    paper = lambda *v: np.array(v, np.float32)  # noqa: E731
+    paper = lambda *v: np.array(v, np.float32)
     np.testing.assert_array_equal(flatten.auto_action(1, state), paper(0.6, 0.0, 1.0, -0.1))
     np.testing.assert_array_equal(fill.auto_action(1, np.zeros(38)), paper(0.5, 0, 0, 0))
     np.testing.assert_array_equal(fill.auto_action(3, np.zeros(38)), paper(-0.5, 0, 0, 0))
@@ -269,3 +275,33 @@ def test_the_drop_goes_where_the_dump_area_is_emptiest():
     first = task.index("dump.occupancy.0.0")
     state[first:first + occupancy.size] = occupancy.ravel()
     np.testing.assert_allclose(controller.drop_point(state), centres[3, 3])
+
+
+def test_the_depth_camera_sees_the_rewritten_heightfield():
+    import gymnasium
+
+    env = gymnasium.make("dipa/SoilFill-v0", render_mode="depth_array").unwrapped
+    env.reset(seed=0)
+    camera_z = env.model.camera("top").pos[2]
+    depths = []
+    for height in (0.02, 0.06):
+        env.soil.height[:] = height
+        env.step(np.zeros(4, np.float32))  # the step rewrites model.hfield_data
+        image = env.render()
+        h, w = image.shape
+        depths.append(float(np.median(image[h // 2 - 5:h // 2 + 5, w // 2 - 5:w // 2 + 5])))
+    env.close()
+    np.testing.assert_allclose(depths, [camera_z - 0.02, camera_z - 0.06], atol=2e-3)
+
+
+@pytest.mark.parametrize("name, method", [("soil_flatten", "dipa"), ("soil_fill", "dart")])
+def test_collect_records_soil_episodes_into_a_dataset(tmp_path, name, method):
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.rollout.collect import CollectConfig, collect
+
+    summary = collect(CollectConfig(task=name, iteration=1, dataset=tmp_path / "ds", episodes=1, method=method))
+    ds = DipaDataset.open(tmp_path / "ds")
+    (ep,) = ds.episodes()
+    assert summary.successes == 1 and ep.success
+    assert ds.task_name == name and len(ds.modes) == (1 if method == "dart" else len(load_task(name).modes))
+    assert ep.state.shape[1] == len(load_task(name).state_names)

@@ -14,9 +14,10 @@ from __future__ import annotations
 import numpy as np
 
 from dipa_cli.tasks import soil_fill, soil_flatten
+from dipa_cli.tasks.soil_env import COMMON_STATE
 
-# The soil tasks' common state layout (``soil_env.COMMON_STATE``).
-X, Y, Z, THETA, LOAD, PILE_X, PILE_Y, PILE_HEIGHT = 0, 1, 2, 3, 8, 9, 10, 11
+X, Y, Z, THETA, LOAD, PILE_X, PILE_Y, PILE_HEIGHT = (COMMON_STATE.index(name) for name in (
+    "bucket.x", "bucket.y", "bucket.z", "bucket.theta", "bucket.load", "pile.x", "pile.y", "pile.height"))
 EMPTY = 0.02
 """A bucket holding less than this share of its capacity has dumped its load."""
 

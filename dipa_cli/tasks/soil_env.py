@@ -33,7 +33,8 @@ DENSITY_NOISE = 0.05
 MAX_EXCAVATIONS = 1000
 """Upper bound of the excavation count in the observation space."""
 SERVO_OMEGA = 60.0
-"""Natural frequency of the joint servos (rad/s): a commanded velocity is reached in ≈ 50 ms."""
+"""Natural frequency of the critically damped joint servos (rad/s): a commanded velocity is
+reached within about 0.1 s, and a joint then follows 2v/ω behind its target."""
 
 COMMON_STATE = ("bucket.x", "bucket.y", "bucket.z", "bucket.theta",
                 "bucket.vx", "bucket.vy", "bucket.vz", "bucket.vtheta",
@@ -53,8 +54,8 @@ class SoilSite:
     """Angle of repose of the soil (rad)."""
     base: np.ndarray
     """(ny, nx) rigid floor (m)."""
-    soil: np.ndarray
-    """(ny, nx) initial soil depth above the base (m)."""
+    initial_soil: np.ndarray
+    """(ny, nx) soil depth above the base at the start of an episode (m)."""
     pile_region: np.ndarray
     """(ny, nx) bool: where the pile's highest point is looked for."""
     limits: tuple[tuple[float, float], ...]
@@ -163,7 +164,8 @@ def site_xml(site: SoilSite) -> str:
     g, b = site.grid, site.bucket
     (x0, x1), (y0, y1), (z0, z1), (t0, t1) = site.limits
     z_low = float(site.base.min())
-    z_high = z_low + 1.5 * float((site.base + site.soil).max() - z_low)
+    # Room above the initial top for dumped soil; the observation space's height bounds too.
+    z_high = z_low + 2.0 * float((site.base + site.initial_soil).max() - z_low)
     cx, cy = g.x0 + g.nx * g.cell / 2, g.y0 + g.ny * g.cell / 2
     # Heightfield samples sit on its grid's vertices: spanning the cell centres puts one sample
     # on each cell.
@@ -222,8 +224,9 @@ def site_xml(site: SoilSite) -> str:
 
 
 class SoilEnv(gymnasium.Env):
-    """The env of a soil task; subclasses set ``site`` and define ``_task_observation`` and
-    ``_success``. The Gymnasium docstring is on each subclass."""
+    """The env of a soil task; subclasses set ``site``, define ``_success`` and, when they add
+    state dimensions, ``_task_observation`` and ``task_state_bounds``. The Gymnasium docstring
+    is on each subclass."""
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 10}
     site: ClassVar[SoilSite]
@@ -237,6 +240,8 @@ class SoilEnv(gymnasium.Env):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None, 'rgb_array' or 'depth_array', got {render_mode!r}")
         site = self.site
+        if not 0 <= height_map <= min(site.grid.shape):
+            raise ValueError(f"height_map must be from 0 to {min(site.grid.shape)}, got {height_map!r}")
         self._mujoco = mujoco
         self.render_mode = render_mode
         self._render_size = (height, width)
@@ -262,7 +267,9 @@ class SoilEnv(gymnasium.Env):
         velocity = [(-2 * v, 2 * v) for v in site.action_limit]
         pile = [(site.limits[0][0] - 1, site.limits[0][1] + 1), (site.limits[1][0] - 1, site.limits[1][1] + 1),
                 (z_low, z_high)]
-        bounds = [*site.limits, *velocity, (0.0, 1.0), *pile, (0.0, MAX_EXCAVATIONS),
+        # The joint ranges are soft constraints: a joint driven into one goes a little past it.
+        pose = [(low - 0.05, high + 0.05) for low, high in site.limits]
+        bounds = [*pose, *velocity, (0.0, 1.0), *pile, (0.0, MAX_EXCAVATIONS),
                   *self.task_state_bounds, *[(z_low, z_high)] * height_map**2]
         low, high = np.array(bounds, np.float32).T
         self.observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
@@ -301,7 +308,7 @@ class SoilEnv(gymnasium.Env):
         self.data.qpos[:] = site.start
         self.data.act[:] = site.start
         self.density = DENSITY + float(self.np_random.uniform(-DENSITY_NOISE, DENSITY_NOISE))
-        self.soil.reset(site.base + site.soil, self.density)
+        self.soil.reset(site.base + site.initial_soil, self.density)
         self._mujoco.mj_forward(self.model, self.data)
         self._write_hfield()
         return self._observation(), {"is_success": False, "density": self.density}

@@ -22,7 +22,14 @@ import numpy as np
 
 from dipa_cli.tasks.base import Mode
 from dipa_cli.tasks.soil import Bucket, SoilGrid, block_means
-from dipa_cli.tasks.soil_env import COMMON_STATE, SoilEnv, SoilSite, SoilTask, area_outline, cone
+from dipa_cli.tasks.soil_env import (
+    COMMON_STATE,
+    SoilEnv,
+    SoilSite,
+    SoilTask,
+    area_outline,
+    cone,
+)
 
 GRID = SoilGrid(nx=48, ny=32, cell=0.02, x0=-0.48, y0=-0.32)
 PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS = (-0.25, 0.0), 0.08, 0.18
@@ -44,7 +51,7 @@ DUMP_CELLS = (DUMP_ROWS.stop - DUMP_ROWS.start) * (DUMP_COLUMNS.stop - DUMP_COLU
 _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_fill", grid=GRID, bucket=BUCKET, repose_angle=math.radians(25),
-    base=np.zeros(GRID.shape), soil=cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS),
+    base=np.zeros(GRID.shape), initial_soil=cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS),
     pile_region=_xs < 0.0,
     limits=((-0.42, 0.42), (-0.25, 0.25), (-0.02, 0.25), (-0.4, 1.0)),
     start=(-0.05, 0.0, 0.15, 0.5),

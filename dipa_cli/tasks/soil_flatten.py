@@ -19,7 +19,14 @@ import numpy as np
 
 from dipa_cli.tasks.base import Mode
 from dipa_cli.tasks.soil import Bucket, SoilGrid
-from dipa_cli.tasks.soil_env import SoilEnv, SoilSite, SoilTask, area_mask, area_outline, cone
+from dipa_cli.tasks.soil_env import (
+    SoilEnv,
+    SoilSite,
+    SoilTask,
+    area_mask,
+    area_outline,
+    cone,
+)
 
 GRID = SoilGrid(nx=48, ny=48, cell=0.05, x0=-1.2, y0=-1.2)
 HOLE = (0.45, 1.15, -0.85, 0.85)
@@ -37,7 +44,7 @@ _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_flatten", grid=GRID, bucket=BUCKET, repose_angle=math.radians(35),
     base=np.where(_in_hole, -HOLE_DEPTH, 0.0),
-    soil=np.where(_in_hole, 0.0, cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS)),
+    initial_soil=np.where(_in_hole, 0.0, cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS)),
     pile_region=_xs < HOLE[0],
     limits=((-1.0, 0.8), (-0.9, 0.9), (-0.1, 0.8), (-0.1, 0.4)),
     start=(0.2, 0.0, 0.6, 0.1),
