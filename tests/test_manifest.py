@@ -61,6 +61,7 @@ def test_verify_reports_each_difference_on_one_line(root):
     assert code == 0 and "files match the manifest" in out
 
     data = root / "data/chunk-000/file-001.parquet"
+    size = data.stat().st_size
     data.write_bytes(data.read_bytes()[:100])
     info = root / "meta/info.json"
     info.write_bytes(info.read_bytes().replace(b'"fps": 10', b'"fps": 11'))
@@ -72,8 +73,7 @@ def test_verify_reports_each_difference_on_one_line(root):
     code, out, err = run("dataset", "verify", root)
     assert code == 2
     assert out.splitlines() == [
-        "truncated: data/chunk-000/file-001.parquet (100 of "
-        f"{manifest.load(root)['data/chunk-000/file-001.parquet']['size']} bytes)",
+        f"truncated: data/chunk-000/file-001.parquet (100 of {size} bytes)",
         "altered: meta/info.json (content differs from the manifest)",
         "missing: meta/stats.json",
         "unlisted: data/chunk-000/file-007.parquet",
@@ -95,8 +95,8 @@ def test_uncovered_artifacts_are_notes_and_checkpoints_are_recorded(root):
         ds.record_artifacts(root / "dipa/policies/iter-001")
     assert verify(root).problems == []
     (policy / "system.json").write_text('{"changed": true}')
-    assert verify(root).problems == ["altered: dipa/policies/iter-001/seed-0/system.json (content differs "
-                                     "from the manifest)"]
+    assert verify(root).problems == [
+        "altered: dipa/policies/iter-001/seed-0/system.json (content differs from the manifest)"]
     (policy / "system.json").unlink()
     with DipaDataset.open(root, write=True) as ds:
         ds.record_artifacts(root / "dipa/policies/iter-001")

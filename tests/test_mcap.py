@@ -75,7 +75,7 @@ def assert_same_episodes(got, want):
 
 
 def test_export_import_round_trip_gives_the_same_values(tmp_path, source, exported):
-    code, out, err = run("import-mcap", exported, "--dataset", tmp_path / "copy", "--iter", 1)
+    code, _, err = run("import-mcap", exported, "--dataset", tmp_path / "copy", "--iter", 1)
     assert code == 0, err
     copy = DipaDataset.open(tmp_path / "copy")
     assert_same_episodes(copy.episodes(), DipaDataset.open(source).episodes())
@@ -84,7 +84,7 @@ def test_export_import_round_trip_gives_the_same_values(tmp_path, source, export
 
     # with a mapping file, into the source dataset itself: the episodes come again
     mapping = write_mapping(tmp_path, EXPORT_MAPPING)
-    code, out, err = run("import-mcap", exported, "--dataset", source, "--iter", 1, "--map", mapping)
+    code, _, err = run("import-mcap", exported, "--dataset", source, "--iter", 1, "--map", mapping)
     assert code == 0, err
     ds = DipaDataset.open(source)
     assert_same_episodes(ds.episodes()[4:], ds.episodes()[:4])
@@ -96,13 +96,14 @@ def test_exported_file_is_plain_mcap_with_json_schemas(exported, source):
     with open(exported, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        schemas = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
+        validators = {c.topic: jsonschema.Draft202012Validator(json.loads(summary.schemas[c.schema_id].data))
+                      for c in summary.channels.values()}
         assert all(summary.schemas[c.schema_id].encoding == "jsonschema" and c.message_encoding == "json"
                    for c in summary.channels.values())
         counts, times = {}, []
         for _, channel, message in reader.iter_messages(log_time_order=True):
             body = json.loads(message.data)
-            jsonschema.validate(body, schemas[channel.topic])
+            validators[channel.topic].validate(body)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == "/dipa/state" and body["episode_index"] == 1:
                 times.append(message.log_time)

@@ -73,7 +73,7 @@ def test_merge_renumbers_and_keeps_provenance_and_sigma(tmp_path, spec):
 def test_a_different_configuration_is_refused_and_nothing_written(tmp_path, spec, difference, message):
     a = make_dataset(tmp_path / "a", spec, [0])
     b = make_dataset(tmp_path / "b", difference(spec), [1])
-    code, out, err = run("dataset", "merge", a, b, "--out", tmp_path / "c")
+    code, _, err = run("dataset", "merge", a, b, "--out", tmp_path / "c")
     assert code == 2 and message in err and err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]
 

@@ -11,7 +11,7 @@ DIR = click.Path(path_type=Path)
 
 @click.group()
 def dataset():
-    """Inspect and check dipa datasets."""
+    """Inspect, check, verify and merge dipa datasets."""
 
 
 @dataset.command(name="info")

@@ -49,7 +49,8 @@ def export_mcap_cmd(dataset: Path, out: Path, episodes: str | None):
 
 @click.command(name="import-mcap")
 @click.argument("recording", type=PATH)
-@click.option("--dataset", type=PATH, required=True, help="Dataset folder; created if the mapping names a task.")
+@click.option("--dataset", type=PATH, required=True,
+              help="Dataset folder; created when missing, from the mapping's task or a dipa export's metadata.")
 @click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k the recording belongs to.")
 @click.option("--map", "mapping", type=PATH,
               help="Mapping file (JSON: topics and fields of state, action, mode, ...; see docs/sharing.md) "

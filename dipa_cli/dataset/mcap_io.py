@@ -39,7 +39,6 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from dipa_cli.dataset import layout
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import new_folder, tmp_name
@@ -75,48 +74,62 @@ def _vector(names: list[str], what: str) -> dict:
                        "description": f"{what}: {', '.join(names)}"}}
 
 
+def _register_channels(writer, ds: DipaDataset) -> dict[str, int]:
+    channels = {}
+    for topic, title, value in (
+            (STATE_TOPIC, "dipa.State", _vector(ds.state_names, "observation.state")),
+            (ACTION_TOPIC, "dipa.Action", _vector(ds.action_names, "the operator's clean action")),
+            (DISTURBANCE_TOPIC, "dipa.Disturbance", _vector(ds.action_names, "ε added on manual steps")),
+            (MODE_TOPIC, "dipa.Mode", {"mode": {"type": "integer"}, "name": {"type": "string"},
+                                       "manual": {"type": "boolean"}}),
+            (ITERATION_TOPIC, "dipa.Iteration", {"iteration": {"type": "integer"}}),
+            (SUCCESS_TOPIC, "dipa.Success", {"success": {"type": "boolean"}})):
+        schema = writer.register_schema(name=title, encoding="jsonschema", data=_schema(title, value))
+        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
+    return channels
+
+
+def _write_metadata(writer, ds: DipaDataset, exported: list[dict]) -> None:
+    as_json = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731
+    writer.add_metadata("dipa.task", {
+        "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
+        "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
+        "action_names": as_json(ds.action_names), "fps": str(ds.fps)})
+    writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})
+    writer.add_metadata("dipa.episodes", {"json": as_json(exported)})
+
+
 def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | None = None) -> int:
     """Write episodes of the dataset at ``root`` (default: all) to the MCAP file ``out``
     (replaced atomically); returns the number of episodes written."""
+    from importlib.metadata import version
+
     from mcap.writer import CompressionType, Writer
 
-    import dipa_cli
-
     ds = DipaDataset.open(root)
-    wanted = None if episodes is None else sorted(set(int(e) for e in episodes))
-    if wanted is not None:
-        missing = [e for e in wanted if not 0 <= e < ds.num_episodes]
-        if missing:
-            raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {missing[0]}")
+    wanted = set(range(ds.num_episodes)) if episodes is None else {int(e) for e in episodes}
+    missing = sorted(e for e in wanted if not 0 <= e < ds.num_episodes)
+    if missing:
+        raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {missing[0]}")
     modes = {m["id"]: m for m in ds.modes}
     entries = {e["episode_index"]: e for e in ds.episodes_meta}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(out)
-    count = 0
+    exported = []
     try:
         with open(tmp, "wb") as f:
             writer = Writer(f, compression=CompressionType.ZSTD)
-            writer.start(profile="", library=f"dipa {getattr(dipa_cli, '__version__', '')}".strip())
-            channels = {}
-            for topic, title, value in (
-                    (STATE_TOPIC, "dipa.State", _vector(ds.state_names, "observation.state")),
-                    (ACTION_TOPIC, "dipa.Action", _vector(ds.action_names, "the operator's clean action")),
-                    (DISTURBANCE_TOPIC, "dipa.Disturbance", _vector(ds.action_names, "ε added on manual steps")),
-                    (MODE_TOPIC, "dipa.Mode", {"mode": {"type": "integer"}, "name": {"type": "string"},
-                                               "manual": {"type": "boolean"}}),
-                    (ITERATION_TOPIC, "dipa.Iteration", {"iteration": {"type": "integer"}}),
-                    (SUCCESS_TOPIC, "dipa.Success", {"success": {"type": "boolean"}})):
-                schema = writer.register_schema(name=title, encoding="jsonschema", data=_schema(title, value))
-                channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
+            writer.start(profile="", library=f"dipa {version('dipa')}")
+            channels = _register_channels(writer, ds)
 
             def put(topic: str, time_ns: int, message: dict) -> None:
                 writer.add_message(channel_id=channels[topic], log_time=time_ns, publish_time=time_ns,
                                    data=json.dumps(message).encode())
 
-            start, exported = 0, []
+            start = 0
             for ep in ds.iter_episodes():
-                if wanted is not None and ep.index not in wanted:
+                if ep.index not in wanted:
                     continue
                 times = (start + frame_time_ns(np.arange(len(ep)), ds.fps)).tolist()
                 state, action, eps = ep.state.tolist(), ep.action.tolist(), ep.disturbance.tolist()
@@ -132,21 +145,14 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
                 if ep.success:
                     put(SUCCESS_TOPIC, times[-1], {"episode_index": ep.index, "frame_index": len(ep) - 1,
                                                    "success": True})
-                exported.append(entries.get(ep.index))
+                exported.append(entries[ep.index])
                 start = times[-1] + EPISODE_GAP_NS
-                count += 1
-            as_json = lambda v: json.dumps(v, sort_keys=True)  # noqa: E731
-            writer.add_metadata("dipa.task", {
-                "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
-                "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
-                "action_names": as_json(ds.action_names), "fps": str(ds.fps)})
-            writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})
-            writer.add_metadata("dipa.episodes", {"json": as_json(exported)})
+            _write_metadata(writer, ds, exported)
             writer.finish()
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    return count
+    return len(exported)
 
 
 # Mapping ---------------------------------------------------------------------------------
@@ -247,7 +253,8 @@ def load_mapping(path: str | Path) -> Mapping:
         raise RecordingError(f"{where}: unknown encoding {raw['encoding']!r}; dipa reads {', '.join(ENCODINGS)}")
     task = raw.get("task")
     if task is not None and (not isinstance(task, dict) or not isinstance(task.get("name"), str)
-                             or not isinstance(task.get("config", {}), dict) or set(task) - {"name", "config", "method"}):
+                             or not isinstance(task.get("config", {}), dict)
+                             or set(task) - {"name", "config", "method"}):
         raise RecordingError(f"{where}: task must be {{\"name\": str, \"config\": {{...}}, \"method\": str}}")
     operator = raw.get("operator", {})
     if not isinstance(operator, dict) or operator.get("kind", "human") not in OPERATOR_KINDS \
@@ -391,18 +398,15 @@ def _extract(name: str, stream: Stream, messages: list[tuple[int, Any]]) -> _Sam
     return _Samples(times, values)
 
 
-def _sample(samples: _Samples, grid: np.ndarray, interpolation: str, before=0.0) -> np.ndarray:
-    """Values at ``grid`` (int64 ns): zero-order hold or linear, holding the ends; ``before``
-    where the grid precedes every sample."""
+def _sample(samples: _Samples, grid: np.ndarray, interpolation: str) -> np.ndarray:
+    """Values at ``grid`` (int64 ns): zero-order hold or linear, holding the last value; zero
+    where the grid precedes every sample (an optional stream that starts late)."""
     index = np.searchsorted(samples.times, grid, side="right") - 1
     if interpolation == "hold" or len(samples.times) < 2:
         held = samples.values[np.clip(index, 0, None)]
-        if samples.values.ndim > 1:
-            held[index < 0] = before
-        else:
-            held = np.where(index < 0, before, held)
+        held[index < 0] = 0
         return held
-    origin = grid[0]
+    origin = grid[0]  # relative times: epoch nanoseconds do not fit a float64 exactly
     x, xp = (grid - origin).astype(np.float64), (samples.times - origin).astype(np.float64)
     return np.stack([np.interp(x, xp, samples.values[:, d]) for d in range(samples.values.shape[1])], axis=1)
 
@@ -490,9 +494,9 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
     if iteration < 1:
         raise RecordingError(f"--iter must be ≥ 1, got {iteration}")
     messages, metadata = _read(recording, mapping or dipa_export_mapping())
-    exists = (root / layout.INFO).exists()
+    exists = root.is_dir() and any(root.iterdir())
     if exists:
-        ds = DipaDataset.open(root)
+        ds = DipaDataset.open(root)  # refuses a folder that is not a dataset
         if spec is not None and (ds.task_name, ds.task_config, ds.method) != (
                 spec.task_name, json.loads(json.dumps(spec.task_config)), spec.method):
             raise RecordingError(f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)} "

@@ -28,10 +28,12 @@ def _describe(value) -> str:
     return json.dumps(value, sort_keys=True)
 
 
+def _without_bookkeeping(entry: dict) -> dict:
+    return {**entry, "provenance": {k: v for k, v in entry["provenance"].items() if k not in _SIGMA_BOOKKEEPING}}
+
+
 def _same_sigma(a: dict, b: dict) -> bool:
-    strip = lambda e: {**e, "provenance": {k: v for k, v in e["provenance"].items()  # noqa: E731
-                                             if k not in _SIGMA_BOOKKEEPING}}
-    return strip(a) == strip(b)
+    return _without_bookkeeping(a) == _without_bookkeeping(b)
 
 
 def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:

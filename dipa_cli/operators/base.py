@@ -45,5 +45,10 @@ class Operator(abc.ABC):
         """The operator's clean action in a manual ``mode`` (float32, shape (A,))."""
 
     def done(self) -> bool:
-        """True when the operator wants to end the episode early (a person pressing quit)."""
+        """True when the operator wants to end the current episode now (checked after every step)."""
+        return False
+
+    def stopped(self) -> bool:
+        """True when the operator wants no more episodes (a person closing the window, a replay
+        out of recordings); checked after each episode."""
         return False

@@ -1,4 +1,4 @@
-"""A person as the operator: keys for motion, one key for "next mode", one to stop.
+"""A person as the operator: keys for motion, one key for "next mode", one to end the episode.
 
     dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
     dipa collect --task reach --iter 1 --operator human --operator-option events=presses.json
@@ -25,7 +25,10 @@ axis, presses between two control steps add up, and the sum is clipped to the ac
 | PAGE_UP / PAGE_DOWN   | +z / −z                      |
 | INSERT / DELETE       | +theta / −theta (open/close) |
 | ENTER                 | next mode of the cycle       |
-| END (or close window) | end the episode and the collection |
+| END                   | end the episode (the next one starts) |
+
+Closing the window ends the episode and the collection (as Ctrl-C in the terminal does);
+every finished episode is kept.
 """
 
 from __future__ import annotations
@@ -107,11 +110,11 @@ def _read_json(path: str | Path, what: str):
 class InputSource(abc.ABC):
     """Where a person's key presses come from."""
 
-    def open(self, env, status: str) -> None:
-        """Called before the first episode with the env and the status text to show."""
+    def open(self, env, status: tuple[str, str]) -> None:
+        """Called before the first episode with the env and the status to show (labels, values)."""
 
     @abc.abstractmethod
-    def poll(self, episode: int, step: int, status: str) -> list[str]:
+    def poll(self, episode: int, step: int, status: tuple[str, str]) -> list[str]:
         """Key names pressed since the previous control step of this episode."""
 
     @property
@@ -143,7 +146,7 @@ class ScriptedEvents(InputSource):
             for t in range(step, step + repeat):
                 self._presses.setdefault((episode, t), []).append(key)
 
-    def poll(self, episode: int, step: int, status: str) -> list[str]:
+    def poll(self, episode: int, step: int, status: tuple[str, str]) -> list[str]:
         return self._presses.get((episode, step), [])
 
 
@@ -162,7 +165,7 @@ class ViewerKeyboard(InputSource):
         if keycode in GLFW_KEYS:
             self._presses.put(GLFW_KEYS[keycode])
 
-    def open(self, env, status: str) -> None:
+    def open(self, env, status: tuple[str, str]) -> None:
         import mujoco
         import mujoco.viewer
 
@@ -175,12 +178,11 @@ class ViewerKeyboard(InputSource):
         self._status_grid = mujoco.mjtGridPos.mjGRID_TOPLEFT
         self._show(status)
 
-    def _show(self, status: str) -> None:
-        left, _, right = status.partition("\t")
-        self._viewer.set_texts((None, self._status_grid, left, right))
+    def _show(self, status: tuple[str, str]) -> None:
+        self._viewer.set_texts((None, self._status_grid, *status))
         self._viewer.sync()
 
-    def poll(self, episode: int, step: int, status: str) -> list[str]:
+    def poll(self, episode: int, step: int, status: tuple[str, str]) -> list[str]:
         self._show(status)
         now = time.monotonic()
         if step == 0 or now > self._next_tick + self.period:  # a slow step does not make the next ones rush
@@ -214,7 +216,8 @@ class HumanOperator(Operator):
 
     ``events``: a JSON file (or list) of scripted presses instead of the viewer;
     ``keys``: a key map file; ``step``: action units per press for the default key map;
-    ``operator_id``: who demonstrates (default: the login name).
+    ``operator_id``: who demonstrates (default: the login name). ``attach``, which the
+    collection calls before the first episode, opens the window.
     """
 
     kind = "human"
@@ -229,7 +232,7 @@ class HumanOperator(Operator):
         self._episode = -1
         self._step = 0
         self._command = np.zeros(len(task.action_names), np.float32)
-        self._stop = False
+        self._end_episode = False
 
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         self._low, self._high = env.action_space.low, env.action_space.high
@@ -244,15 +247,18 @@ class HumanOperator(Operator):
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
         self._episode += 1
         self._step = 0
+        self._end_episode = False
 
-    def _status(self, mode: int) -> str:
+    def _status(self, mode: int) -> tuple[str, str]:
+        """What the window shows: a column of labels and one of values."""
         m = self.task.modes[mode]
         role = "manual: you drive" if m.manual else "automatic: watch"
         sigma = "-" if self._sigma_std is None else ", ".join(f"{v:.3g}" for v in self._sigma_std)
         labels = "mode\nrole\niteration\ndisturbance σ\nepisode / step\nkeys"
         values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n"
-                  f"{self._episode} / {self._step}\narrows, PgUp/PgDn, Ins/Del move; Enter next mode; End stop")
-        return f"{labels}\t{values}"
+                  f"{self._episode} / {self._step}\narrows, PgUp/PgDn, Ins/Del move; Enter: next mode; "
+                  f"End: end episode")
+        return labels, values
 
     def next_mode(self, state: np.ndarray, mode: int) -> int:
         presses = self.source.poll(self._episode, self._step, self._status(mode))
@@ -261,11 +267,14 @@ class HumanOperator(Operator):
                             np.zeros(len(self.task.action_names), np.float32))
         if self._low is not None:
             self._command = np.clip(self._command, self._low, self._high)
-        self._stop |= END in presses or self.source.closed
+        self._end_episode |= END in presses
         return self.task.next_mode(mode) if NEXT_MODE in presses else mode
 
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
         return self._command.astype(np.float32)
 
     def done(self) -> bool:
-        return self._stop
+        return self._end_episode or self.source.closed
+
+    def stopped(self) -> bool:
+        return self.source.closed

@@ -7,7 +7,7 @@ The j-th episode of a collection replays episode ``episode + j`` of ``dataset``,
 whatever the state; the collection adds Σ_k's disturbance as usual. With the same env seed
 (same ``--seed``, iteration and episode number as the recording) an undisturbed replay
 reproduces the recording exactly. When the recording ends before the env does (another seed,
-a disturbance), the episode ends there, and so does the collection (``done()``).
+a disturbance), the episode ends there; the collection stops when no recorded episode is left.
 """
 
 from __future__ import annotations
@@ -37,13 +37,11 @@ class ReplayOperator(Operator):
         if int(episode) not in self._recorded:
             raise OperatorConfigError(f"replay: {dataset} has episodes 0..{ds.num_episodes - 1}, not {episode}")
         super().__init__(task, operator_id=operator_id or f"replay:{Path(dataset).name}")
-        self._next, self._dataset = int(episode), dataset
+        self._next = int(episode)
         self._episode = None
         self._t = 0
 
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
-        if self._next not in self._recorded:
-            raise OperatorConfigError(f"replay: {self._dataset} has no episode {self._next} to replay")
         self._episode, self._t = self._recorded[self._next], 0
         self._next += 1
 
@@ -55,4 +53,7 @@ class ReplayOperator(Operator):
         return self._episode.action[self._t - 1].copy()
 
     def done(self) -> bool:
-        return self._episode is not None and self._t >= len(self._episode)
+        return self._t >= len(self._episode)
+
+    def stopped(self) -> bool:
+        return self._next not in self._recorded

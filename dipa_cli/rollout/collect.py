@@ -145,7 +145,7 @@ def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = 
                     last_commit = time.perf_counter()
                 if progress:
                     progress(ep)
-                if operator.done():
+                if operator.stopped():
                     break
         finally:
             if pending:

@@ -1,0 +1,183 @@
+"""The human operator without a screen: scripted key presses → command → disturbance → step →
+record; the viewer path with a stand-in for MuJoCo's window; the replay operator."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.operators import OperatorConfigError, load_operator
+from dipa_cli.operators.human import default_key_map
+from dipa_cli.rollout.collect import CollectConfig, collect
+from dipa_cli.rollout.seeding import episode_seed
+from dipa_cli.tasks.registry import load_task
+
+
+def run(*args):
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def initial_state(iteration, episode, seed=0):
+    env = load_task("reach").make_env()
+    state, _ = env.reset(seed=episode_seed(seed, "collect", iteration, episode)[0])
+    env.close()
+    return state
+
+
+def presses_to_button(state, episode=0):
+    """What a person watching the scene presses: 1 cm per press, two presses per step, towards
+    the button; then ENTER for the automatic press. Returns (events, step of ENTER)."""
+    events, steps = [], 0
+    for axis, (plus, minus) in ((0, ("RIGHT", "LEFT")), (1, ("UP", "DOWN"))):
+        offset = state[3 + axis] - state[axis]
+        n = int(round(abs(offset)))
+        key = plus if offset > 0 else minus
+        events += [{"episode": episode, "step": 0, "key": key, "repeat": (n + 1) // 2},
+                   {"episode": episode, "step": 0, "key": key, "repeat": n // 2}]
+        steps = max(steps, (n + 1) // 2)
+    return events + [{"episode": episode, "step": steps, "key": "ENTER"}], steps
+
+
+def commands(events, steps):
+    """The command of each step: the sum of that step's presses, 1 cm each."""
+    unit = {"RIGHT": (0, 1), "LEFT": (0, -1), "UP": (1, 1), "DOWN": (1, -1)}
+    out = np.zeros((steps, 3), np.float32)
+    for e in events:
+        if e["key"] in unit:
+            axis, sign = unit[e["key"]]
+            out[e["step"]:e["step"] + e.get("repeat", 1), axis] += sign
+    return out
+
+
+def test_scripted_presses_are_recorded_as_a_human_demonstration(tmp_path):
+    events, enter = presses_to_button(initial_state(1, 0))
+    (tmp_path / "events.json").write_text(json.dumps(events))
+    root = tmp_path / "ds"
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", root,
+                         "--operator", "human", "--operator-option", f"events={tmp_path / 'events.json'}",
+                         "--operator-option", "operator_id=alice")
+    assert code == 0, err
+    ds = DipaDataset.open(root)
+    ep, entry = ds.episodes()[0], ds.episodes_meta[0]
+    assert entry["operator"] == {"kind": "human", "id": "alice"} and entry["success"]
+    # the burden figures: manual steps, mode switches, episode time
+    assert entry["manual_steps"] == enter and entry["mode_switches"] == 1 and entry["duration_s"] > 0
+    assert ep.mode.tolist() == [0] * enter + [1] * (len(ep) - enter)
+    assert np.array_equal(ep.action[:enter], commands(events, enter))
+    assert not ep.disturbance.any()  # Σ_1 = 0
+
+
+def test_disturbance_is_added_to_the_persons_command_on_manual_steps_only(tmp_path):
+    root = tmp_path / "ds"
+    first, _ = presses_to_button(initial_state(1, 0))
+    second, enter = presses_to_button(initial_state(2, 0))
+    (tmp_path / "1.json").write_text(json.dumps(first))
+    (tmp_path / "2.json").write_text(json.dumps(second))
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=1, operator="human",
+                          operator_options={"events": str(tmp_path / "1.json")}))
+    with DipaDataset.open(root, write=True) as ds:
+        ds.set_sigma(2, [0.01, 0.01, 0.01], full_covariance=False, provenance={"source": "manual"})
+    collect(CollectConfig(task="reach", iteration=2, dataset=root, episodes=1, operator="human",
+                          operator_options={"events": str(tmp_path / "2.json"), "operator_id": "bob"}))
+    ep = DipaDataset.open(root).episodes([2])[0]
+    manual = ep.mode == 0
+    assert np.all(np.abs(ep.disturbance[manual]).sum(axis=1) > 0)
+    assert not ep.disturbance[~manual].any()
+    # the label is the person's clean command: whole presses of 1 cm
+    assert np.array_equal(ep.action[manual], np.round(ep.action[manual]))
+    # what moved the fingertip was command + ε
+    moved = np.diff(ep.state[: enter + 1, :2], axis=0)
+    assert np.allclose(moved, ep.executed_action[:enter, :2], atol=0.05)
+
+
+def test_end_key_ends_the_episode_and_auto_modes_ignore_motion(tmp_path):
+    events = [{"step": 0, "key": "RIGHT"}, {"step": 1, "key": "ENTER"}, {"step": 1, "key": "ENTER"},
+              {"step": 1, "key": "RIGHT"}, {"step": 2, "key": "END"}, {"episode": 1, "step": 0, "key": "END"}]
+    summary = collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=3,
+                                    operator="human", operator_options={"events": events}))
+    assert summary.episodes == 3
+    ep, second, third = DipaDataset.open(tmp_path / "ds").episodes()
+    assert (len(ep), len(second), len(third)) == (3, 1, 40)  # the third: no presses, to the step limit
+    assert ep.mode.tolist() == [0, 1, 1]  # two ENTERs in one step advance one mode
+    assert ep.action[0].tolist() == [1.0, 0.0, 0.0]
+    assert ep.action[1].tolist() == [0.0, 0.0, -2.0]  # the automation drives; RIGHT is ignored
+
+
+def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monkeypatch):
+    """MuJoCo's passive viewer replaced by a stand-in that presses keys as a person would."""
+    import mujoco.viewer
+
+    shown = []
+    # a person's keys during each sync of the window (the first when it opens); then the
+    # person closes the window
+    keys = [[], [262, 262], [257], [], []]  # RIGHT RIGHT, ENTER
+
+    def launch_passive(model, data, *, key_callback):
+        assert model.nq == 3  # the reach scene
+        return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
+                               sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None)
+
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
+    root = tmp_path / "ds"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=2, operator="human"))
+    ep = DipaDataset.open(root).episodes()[0]
+    assert DipaDataset.open(root).num_episodes == 1  # closing the window ended the collection
+    assert ep.action[0].tolist() == [2.0, 0.0, 0.0] and ep.mode.tolist() == [0, 1, 1, 1]
+    assert 0.25 < DipaDataset.open(root).episodes_meta[0]["duration_s"] < 1.0  # 10 Hz
+    assert shown[0].startswith("0 reach\nmanual: you drive\n1\n0, 0, 0\n")
+    assert any(text.startswith("1 press\nautomatic: watch") for text in shown)
+
+
+def test_bad_operator_options_are_one_line_and_create_nothing(tmp_path):
+    (tmp_path / "events.json").write_text(json.dumps([{"step": 0, "key": "SPACE"}]))
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
+                       "human", "--operator-option", f"events={tmp_path / 'events.json'}")
+    assert code == 2 and "unknown key 'SPACE'" in err and err.count("\n") == 1
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
+                       "human", "--operator-option", "speed=3")
+    assert code == 2 and "operator 'human'" in err and "speed" in err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_key_maps():
+    keys = default_key_map(load_task("pick_place", n_objects=1), step=0.5)
+    assert keys["INSERT"].tolist() == [0, 0, 0, 0.5] and keys["PAGE_DOWN"].tolist() == [0, 0, -0.5, 0]
+    odd = SimpleNamespace(name="odd", action_names=("torque.0",))
+    with pytest.raises(OperatorConfigError, match="no default key for action 'torque.0'"):
+        default_key_map(odd, step=1.0)
+
+
+def test_key_map_file(tmp_path):
+    task = load_task("reach")
+    (tmp_path / "keys.json").write_text(json.dumps({"UP": {"delta.z": 0.5}}))
+    operator = load_operator("human", task, keys=str(tmp_path / "keys.json"), events=[{"step": 0, "key": "UP"}])
+    operator.reset(np.zeros(5), rng=np.random.default_rng())
+    assert operator.next_mode(np.zeros(5), 0) == 0
+    assert operator.act(np.zeros(5), 0).tolist() == [0.0, 0.0, 0.5]
+    (tmp_path / "keys.json").write_text(json.dumps({"UP": {"delta.w": 1}}))
+    with pytest.raises(OperatorConfigError, match="not actions of reach"):
+        load_operator("human", task, keys=str(tmp_path / "keys.json"), events=[])
+
+
+def test_replay_reproduces_a_recorded_episode(tmp_path):
+    source = tmp_path / "source"
+    collect(CollectConfig(task="reach", iteration=1, dataset=source, episodes=3))
+    copy = tmp_path / "copy"
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--episodes", 3, "--dataset", copy,
+                       "--operator", "replay", "--operator-option", f"dataset={source}")
+    assert code == 0, err
+    original, replayed = DipaDataset.open(source).episodes(), DipaDataset.open(copy).episodes()
+    assert len(replayed) == 3
+    for a, b in zip(original, replayed):
+        assert np.array_equal(a.state, b.state) and np.array_equal(a.action, b.action)
+        assert np.array_equal(a.mode, b.mode)
+    assert DipaDataset.open(copy).episodes_meta[0]["operator"] == {"kind": "replay", "id": "replay:source"}
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "x",
+                       "--operator", "replay", "--operator-option", f"dataset={source}", "--operator-option",
+                       "episode=5")
+    assert code == 2 and "has episodes 0..2, not 5" in err
