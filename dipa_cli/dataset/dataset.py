@@ -90,6 +90,9 @@ class DipaDataset:
         self.meta = meta
         self._lock = lock
         self._written: list[tuple[int, pa.Table, pa.Table]] = []  # (file number, data, episodes) this session
+        # the writer holds the lock, so nobody else changes these between its appends
+        self._next_number: int | None = None
+        self._stats: dict | None = None
 
     # -- construction -----------------------------------------------------------------
 
@@ -255,7 +258,9 @@ class DipaDataset:
         for ep in episodes:
             self._check_episode(ep)
         first_episode, first_frame = self.num_episodes, self.num_frames
-        number = self._next_file_number()
+        if self._next_number is None:
+            self._next_number = self._scan_next_file_number()
+        number = self._next_number
         chunk, file = layout.chunk_and_file(number)
         tables, rows, entries, ep_stats = [], [], [], []
         frame = first_frame
@@ -273,8 +278,9 @@ class DipaDataset:
         info = dict(self.info, total_episodes=first_episode + len(episodes), total_frames=frame,
                     splits={"train": f"0:{first_episode + len(episodes)}"})
         meta = dict(self.meta, episodes=self.meta["episodes"] + entries)
-        old = self._load_stats()
-        new_stats = stats.aggregate(([old] if old else []) + ep_stats)
+        if self._stats is None:
+            self._stats = self._load_stats()
+        new_stats = stats.aggregate(([self._stats] if self._stats else []) + ep_stats)
 
         data_table, episodes_table = pa.concat_tables(tables), _episodes_table(rows)
         tx = Transaction(self.root)
@@ -289,6 +295,7 @@ class DipaDataset:
             raise
         tx.commit()
         self.info, self.meta = info, meta
+        self._next_number, self._stats = number + 1, new_stats
         self._written.append((number, data_table, episodes_table))
         return list(range(first_episode, first_episode + len(episodes)))
 
@@ -439,7 +446,7 @@ class DipaDataset:
             self._task_str = pq.read_table(self.root / layout.TASKS, columns=["task"]).column("task")[0].as_py()
         return self._task_str
 
-    def _next_file_number(self) -> int:
+    def _scan_next_file_number(self) -> int:
         numbers = [layout.file_number(int(p.parent.name.split("-")[1]), int(p.stem.split("-")[1]))
                    for folder in (layout.DATA_DIR, layout.EPISODES_DIR)
                    for p in layout.parquet_files(self.root, folder)]
