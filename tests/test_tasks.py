@@ -170,7 +170,7 @@ def test_discovery_lists_and_loads_tasks():
 
 @pytest.mark.parametrize("name,options,message", [
     ("juggle", {}, "unknown task 'juggle'; available: .*pick_place"),
-    ("pick_place", {"n_objects": 4}, "n_objects must be 1, 2 or 3"),
+    ("pick_place", {"n_objects": 4}, "^task 'pick_place': n_objects must be 1, 2 or 3, got 4$"),
     ("pick_place", {"n_objects": 2.0}, "n_objects must be 1, 2 or 3, got 2.0"),
     ("pick_place", {"threshold": "xxl"}, "threshold must be one of xl, xm, xs"),
     ("pick_place", {"partial_automation": "yes"}, "partial_automation must be true or false"),

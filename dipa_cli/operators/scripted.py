@@ -44,8 +44,8 @@ class PickPlaceController:
     RELEASE_BOTTOM = 0.5   # box bottom height at which it is let go
     CARRY_Z = 6.0
     # Start lowering once the misalignment (max of |dx|, |dy|) is within the switch tolerance,
-    # abandon (rise again) only at twice that: without the band, the grasp succeeds in 9 of 20
-    # episodes at σ = 2 cm per step instead of 15 (N = 2).
+    # abandon (rise again) only at twice that: without the band, 9 of 20 episodes succeed at
+    # σ = 2 cm per step instead of 17 (N = 2).
     REACH_LOWER, REACH_ABANDON = 1.0, 2.0
     PLACE_LOWER, PLACE_ABANDON = 1.5, 3.0
     ARRIVED_X = 2.5        # half a mode-0 step: the gripper is over the object's X

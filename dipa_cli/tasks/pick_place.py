@@ -44,7 +44,9 @@ FINGER_TRAVEL = 3.0
 """cm each finger moves per radian of θ."""
 FINGER_CLOSED_HALF_GAP = 1.0
 FINGER_LENGTH = 6.0
-ACTION_LIMIT = np.array([5.0, 5.0, 5.0, 1.0], np.float32)
+ACTION_LIMIT = np.array([10.0, 10.0, 10.0, 2.0], np.float32)
+"""Twice the automatic actions, so that a disturbed action on the automatic segments (DART, BC)
+is executed as recorded instead of clipped on one side; a θ target beyond [0, 1] saturates."""
 
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
 MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
@@ -275,7 +277,7 @@ class PickPlaceEnv(gymnasium.Env):
     settles (30 ms). Units: 1 position unit = 1 cm; θ in rad, each finger moving 3 cm per rad.
 
     ## Action Space
-    ``Box(-limit, limit, (4,), float32)``, limit = (5, 5, 5, 1); actions are clipped to it.
+    ``Box(-limit, limit, (4,), float32)``, limit = (10, 10, 10, 2); actions are clipped to it.
 
     | Num | Action        | Unit | New target                                 |
     |-----|---------------|------|--------------------------------------------|

@@ -27,7 +27,7 @@ PRESS_TOLERANCE = 0.1
 FINGER_START = (0.0, 0.0, 5.0)
 FINGER_LIMITS = ((-10.0, 25.0), (-15.0, 15.0), (0.5, 15.0))
 FINGER_RADIUS = 1.0
-ACTION_LIMIT = np.array([3.0, 3.0, 3.0], np.float32)
+ACTION_LIMIT = np.array([6.0, 6.0, 6.0], np.float32)
 PRESS = np.array([0.0, 0.0, -2.0], np.float32)
 
 TIMESTEP = 0.005
@@ -153,7 +153,7 @@ class ReachEnv(gymnasium.Env):
     0.1 s. Units: 1 position unit = 1 cm.
 
     ## Action Space
-    ``Box(-3, 3, (3,), float32)``: `delta.x`, `delta.y`, `delta.z` in cm; the new targets are
+    ``Box(-6, 6, (3,), float32)``: `delta.x`, `delta.y`, `delta.z` in cm; the new targets are
     the fingertip's position now plus Δ, clipped to x ∈ [−10, 25], y ∈ [−15, 15], z ∈ [0.5, 15].
 
     ## Observation Space

@@ -32,7 +32,10 @@ def load_task(name: str, **options: Any) -> Task:
     except TypeError as err:
         accepted = ", ".join(inspect.signature(task_class).parameters)
         raise TaskConfigError(f"task {name!r}: {err}; its options are {accepted}") from None
-    return task_class(**options)
+    try:
+        return task_class(**options)
+    except TaskConfigError as err:
+        raise TaskConfigError(f"task {name!r}: {err}") from None
 
 
 def task_from_config(name: str, config: Mapping[str, Any]) -> Task:
