@@ -44,7 +44,9 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
 
     ``seed`` seeds the env's reset; ``rng`` drives the operator's and the disturbance's
     randomness. Runs until the env reports success (``terminated``), ``truncated``, the
-    operator quits, or ``task.max_steps``.
+    operator quits, or ``task.max_steps``. A disturbed action beyond the env's action bounds
+    is clipped, and ε is recorded as what was executed minus the clean action, so that
+    ``action + disturbance`` is exactly what ran.
     """
     n, a_dim = task.max_steps, len(task.action_names)
     states = np.empty((n, len(task.state_names)), np.float32)
@@ -52,6 +54,7 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
     eps = np.zeros((n, a_dim), np.float32)
     modes = np.empty(n, np.int64)
     manual = [m.manual for m in task.modes]
+    low, high = env.action_space.low, env.action_space.high
 
     state, _ = env.reset(seed=seed)
     operator.reset(state, rng=rng)
@@ -64,7 +67,7 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
         if manual[mode]:
             clean = operator.act(state, mode)
             if not disturbance.is_zero:
-                eps[t] = disturbance.sample(rng)
+                eps[t] = np.clip(clean + disturbance.sample(rng), low, high) - clean
         else:
             clean = task.auto_action(mode, state)
         states[t], actions[t], modes[t] = state, clean, mode

@@ -127,14 +127,14 @@ def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: b
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     """One training seed's test episodes (runs in a worker process)."""
     from dipa_cli.learning.system import LearnedSystem
-    from dipa_cli.operators.registry import load_operator
+    from dipa_cli.operators.registry import OperatorConfigError, load_operator
     from dipa_cli.tasks.registry import load_task
 
     system = LearnedSystem.load(job["system"])
     task = load_task(job["task"], **job["task_config"])
     try:
         judge = load_operator("scripted", task)
-    except Exception:  # a task without a scripted operator is evaluated without judging switches
+    except OperatorConfigError:  # a task without a scripted operator: switches are not judged
         judge = None
     env = task.make_env()
     results, rollouts = [], []
