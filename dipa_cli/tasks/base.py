@@ -118,3 +118,19 @@ class Task(abc.ABC):
 
     def mode_table(self) -> dict[str, Any]:
         return {"modes": [m.to_dict() for m in self.modes], "cycle": list(self.cycle)}
+
+
+class ConstantAutomation:
+    """For tasks whose automatic modes each apply one fixed action: the subclass sets
+    ``_auto_table`` (modes × action dims; rows of manual modes unused). Put it before ``Task``
+    in the bases."""
+
+    _auto_table: np.ndarray
+
+    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
+        if self.is_manual(mode):
+            raise ValueError(f"mode {mode} ({self.modes[mode].name}) is manual")
+        return self._auto_table[mode].copy()
+
+    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
+        return self._auto_table[np.asarray(modes, np.int64)]

@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from dipa_cli.tasks.base import Mode, Task, TaskConfigError
+from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
 
 # Scene geometry, in task units (cm) ---------------------------------------------------------
 UNIT_M = 0.01
@@ -82,7 +82,7 @@ def resting_in_blue_area(objects: np.ndarray) -> np.ndarray:
     return np.all((objects >= _RESTING_LOW) & (objects <= _RESTING_HIGH), axis=-1)
 
 
-class PickPlaceTask(Task):
+class PickPlaceTask(ConstantAutomation, Task):
     """Move N boxes from the white area to the blue area; see the module docstring for units.
 
     With partial automation the modes are 0 "move_left_open" (automatic, ΔX,ΔY,ΔZ,Δθ =
@@ -163,14 +163,6 @@ class PickPlaceTask(Task):
     @property
     def max_steps(self) -> int:
         return self._max_steps
-
-    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
-        if self.is_manual(mode):
-            raise ValueError(f"mode {mode} ({self._modes[mode].name}) is manual")
-        return self._auto_table[mode].copy()
-
-    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
-        return self._auto_table[np.asarray(modes, np.int64)]
 
     def make_env(self, render_mode: str | None = None):
         return gymnasium.make(self.env_id, threshold=self.threshold,

@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from dipa_cli.tasks.base import Mode, Task, TaskConfigError
+from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
 
 UNIT_M = 0.01
 BUTTON_RADIUS = 2.5
@@ -41,7 +41,7 @@ def pressing(x, y, z, button_x, button_y):
     return over & (z <= BUTTON_TOP + PRESS_TOLERANCE)
 
 
-class ReachTask(Task):
+class ReachTask(ConstantAutomation, Task):
     """Press a randomly placed button; see the module docstring. State: fingertip X, Y, Z (Z of
     its lowest point) and the button's X, Y, all in cm. Action: ΔX, ΔY, ΔZ in cm."""
 
@@ -98,14 +98,6 @@ class ReachTask(Task):
     @property
     def max_steps(self) -> int:
         return self._max_steps
-
-    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
-        if self.is_manual(mode):
-            raise ValueError(f"mode {mode} ({self._modes[mode].name}) is manual")
-        return self._auto_table[mode].copy()
-
-    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
-        return self._auto_table[np.asarray(modes, np.int64)]
 
     def make_env(self, render_mode: str | None = None):
         return gymnasium.make(self.env_id, render_mode=render_mode, max_episode_steps=self._max_steps)

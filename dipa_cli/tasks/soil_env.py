@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 
-from dipa_cli.tasks.base import Mode, Task, TaskConfigError
+from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
 from dipa_cli.tasks.soil import Bucket, SoilGrid, SoilModel, block_means
 
 TIMESTEP = 0.01
@@ -66,7 +66,7 @@ class SoilSite:
     """Extra visual MJCF in the world body (areas drawn on the ground)."""
 
 
-class SoilTask(Task):
+class SoilTask(ConstantAutomation, Task):
     """The common part of the soil tasks; subclasses set the class attributes.
 
     Options: ``partial_automation`` (the paper's modes, or one manual mode for DART and BC),
@@ -140,14 +140,6 @@ class SoilTask(Task):
     @property
     def max_steps(self) -> int:
         return self._max_steps
-
-    def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
-        if self.is_manual(mode):
-            raise ValueError(f"mode {mode} ({self._modes[mode].name}) is manual")
-        return self._auto_table[mode].copy()
-
-    def auto_actions(self, modes: np.ndarray, states: np.ndarray) -> np.ndarray:
-        return self._auto_table[np.asarray(modes, np.int64)]
 
     def make_env(self, render_mode: str | None = None):
         return gymnasium.make(self.env_id, height_map=self.height_map, render_mode=render_mode,
