@@ -32,6 +32,7 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
         rs = groups[(label, variant)]
         finals, free, switches, wrong, failed, failed_wrong = [], [], [], [], 0, 0
+        stuck: dict[str, int] = {}
         for r in rs:
             curve = r.success_by_iteration()
             if curve:
@@ -41,6 +42,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
                 wrong.append(last["episodes_with_wrong_switch"] / last["episodes"] * 100)
                 failed += last.get("failed_episodes", 0)
                 failed_wrong += last.get("failed_with_wrong_switch", 0)
+                for mode, n in r.failed_final_modes().items():
+                    stuck[mode] = stuck.get(mode, 0) + n
             free_curve = r.success_by_iteration("free")
             if free_curve:
                 free.append(free_curve[max(free_curve)] * 100)
@@ -52,12 +55,14 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
                      f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
                      f"{np.mean(switches):.1f}" if switches else "-", _mean_std(wrong) if wrong else "-",
                      f"{failed_wrong}/{failed}" if finals else "-",
+                     ", ".join(f"{m} {n}" for m, n in sorted(stuck.items(), key=lambda kv: -kv[1])) or "-",
                      ", ".join(masks), f"{frames:.0f}", "-" if wall is None else f"{wall:.0f}"])
     return rows
 
 
 SUMMARY_HEADER = ["method", "variant", "runs", "final success %", "free decoding %", "manual steps/ep",
                   "test mode switches", "episodes with a wrong switch %", "failures with a wrong switch",
+                  "failures ended in mode",
                   "Σ mask", "frames/run", "wall s/run"]
 
 

@@ -48,6 +48,31 @@ class RunResult:
                 if m.get("constrained_decoding", True) == (decoding == "constrained")
                 and m.get("task_config") == self.task_config]
 
+    def final_evaluation(self, decoding: str = "constrained") -> tuple[str, dict] | None:
+        """(name, metrics) of the evaluation of the last trained iteration."""
+        found = [(name, m) for name, m in self.evaluations.items() if m in self.evaluations_with(decoding)]
+        return max(found, key=lambda nm: nm[1]["iteration"]) if found else None
+
+    def failed_final_modes(self, decoding: str = "constrained") -> dict[str, int]:
+        """Mode name → number of failed test episodes of the final evaluation that ended in it
+        (where a failure got stuck)."""
+        final = self.final_evaluation(decoding)
+        if final is None:
+            return {}
+        rollouts = load_rollouts(self, final[0])
+        failed = {(r["training_seed"], r["episode"]) for r in final[1]["per_episode"] if not r["success"]}
+        if rollouts is None or not failed:
+            return {}
+        seed, episode = rollouts.column("training_seed").to_numpy(), rollouts.column("episode").to_numpy()
+        mode = rollouts.column("mode").to_numpy()
+        last = np.flatnonzero(np.r_[(seed[1:] != seed[:-1]) | (episode[1:] != episode[:-1]), True])
+        counts: dict[str, int] = {}
+        for i in last:
+            if (int(seed[i]), int(episode[i])) in failed:
+                name = self.modes[int(mode[i])]["name"]
+                counts[name] = counts.get(name, 0) + 1
+        return counts
+
     def sigma_trace(self) -> dict[int, tuple[float, float]]:
         """Iteration k → (trace Σ_k, share of it from wrong mode predictions)."""
         out = {}
