@@ -86,12 +86,26 @@ def success_vs_iteration(runs, path: Path) -> Path | None:
 
 
 def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | None:
-    """Final-iteration success per method, grouped by one task option (N or threshold)."""
+    """Final-iteration success per method, grouped by one task option (N or threshold), among
+    the runs that share every other variant option (the comparison the grid was made for)."""
+    others = defaultdict(set)
+    for r in runs:
+        if group_key in r.task_config:
+            rest = tuple((k, v) for k, v in zip(("n_objects", "threshold"), r.variant()) if k != group_key)
+            others[rest].add(r.task_config[group_key])
+    if not others:
+        return None
+    rest, values = max(others.items(), key=lambda kv: len(kv[1]))
+    if len(values) < 2:
+        return None
     table = defaultdict(lambda: defaultdict(list))
     for r in runs:
         curve = r.success_by_iteration()
-        if curve and group_key in r.task_config:
+        same = tuple((k, v) for k, v in zip(("n_objects", "threshold"), r.variant()) if k != group_key) == rest
+        if curve and same and group_key in r.task_config:
             table[r.label][r.task_config[group_key]].append(curve[max(curve)] * 100)
+    fixed = dict(rest)
+    title = f"{title} ({_variant_title((fixed.get('n_objects'), fixed.get('threshold')))})"
     groups = sorted({g for v in table.values() for g in v}, key=str)
     if len(groups) < 2:
         return None
