@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
-from dipa_cli.methods import SIGMA_MASKS, get_method
+from dipa_cli.methods import get_method
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
 EXPERIMENT_FILE = "experiment.json"
@@ -208,31 +208,30 @@ def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] 
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
     with ctx.Manager() as manager:
         queue = manager.Queue()
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            pending = {pool.submit(_worker, r, config, out / r.name, queue): r.name for r in runs}
-            while pending:
-                finished = {f for f in pending if f.done()}
-                while not queue.empty():
-                    count += 1
-                    message = queue.get()
-                    if progress:
-                        progress(message, count, total)
-                for f in finished:
-                    try:
-                        _, run_seconds = f.result()
-                    except Exception as err:  # the other runs go on; this one resumes next time
-                        failures.append(f"{pending[f]}: {err}")
-                        continue
-                    for step, s in run_seconds.items():
-                        seconds[step] += s
-                for f in finished:
-                    del pending[f]
-                time.sleep(0.1)
+
+        def drain() -> None:
+            nonlocal count
             while not queue.empty():
                 count += 1
                 message = queue.get()
                 if progress:
                     progress(message, count, total)
+
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            pending = {pool.submit(_worker, r, config, out / r.name, queue): r.name for r in runs}
+            while pending:
+                drain()
+                for f in [f for f in pending if f.done()]:
+                    name = pending.pop(f)
+                    try:
+                        _, run_seconds = f.result()
+                    except Exception as err:  # the other runs go on; this one resumes next time
+                        failures.append(f"{name}: {err}")
+                        continue
+                    for step, s in run_seconds.items():
+                        seconds[step] += s
+                time.sleep(0.1)
+            drain()
     summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(runs),
                "steps_done_before": already, "steps_total": total, "workers": workers}
     timing = out / "timing.json"
@@ -244,9 +243,5 @@ def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] 
 
 
 def parse_methods(spec: str) -> list[str]:
-    methods = [m.strip() for m in spec.split(",") if m.strip()]
-    for m in methods:
-        name, _, mask = m.partition(":")
-        if mask and mask not in SIGMA_MASKS:
-            raise DipaError(f"unknown Σ mask {mask!r} in {m!r}; choose from {', '.join(SIGMA_MASKS)}")
-    return methods
+    """``"dipa,dipa:predicted,bc"`` → the method entries (checked by ``RunConfig``)."""
+    return [m.strip() for m in spec.split(",") if m.strip()]
