@@ -19,6 +19,7 @@ import gymnasium
 import numpy as np
 
 from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
+from dipa_cli.tasks.rendering import OverviewRendering
 
 # Scene geometry, in task units (cm) ---------------------------------------------------------
 UNIT_M = 0.01
@@ -259,7 +260,7 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
 </mujoco>"""
 
 
-class PickPlaceEnv(gymnasium.Env):
+class PickPlaceEnv(OverviewRendering, gymnasium.Env):
     """## Description
     A parallel gripper on X/Y/Z slide joints moves N boxes (4 cm cubes, 50 g) from a white
     area on the left (x ∈ [−35, −15] cm) to a blue area on the right (x ∈ [20, 40] cm). Box i
@@ -382,16 +383,3 @@ class PickPlaceEnv(gymnasium.Env):
         obs = self._observation()
         success = bool(obs[-1] == self.n_objects)
         return obs, float(success), success, False, {"is_success": success}
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        if self._renderer is None:
-            self._renderer = self._mujoco.Renderer(self.model, *self._render_size)
-        self._renderer.update_scene(self.data, camera="overview")
-        return self._renderer.render()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None

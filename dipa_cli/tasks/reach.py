@@ -16,6 +16,7 @@ import gymnasium
 import numpy as np
 
 from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
+from dipa_cli.tasks.rendering import OverviewRendering
 
 UNIT_M = 0.01
 BUTTON_RADIUS = 2.5
@@ -137,7 +138,7 @@ def _scene_xml() -> str:
 </mujoco>"""
 
 
-class ReachEnv(gymnasium.Env):
+class ReachEnv(OverviewRendering, gymnasium.Env):
     """## Description
     A fingertip (a 1 cm sphere, position-controlled on X/Y/Z slide joints, no gravity) must
     press a red button of radius 2.5 cm whose top is 1 cm above the table. The button is fixed
@@ -221,16 +222,3 @@ class ReachEnv(gymnasium.Env):
         obs = self._observation()
         success = bool(pressing(*obs.tolist()))
         return obs, float(success), success, False, {"is_success": success}
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        if self._renderer is None:
-            self._renderer = self._mujoco.Renderer(self.model, *self._render_size)
-        self._renderer.update_scene(self.data, camera="overview")
-        return self._renderer.render()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
