@@ -266,8 +266,8 @@ class DipaDataset:
         frame = first_frame
         for i, ep in enumerate(episodes):
             index = first_episode + i
-            table = self._frames_table(ep, index, frame)
-            cols = {name: column_to_numpy(table.column(name), self._width(name)) for name in table.column_names}
+            cols = self._frame_columns(ep, index, frame)
+            table = self._frames_table(cols)
             ep_stats.append(stats.episode_stats(cols))
             rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1]))
             entries.append(self._sidecar_entry(ep, index) if provenance is None
@@ -399,25 +399,22 @@ class DipaDataset:
         if problems:
             raise DatasetError("episode refused, nothing written: " + "; ".join(problems))
 
-    def _width(self, name: str) -> int | None:
-        shape = self.info["features"][name]["shape"]
-        return shape[0] if self.info["features"][name]["names"] else None
-
-    def _frames_table(self, ep: Episode, episode_index: int, first_frame: int) -> pa.Table:
+    def _frame_columns(self, ep: Episode, episode_index: int, first_frame: int) -> dict[str, np.ndarray]:
+        """Every per-frame column of one episode, in ``info.json``'s feature order."""
         t = len(ep)
         frame_index = np.arange(t, dtype=np.int64)
-        return pa.table({
-            layout.STATE: _vector_column(ep.state, pa.float32()),
-            layout.ACTION: _vector_column(ep.action, pa.float32()),
-            layout.DISTURBANCE: _vector_column(ep.disturbance, pa.float32()),
-            layout.MODE: pa.array(ep.mode, pa.int64()),
-            layout.ITERATION: pa.array(np.full(t, ep.iteration, np.int64)),
-            "timestamp": pa.array((frame_index / self.fps).astype(np.float32)),
-            "frame_index": pa.array(frame_index),
-            "episode_index": pa.array(np.full(t, episode_index, np.int64)),
-            "index": pa.array(first_frame + frame_index),
-            "task_index": pa.array(np.zeros(t, np.int64)),
-        })
+        return {
+            layout.STATE: ep.state, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
+            layout.MODE: ep.mode, layout.ITERATION: np.full(t, ep.iteration, np.int64),
+            "timestamp": (frame_index / self.fps).astype(np.float32), "frame_index": frame_index,
+            "episode_index": np.full(t, episode_index, np.int64), "index": first_frame + frame_index,
+            "task_index": np.zeros(t, np.int64),
+        }
+
+    @staticmethod
+    def _frames_table(columns: dict[str, np.ndarray]) -> pa.Table:
+        return pa.table({name: _vector_column(values, pa.float32()) if values.ndim == 2 else pa.array(values)
+                         for name, values in columns.items()})
 
     def _episode_row(self, index, length, chunk, file, first_frame, ep_stats) -> dict:
         row = {"episode_index": index, "tasks": [self.task_string()], "length": length,
