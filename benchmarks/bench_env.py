@@ -9,6 +9,10 @@ step is a few calls, the targets ramping, ``substeps`` physics steps in all). Th
 replays the actions open loop; the bare loop starts from the same reset state and makes the same
 calls with the same targets. Both therefore compute the identical trajectory, and the ratio is
 what the env's Python costs. Both run on ``env.unwrapped``, alternating; medians of the repeats.
+
+A model with sleeping enabled (pick_place) is also replayed with sleeping switched off: the last
+column is what sleeping gains (its trajectory differs from the recorded one only by the sleeping
+bodies' residual motion).
 """
 
 from __future__ import annotations
@@ -91,6 +95,23 @@ def bare_rate(env, episodes) -> float:
     return steps / elapsed
 
 
+def sleep_off_rate(env, episodes) -> float:
+    import mujoco
+
+    flags = env.model.opt.enableflags
+    env.model.opt.enableflags = flags & ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    try:
+        return env_rate(env, episodes)
+    finally:
+        env.model.opt.enableflags = flags
+
+
+def sleeps(env) -> bool:
+    import mujoco
+
+    return bool(env.model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -99,18 +120,21 @@ def main() -> None:
 
     from dipa_cli.tasks import load_task
 
-    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6}")
+    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'sleep gain':>11}")
     for name, options in VARIANTS:
         task = load_task(name, **options)
         env = task.make_env().unwrapped
         episodes = record(task, env, args.episodes)
-        env_rates, bare_rates = [], []
+        env_rates, bare_rates, awake_rates = [], [], []
         for _ in range(args.repeats):
             env_rates.append(env_rate(env, episodes))
             bare_rates.append(bare_rate(env, episodes))
+            if sleeps(env):
+                awake_rates.append(sleep_off_rate(env, episodes))
         e, b = statistics.median(env_rates), statistics.median(bare_rates)
+        gain = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
         label = f"{name} {' '.join(f'{k}={v}' for k, v in options.items())}"
-        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f}")
+        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f} {gain:>11}")
         env.close()
 
 

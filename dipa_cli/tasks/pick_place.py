@@ -181,7 +181,10 @@ class PickPlaceTask(ConstantAutomation, Task):
 
 
 def _scene_xml(n_objects: int, threshold_x: float) -> str:
-    """MJCF of the scene in metres; the threshold line is drawn only (it has no physics)."""
+    """MJCF of the scene in metres; the threshold line is drawn only (it has no physics).
+
+    Sleeping is on: a box left at rest is not simulated until something touches it, which
+    makes a control step with three boxes about 1.5× cheaper (``benchmarks/bench_env.py``)."""
     u = UNIT_M
     r = FINGER_TRAVEL * u
     hand_mass, finger_mass = 0.1, 0.05
@@ -225,7 +228,9 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     return f"""
 <mujoco model="dipa_pick_place_{n_objects}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast">
+    <flag sleep="enable"/>
+  </option>
   <visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/></visual>
   <default>
     <geom solref="0.004 1"/>
