@@ -1,13 +1,15 @@
-"""How much ``train_system`` costs over a bare torch loop training the same networks.
+"""``train_system`` against a bare autograd loop training the same networks.
 
     python benchmarks/bench_train.py                      # 25k frames, 30 epochs, 3 repeats
     python benchmarks/bench_train.py --epochs 10 --repeats 1
 
 Both sides train the action policy (manual steps) and the mode policy (every step) of a
 synthetic 4-mode task (state 11-D, action 4-D) on the same training episodes, with the same
-MLP, Adam, batch size and epoch count, early stopping off. ``train_system`` also does its
-validation pass every epoch, keeps the best weights, and writes the checkpoint. Runs alternate
-and the medians are compared; the target is a ratio ≤ 1.2.
+MLP, Adam, batch size and epoch count, early stopping off. The bare loop is the textbook one
+(``loss.backward()``, ``torch.optim.Adam``); ``train_system`` steps with the hand-written
+backward pass of ``learning/fit.py`` and also does its validation pass every epoch, keeps the
+best weights, and writes the checkpoint. Runs alternate and the medians are compared; the
+target is a ratio ≤ 1.2, i.e. at most 20 % over the bare loop.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def bare_loop(episodes, train_pos, task, epochs, batch, lr, seed):
     for x, y, out_dim, loss_fn in jobs:
         x, y = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y)
         net = MLP(x.shape[1], out_dim, (64, 64))
-        optimizer = torch.optim.Adam(net.parameters(), lr=lr, fused=True)  # as train_system
+        optimizer = torch.optim.Adam(net.parameters(), lr=lr, fused=True)  # its fastest CPU variant
         for _ in range(epochs):
             order = torch.randperm(len(x))
             xs, ys = x[order], y[order]

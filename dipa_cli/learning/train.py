@@ -24,15 +24,15 @@ import time
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from safetensors.torch import save as save_safetensors
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.fit import MLPFit
 from dipa_cli.learning.networks import MLP
 from dipa_cli.learning.normalize import Normalizer
 from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
@@ -286,8 +286,8 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
     x = steps.state[:, columns]
     input_norm = Normalizer.fit(x[train_rows])
     x = input_norm.normalize(x)
-    if spec.classifier:
-        y, output_norm = steps.mode, None
+    if spec.classifier:  # one-hot rows: the training step's (and cross-entropy's) target form
+        y, output_norm = np.eye(len(spec.outputs), dtype=np.float32)[steps.mode], None
     else:
         output_norm = Normalizer.fit(steps.action[train_rows])
         y = output_norm.normalize(steps.action)
@@ -303,10 +303,10 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
     curves = _fit(net, tensor(x[train_rows]), tensor(y[train_rows]),
                   tensor(x[val_rows]) if has_val else None,
                   tensor(y[val_rows]) if has_val else None,
-                  F.cross_entropy if spec.classifier else F.mse_loss,
-                  config, torch.Generator().manual_seed(seed))
+                  spec.classifier, config, torch.Generator().manual_seed(seed))
 
-    data = save_safetensors({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()})
+    # clone: the parameters are views of one flat training buffer, which safetensors refuses
+    data = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
     best_val = curves["val"][curves["best_epoch"] - 1] if has_val else None
     fit = NetworkFit(name=spec.name, file=spec.file, train_steps=int(train_rows.sum()),
                      val_steps=int(val_rows.sum()), epochs_run=len(curves["train"]),
@@ -333,42 +333,35 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
 
 
 def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
-         y_val: torch.Tensor | None, loss_fn: Callable, config: TrainConfig,
+         y_val: torch.Tensor | None, classifier: bool, config: TrainConfig,
          generator: torch.Generator) -> dict[str, Any]:
     """Adam on shuffled minibatches of tensors already on the device; early stopping on the
     validation loss, restoring the best weights. The train loss of an epoch is the mean
     minibatch loss during it."""
-    # fused: one kernel updates every parameter; about 30 % faster steps for these small nets.
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, fused=True)
     n, batch = len(x), config.batch_size
+    fit = MLPFit(net, classifier=classifier, lr=config.lr, max_batch=min(batch, n))
     train_curve: list[float] = []
     val_curve: list[float] = []
-    best_loss, best_epoch, best_state = math.inf, 0, None
+    best_loss, best_epoch, best_params = math.inf, 0, None
     for epoch in range(1, config.epochs + 1):
         order = torch.randperm(n, generator=generator).to(x.device)
         xs, ys = x[order], y[order]
         total = torch.zeros((), device=x.device)
         for start in range(0, n, batch):
-            xb, yb = xs[start:start + batch], ys[start:start + batch]
-            loss = loss_fn(net(xb), yb)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total += loss.detach() * len(xb)
+            total += fit.step(xs[start:start + batch], ys[start:start + batch])
         train_curve.append(total.item() / n)
         if x_val is None:
             continue
-        with torch.no_grad():
-            val_curve.append(loss_fn(net(x_val), y_val).item())
+        val_curve.append(fit.loss(x_val, y_val))
         if val_curve[-1] < best_loss:
             best_loss, best_epoch = val_curve[-1], epoch
-            best_state = {k: t.clone() for k, t in net.state_dict().items()}
+            best_params = fit.params.clone()
         elif config.patience is not None and epoch - best_epoch >= config.patience:
             break
-    if best_state is None:
+    if best_params is None:
         best_epoch = len(train_curve)
     else:
-        net.load_state_dict(best_state)
+        fit.params.copy_(best_params)
     return {"train": train_curve, "val": val_curve if x_val is not None else None,
             "best_epoch": best_epoch}
 
