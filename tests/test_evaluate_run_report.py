@@ -75,12 +75,45 @@ def test_first_wrong_switch_is_judged_against_the_operator():
     task = load_task("reach", max_steps=6)
     env = task.make_env()
     result, rollout = _run_episode(task, env, AlwaysAdvance(), StayOperator(), env_seed=1,
-                                   rng=np.random.default_rng(0), constrained=True)
+                                   rng=np.random.default_rng(0), constrained=True, stall_steps=10)
     assert result["first_wrong_switch"] == {"from": 0, "to": 1, "step": 0}
     assert result["disagreement_steps"] == result["steps"]
     assert result["mode_switches"] == result["steps"] - 1
     # the operator, asked in each visited state, always stays in the previous step's mode
     np.testing.assert_array_equal(rollout["operator_mode"][1:], rollout["mode"][:-1])
+
+
+class StandStill:
+    """A stand-in learned system that stays in the manual mode and does nothing for a while,
+    then moves."""
+
+    def __init__(self, wait: int):
+        self.wait, self.calls = wait, 0
+
+    def decide_mode(self, state, mode, constrained=True):
+        return mode
+
+    def manual_action(self, state, mode):
+        self.calls += 1
+        return np.zeros(3, np.float32) if self.calls <= self.wait else np.ones(3, np.float32)
+
+
+def test_a_stalled_episode_ends_early_as_a_failure():
+    task = load_task("reach", max_steps=60)
+    env = task.make_env()
+
+    def run(system, stall_steps):
+        return _run_episode(task, env, system, StayOperator(), env_seed=1, rng=np.random.default_rng(0),
+                            constrained=True, stall_steps=stall_steps)[0]
+
+    stalled = run(StandStill(wait=60), stall_steps=10)
+    assert stalled["stalled"] and not stalled["success"]
+    # it starts at rest: ten still steps end it, long before the limit
+    assert stalled["steps"] == 10
+    assert run(StandStill(wait=60), stall_steps=0) == {**stalled, "steps": 60, "stalled": False,
+                                                       "steps_per_mode": [60, 0], "disagreement_steps": 0}
+    # standing still for fewer steps than the rule allows is not a stall
+    assert run(StandStill(wait=7), stall_steps=10)["steps"] > 17
 
 
 def test_evaluate_without_policies_is_a_clear_error(tmp_path):

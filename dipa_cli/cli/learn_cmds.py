@@ -98,7 +98,10 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed of the test episodes.")
 @click.option("--workers", type=int, help="Worker processes [default: CPU count].")
 @click.option("--name", help="Name of the stored evaluation [default: from the options].")
-def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name):
+@click.option("--stall-steps", type=int, default=10, show_default=True,
+              help="End an episode as failed after this many steps without motion or mode change; 0: never.")
+def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name,
+             stall_steps):
     """Run the learned system alone on held-out seeds and store metrics and rollouts.
 
     The mode policy picks the mode (bound to the task's cycle unless --free-modes), the action
@@ -111,7 +114,8 @@ def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, fr
 
     config = EvaluateConfig(dataset=dataset, iteration=iteration, episodes=episodes,
                             task_options=parse_task_options(objects, threshold, extra_options),
-                            constrained=not free_modes, seed=seed, workers=workers, name=name)
+                            constrained=not free_modes, seed=seed, workers=workers, name=name,
+                            stall_steps=stall_steps)
 
     with ProgressLine(None, f"evaluate iter {iteration}") as bar:
         m = run_evaluate(config, progress=bar.result_done)
@@ -122,4 +126,6 @@ def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, fr
     click.echo(f"first switch the scripted operator would not have made: {m['episodes_with_wrong_switch']} "
                f"episodes {m['first_wrong_switches'] or ''}; in the {m['failed_episodes']} failed episodes: "
                f"{m['failed_with_wrong_switch']} {m['first_wrong_switches_in_failures'] or ''}")
+    if m["stalled_episodes"]:
+        click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
     click.echo(f"stored in {m['stored_in']}")

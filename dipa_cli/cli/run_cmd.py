@@ -36,10 +36,12 @@ def _int_list(value: str | None, what: str) -> list[int] | None:
               help="Mode decodings to evaluate: constrained, free or constrained,free.")
 @click.option("--epochs", type=int, default=300, show_default=True)
 @click.option("--patience", type=int, default=20, show_default=True)
+@click.option("--stall-steps", type=int, default=10, show_default=True,
+              help="Evaluation ends an episode as failed after this many steps without motion; 0: never.")
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
 def run(task, methods, iters, episodes, seeds, first_seed, objects, threshold, grid_options, test_episodes,
-        decoding, epochs, patience, out, workers):
+        decoding, epochs, patience, stall_steps, out, workers):
     """Run Alg. 1 for every (method, task variant, seed); resumable and parallel.
 
     For each run: collect iteration k with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate
@@ -71,7 +73,7 @@ def run(task, methods, iters, episodes, seeds, first_seed, objects, threshold, g
     config = RunConfig(task=task, methods=parse_methods(methods), out=out or Path("datasets") / f"{task}-study",
                        iterations=iters, episodes=episodes, seeds=seeds, first_seed=first_seed, task_grid=grid,
                        test_episodes=test_episodes, decodings=[d.strip() for d in decoding.split(",")],
-                       train={"epochs": epochs, "patience": patience}, workers=workers)
+                       train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps, workers=workers)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")

@@ -67,6 +67,8 @@ class RunConfig:
     """Mode decodings to evaluate each iteration with: constrained and/or free."""
     train: dict = field(default_factory=dict)
     """``TrainConfig`` fields for every run."""
+    stall_steps: int = 10
+    """Evaluation: end an episode as failed after this many steps standing still; 0 never."""
     workers: int | None = None
 
     def __post_init__(self):
@@ -150,7 +152,7 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
                 for decoding in config.decodings:
                     evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.test_episodes,
                                             constrained=decoding == "constrained", seed=run.seed, workers=1,
-                                            name=_evaluation_name(k, decoding)))
+                                            name=_evaluation_name(k, decoding), stall_steps=config.stall_steps))
             seconds[step] += time.perf_counter() - start
             _add_run_time(root, step, time.perf_counter() - start)
             report(f"{run.name} iter {k} {step}")

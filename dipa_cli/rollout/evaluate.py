@@ -4,6 +4,12 @@ The mode policy picks the mode, the action policy acts in manual modes and the t
 automatic policy in automatic ones: no operator, no disturbance. A scripted operator, where
 the task has one, only watches: in every visited state it says which mode it would choose, so
 each episode's first wrong switch (from, to, step) is recorded.
+
+An episode also ends, as a failure, once the system has stalled: ``stall_steps`` control steps
+in a row in which no state component moved by more than ``STALL_TOLERANCE`` and the mode did not
+change. The learned system and the simulation are deterministic, so from such a state nothing
+happens any more; in the pick-and-place study a third of all evaluation steps were spent
+standing still like this until the step limit.
 """
 
 from __future__ import annotations
@@ -21,6 +27,9 @@ from dipa_cli.dataset import layout
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.rollout.seeding import episode_seed
+
+STALL_TOLERANCE = 1e-4
+"""Largest per-step change of every state component (task units) that counts as standing still."""
 
 
 @dataclass
@@ -41,10 +50,14 @@ class EvaluateConfig:
     """Worker processes; default: the CPU count."""
     name: str | None = None
     """Name of the stored evaluation [default: derived from the options]."""
+    stall_steps: int = 10
+    """End an episode as failed after this many control steps standing still; 0 never does."""
 
     def __post_init__(self):
         if self.episodes < 1:
             raise DipaError(f"--episodes must be ≥ 1, got {self.episodes}")
+        if self.stall_steps < 0:
+            raise DipaError(f"--stall-steps must be ≥ 0, got {self.stall_steps}")
 
     @property
     def label(self) -> str:
@@ -70,6 +83,8 @@ class EpisodeResult:
     """{from, to, step} of the first switch the scripted operator would not have made."""
     disagreement_steps: int | None
     """Steps whose learned mode differs from the operator's choice in the same state."""
+    stalled: bool
+    """Ended before the step limit because the system stood still (see ``stall_steps``)."""
 
 
 def policies_dir(dataset: Path, iteration: int) -> Path:
@@ -89,7 +104,8 @@ def trained_systems(dataset: Path, iteration: int) -> list[Path]:
     return found
 
 
-def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool) -> tuple[dict, dict]:
+def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool,
+                 stall_steps: int) -> tuple[dict, dict]:
     n, a_dim = task.max_steps, len(task.action_names)
     states = np.empty((n, len(task.state_names)), np.float32)
     actions = np.empty((n, a_dim), np.float32)
@@ -100,12 +116,17 @@ def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: b
     if judge is not None:
         judge.reset(state, rng=rng)
     mode, first_wrong, success, t = task.cycle[0], None, False, 0
+    still, stalled = 0, False
     while t < n:
         new_mode = system.decide_mode(state, mode, constrained) if len(task.modes) > 1 else mode
         if judge is not None:
             judged[t] = judge.next_mode(state, mode)
             if first_wrong is None and new_mode != mode and judged[t] != new_mode:
                 first_wrong = {"from": int(mode), "to": int(new_mode), "step": t}
+        still = still + 1 if new_mode == mode and t and _unmoved(states[t - 1], state) else 0
+        if stall_steps and still >= stall_steps:
+            stalled = True
+            break
         mode = new_mode
         action = system.manual_action(state, mode) if manual[mode] else task.auto_action(mode, state)
         states[t], actions[t], modes[t] = state, action, mode
@@ -120,8 +141,13 @@ def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: b
     result = {"success": success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
               "steps_per_mode": np.bincount(m, minlength=len(task.modes)).tolist(),
               "first_wrong_switch": first_wrong,
-              "disagreement_steps": int(np.count_nonzero(judged[:t] != m)) if judge is not None else None}
+              "disagreement_steps": int(np.count_nonzero(judged[:t] != m)) if judge is not None else None,
+              "stalled": stalled}
     return result, {"state": states[:t], "action": actions[:t], "mode": m, "operator_mode": judged[:t]}
+
+
+def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
+    return float(np.max(np.abs(after - before))) <= STALL_TOLERANCE
 
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
@@ -141,7 +167,7 @@ def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     for e in job["episodes"]:
         env_seed, rng = episode_seed(job["seed"], "evaluate", e)
         result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
-                                       constrained=job["constrained"])
+                                       constrained=job["constrained"], stall_steps=job["stall_steps"])
         results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
         rollouts.append(rollout)
     env.close()
@@ -173,6 +199,7 @@ def summarize(results: list[dict]) -> dict:
         "failed_episodes": len(results) - len(ok),
         "failed_with_wrong_switch": sum(1 for r in wrong if not r["success"]),
         "first_wrong_switches_in_failures": switch_counts([r for r in wrong if not r["success"]]),
+        "stalled_episodes": sum(1 for r in results if r.get("stalled")),
     }
 
 
@@ -188,7 +215,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     per_job = max(1, config.episodes // (2 * workers))
     jobs = [{"system": str(p), "task": ds.task_name, "task_config": task_config,
              "episodes": list(range(lo, min(lo + per_job, config.episodes))),
-             "seed": config.seed, "constrained": config.constrained}
+             "seed": config.seed, "constrained": config.constrained, "stall_steps": config.stall_steps}
             for p in systems for lo in range(0, config.episodes, per_job)]
     started = time.perf_counter()
     results, rollouts = [], []
@@ -201,7 +228,8 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
                     progress(r)
     metrics = {"dataset": str(config.dataset), "iteration": config.iteration, "method": ds.method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
-               "test_seed": config.seed, "training_seeds": sorted({r["training_seed"] for r in results}),
+               "test_seed": config.seed, "stall_steps": config.stall_steps,
+               "training_seeds": sorted({r["training_seed"] for r in results}),
                "seconds": time.perf_counter() - started, **summarize(results), "per_episode": results}
     out = evaluations_dir(config.dataset) / config.label
     _store(out, metrics, results, rollouts)
