@@ -184,7 +184,11 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     """MJCF of the scene in metres; the threshold line is drawn only (it has no physics).
 
     Sleeping is on: a box left at rest is not simulated until something touches it, which
-    makes a control step with three boxes about 1.5× cheaper (``benchmarks/bench_env.py``)."""
+    makes a control step with three boxes about 1.5× cheaper (``benchmarks/bench_env.py``).
+    The integrator is MuJoCo's default, Euler, under which the servos' damping is explicit:
+    stable while dt·kv/m < 2 (0.6 for the arm, 1.1 for a finger), and a physics step is about
+    1.5× cheaper than with ``implicitfast``; the scripted operator's success and episode lengths
+    are the same with either (docs/tasks.md)."""
     u = UNIT_M
     r = FINGER_TRAVEL * u
     hand_mass, finger_mass = 0.1, 0.05
@@ -228,7 +232,7 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     return f"""
 <mujoco model="dipa_pick_place_{n_objects}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="implicitfast">
+  <option timestep="{TIMESTEP}" cone="elliptic" impratio="10" integrator="Euler">
     <flag sleep="enable"/>
   </option>
   <visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/></visual>
