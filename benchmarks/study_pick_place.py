@@ -2,7 +2,7 @@
 
     python benchmarks/study_pick_place.py [--out datasets/pick_place-study] [--scale 1.0]
 
-Grids (all resumable: run again after a kill and it continues):
+Grids, run together in one pool of workers (resumable: run again after a kill and it continues):
   1. six methods × N = 1, 2, 3 × 3 seeds, 5 iterations × 10 episodes, 10 test episodes;
   2. the X_M / X_S threshold runs at N = 2 (X_L is in grid 1);
   3. DIPA at N = 3 with the predicted and demonstrated Σ masks (union is in grid 1), and every
@@ -43,17 +43,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
     started = time.perf_counter()
-    totals: dict[str, float] = {}
-    for i, config in enumerate(grids(args.out, args.scale, args.workers), 1):
-        t = time.perf_counter()
-        summary = run_experiment(config, progress=lambda msg, done, total: print(f"[{done}/{total}] {msg}",
-                                                                                 flush=True))
-        for step, s in summary["step_seconds"].items():
-            totals[step] = totals.get(step, 0.0) + s
-        print(f"grid {i}: {summary['runs']} runs, {time.perf_counter() - t:.0f} s", flush=True)
+    summary = run_experiment(grids(args.out, args.scale, args.workers),
+                             progress=lambda msg, done, total: print(f"[{done}/{total}] {msg}", flush=True))
     wall = time.perf_counter() - started
     paths = write_report(args.out)
-    print(json.dumps({"wall_seconds": round(wall), "worker_seconds_by_step": {k: round(v) for k, v in totals.items()},
+    print(json.dumps({"wall_seconds": round(wall), "runs": summary["runs"],
+                      "worker_seconds_by_step": {k: round(v) for k, v in summary["step_seconds"].items()},
                       "report": str(paths["markdown"])}, indent=2))
 
 

@@ -169,3 +169,21 @@ def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):
     sigma = [json.loads((tmp_path / d / "reach_dipa_seed-0/meta/dipa.json").read_text())["sigma_history"][-1]["sigma"]
              for d in ("killed", "clean")]
     assert sigma[0] == sigma[1]
+
+
+def test_grids_sharing_a_run_run_it_once_with_both_decodings(tmp_path):
+    from dipa_cli.errors import DipaError
+    from dipa_cli.loop.run import plan_runs
+
+    base = dict(task="reach", out=tmp_path, iterations=2, episodes=2, seeds=1, test_episodes=2, train=TINY_TRAIN)
+    short_and_long = RunConfig(methods=["dipa", "bc"], task_grid={"max_steps": [20, 40]}, **base)
+    free_too = RunConfig(methods=["dipa"], task_grid={"max_steps": [40]}, decodings=["free"], **base)
+    plan = plan_runs([short_and_long, free_too])
+    assert len(plan) == 4
+    assert [run.task_options["max_steps"] for run, _ in plan] == [40, 40, 20, 20]  # longest first
+    decodings = {run.name: config.decodings for run, config in plan}
+    assert decodings["reach_dipa_max_steps-40_seed-0"] == ["constrained", "free"]
+    assert decodings["reach_dipa_max_steps-20_seed-0"] == ["constrained"]
+    other_episodes = RunConfig(methods=["dipa"], task_grid={"max_steps": [40]}, **{**base, "episodes": 3})
+    with pytest.raises(DipaError, match="two grids with different settings"):
+        plan_runs([short_and_long, other_episodes])

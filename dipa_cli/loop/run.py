@@ -16,9 +16,9 @@ import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
@@ -193,20 +193,58 @@ def record_experiment(config: RunConfig) -> None:
     write_bytes_atomic(path, dumps_json(existing))
 
 
-def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run (or resume) every run of the grid; returns wall time and per-step time totals."""
-    out = Path(config.out)
-    record_experiment(config)
-    runs = config.runs()
-    total = len(runs) * config.iterations * len(STEPS)
-    already = sum(len(run_steps_done(out / r.name, r, config)) for r in runs)
+def _run_settings(config: RunConfig) -> tuple:
+    """What a run's results depend on besides its own (method, task variant, seed)."""
+    return (config.iterations, config.episodes, config.test_episodes, config.train, config.stall_steps)
+
+
+def plan_runs(configs: Sequence[RunConfig]) -> list[tuple[RunSpec, RunConfig]]:
+    """Every distinct run of the grids with the configuration it runs under, longest first.
+
+    A run that two grids share (the same folder) runs once, evaluated with the union of their
+    decodings; any other difference between them is refused. Longest first (by the task's step
+    limit): the last runs to start are short, so the workers finish together."""
+    from dipa_cli.tasks.registry import load_task
+
+    planned: dict[str, tuple[RunSpec, RunConfig]] = {}
+    for config in configs:
+        for run in config.runs():
+            if run.name not in planned:
+                planned[run.name] = (run, config)
+                continue
+            other = planned[run.name][1]
+            if _run_settings(other) != _run_settings(config):
+                raise DipaError(f"run {run.name} is in two grids with different settings")
+            decodings = sorted(set(other.decodings) | set(config.decodings), key=["constrained", "free"].index)
+            planned[run.name] = (run, replace(other, decodings=decodings))
+    limits = {}
+    for run, _ in planned.values():
+        key = (run.task, tuple(sorted(run.task_options.items())))
+        if key not in limits:
+            limits[key] = load_task(run.task, **run.task_options).max_steps
+    return sorted(planned.values(), key=lambda rc: -limits[(rc[0].task, tuple(sorted(rc[0].task_options.items())))])
+
+
+def run_experiment(configs: RunConfig | Sequence[RunConfig],
+                   progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Run (or resume) every run of one grid or several (in one pool, so no grid waits for
+    another's last run); returns wall time and per-step time totals."""
+    configs = [configs] if isinstance(configs, RunConfig) else list(configs)
+    if not configs or len({Path(c.out) for c in configs}) != 1:
+        raise DipaError("the grids of one experiment must share one output folder")
+    out = Path(configs[0].out)
+    for config in configs:
+        record_experiment(config)
+    plan = plan_runs(configs)
+    total = sum(c.iterations for _, c in plan) * len(STEPS)
+    already = sum(len(run_steps_done(out / r.name, r, c)) for r, c in plan)
     count = already
     if progress:
         progress("resumed" if already else "started", count, total)
     started = time.perf_counter()
     seconds = {step: 0.0 for step in STEPS}
     failures = []
-    workers = max(1, min(len(runs), config.workers or os.cpu_count() or 1))
+    workers = max(1, min(len(plan), configs[0].workers or os.cpu_count() or 1))
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
     with ctx.Manager() as manager:
         queue = manager.Queue()
@@ -220,7 +258,7 @@ def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] 
                     progress(message, count, total)
 
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            pending = {pool.submit(_worker, r, config, out / r.name, queue): r.name for r in runs}
+            pending = {pool.submit(_worker, r, c, out / r.name, queue): r.name for r, c in plan}
             while pending:
                 drain()
                 for f in [f for f in pending if f.done()]:
@@ -234,13 +272,13 @@ def run_experiment(config: RunConfig, progress: Callable[[str, int, int], None] 
                         seconds[step] += s
                 time.sleep(0.1)
             drain()
-    summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(runs),
+    summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
                "steps_done_before": already, "steps_total": total, "workers": workers}
     timing = out / "timing.json"
     history = json.loads(timing.read_text()) if timing.exists() else []
     write_bytes_atomic(timing, dumps_json(history + [summary]))
     if failures:
-        raise DipaError(f"{len(failures)} of {len(runs)} runs failed (run again to resume): {failures[0]}")
+        raise DipaError(f"{len(failures)} of {len(plan)} runs failed (run again to resume): {failures[0]}")
     return summary
 
 
