@@ -31,7 +31,7 @@ def _pair(in_dim=7, out_dim=4, hidden=(64, 64), lr=1e-3):
 def test_one_step_matches_autograd_and_adam(classifier):
     x, y, target = _data(classifier, 256)
     net, oracle, optimizer = _pair()
-    fit = MLPFit(net, classifier=classifier, lr=1e-3, max_batch=256)
+    fit = MLPFit(net, classifier=classifier, lr=1e-3, batch_size=256)
 
     loss_sum = fit.step(x, target)
     loss = (F.cross_entropy if classifier else F.mse_loss)(oracle(x), y)
@@ -52,7 +52,7 @@ def test_many_steps_with_ragged_batches_track_the_oracle(classifier):
     oracle's (float rounding aside) and so do the losses."""
     x, y, target = _data(classifier, 600, in_dim=13, out_dim=4, seed=1)
     net, oracle, optimizer = _pair(in_dim=13, hidden=(32, 16, 8), lr=3e-3)
-    fit = MLPFit(net, classifier=classifier, lr=3e-3, max_batch=256)
+    fit = MLPFit(net, classifier=classifier, lr=3e-3, batch_size=256)
     loss_fn = F.cross_entropy if classifier else F.mse_loss
     for _ in range(20):
         for start in range(0, 600, 256):
@@ -72,7 +72,7 @@ def test_training_actually_learns():
     x = torch.randn(512, 5, generator=torch.Generator().manual_seed(0))
     y = torch.stack([x[:, 0] * 2 - x[:, 1], torch.tanh(x[:, 2])], dim=1)
     torch.manual_seed(0)
-    fit = MLPFit(MLP(5, 2, (64, 64)), classifier=False, lr=1e-3, max_batch=128)
+    fit = MLPFit(MLP(5, 2, (64, 64)), classifier=False, lr=1e-3, batch_size=128)
     before = fit.loss(x, y)
     for _ in range(50):
         for start in range(0, 512, 128):
@@ -85,7 +85,7 @@ def test_the_network_reads_the_trained_weights():
     trained, and a state_dict copy is what gets saved."""
     x, y, _ = _data(False, 64)
     net, _, _ = _pair()
-    fit = MLPFit(net, classifier=False, lr=1e-2, max_batch=64)
+    fit = MLPFit(net, classifier=False, lr=1e-2, batch_size=64)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     fit.step(x, y)
     after = net.state_dict()

@@ -27,8 +27,8 @@ class MLPFit:
     (``F.mse_loss``); classifier: mean cross-entropy of the logits against one-hot (or
     class-probability) target rows (``F.cross_entropy``)."""
 
-    def __init__(self, net: MLP, *, classifier: bool, lr: float, max_batch: int):
-        self.net, self.classifier, self.lr = net, classifier, lr
+    def __init__(self, net: MLP, *, classifier: bool, lr: float, batch_size: int):
+        self.net, self.classifier, self.lr, self.batch_size = net, classifier, lr, batch_size
         linears = list(net.linears)
         device = linears[0].weight.device
         self._device = device
@@ -56,10 +56,13 @@ class MLPFit:
             self._layers.append((lin.weight, lin.weight.t(), lin.bias))
             self._grad_views.append(tuple(views))
         widths = [lin.out_features for lin in linears]
-        self._activations = [torch.empty(max_batch, d, device=device) for d in widths]
-        self._deltas = [torch.empty(max_batch, d, device=device) for d in widths]
-        self._relu_slopes = [torch.empty(max_batch, d, device=device) for d in widths[:-1]]
+        self._activations = [torch.empty(batch_size, d, device=device) for d in widths]
+        self._deltas = [torch.empty(batch_size, d, device=device) for d in widths]
+        self._relu_slopes = [torch.empty(batch_size, d, device=device) for d in widths[:-1]]
+        self._per_output = torch.full((), 1.0 / widths[-1], device=device)
+        self._epoch_loss = torch.zeros((), device=device)
         self._views: dict[int, tuple] = {}
+        self._shuffled: tuple | None = None
 
     def _buffers(self, rows: int) -> tuple:
         """Row views of the buffers for a minibatch of ``rows`` (two sizes per epoch at most),
@@ -70,14 +73,30 @@ class MLPFit:
             self._views[rows] = (
                 [a[:rows] for a in self._activations], [d[:rows] for d in self._deltas],
                 [d[:rows].t() for d in self._deltas], [s[:rows] for s in self._relu_slopes],
-                torch.full((), scale, device=self._device))
+                self._deltas[-1][:rows].view(-1), torch.full((), scale, device=self._device))
         return self._views[rows]
+
+    @torch.no_grad()
+    def epoch(self, x: torch.Tensor, y: torch.Tensor, order: torch.Tensor) -> float:
+        """One pass over (x, y) in minibatches of ``batch_size`` rows taken in ``order``;
+        returns the mean loss per row during the pass. The shuffled copy goes into buffers
+        allocated at the first epoch, so every minibatch is a view made once."""
+        if self._shuffled is None or self._shuffled[0].shape != x.shape:
+            xs, ys, b = torch.empty_like(x), torch.empty_like(y), self.batch_size
+            self._shuffled = (xs, ys, [(xs[i:i + b], ys[i:i + b]) for i in range(0, len(x), b)])
+        xs, ys, batches = self._shuffled
+        torch.index_select(x, 0, order, out=xs)
+        torch.index_select(y, 0, order, out=ys)
+        total = self._epoch_loss.zero_()
+        for xb, yb in batches:
+            total += self.step(xb, yb)
+        return total.item() / len(x)
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """One Adam step on the minibatch (x, y); returns the minibatch's loss *sum* over rows
         (a 0-d tensor, so an epoch's total needs no synchronisation)."""
-        activations, deltas, deltas_t, slopes, scale = self._buffers(len(x))
+        activations, deltas, deltas_t, slopes, delta_flat, scale = self._buffers(len(x))
         h = x
         for (_, weight_t, bias), z in zip(self._layers[:-1], activations):
             torch.addmm(bias, h, weight_t, out=z).relu_()
@@ -88,11 +107,11 @@ class MLPFit:
         delta = deltas[-1]
         if self.classifier:
             torch.log_softmax(out, dim=1, out=delta)
-            loss_sum = -torch.dot(delta.view(-1), y.view(-1))
+            loss_sum = torch.dot(delta_flat, y.view(-1)).neg_()
             delta.exp_().sub_(y)
         else:
             torch.sub(out, y, out=delta)
-            loss_sum = torch.dot(delta.view(-1), delta.view(-1)) / out.shape[1]
+            loss_sum = torch.dot(delta_flat, delta_flat).mul_(self._per_output)
         delta.mul_(scale)
 
         for i in range(len(self._layers) - 1, -1, -1):

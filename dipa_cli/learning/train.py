@@ -338,18 +338,12 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
     """Adam on shuffled minibatches of tensors already on the device; early stopping on the
     validation loss, restoring the best weights. The train loss of an epoch is the mean
     minibatch loss during it."""
-    n, batch = len(x), config.batch_size
-    fit = MLPFit(net, classifier=classifier, lr=config.lr, max_batch=min(batch, n))
+    fit = MLPFit(net, classifier=classifier, lr=config.lr, batch_size=min(config.batch_size, len(x)))
     train_curve: list[float] = []
     val_curve: list[float] = []
     best_loss, best_epoch, best_params = math.inf, 0, None
     for epoch in range(1, config.epochs + 1):
-        order = torch.randperm(n, generator=generator).to(x.device)
-        xs, ys = x[order], y[order]
-        total = torch.zeros((), device=x.device)
-        for start in range(0, n, batch):
-            total += fit.step(xs[start:start + batch], ys[start:start + batch])
-        train_curve.append(total.item() / n)
+        train_curve.append(fit.epoch(x, y, torch.randperm(len(x), generator=generator).to(x.device)))
         if x_val is None:
             continue
         val_curve.append(fit.loss(x_val, y_val))
