@@ -105,3 +105,16 @@ def test_refusals_leave_the_dataset_unchanged(tmp_path):
 def test_iteration_must_be_positive():
     with pytest.raises(DipaError, match="≥ 1"):
         CollectConfig(task="reach", iteration=0, dataset="x")
+
+
+def test_a_partial_automation_option_against_the_method_is_refused(tmp_path):
+    runner = CliRunner()
+    contradicting = runner.invoke(cli, ["collect", "--task", "reach", "--method", "dart", "--option",
+                                        "partial_automation=true", "--iter", "1", "--episodes", "1",
+                                        "--dataset", str(tmp_path / "a")])
+    assert contradicting.exit_code == 2 and "contradicts" in contradicting.stderr
+    assert not (tmp_path / "a").exists()
+    agreeing = runner.invoke(cli, ["collect", "--task", "reach", "--method", "dart", "--option",
+                                   "partial_automation=false", "--iter", "1", "--episodes", "1",
+                                   "--dataset", str(tmp_path / "b")])
+    assert agreeing.exit_code == 0, agreeing.output

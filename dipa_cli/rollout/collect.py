@@ -71,8 +71,11 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
+    if options.get("partial_automation", method.partial_automation) != method.partial_automation:
+        raise DipaError(f"method {method.name} {'needs' if method.partial_automation else 'excludes'} partial "
+                        f"automation; the task option partial_automation={options['partial_automation']} contradicts it")
     try:
-        return load_task(name, **options, partial_automation=method.partial_automation)
+        return load_task(name, **{**options, "partial_automation": method.partial_automation})
     except TaskConfigError as err:
         raise DipaError(str(err)) from None
 
