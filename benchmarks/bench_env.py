@@ -10,9 +10,11 @@ replays the actions open loop; the bare loop starts from the same reset state an
 calls with the same targets. Both therefore compute the identical trajectory, and the ratio is
 what the env's Python costs. Both run on ``env.unwrapped``, alternating; medians of the repeats.
 
-A model with sleeping enabled (pick_place) is also replayed with sleeping switched off: the last
-column is what sleeping gains (its trajectory differs from the recorded one only by the sleeping
-bodies' residual motion).
+pick_place's physics options are measured the same way: its env replayed with sleeping switched
+off ("sleep" = rate with ÷ rate without), and with the scene's former options, ``implicitfast``
+and no sleeping ("vs former"). Those replays leave the recorded trajectory by the sleeping
+bodies' residual motion and the integrators' difference, so they are the same work, not
+bit-identical work.
 """
 
 from __future__ import annotations
@@ -95,15 +97,20 @@ def bare_rate(env, episodes) -> float:
     return steps / elapsed
 
 
-def sleep_off_rate(env, episodes) -> float:
+def rate_with(env, episodes, *, sleep: bool, integrator: int | None = None) -> float:
+    """env_rate with sleeping (and optionally the integrator) switched as given, then restored."""
     import mujoco
 
-    flags = env.model.opt.enableflags
-    env.model.opt.enableflags = flags & ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    opt = env.model.opt
+    flags, original = opt.enableflags, opt.integrator
+    bit = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    opt.enableflags = flags | bit if sleep else flags & ~bit
+    if integrator is not None:
+        opt.integrator = integrator
     try:
         return env_rate(env, episodes)
     finally:
-        env.model.opt.enableflags = flags
+        opt.enableflags, opt.integrator = flags, original
 
 
 def sleeps(env) -> bool:
@@ -118,23 +125,28 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="recorded episodes per variant")
     args = parser.parse_args()
 
+    import mujoco
+
     from dipa_cli.tasks import load_task
 
-    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'sleep gain':>11}")
+    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'sleep':>6} {'vs former':>10}")
     for name, options in VARIANTS:
         task = load_task(name, **options)
         env = task.make_env().unwrapped
         episodes = record(task, env, args.episodes)
-        env_rates, bare_rates, awake_rates = [], [], []
+        env_rates, bare_rates, awake_rates, former_rates = [], [], [], []
         for _ in range(args.repeats):
             env_rates.append(env_rate(env, episodes))
             bare_rates.append(bare_rate(env, episodes))
             if sleeps(env):
-                awake_rates.append(sleep_off_rate(env, episodes))
+                awake_rates.append(rate_with(env, episodes, sleep=False))
+                former_rates.append(rate_with(env, episodes, sleep=False,
+                                              integrator=int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)))
         e, b = statistics.median(env_rates), statistics.median(bare_rates)
-        gain = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
+        sleep = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
+        former = f"{e / statistics.median(former_rates):.2f}" if former_rates else "–"
         label = f"{name} {' '.join(f'{k}={v}' for k, v in options.items())}"
-        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f} {gain:>11}")
+        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f} {sleep:>6} {former:>10}")
         env.close()
 
 
