@@ -101,3 +101,17 @@ def test_help_imports_no_heavy_library():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.count("Usage:") >= 14  # the group, every command and every dataset subcommand
     assert out.strip().splitlines()[-1] == "HEAVY="
+
+
+def test_a_closed_stdout_ends_the_command_quietly():
+    """`dipa … | head -1`: once the reader has gone, no error line and no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the command writes a byte
+    proc = subprocess.run([sys.executable, "-m", "dipa_cli", "methods"], stdout=write,
+                          stderr=subprocess.PIPE, text=True, timeout=60)
+    os.close(write)
+    assert proc.returncode == 141 and proc.stderr == ""

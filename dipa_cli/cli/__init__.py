@@ -3,6 +3,7 @@ library function; errors become one line on stderr and exit status 2, here and o
 
 from __future__ import annotations
 
+import os
 import sys
 
 import click
@@ -17,6 +18,10 @@ class DipaGroup(click.Group):
         except DipaError as err:
             click.echo(f"error: {err}", err=True)
             sys.exit(2)
+        except BrokenPipeError:
+            # the reader (e.g. `| head`) closed stdout; the work is done, say nothing more
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(141)
         except OSError as err:
             click.echo(f"error: {err.strerror or err}{f': {err.filename}' if err.filename else ''}", err=True)
             sys.exit(2)
