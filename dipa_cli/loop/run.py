@@ -217,12 +217,15 @@ def plan_runs(configs: Sequence[RunConfig]) -> list[tuple[RunSpec, RunConfig]]:
                 raise DipaError(f"run {run.name} is in two grids with different settings")
             decodings = sorted(set(other.decodings) | set(config.decodings), key=["constrained", "free"].index)
             planned[run.name] = (run, replace(other, decodings=decodings))
-    limits = {}
-    for run, _ in planned.values():
+    limits: dict[tuple, int] = {}
+
+    def step_limit(run: RunSpec) -> int:
         key = (run.task, tuple(sorted(run.task_options.items())))
         if key not in limits:
             limits[key] = load_task(run.task, **run.task_options).max_steps
-    return sorted(planned.values(), key=lambda rc: -limits[(rc[0].task, tuple(sorted(rc[0].task_options.items())))])
+        return limits[key]
+
+    return sorted(planned.values(), key=lambda planned_run: -step_limit(planned_run[0]))
 
 
 def run_experiment(configs: RunConfig | Sequence[RunConfig],

@@ -7,9 +7,10 @@ each episode's first wrong switch (from, to, step) is recorded.
 
 An episode also ends, as a failure, once the system has stalled: ``stall_steps`` control steps
 in a row in which no state component moved by more than ``STALL_TOLERANCE`` and the mode did not
-change. The learned system and the simulation are deterministic, so from such a state nothing
-happens any more; in the pick-and-place study a third of all evaluation steps were spent
-standing still like this until the step limit.
+change. The learned system and the simulation are deterministic, so a system that has come to
+rest this way stays there: re-evaluating the pick-and-place study's final iterations without
+the rule changed no outcome (``benchmarks/stall_check.py``), and about a quarter of all test
+steps had been spent standing still until the step limit.
 """
 
 from __future__ import annotations
