@@ -98,6 +98,14 @@ class StandStill:
         return np.zeros(3, np.float32) if self.calls <= self.wait else np.ones(3, np.float32)
 
 
+def test_an_evaluation_with_another_stall_rule_is_stored_apart(tmp_path):
+    default = EvaluateConfig(dataset=tmp_path, iteration=5)
+    assert default.label == "iter-005"
+    assert EvaluateConfig(dataset=tmp_path, iteration=5, stall_steps=0).label == "iter-005_stall-0"
+    assert EvaluateConfig(dataset=tmp_path, iteration=5, stall_steps=0, constrained=False,
+                          name="mine").label == "mine"
+
+
 def test_a_stalled_episode_ends_early_as_a_failure():
     task = load_task("reach", max_steps=60)
     env = task.make_env()

@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import get_method
+from dipa_cli.rollout.evaluate import STALL_STEPS
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
 EXPERIMENT_FILE = "experiment.json"
@@ -67,7 +68,7 @@ class RunConfig:
     """Mode decodings to evaluate each iteration with: constrained and/or free."""
     train: dict = field(default_factory=dict)
     """``TrainConfig`` fields for every run."""
-    stall_steps: int = 10
+    stall_steps: int = STALL_STEPS
     """Evaluation: end an episode as failed after this many steps standing still; 0 never."""
     workers: int | None = None
 

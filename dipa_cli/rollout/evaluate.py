@@ -31,6 +31,8 @@ from dipa_cli.rollout.seeding import episode_seed
 
 STALL_TOLERANCE = 1e-4
 """Largest per-step change of every state component (task units) that counts as standing still."""
+STALL_STEPS = 10
+"""Steps standing still that end a test episode, unless configured otherwise."""
 
 
 @dataclass
@@ -51,7 +53,7 @@ class EvaluateConfig:
     """Worker processes; default: the CPU count."""
     name: str | None = None
     """Name of the stored evaluation [default: derived from the options]."""
-    stall_steps: int = 10
+    stall_steps: int = STALL_STEPS
     """End an episode as failed after this many control steps standing still; 0 never does."""
 
     def __post_init__(self):
@@ -68,6 +70,8 @@ class EvaluateConfig:
         parts += [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
         if not self.constrained:
             parts.append("free")
+        if self.stall_steps != STALL_STEPS:  # another rule is another evaluation: never overwrite
+            parts.append(f"stall-{self.stall_steps}")
         return "_".join(parts)
 
 
