@@ -97,14 +97,13 @@ def bare_rate(env, episodes) -> float:
     return steps / elapsed
 
 
-def rate_with(env, episodes, *, sleep: bool, integrator: int | None = None) -> float:
-    """env_rate with sleeping (and optionally the integrator) switched as given, then restored."""
+def awake_rate(env, episodes, integrator: int | None = None) -> float:
+    """env_rate with sleeping switched off (and another integrator, if given), then restored."""
     import mujoco
 
     opt = env.model.opt
     flags, original = opt.enableflags, opt.integrator
-    bit = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-    opt.enableflags = flags | bit if sleep else flags & ~bit
+    opt.enableflags = flags & ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     if integrator is not None:
         opt.integrator = integrator
     try:
@@ -139,9 +138,8 @@ def main() -> None:
             env_rates.append(env_rate(env, episodes))
             bare_rates.append(bare_rate(env, episodes))
             if sleeps(env):
-                awake_rates.append(rate_with(env, episodes, sleep=False))
-                former_rates.append(rate_with(env, episodes, sleep=False,
-                                              integrator=int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)))
+                awake_rates.append(awake_rate(env, episodes))
+                former_rates.append(awake_rate(env, episodes, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)))
         e, b = statistics.median(env_rates), statistics.median(bare_rates)
         sleep = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
         former = f"{e / statistics.median(former_rates):.2f}" if former_rates else "–"
