@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dipa_cli.dataset import DipaDataset
-from dipa_cli.dataset.manifest import verify
+from dipa_cli.dataset.verify import verify
 from dipa_cli.dataset.validate import validate
 
 CHILD = textwrap.dedent("""

@@ -10,7 +10,7 @@ from conftest import make_episode
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset, manifest
-from dipa_cli.dataset.manifest import verify
+from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError
 
 

@@ -93,7 +93,7 @@ def verify_cmd(root: Path):
     Example:
       rsync -a robot-pc:datasets/pick_place-dipa-n1 datasets/ && dipa dataset verify datasets/pick_place-dipa-n1
     """
-    from dipa_cli.dataset.manifest import verify
+    from dipa_cli.dataset.verify import verify
     from dipa_cli.errors import DatasetError
 
     report = verify(root)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
-import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -14,9 +14,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dipa_cli.dataset import layout, sidecar, stats
+from dipa_cli.dataset import layout, paths, sidecar, stats
 from dipa_cli.dataset.episode import Episode
-from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, needs_recovery, roll_forward
+from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, reading, roll_forward
 from dipa_cli.errors import DatasetError
 
 
@@ -140,23 +140,26 @@ class DipaDataset:
 
     @classmethod
     def open(cls, root: str | Path, *, write: bool = False) -> "DipaDataset":
+        """Open for reading, or with ``write`` for appending (the writer lock is taken, an
+        interrupted commit finished and leftovers swept). Either way the folder is checked
+        first: no links, metadata of the right types and sizes; a writer also checks that
+        every data file is present and readable."""
         root = Path(root)
         check_is_dipa_dataset(root)
-        lock = None
         if write:
             lock = WriterLock(root)
             lock.acquire()
-            roll_forward(root)
-        elif needs_recovery(root):
-            recover_if_unlocked(root)
-        try:
-            info = json.loads((root / layout.INFO).read_text())
-            meta = sidecar.load_sidecar(root)
-        except BaseException:
-            if lock:
+            try:
+                roll_forward(root)
+                info, meta = _load_metadata(root)
+                _check_files(root, info)
+            except BaseException:
                 lock.release()
-            raise
-        return cls(root, info, meta, lock)
+                raise
+            return cls(root, info, meta, lock)
+        with reading(root):
+            info, meta = _load_metadata(root)
+        return cls(root, info, meta, None)
 
     def close(self) -> None:
         if self._lock is not None:
@@ -440,58 +443,86 @@ class DipaDataset:
     def task_string(self) -> str:
         """LeRobot's task string (``meta/tasks.parquet``)."""
         if not hasattr(self, "_task_str"):
-            self._task_str = pq.read_table(self.root / layout.TASKS, columns=["task"]).column("task")[0].as_py()
+            column = read_parquet(self.root / layout.TASKS, columns=["task"]).column("task")
+            if len(column) == 0 or not pa.types.is_string(column.type):
+                raise DatasetError(f"{self.root / layout.TASKS} holds no task string; run `dipa dataset validate`")
+            self._task_str = column[0].as_py()
         return self._task_str
 
     def _scan_next_file_number(self) -> int:
-        numbers = [layout.file_number(int(p.parent.name.split("-")[1]), int(p.stem.split("-")[1]))
-                   for folder in (layout.DATA_DIR, layout.EPISODES_DIR)
+        numbers = [layout.numbered_file(p) for folder in (layout.DATA_DIR, layout.EPISODES_DIR)
                    for p in layout.parquet_files(self.root, folder)]
         return max(numbers, default=-1) + 1
 
     def _load_stats(self) -> dict | None:
         path = self.root / layout.STATS
-        return stats.from_json(json.loads(path.read_text())) if path.exists() else None
+        if not path.exists():
+            return None
+        try:
+            return stats.from_json(paths.read_json(path))
+        except (TypeError, ValueError, AttributeError):
+            raise DatasetError(f"{path} is not LeRobot feature statistics; run `dipa dataset validate`") from None
 
     # -- reading ----------------------------------------------------------------------
 
     def iter_episodes(self, iterations: Sequence[int] | None = None) -> Iterator[Episode]:
-        """Episodes as numpy arrays, in episode order, optionally only some iterations."""
+        """Episodes as numpy arrays, in episode order, optionally only some iterations.
+
+        Raises ``DatasetError`` for columns of the wrong type or width and for NaN or infinite
+        values: nothing downstream (training, Σ, export) ever sees them. A read-only dataset is
+        read as of one commit (``storage.reading``)."""
         by_index = {e["episode_index"]: e for e in self.episodes_meta}
         wanted = None if iterations is None else set(int(k) for k in iterations)
-        s, a = len(self.state_names), len(self.action_names)
-        for path in layout.parquet_files(self.root, layout.DATA_DIR):
-            table = read_parquet(path, columns=[layout.STATE, layout.ACTION, layout.DISTURBANCE,
-                                                layout.MODE, layout.ITERATION, "episode_index"])
-            ep_index = column_to_numpy(table.column("episode_index"), None)
-            iteration = column_to_numpy(table.column(layout.ITERATION), None)
-            bounds = np.flatnonzero(np.diff(ep_index)) + 1
-            for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
-                if wanted is not None and int(iteration[lo]) not in wanted:
-                    continue
-                part = table.slice(lo, hi - lo)
-                meta = by_index.get(int(ep_index[lo]), {})
-                operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
-                yield Episode(
-                    state=column_to_numpy(part.column(layout.STATE), s),
-                    action=column_to_numpy(part.column(layout.ACTION), a),
-                    disturbance=column_to_numpy(part.column(layout.DISTURBANCE), a),
-                    mode=column_to_numpy(part.column(layout.MODE), None),
-                    iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
-                    seed=meta.get("seed"), success=bool(meta.get("success", False)),
-                    duration_s=meta.get("duration_s"), index=int(ep_index[lo]),
-                )
+        widths = {layout.STATE: len(self.state_names), layout.ACTION: len(self.action_names),
+                  layout.DISTURBANCE: len(self.action_names), layout.MODE: None, layout.ITERATION: None,
+                  "episode_index": None}
+        with contextlib.nullcontext() if self._lock else reading(self.root):
+            for path in layout.parquet_files(self.root, layout.DATA_DIR):
+                table = read_parquet(path, columns=list(widths))
+                where = path.relative_to(self.root)
+                cols = {k: _checked_column(table.column(k), width, f"{where}: {k}") for k, width in widths.items()}
+                ep_index, iteration = cols["episode_index"], cols[layout.ITERATION]
+                bounds = np.flatnonzero(np.diff(ep_index)) + 1
+                for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
+                    if wanted is not None and int(iteration[lo]) not in wanted:
+                        continue
+                    meta = by_index.get(int(ep_index[lo]), {})
+                    operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
+                    yield Episode(
+                        state=cols[layout.STATE][lo:hi], action=cols[layout.ACTION][lo:hi],
+                        disturbance=cols[layout.DISTURBANCE][lo:hi], mode=cols[layout.MODE][lo:hi],
+                        iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
+                        seed=meta.get("seed"), success=bool(meta.get("success", False)),
+                        duration_s=meta.get("duration_s"), index=int(ep_index[lo]),
+                    )
 
     def episodes(self, iterations: Sequence[int] | None = None) -> list[Episode]:
         return list(self.iter_episodes(iterations))
 
 
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """``pq.read_table`` with unreadable or incomplete files reported as a ``DatasetError``."""
+    """``pq.read_table`` with unreadable or incomplete files, and missing columns, reported as
+    a ``DatasetError``."""
     try:
         return pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
+
+
+def _checked_column(column: pa.ChunkedArray, width: int | None, where: str) -> np.ndarray:
+    """``column_to_numpy`` for a column that must be numeric scalars (``width`` None) or
+    fixed-width float vectors with finite values."""
+    typ = column.type
+    if width is None:
+        if not pa.types.is_integer(typ):
+            raise DatasetError(f"{where} is {typ}, expected integers; run `dipa dataset validate`")
+        return column_to_numpy(column, None)
+    if not (pa.types.is_fixed_size_list(typ) and typ.list_size == width and pa.types.is_floating(typ.value_type)):
+        raise DatasetError(f"{where} is {typ}, expected {width} floats per step; run `dipa dataset validate`")
+    values = column_to_numpy(column, width)
+    if not np.all(np.isfinite(values)):
+        raise DatasetError(f"{where} has NaN or infinite values; nothing is trained or exported from them")
+    return values
 
 
 # pandas' own metadata, so that ``pd.read_parquet`` (LeRobot's ``load_tasks``) restores the
@@ -537,24 +568,68 @@ def _episodes_table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_pydict({f.name: [r[f.name] for r in rows] for f in fields}, schema=pa.schema(fields))
 
 
-def recover_if_unlocked(root: Path) -> None:
-    """A reader that finds a half-finished commit completes it when no writer is active,
-    and otherwise waits briefly for the writer to finish its commit."""
-    lock = WriterLock(root)
-    deadline = time.monotonic() + 5.0
-    while True:
-        try:
-            lock.acquire()
-        except DatasetError:
-            if not (root / layout.JOURNAL).exists() or time.monotonic() > deadline:
-                return
-            time.sleep(0.01)
-            continue
-        try:
-            roll_forward(root)
-        finally:
-            lock.release()
-        return
+def _load_metadata(root: Path) -> tuple[dict, dict]:
+    """``meta/info.json`` and ``meta/dipa.json``, checked to be what every accessor assumes."""
+    info = paths.read_json(root / layout.INFO)
+    meta = sidecar.load_sidecar(root)
+    problems = info_problems(info, meta)
+    if problems:
+        raise DatasetError(f"{root / layout.INFO}: {problems[0]}; run `dipa dataset validate {root}`")
+    return info, meta
+
+
+def info_problems(info: dict, meta: dict) -> list[str]:
+    """What in ``info.json`` does not fit a dipa dataset described by ``meta`` (types, bounds,
+    the vector widths and the episode count)."""
+    def count(key: str) -> bool:
+        value = info.get(key)
+        return type(value) is int and 0 <= value <= layout.MAX_COUNT
+
+    problems = []
+    fps = info.get("fps")
+    if type(fps) is not int or not 1 <= fps <= layout.MAX_FPS:
+        problems.append(f"fps is {fps!r}, expected a whole number from 1 to {layout.MAX_FPS}")
+    problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {layout.MAX_COUNT}"
+                 for key in ("total_episodes", "total_frames") if not count(key)]
+    features = info["features"]
+    widths = {layout.STATE: len(meta["state_names"]), layout.ACTION: len(meta["action_names"]),
+              layout.DISTURBANCE: len(meta["action_names"]), layout.MODE: 1, layout.ITERATION: 1}
+    for key, width in widths.items():
+        feature = features.get(key)
+        if not isinstance(feature, dict) or feature.get("shape") != [width]:
+            shape = feature.get("shape") if isinstance(feature, dict) else feature
+            problems.append(f"feature {key} has shape {shape!r}, expected [{width}] (from meta/dipa.json)")
+    if not problems and info["total_episodes"] != len(meta["episodes"]):
+        problems.append(f"total_episodes is {info['total_episodes']} but meta/dipa.json lists "
+                        f"{len(meta['episodes'])} episodes")
+    return problems
+
+
+def _check_files(root: Path, info: dict) -> None:
+    """What a writer checks before appending: every data and episodes file has LeRobot's name,
+    a partner of the same number, a readable footer, and the rows ``info.json`` counts."""
+    rows = {}
+    for folder in (layout.DATA_DIR, layout.EPISODES_DIR):
+        rows[folder] = {}
+        for path in layout.parquet_files(root, folder):
+            number = layout.numbered_file(path)
+            if number is None:
+                raise DatasetError(f"{path} is not a LeRobot file name (chunk-CCC/file-FFF.parquet); "
+                                   f"LeRobot would read it as data — move it out of the dataset")
+            try:
+                rows[folder][number] = pq.read_metadata(path).num_rows
+            except (pa.ArrowException, OSError) as err:
+                raise DatasetError(f"{path} cannot be read ({str(err).splitlines()[0]}); nothing was written "
+                                   f"— restore the file from a copy (`dipa dataset verify`)") from None
+    data, episodes = rows[layout.DATA_DIR], rows[layout.EPISODES_DIR]
+    if set(data) != set(episodes):
+        odd = sorted(set(data) ^ set(episodes))[0]
+        raise DatasetError(f"{root}: file number {odd} is in only one of data/ and meta/episodes/; "
+                           f"run `dipa dataset validate {root}`")
+    for folder, total, key in ((data, info["total_frames"], "frames"), (episodes, info["total_episodes"], "episodes")):
+        if sum(folder.values()) != total:
+            raise DatasetError(f"{root}: meta/info.json counts {total} {key}, the files hold {sum(folder.values())}; "
+                               f"run `dipa dataset validate {root}`")
 
 
 def check_is_dipa_dataset(root: Path) -> None:
@@ -563,20 +638,24 @@ def check_is_dipa_dataset(root: Path) -> None:
         raise DatasetError(f"{root} does not exist")
     if not root.is_dir():
         raise DatasetError(f"{root} is not a folder")
+    links = paths.links_under(root)
+    if links:
+        raise DatasetError(f"{links[0]} is a symbolic link; a dataset may not hold links "
+                           f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
     info_path = root / layout.INFO
     if not info_path.exists():
         if (root / "meta" / "info.json").exists() or (root / "meta").exists():
             raise DatasetError(f"{root} has no meta/info.json: not a LeRobot dataset")
         raise DatasetError(f"{root} is not a dataset (no meta/info.json)")
-    try:
-        info = json.loads(info_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{info_path} is not valid JSON: {err}") from None
+    info = paths.read_json(info_path)
     version = info.get("codebase_version") if isinstance(info, dict) else None
     if version != layout.CODEBASE_VERSION:
         raise DatasetError(f"{root} is a LeRobot {version or 'unknown-version'} dataset; dipa reads "
                            f"{layout.CODEBASE_VERSION} (convert it with lerobot's v30 converter first)")
-    missing = [k for k in (layout.MODE, layout.ITERATION, layout.DISTURBANCE) if k not in info.get("features", {})]
+    features = info.get("features")
+    if not isinstance(features, dict):
+        raise DatasetError(f"{info_path} has no features table")
+    missing = [k for k in (layout.MODE, layout.ITERATION, layout.DISTURBANCE) if k not in features]
     if missing or not (root / layout.SIDECAR).exists():
         what = f"no {', '.join(missing)} feature{'s' if len(missing) > 1 else ''}" if missing else "no meta/dipa.json"
         raise DatasetError(f"{root} is a plain LeRobot dataset ({what}); "

@@ -42,6 +42,15 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 TMP_MARK = ".tmp-"
 
+MAX_JOURNAL_BYTES = 16 << 20
+"""A commit journal names a few files per commit; anything larger is not one."""
+MAX_FPS = 1000
+"""Control rates above this are not a machine's operation (and would make timestamps meaningless)."""
+MAX_COUNT = 10**9
+"""Episodes or frames a dataset may count."""
+MAX_METADATA_BYTES = 256 << 20
+"""``info.json``, ``stats.json``, ``dipa.json`` and the manifest are read whole: larger ones are refused."""
+
 
 def chunk_and_file(number: int) -> tuple[int, int]:
     """The (chunk_index, file_index) of the ``number``-th file, LeRobot's numbering."""
@@ -63,5 +72,15 @@ def episodes_path(number: int) -> Path:
 
 
 def parquet_files(root: Path, folder: Path) -> list[Path]:
-    """The parquet files LeRobot reads from ``folder``, in its order (sorted glob)."""
-    return sorted((root / folder).glob("*/*.parquet"))
+    """The parquet files LeRobot reads from ``folder``, in its order (sorted glob). Links are
+    not followed (a dataset holding links is refused on open)."""
+    return sorted(p for p in (root / folder).glob("*/*.parquet") if not p.parent.is_symlink())
+
+
+def numbered_file(path: Path) -> int | None:
+    """The file number of ``.../chunk-CCC/file-FFF.parquet``, or None for any other name."""
+    chunk, file = path.parent.name, path.name
+    if (chunk.startswith("chunk-") and chunk[6:].isdigit() and file.startswith("file-")
+            and file.endswith(".parquet") and file[5:-8].isdigit()):
+        return file_number(int(chunk[6:]), int(file[5:-8]))
+    return None

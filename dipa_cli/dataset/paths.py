@@ -1,4 +1,4 @@
-"""Paths inside a dataset folder, checked: a dataset, journal, manifest, checkpoint or option
+"""Paths inside a dataset folder, and the files they name, checked: a dataset, journal, manifest, checkpoint or option
 may come from another machine, and nothing it names may lead outside the folder.
 
 A relative path is accepted when it has no absolute prefix, no ``..``, ``.`` or empty part and
@@ -8,6 +8,7 @@ copied dataset has no reason to hold one). The folder itself may be a link: the 
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 from pathlib import Path, PurePosixPath
@@ -65,3 +66,26 @@ def links_under(root: Path) -> list[Path]:
             if path.is_symlink():
                 found.append(path)
     return sorted(found)
+
+
+def read_json(path: Path, what: str | None = None, *, max_bytes: int | None = None):
+    """The JSON value in the file at ``path``, refusing links, files over ``max_bytes``
+    (``layout.MAX_METADATA_BYTES``) and anything that is not JSON, each as one line."""
+    from dipa_cli.dataset.layout import MAX_METADATA_BYTES
+
+    limit = MAX_METADATA_BYTES if max_bytes is None else max_bytes
+    name = what or str(path)
+    try:
+        if stat.S_ISLNK(os.lstat(path).st_mode):
+            raise DatasetError(f"{name} is a symbolic link; a dataset may not hold links")
+        size = os.stat(path).st_size
+        if size > limit:
+            raise DatasetError(f"{name} is {size} bytes, more than the {limit} a file of its kind may have")
+        with open(path, "rb") as f:
+            return json.loads(f.read())
+    except FileNotFoundError:
+        raise DatasetError(f"{name} is missing") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{name} is a folder, not a file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise DatasetError(f"{name} is not valid JSON: {str(err).splitlines()[0]}") from None

@@ -6,7 +6,7 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-from dipa_cli.dataset import layout
+from dipa_cli.dataset import layout, paths
 from dipa_cli.errors import DatasetError
 
 SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schema" / "dipa-dataset.schema.json"
@@ -34,11 +34,7 @@ def validate_sidecar(meta) -> None:
 
 
 def load_sidecar(root: Path) -> dict:
-    path = root / layout.SIDECAR
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON: {err}") from None
+    meta = paths.read_json(root / layout.SIDECAR)
     validate_sidecar(meta)
     return meta
 

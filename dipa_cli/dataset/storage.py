@@ -1,12 +1,21 @@
-"""Atomic multi-file commits and the single-writer lock.
+"""Atomic multi-file commits, the single-writer lock and the readers' snapshot lock.
 
 An append changes several files (a data file, an episodes file, info.json, stats.json,
 dipa.json). Each is first written completely under a temporary name that LeRobot's globs
 ignore; then a journal naming every pending rename and deletion is put in place with one
 ``os.replace`` — the commit point — and the renames follow. A process killed before the
-journal lands leaves only temporary files (discarded on the next open); killed after, the
+journal lands leaves only temporary files (swept by the next writer); killed after, the
 next open rolls the journal forward. Like SQLite's hot journal, recovery runs on open.
 The content manifest (``manifest``) is one more staged file of every commit.
+
+A journal found in a folder may come from another machine: it is checked (every path a
+known dataset file below the folder, no links on the way, each temporary the sibling of its
+final name) before anything of it is applied, and a malformed one is reported, never applied.
+
+The writer holds ``meta/.dipa.lock`` for as long as it is open. While it lands a commit it
+also holds an exclusive ``flock`` on the ``meta/`` folder itself; readers (validate, verify,
+info) hold a shared one on the same folder while they read, so they see the files of one
+commit, never a commit half-landed.
 """
 
 from __future__ import annotations
@@ -15,33 +24,78 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import shutil
+import time
 import uuid
 from pathlib import Path
 from typing import Iterator
 
-from dipa_cli.dataset import layout, manifest
-from dipa_cli.errors import DatasetLockedError
+from dipa_cli.dataset import layout, manifest, paths
+from dipa_cli.errors import DatasetError, DatasetLockedError
+
+# a temporary: the final name, the mark, the writing process and a random part
+_TMP_SUFFIX = re.compile(rf"{re.escape(layout.TMP_MARK)}(\d+)-[0-9a-f]{{8}}$")
+_COMMITTED_FILES = re.compile(
+    r"^(meta/(info\.json|stats\.json|dipa\.json|manifest\.json|tasks\.parquet)"
+    r"|(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet)$")
+_DELETABLE_FILES = re.compile(r"^(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet$")
 
 
 def tmp_name(final: Path) -> Path:
-    return final.with_name(f"{final.name}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}")
+    """A temporary sibling of ``final`` that names the writing process (see ``sweep_stale_siblings``)."""
+    return final.with_name(f"{final.name}{layout.TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     """Replace ``path`` with ``data`` in one step (for files outside a multi-file commit)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(path)
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def sweep_stale_siblings(final: Path) -> None:
+    """Remove temporaries of ``final`` (files ``name.tmp-PID-…``, staging folders
+    ``.name.tmp-PID-…``) left by processes of this host that no longer run."""
+    parent = final.parent
+    if not parent.is_dir():
+        return
+    for entry in os.scandir(parent):
+        name = entry.name
+        base = name[1:] if name.startswith(".") else name
+        match = _TMP_SUFFIX.search(base)
+        if not match or base[:match.start()] != final.name or _process_alive(int(match.group(1))):
+            continue
+        if entry.is_dir(follow_symlinks=False):
+            shutil.rmtree(entry.path, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(entry.path)
 
 
 @contextlib.contextmanager
 def new_folder(final: Path) -> Iterator[Path]:
     """Build a new folder under a temporary name beside ``final`` and rename it into place
-    when the block succeeds: a failed or interrupted build leaves no ``final``."""
+    when the block succeeds: a failed or interrupted build leaves no ``final``, and the
+    staging folders of builds that were killed are swept by the next one."""
     final.parent.mkdir(parents=True, exist_ok=True)
-    staging = final.with_name(f".{final.name}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}")
+    sweep_stale_siblings(final)
+    staging = final.with_name(f".{tmp_name(final).name}")
     try:
         yield staging
         os.rename(staging, final)
@@ -53,6 +107,47 @@ def dumps_json(obj, indent: int | None = 2) -> bytes:
     """JSON as written to disk; files rewritten on every append pass ``indent=None``."""
     return (json.dumps(obj, indent=indent, allow_nan=False) + "\n").encode()
 
+
+# Snapshot lock -----------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _meta_flock(root: Path, operation: int) -> Iterator[None]:
+    paths.check_no_links(root, Path("meta"), "the dataset")
+    try:
+        fd = os.open(root / "meta", os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    except FileNotFoundError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, operation)
+        yield
+    finally:
+        os.close(fd)  # closing releases the flock
+
+
+def committing(root: Path):
+    """Held by the writer while a journal lands and is applied."""
+    return _meta_flock(root, fcntl.LOCK_EX)
+
+
+@contextlib.contextmanager
+def reading(root: str | Path) -> Iterator[None]:
+    """A consistent view of the dataset at ``root`` for the block: no commit lands meanwhile.
+    A commit that a dead writer left half-applied is finished first (when nobody writes)."""
+    root = Path(root)
+    deadline = time.monotonic() + 5.0
+    while True:
+        with _meta_flock(root, fcntl.LOCK_SH):
+            if not (root / layout.JOURNAL).exists():
+                yield
+                return
+        if not recover_if_unlocked(root) and time.monotonic() > deadline:
+            raise DatasetError(f"{root} has an unfinished commit and is being written by another process; "
+                               f"try again when it is done")
+        time.sleep(0.01)
+
+
+# Transactions ------------------------------------------------------------------------------
 
 class Transaction:
     """Stage new file contents and deletions, then apply them all or none, together with the
@@ -67,7 +162,7 @@ class Transaction:
 
     def stage_path(self, relative: Path) -> Path:
         """A temporary path to write the new content of ``relative`` into."""
-        final = self.root / relative
+        final = paths.inside(self.root, relative.as_posix(), "a commit")
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = tmp_name(final)
         self._renames.append((str(tmp.relative_to(self.root)), str(relative)))
@@ -88,13 +183,15 @@ class Transaction:
     def commit(self) -> None:
         try:
             self._stage_manifest()
+            journal = {"renames": self._renames, "deletes": self._deletes}
+            check_journal(self.root, journal)
         except BaseException:
             self.abort()
             raise
-        journal = {"renames": self._renames, "deletes": self._deletes}
-        write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
-        # no sweep for leftovers here: the writer swept them when it opened the dataset
-        _apply(self.root, journal)
+        with committing(self.root):
+            write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
+            # no sweep for leftovers here: the writer swept them when it opened the dataset
+            _apply(self.root, journal)
 
     def _stage_manifest(self) -> None:
         files = manifest.load(self.root)
@@ -121,8 +218,49 @@ class Transaction:
         self._recorded.clear()
 
 
+def check_journal(root: Path, journal) -> None:
+    """Raise ``DatasetError`` unless ``journal`` only renames temporaries onto known dataset
+    files beside them and deletes known data files, all below ``root`` and through no link."""
+    where = f"{root / layout.JOURNAL}"
+    if (not isinstance(journal, dict) or set(journal) != {"renames", "deletes"}
+            or not isinstance(journal["renames"], list) or not isinstance(journal["deletes"], list)):
+        raise DatasetError(f"{where} is not a commit journal (expected renames and deletes lists); "
+                           f"nothing of it was applied")
+    for pair in journal["renames"]:
+        if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(p, str) for p in pair)):
+            raise DatasetError(f"{where}: a rename is not a pair of paths; nothing of it was applied")
+        tmp, final = pair
+        paths.inside(root, tmp, where)
+        paths.inside(root, final, where)
+        match = _TMP_SUFFIX.search(tmp)
+        if not _COMMITTED_FILES.match(final) or not match or tmp[:match.start()] != final:
+            raise DatasetError(f"{where} renames {tmp!r} onto {final!r}, which is not a dataset file's "
+                               f"temporary; nothing of it was applied")
+    for rel in journal["deletes"]:
+        if not isinstance(rel, str) or not _DELETABLE_FILES.match(rel):
+            raise DatasetError(f"{where} deletes {rel!r}, which is not a data file; nothing of it was applied")
+        paths.inside(root, rel, where)
+
+
+def load_journal(root: Path) -> dict | None:
+    """The landed journal at ``root``, checked (``check_journal``), or None when there is none."""
+    path = root / layout.JOURNAL
+    paths.check_no_links(root, layout.JOURNAL, "the commit journal")
+    if not path.exists():
+        return None
+    if path.stat().st_size > layout.MAX_JOURNAL_BYTES:
+        raise DatasetError(f"{path} is {path.stat().st_size} bytes, larger than any commit journal; "
+                           f"nothing of it was applied")
+    try:
+        journal = json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path} is not valid JSON ({err}); nothing of it was applied") from None
+    check_journal(root, journal)
+    return journal
+
+
 def _apply(root: Path, journal: dict) -> None:
-    """Carry out a landed journal (idempotent), then remove it."""
+    """Carry out a landed, checked journal (idempotent), then remove it."""
     for tmp, final in journal["renames"]:
         if (root / tmp).exists():
             os.replace(root / tmp, root / final)
@@ -131,20 +269,45 @@ def _apply(root: Path, journal: dict) -> None:
     (root / layout.JOURNAL).unlink()
 
 
+def _temporaries(root: Path) -> Iterator[Path]:
+    """dipa's temporary files under ``data/`` and ``meta/`` (links are neither followed nor
+    returned: a folder holding links is refused on open)."""
+    for top in (layout.DATA_DIR, Path("meta")):
+        for dirpath, _, filenames in os.walk(root / top, followlinks=False):
+            for name in filenames:
+                if layout.TMP_MARK in name:
+                    path = Path(dirpath, name)
+                    if not path.is_symlink():
+                        yield path
+
+
 def roll_forward(root: Path) -> None:
-    """Finish a committed transaction, then drop leftovers of uncommitted ones."""
-    journal_path = root / layout.JOURNAL
-    if journal_path.exists():
-        _apply(root, json.loads(journal_path.read_text()))
-    for leftover in root.glob(f"**/*{layout.TMP_MARK}*"):
-        if leftover.is_file() and layout.ARTIFACTS_DIR.name not in leftover.relative_to(root).parts[:1]:
-            leftover.unlink()
+    """Finish a committed transaction, then drop leftovers of uncommitted ones. Called with
+    the writer lock held."""
+    journal = load_journal(root)
+    if journal is not None:
+        with committing(root):
+            _apply(root, journal)
+    for leftover in _temporaries(root):
+        leftover.unlink(missing_ok=True)
 
 
 def needs_recovery(root: Path) -> bool:
-    return (root / layout.JOURNAL).exists() or any(
-        p for p in (root / "meta").glob(f"**/*{layout.TMP_MARK}*")
-    ) or any(p for p in (root / layout.DATA_DIR).glob(f"*/*{layout.TMP_MARK}*"))
+    return (root / layout.JOURNAL).exists() or next(_temporaries(root), None) is not None
+
+
+def recover_if_unlocked(root: Path) -> bool:
+    """Finish an interrupted commit when no writer is active; False when one is."""
+    lock = WriterLock(root)
+    try:
+        lock.acquire()
+    except DatasetLockedError:
+        return False
+    try:
+        roll_forward(root)
+    finally:
+        lock.release()
+    return True
 
 
 class WriterLock:
@@ -152,20 +315,23 @@ class WriterLock:
     holder exits, however it exits."""
 
     def __init__(self, root: Path):
+        self.root = root
         self.path = root / layout.LOCK
         self._fd: int | None = None
 
     def acquire(self) -> None:
+        paths.check_no_links(self.root, layout.LOCK, "the writer lock")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except PermissionError:
+            raise DatasetError(f"{self.root} is read-only here; it cannot be written") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
             os.close(fd)
-            raise DatasetLockedError(
-                f"{self.path.parent.parent} is being written by {holder}; wait for it to finish"
-            ) from None
+            raise DatasetLockedError(f"{self.root} is being written by {holder}; wait for it to finish") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"process {os.getpid()} on {os.uname().nodename}".encode(), 0)
         self._fd = fd
