@@ -1,22 +1,27 @@
-"""``meta/dipa.json``: load, build and check it against ``schema/dipa-dataset.schema.json``."""
+"""``meta/dipa.json``: load, build and check it against ``schema/dipa-dataset.schema.json``.
+
+The schema ships inside this package (``dipa_cli/dataset/dipa-dataset.schema.json``); the
+repository's ``schema/dipa-dataset.schema.json`` is a link to it.
+"""
 
 from __future__ import annotations
 
 import json
 from functools import lru_cache
+from importlib.resources import files
 from pathlib import Path
 
 from dipa_cli.dataset import layout
 from dipa_cli.errors import DatasetError
 
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schema" / "dipa-dataset.schema.json"
+SCHEMA_FILE = "dipa-dataset.schema.json"
 
 
 @lru_cache(maxsize=1)
 def _validator():
     import jsonschema
 
-    schema = json.loads(SCHEMA_PATH.read_text())
+    schema = json.loads(files("dipa_cli.dataset").joinpath(SCHEMA_FILE).read_text(encoding="utf-8"))
     return jsonschema.Draft202012Validator(schema)
 
 
