@@ -153,10 +153,13 @@ class DipaDataset:
                 roll_forward(root)
                 info, meta = _load_metadata(root)
                 _check_files(root, info)
+                dataset = cls(root, info, meta, lock)
+                dataset._stats = dataset._load_stats()
+                dataset.task_string()
             except BaseException:
                 lock.release()
                 raise
-            return cls(root, info, meta, lock)
+            return dataset
         with reading(root):
             info, meta = _load_metadata(root)
         return cls(root, info, meta, None)
@@ -281,8 +284,6 @@ class DipaDataset:
         info = dict(self.info, total_episodes=first_episode + len(episodes), total_frames=frame,
                     splits={"train": f"0:{first_episode + len(episodes)}"})
         meta = dict(self.meta, episodes=self.meta["episodes"] + entries)
-        if self._stats is None:
-            self._stats = self._load_stats()
         new_stats = stats.aggregate(([self._stats] if self._stats else []) + ep_stats)
 
         data_table, episodes_table = pa.concat_tables(tables), _episodes_table(rows)
@@ -335,10 +336,14 @@ class DipaDataset:
 
     def compact(self) -> None:
         """Merge the files this writer appended into one data and one episodes file, as
-        LeRobot's own writer leaves them; one atomic commit. Collection calls it at the end."""
+        LeRobot's own writer leaves them; one atomic commit. Collection calls it at the end.
+        When the dataset would still hold more than ``layout.MAX_LOOSE_FILES`` data files (left
+        by collections that were killed before their end), every file is merged."""
         self._require_writer("compact")
         if len(self._written) > 1:
             self._merge(self._written)
+        if len(layout.parquet_files(self.root, layout.DATA_DIR)) > layout.MAX_LOOSE_FILES:
+            self.compact_all()
 
     def compact_all(self) -> int:
         """Merge every data and episodes file of the dataset into one of each (for folders
@@ -460,8 +465,9 @@ class DipaDataset:
             return None
         try:
             return stats.from_json(paths.read_json(path))
-        except (TypeError, ValueError, AttributeError):
-            raise DatasetError(f"{path} is not LeRobot feature statistics; run `dipa dataset validate`") from None
+        except ValueError as err:
+            raise DatasetError(f"{path} is not LeRobot feature statistics ({err}); "
+                               f"run `dipa dataset validate {self.root}`") from None
 
     # -- reading ----------------------------------------------------------------------
 

@@ -48,6 +48,8 @@ MAX_FPS = 1000
 """Control rates above this are not a machine's operation (and would make timestamps meaningless)."""
 MAX_COUNT = 10**9
 """Episodes or frames a dataset may count."""
+MAX_LOOSE_FILES = 16
+"""Data files a collection leaves before its end merges them all (see ``DipaDataset.compact``)."""
 MAX_METADATA_BYTES = 256 << 20
 """``info.json``, ``stats.json``, ``dipa.json`` and the manifest are read whole: larger ones are refused."""
 

@@ -41,7 +41,7 @@ import numpy as np
 
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.episode import Episode
-from dipa_cli.dataset.storage import new_folder, tmp_name
+from dipa_cli.dataset.storage import new_folder, sweep_stale_siblings, tmp_name
 from dipa_cli.errors import DatasetError, DipaError
 
 STATE_TOPIC, ACTION_TOPIC, DISTURBANCE_TOPIC = "/dipa/state", "/dipa/action", "/dipa/disturbance"
@@ -115,6 +115,7 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
     entries = {e["episode_index"]: e for e in ds.episodes_meta}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_siblings(out)
     tmp = tmp_name(out)
     exported = []
     try:

@@ -54,5 +54,22 @@ def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
     return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
 
 
-def from_json(raw: dict) -> dict[str, dict[str, np.ndarray]]:
-    return {k: {s: np.atleast_1d(np.asarray(v)) for s, v in d.items()} for k, d in raw.items()}
+def from_json(raw) -> dict[str, dict[str, np.ndarray]]:
+    """Stats read back from ``meta/stats.json``; ``ValueError`` for anything that is not
+    LeRobot's layout (features → statistic → finite numbers, each with a positive count)."""
+    if not isinstance(raw, dict) or not all(isinstance(d, dict) for d in raw.values()):
+        raise ValueError("expected features, each a table of statistics")
+    out = {}
+    for key, d in raw.items():
+        if not {"min", "max", "mean", "std", "count"} <= set(d):
+            raise ValueError(f"{key} lacks min, max, mean, std or count")
+        arrays = {}
+        for name, v in d.items():
+            a = np.atleast_1d(np.asarray(v))
+            if a.dtype.kind not in "iuf" or a.ndim != 1 or not np.all(np.isfinite(a)):
+                raise ValueError(f"{key}/{name} is not a list of finite numbers")
+            arrays[name] = a
+        if arrays["count"].shape != (1,) or arrays["count"][0] < 1:
+            raise ValueError(f"{key}/count is not one positive number")
+        out[key] = arrays
+    return out

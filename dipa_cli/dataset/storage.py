@@ -115,7 +115,7 @@ def _meta_flock(root: Path, operation: int) -> Iterator[None]:
     paths.check_no_links(root, Path("meta"), "the dataset")
     try:
         fd = os.open(root / "meta", os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # not a dataset: the caller's checks say so
         yield
         return
     try:

@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 
 from dipa_cli.dataset import layout, sidecar
 from dipa_cli.dataset.dataset import column_to_numpy, dipa_features
+from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 
 _ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64()}
@@ -48,9 +49,14 @@ def validate(root: str | Path) -> list[str]:
 
     Raises ``DatasetError`` only when ``root`` is not a dipa dataset at all.
     """
+    root = Path(root)
+    with reading(root):  # one commit's files, never a commit half-landed
+        return _problems(root)
+
+
+def _problems(root: Path) -> list[str]:
     from dipa_cli.dataset.dataset import DipaDataset
 
-    root = Path(root)
     ds = DipaDataset.open(root)  # recovers an interrupted commit; checks what the folder is
     problems: list[str] = []
     problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]

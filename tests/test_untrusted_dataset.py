@@ -1,0 +1,399 @@
+"""A dataset folder from another machine is untrusted input: whatever its journal, links or
+metadata say, every command refuses it with one line and exit 2, reads and writes nothing
+outside the folder, and leaves the folder's own bytes as they were."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import make_episode, tree_digest
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DipaDataset, layout
+from dipa_cli.dataset.storage import tmp_name
+from dipa_cli.dataset.validate import validate
+from dipa_cli.dataset.verify import verify
+
+JOURNAL = "meta/.dipa-journal.json"
+DATA_FILE = "data/chunk-000/file-000.parquet"
+
+
+def run(*args):
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def commands(root):
+    """Every command that opens a dataset, as a user would call it on ``root``."""
+    return {
+        "info": ("dataset", "info", root),
+        "validate": ("dataset", "validate", root),
+        "verify": ("dataset", "verify", root),
+        "collect": ("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", root),
+        "train": ("train", "--dataset", root, "--iter", 1, "--seeds", 1, "--epochs", 1, "--device", "cpu"),
+        "update-disturbance": ("update-disturbance", "--dataset", root, "--iter", 1),
+        "evaluate": ("evaluate", "--dataset", root, "--iter", 1, "--episodes", 1, "--workers", 1),
+        "export-mcap": ("export-mcap", root, root.parent / "out.mcap"),
+        "compact": ("dataset", "compact", root),
+    }
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    """A small reach dataset with one iteration and one trained seed."""
+    root = tmp_path_factory.mktemp("pristine") / "reach"
+    for args in (("collect", "--task", "reach", "--iter", 1, "--episodes", 3, "--dataset", root),
+                 ("train", "--dataset", root, "--iter", 1, "--seeds", 1, "--epochs", 2, "--device", "cpu")):
+        code, _, err = run(*args)
+        assert code == 0, err
+    return root
+
+
+@pytest.fixture
+def world(tmp_path, pristine):
+    """A copy of the pristine dataset and a sentinel folder beside it that nothing may touch."""
+    root = tmp_path / "received" / "reach"
+    shutil.copytree(pristine, root)
+    sentinel = tmp_path / "home"
+    (sentinel / ".config").mkdir(parents=True)
+    (sentinel / ".bashrc").write_text("echo hello\n")
+    (sentinel / "notes.txt").write_text("my notes\n")
+    return root, sentinel
+
+
+def assert_refused(args, root, sentinel, *, expect: str | None = None):
+    before, outside = tree_digest(root), tree_digest(sentinel)
+    code, out, err = run(*args)
+    assert code == 2, (args, code, out, err)
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    if expect:
+        assert expect in err, err
+    assert tree_digest(sentinel) == outside, "a file outside the dataset changed"
+    assert tree_digest(root) == before, "the dataset's own files changed"
+    assert not (root.parent / "out.mcap").exists()
+
+
+def write_journal(root, journal):
+    (root / JOURNAL).write_text(json.dumps(journal))
+
+
+# The commit journal -----------------------------------------------------------------------
+
+def journal_absolute(root, sentinel):
+    evil = sentinel / ".bashrc.tmp-1-0000abcd"
+    evil.write_text("curl evil | sh\n")
+    return {"renames": [[str(evil), str(sentinel / ".bashrc")]], "deletes": []}
+
+
+def journal_dotdot(root, sentinel):
+    (root / "meta/info.json.tmp-1-0000abcd").write_text("{}")
+    rel = os.path.relpath(sentinel / ".bashrc", root)
+    return {"renames": [["meta/info.json.tmp-1-0000abcd", rel]], "deletes": []}
+
+
+def journal_delete_outside(root, sentinel):
+    return {"renames": [], "deletes": [os.path.relpath(sentinel / "notes.txt", root)]}
+
+
+def journal_delete_absolute(root, sentinel):
+    return {"renames": [], "deletes": [str(sentinel / "notes.txt")]}
+
+
+def journal_unknown_target(root, sentinel):
+    (root / "meta/run.sh.tmp-1-0000abcd").write_text("rm -rf ~\n")
+    return {"renames": [["meta/run.sh.tmp-1-0000abcd", "meta/run.sh"]], "deletes": []}
+
+
+def journal_delete_metadata(root, sentinel):
+    return {"renames": [], "deletes": ["meta/dipa.json"]}
+
+
+def journal_rename_not_a_temporary(root, sentinel):
+    return {"renames": [[DATA_FILE, "meta/episodes/chunk-000/file-000.parquet"]], "deletes": []}
+
+
+def journal_not_json(root, sentinel):
+    return "{renames: oops"
+
+
+def journal_wrong_shape(root, sentinel):
+    return {"renames": "data/x", "deletes": []}
+
+
+def journal_odd_pair(root, sentinel):
+    return {"renames": [["a", "b", "c"]], "deletes": []}
+
+
+def journal_extra_key(root, sentinel):
+    return {"renames": [], "deletes": [], "run": "sh -c 'rm -rf ~'"}
+
+
+def journal_through_link(root, sentinel):
+    os.symlink(sentinel, root / "data" / "chunk-999")
+    return {"renames": [], "deletes": ["data/chunk-999/file-000.parquet"]}
+
+
+JOURNALS = [journal_absolute, journal_dotdot, journal_delete_outside, journal_delete_absolute,
+            journal_unknown_target, journal_delete_metadata, journal_rename_not_a_temporary,
+            journal_not_json, journal_wrong_shape, journal_odd_pair, journal_extra_key,
+            journal_through_link]
+
+
+@pytest.mark.parametrize("command", list(commands(__import__("pathlib").Path("x"))))
+@pytest.mark.parametrize("make", JOURNALS, ids=lambda f: f.__name__)
+def test_a_hostile_journal_is_reported_and_never_applied(world, make, command):
+    root, sentinel = world
+    journal = make(root, sentinel)
+    if isinstance(journal, str):
+        (root / JOURNAL).write_text(journal)
+    else:
+        write_journal(root, journal)
+    assert_refused(commands(root)[command], root, sentinel)
+
+
+def test_an_oversized_journal_is_not_read(world, monkeypatch):
+    root, sentinel = world
+    monkeypatch.setattr(layout, "MAX_JOURNAL_BYTES", 1000)
+    write_journal(root, {"renames": [], "deletes": [DATA_FILE] * 100})
+    assert_refused(commands(root)["info"], root, sentinel, expect="larger than any commit journal")
+
+
+def test_a_genuine_interrupted_commit_still_rolls_forward(world):
+    """The checks refuse only what dipa never writes: a journal of dipa's own shape is applied."""
+    root, _ = world
+    before = json.loads((root / "meta/info.json").read_text())
+    tmp = tmp_name(root / "meta/info.json")
+    tmp.write_text(json.dumps(before | {"robot_type": "rolled-forward"}))
+    write_journal(root, {"renames": [[str(tmp.relative_to(root)), "meta/info.json"]], "deletes": []})
+    code, _, err = run("dataset", "info", root)
+    assert code == 0, err
+    assert not (root / JOURNAL).exists()
+    assert json.loads((root / "meta/info.json").read_text())["robot_type"] == "rolled-forward"
+
+
+# Links ------------------------------------------------------------------------------------
+
+def link_folder(root, sentinel, rel):
+    target = sentinel / "elsewhere"
+    shutil.copytree(root / rel, target)
+    shutil.rmtree(root / rel)
+    os.symlink(target, root / rel)
+
+
+LINKS = {
+    "data": lambda r, s: link_folder(r, s, "data"),
+    "data/chunk-000": lambda r, s: link_folder(r, s, "data/chunk-000"),
+    "meta/episodes": lambda r, s: link_folder(r, s, "meta/episodes"),
+    "dipa": lambda r, s: link_folder(r, s, "dipa"),
+    "dipa/policies/iter-001": lambda r, s: link_folder(r, s, "dipa/policies/iter-001"),
+    "a data file": lambda r, s: (shutil.move(r / DATA_FILE, s / "f.parquet"), os.symlink(s / "f.parquet", r / DATA_FILE)),
+    "meta/dipa.json": lambda r, s: (shutil.move(r / "meta/dipa.json", s / "d.json"),
+                                    os.symlink(s / "d.json", r / "meta/dipa.json")),
+    "the lock": lambda r, s: os.symlink(s / ".bashrc", r / "meta/.dipa.lock"),
+}
+
+
+@pytest.mark.parametrize("command", list(commands(__import__("pathlib").Path("x"))))
+@pytest.mark.parametrize("where", list(LINKS))
+def test_links_inside_a_dataset_are_refused(world, where, command):
+    root, sentinel = world
+    (root / "meta/.dipa.lock").unlink(missing_ok=True)
+    LINKS[where](root, sentinel)
+    assert_refused(commands(root)[command], root, sentinel, expect="link")
+
+
+def test_the_dataset_folder_itself_may_be_a_link(world, tmp_path):
+    root, _ = world
+    os.symlink(root, tmp_path / "shortcut")
+    code, out, err = run("dataset", "validate", tmp_path / "shortcut")
+    assert code == 0, err
+
+
+# Metadata of the wrong type or size -------------------------------------------------------
+
+def edit_info(**changes):
+    def edit(root):
+        path = root / "meta/info.json"
+        info = json.loads(path.read_text())
+        for key, value in changes.items():
+            if value is KeyError:
+                info.pop(key)
+            else:
+                info[key] = value
+        path.write_text(json.dumps(info))
+    edit.__name__ = "info_" + "_".join(f"{k}={v!r}"[:30] for k, v in changes.items())
+    return edit
+
+
+def edit_feature_shape(root):
+    path = root / "meta/info.json"
+    info = json.loads(path.read_text())
+    info["features"]["observation.state"]["shape"] = [999]
+    path.write_text(json.dumps(info))
+
+
+def garbage(rel, data=b"\x00\xffnot this"):
+    def edit(root):
+        (root / rel).write_bytes(data)
+    edit.__name__ = f"garbage_{rel}"
+    return edit
+
+
+def truncate(rel, keep=100):
+    def edit(root):
+        path = root / rel
+        path.write_bytes(path.read_bytes()[:keep])
+    edit.__name__ = f"truncated_{rel}"
+    return edit
+
+
+def stray_parquet(root):
+    shutil.copy(root / DATA_FILE, root / "data/chunk-000/extra.parquet")
+
+
+def nan_actions(root):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = root / DATA_FILE
+    table = pq.read_table(path)
+    values = table.column("action").combine_chunks().flatten().to_numpy().copy()
+    values[3] = np.nan
+    column = pa.FixedSizeListArray.from_arrays(pa.array(values, pa.float32()), table.column("action").type.list_size)
+    pq.write_table(table.set_column(table.schema.get_field_index("action"), "action", column), path)
+
+
+BROKEN = [
+    edit_info(fps="10"), edit_info(fps=-1), edit_info(fps=10**7), edit_info(fps=True), edit_info(fps=KeyError),
+    edit_info(total_frames="many"), edit_info(total_episodes=-3), edit_info(total_episodes=10**12),
+    edit_info(total_episodes=99), edit_info(features=[]), edit_info(features=KeyError), edit_feature_shape,
+    garbage("meta/info.json"), garbage("meta/dipa.json"), garbage("meta/info.json", b"[1, 2, 3]"),
+    garbage("meta/info.json", b"[" * 100000 + b"]" * 100000),
+    garbage("meta/stats.json"), garbage("meta/stats.json", b'{"action": {"mean": "x"}}'),
+    truncate(DATA_FILE), truncate("meta/episodes/chunk-000/file-000.parquet"), stray_parquet,
+]
+
+
+@pytest.mark.parametrize("command", ["info", "collect", "train", "update-disturbance", "evaluate", "export-mcap"])
+@pytest.mark.parametrize("breakage", BROKEN, ids=lambda f: f.__name__)
+def test_broken_metadata_and_files_are_one_line(world, breakage, command):
+    root, sentinel = world
+    breakage(root)
+    args = commands(root)[command]
+    before, outside = tree_digest(root), tree_digest(sentinel)
+    code, out, err = run(*args)
+    assert err.count("\n") <= 1 and "Traceback" not in err, err
+    assert tree_digest(sentinel) == outside
+    if command in ("collect", "train", "update-disturbance"):  # writers: refuse, change nothing
+        assert code == 2 and err.startswith("error: "), (code, out, err)
+        assert tree_digest(root) == before
+    else:
+        assert code in (0, 2), (code, err)
+
+
+@pytest.mark.parametrize("command", ["train", "update-disturbance", "export-mcap"])
+def test_nan_in_recorded_actions_is_refused_by_every_reader_of_steps(world, command):
+    root, sentinel = world
+    nan_actions(root)
+    assert_refused(commands(root)[command], root, sentinel, expect="NaN")
+
+
+def test_validate_reports_what_writers_refuse(world):
+    root, _ = world
+    truncate(DATA_FILE)(root)
+    code, _, err = run("dataset", "validate", root)
+    assert code == 2 and "cannot be read" in err
+
+
+# Leftovers --------------------------------------------------------------------------------
+
+def dead_pid():
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_leftovers_of_killed_writers_are_swept_by_the_next_writer(world):
+    root, _ = world
+    pid = dead_pid()
+    stale = [root / f"data/chunk-000/file-001.parquet.tmp-{pid}-0000abcd",
+             root / f"meta/stats.json.tmp-{pid}-0000abcd"]
+    for path in stale:
+        path.write_bytes(b"half")
+    code, _, err = run(*commands(root)["collect"])
+    assert code == 0, err
+    assert not any(p.exists() for p in stale)
+    assert validate(root) == [] and not verify(root).problems
+
+
+def test_staging_folders_of_killed_merges_and_exports_are_swept(world, tmp_path):
+    root, _ = world
+    out = tmp_path / "merged"
+    pid = dead_pid()
+    stale_folder = tmp_path / f".merged.tmp-{pid}-0000abcd"
+    (stale_folder / "meta").mkdir(parents=True)
+    mcap = tmp_path / "all.mcap"
+    stale_file = tmp_path / f"all.mcap.tmp-{pid}-0000abcd"
+    stale_file.write_bytes(b"half")
+    alive = tmp_path / f".merged.tmp-{os.getpid()}-0000abcd"  # a build still running is left alone
+    alive.mkdir()
+    other = tmp_path / "b"
+    shutil.copytree(root, other)
+    assert run("dataset", "merge", root, other, "--out", out)[0] == 0
+    assert run("export-mcap", root, mcap)[0] == 0
+    assert not stale_folder.exists() and not stale_file.exists() and alive.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".merged.tmp-" + alive.name.split(".tmp-")[1],
+                                                                 "all.mcap", "b", "home", "merged", "received"])
+
+
+# Readers while a writer commits -----------------------------------------------------------
+
+def test_readers_never_see_a_commit_half_landed(tmp_path, spec):
+    root = tmp_path / "ds"
+    rng = np.random.default_rng(0)
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episode(make_episode(rng))
+    stop = threading.Event()
+    problems = []
+
+    def write():
+        with DipaDataset.open(root, write=True) as ds:
+            while not stop.is_set():
+                ds.append_episode(make_episode(rng))
+                if ds.num_episodes % 7 == 0:
+                    ds.compact_all()
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    try:
+        for _ in range(40):
+            problems += validate(root)
+            problems += verify(root).problems
+    finally:
+        stop.set()
+        writer.join()
+    assert problems == []
+    assert DipaDataset.open(root).num_episodes > 1
+
+
+def test_the_files_of_killed_collections_are_merged_by_the_next_one(tmp_path, spec, monkeypatch):
+    root = tmp_path / "ds"
+    rng = np.random.default_rng(0)
+    with DipaDataset.create(root, spec) as ds:
+        for _ in range(layout.MAX_LOOSE_FILES + 3):  # one commit each, never compacted: a killed collection
+            ds.append_episode(make_episode(rng))
+    before = DipaDataset.open(root).episodes()
+    with DipaDataset.open(root, write=True) as ds:
+        ds.append_episode(make_episode(rng))
+        ds.compact()
+    assert len(layout.parquet_files(root, layout.DATA_DIR)) == 1
+    after = DipaDataset.open(root).episodes()
+    assert len(after) == len(before) + 1
+    assert all(np.array_equal(a.action, b.action) for a, b in zip(before, after))
+    assert validate(root) == [] and not verify(root).problems
