@@ -50,7 +50,7 @@ def check_no_links(root: Path, relative: PurePosixPath | Path, what: str) -> Non
         current = current / part
         try:
             mode = os.lstat(current).st_mode
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             return
         if stat.S_ISLNK(mode):
             raise DatasetError(f"{what}: {current} is a symbolic link; a dataset may not hold links "
