@@ -397,3 +397,14 @@ def test_the_files_of_killed_collections_are_merged_by_the_next_one(tmp_path, sp
     assert len(after) == len(before) + 1
     assert all(np.array_equal(a.action, b.action) for a, b in zip(before, after))
     assert validate(root) == [] and not verify(root).problems
+
+
+def test_a_parquet_file_that_decodes_beyond_the_bound_is_not_read(world, monkeypatch):
+    root, sentinel = world
+    zeros = np.zeros(200_000, np.int64)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"task_index": zeros}), root / "meta/tasks.parquet", compression="zstd")
+    monkeypatch.setattr(layout, "MAX_DECODED_BYTES", 1 << 20)  # 200,000 rows of int64 declare 1.6 MB
+    assert_refused(commands(root)["collect"], root, sentinel, expect="once decoded")

@@ -510,9 +510,30 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     """``pq.read_table`` with unreadable or incomplete files, and missing columns, reported as
     a ``DatasetError``."""
     try:
+        metadata = pq.read_metadata(path)
+        size = _decoded_bytes(metadata)
+        if size > layout.MAX_DECODED_BYTES:
+            raise DatasetError(f"{path} declares {metadata.num_rows} rows, {size} bytes once decoded (more than "
+                               f"the {layout.MAX_DECODED_BYTES} one file may take); it was not read")
         return pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
+
+
+def _decoded_bytes(metadata: pq.FileMetaData) -> int:
+    """Memory a parquet file takes once read, from its footer alone: rows × the schema's fixed
+    widths, plus the encoded size of variable-width data."""
+    def width(typ: pa.DataType) -> int:
+        if pa.types.is_fixed_size_list(typ):
+            return typ.list_size * width(typ.value_type)
+        try:
+            return max(1, typ.bit_width // 8)
+        except ValueError:  # variable width: counted through the encoded size below
+            return 8
+
+    per_row = sum(width(field.type) for field in metadata.schema.to_arrow_schema())
+    encoded = sum(metadata.row_group(i).total_byte_size for i in range(metadata.num_row_groups))
+    return metadata.num_rows * per_row + encoded
 
 
 def _checked_column(column: pa.ChunkedArray, width: int | None, where: str) -> np.ndarray:

@@ -50,6 +50,9 @@ MAX_COUNT = 10**9
 """Episodes or frames a dataset may count."""
 MAX_LOOSE_FILES = 16
 """Data files a collection leaves before its end merges them all (see ``DipaDataset.compact``)."""
+MAX_DECODED_BYTES = 4 << 30
+"""Memory one parquet file may take once read, judged from its footer before reading it (a few
+kilobytes of run-length-encoded zeros can declare billions of rows)."""
 MAX_METADATA_BYTES = 256 << 20
 """``info.json``, ``stats.json``, ``dipa.json`` and the manifest are read whole: larger ones are refused."""
 

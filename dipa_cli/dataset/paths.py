@@ -13,6 +13,7 @@ import os
 import stat
 from pathlib import Path, PurePosixPath
 
+from dipa_cli.dataset import layout
 from dipa_cli.errors import DatasetError
 
 
@@ -71,9 +72,7 @@ def links_under(root: Path) -> list[Path]:
 def read_json(path: Path, what: str | None = None, *, max_bytes: int | None = None):
     """The JSON value in the file at ``path``, refusing links, files over ``max_bytes``
     (``layout.MAX_METADATA_BYTES``) and anything that is not JSON, each as one line."""
-    from dipa_cli.dataset.layout import MAX_METADATA_BYTES
-
-    limit = MAX_METADATA_BYTES if max_bytes is None else max_bytes
+    limit = layout.MAX_METADATA_BYTES if max_bytes is None else max_bytes
     name = what or str(path)
     try:
         if stat.S_ISLNK(os.lstat(path).st_mode):
