@@ -24,6 +24,7 @@ class RunResult:
     mask: str | None
     seed: int | None
     state_names: list[str]
+    action_names: list[str]
     modes: list[dict]
     sigma_history: list[dict]
     episodes: list[dict]
@@ -115,7 +116,8 @@ def load_run(root: Path) -> RunResult:
     timing_path = root / "dipa" / "timing.json"
     return RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
                      method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
-                     state_names=meta["state_names"], modes=meta["modes"], sigma_history=meta["sigma_history"],
+                     state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
+                     sigma_history=meta["sigma_history"],
                      episodes=meta["episodes"], evaluations=evaluations,
                      timing=json.loads(timing_path.read_text()) if timing_path.exists() else {})
 

@@ -1,0 +1,146 @@
+"""The paper's pick-and-place claims as comparisons written down before a study runs, and
+their verdicts from the study's runs (``intervals``).
+
+Each comparison names its cells — method and task variant — and what is compared: the final
+iteration's test success (per episode, so runs and episodes are resampled) or the level of
+the last Σ a run estimated (one value per run). ``docs/results-pick-place.md`` lists the same
+comparisons; they are fixed before the study's results are seen, and never added to or
+dropped afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dipa_cli.report import intervals
+from dipa_cli.report.results import RunResult
+
+SUCCESS, SIGMA = "final success", "final Σ (position)"
+POSITION_ACTIONS = ("delta.x", "delta.y", "delta.z")
+"""Σ is compared on the position deltas (cm² per step²): θ's unit differs, and only PA methods leave it out."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    method: str
+    """A run label: the method, with its Σ mask when it is not the method's own."""
+    n_objects: int
+    threshold: str = "xl"
+
+    def holds(self, run: RunResult) -> bool:
+        return (run.label == self.method and run.task_config.get("n_objects") == self.n_objects
+                and run.task_config.get("threshold", "xl") == self.threshold)
+
+    def __str__(self) -> str:
+        return f"{self.method} N={self.n_objects}" + (f" {self.threshold.upper()}" if self.threshold != "xl" else "")
+
+
+@dataclass(frozen=True)
+class Claim:
+    name: str
+    paper: str
+    """What the paper says, in its words or close to them."""
+    quantity: str
+    greater: Cell
+    lesser: Cell
+    greater_low: Cell | None = None
+    lesser_low: Cell | None = None
+    """With these, the claim is about drops: ``lesser`` loses more from ``lesser → lesser_low``
+    than ``greater`` does from ``greater → greater_low``."""
+
+    def statement(self) -> str:
+        if self.greater_low is None:
+            return f"{self.quantity}: {self.greater} > {self.lesser}"
+        return (f"{self.quantity} drop: {self.lesser} → {self.lesser_low} larger than "
+                f"{self.greater} → {self.greater_low}")
+
+
+PICK_PLACE_CLAIMS = (
+    Claim("DIPA > DIPA(-) at N = 3", "DIPA stays high at N = 3 where DIPA(-) fails through wrong mode switches",
+          SUCCESS, Cell("dipa", 3), Cell("dipa-minus", 3)),
+    Claim("DIPA > BCPA at N = 3", "DIPA stays high at N = 3 where BCPA fails through wrong mode switches",
+          SUCCESS, Cell("dipa", 3), Cell("bcpa", 3)),
+    Claim("BCPA: X_L > X_S at N = 2", "the performance of BCPA significantly deteriorated with X_M and X_S",
+          SUCCESS, Cell("bcpa", 2), Cell("bcpa", 2, "xs")),
+    Claim("X_S hurts BCPA more than DIPA at N = 2", "DIPA and DIPA(-) experienced less performance degradation",
+          SUCCESS, Cell("dipa", 2), Cell("bcpa", 2), Cell("dipa", 2, "xs"), Cell("bcpa", 2, "xs")),
+    Claim("DART > BC at N = 1", "DART performs better than BC", SUCCESS, Cell("dart", 1), Cell("bc", 1)),
+    Claim("Σ: DART > DIPA at N = 3", "DART: a prominent disturbance level with slow convergence; DIPA: reasonable",
+          SIGMA, Cell("dart", 3), Cell("dipa", 3)),
+    Claim("Σ: DIPA > DIPA(-) at N = 3", "DIPA(-) and S-DIPA(-) underestimated the disturbance level",
+          SIGMA, Cell("dipa", 3), Cell("dipa-minus", 3)),
+    Claim("Σ: DIPA(-) > S-DIPA(-) at N = 3", "S-DIPA(-) resulted in a further smaller disturbance level than DIPA(-)",
+          SIGMA, Cell("dipa-minus", 3), Cell("s-dipa-minus", 3)),
+    Claim("Σ: DART > DIPA at N = 1", "as at N = 3 (Fig. 3(f) does not name N)", SIGMA, Cell("dart", 1), Cell("dipa", 1)),
+    Claim("Σ: DIPA > DIPA(-) at N = 1", "as at N = 3", SIGMA, Cell("dipa", 1), Cell("dipa-minus", 1)),
+)
+
+
+def final_successes(run: RunResult) -> list[float] | None:
+    """The final iteration's per-episode test outcomes (1 success, 0 failure), or None."""
+    final = run.final_evaluation()
+    if final is None:
+        return None
+    return [float(e["success"]) for e in final[1]["per_episode"]]
+
+
+def final_sigma_level(run: RunResult) -> list[float] | None:
+    """The sum over the position deltas of the last Σ the run estimated, as a one-value list."""
+    estimates = [e for e in run.sigma_history if e["provenance"].get("source") == "estimate"]
+    if not estimates:
+        return None
+    last = max(estimates, key=lambda e: e["iteration"])
+    sigma = np.asarray(last["sigma"], np.float64)
+    diag = np.diag(sigma) if sigma.ndim == 2 else sigma
+    picked = [i for i, n in enumerate(run.action_names) if n in POSITION_ACTIONS] or list(range(len(diag)))
+    return [float(diag[picked].sum())]
+
+
+def _values(runs: list[RunResult], cell: Cell, quantity: str) -> list[list[float]]:
+    read = final_successes if quantity == SUCCESS else final_sigma_level
+    return [v for r in runs if cell.holds(r) and (v := read(r)) is not None]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    claim: Claim
+    cells: dict[str, intervals.Interval]
+    """Cell (as text) → its interval."""
+    comparison: intervals.Comparison | None
+    """None when a cell has no runs: the study did not measure the claim."""
+
+    @property
+    def verdict(self) -> str:
+        return self.comparison.verdict if self.comparison else "not measured"
+
+
+def decide(runs: list[RunResult], claims=PICK_PLACE_CLAIMS, *, seed: int = 0) -> list[Verdict]:
+    out = []
+    for claim in claims:
+        cells = [c for c in (claim.greater, claim.lesser, claim.greater_low, claim.lesser_low) if c is not None]
+        values = {str(c): _values(runs, c, claim.quantity) for c in cells}
+        measured = {name: intervals.interval(v, seed=seed) for name, v in values.items() if v}
+        if len(measured) < len(cells):
+            out.append(Verdict(claim, measured, None))
+            continue
+        v = [values[str(c)] for c in cells]
+        comparison = (intervals.compare(v[0], v[1], seed=seed) if claim.greater_low is None else
+                      intervals.compare_drops(v[0], v[2], v[1], v[3], seed=seed))
+        out.append(Verdict(claim, measured, comparison))
+    return out
+
+
+def verdict_rows(verdicts: list[Verdict]) -> list[list[str]]:
+    """One row a claim: the claim, each cell's mean and interval, the difference, the verdict."""
+    rows = []
+    for v in verdicts:
+        scale, digits, unit = (100, 0, " %") if v.claim.quantity == SUCCESS else (1, 3, "")
+        cells = "; ".join(f"{name}: {iv.format(scale, digits, unit)}" for name, iv in v.cells.items()) or "-"
+        diff = v.comparison.difference.format(scale, digits, unit) if v.comparison else "-"
+        rows.append([v.claim.name, v.claim.statement(), cells, diff, v.verdict])
+    return rows
+
+
+VERDICT_HEADER = ["claim", "compared", "cells: mean [95 % interval] (runs)", "difference [95 % interval]", "verdict"]

@@ -1,0 +1,55 @@
+"""The pre-registered pick-and-place comparisons, decided from runs' stored results."""
+
+from pathlib import Path
+
+import numpy as np
+
+from dipa_cli.report.claims import PICK_PLACE_CLAIMS, SIGMA, SUCCESS, Cell, Claim, decide, verdict_rows
+from dipa_cli.report.intervals import HELD, NOT_HELD, UNRESOLVED
+from dipa_cli.report.results import RunResult
+
+ACTIONS = ["delta.x", "delta.y", "delta.z", "delta.theta"]
+
+
+def fake_run(method, n, seed, successes, sigma=(0.0, 0.0, 0.0, 0.0), threshold="xl"):
+    per_episode = [{"success": bool(s), "episode": i} for i, s in enumerate(successes)]
+    metrics = {"iteration": 5, "success_rate": float(np.mean(successes)), "per_episode": per_episode,
+               "constrained_decoding": True, "task_config": {"n_objects": n, "threshold": threshold}}
+    history = [{"iteration": 1, "sigma": [0.0] * 4, "provenance": {"source": "initial"}},
+               {"iteration": 5, "sigma": list(sigma), "provenance": {"source": "estimate"}}]
+    return RunResult(name=f"{method}-{n}-{seed}", root=Path("."), task="pick_place",
+                     task_config={"n_objects": n, "threshold": threshold}, method=method, mask=None, seed=seed,
+                     state_names=[], action_names=ACTIONS, modes=[], sigma_history=history, episodes=[],
+                     evaluations={"iter-005": metrics})
+
+
+def test_success_and_sigma_claims_get_verdicts_from_intervals():
+    rng = np.random.default_rng(0)
+    runs = [fake_run("dipa", 3, s, rng.random(30) < 0.9, sigma=(1, 1, 1, 5)) for s in range(10)]
+    runs += [fake_run("dipa-minus", 3, s, rng.random(30) < 0.3, sigma=(2, 2, 2, 0)) for s in range(10)]
+    runs += [fake_run("bcpa", 3, s, rng.random(30) < 0.88) for s in range(10)]
+    by_name = {v.claim.name: v for v in decide(runs)}
+    assert by_name["DIPA > DIPA(-) at N = 3"].verdict == HELD
+    assert by_name["DIPA > BCPA at N = 3"].verdict == UNRESOLVED
+    # Σ on the position deltas only: DIPA 3 < DIPA(-) 6 although DIPA's θ entry is large
+    assert by_name["Σ: DIPA > DIPA(-) at N = 3"].verdict == NOT_HELD
+    assert by_name["DART > BC at N = 1"].verdict == "not measured"
+    rows = verdict_rows(list(by_name.values()))
+    assert len(rows) == len(PICK_PLACE_CLAIMS) and all(len(r) == 5 for r in rows)
+
+
+def test_drop_claims_compare_the_losses():
+    runs = []
+    for s in range(6):
+        runs += [fake_run("dipa", 2, s, [1] * 30), fake_run("dipa", 2, s, [1] * 27 + [0] * 3, threshold="xs"),
+                 fake_run("bcpa", 2, s, [1] * 30), fake_run("bcpa", 2, s, [1] * 10 + [0] * 20, threshold="xs")]
+    claim = Claim("drop", "", SUCCESS, Cell("dipa", 2), Cell("bcpa", 2), Cell("dipa", 2, "xs"), Cell("bcpa", 2, "xs"))
+    (v,) = decide(runs, [claim])
+    assert v.verdict == HELD
+    assert abs(v.comparison.difference.mean - (20 / 30 - 3 / 30)) < 1e-9
+
+
+def test_a_cell_without_runs_is_not_measured():
+    claim = Claim("x", "", SIGMA, Cell("dart", 1), Cell("dipa", 1))
+    (v,) = decide([fake_run("dipa", 1, 0, [1])], [claim])
+    assert v.verdict == "not measured" and v.comparison is None
