@@ -113,6 +113,52 @@ def test_switch_decisions_grasp_only_around_the_box_and_retry_after_a_missed_gra
     assert operator.next_mode(empty_handed, 3) == 0
 
 
+@pytest.mark.parametrize("name, options", [("pick_place", {"n_objects": 1}),
+                                           ("pick_place", {"n_objects": 3}),
+                                           ("pick_place", {"n_objects": 2, "threshold": "xs"}),
+                                           ("reach", {})])
+def test_the_manual_action_query_answers_what_act_did_on_undisturbed_episodes(name, options):
+    task = load_task(name, **options)
+    judge = ScriptedOperator(task)  # fresh: no memory of the episodes
+    for seed in range(3):
+        ep = run(task, seed=seed)
+        manual = np.flatnonzero(np.isin(ep.mode, task.manual_modes))
+        assert len(manual) >= 5
+        for t in manual:
+            np.testing.assert_array_equal(judge.manual_action(ep.state[t], int(ep.mode[t])), ep.action[t])
+        for t in np.flatnonzero(~np.isin(ep.mode, task.manual_modes)):  # where the Σ update asks
+            assert all(judge.manual_action(ep.state[t], m) is not None for m in task.manual_modes)
+
+
+def test_the_manual_action_query_depends_on_state_and_mode_only():
+    task = load_task("pick_place", n_objects=2)
+    ep = run(task, seed=4, sigma_cm=1.5)  # disturbed: the hysteresis of act has been exercised
+    queries = [(t, m) for t in range(len(ep)) for m in task.manual_modes]
+    expected = {q: ScriptedOperator(task).manual_action(ep.state[q[0]], q[1]) for q in queries}
+    asked = ScriptedOperator(task)
+    asked.reset(ep.state[0], rng=np.random.default_rng(0))
+    for i in np.random.default_rng(1).permutation(len(queries)):
+        t, m = queries[i]
+        asked.act(ep.state[(t * 7) % len(ep)], m)  # act's memory moves in between
+        np.testing.assert_array_equal(asked.manual_action(ep.state[t], m), expected[(t, m)])
+    # Inside the hysteresis band act remembers that it was lowering; the query derives the memory
+    # from the state, as on entering the mode: not aligned within the lower tolerance, so rise.
+    operator = ScriptedOperator(task)
+    operator.act(_reach_state(task, dx=0.5), 1)
+    between = _reach_state(task, dx=1.5)
+    assert operator.manual_action(between, 1)[2] > 0 > operator.act(between, 1)[2]
+
+
+def test_who_cannot_answer_the_manual_action_query():
+    task = load_task("pick_place", n_objects=1)
+    state = _reach_state(task, dx=0.5)
+    assert Operator.manual_action(PrematureGrasp(task, 1, 1), state, 1) is None  # the default
+    by_hand = load_task("pick_place", n_objects=1, partial_automation=False)
+    assert ScriptedOperator(by_hand).manual_action(state, 0) is None  # its segment is memory
+    with pytest.raises(ValueError, match="automatic"):
+        ScriptedOperator(task).manual_action(state, 0)
+
+
 class PrematureGrasp(Operator):
     """A scripted operator that makes the fatal mode error once: grasping before the reach."""
 

@@ -243,6 +243,26 @@ def test_next_mode_depends_on_state_and_mode_only(name):
 
 
 @pytest.mark.parametrize("name", TASKS)
+def test_the_manual_action_query_answers_from_the_state_what_act_did(name):
+    task = load_task(name)
+    judge = ScriptedOperator(task)  # fresh: no memory of the episodes
+    answered = manual_steps = 0
+    for seed in range(2):
+        ep, _ = run(task, seed=seed)
+        for t in range(len(ep)):
+            mode = int(ep.mode[t])
+            if task.is_manual(mode):
+                manual_steps += 1
+                action = judge.manual_action(ep.state[t], mode)
+                if action is not None:  # None: possibly mid-stroke, whose plan is not in the state
+                    answered += 1
+                    np.testing.assert_array_equal(action, ep.action[t])
+            else:  # where the Σ update asks: always answered
+                assert all(judge.manual_action(ep.state[t], m) is not None for m in task.manual_modes)
+    assert answered > 0.25 * manual_steps
+
+
+@pytest.mark.parametrize("name", TASKS)
 def test_without_partial_automation_the_operator_does_the_automatic_segments_itself(name):
     with_pa, _ = run(load_task(name), seed=1)
     by_hand, _ = run(load_task(name, partial_automation=False), seed=1)

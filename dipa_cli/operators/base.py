@@ -44,6 +44,16 @@ class Operator(abc.ABC):
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
         """The operator's clean action in a manual ``mode`` (float32, shape (A,))."""
 
+    def manual_action(self, state: np.ndarray, mode: int) -> np.ndarray | None:
+        """What this operator would do by hand in manual ``mode`` at ``state`` (float32, (A,)),
+        or None when it cannot say.
+
+        The Σ update of DIPA asks this at steps where the learned mode policy predicts a manual
+        mode the operator was not in. The answer must be a pure function of ``(state, mode)``:
+        no memory of earlier calls, of ``act`` or of the episode, and no side effects. A person,
+        a replay and imported data cannot answer (None, this default)."""
+        return None
+
     def done(self) -> bool:
         """True when the operator wants to end the current episode now (checked after every step)."""
         return False

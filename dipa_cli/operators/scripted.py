@@ -9,7 +9,10 @@ partially automated variant, and provides two things for them:
   (it corrects whatever a disturbance did; nothing is replayed). The decision to go down for a
   grasp or a release has hysteresis: start lowering only when well aligned, abandon only when
   clearly off. This memory is the one piece of state kept between steps, and it shapes
-  actions only, never the mode switches.
+  actions only, never the mode switches;
+- ``derive_memory(segment, state)``: that memory as the state alone implies it, for
+  ``ScriptedOperator.manual_action`` (the "what would you do by hand in mode m here" query of
+  the Σ update); False where the state does not determine it.
 
 With partial automation the operator switches modes with ``finished`` and acts in manual modes.
 Without it there is one manual mode, and the operator walks the same segments itself, giving
@@ -116,6 +119,15 @@ class PickPlaceController:
         action[2] = _saturated(self.GAIN, z_goal - gripper[2], self.MAX_STEP)
         return action
 
+    def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        """The lowering decision as at the segment's first step (not lowering), which
+        ``manual_action`` then updates from the state: lowering iff aligned within the lower
+        tolerance now. ``act`` has this memory at every step of an undisturbed episode, where
+        the misalignment, once below the lower tolerance, does not grow back into the band;
+        only a disturbance pushing the gripper back into the band makes them differ."""
+        self.start(segment)
+        return True
+
     def _update_lowering(self, misalignment: float, lower_below: float, abandon_above: float) -> None:
         if misalignment < lower_below:
             self._lowering = True
@@ -145,6 +157,11 @@ class ReachController:
                         and state[2] >= self.PRESS_FROM_Z)
         return bool(state[2] <= self.MISSED_Z)
 
+    def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        """Nothing to derive: this controller keeps no memory."""
+        self.start(segment)
+        return True
+
     def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
         error = np.array([state[3] - state[0], state[4] - state[1], self.HOVER_Z - state[2]])
         return _saturated(self.GAIN, error, self.MAX_STEP).astype(np.float32)
@@ -157,8 +174,9 @@ CONTROLLERS = {"pick_place": PickPlaceController, "reach": ReachController,
 class ScriptedOperator(Operator):
     """The algorithmic operator of ``task`` (one of ``CONTROLLERS``); see the module docstring.
 
-    ``next_mode`` depends only on (state, mode). Without partial automation ``act`` tracks the
-    segment itself, so it must be called once per step, in order, after ``reset``.
+    ``next_mode`` depends only on (state, mode), and so does ``manual_action`` (a fresh
+    controller per query, its memory derived from the state). Without partial automation ``act``
+    tracks the segment itself, so it must be called once per step, in order, after ``reset``.
     """
 
     kind = "scripted"
@@ -194,3 +212,17 @@ class ScriptedOperator(Operator):
         if self._segments.is_manual(segment):
             return self._controller.manual_action(segment, state)
         return self._segments.auto_action(segment, state)
+
+    def manual_action(self, state: np.ndarray, mode: int) -> np.ndarray | None:
+        """The controller's action in manual ``mode`` at ``state`` with its memory derived from
+        the state (the controllers' ``derive_memory``), or None where the state does not
+        determine that memory. Without partial automation always None: which segment the
+        operator walks is memory of the episode, not a function of the state."""
+        if not self.task.partial_automation:
+            return None
+        if not self.task.is_manual(mode):
+            raise ValueError(f"mode {mode} ({self.task.modes[mode].name}) is automatic")
+        controller = CONTROLLERS[self.task.name](self._segments)
+        if not controller.derive_memory(mode, state):
+            return None
+        return controller.manual_action(mode, state)

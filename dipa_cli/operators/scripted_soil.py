@@ -3,8 +3,12 @@
 Both tasks dig the same way (``Excavation``); each task's controller adds its other segments.
 The controllers follow ``scripted.py``'s interface: ``finished(segment, state)`` is a pure
 function of the state (the mode switches), ``manual_action(segment, state)`` a saturated
-proportional controller on the state, and ``start(segment)`` clears the little memory the
-actions keep (the excavation's phase and planned stroke, the planned drop point).
+proportional controller on the state, ``start(segment)`` clears the little memory the
+actions keep (the excavation's phase and planned stroke, the planned drop point and whether
+the tipping has begun), and ``derive_memory(segment, state)`` sets that memory from the state
+alone. The one piece the state cannot tell is a stroke's plan, fixed when the stroke began from
+a pile top the stroke then cuts away: in a state that may be mid-stroke ``derive_memory`` says
+False and the operator does not answer the query.
 
 Lengths in m, angles in rad, actions in m/s and rad/s.
 """
@@ -54,6 +58,23 @@ class Excavation:
     def start(self) -> None:
         self.phase = "approach"
         self._plan: tuple[float, float, float] | None = None
+
+    def derive_phase(self, state: np.ndarray, travel_z: float) -> bool:
+        """The phase from the state alone: False in a state that may be mid-stroke (the bucket
+        at the dig angle and below travel height, or over the stroke's start), whose plan is not
+        in the state; otherwise lifting when the bucket holds at least ``min_load`` and
+        approaching when it does not — what ``action`` does in every such state of an
+        undisturbed episode (an approach begins with less than ``min_load``, a lift that finds
+        less turns into one)."""
+        self.start()
+        at_dig_angle = abs(state[THETA] - self.dig_angle) < self.ANGLE_TOLERANCE
+        over_start = max(abs(state[PILE_X] + self.stroke / 2 - state[X]),
+                         abs(state[PILE_Y] - state[Y])) < self.ALIGNED
+        if at_dig_angle and (state[Z] < travel_z - self.HEIGHT_TOLERANCE or over_start):
+            return False
+        if state[LOAD] >= self.min_load:
+            self.phase = "lift"
+        return True
 
     def carrying(self, state: np.ndarray, travel_z: float) -> bool:
         """Curled, at travel height and holding at least ``min_load``: the dig is over."""
@@ -105,6 +126,10 @@ class SoilFlattenController:
         self.segment = segment
         self._excavation.start()
 
+    def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        self.start(segment)
+        return segment != 0 or self._excavation.derive_phase(state, self._travel_z(state))
+
     def _travel_z(self, state: np.ndarray) -> float:
         return float(state[PILE_HEIGHT] + self.CLEARANCE)
 
@@ -135,6 +160,7 @@ class SoilFillController:
     BRINK_ANGLE = soil_fill.BUCKET.hold_angle + 0.05
     TIPPED_ANGLE = soil_fill.BUCKET.empty_angle - 0.1
     GAIN, SPEED, ANGLE_SPEED = 4.0, 0.5, 1.0
+    ANGLE_TOLERANCE = 0.02
 
     def __init__(self, task: soil_fill.SoilFillTask):
         self.task = task
@@ -151,6 +177,21 @@ class SoilFillController:
         self._excavation.start()
         self._drop_at = None
         self._tipping = False
+
+    def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        """Excavation: ``Excavation.derive_phase``. Drop: a bucket tilted below the brink has
+        begun tipping — only a tipping operator takes it there — over the block nearest to it
+        (the one it was aligned with, blocks being 4 cm apart and the tipping starting within
+        1 cm); otherwise the drop is still to come, at ``drop_point`` of the state as on
+        entering the segment (no soil has fallen since, so the occupancy is unchanged)."""
+        self.start(segment)
+        if segment == 0:
+            return self._excavation.derive_phase(state, self.CARRY_Z)
+        if state[THETA] < self.BRINK_ANGLE - self.ANGLE_TOLERANCE:
+            centres = self._centres.reshape(-1, 2)
+            self._drop_at = centres[np.argmin(np.linalg.norm(centres - state[[X, Y]], axis=1))]
+            self._tipping = True
+        return True
 
     def finished(self, segment: int, state: np.ndarray) -> bool:
         if segment == 0:
