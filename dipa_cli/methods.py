@@ -11,7 +11,31 @@ from dataclasses import dataclass, replace
 
 from dipa_cli.errors import DipaError
 
-SIGMA_MASKS = ("union", "predicted", "demonstrated", "all")
+SIGMA_MASKS = ("predicted-manual", "predicted-recorded", "union-recorded", "demonstrated", "all")
+"""Which steps the Σ estimate averages over and what the learned system's action is compared
+with (``learning.disturbance`` has the formulas):
+
+- ``predicted-manual``: steps the mode policy predicts manual, against the operator's manual
+  action in that mode — the paper's estimator, DIPA's;
+- ``predicted-recorded``: the same steps, against the recorded action (on a step the operator ran
+  automatically, the automatic action);
+- ``union-recorded``: steps predicted or demonstrated manual, the learned system's action (the
+  automatic one where it predicts an automatic mode) against the recorded action;
+- ``demonstrated``: demonstrated manual steps (DIPA(-), S-DIPA(-)); ``all``: every step (DART).
+"""
+LEGACY_SIGMA_MASKS = {"union": "union-recorded", "predicted": "predicted-recorded"}
+"""Names Σ masks had in datasets written before ``predicted-manual`` existed."""
+
+
+def canonical_sigma_mask(name: str | None) -> str | None:
+    """The current name of a Σ mask recorded in a dataset (old names of ``LEGACY_SIGMA_MASKS``)."""
+    return LEGACY_SIGMA_MASKS.get(name, name)
+
+
+def check_sigma_mask(mask: str) -> None:
+    if mask not in SIGMA_MASKS:
+        renamed = (f" ({mask!r} is now {LEGACY_SIGMA_MASKS[mask]!r})" if mask in LEGACY_SIGMA_MASKS else "")
+        raise DipaError(f"unknown Σ mask {mask!r}{renamed}; choose from {', '.join(SIGMA_MASKS)}")
 
 
 @dataclass(frozen=True)
@@ -25,7 +49,9 @@ class Method:
     sigma_mask: str | None
     """Which steps the Σ estimate averages over (see ``SIGMA_MASKS``); None without disturbance."""
     sigma_uses_mode_policy: bool
-    """Compare the operator's action with what the learned *system* does (mode policy included)."""
+    """Compare with what the learned *system* does (mode policy included): the network of the
+    predicted mode, and under the ``*-recorded`` masks the automatic action where it predicts an
+    automatic mode."""
     action_policy_per_mode: bool
     """One action network per manual mode instead of one shared network."""
 
@@ -34,16 +60,16 @@ class Method:
             return self
         if not self.disturbance:
             raise DipaError(f"method {self.name!r} injects no disturbance; a Σ mask does not apply")
-        if mask not in SIGMA_MASKS:
-            raise DipaError(f"unknown Σ mask {mask!r}; choose from {', '.join(SIGMA_MASKS)}")
+        check_sigma_mask(mask)
         return replace(self, sigma_mask=mask)
 
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("dipa", "DIPA: PA, Σ from the learned system's errors incl. wrong mode predictions",
-               partial_automation=True, disturbance=True, sigma_mask="union",
+        Method("dipa", "DIPA: PA, Σ from the action policy's deviation from the operator's manual action "
+               "wherever the mode policy predicts a manual mode (the paper's estimator)",
+               partial_automation=True, disturbance=True, sigma_mask="predicted-manual",
                sigma_uses_mode_policy=True, action_policy_per_mode=False),
         Method("dipa-minus", "DIPA(-): PA, Σ from action errors on demonstrated manual steps only",
                partial_automation=True, disturbance=True, sigma_mask="demonstrated",

@@ -261,9 +261,9 @@ def test_update_disturbance_pools_seeds(dipa_run, tmp_path):
     config = replace(FIT, seed=1, epochs=30)
     train_system(episodes, PointTask(), get_method("dipa"), config, tmp_path)
     systems = [system, LearnedSystem.load(tmp_path)]
-    est = update_disturbance(systems, episodes, PointTask(), get_method("dipa"))
+    est = update_disturbance(systems, episodes, PointTask(), get_method("dipa"), mask="union-recorded")
     per_seed = est.provenance["per_seed"]
-    assert est.mask == "union" and est.provenance["seeds"] == [0, 1]
+    assert est.mask == "union-recorded" and est.provenance["seeds"] == [0, 1]
     assert est.steps == sum(p["steps"] for p in per_seed)
     pooled = sum(np.array(p["sigma"]) * p["steps"] for p in per_seed) / est.steps
     np.testing.assert_allclose(est.sigma, pooled)
@@ -272,6 +272,15 @@ def test_update_disturbance_pools_seeds(dipa_run, tmp_path):
     assert all(p["steps"] >= manual_steps for p in per_seed)
     assert est.provenance["checkpoints"][0]["sha256"] == system.checkpoint_sha256
     json.dumps(est.to_dict())
+    # The default, the paper's: nobody can say what this fake task's operator would do by hand,
+    # so the steps predicted manual where the operator was not are left out of S and counted.
+    paper = update_disturbance(systems, episodes, PointTask(), get_method("dipa"))
+    assert paper.mask == "predicted-manual" and paper.targets["queried"] == 0
+    assert paper.steps == paper.targets["recorded"] == sum(p["targets"]["recorded"] for p in paper.provenance["per_seed"])
+    assert paper.provenance["operators"] == [
+        {"kind": "scripted", "id": "scripted", "status": "no scripted operator for task 'fake-point'; it knows "
+                                                         "pick_place, reach, soil_flatten, soil_fill"}]
+    assert paper.provenance["variants"]["union-recorded"]["sigma"] == est.sigma.tolist()
     with pytest.raises(DipaError, match="no disturbance"):
         update_disturbance(systems, episodes, PointTask(), get_method("bcpa"))
     with pytest.raises(DipaError, match="trained for method 'dipa'"):

@@ -44,6 +44,13 @@ def test_two_iterations_by_hand(tmp_path, method):
         assert np.any(np.asarray(sigma2["sigma"]) > 0)
         parts = np.add(sigma2["provenance"]["action_error_part"], sigma2["provenance"]["mode_error_part"])
         np.testing.assert_allclose(parts, sigma2["sigma"], rtol=1e-9)
+        targets = sigma2["provenance"]["targets"]
+        assert targets["recorded"] + targets["queried"] == sigma2["provenance"]["steps"]
+        assert targets["fallback"] == 0  # the scripted operator answers every query
+        estimator = sigma2["provenance"]["estimator"]
+        assert [(d["name"], d["unit"]) for d in estimator["per_dimension"]] == \
+            [("delta.x", "cm"), ("delta.y", "cm"), ("delta.z", "cm")]
+        assert ("variants" in estimator) == m.sigma_uses_mode_policy
     else:
         assert not np.any(sigma2["sigma"]) and not any(e.disturbance.any() for e in ds.episodes())
     system = json.loads((ds_dir / "dipa/policies/iter-002/seed-0/system.json").read_text())

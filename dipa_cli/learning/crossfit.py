@@ -18,8 +18,8 @@ import numpy as np
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.disturbance import (POOLING, SigmaEstimate, check_system_fits,
-                                           pooled_sigma, resolve_sigma_mask, sigma_inputs)
+from dipa_cli.learning.disturbance import (POOLING, ManualActionQueries, SigmaEstimate, check_system_fits,
+                                           pooled_sigma, resolve_sigma_mask, sigma_diagnostics, sigma_inputs)
 from dipa_cli.learning.system import LearnedSystem, episode_ids
 from dipa_cli.learning.train import TrainConfig, train_system
 from dipa_cli.methods import Method
@@ -33,7 +33,8 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
                    constrained: bool = True) -> SigmaEstimate:
     """Σ scored on the episodes of ``score_iteration`` (default: the latest) by fold systems
     trained on all other ``episodes`` (all iterations), one per fold and seed (default:
-    ``config.seed``), pooled as ``update_disturbance`` pools seeds."""
+    ``config.seed``), pooled as ``update_disturbance`` pools seeds, with the same estimator
+    (the method's mask, the operators answering the manual-action queries)."""
     mask = resolve_sigma_mask(method, mask)
     seeds = (config.seed,) if seeds is None else tuple(seeds)
     if not seeds:
@@ -50,6 +51,7 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
 
     out_dir = Path(out_dir)
     ids = episode_ids(episodes)
+    queries = ManualActionQueries(task)
     inputs, checkpoints = [], []
     for seed in seeds:
         per_fold = []
@@ -61,7 +63,7 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
             system = LearnedSystem.load(run_dir)
             check_system_fits(system, task, method)
             per_fold.append(sigma_inputs(system, [episodes[i] for i in held_out], task, method,
-                                         constrained=constrained))
+                                         constrained=constrained, queries=queries))
             checkpoints.append({"dir": str(run_dir), "seed": seed, "fold": f,
                                 "sha256": system.checkpoint_sha256})
         inputs.append({key: np.concatenate([p[key] for p in per_fold]) for key in per_fold[0]})
@@ -80,6 +82,7 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
         "episodes": [ids[i] for i in scored],
         "seeds": list(seeds),
         "checkpoints": checkpoints,
+        **sigma_diagnostics(estimate, inputs, task, method, queries),
         "per_seed": [e.to_dict() for e in per_seed],
     }
     return estimate

@@ -1,25 +1,38 @@
 """The Σ update of Alg. 1 (Eq. semi-automatic_disturbance_update_analytical_solution); numpy only.
 
-    Σ_{k+1} = mean over t ∈ S of (â_t − a*_t)²      (per action dimension; or mean outer product)
+    Σ_{k+1} = mean over t ∈ S of (â_t − target_t)²      (per action dimension; or mean outer product)
 
-``a*_t`` is the operator's clean action recorded at step t; ``â_t`` is what the learned system
-would do at ``s_t``. The methods differ only in ``S`` (the mask) and ``â`` (with or without the
-mode policy):
+``â_t`` is what the learned system would do at ``s_t``, ``o^R_t`` the mode its mode policy
+predicts there, ``o*_t`` the demonstrated mode. The Σ masks (``methods.SIGMA_MASKS``) say which
+steps form S and what ``â_t`` is compared with:
 
-- DIPA: ``â_t = π(s_t)`` if the predicted mode ``o^R_t`` is manual, else ``π_auto(o^R_t)``;
-  ``S`` = steps where ``o^R_t`` or the demonstrated ``o*_t`` is manual (``union``).
-- DIPA(-), S-DIPA(-): ``â_t = π(s_t)`` (S-DIPA(-): the network of mode ``o*_t``), ``S`` = steps
-  where ``o*_t`` is manual (``demonstrated``).
-- DART: ``â_t = π(s_t)``, ``S`` = every step (``all``).
-``predicted`` (``o^R_t`` manual only) is the paper's equation taken literally.
+- ``predicted-manual`` (DIPA; the paper's Eq. objective_semi-automatic_disturbance_update_with_
+  delta_function): S = steps where ``o^R_t`` is manual, δ(o^R_t = C); ``â_t = π(s_t)`` from the
+  network serving ``o^R_t``; the target is the operator's manual action in ``o^R_t`` at ``s_t``:
+  the recorded clean action where the operator was in that mode (``o*_t = o^R_t``), otherwise its
+  answer to "what would you do by hand in mode o^R_t here" (``Operator.manual_action``). No
+  automatic action enters: a wrong automatic prediction on a manual step leaves the step out of
+  S, a wrong manual prediction on an automatic step adds the manual policy's deviation from the
+  operator's manual action. Where the operator cannot answer, ``FALLBACK``.
+- ``predicted-recorded``: the same S against the recorded clean action, which on a step the
+  operator ran automatically is the automatic action.
+- ``union-recorded``: S = steps where ``o^R_t`` or ``o*_t`` is manual; ``â_t = π(s_t)`` if ``o^R_t``
+  is manual, else ``π_auto(o^R_t)`` (with the mode policy); against the recorded clean action.
+- ``demonstrated`` (DIPA(-), S-DIPA(-)): S = steps where ``o*_t`` is manual, ``â_t = π(s_t)``
+  (S-DIPA(-): the network of ``o*_t``), against the recorded clean action.
+- ``all`` (DART): every step, against the recorded clean action.
 
-The estimate is split into the steps where the predicted mode equals the demonstrated one
+The estimate is split into the steps of S whose predicted mode equals the demonstrated one
 (``action_error_part``) and those where it does not (``mode_error_part``); both are divided by
-the same |S|, so they sum to Σ.
+the same |S|, so they sum to Σ. Within the mode-error part, ``timing_slip_part`` is the share of
+timing slips: a wrong mode one step before or after a demonstrated switch, where the learned
+switch comes one step early or late (``switch_diagnostics``) — not the fatal mode error of a
+switch far from where the operator switches.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -28,11 +41,21 @@ import numpy as np
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.system import LearnedSystem, choose_modes, episode_ids
-from dipa_cli.methods import SIGMA_MASKS, Method
+from dipa_cli.methods import Method, check_sigma_mask
 from dipa_cli.tasks.base import Task
 
 POOLING = ("(seed, step) pairs pooled: Σ = Σ_seeds Σ_{t∈S_seed} e_t² / Σ_seeds |S_seed|, "
            "the maximum-likelihood variance of all seeds' errors together")
+FALLBACK = ("dropped: a step whose predicted manual mode the operator was not in, and whose operator cannot "
+            "say what it would do by hand there, is left out of S")
+"""What ``predicted-manual`` does where the operator cannot answer the manual-action query (a
+person, a replay, imported data). Dropping keeps every target a manual action, as in the paper's
+equation; the alternative, the recorded clean action, would be the automatic action there (with
+the cycle-bound decoding a wrongly predicted manual mode is always next to an automatic one),
+which is what the ``*-recorded`` masks measure. Without answers Σ is then the action policy's
+error on the correctly predicted manual steps; ``targets["fallback"]`` counts what was dropped."""
+RECORDED_VARIANTS = ("predicted-manual", "predicted-recorded", "union-recorded")
+"""The masks whose Σ an update of a method with the mode policy also records, for comparison."""
 
 
 @dataclass
@@ -49,6 +72,17 @@ class SigmaEstimate:
     mask: str
     full_covariance: bool
     uses_mode_policy: bool
+    targets: dict[str, int] = field(default_factory=dict)
+    """Steps of S compared with the recorded clean action (``recorded``) and with the operator's
+    answer to the manual-action query (``queried``), and steps left out of S because the operator
+    could not answer (``fallback``, see ``FALLBACK``)."""
+    timing_slip_part: np.ndarray | None = None
+    """The part of ``mode_error_part`` from timing slips; None when switches were not given."""
+    timing_slip_steps: int = 0
+    wrong_mode_distances: dict[str, dict[str, int]] = field(default_factory=dict)
+    """Every wrong-mode step (in S or not), by whether the mode policy predicted a manual or an
+    automatic mode: distance in steps to the nearest demonstrated switch → count ("none": the
+    episode has no switch)."""
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -56,16 +90,33 @@ class SigmaEstimate:
                 "mode_error_part": self.mode_error_part.tolist(), "steps": self.steps,
                 "mode_error_steps": self.mode_error_steps, "mask": self.mask,
                 "full_covariance": self.full_covariance, "uses_mode_policy": self.uses_mode_policy,
-                "provenance": self.provenance}
+                "targets": self.targets,
+                "timing_slip_part": None if self.timing_slip_part is None else self.timing_slip_part.tolist(),
+                "timing_slip_steps": self.timing_slip_steps,
+                "wrong_mode_distances": self.wrong_mode_distances, "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SigmaEstimate":
         arrays = {k: np.asarray(d[k], np.float64)
                   for k in ("sigma", "action_error_part", "mode_error_part")}
+        slips = d.get("timing_slip_part")
         return cls(**arrays, steps=int(d["steps"]), mode_error_steps=int(d["mode_error_steps"]),
                    mask=d["mask"], full_covariance=bool(d["full_covariance"]),
-                   uses_mode_policy=bool(d["uses_mode_policy"]),
+                   uses_mode_policy=bool(d["uses_mode_policy"]), targets=dict(d.get("targets", {})),
+                   timing_slip_part=None if slips is None else np.asarray(slips, np.float64),
+                   timing_slip_steps=int(d.get("timing_slip_steps", 0)),
+                   wrong_mode_distances=dict(d.get("wrong_mode_distances", {})),
                    provenance=dict(d.get("provenance", {})))
+
+    def share(self, part: np.ndarray | None) -> float | None:
+        """trace(part) / trace(Σ); None when unknown or Σ is 0."""
+        total = _trace(self.sigma)
+        return None if part is None or total == 0 else _trace(part) / total
+
+
+def _trace(a: np.ndarray) -> float:
+    a = np.asarray(a, np.float64)
+    return float(np.trace(a) if a.ndim == 2 else a.sum())
 
 
 def predicted_modes_on_data(mode_probs: np.ndarray, demo_mode: np.ndarray,
@@ -80,44 +131,160 @@ def predicted_modes_on_data(mode_probs: np.ndarray, demo_mode: np.ndarray,
     return choose_modes(mode_probs, current, tuple(cycle), constrained)
 
 
+def switch_diagnostics(demo_mode: np.ndarray, predicted_mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For one episode: each step's distance to the nearest demonstrated switch, counted so that
+    the steps either side of a switch are 1 (−1 in an episode without a switch); and which steps
+    are timing slips — the predicted mode is the demonstrated mode of the neighbouring step
+    across a switch: ``o^R_t = o*_{t+1} ≠ o*_t`` (the learned switch one step early) or
+    ``o^R_t = o*_{t−1} ≠ o*_t`` (one step late)."""
+    demo = np.asarray(demo_mode, np.int64)
+    predicted = np.asarray(predicted_mode, np.int64)
+    t = np.arange(len(demo))
+    switches = np.flatnonzero(demo[1:] != demo[:-1]) + 1  # first steps of a new mode
+    if len(switches):
+        after = np.searchsorted(switches, t, side="right")  # switches[after] > t >= switches[after - 1]
+        ahead = np.where(after < len(switches), switches[np.minimum(after, len(switches) - 1)] - t, np.inf)
+        behind = np.where(after > 0, t - switches[np.maximum(after - 1, 0)] + 1, np.inf)
+        distance = np.minimum(ahead, behind).astype(np.int64)
+    else:
+        distance = np.full(len(demo), -1, np.int64)
+    changes = demo[1:] != demo[:-1]
+    slip = np.zeros(len(demo), bool)
+    slip[:-1] |= changes & (predicted[:-1] == demo[1:])
+    slip[1:] |= changes & (predicted[1:] == demo[:-1])
+    return distance, slip
+
+
+def _histogram(distances: np.ndarray) -> dict[str, int]:
+    counts = Counter(int(d) for d in distances)
+    return {("none" if d < 0 else str(d)): n for d, n in sorted(counts.items())}
+
+
 def estimate_sigma(*, demo_mode: np.ndarray, clean_action: np.ndarray,
                    predicted_mode: np.ndarray, policy_action: np.ndarray,
                    auto_action_at_predicted: np.ndarray | None = None,
+                   queried_action: np.ndarray | None = None,
+                   switch_distance: np.ndarray | None = None, timing_slip: np.ndarray | None = None,
                    manual_modes: Sequence[int], mask: str, uses_mode_policy: bool,
                    full_covariance: bool = False) -> SigmaEstimate:
     """Σ from per-step arrays (T,) / (T, A). ``policy_action`` is the action policy's output at
-    each step; ``auto_action_at_predicted`` (needed with ``uses_mode_policy``) the automatic
-    action of the predicted mode."""
-    if mask not in SIGMA_MASKS:
-        raise DipaError(f"unknown Σ mask {mask!r}; choose from {', '.join(SIGMA_MASKS)}")
+    each step; ``auto_action_at_predicted`` (needed with ``uses_mode_policy`` under the
+    ``*-recorded``, ``demonstrated`` and ``all`` masks) the automatic action of the predicted
+    mode; ``queried_action`` (needed with ``predicted-manual``) the operator's manual action in
+    the predicted mode, NaN where it was not asked or could not answer; ``switch_distance`` and
+    ``timing_slip`` (optional) from ``switch_diagnostics``."""
+    check_sigma_mask(mask)
     demo_mode = np.asarray(demo_mode, np.int64)
     predicted_mode = np.asarray(predicted_mode, np.int64)
     clean_action = np.asarray(clean_action, np.float64)
     estimate = np.asarray(policy_action, np.float64)
     predicted_manual = np.isin(predicted_mode, manual_modes)
     demo_manual = np.isin(demo_mode, manual_modes)
-    if uses_mode_policy:
-        if auto_action_at_predicted is None:
-            raise ValueError("uses_mode_policy needs auto_action_at_predicted")
-        estimate = np.where(predicted_manual[:, None], estimate,
-                            np.asarray(auto_action_at_predicted, np.float64))
-    in_s = {"union": predicted_manual | demo_manual, "predicted": predicted_manual,
-            "demonstrated": demo_manual, "all": np.ones(len(demo_mode), bool)}[mask]
+    wrong = predicted_mode != demo_mode
+    if mask == "predicted-manual":
+        if queried_action is None:
+            raise ValueError("the predicted-manual mask needs queried_action")
+        queried = np.asarray(queried_action, np.float64)
+        asked = predicted_manual & wrong
+        answered = asked & ~np.isnan(queried).any(axis=1)
+        in_s = predicted_manual & (~wrong | answered)
+        target = np.where(wrong[:, None], queried, clean_action)
+        targets = {"recorded": int((predicted_manual & ~wrong).sum()), "queried": int(answered.sum()),
+                   "fallback": int((asked & ~answered).sum())}
+    else:
+        if uses_mode_policy:
+            if auto_action_at_predicted is None:
+                raise ValueError("uses_mode_policy needs auto_action_at_predicted")
+            estimate = np.where(predicted_manual[:, None], estimate,
+                                np.asarray(auto_action_at_predicted, np.float64))
+        in_s = {"union-recorded": predicted_manual | demo_manual, "predicted-recorded": predicted_manual,
+                "demonstrated": demo_manual, "all": np.ones(len(demo_mode), bool)}[mask]
+        target = clean_action
+        targets = {"recorded": int(in_s.sum()), "queried": 0, "fallback": 0}
     steps = int(in_s.sum())
     if steps == 0:
         raise DipaError(f"no steps in the Σ mask {mask!r}: Σ is undefined")
-    error = (estimate - clean_action)[in_s]
-    wrong_mode = (predicted_mode != demo_mode)[in_s]
-    if full_covariance:
-        products = error[:, :, None] * error[:, None, :]
-    else:
-        products = error ** 2
-    mode_part = products[wrong_mode].sum(axis=0) / steps
-    action_part = products[~wrong_mode].sum(axis=0) / steps
+    error = (estimate - target)[in_s]
+    wrong_in_s = wrong[in_s]
+    products = error[:, :, None] * error[:, None, :] if full_covariance else error ** 2
+    mode_part = products[wrong_in_s].sum(axis=0) / steps
+    action_part = products[~wrong_in_s].sum(axis=0) / steps
+    slip_part, slip_steps = None, 0
+    if timing_slip is not None:
+        slips_in_s = np.asarray(timing_slip, bool)[in_s] & wrong_in_s
+        slip_part, slip_steps = products[slips_in_s].sum(axis=0) / steps, int(slips_in_s.sum())
+    distances = {}
+    if switch_distance is not None:
+        switch_distance = np.asarray(switch_distance, np.int64)
+        distances = {"predicted manual": _histogram(switch_distance[wrong & predicted_manual]),
+                     "predicted automatic": _histogram(switch_distance[wrong & ~predicted_manual])}
     return SigmaEstimate(sigma=action_part + mode_part, action_error_part=action_part,
                          mode_error_part=mode_part, steps=steps,
-                         mode_error_steps=int(wrong_mode.sum()), mask=mask,
-                         full_covariance=full_covariance, uses_mode_policy=uses_mode_policy)
+                         mode_error_steps=int(wrong_in_s.sum()), mask=mask,
+                         full_covariance=full_covariance, uses_mode_policy=uses_mode_policy,
+                         targets=targets, timing_slip_part=slip_part, timing_slip_steps=slip_steps,
+                         wrong_mode_distances=distances)
+
+
+# The operators' manual actions --------------------------------------------------------------
+
+class ManualActionQueries:
+    """Asks the operators of recorded episodes what they would do by hand
+    (``Operator.manual_action``) at the steps where the learned mode policy predicts a manual
+    mode the operator was not in.
+
+    One operator per (kind, id) of the episodes' provenance, built from the installed operator of
+    that kind for the task: the current code of that kind, whichever version recorded the
+    episode. Kinds whose class keeps the base class's "cannot answer" (a person, a replay) or
+    that are not installed (imported data) are never constructed; nor is a kind that needs
+    options to be built."""
+
+    def __init__(self, task: Task):
+        self.task = task
+        self._operators: dict[tuple[str, str], Any] = {}
+        self._status: dict[tuple[str, str], str] = {}
+
+    def _operator(self, kind: str, operator_id: str):
+        key = (kind, operator_id)
+        if key not in self._operators:
+            self._operators[key], self._status[key] = self._load(kind)
+        return self._operators[key]
+
+    def _load(self, kind: str):
+        from dipa_cli.operators.base import Operator
+        from dipa_cli.operators.registry import OperatorConfigError, load_operator, operator_class
+
+        try:
+            cls = operator_class(kind)
+        except OperatorConfigError:
+            return None, f"no operator {kind!r} is installed"
+        if cls.manual_action is Operator.manual_action:
+            return None, f"{kind!r} operators cannot say what they would do by hand"
+        try:
+            return load_operator(kind, self.task), "answers"
+        except OperatorConfigError as err:
+            return None, str(err)
+
+    def ask(self, episode: Episode, predicted_mode: np.ndarray) -> np.ndarray:
+        """(T, A): the operator's manual action in the predicted mode where that mode is manual
+        and not the demonstrated one; NaN elsewhere and where the operator cannot answer."""
+        out = np.full(episode.action.shape, np.nan)
+        asked = np.flatnonzero(np.isin(predicted_mode, self.task.manual_modes) & (predicted_mode != episode.mode))
+        if len(asked) == 0:
+            return out
+        operator = self._operator(episode.operator_kind, episode.operator_id)
+        if operator is None:
+            return out
+        for t in asked:
+            answer = operator.manual_action(episode.state[t], int(predicted_mode[t]))
+            if answer is not None:
+                out[t] = answer
+        return out
+
+    def provenance(self) -> list[dict[str, str]]:
+        """The operators asked: kind, id and whether they answer (or why not)."""
+        return [{"kind": kind, "id": operator_id, "status": status}
+                for (kind, operator_id), status in sorted(self._status.items())]
 
 
 # The learned systems on recorded episodes --------------------------------------------------
@@ -148,8 +315,9 @@ def check_system_fits(system: LearnedSystem, task: Task, method: Method) -> None
 
 
 def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task, method: Method,
-                 *, constrained: bool) -> dict[str, np.ndarray]:
-    """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes."""
+                 *, constrained: bool, queries: ManualActionQueries | None = None) -> dict[str, np.ndarray]:
+    """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes;
+    without ``queries`` no operator is asked (``queried_action`` all NaN)."""
     uses_mode_policy = method.sigma_uses_mode_policy
     parts = []
     for ep in episodes:
@@ -158,12 +326,17 @@ def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task,
                                                 system.cycle, constrained)
         else:
             predicted = ep.mode
+        distance, slip = switch_diagnostics(ep.mode, predicted)
         parts.append({
             "demo_mode": ep.mode,
             "clean_action": ep.action,
             "predicted_mode": predicted,
             "policy_action": system.manual_actions(
                 ep.state, _network_modes(predicted, ep.mode, task.manual_modes, uses_mode_policy)),
+            "queried_action": (np.full(ep.action.shape, np.nan) if queries is None
+                               else queries.ask(ep, predicted)),
+            "switch_distance": distance,
+            "timing_slip": slip,
             **({"auto_action_at_predicted": task.auto_actions(predicted, ep.state)}
                if uses_mode_policy else {}),
         })
@@ -188,16 +361,58 @@ def pooled_sigma(inputs: list[dict[str, np.ndarray]], *, manual_modes: Sequence[
     common = dict(manual_modes=manual_modes, mask=mask, uses_mode_policy=uses_mode_policy,
                   full_covariance=full_covariance)
     per_seed = [estimate_sigma(**arrays, **common) for arrays in inputs]
-    pooled = estimate_sigma(**{k: np.concatenate([a[k] for a in inputs]) for k in inputs[0]},
-                            **common)
+    pooled = estimate_sigma(**_concatenated(inputs), **common)
     return pooled, per_seed
+
+
+def _concatenated(inputs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([a[k] for a in inputs]) for k in inputs[0]}
+
+
+def sigma_diagnostics(estimate: SigmaEstimate, inputs: list[dict[str, np.ndarray]], task: Task,
+                      method: Method, queries: ManualActionQueries) -> dict[str, Any]:
+    """Provenance beside an estimate: Σ per action dimension with names and units, the
+    operators asked, the fallback, and — for a method with the mode policy under partial
+    automation — the Σ of each of ``RECORDED_VARIANTS`` on the same inputs with its mode-error
+    and timing-slip shares."""
+    def diagonal(a: np.ndarray | None) -> list[float | None]:
+        if a is None:
+            return [None] * len(task.action_names)
+        return [float(v) for v in (np.diag(a) if estimate.full_covariance else a)]
+
+    per_dimension = [{"name": name, "unit": unit, "variance": v, "std": float(np.sqrt(max(v, 0.0))),
+                      "mode_error_part": m, "timing_slip_part": slip}
+                     for name, unit, v, m, slip in zip(task.action_names, task.action_units,
+                                                       diagonal(estimate.sigma), diagonal(estimate.mode_error_part),
+                                                       diagonal(estimate.timing_slip_part))]
+    out: dict[str, Any] = {"per_dimension": per_dimension, "operators": queries.provenance()}
+    if estimate.mask == "predicted-manual":
+        out["fallback"] = FALLBACK
+    if task.partial_automation and method.sigma_uses_mode_policy:
+        pooled = _concatenated(inputs)
+        variants = {}
+        for mask in RECORDED_VARIANTS:
+            try:
+                variant = estimate if mask == estimate.mask else estimate_sigma(
+                    **pooled, manual_modes=task.manual_modes, mask=mask, uses_mode_policy=True,
+                    full_covariance=estimate.full_covariance)
+            except DipaError as err:
+                variants[mask] = {"undefined": str(err)}
+                continue
+            variants[mask] = {"sigma": variant.sigma.tolist(), "trace": _trace(variant.sigma),
+                              "steps": variant.steps, "targets": variant.targets,
+                              "mode_error_share": variant.share(variant.mode_error_part),
+                              "timing_slip_share": variant.share(variant.timing_slip_part)}
+        out["variants"] = variants
+    return out
 
 
 def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Episode], task: Task,
                        method: Method, *, mask: str | None = None, full_covariance: bool = False,
                        constrained: bool = True) -> SigmaEstimate:
     """Σ_{k+1} from the trained systems (one per seed) run on the recorded iteration-k
-    episodes: the paper's in-sample estimate, pooled over seeds (``POOLING``)."""
+    episodes: the paper's in-sample estimate, pooled over seeds (``POOLING``). The operators of
+    the episodes answer the manual-action queries (``ManualActionQueries``)."""
     mask = resolve_sigma_mask(method, mask)
     if not systems:
         raise DipaError("no trained systems to estimate Σ with")
@@ -205,7 +420,9 @@ def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Epis
         raise DipaError("no episodes to estimate Σ on")
     for system in systems:
         check_system_fits(system, task, method)
-    inputs = [sigma_inputs(s, episodes, task, method, constrained=constrained) for s in systems]
+    queries = ManualActionQueries(task)
+    inputs = [sigma_inputs(s, episodes, task, method, constrained=constrained, queries=queries)
+              for s in systems]
     estimate, per_seed = pooled_sigma(inputs, manual_modes=task.manual_modes, mask=mask,
                                       uses_mode_policy=method.sigma_uses_mode_policy,
                                       full_covariance=full_covariance)
@@ -219,6 +436,7 @@ def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Epis
         "seeds": [s.seed for s in systems],
         "checkpoints": [{"dir": str(s.directory), "seed": s.seed, "sha256": s.checkpoint_sha256}
                         for s in systems],
+        **sigma_diagnostics(estimate, inputs, task, method, queries),
         "per_seed": [e.to_dict() for e in per_seed],
     }
     return estimate

@@ -95,7 +95,7 @@ class DisturbanceConfig:
     iteration: int
     """Use the iteration-k policies on the iteration-k data; writes Σ_{k+1}."""
     mask: str | None = None
-    """Σ mask (union, predicted, demonstrated, all); default: the method's."""
+    """Σ mask (``methods.SIGMA_MASKS``); default: the method's."""
     full_covariance: bool = False
     """Estimate a full covariance instead of per-dimension variances."""
     held_out: bool = False
@@ -143,6 +143,11 @@ def update_disturbance_iteration(config: DisturbanceConfig):
             "steps": int(estimate.steps), "mode_error_steps": int(estimate.mode_error_steps),
             "action_error_part": np.asarray(estimate.action_error_part).tolist(),
             "mode_error_part": np.asarray(estimate.mode_error_part).tolist(),
+            "targets": estimate.targets,
+            "timing_slip_part": (None if estimate.timing_slip_part is None
+                                 else np.asarray(estimate.timing_slip_part).tolist()),
+            "timing_slip_steps": int(estimate.timing_slip_steps),
+            "wrong_mode_distances": estimate.wrong_mode_distances,
             "constrained_modes": config.constrained,
             "estimator": {k: v for k, v in estimate.provenance.items() if k != "episodes"},
         }

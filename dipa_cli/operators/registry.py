@@ -24,16 +24,21 @@ def available_operators() -> list[str]:
     return sorted(_entry_points())
 
 
-def load_operator(name: str, task, **options: Any):
-    """The operator ``name`` for ``task``, constructed with ``options``."""
+def operator_class(name: str) -> type:
+    """The class of the operator ``name``, not constructed."""
     found = _entry_points()
     if name not in found:
         raise OperatorConfigError(f"unknown operator {name!r}; "
                                   f"available: {', '.join(sorted(found)) or 'none'}")
-    operator_class = found[name].load()
+    return found[name].load()
+
+
+def load_operator(name: str, task, **options: Any):
+    """The operator ``name`` for ``task``, constructed with ``options``."""
+    cls = operator_class(name)
     try:
-        inspect.signature(operator_class).bind(task, **options)
+        inspect.signature(cls).bind(task, **options)
     except TypeError as err:
-        accepted = ", ".join(list(inspect.signature(operator_class).parameters)[1:])
+        accepted = ", ".join(list(inspect.signature(cls).parameters)[1:])
         raise OperatorConfigError(f"operator {name!r}: {err}; its options are {accepted}") from None
-    return operator_class(task, **options)
+    return cls(task, **options)

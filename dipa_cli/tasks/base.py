@@ -63,6 +63,11 @@ class Task(abc.ABC):
         """Names of the action vector's dimensions."""
 
     @property
+    def action_units(self) -> tuple[str | None, ...]:
+        """Unit of each action dimension (``"cm"``, ``"rad/s"``); None where the task does not say."""
+        return (None,) * len(self.action_names)
+
+    @property
     @abc.abstractmethod
     def action_policy_inputs(self) -> tuple[str, ...]:
         """State dimensions the learned action policy sees (pick-and-place with PA drops θ)."""

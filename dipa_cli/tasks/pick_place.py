@@ -152,6 +152,10 @@ class PickPlaceTask(ConstantAutomation, Task):
         return ("delta.x", "delta.y", "delta.z", "delta.theta")
 
     @property
+    def action_units(self) -> tuple[str, ...]:
+        return ("cm", "cm", "cm", "rad")
+
+    @property
     def action_policy_inputs(self) -> tuple[str, ...]:
         if self._partial_automation:
             return tuple(n for n in self._state_names if n != "gripper.theta")

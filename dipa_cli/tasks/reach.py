@@ -89,6 +89,10 @@ class ReachTask(ConstantAutomation, Task):
         return ("delta.x", "delta.y", "delta.z")
 
     @property
+    def action_units(self) -> tuple[str, ...]:
+        return ("cm", "cm", "cm")
+
+    @property
     def action_policy_inputs(self) -> tuple[str, ...]:
         return self.state_names
 

@@ -41,6 +41,7 @@ COMMON_STATE = ("bucket.x", "bucket.y", "bucket.z", "bucket.theta",
                 "bucket.load", "pile.x", "pile.y", "pile.height", "excavations")
 """The state's first dimensions in both tasks; ``bucket.load`` is a fraction of the capacity."""
 ACTION_NAMES = ("velocity.x", "velocity.y", "velocity.z", "velocity.theta")
+ACTION_UNITS = ("m/s", "m/s", "m/s", "rad/s")
 
 
 @dataclass(frozen=True)
@@ -128,6 +129,10 @@ class SoilTask(ConstantAutomation, Task):
     @property
     def action_names(self) -> tuple[str, ...]:
         return ACTION_NAMES
+
+    @property
+    def action_units(self) -> tuple[str, ...]:
+        return ACTION_UNITS
 
     @property
     def action_policy_inputs(self) -> tuple[str, ...]:
