@@ -11,18 +11,18 @@ from dataclasses import dataclass, replace
 
 from dipa_cli.errors import DipaError
 
-SIGMA_MASKS = ("predicted-manual", "predicted-recorded", "union-recorded", "demonstrated", "all")
+SIGMA_MASK_MEANINGS = {
+    "predicted-manual": "steps the mode policy predicts manual, against the operator's manual action in that mode "
+                        "(recorded, or asked of the operator) - the paper's estimator, DIPA's",
+    "predicted-recorded": "the same steps against the recorded action (on an automatic step, the automatic action)",
+    "union-recorded": "steps predicted or demonstrated manual, the learned system's action (automatic where it "
+                      "predicts an automatic mode) against the recorded action",
+    "demonstrated": "demonstrated manual steps against the recorded action (DIPA(-), S-DIPA(-))",
+    "all": "every step against the recorded action (DART)",
+}
 """Which steps the Σ estimate averages over and what the learned system's action is compared
-with (``learning.disturbance`` has the formulas):
-
-- ``predicted-manual``: steps the mode policy predicts manual, against the operator's manual
-  action in that mode — the paper's estimator, DIPA's;
-- ``predicted-recorded``: the same steps, against the recorded action (on a step the operator ran
-  automatically, the automatic action);
-- ``union-recorded``: steps predicted or demonstrated manual, the learned system's action (the
-  automatic one where it predicts an automatic mode) against the recorded action;
-- ``demonstrated``: demonstrated manual steps (DIPA(-), S-DIPA(-)); ``all``: every step (DART).
-"""
+with; ``learning.disturbance`` has the formulas."""
+SIGMA_MASKS = tuple(SIGMA_MASK_MEANINGS)
 LEGACY_SIGMA_MASKS = {"union": "union-recorded", "predicted": "predicted-recorded"}
 """Names Σ masks had in datasets written before ``predicted-manual`` existed."""
 
@@ -68,7 +68,7 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("dipa", "DIPA: PA, Σ from the action policy's deviation from the operator's manual action "
-               "wherever the mode policy predicts a manual mode (the paper's estimator)",
+               "where the mode policy predicts manual (the paper's)",
                partial_automation=True, disturbance=True, sigma_mask="predicted-manual",
                sigma_uses_mode_policy=True, action_policy_per_mode=False),
         Method("dipa-minus", "DIPA(-): PA, Σ from action errors on demonstrated manual steps only",

@@ -152,6 +152,24 @@ def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
     assert "| dipa |" in md and "| bc |" in md and "Disturbance level" in md
     assert (paths["figures"] / "success_vs_iteration.png").stat().st_size > 1000
     assert "data:image/png;base64," in paths["html"].read_text()
+    assert "predicted-manual" in md and "slips" in md
+    dims = md.split("## Last estimated Σ per action dimension")[1].split("\n## ")[0]
+    assert "| dipa |" in dims and "delta.x " in dims and " cm, delta.y " in dims and "| bc |" not in dims
+
+    # A dataset written before the paper's estimator: its Σ recorded under the old name "union"
+    meta_path = tmp_path / "exp" / "reach_dipa_seed-0" / "meta" / "dipa.json"
+    meta = json.loads(meta_path.read_text())
+    for entry in meta["sigma_history"]:
+        if entry["provenance"]["source"] == "estimate":
+            entry["provenance"] = {k: v for k, v in entry["provenance"].items()
+                                   if k not in ("targets", "timing_slip_part", "timing_slip_steps", "estimator")}
+            entry["provenance"]["mask"] = "union"
+    meta_path.write_text(json.dumps(meta))
+    md = write_report(tmp_path / "exp")["markdown"].read_text()
+    assert "| dipa (union-recorded) |" in md and "old mask names" in md
+    assert "## Last estimated Σ per action dimension" not in md  # nothing recorded per dimension then
+    info = CliRunner().invoke(cli, ["dataset", "info", str(meta_path.parent.parent)])
+    assert info.exit_code == 0 and "union-recorded" in info.stdout
 
 
 def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):

@@ -319,3 +319,13 @@ def test_crossfit_scores_each_episode_with_systems_that_never_saw_it(tmp_path):
     manual_steps = sum(int(np.isin(ep.mode, (0, 2)).sum()) for ep in episodes[2:])
     assert est.steps == 2 * manual_steps  # two seeds, demonstrated mask
     assert est.provenance["estimate"] == "cross-fitted by episode"
+
+
+def test_crossfit_uses_the_methods_estimator(tmp_path):
+    task, method = PointTask(), get_method("dipa")
+    episodes = make_episodes(4, seed=11)
+    est = crossfit_sigma(episodes, task, method, QUICK, tmp_path, folds=2)
+    assert est.mask == "predicted-manual" and set(est.targets) == {"recorded", "queried", "fallback"}
+    assert est.steps == est.targets["recorded"] + est.targets["queried"]
+    assert est.provenance["operators"][0]["kind"] == "scripted"  # asked (it cannot answer this fake task)
+    assert set(est.provenance["variants"]) == {"predicted-manual", "predicted-recorded", "union-recorded"}

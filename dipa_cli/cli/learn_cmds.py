@@ -65,7 +65,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 @DATASET
 @click.option("--iter", "iteration", type=int, required=True, help="Use iteration k's policies and data; writes Σ_{k+1}.")
 @click.option("--mask", type=click.Choice(list(SIGMA_MASKS)),
-              help="Steps Σ averages over [default: the method's: dipa union, dipa-minus demonstrated, dart all].")
+              help="Steps Σ averages over and what it compares [default: the method's: dipa predicted-manual "
+                   "(the paper's), dipa-minus demonstrated, dart all]; see `dipa methods`.")
 @click.option("--full-covariance", is_flag=True, help="A full covariance instead of per-dimension variances.")
 @click.option("--held-out", is_flag=True, help="Cross-fit by episode instead of the paper's in-sample estimate.")
 @click.option("--folds", type=int, default=5, show_default=True, help="Folds for --held-out.")
@@ -73,9 +74,12 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, free_modes):
     """Estimate Σ_{k+1} from the iteration-k policies' errors and record it.
 
-    Σ = mean over the masked steps of (â − a*)², where a* is the operator's clean action and
-    â what the learned system does there (for dipa, including wrong mode predictions). The
-    estimate's split into action-error and mode-error parts is recorded with it.
+    Σ = mean over the masked steps of (â − a*)², where â is what the learned system does there
+    and a* the operator's action: for dipa (predicted-manual, the paper's) on the steps the
+    mode policy predicts manual, the operator's manual action in that mode — recorded where the
+    operator was in it, else asked of the operator (a scripted one answers from the state; a
+    step nobody can answer is left out and counted). The split into action-error and
+    mode-error parts, the timing slips and Σ per action dimension are recorded with it.
     """
     from dipa_cli.loop.steps import DisturbanceConfig, update_disturbance_iteration
     from dipa_cli.report.tables import format_vector
@@ -84,9 +88,12 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
                                                          full_covariance=full_covariance, held_out=held_out,
                                                          folds=folds, constrained=not free_modes))
     click.echo(f"Σ_{iteration + 1} = {format_vector(est.sigma)}  ({est.mask} mask, {est.steps} steps, "
-               f"{est.mode_error_steps} with a wrong mode)")
+               f"{est.mode_error_steps} with a wrong mode, {est.timing_slip_steps} of them timing slips)")
     click.echo(f"  action-error part {format_vector(est.action_error_part)}")
     click.echo(f"  mode-error part   {format_vector(est.mode_error_part)}")
+    targets = est.targets
+    click.echo(f"  targets: {targets['recorded']} recorded, {targets['queried']} asked of the operator"
+               + (f", {targets['fallback']} left out (the operator could not say)" if targets["fallback"] else ""))
 
 
 @click.command()

@@ -22,7 +22,7 @@ def _int_list(value: str | None, what: str) -> list[int] | None:
 @click.command()
 @click.option("--task", required=True, help="Task name.")
 @click.option("--methods", default="dipa,dipa-minus,s-dipa-minus,bcpa,dart,bc", show_default=True,
-              help="Comma-separated methods; METHOD:MASK runs a method with another Σ mask (dipa:predicted).")
+              help="Comma-separated methods; METHOD:MASK runs a method with another Σ mask (dipa:union-recorded).")
 @click.option("--iters", type=int, default=5, show_default=True, help="DIPA iterations K.")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes collected per iteration.")
 @click.option("--seeds", type=int, default=3, show_default=True, help="Runs (datasets) per method and variant.")

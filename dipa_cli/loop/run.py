@@ -55,7 +55,7 @@ class RunSpec:
 class RunConfig:
     task: str
     methods: list[str]
-    """Method names, each optionally with a Σ mask: ``dipa``, ``dipa:predicted``."""
+    """Method names, each optionally with a Σ mask: ``dipa``, ``dipa:union-recorded``."""
     out: Path
     iterations: int = 5
     episodes: int = 10

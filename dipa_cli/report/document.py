@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli.dataset.storage import write_bytes_atomic
+from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
 from dipa_cli.report import figures
 from dipa_cli.report.results import RunResult, load_results, load_rollouts
 
@@ -47,7 +48,7 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
             free_curve = r.success_by_iteration("free")
             if free_curve:
                 free.append(free_curve[max(free_curve)] * 100)
-        masks = sorted({e["provenance"].get("mask") or "-" for r in rs for e in r.sigma_history
+        masks = sorted({canonical_sigma_mask(e["provenance"].get("mask")) or "-" for r in rs for e in r.sigma_history
                         if e["provenance"].get("source") == "estimate"}) or ["-"]
         frames = np.mean([sum(e["length"] for e in r.episodes) for r in rs])
         wall = np.mean([sum(r.timing.values()) for r in rs]) if any(r.timing for r in rs) else None
@@ -90,9 +91,35 @@ def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
             vals = [t[k] for t in traces if k in t]
             trace = np.mean([v[0] for v in vals])
             shares = [v[1] for v in vals if not np.isnan(v[1])]
-            cells.append(f"{trace:.3g}" + (f" ({np.mean(shares) * 100:.0f}%)" if shares else ""))
+            slips = [v[2] for v in vals if not np.isnan(v[2])]
+            brackets = ([f"{np.mean(shares) * 100:.0f}%"] if shares else []) + (
+                [f"slips {np.mean(slips) * 100:.0f}%"] if slips else [])
+            cells.append(f"{trace:.3g}" + (f" ({', '.join(brackets)})" if brackets else ""))
         rows.append([label, variant] + cells)
     return rows
+
+
+def _dimension_rows(runs: list[RunResult]) -> list[list[str]]:
+    """The last estimated Σ per action dimension as a standard deviation in the action's unit
+    (from the mean variance over the runs of a method and variant); runs whose Σ provenance has
+    no per-dimension record (written before it was kept) are left out."""
+    by_label = defaultdict(list)
+    for r in runs:
+        dims = r.final_sigma_per_dimension()
+        if dims:
+            by_label[(r.label, figures._variant_title(r.variant()))].append(dims)
+    rows = []
+    for (label, variant), per_run in sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]),
+                                                                             kv[0][0])):
+        cells = []
+        for i, dim in enumerate(per_run[0]):
+            std = np.sqrt(np.mean([dims[i]["variance"] for dims in per_run]))
+            cells.append(f"{dim['name']} {std:.3g}" + (f" {dim['unit']}" if dim["unit"] else ""))
+        rows.append([label, variant, str(len(per_run)), ", ".join(cells)])
+    return rows
+
+
+DIMENSION_HEADER = ["method", "variant", "runs", "σ per step, by action dimension"]
 
 
 def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, Path]:
@@ -137,15 +164,24 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         timing_text = (f"`dipa run`: {wall:.0f} s wall over {len(timing)} invocation(s) on "
                        f"{timing[-1]['workers']} workers; worker time by step: {steps}.")
     title = f"dipa report: {path.name}"
+    dimension_rows = _dimension_rows(runs)
     intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
              f"final iteration's policies (mean ± std over runs/seeds). Σ cells give trace Σ_k and, in "
-             f"brackets, the share of it that comes from steps with a wrong mode prediction.")
+             f"brackets, the share of it that comes from steps with a wrong mode prediction and the share "
+             f"carried by timing slips (a wrong mode one step before or after a demonstrated switch).")
+    if any(e["provenance"].get("mask") in LEGACY_SIGMA_MASKS for r in runs for e in r.sigma_history):
+        intro += (" Some Σ were recorded under the old mask names 'union' and 'predicted'; they are shown as "
+                  "union-recorded and predicted-recorded, which compare with the recorded action (the "
+                  "automatic one on automatic steps), not the paper's estimator predicted-manual.")
+    dimension_caption = "Last estimated Σ per action dimension"
 
     md = [f"# {title}", "", intro, ""]
     if timing_text:
         md += [timing_text, ""]
     md += ["## Summary", "", _md_table(SUMMARY_HEADER, rows), "", "## Disturbance level per iteration", "",
            _md_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]), ""]
+    if dimension_rows:
+        md += [f"## {dimension_caption}", "", _md_table(DIMENSION_HEADER, dimension_rows), ""]
     for caption, fig in made:
         md += [f"## {caption}", "", f"![{caption}](figures/{fig.name})", ""]
     write_bytes_atomic(out / "report.md", "\n".join(md).encode())
@@ -159,6 +195,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
             "<h2>Summary</h2>", _html_table(SUMMARY_HEADER, rows),
             "<h2>Disturbance level per iteration</h2>",
             _html_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows])]
+    if dimension_rows:
+        page += [f"<h2>{html.escape(dimension_caption)}</h2>", _html_table(DIMENSION_HEADER, dimension_rows)]
     for caption, fig in made:
         data = base64.b64encode(fig.read_bytes()).decode()
         page.append(f"<h2>{html.escape(caption)}</h2><img alt='{html.escape(caption)}' "

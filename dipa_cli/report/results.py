@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli.errors import DipaError
+from dipa_cli.methods import METHODS, canonical_sigma_mask
 
 
 @dataclass
@@ -22,6 +23,7 @@ class RunResult:
     task_config: dict
     method: str
     mask: str | None
+    """The Σ mask of its estimates, by its current name (``methods.canonical_sigma_mask``)."""
     seed: int | None
     state_names: list[str]
     modes: list[dict]
@@ -73,27 +75,37 @@ class RunResult:
                 counts[name] = counts.get(name, 0) + 1
         return counts
 
-    def sigma_trace(self) -> dict[int, tuple[float, float]]:
-        """Iteration k → (trace Σ_k, share of it from wrong mode predictions)."""
+    def sigma_trace(self) -> dict[int, tuple[float, float, float]]:
+        """Iteration k → (trace Σ_k, share of it from wrong mode predictions, share of it from
+        timing slips); a share is NaN where not recorded (timing slips: before they were)."""
         out = {}
         for entry in self.sigma_history:
-            sigma = np.asarray(entry["sigma"], np.float64)
-            trace = float(np.trace(sigma) if sigma.ndim == 2 else sigma.sum())
-            mode_part = entry["provenance"].get("mode_error_part")
-            share = float("nan")
-            if mode_part is not None and trace > 0:
-                mp = np.asarray(mode_part, np.float64)
-                share = float((np.trace(mp) if mp.ndim == 2 else mp.sum()) / trace)
-            out[int(entry["iteration"])] = (trace, share)
+            trace = _trace(entry["sigma"])
+            shares = []
+            for key in ("mode_error_part", "timing_slip_part"):
+                part = entry["provenance"].get(key)
+                shares.append(_trace(part) / trace if part is not None and trace > 0 else float("nan"))
+            out[int(entry["iteration"])] = (trace, *shares)
         return dict(sorted(out.items()))
+
+    def final_sigma_per_dimension(self) -> list[dict] | None:
+        """The last estimated Σ per action dimension (name, unit, variance, std), as its
+        provenance records it; None when none does."""
+        estimates = [e for e in self.sigma_history if e["provenance"].get("source") == "estimate"]
+        if not estimates:
+            return None
+        return estimates[-1]["provenance"].get("estimator", {}).get("per_dimension")
 
     def manual_steps_per_episode(self) -> float:
         return float(np.mean([e["manual_steps"] for e in self.episodes])) if self.episodes else float("nan")
 
 
-def default_mask(method: str) -> str | None:
-    from dipa_cli.methods import METHODS
+def _trace(a) -> float:
+    a = np.asarray(a, np.float64)
+    return float(np.trace(a) if a.ndim == 2 else a.sum())
 
+
+def default_mask(method: str) -> str | None:
     return METHODS[method].sigma_mask if method in METHODS else None
 
 
@@ -102,7 +114,8 @@ def load_run(root: Path) -> RunResult:
     if not meta_path.exists():
         raise DipaError(f"{root} is not a dipa dataset (no meta/dipa.json)")
     meta = json.loads(meta_path.read_text())
-    masks = {e["provenance"].get("mask") for e in meta["sigma_history"] if e["provenance"].get("source") == "estimate"}
+    masks = {canonical_sigma_mask(e["provenance"].get("mask")) for e in meta["sigma_history"]
+             if e["provenance"].get("source") == "estimate"}
     seed = None
     if "seed-" in root.name:
         try:

@@ -6,6 +6,8 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
+from dipa_cli.methods import canonical_sigma_mask
+
 
 def _is_number(cell: str) -> bool:
     try:
@@ -68,7 +70,7 @@ def dataset_summary(ds) -> str:
     for s in ds.sigma_history:
         p = s["provenance"]
         sigma_rows.append([s["iteration"], format_sigma(s), p.get("source", "-"), p.get("method", "-"),
-                           p.get("mask") or "-", p.get("steps", "-"), p.get("estimate", "-")])
+                           canonical_sigma_mask(p.get("mask")) or "-", p.get("steps", "-"), p.get("estimate", "-")])
     sigma = format_table(["Σ for iter", "Σ (variance per action dim)", "source", "method", "mask", "steps", "estimate"],
                          sigma_rows)
     return "\n".join(head) + episodes + "\n\n" + sigma
