@@ -5,8 +5,9 @@
 Grids, run together in one pool of workers (resumable: run again after a kill and it continues):
   1. six methods × N = 1, 2, 3 × 3 seeds, 5 iterations × 10 episodes, 10 test episodes;
   2. the X_M / X_S threshold runs at N = 2 (X_L is in grid 1);
-  3. DIPA at N = 3 with the predicted and demonstrated Σ masks (union is in grid 1), and every
-     DIPA variant at N = 3 also evaluated with free (unconstrained) mode decoding.
+  3. DIPA at N = 3 with the predicted-recorded, union-recorded and demonstrated Σ masks (its
+     default, the paper's predicted-manual, is in grid 1), and every DIPA variant at N = 3 also
+     evaluated with free (unconstrained) mode decoding.
 --scale < 1 shrinks episodes, iterations and seeds proportionally for a quick look.
 """
 
@@ -21,6 +22,7 @@ from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.report.document import write_report
 
 ALL = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc"]
+DIPA_VARIANTS = ["dipa", "dipa:predicted-recorded", "dipa:union-recorded", "dipa:demonstrated"]
 
 
 def grids(out: Path, scale: float, workers: int | None) -> list[RunConfig]:
@@ -31,8 +33,8 @@ def grids(out: Path, scale: float, workers: int | None) -> list[RunConfig]:
         RunConfig(task="pick_place", methods=ALL, out=out, task_grid={"n_objects": [1, 2, 3]}, **size),
         RunConfig(task="pick_place", methods=ALL, out=out, task_grid={"n_objects": [2], "threshold": ["xm", "xs"]},
                   **size),
-        RunConfig(task="pick_place", methods=["dipa", "dipa:predicted", "dipa:demonstrated"], out=out,
-                  task_grid={"n_objects": [3]}, decodings=["constrained", "free"], **size),
+        RunConfig(task="pick_place", methods=DIPA_VARIANTS, out=out, task_grid={"n_objects": [3]},
+                  decodings=["constrained", "free"], **size),
     ]
 
 
