@@ -127,8 +127,9 @@ class SoilFlattenController:
         self._excavation.start()
 
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        """Excavation, the one manual segment: ``Excavation.derive_phase``."""
         self.start(segment)
-        return segment != 0 or self._excavation.derive_phase(state, self._travel_z(state))
+        return self._excavation.derive_phase(state, self._travel_z(state))
 
     def _travel_z(self, state: np.ndarray) -> float:
         return float(state[PILE_HEIGHT] + self.CLEARANCE)
