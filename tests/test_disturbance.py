@@ -249,7 +249,8 @@ def _sigmas_by_plain_loops(systems, episodes, task):
                     if predicted == demo:
                         target, kind = clean, "recorded"
                     else:
-                        answer = operator.manual_action(ep.state[t], predicted) if ep.operator_kind == "scripted" else None
+                        answers = ep.operator_kind == "scripted"
+                        answer = operator.manual_action(ep.state[t], predicted) if answers else None
                         target, kind = (None, "fallback") if answer is None else (answer, "queried")
                     targets[kind] += 1
                     if target is not None:
