@@ -32,8 +32,10 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 
     Action policy: manual steps only, clean action as the label (one network for all manual
     modes, one per manual mode for s-dipa-minus). Mode policy: a classifier over modes on
-    every step. Without partial automation: one policy on every step. Checkpoints
-    (safetensors + JSON) go to <dataset>/dipa/policies/iter-<k>/seed-<s>/.
+    every step. Without partial automation: one policy on every step. The seeds' checkpoints
+    (safetensors + JSON) become iteration k's checkpoint set in
+    <dataset>/dipa/policies/iter-<k>/ once all are written, replacing the previous set; a
+    training that fails or is interrupted leaves the previous set as it was.
 
     \b
     Example:
@@ -97,7 +99,7 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 @click.option("--free-modes", is_flag=True, help="Unconstrained mode decoding (arg-max over all modes).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed of the test episodes.")
 @click.option("--workers", type=int, help="Worker processes [default: CPU count].")
-@click.option("--name", help="Name of the stored evaluation [default: from the options].")
+@click.option("--name", help="Name of the stored evaluation, a plain folder name [default: from the options].")
 @click.option("--stall-steps", type=int, default=10, show_default=True,
               help="End an episode as failed after this many steps without motion or mode change; 0: never.")
 def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name,

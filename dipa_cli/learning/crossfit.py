@@ -5,7 +5,8 @@ understates the errors a learned system makes on states it has not seen. Here th
 episodes (those of ``score_iteration``) are cut into folds; each fold is scored by systems
 trained on every other episode, so each step's â comes from a system that never saw it.
 
-Fold systems are written to ``out_dir/seed{s}/fold{f}/``.
+Fold systems are written to ``out_dir/seed{s}/fold{f}/``; the provenance names them relative to
+``out_dir`` (which may be a staging folder renamed afterwards).
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
             check_system_fits(system, task, method)
             per_fold.append(sigma_inputs(system, [episodes[i] for i in held_out], task, method,
                                          constrained=constrained))
-            checkpoints.append({"dir": str(run_dir), "seed": seed, "fold": f,
+            checkpoints.append({"dir": run_dir.relative_to(out_dir).as_posix(), "seed": seed, "fold": f,
                                 "sha256": system.checkpoint_sha256})
         inputs.append({key: np.concatenate([p[key] for p in per_fold]) for key in per_fold[0]})
 

@@ -14,16 +14,22 @@ forward pass of a 64×64 MLP is far cheaper than a torch call. The checkpoint fo
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
+import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from safetensors import SafetensorError
 from safetensors.numpy import load as load_safetensors
 
+from dipa_cli.dataset.paths import check_name
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.normalize import Normalizer
 from dipa_cli.tasks.base import Mode
@@ -119,8 +125,11 @@ class LearnedSystem:
     Without partial automation the system has one manual mode and only an action policy.
     """
 
-    def __init__(self, directory: Path, meta: dict[str, Any], networks: dict[str, NumpyMLP]):
+    def __init__(self, directory: Path, meta: dict[str, Any], networks: dict[str, NumpyMLP],
+                 system_sha256: str | None = None):
         self.directory = directory
+        self.system_sha256 = system_sha256
+        """sha256 of the ``system.json`` it was loaded from (which holds every network's sha256)."""
         self.meta = meta
         # network name (action, action-mode{m}, mode) → its numpy forward pass
         self.networks = networks
@@ -141,26 +150,31 @@ class LearnedSystem:
 
     @classmethod
     def load(cls, directory: str | Path) -> "LearnedSystem":
+        """The system in checkpoint folder ``directory``, every file checked first: it may come
+        from another machine. Any problem is one ``DipaError`` line."""
         directory = Path(directory)
         path = directory / SYSTEM_FILE
-        if not path.is_file():
-            raise DipaError(f"{directory} is not a trained system: {SYSTEM_FILE} is missing")
-        meta = json.loads(path.read_text())
-        if meta.get("format") != SYSTEM_FORMAT or meta.get("version") != SYSTEM_FORMAT_VERSION:
-            raise DipaError(f"{path}: expected format {SYSTEM_FORMAT} version "
-                            f"{SYSTEM_FORMAT_VERSION}, found {meta.get('format')} "
-                            f"version {meta.get('version')}")
-        networks = {}
-        for name, entry in meta["networks"].items():
-            file = directory / entry["file"]
-            if not file.is_file():
-                raise DipaError(f"{file} is missing; {SYSTEM_FILE} names it")
-            data = file.read_bytes()
-            if sha256_hex(data) != entry["sha256"]:
-                raise DipaError(f"{file}: sha256 does not match {SYSTEM_FILE}")
-            networks[name] = NumpyMLP.from_checkpoint(entry, load_safetensors(data),
-                                                      meta["state_names"])
-        return cls(directory, meta, networks)
+        raw = read_regular_file(path, MAX_JSON_BYTES,
+                                missing=f"{directory} is not a trained system: {SYSTEM_FILE} is missing")
+        meta = parse_json(raw, path, SYSTEM_SCHEMA)
+        _check_meta(meta, path)
+        networks = {name: _load_network(directory, name, entry, meta["state_names"])
+                    for name, entry in meta["networks"].items()}
+        return cls(directory, meta, networks, system_sha256=sha256_hex(raw))
+
+    def check_fits(self, task) -> None:
+        """Refuse (one line) when the system was trained on another task, mode table or
+        state/action layout than ``task``'s."""
+        problems = []
+        if self.task_name != task.name or self.modes != tuple(task.modes):
+            problems.append(f"trained on task {self.task_name!r} with modes {[m.name for m in self.modes]}, "
+                            f"not {task.name!r} with {[m.name for m in task.modes]}")
+        if self.state_names != list(task.state_names):
+            problems.append(f"its state names {self.state_names} are not the task's {list(task.state_names)}")
+        if self.action_names != list(task.action_names):
+            problems.append(f"its action names {self.action_names} are not the task's {list(task.action_names)}")
+        if problems:
+            raise DipaError(f"{self.directory}: " + "; ".join(problems))
 
     @property
     def partial_automation(self) -> bool:
@@ -219,3 +233,170 @@ class LearnedSystem:
             if rows.any():
                 out[rows] = network(states[rows])
         return out
+
+
+# Reading a checkpoint: every file may come from another machine ---------------------------
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schema"
+SYSTEM_SCHEMA = "dipa-learned-system.schema.json"
+MAX_JSON_BYTES = 64 << 20
+"""Larger JSON files are refused unread (a system.json of a 64×64 system is a few kB)."""
+MAX_NETWORK_BYTES = 1 << 30
+"""Networks whose float32 tensors would take more are refused unread."""
+MAX_HEADER_BYTES = 1 << 20
+"""Largest safetensors header accepted (a dipa network's is a few hundred bytes)."""
+_SHOWN = 160
+
+
+def read_regular_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
+    """The bytes of ``path``, refused unread when it is a link, not a regular file, or over
+    ``limit`` bytes."""
+    try:
+        # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses it
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise DipaError(missing or f"{path} is missing") from None
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise DipaError(f"{path} is a symbolic link; a checkpoint may not hold links "
+                            f"(copy the file in instead)") from None
+        raise DipaError(f"{path} cannot be read: {err.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(f.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise DipaError(f"{path} is not a regular file")
+        if info.st_size > limit:
+            raise DipaError(f"{path} is {info.st_size} bytes, more than the {limit} a dipa file of its "
+                            f"kind can be; refused unread")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise DipaError(f"{path} grew beyond {limit} bytes while being read")
+    return data
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"number {text} is out of range")
+    return value
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def parse_json(data: bytes, path: Path, schema: str) -> Any:
+    """``data`` as strict JSON (no NaN or infinities) matching ``schema/<schema>``."""
+    try:
+        obj = json.loads(data, parse_float=_finite_float, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as err:  # UnicodeDecodeError and JSONDecodeError included
+        raise DipaError(f"{path} is not valid JSON: {str(err)[:_SHOWN]}") from None
+    errors = sorted(_validator(schema).iter_errors(obj), key=lambda e: list(e.absolute_path))
+    if errors:
+        where = "/".join(map(str, errors[0].absolute_path)) or "(top)"
+        more = f" (and {len(errors) - 1} more problems)" if len(errors) > 1 else ""
+        message = " ".join(errors[0].message.split())
+        raise DipaError(f"{path} does not match {schema}: {where}: {message[:_SHOWN]}{more}")
+    return obj
+
+
+@functools.lru_cache(maxsize=None)
+def _validator(schema: str):
+    import jsonschema
+
+    return jsonschema.Draft202012Validator(json.loads((SCHEMA_DIR / schema).read_text()))
+
+
+def _check_meta(meta: dict[str, Any], path: Path) -> None:
+    """The rules of ``system.json`` a schema cannot state."""
+    problems = []
+    modes = meta["modes"]
+    if [m["id"] for m in modes] != list(range(len(modes))):
+        problems.append("mode ids are not 0, 1, ... in order")
+    if not set(meta["cycle"]) <= set(range(len(modes))):
+        problems.append(f"the cycle {meta['cycle']} names modes outside the mode table")
+    manual = {m["id"] for m in modes if m["manual"]}
+    if not manual:
+        problems.append("no mode is manual")
+    served: list[int] = []
+    for name, entry in meta["networks"].items():
+        problems += [f"network {name!r}: {p}" for p in _network_problems(name, entry, meta, manual)]
+        if name != MODE_NETWORK:
+            served += entry["modes"] or sorted(manual)
+    if sorted(served) != sorted(manual):
+        problems.append(f"the action networks serve modes {sorted(served)}, not each manual mode "
+                        f"{sorted(manual)} once")
+    if (MODE_NETWORK in meta["networks"]) != (len(modes) > 1):
+        problems.append(f"a mode network is needed exactly when there are several modes "
+                        f"(modes: {len(modes)})")
+    if problems:
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        raise DipaError(f"{path}: {problems[0][:2 * _SHOWN]}{more}")
+
+
+def _network_problems(name: str, entry: dict[str, Any], meta: dict[str, Any], manual: set[int]) -> list[str]:
+    problems = []
+    unknown = sorted(set(entry["inputs"]) - set(meta["state_names"]))
+    if unknown:
+        problems.append(f"inputs {unknown} are not state names")
+    if name == MODE_NETWORK:
+        expected_outputs = [m["name"] for m in meta["modes"]]
+        if not entry["classifier"] or entry["modes"] is not None or entry["output_norm"] is not None:
+            problems.append("the mode network must be a classifier over every step without output_norm")
+    else:
+        expected_outputs = meta["action_names"]
+        if entry["classifier"] or entry["output_norm"] is None:
+            problems.append("an action network must be a regression with output_norm")
+        if entry["modes"] is not None and not set(entry["modes"]) <= manual:
+            problems.append(f"modes {entry['modes']} are not all manual")
+    if entry["outputs"] != expected_outputs:
+        problems.append(f"outputs {entry['outputs']} are not {expected_outputs}")
+    for key, size in (("input_norm", len(entry["inputs"])), ("output_norm", len(entry["outputs"]))):
+        norm = entry[key]
+        if norm is None:
+            continue
+        mean, std = np.asarray(norm["mean"], np.float32), np.asarray(norm["std"], np.float32)
+        if mean.shape != (size,) or std.shape != (size,):
+            problems.append(f"{key} has {len(norm['mean'])} means and {len(norm['std'])} stds, "
+                            f"expected {size} of each")
+        elif not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
+            problems.append(f"{key} is not finite with positive stds in float32")
+    return problems
+
+
+def _load_network(directory: Path, name: str, entry: dict[str, Any], state_names: list[str]) -> NumpyMLP:
+    """One network's safetensors file, checked against its ``system.json`` entry before and
+    after parsing: a plain name in ``directory``, the exact size its declared shapes take,
+    the sha256, then exactly the declared float32 tensors, all finite."""
+    check_name(entry["file"], f"{directory / SYSTEM_FILE}: network {name!r} file")
+    file = directory / entry["file"]
+    dims = [len(entry["inputs"]), *entry["hidden"], len(entry["outputs"])]
+    shapes: dict[str, tuple[int, ...]] = {}
+    for i, (fan_in, fan_out) in enumerate(zip(dims[:-1], dims[1:])):
+        shapes[f"linears.{i}.weight"] = (fan_out, fan_in)
+        shapes[f"linears.{i}.bias"] = (fan_out,)
+    tensor_bytes = 4 * sum(math.prod(s) for s in shapes.values())
+    if tensor_bytes > MAX_NETWORK_BYTES:
+        raise DipaError(f"{file}: {SYSTEM_FILE} declares {tensor_bytes} bytes of weights, more than "
+                        f"the {MAX_NETWORK_BYTES} dipa reads")
+    data = read_regular_file(file, 8 + MAX_HEADER_BYTES + tensor_bytes,
+                             missing=f"{file} is missing; {SYSTEM_FILE} names it")
+    header = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1
+    if not 0 < header <= MAX_HEADER_BYTES or len(data) != 8 + header + tensor_bytes:
+        raise DipaError(f"{file} is not the safetensors file of the network {SYSTEM_FILE} declares "
+                        f"({len(data)} bytes, header length {header}; its tensors take {tensor_bytes} bytes)")
+    if sha256_hex(data) != entry["sha256"]:
+        raise DipaError(f"{file}: sha256 does not match {SYSTEM_FILE}")
+    try:
+        tensors = load_safetensors(data)
+    except (SafetensorError, ValueError, TypeError) as err:
+        raise DipaError(f"{file} is not a readable safetensors file: {str(err).splitlines()[0][:_SHOWN]}") from None
+    if set(tensors) != set(shapes):
+        raise DipaError(f"{file} holds tensors {sorted(tensors)}, expected {sorted(shapes)}")
+    for key, shape in shapes.items():
+        tensor = tensors[key]
+        if tensor.dtype != np.float32 or tensor.shape != shape:
+            raise DipaError(f"{file}: {key} is {tensor.dtype} {tensor.shape}, expected float32 {shape}")
+        if not np.all(np.isfinite(tensor)):
+            raise DipaError(f"{file}: {key} holds NaN or infinite weights")
+    return NumpyMLP.from_checkpoint(entry, tensors, state_names)

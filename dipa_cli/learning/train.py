@@ -177,12 +177,11 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
     """Train ``method``'s networks on ``episodes`` (all data of iterations 1..k) and write the
     checkpoint folder ``out_dir`` (layout in ``system.py``)."""
     started = time.perf_counter()
-    _check_inputs(episodes, task, method)
+    device = check_training(episodes, task, method, config)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # An older system.json would vouch for files this run is about to replace.
     (out_dir / SYSTEM_FILE).unlink(missing_ok=True)
-    device = resolve_device(config.device)
     ids = episode_ids(episodes)
     train_pos, val_pos, validation = split_episodes(len(episodes), config.val_fraction,
                                                     config.seed)
@@ -248,7 +247,11 @@ class _Steps:
                    in_train=np.isin(owner, train_pos), in_val=np.isin(owner, val_pos))
 
 
-def _check_inputs(episodes: Sequence[Episode], task: Task, method: Method) -> None:
+def check_training(episodes: Sequence[Episode], task: Task, method: Method,
+                   config: TrainConfig) -> torch.device:
+    """Refuse, before anything is written, episodes that do not fit the task or hold NaN or
+    infinite values (a dataset from elsewhere may), a method that does not fit it, or a device
+    that is not there; returns the device to train on."""
     if not episodes:
         raise DipaError("no episodes to train on")
     if method.partial_automation != task.partial_automation:
@@ -266,9 +269,13 @@ def _check_inputs(episodes: Sequence[Episode], task: Task, method: Method) -> No
                             f"expected ({len(ep)}, {a_dim})")
         if len(ep) and (ep.mode.min() < 0 or ep.mode.max() >= n_modes):
             problems.append(f"episode {i}: modes outside 0..{n_modes - 1}")
+        for name, values in (("state", ep.state), ("action", ep.action)):
+            if not np.all(np.isfinite(values)):
+                problems.append(f"episode {i}: {name} holds NaN or infinite values")
     if problems:
-        shown = problems[:10] + ([f"… and {len(problems) - 10} more"] if len(problems) > 10 else [])
-        raise DipaError("episodes do not fit the task:\n  " + "\n  ".join(shown))
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise DipaError("episodes do not fit the task, nothing trained: " + "; ".join(problems[:3]) + more)
+    return resolve_device(config.device)
 
 
 # Training --------------------------------------------------------------------------------
@@ -304,6 +311,11 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
                   tensor(x[val_rows]) if has_val else None,
                   tensor(y[val_rows]) if has_val else None,
                   spec.classifier, config, torch.Generator().manual_seed(seed))
+    losses = curves["train"] + (curves["val"] or [])
+    if not (all(math.isfinite(v) for v in losses)
+            and all(bool(torch.isfinite(p).all()) for p in net.parameters())):
+        raise DipaError(f"network {spec.name!r} (seed {config.seed}): training diverged (a NaN or "
+                        f"infinite loss or weight); try a smaller --lr")
 
     # clone: the parameters are views of one flat training buffer, which safetensors refuses
     data = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
@@ -381,7 +393,7 @@ def _training_torch(threads: int | None):
 # Files -----------------------------------------------------------------------------------
 
 def _json_bytes(obj: Any) -> bytes:
-    return (json.dumps(obj, indent=2) + "\n").encode()
+    return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

@@ -4,8 +4,8 @@
 
 Each run is one normal dipa dataset under the experiment folder, so the single commands can
 inspect or continue it. Every step's output marks it done (a collected iteration's episode
-count, a checkpoint's ``system.json``, a Σ entry, an evaluation's ``metrics.json``), so a run
-killed and started again redoes nothing that completed.
+count, the run's seed in the iteration's checkpoint set, a Σ entry, an evaluation's
+``metrics.json``), so a run killed and started again redoes nothing that completed.
 """
 
 from __future__ import annotations
@@ -104,7 +104,8 @@ def _evaluation_name(iteration: int, decoding: str) -> str:
 def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[int, str]]:
     """The (iteration, step) pairs of ``run`` whose outputs are already complete."""
     from dipa_cli.dataset import DipaDataset
-    from dipa_cli.rollout.evaluate import evaluations_dir, policies_dir
+    from dipa_cli.learning.checkpoints import set_seeds
+    from dipa_cli.rollout.evaluate import evaluations_dir
 
     done = []
     if not (root / "meta" / "info.json").exists():
@@ -114,7 +115,7 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
     for k in range(1, config.iterations + 1):
         if sum(1 for e in ds.episodes_meta if e["iteration"] == k) >= config.episodes:
             done.append((k, "collect"))
-        if (policies_dir(root, k) / f"seed-{run.seed}" / "system.json").exists():
+        if run.seed in set_seeds(root, k):
             done.append((k, "train"))
         if not method.disturbance or ds.sigma(k + 1) is not None:
             done.append((k, "disturbance"))

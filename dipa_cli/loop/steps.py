@@ -8,8 +8,7 @@ another machine and the loop continue there.
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -18,13 +17,13 @@ import numpy as np
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import Method, get_method
-from dipa_cli.rollout.evaluate import policies_dir, trained_systems
 
 
 @dataclass
 class TrainIterationConfig:
     dataset: Path
-    """Dataset folder; checkpoints go to ``<dataset>/dipa/policies/iter-<k>/seed-<s>/``."""
+    """Dataset folder; the seeds become one checkpoint set of iteration k
+    (``<dataset>/dipa/policies/iter-<k>/``, see ``learning.checkpoints``)."""
     iteration: int
     """Train on all episodes of iterations 1..k."""
     seeds: int = 3
@@ -39,6 +38,8 @@ class TrainIterationConfig:
     def __post_init__(self):
         if self.seeds < 1:
             raise DipaError(f"--seeds must be ≥ 1, got {self.seeds}")
+        if self.first_seed < 0:
+            raise DipaError(f"--first-seed must be ≥ 0, got {self.first_seed}")
 
 
 def dataset_task_and_method(ds: DipaDataset, method_name: str | None) -> tuple[object, Method]:
@@ -66,27 +67,45 @@ def _check_iteration(ds: DipaDataset, k: int) -> None:
 
 
 def train_iteration(config: TrainIterationConfig, progress: Callable[[object], None] | None = None) -> list:
-    """Train one system per seed on iterations 1..k; returns the ``TrainResult``s."""
-    from dipa_cli.learning.train import TrainConfig, train_system
+    """Train one system per seed on iterations 1..k and make them iteration k's checkpoint set
+    in one switch, replacing the previous set only once every seed is written; returns the
+    ``TrainResult``s (``out_dir`` in the new set). Everything is checked before anything is
+    written, and a training that fails or is killed leaves the previous set as it was."""
+    from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir, sweep
+    from dipa_cli.learning.train import TrainConfig, check_training, train_system
 
     with DipaDataset.open(config.dataset, write=True) as ds:  # the lock keeps two trainings apart
         _check_iteration(ds, config.iteration)
         task, method = dataset_task_and_method(ds, config.method)
+        seeds = range(config.first_seed, config.first_seed + config.seeds)
+        train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]
         episodes = ds.episodes(range(1, config.iteration + 1))
+        check_training(episodes, task, method, train_configs[0])
+        check_writable(ds.root, config.iteration)
+        changed = sweep(ds.root)
         results = []
-        for seed in range(config.first_seed, config.first_seed + config.seeds):
-            out = policies_dir(config.dataset, config.iteration) / f"seed-{seed}"
-            result = train_system(episodes, task, method, TrainConfig(seed=seed, **config.train), out)
-            results.append(result)
-            if progress:
-                progress(result)
-        ds.record_artifacts(policies_dir(config.dataset, config.iteration))
-        return results
+        with new_set(ds.root, config.iteration) as staged:
+            for train_config in train_configs:
+                result = train_system(episodes, task, method, train_config, staged.seed_dir(train_config.seed))
+                results.append(result)
+                if progress:
+                    progress(result)
+        for folder in sorted({*changed, policies_dir(ds.root, config.iteration)}):
+            ds.record_artifacts(folder)
+        return [replace(r, out_dir=staged.published / r.out_dir.name) for r in results]
 
 
-def checkpoint_id(system_dir: Path) -> str:
-    """sha256 of a checkpoint's ``system.json`` (which itself holds every network's sha256)."""
-    return hashlib.sha256((Path(system_dir) / "system.json").read_bytes()).hexdigest()
+def _training_config_of(system):
+    """The ``TrainConfig`` a loaded system was trained with (its system.json may come from
+    elsewhere: refused in one line when it does not make one)."""
+    from dipa_cli.learning.train import TrainConfig
+
+    stored = system.meta["training"]["config"]
+    try:
+        return TrainConfig(**{k: (tuple(v) if k == "hidden" else v) for k, v in stored.items()})
+    except (TypeError, ValueError) as err:
+        raise DipaError(f"{system.directory / 'system.json'}: its training config cannot be used "
+                        f"again ({err})") from None
 
 
 @dataclass
@@ -107,11 +126,11 @@ class DisturbanceConfig:
 
 
 def update_disturbance_iteration(config: DisturbanceConfig):
-    """Estimate Σ_{k+1}, record it in the dataset's Σ history with provenance; return it."""
+    """Estimate Σ_{k+1} from iteration k's checkpoint set, record it in the dataset's Σ history
+    with provenance (the set and each seed's system.json sha256); return it."""
+    from dipa_cli.learning.checkpoints import CROSSFIT_DIR, load_set, new_crossfit, policies_dir, sweep
     from dipa_cli.learning.crossfit import crossfit_sigma
     from dipa_cli.learning.disturbance import update_disturbance
-    from dipa_cli.learning.system import LearnedSystem
-    from dipa_cli.learning.train import TrainConfig
 
     with DipaDataset.open(config.dataset, write=True) as ds:
         _check_iteration(ds, config.iteration)
@@ -119,27 +138,28 @@ def update_disturbance_iteration(config: DisturbanceConfig):
         if not method.disturbance:
             raise DipaError(f"method {method.name} injects no disturbance; Σ stays 0 (collect the next "
                             f"iteration directly)")
-        dirs = trained_systems(config.dataset, config.iteration)
-        systems = [LearnedSystem.load(d) for d in dirs]
+        policy_set = load_set(ds.root, config.iteration, task)
+        held_out = {}
         if config.held_out:
-            train_cfg = systems[0].meta["training"]["config"]
-            train_cfg = {k: (tuple(v) if k == "hidden" else v) for k, v in train_cfg.items()}
-            estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method,
-                                      TrainConfig(**train_cfg), policies_dir(config.dataset, config.iteration) / "crossfit",
-                                      seeds=[s.seed for s in systems], folds=config.folds,
-                                      score_iteration=config.iteration, mask=config.mask,
-                                      full_covariance=config.full_covariance, constrained=config.constrained)
-            ds.record_artifacts(policies_dir(config.dataset, config.iteration) / "crossfit")
+            train_config = _training_config_of(policy_set.systems[0])
+            changed = sweep(ds.root)
+            with new_crossfit(ds.root, config.iteration) as staging:
+                estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
+                                          staging, seeds=policy_set.seeds, folds=config.folds,
+                                          score_iteration=config.iteration, mask=config.mask,
+                                          full_covariance=config.full_covariance, constrained=config.constrained)
+            for folder in sorted({*changed, policies_dir(ds.root, config.iteration)}):
+                ds.record_artifacts(folder)
+            crossfit = policies_dir(ds.root, config.iteration) / CROSSFIT_DIR
+            held_out = {"crossfit_dir": crossfit.relative_to(ds.root).as_posix()}
         else:
-            estimate = update_disturbance(systems, ds.episodes([config.iteration]), task, method,
+            estimate = update_disturbance(list(policy_set.systems), ds.episodes([config.iteration]), task, method,
                                           mask=config.mask, full_covariance=config.full_covariance,
                                           constrained=config.constrained)
-        root = Path(config.dataset)
         provenance = {
             "source": "estimate", "method": method.name, "mask": estimate.mask,
             "estimate": "held-out" if config.held_out else "in-sample",
-            "policies": [{"path": str(d.relative_to(root)), "sha256": checkpoint_id(d), "seed": s.seed}
-                         for d, s in zip(dirs, systems)],
+            **policy_set.provenance(ds.root), **held_out,
             "steps": int(estimate.steps), "mode_error_steps": int(estimate.mode_error_steps),
             "action_error_part": np.asarray(estimate.action_error_part).tolist(),
             "mode_error_part": np.asarray(estimate.mode_error_part).tolist(),

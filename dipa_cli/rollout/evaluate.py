@@ -25,6 +25,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dipa_cli.dataset import layout
+from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.rollout.seeding import episode_seed
@@ -52,7 +53,7 @@ class EvaluateConfig:
     workers: int | None = None
     """Worker processes; default: the CPU count."""
     name: str | None = None
-    """Name of the stored evaluation [default: derived from the options]."""
+    """Name of the stored evaluation (a plain folder name) [default: derived from the options]."""
     stall_steps: int = STALL_STEPS
     """End an episode as failed after this many control steps standing still; 0 never does."""
 
@@ -61,6 +62,8 @@ class EvaluateConfig:
             raise DipaError(f"--episodes must be ≥ 1, got {self.episodes}")
         if self.stall_steps < 0:
             raise DipaError(f"--stall-steps must be ≥ 0, got {self.stall_steps}")
+        if self.name is not None:
+            check_name(self.name, "--name")
 
     @property
     def label(self) -> str:
@@ -92,21 +95,8 @@ class EpisodeResult:
     """Ended before the step limit because the system stood still (see ``stall_steps``)."""
 
 
-def policies_dir(dataset: Path, iteration: int) -> Path:
-    return Path(dataset) / layout.ARTIFACTS_DIR / "policies" / f"iter-{iteration:03d}"
-
-
 def evaluations_dir(dataset: Path) -> Path:
     return Path(dataset) / layout.ARTIFACTS_DIR / "evaluations"
-
-
-def trained_systems(dataset: Path, iteration: int) -> list[Path]:
-    root = policies_dir(dataset, iteration)
-    found = sorted(p for p in root.glob("seed-*") if (p / "system.json").exists())
-    if not found:
-        raise DipaError(f"no trained policies for iteration {iteration} in {dataset}; "
-                        f"run `dipa train --dataset {dataset} --iter {iteration}` first")
-    return found
 
 
 def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool,
@@ -157,11 +147,10 @@ def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     """One training seed's test episodes (runs in a worker process)."""
-    from dipa_cli.learning.system import LearnedSystem
     from dipa_cli.operators.registry import OperatorConfigError, load_operator
     from dipa_cli.tasks.registry import load_task
 
-    system = LearnedSystem.load(job["system"])
+    system = job["system"]
     task = load_task(job["task"], **job["task_config"])
     try:
         judge = load_operator("scripted", task)
@@ -209,19 +198,31 @@ def summarize(results: list[dict]) -> dict:
 
 
 def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = None) -> dict:
-    """Evaluate every training seed's system; store metrics and rollouts; return the metrics."""
+    """Evaluate every training seed's system of iteration k's checkpoint set (loaded once, so a
+    training finishing meanwhile changes nothing); store metrics, with the set used, and
+    rollouts; return the metrics."""
     from dipa_cli.dataset import DipaDataset
+    from dipa_cli.learning.checkpoints import load_set
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import load_task
 
-    ds = DipaDataset.open(config.dataset)
-    systems = trained_systems(config.dataset, config.iteration)
+    root = Path(config.dataset)
+    ds = DipaDataset.open(root)
+    out = evaluations_dir(root) / check_name(config.label, "evaluation name")
+    check_no_links(root, out.relative_to(root), "evaluation")
     task_config = {**ds.task_config, **config.task_options}
+    try:
+        task = load_task(ds.task_name, **task_config)
+    except TaskConfigError as err:
+        raise DipaError(str(err)) from None
+    policy_set = load_set(root, config.iteration, task)
     workers = config.workers or os.cpu_count() or 1
     # a few episodes per job: fine-grained progress, and both cores busy even with one seed
     per_job = max(1, config.episodes // (2 * workers))
-    jobs = [{"system": str(p), "task": ds.task_name, "task_config": task_config,
+    jobs = [{"system": system, "task": ds.task_name, "task_config": task_config,
              "episodes": list(range(lo, min(lo + per_job, config.episodes))),
              "seed": config.seed, "constrained": config.constrained, "stall_steps": config.stall_steps}
-            for p in systems for lo in range(0, config.episodes, per_job)]
+            for system in policy_set.systems for lo in range(0, config.episodes, per_job)]
     started = time.perf_counter()
     results, rollouts = [], []
     with _pool(min(workers, len(jobs))) as pool:
@@ -234,9 +235,8 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     metrics = {"dataset": str(config.dataset), "iteration": config.iteration, "method": ds.method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
                "test_seed": config.seed, "stall_steps": config.stall_steps,
-               "training_seeds": sorted({r["training_seed"] for r in results}),
+               "training_seeds": sorted({r["training_seed"] for r in results}), **policy_set.provenance(root),
                "seconds": time.perf_counter() - started, **summarize(results), "per_episode": results}
-    out = evaluations_dir(config.dataset) / config.label
     _store(out, metrics, results, rollouts)
     metrics["stored_in"] = str(out)
     return metrics
