@@ -162,7 +162,7 @@ def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     marker = tmp_path / "killed" / "reach_dipa_seed-0" / "dipa" / "policies" / "iter-001"
     deadline = time.time() + 120
-    while not any(marker.glob("seed-*/system.json")) and time.time() < deadline:
+    while not (marker / "current.json").exists() and time.time() < deadline:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()

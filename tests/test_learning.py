@@ -303,7 +303,7 @@ def test_crossfit_scores_each_episode_with_systems_that_never_saw_it(tmp_path):
     folds = est.provenance["folds"]
     assert sorted(sum(folds, [])) == [2, 3, 4, 5] and len(folds) == 2
     for checkpoint in est.provenance["checkpoints"]:
-        system = LearnedSystem.load(checkpoint["dir"])
+        system = LearnedSystem.load(tmp_path / checkpoint["dir"])
         training = system.meta["training"]
         seen = set(training["train_episodes"] + training["val_episodes"])
         assert seen == {0, 1, 2, 3, 4, 5} - set(folds[checkpoint["fold"]])

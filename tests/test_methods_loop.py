@@ -46,7 +46,9 @@ def test_two_iterations_by_hand(tmp_path, method):
         np.testing.assert_allclose(parts, sigma2["sigma"], rtol=1e-9)
     else:
         assert not np.any(sigma2["sigma"]) and not any(e.disturbance.any() for e in ds.episodes())
-    system = json.loads((ds_dir / "dipa/policies/iter-002/seed-0/system.json").read_text())
+    current = json.loads((ds_dir / "dipa/policies/iter-002/current.json").read_text())
+    assert [s["seed"] for s in current["seeds"]] == [0]
+    system = json.loads((ds_dir / "dipa/policies/iter-002" / current["set"] / "seed-0/system.json").read_text())
     networks = set(system["networks"])
     if not m.partial_automation:
         assert networks == {"action"}

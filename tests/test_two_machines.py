@@ -1,6 +1,8 @@
 """The loop across two machines: collect on A, copy, train and update Σ on B, copy back,
 collect the next iteration on A; every copy checked against the manifest."""
 
+import hashlib
+import json
 import shutil
 
 import numpy as np
@@ -42,4 +44,9 @@ def test_collect_on_a_train_on_b_continue_on_a(tmp_path):
     manual = np.concatenate([e.mode for e in second]) == 0
     assert np.all(np.abs(np.concatenate([e.disturbance for e in second])[manual]).sum(axis=1) > 0)
     provenance = ds.sigma_history[1]["provenance"]
-    assert provenance["policies"][0]["path"] == "dipa/policies/iter-001/seed-0"
+    current = json.loads((robot / "dipa/policies/iter-001/current.json").read_text())
+    assert provenance["policy_set"] == current["set"]
+    assert provenance["policies"] == [{"path": f"dipa/policies/iter-001/{current['set']}/seed-0",
+                                       "sha256": current["seeds"][0]["sha256"], "seed": 0}]
+    assert hashlib.sha256((robot / provenance["policies"][0]["path"] / "system.json").read_bytes()
+                          ).hexdigest() == current["seeds"][0]["sha256"]
