@@ -374,38 +374,62 @@ def test_train_refuses_episodes_with_nan(copy):
 
 # One set per training ----------------------------------------------------------------------
 
-def test_a_failed_training_leaves_the_old_set_and_no_staging(copy, monkeypatch):
+@pytest.fixture
+def failing_second_seed(monkeypatch):
+    """train_system fails on seed 1 (as a diverging training would)."""
     import dipa_cli.learning.train as train_module
     from dipa_cli.errors import DipaError
 
-    ds, _ = copy
-    before = tree_digest(ds / "dipa")
     real = train_module.train_system
 
-    def fail_on_the_second_seed(episodes, task, method, config, out_dir):
+    def fail_on_seed_1(episodes, task, method, config, out_dir):
         if config.seed == 1:
             raise DipaError("stop")
         return real(episodes, task, method, config, out_dir)
 
-    monkeypatch.setattr(train_module, "train_system", fail_on_the_second_seed)
+    monkeypatch.setattr(train_module, "train_system", fail_on_seed_1)
+
+
+def train_failing_on_seed_1(ds):
+    from dipa_cli.errors import DipaError
+
     with pytest.raises(DipaError, match="stop"):
         train_iteration(TrainIterationConfig(dataset=ds, iteration=1, seeds=2, train={"epochs": 3}))
-    assert tree_digest(ds / "dipa") == before
 
 
-def test_a_set_being_read_is_kept_until_the_next_training(copy):
+def verified(ds) -> bool:
+    result = CliRunner().invoke(cli, ["dataset", "verify", str(ds)])
+    return result.exit_code == 0 and "files match the manifest" in result.stdout
+
+
+def test_a_failed_training_leaves_the_old_set_and_sweeps_leftovers(copy, failing_second_seed):
+    ds, _ = copy
+    policies = tree_digest(ds / "dipa/policies")
+    leftover = ds / "dipa/.staging-iter-001-set.tmp-0badc0de/seed-0"
+    leftover.mkdir(parents=True)
+    (leftover / "system.json").write_text("{}")
+    train_failing_on_seed_1(ds)
+    assert tree_digest(ds / "dipa/policies") == policies
+    assert sorted(p.name for p in (ds / "dipa").iterdir()) == ["policies"]
+    assert verified(ds)
+
+
+def test_a_set_being_read_is_kept_until_the_next_training(copy, failing_second_seed):
     ds, _ = copy
     folder = pointer_path(ds).parent
     old = current(ds)["set"]
     with _locked(folder, fcntl.LOCK_SH):  # a reader in the middle of load_set
-        train_iteration(TrainIterationConfig(dataset=ds, iteration=1, seeds=2, train={"epochs": 3}))
+        train_iteration(TrainIterationConfig(dataset=ds, iteration=1, seeds=1, first_seed=2, train={"epochs": 3}))
         assert (folder / old / "seed-0/system.json").exists()
-    new = current(ds)["set"]
-    assert new != old and [s["seed"] for s in current(ds)["seeds"]] == [0, 1]
-    assert load_set(ds, 1).name == new and load_set(ds, 1).seeds == [0, 1]
-    train_iteration(TrainIterationConfig(dataset=ds, iteration=1, seeds=1, train={"epochs": 3}))
-    assert sorted(p.name for p in folder.iterdir()) == ["current.json", current(ds)["set"]]
-    assert "files match the manifest" in CliRunner().invoke(cli, ["dataset", "verify", str(ds)]).stdout
+    new = current(ds)
+    assert new["set"] != old and [s["seed"] for s in new["seeds"]] == [2]
+    loaded = load_set(ds, 1)
+    assert loaded.name == new["set"] and loaded.seeds == [2]
+    assert verified(ds)
+    # the next training sweeps the old set, and records that in the manifest before it trains
+    train_failing_on_seed_1(ds)
+    assert sorted(p.name for p in folder.iterdir()) == ["current.json", new["set"]]
+    assert current(ds) == new and verified(ds)
 
 
 def test_the_layout_before_sets_is_read_then_replaced(tmp_path):

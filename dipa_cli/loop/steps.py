@@ -71,7 +71,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
     in one switch, replacing the previous set only once every seed is written; returns the
     ``TrainResult``s (``out_dir`` in the new set). Everything is checked before anything is
     written, and a training that fails or is killed leaves the previous set as it was."""
-    from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir, sweep
+    from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir
     from dipa_cli.learning.train import TrainConfig, check_training, train_system
 
     with DipaDataset.open(config.dataset, write=True) as ds:  # the lock keeps two trainings apart
@@ -82,7 +82,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
         episodes = ds.episodes(range(1, config.iteration + 1))
         check_training(episodes, task, method, train_configs[0])
         check_writable(ds.root, config.iteration)
-        changed = sweep(ds.root)
+        _sweep_leftovers(ds)
         results = []
         with new_set(ds.root, config.iteration) as staged:
             for train_config in train_configs:
@@ -90,9 +90,18 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
                 results.append(result)
                 if progress:
                     progress(result)
-        for folder in sorted({*changed, policies_dir(ds.root, config.iteration)}):
-            ds.record_artifacts(folder)
+        ds.record_artifacts(policies_dir(ds.root, config.iteration))
         return [replace(r, out_dir=staged.published / r.out_dir.name) for r in results]
+
+
+def _sweep_leftovers(ds: DipaDataset) -> None:
+    """Remove what killed trainings left and replaced sets no reader holds (the caller holds
+    the writer lock), and record the folders changed in the manifest at once: a training that
+    then fails leaves a consistent dataset."""
+    from dipa_cli.learning.checkpoints import sweep
+
+    for folder in sweep(ds.root):
+        ds.record_artifacts(folder)
 
 
 def _training_config_of(system):
@@ -128,7 +137,7 @@ class DisturbanceConfig:
 def update_disturbance_iteration(config: DisturbanceConfig):
     """Estimate Σ_{k+1} from iteration k's checkpoint set, record it in the dataset's Σ history
     with provenance (the set and each seed's system.json sha256); return it."""
-    from dipa_cli.learning.checkpoints import CROSSFIT_DIR, load_set, new_crossfit, policies_dir, sweep
+    from dipa_cli.learning.checkpoints import CROSSFIT_DIR, load_set, new_crossfit, policies_dir
     from dipa_cli.learning.crossfit import crossfit_sigma
     from dipa_cli.learning.disturbance import update_disturbance
 
@@ -142,15 +151,14 @@ def update_disturbance_iteration(config: DisturbanceConfig):
         held_out = {}
         if config.held_out:
             train_config = _training_config_of(policy_set.systems[0])
-            changed = sweep(ds.root)
+            _sweep_leftovers(ds)
             with new_crossfit(ds.root, config.iteration) as staging:
                 estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
                                           staging, seeds=policy_set.seeds, folds=config.folds,
                                           score_iteration=config.iteration, mask=config.mask,
                                           full_covariance=config.full_covariance, constrained=config.constrained)
-            for folder in sorted({*changed, policies_dir(ds.root, config.iteration)}):
-                ds.record_artifacts(folder)
             crossfit = policies_dir(ds.root, config.iteration) / CROSSFIT_DIR
+            ds.record_artifacts(crossfit)
             held_out = {"crossfit_dir": crossfit.relative_to(ds.root).as_posix()}
         else:
             estimate = update_disturbance(list(policy_set.systems), ds.episodes([config.iteration]), task, method,
