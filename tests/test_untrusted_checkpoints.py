@@ -41,7 +41,7 @@ def trained(tmp_path_factory):
 
 
 @pytest.fixture
-def copy(trained, tmp_path):
+def dataset_copy(trained, tmp_path):
     """A fresh copy of the trained dataset and, beside it, a folder a hostile checkpoint aims at
     (holding copies of the real checkpoint's files, so following a path there would work)."""
     ds = tmp_path / "ds"
@@ -294,8 +294,8 @@ HOSTILE = {
 
 @pytest.mark.parametrize("command", ["evaluate", "update-disturbance"])
 @pytest.mark.parametrize("tamper", list(HOSTILE), ids=lambda f: f.__name__.strip("_"))
-def test_a_hostile_checkpoint_is_refused_in_one_line_and_nothing_is_written(copy, tamper, command):
-    ds, outside = copy
+def test_a_hostile_checkpoint_is_refused_in_one_line_and_nothing_is_written(dataset_copy, tamper, command):
+    ds, outside = dataset_copy
     tamper(ds, outside)
     args = {c[0]: c for c in read_commands(ds)}[command]
     refused(args, [ds, outside], HOSTILE[tamper])
@@ -304,14 +304,14 @@ def test_a_hostile_checkpoint_is_refused_in_one_line_and_nothing_is_written(copy
 
 @pytest.mark.parametrize("tamper", [_iteration_folder_is_a_link, _policies_folder_is_a_link],
                          ids=lambda f: f.__name__.strip("_"))
-def test_train_does_not_write_through_a_link(copy, tamper):
-    ds, outside = copy
+def test_train_does_not_write_through_a_link(dataset_copy, tamper):
+    ds, outside = dataset_copy
     tamper(ds, outside)
     refused(["train", "--dataset", ds, "--iter", 1, "--seeds", 1, *TINY], [ds, outside], "is a symbolic link")
 
 
-def test_train_does_not_write_through_a_linked_dipa_folder(copy):
-    ds, outside = copy
+def test_train_does_not_write_through_a_linked_dipa_folder(dataset_copy):
+    ds, outside = dataset_copy
     shutil.move(ds / "dipa", outside / "dipa")
     (ds / "dipa").symlink_to(outside / "dipa")
     refused(["train", "--dataset", ds, "--iter", 1, "--seeds", 1, *TINY], [ds, outside], "is a symbolic link")
@@ -328,13 +328,13 @@ def test_the_layout_before_sets_with_a_linked_seed_folder_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["../../x", "a/b", ".hidden", "/tmp/x"])
-def test_an_evaluation_name_must_be_a_plain_name(copy, name):
-    ds, outside = copy
+def test_an_evaluation_name_must_be_a_plain_name(dataset_copy, name):
+    ds, outside = dataset_copy
     refused([*read_commands(ds)[0], "--name", name], [ds, outside, ds.parent], "is not a plain name")
 
 
-def test_an_evaluation_folder_that_is_a_link_is_refused(copy):
-    ds, outside = copy
+def test_an_evaluation_folder_that_is_a_link_is_refused(dataset_copy):
+    ds, outside = dataset_copy
     (outside / "evaluations").mkdir()
     (ds / "dipa/evaluations").symlink_to(outside / "evaluations")
     refused(read_commands(ds)[0], [ds, outside], "is a symbolic link")
@@ -348,8 +348,8 @@ def test_an_evaluation_folder_that_is_a_link_is_refused(copy):
     (["--val-fraction", "1"], "val_fraction must be in [0, 1)"),
     (["--device", "cuda"], "no CUDA device"),
 ])
-def test_train_with_bad_options_keeps_the_old_set(copy, options, match):
-    ds, outside = copy
+def test_train_with_bad_options_keeps_the_old_set(dataset_copy, options, match):
+    ds, outside = dataset_copy
     if "cuda" in options:
         import torch
 
@@ -358,8 +358,8 @@ def test_train_with_bad_options_keeps_the_old_set(copy, options, match):
     refused(["train", "--dataset", ds, "--iter", 1, "--seeds", 1, *TINY, *options], [ds, outside], match)
 
 
-def test_train_refuses_episodes_with_nan(copy):
-    ds, outside = copy
+def test_train_refuses_episodes_with_nan(dataset_copy):
+    ds, outside = dataset_copy
     data = ds / "data/chunk-000/file-000.parquet"
     table = pq.read_table(data)
     state = table.column("observation.state").to_pylist()
@@ -402,8 +402,8 @@ def verified(ds) -> bool:
     return result.exit_code == 0 and "files match the manifest" in result.stdout
 
 
-def test_a_failed_training_leaves_the_old_set_and_sweeps_leftovers(copy, failing_second_seed):
-    ds, _ = copy
+def test_a_failed_training_leaves_the_old_set_and_sweeps_leftovers(dataset_copy, failing_second_seed):
+    ds, _ = dataset_copy
     policies = tree_digest(ds / "dipa/policies")
     leftover = ds / "dipa/.staging-iter-001-set.tmp-0badc0de/seed-0"
     leftover.mkdir(parents=True)
@@ -414,8 +414,8 @@ def test_a_failed_training_leaves_the_old_set_and_sweeps_leftovers(copy, failing
     assert verified(ds)
 
 
-def test_a_set_being_read_is_kept_until_the_next_training(copy, failing_second_seed):
-    ds, _ = copy
+def test_a_set_being_read_is_kept_until_the_next_training(dataset_copy, failing_second_seed):
+    ds, _ = dataset_copy
     folder = pointer_path(ds).parent
     old = current(ds)["set"]
     with _locked(folder, fcntl.LOCK_SH):  # a reader in the middle of load_set

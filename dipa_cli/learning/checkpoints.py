@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from dipa_cli.dataset import layout
-from dipa_cli.dataset.paths import check_no_links
+from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.system import (MAX_JSON_BYTES, SYSTEM_FILE, LearnedSystem, parse_json,
@@ -93,6 +93,7 @@ def _read_pointer(folder: Path, iteration: int) -> dict[str, Any] | None:
     if not os.path.lexists(path):
         return None
     pointer = parse_json(read_regular_file(path, MAX_JSON_BYTES), path, SET_SCHEMA)
+    check_name(pointer["set"], f"{path}: set")
     seeds = [s["seed"] for s in pointer["seeds"]]
     if pointer["iteration"] != iteration:
         raise DipaError(f"{path} is the set of iteration {pointer['iteration']}, not {iteration}")
