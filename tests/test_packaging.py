@@ -9,10 +9,9 @@ import zipfile
 from importlib.resources import files
 from pathlib import Path
 
-from dipa_cli.dataset.sidecar import SCHEMA_FILE
-
 REPO = Path(__file__).resolve().parents[1]
-PACKAGED_SCHEMA = f"dipa_cli/dataset/{SCHEMA_FILE}"
+DOCUMENTED = sorted((REPO / "schema").glob("*.json"))
+PACKAGED = [p.resolve().relative_to(REPO).as_posix() for p in DOCUMENTED]
 
 
 def _build(kind: str, source: Path, out: Path) -> Path:
@@ -22,10 +21,13 @@ def _build(kind: str, source: Path, out: Path) -> Path:
     return out / name
 
 
-def test_repository_schema_is_a_link_to_the_packaged_one():
-    documented = REPO / "schema" / SCHEMA_FILE
-    assert documented.is_symlink()
-    assert documented.resolve() == Path(str(files("dipa_cli.dataset") / SCHEMA_FILE)).resolve()
+def test_every_repository_schema_is_a_link_to_a_packaged_one():
+    assert {p.name for p in DOCUMENTED} >= {"dipa-dataset.schema.json", "dipa-learned-system.schema.json",
+                                            "dipa-checkpoint-set.schema.json"}
+    for documented, packaged in zip(DOCUMENTED, PACKAGED):
+        assert documented.is_symlink() and packaged.startswith("dipa_cli/")
+        package = packaged.rsplit("/", 1)[0].replace("/", ".")
+        assert documented.resolve() == Path(str(files(package) / documented.name)).resolve()
 
 
 def test_wheel_built_from_the_sdist_loads_the_schema_outside_the_checkout(tmp_path):
@@ -38,16 +40,16 @@ def test_wheel_built_from_the_sdist_loads_the_schema_outside_the_checkout(tmp_pa
     sdist = _build("sdist", source, tmp_path / "dist")
     with tarfile.open(sdist) as tar:
         top = tar.getnames()[0].split("/")[0]
-        assert f"{top}/{PACKAGED_SCHEMA}" in tar.getnames()
+        assert all(f"{top}/{p}" in tar.getnames() for p in PACKAGED)
         tar.extractall(tmp_path / "unpacked", filter="data")
     wheel = _build("wheel", tmp_path / "unpacked" / top, tmp_path / "dist")
     site = tmp_path / "site"
     with zipfile.ZipFile(wheel) as whl:
-        assert whl.read(PACKAGED_SCHEMA) == (REPO / PACKAGED_SCHEMA).read_bytes()
+        assert all(whl.read(p) == (REPO / p).read_bytes() for p in PACKAGED)
         whl.extractall(site)
 
-    code = ("import sys, dipa_cli; from dipa_cli.dataset import sidecar; sidecar._validator(); "
-            "print(dipa_cli.__file__)")
+    code = ("import sys, dipa_cli; from dipa_cli.dataset import sidecar; from dipa_cli.learning import system; "
+            "sidecar._validator(); system._validator(system.SYSTEM_SCHEMA); print(dipa_cli.__file__)")
     env = {**os.environ, "PYTHONPATH": str(site)}
     loaded = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                             check=True).stdout.strip()
