@@ -408,3 +408,26 @@ def test_a_parquet_file_that_decodes_beyond_the_bound_is_not_read(world, monkeyp
     pq.write_table(pa.table({"task_index": zeros}), root / "meta/tasks.parquet", compression="zstd")
     monkeypatch.setattr(layout, "MAX_DECODED_BYTES", 1 << 20)  # 200,000 rows of int64 declare 1.6 MB
     assert_refused(commands(root)["collect"], root, sentinel, expect="once decoded")
+
+
+def evaluated(world):
+    root, sentinel = world
+    code, _, err = run(*commands(root)["evaluate"])
+    assert code == 0, err
+    return root, sentinel, next((root / "dipa/evaluations").glob("*/metrics.json"))
+
+
+@pytest.mark.parametrize("content", [b"{oops", b"[]", b'{"iteration": "5"}',
+                                     b'{"iteration": 1, "success_rate": 1, "episodes": 1, "per_episode": [{}]}'])
+def test_a_hostile_evaluation_record_stops_the_report_with_one_line(world, tmp_path, content):
+    root, sentinel, metrics = evaluated(world)
+    metrics.write_bytes(content)
+    out = tmp_path / "report"
+    assert_refused(("report", root, "--out", out), root, sentinel)
+    assert not out.exists() or not any(out.rglob("*.md"))
+
+
+def test_the_report_reads_the_dataset_it_names_through_the_same_checks(world, tmp_path):
+    root, sentinel, _ = evaluated(world)
+    write_journal(root, journal_absolute(root, sentinel))
+    assert_refused(("report", root, "--out", tmp_path / "report"), root, sentinel)

@@ -14,7 +14,7 @@ import numpy as np
 
 from dipa_cli.dataset.storage import write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
-from dipa_cli.report import figures
+from dipa_cli.report import claims, figures, intervals
 from dipa_cli.report.results import RunResult, load_results, load_rollouts
 
 
@@ -23,6 +23,19 @@ def _mean_std(values) -> str:
     if not values:
         return "-"
     return f"{np.mean(values):.0f} ± {np.std(values):.0f}"
+
+
+def _success_interval(rs: list[RunResult], decoding: str = "constrained") -> str:
+    """Mean final success over runs with its 95 % interval (runs and episodes resampled) and n."""
+    outcomes = []
+    for r in rs:
+        final = r.final_evaluation(decoding)
+        if final is not None and final[1]["per_episode"]:
+            outcomes.append([float(e["success"]) for e in final[1]["per_episode"]])
+    if not outcomes:
+        return "-"
+    iv = intervals.interval(outcomes)
+    return f"{iv.mean * 100:.0f} [{iv.low * 100:.0f}, {iv.high * 100:.0f}] ({iv.runs} runs, {iv.episodes} episodes)"
 
 
 def summary_rows(runs: list[RunResult]) -> list[list[str]]:
@@ -52,7 +65,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
                         if e["provenance"].get("source") == "estimate"}) or ["-"]
         frames = np.mean([sum(e["length"] for e in r.episodes) for r in rs])
         wall = np.mean([sum(r.timing.values()) for r in rs]) if any(r.timing for r in rs) else None
-        rows.append([label, variant, str(len(rs)), _mean_std(finals), _mean_std(free) if free else "-",
+        rows.append([label, variant, str(len(rs)), _success_interval(rs),
+                     _success_interval(rs, "free") if free else "-",
                      f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
                      f"{np.mean(switches):.1f}" if switches else "-", _mean_std(wrong) if wrong else "-",
                      f"{failed_wrong}/{failed}" if finals else "-",
@@ -61,7 +75,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     return rows
 
 
-SUMMARY_HEADER = ["method", "variant", "runs", "final success %", "free decoding %", "manual steps/ep",
+SUMMARY_HEADER = ["method", "variant", "runs", "final success % [95 % interval]",
+                  "free decoding %", "manual steps/ep",
                   "test mode switches", "episodes with a wrong switch %", "failures with a wrong switch",
                   "failures ended in mode",
                   "Σ mask", "frames/run", "wall s/run"]
@@ -166,7 +181,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     title = f"dipa report: {path.name}"
     dimension_rows = _dimension_rows(runs)
     intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
-             f"final iteration's policies (mean ± std over runs/seeds). Σ cells give trace Σ_k and, in "
+             f"final iteration's policies: the mean over runs, with a 95 % bootstrap interval that resamples "
+             f"runs and the test episodes within them. Σ cells give trace Σ_k and, in "
              f"brackets, the share of it that comes from steps with a wrong mode prediction and the share "
              f"carried by timing slips (a wrong mode one step before or after a demonstrated switch).")
     if any(e["provenance"].get("mask") in LEGACY_SIGMA_MASKS for r in runs for e in r.sigma_history):
@@ -175,10 +191,16 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
     dimension_caption = "Last estimated Σ per action dimension"
 
+    verdicts = [v for v in claims.decide(runs) if v.comparison is not None] if runs[0].task == "pick_place" else []
+    verdict_rows = claims.verdict_rows(verdicts)
+    claims_caption = "Pre-registered comparisons (docs/results-pick-place.md)"
     md = [f"# {title}", "", intro, ""]
     if timing_text:
         md += [timing_text, ""]
-    md += ["## Summary", "", _md_table(SUMMARY_HEADER, rows), "", "## Disturbance level per iteration", "",
+    md += ["## Summary", "", _md_table(SUMMARY_HEADER, rows), ""]
+    if verdict_rows:
+        md += [f"## {claims_caption}", "", _md_table(claims.VERDICT_HEADER, verdict_rows), ""]
+    md += ["## Disturbance level per iteration", "",
            _md_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]), ""]
     if dimension_rows:
         md += [f"## {dimension_caption}", "", _md_table(DIMENSION_HEADER, dimension_rows), ""]
@@ -193,6 +215,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
             f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p>",
             f"<p>{html.escape(timing_text)}</p>" if timing_text else "",
             "<h2>Summary</h2>", _html_table(SUMMARY_HEADER, rows),
+            *([f"<h2>{html.escape(claims_caption)}</h2>", _html_table(claims.VERDICT_HEADER, verdict_rows)]
+              if verdict_rows else []),
             "<h2>Disturbance level per iteration</h2>",
             _html_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows])]
     if dimension_rows:

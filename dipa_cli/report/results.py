@@ -3,7 +3,6 @@ records for tables and figures. Reads JSON and parquet only (no torch, no simula
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,10 +110,12 @@ def default_mask(method: str) -> str | None:
 
 
 def load_run(root: Path) -> RunResult:
-    meta_path = root / "meta" / "dipa.json"
-    if not meta_path.exists():
-        raise DipaError(f"{root} is not a dipa dataset (no meta/dipa.json)")
-    meta = json.loads(meta_path.read_text())
+    """One dataset's records, every file checked as untrusted input (``DipaDataset.open``
+    for the metadata; each evaluation's metrics for the fields the report reads)."""
+    from dipa_cli.dataset import DipaDataset, paths
+
+    ds = DipaDataset.open(root)
+    meta = ds.meta
     masks = {canonical_sigma_mask(e["provenance"].get("mask")) for e in meta["sigma_history"]
              if e["provenance"].get("source") == "estimate"}
     seed = None
@@ -125,19 +126,45 @@ def load_run(root: Path) -> RunResult:
             seed = None
     evaluations = {}
     for metrics in sorted((root / "dipa" / "evaluations").glob("*/metrics.json")):
-        evaluations[metrics.parent.name] = json.loads(metrics.read_text())
+        evaluations[metrics.parent.name] = _checked_metrics(paths.read_json(metrics), metrics)
     timing_path = root / "dipa" / "timing.json"
     return RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
                      method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
                      state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
-                     sigma_history=meta["sigma_history"],
-                     episodes=meta["episodes"], evaluations=evaluations,
-                     timing=json.loads(timing_path.read_text()) if timing_path.exists() else {})
+                     sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
+                     timing=_checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {})
+
+
+_METRIC_FIELDS = {"iteration": int, "success_rate": (int, float), "episodes": int, "per_episode": list}
+
+
+def _checked_metrics(metrics, path: Path) -> dict:
+    problems = [] if isinstance(metrics, dict) else ["not a table"]
+    if not problems:
+        problems = [f"{key} is missing or not {getattr(kind, '__name__', 'a number')}"
+                    for key, kind in _METRIC_FIELDS.items()
+                    if not isinstance(metrics.get(key), kind) or isinstance(metrics.get(key), bool)]
+    if not problems and not all(isinstance(e, dict) and isinstance(e.get("success"), bool)
+                                for e in metrics["per_episode"]):
+        problems = ["per_episode entries lack a success flag"]
+    if problems:
+        raise DipaError(f"{path} is not an evaluation's metrics ({problems[0]}); move it aside or run "
+                        f"`dipa evaluate` again")
+    return metrics
+
+
+def _checked_numbers(record, path: Path) -> dict:
+    if not (isinstance(record, dict) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                             for v in record.values())):
+        raise DipaError(f"{path} is not a table of seconds; move it aside")
+    return record
 
 
 def load_results(path: Path) -> tuple[list[RunResult], dict]:
     """The runs under an experiment folder (or the one dataset ``path``) and the experiment's
     recorded configuration and timing."""
+    from dipa_cli.dataset import paths
+
     path = Path(path)
     if not path.exists():
         raise DipaError(f"{path} does not exist")
@@ -149,7 +176,7 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
     info = {}
     for name in ("experiment.json", "timing.json"):
         if (path / name).exists():
-            info[name.removesuffix(".json")] = json.loads((path / name).read_text())
+            info[name.removesuffix(".json")] = paths.read_json(path / name)
     return runs, info
 
 
