@@ -8,7 +8,9 @@ copied dataset has no reason to hold one). The folder itself may be a link: the 
 
 from __future__ import annotations
 
+import errno
 import json
+import math
 import os
 import stat
 from pathlib import Path, PurePosixPath
@@ -69,22 +71,52 @@ def links_under(root: Path) -> list[Path]:
     return sorted(found)
 
 
-def read_json(path: Path, what: str | None = None, *, max_bytes: int | None = None):
-    """The JSON value in the file at ``path``, refusing links, files over ``max_bytes``
-    (``layout.MAX_METADATA_BYTES``) and anything that is not JSON, each as one line."""
-    limit = layout.MAX_METADATA_BYTES if max_bytes is None else max_bytes
-    name = what or str(path)
+def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
+    """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
+    would block), or over ``limit`` bytes."""
     try:
-        if stat.S_ISLNK(os.lstat(path).st_mode):
-            raise DatasetError(f"{name} is a symbolic link; a dataset may not hold links")
-        size = os.stat(path).st_size
-        if size > limit:
-            raise DatasetError(f"{name} is {size} bytes, more than the {limit} a file of its kind may have")
-        with open(path, "rb") as f:
-            return json.loads(f.read())
+        # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses it
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     except FileNotFoundError:
-        raise DatasetError(f"{name} is missing") from None
-    except IsADirectoryError:
-        raise DatasetError(f"{name} is a folder, not a file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
-        raise DatasetError(f"{name} is not valid JSON: {str(err).splitlines()[0]}") from None
+        raise DatasetError(missing or f"{path} is missing") from None
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links "
+                               f"(copy the file in instead)") from None
+        raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(f.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise DatasetError(f"{path} is not a regular file")
+        if info.st_size > limit:
+            raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
+                               f"kind may have; refused unread")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise DatasetError(f"{path} grew beyond {limit} bytes while being read")
+    return data
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"number {text} is out of range")
+    return value
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def loads_json(data: bytes, path: Path):
+    """``data`` as strict JSON: NaN, infinities and numbers beyond float range are refused."""
+    try:
+        return json.loads(data, parse_float=_finite_float, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as err:  # UnicodeDecodeError and JSONDecodeError included
+        raise DatasetError(f"{path} is not valid JSON: {str(err).splitlines()[0][:160]}") from None
+
+
+def read_json(path: Path, max_bytes: int | None = None):
+    """The strict JSON value in the regular file ``path`` of at most ``max_bytes``
+    (``layout.MAX_METADATA_BYTES``), each failure as one line."""
+    return loads_json(read_file(path, layout.MAX_METADATA_BYTES if max_bytes is None else max_bytes), path)

@@ -34,12 +34,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from dipa_cli.dataset import layout
+from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.system import (MAX_JSON_BYTES, SYSTEM_FILE, LearnedSystem, parse_json,
-                                      read_regular_file, sha256_hex)
+from dipa_cli.learning.system import MAX_JSON_BYTES, SYSTEM_FILE, LearnedSystem, parse_json, sha256_hex
 
 POLICIES_DIR = layout.ARTIFACTS_DIR / "policies"
 CURRENT_FILE = "current.json"
@@ -92,7 +91,7 @@ def _read_pointer(folder: Path, iteration: int) -> dict[str, Any] | None:
     path = folder / CURRENT_FILE
     if not os.path.lexists(path):
         return None
-    pointer = parse_json(read_regular_file(path, MAX_JSON_BYTES), path, SET_SCHEMA)
+    pointer = parse_json(paths.read_file(path, MAX_JSON_BYTES), path, SET_SCHEMA)
     check_name(pointer["set"], f"{path}: set")
     seeds = [s["seed"] for s in pointer["seeds"]]
     if pointer["iteration"] != iteration:

@@ -14,13 +14,10 @@ forward pass of a 64×64 MLP is far cheaper than a torch call. The checkpoint fo
 
 from __future__ import annotations
 
-import errno
 import functools
 import hashlib
 import json
 import math
-import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +26,7 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load as load_safetensors
 
+from dipa_cli.dataset import paths
 from dipa_cli.dataset.paths import check_name
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.normalize import Normalizer
@@ -154,7 +152,7 @@ class LearnedSystem:
         from another machine. Any problem is one ``DipaError`` line."""
         directory = Path(directory)
         path = directory / SYSTEM_FILE
-        raw = read_regular_file(path, MAX_JSON_BYTES,
+        raw = paths.read_file(path, MAX_JSON_BYTES,
                                 missing=f"{directory} is not a trained system: {SYSTEM_FILE} is missing")
         meta = parse_json(raw, path, SYSTEM_SCHEMA)
         _check_meta(meta, path)
@@ -247,49 +245,9 @@ MAX_HEADER_BYTES = 1 << 20
 _SHOWN = 160
 
 
-def read_regular_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
-    """The bytes of ``path``, refused unread when it is a link, not a regular file, or over
-    ``limit`` bytes."""
-    try:
-        # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses it
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except FileNotFoundError:
-        raise DipaError(missing or f"{path} is missing") from None
-    except OSError as err:
-        if err.errno == errno.ELOOP:
-            raise DipaError(f"{path} is a symbolic link; a checkpoint may not hold links "
-                            f"(copy the file in instead)") from None
-        raise DipaError(f"{path} cannot be read: {err.strerror}") from None
-    with os.fdopen(fd, "rb") as f:
-        info = os.fstat(f.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise DipaError(f"{path} is not a regular file")
-        if info.st_size > limit:
-            raise DipaError(f"{path} is {info.st_size} bytes, more than the {limit} a dipa file of its "
-                            f"kind can be; refused unread")
-        data = f.read(limit + 1)
-    if len(data) > limit:
-        raise DipaError(f"{path} grew beyond {limit} bytes while being read")
-    return data
-
-
-def _finite_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError(f"number {text} is out of range")
-    return value
-
-
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not a JSON number")
-
-
 def parse_json(data: bytes, path: Path, schema: str) -> Any:
     """``data`` as strict JSON (no NaN or infinities) matching ``schema/<schema>``."""
-    try:
-        obj = json.loads(data, parse_float=_finite_float, parse_constant=_no_constant)
-    except (ValueError, RecursionError) as err:  # UnicodeDecodeError and JSONDecodeError included
-        raise DipaError(f"{path} is not valid JSON: {str(err)[:_SHOWN]}") from None
+    obj = paths.loads_json(data, path)
     errors = sorted(_validator(schema).iter_errors(obj), key=lambda e: list(e.absolute_path))
     if errors:
         where = "/".join(map(str, errors[0].absolute_path)) or "(top)"
@@ -380,7 +338,7 @@ def _load_network(directory: Path, name: str, entry: dict[str, Any], state_names
     if tensor_bytes > MAX_NETWORK_BYTES:
         raise DipaError(f"{file}: {SYSTEM_FILE} declares {tensor_bytes} bytes of weights, more than "
                         f"the {MAX_NETWORK_BYTES} dipa reads")
-    data = read_regular_file(file, 8 + MAX_HEADER_BYTES + tensor_bytes,
+    data = paths.read_file(file, 8 + MAX_HEADER_BYTES + tensor_bytes,
                              missing=f"{file} is missing; {SYSTEM_FILE} names it")
     header = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1
     if not 0 < header <= MAX_HEADER_BYTES or len(data) != 8 + header + tensor_bytes:
