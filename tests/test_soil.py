@@ -305,3 +305,41 @@ def test_collect_records_soil_episodes_into_a_dataset(tmp_path, name, method):
     assert summary.successes == 1 and ep.success
     assert ds.task_name == name and len(ds.modes) == (1 if method == "dart" else len(load_task(name).modes))
     assert ep.state.shape[1] == len(load_task(name).state_names)
+
+
+# Learnability of the mode switches ------------------------------------------------------------
+
+@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("sigma", [0.0, 0.1])
+def test_the_recorded_mode_follows_from_what_the_mode_policy_sees(name, sigma):
+    """A new operator for every step (no memory at all), shown only the mode policy's inputs
+    (every other dimension NaN), decides every recorded mode from the recorded state."""
+    task = load_task(name)
+    ep, _ = run(task, seed=6, sigma=sigma)
+    hidden = [i for i, n in enumerate(task.state_names) if n not in task.mode_policy_inputs]
+    states = ep.state.copy()
+    states[:, hidden] = np.nan
+    previous = np.r_[task.cycle[0], ep.mode[:-1]]
+    decided = [ScriptedOperator(task).next_mode(s, int(m)) for s, m in zip(states, previous)]
+    np.testing.assert_array_equal(decided, ep.mode)
+    assert len(mode_runs(ep.mode)) > len(task.cycle)  # the episode goes round the cycle
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_a_mode_policy_trained_on_six_demonstrations_switches_where_the_operator_does(tmp_path, name):
+    from dipa_cli.learning import LearnedSystem, TrainConfig, train_system
+    from dipa_cli.methods import get_method
+
+    task = load_task(name)
+    episodes = [run(task, seed=seed)[0] for seed in range(8)]
+    train_system(episodes[:6], task, get_method("bcpa"), TrainConfig(seed=0), tmp_path)
+    system = LearnedSystem.load(tmp_path)
+    for ep in episodes[6:]:
+        mode, decoded = task.cycle[0], []
+        for state in ep.state:  # the learned system's own previous decision is its current mode
+            mode = system.decide_mode(state, mode)
+            decoded.append(mode)
+        learned = [t for t in range(1, len(ep)) if decoded[t] != decoded[t - 1]]
+        operator = [t for t in range(1, len(ep)) if ep.mode[t] != ep.mode[t - 1]]
+        assert mode_runs(decoded) == mode_runs(ep.mode)
+        assert np.abs(np.subtract(learned, operator)).max() <= 1, (learned, operator)
