@@ -18,6 +18,13 @@ class DipaGroup(click.Group):
         except DipaError as err:
             click.echo(f"error: {err}", err=True)
             sys.exit(2)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.ClickException as err:
+            # an option of the wrong type or out of range: one line like every other refusal
+            hint = f" (see `{err.ctx.command_path} --help`)" if getattr(err, "ctx", None) else ""
+            click.echo(f"error: {err.format_message()}{hint}", err=True)
+            sys.exit(2)
         except BrokenPipeError:
             # the reader (e.g. `| head`) closed stdout; the work is done, say nothing more
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

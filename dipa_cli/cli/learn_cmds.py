@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from dipa_cli.cli.options import parse_task_options, task_options
+from dipa_cli import limits
+from dipa_cli.cli.options import ITERATION, FiniteFloatRange, parse_task_options, task_options
 from dipa_cli.methods import METHODS, SIGMA_MASKS
 
 DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
@@ -14,15 +15,18 @@ DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=Tr
 
 @click.command()
 @DATASET
-@click.option("--iter", "iteration", type=int, required=True, help="Train on iterations 1..k.")
-@click.option("--seeds", type=int, default=3, show_default=True, help="Number of training seeds.")
-@click.option("--first-seed", type=int, default=0, show_default=True)
-@click.option("--epochs", type=int, default=300, show_default=True, help="At most this many epochs.")
-@click.option("--patience", type=int, default=20, show_default=True, help="Early-stopping patience (epochs).")
+@click.option("--iter", "iteration", type=ITERATION, required=True, help="Train on iterations 1..k.")
+@click.option("--seeds", type=click.IntRange(1, limits.MAX_SEEDS), default=3, show_default=True,
+              help="Number of training seeds.")
+@click.option("--first-seed", type=click.IntRange(0, limits.MAX_SEED - limits.MAX_SEEDS), default=0, show_default=True)
+@click.option("--epochs", type=click.IntRange(1, limits.MAX_EPOCHS), default=300, show_default=True,
+              help="At most this many epochs.")
+@click.option("--patience", type=click.IntRange(0, limits.MAX_EPOCHS), default=20, show_default=True,
+              help="Early-stopping patience (epochs).")
 @click.option("--hidden", default="64,64", show_default=True, help="Hidden layer widths.")
-@click.option("--batch-size", type=int, default=256, show_default=True)
-@click.option("--lr", type=float, default=1e-3, show_default=True)
-@click.option("--val-fraction", type=float, default=0.2, show_default=True,
+@click.option("--batch-size", type=click.IntRange(1, limits.MAX_BATCH_SIZE), default=256, show_default=True)
+@click.option("--lr", type=FiniteFloatRange(0, 1e3, min_open=True), default=1e-3, show_default=True)
+@click.option("--val-fraction", type=FiniteFloatRange(0, 1, max_open=True), default=0.2, show_default=True,
               help="Share of episodes held out for early stopping.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--method", type=click.Choice(list(METHODS)), help="Default: the dataset's method.")
@@ -46,6 +50,9 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     except ValueError:
         raise click.BadParameter(f"{hidden!r} is not a comma-separated list of integers",
                                  param_hint="--hidden") from None
+    if len(widths) > limits.MAX_LAYERS or not all(1 <= w <= limits.MAX_LAYER_WIDTH for w in widths):
+        raise click.BadParameter(f"{hidden!r}: up to {limits.MAX_LAYERS} widths, each from 1 to "
+                                 f"{limits.MAX_LAYER_WIDTH}", param_hint="--hidden")
     config = TrainIterationConfig(dataset=dataset, iteration=iteration, seeds=seeds, first_seed=first_seed,
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,
@@ -63,12 +70,14 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 
 @click.command(name="update-disturbance")
 @DATASET
-@click.option("--iter", "iteration", type=int, required=True, help="Use iteration k's policies and data; writes Σ_{k+1}.")
+@click.option("--iter", "iteration", type=ITERATION, required=True,
+              help="Use iteration k's policies and data; writes Σ_{k+1}.")
 @click.option("--mask", type=click.Choice(list(SIGMA_MASKS)),
               help="Steps Σ averages over [default: the method's: dipa union, dipa-minus demonstrated, dart all].")
 @click.option("--full-covariance", is_flag=True, help="A full covariance instead of per-dimension variances.")
 @click.option("--held-out", is_flag=True, help="Cross-fit by episode instead of the paper's in-sample estimate.")
-@click.option("--folds", type=int, default=5, show_default=True, help="Folds for --held-out.")
+@click.option("--folds", type=click.IntRange(2, limits.MAX_EPISODES), default=5, show_default=True,
+              help="Folds for --held-out.")
 @click.option("--free-modes", is_flag=True, help="Predict modes by free arg-max instead of the cycle-bound rule.")
 def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, free_modes):
     """Estimate Σ_{k+1} from the iteration-k policies' errors and record it.
@@ -91,14 +100,16 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 
 @click.command()
 @DATASET
-@click.option("--iter", "iteration", type=int, required=True, help="Evaluate the iteration-k policies.")
-@click.option("--episodes", type=int, default=10, show_default=True, help="Test episodes per training seed.")
+@click.option("--iter", "iteration", type=ITERATION, required=True, help="Evaluate the iteration-k policies.")
+@click.option("--episodes", type=click.IntRange(1, limits.MAX_EPISODES), default=10, show_default=True,
+              help="Test episodes per training seed.")
 @task_options
 @click.option("--free-modes", is_flag=True, help="Unconstrained mode decoding (arg-max over all modes).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Root seed of the test episodes.")
-@click.option("--workers", type=int, help="Worker processes [default: CPU count].")
+@click.option("--seed", type=click.IntRange(0, limits.MAX_SEED), default=0, show_default=True,
+              help="Root seed of the test episodes.")
+@click.option("--workers", type=click.IntRange(1, limits.MAX_WORKERS), help="Worker processes [default: CPU count].")
 @click.option("--name", help="Name of the stored evaluation [default: from the options].")
-@click.option("--stall-steps", type=int, default=10, show_default=True,
+@click.option("--stall-steps", type=click.IntRange(0, limits.MAX_EPISODE_FRAMES), default=10, show_default=True,
               help="End an episode as failed after this many steps without motion or mode change; 0: never.")
 def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name,
              stall_steps):

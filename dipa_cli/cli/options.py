@@ -3,13 +3,27 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import click
 
+from dipa_cli import limits
 from dipa_cli.methods import METHODS
 
 DEFAULT_DATASETS = Path("datasets")
+
+ITERATION = click.IntRange(1, limits.MAX_ITERATIONS)
+
+
+class FiniteFloatRange(click.FloatRange):
+    """A float range that also refuses nan (which compares false with every bound)."""
+
+    def convert(self, value, param, ctx):
+        value = super().convert(value, param, ctx)
+        if not math.isfinite(value):
+            self.fail(f"{value} is not a finite number", param, ctx)
+        return value
 
 METHOD_HELP = "Method: " + "; ".join(f"{m.name} = {m.summary}" for m in METHODS.values())
 

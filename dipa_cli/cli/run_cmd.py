@@ -80,13 +80,18 @@ def run(task, methods, iters, episodes, seeds, first_seed, objects, threshold, g
 
 
 def run_and_show(config) -> dict:
+    """Run the experiment with a progress bar on stderr; the bar appears with the first
+    progress report, so a refused configuration prints only its error."""
     from tqdm import tqdm
 
     from dipa_cli.loop.run import run_experiment
 
-    bar = tqdm(total=None, desc="dipa run", unit="step", dynamic_ncols=True)
+    bar = None
 
     def progress(message: str, done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, desc="dipa run", unit="step", dynamic_ncols=True)
         bar.total = total
         bar.n = done
         bar.set_postfix_str(message[-60:])
@@ -95,7 +100,8 @@ def run_and_show(config) -> dict:
     try:
         return run_experiment(config, progress=progress)
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
 
 
 @click.command()

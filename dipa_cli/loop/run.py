@@ -20,8 +20,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from dipa_cli import limits
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
+from dipa_cli.limits import check_range
 from dipa_cli.methods import get_method
 from dipa_cli.rollout.evaluate import STALL_STEPS
 
@@ -73,6 +75,9 @@ class RunConfig:
     workers: int | None = None
 
     def __post_init__(self):
+        if not self.methods:
+            raise DipaError("no method given; name one or more, e.g. --methods dipa,bc")
+        methods = []
         for m in self.methods:
             name, _, mask = m.partition(":")
             try:
@@ -81,10 +86,34 @@ class RunConfig:
                     method.with_mask(mask)
             except ValueError as err:
                 raise DipaError(str(err)) from None
+            methods.append(method)
         if set(self.decodings) - {"constrained", "free"} or not self.decodings:
             raise DipaError(f"decodings must be constrained and/or free, got {self.decodings}")
-        if self.iterations < 1 or self.episodes < 1 or self.seeds < 1 or self.test_episodes < 1:
-            raise DipaError("iterations, episodes, seeds and test episodes must all be ≥ 1")
+        check_range("iterations", self.iterations, 1, limits.MAX_ITERATIONS)
+        check_range("episodes", self.episodes, 1, limits.MAX_EPISODES)
+        check_range("test episodes", self.test_episodes, 1, limits.MAX_EPISODES)
+        check_range("seeds", self.seeds, 1, limits.MAX_SEEDS)
+        check_range("the first seed", self.first_seed, 0, limits.MAX_SEED - self.seeds)
+        check_range("stall steps", self.stall_steps, 0, limits.MAX_EPISODE_FRAMES)
+        if self.workers is not None:
+            check_range("workers", self.workers, 1, limits.MAX_WORKERS)
+        if "epochs" in self.train:
+            check_range("epochs", self.train["epochs"], 1, limits.MAX_EPOCHS)
+        if "patience" in self.train:
+            check_range("patience", self.train["patience"], 0, limits.MAX_EPOCHS)
+        empty = [k for k, values in self.task_grid.items() if not values]
+        if empty:
+            raise DipaError(f"the task option {empty[0]} has no values")
+        self._check_task_variants(methods)
+
+    def _check_task_variants(self, methods) -> None:
+        """Every (method, task variant) builds its task, so no run fails on its options later."""
+        from dipa_cli.rollout.collect import resolve_task
+
+        keys = sorted(self.task_grid)
+        for values in itertools.product(*(self.task_grid[k] for k in keys)):
+            for method in {m.partial_automation: m for m in methods}.values():
+                resolve_task(self.task, dict(zip(keys, values)), method)
 
     def runs(self) -> list[RunSpec]:
         keys = sorted(self.task_grid)
@@ -181,17 +210,38 @@ def _worker(run: RunSpec, config: RunConfig, root: Path, queue) -> tuple[str, di
     return run.name, execute_run(run, config, root, queue.put)
 
 
+def read_experiment(out: Path) -> dict:
+    """``out``'s experiment record: empty for a new or empty folder; refuses a folder that is
+    something else (a dataset, a folder of other files) and a damaged record."""
+    path = out / EXPERIMENT_FILE
+    fresh = {"format": "dipa-experiment", "invocations": []}
+    if out.exists() and not out.is_dir():
+        raise DipaError(f"{out} is not a folder; --out names the experiment folder")
+    if not path.exists():
+        if out.exists() and any(out.iterdir()):
+            raise DipaError(f"{out} holds files but no {EXPERIMENT_FILE}: not an experiment folder; "
+                            f"choose a new or empty --out")
+        return fresh
+    try:
+        existing = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise DipaError(f"{path} cannot be read: {err}") from None
+    if not (isinstance(existing, dict) and existing.get("format") == fresh["format"]
+            and isinstance(existing.get("invocations"), list)):
+        raise DipaError(f"{path} is not a dipa experiment record")
+    return existing
+
+
 def record_experiment(config: RunConfig) -> None:
     """Add this invocation's configuration to ``experiment.json`` (an experiment folder can
     gather several grids, e.g. the N sweep and the threshold sweep)."""
-    path = Path(config.out) / EXPERIMENT_FILE
-    existing = json.loads(path.read_text()) if path.exists() else {"format": "dipa-experiment", "invocations": []}
+    existing = read_experiment(Path(config.out))
     entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "workers"}
     entry["runs"] = [r.name for r in config.runs()]
     if entry not in existing["invocations"]:
         existing["invocations"].append(entry)
     Path(config.out).mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, dumps_json(existing))
+    write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))
 
 
 def _run_settings(config: RunConfig) -> tuple:

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,8 +14,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
+from dipa_cli import limits
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout
 from dipa_cli.errors import DipaError
+from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, get_method
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
 from dipa_cli.rollout.seeding import episode_seed
@@ -44,10 +47,11 @@ class CollectConfig:
     """Commit finished episodes at least this often (seconds); human operators commit every episode."""
 
     def __post_init__(self):
-        if self.iteration < 1:
-            raise DipaError(f"--iter must be ≥ 1, got {self.iteration}")
-        if self.episodes < 1:
-            raise DipaError(f"--episodes must be ≥ 1, got {self.episodes}")
+        check_range("--iter", self.iteration, 1, limits.MAX_ITERATIONS)
+        check_range("--episodes", self.episodes, 1, limits.MAX_EPISODES)
+        check_range("--seed", self.seed, 0, limits.MAX_SEED)
+        if not (isinstance(self.commit_every_s, (int, float)) and 0 <= self.commit_every_s < float("inf")):
+            raise DipaError(f"--commit-every must be a number of seconds ≥ 0, got {self.commit_every_s!r}")
 
 
 @dataclass
@@ -71,7 +75,10 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
-    if options.get("partial_automation", method.partial_automation) != method.partial_automation:
+    wanted = options.get("partial_automation", method.partial_automation)
+    if not isinstance(wanted, bool):
+        raise DipaError(f"the task option partial_automation must be true or false, got {wanted!r}")
+    if wanted != method.partial_automation:
         raise DipaError(f"method {method.name} {'needs' if method.partial_automation else 'excludes'} partial "
                         f"automation; the task option partial_automation={options['partial_automation']} contradicts it")
     try:
@@ -83,7 +90,7 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
 def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     """Open ``root`` for writing, creating it for ``task`` and ``method`` when it does not exist;
     refuses a dataset recorded for another task configuration or method."""
-    if not (root / "meta" / "info.json").exists():
+    if not (root / layout.INFO).exists():
         return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name))
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
@@ -123,7 +130,46 @@ def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = 
     method = get_method(config.method)
     task = resolve_task(config.task, config.task_options, method)
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
-    with open_for_collection(Path(config.dataset), task, method) as ds:
+    root = Path(config.dataset)
+    undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
+    try:
+        return _collect(config, method, task, operator, root, progress)
+    except BaseException:
+        if undo and not _holds_episodes(root):
+            undo()
+        raise
+
+
+def undo_new_folder(root: Path) -> Callable[[], None] | None:
+    """How to take back a dataset about to be created at ``root``: remove what this call
+    creates (``root`` and any missing folder above it), or empty ``root`` if it is an empty
+    folder now; None when ``root`` holds something already (creation will refuse it)."""
+    if root.is_dir():
+        if any(root.iterdir()):
+            return None
+
+        def empty_again() -> None:
+            for p in list(root.iterdir()):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        return empty_again
+    if root.exists() or root.is_symlink():
+        return None
+    top = root
+    while not top.parent.exists() and top.parent != top:
+        top = top.parent
+    return lambda: shutil.rmtree(top, ignore_errors=True)
+
+
+def _holds_episodes(root: Path) -> bool:
+    try:
+        return json.loads((root / layout.INFO).read_text())["total_episodes"] > 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
+             progress: Callable[[Episode], None] | None) -> CollectSummary:
+    with open_for_collection(root, task, method) as ds:
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.kind == "human"

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from importlib.metadata import entry_points
 from typing import Any
 
+from dipa_cli.limits import MAX_EPISODE_FRAMES, MAX_FPS
 from dipa_cli.tasks.base import Task, TaskConfigError
 
 GROUP = "dipa.tasks"
@@ -33,9 +34,14 @@ def load_task(name: str, **options: Any) -> Task:
         accepted = ", ".join(inspect.signature(task_class).parameters)
         raise TaskConfigError(f"task {name!r}: {err}; its options are {accepted}") from None
     try:
-        return task_class(**options)
+        task = task_class(**options)
     except TaskConfigError as err:
         raise TaskConfigError(f"task {name!r}: {err}") from None
+    if not 1 <= task.max_steps <= MAX_EPISODE_FRAMES:
+        raise TaskConfigError(f"task {name!r}: max_steps must be from 1 to {MAX_EPISODE_FRAMES}, got {task.max_steps}")
+    if not 1 <= task.fps <= MAX_FPS:
+        raise TaskConfigError(f"task {name!r}: fps must be from 1 to {MAX_FPS}, got {task.fps}")
+    return task
 
 
 def task_from_config(name: str, config: Mapping[str, Any]) -> Task:

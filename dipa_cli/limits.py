@@ -1,0 +1,39 @@
+"""Bounds on every size, count and rate that comes from an option or a file.
+
+Datasets, recordings and options come from other machines; each of these numbers is checked
+before anything is allocated or written, so a hostile value (an fps of 1e7 in a 30 KB file)
+is refused instead of turning into millions of frames.
+"""
+
+from __future__ import annotations
+
+from dipa_cli.errors import DipaError
+
+MAX_FPS = 1000
+"""Frames per second of a dataset or a task."""
+MAX_EPISODE_FRAMES = 1_000_000
+"""Frames of one episode (a task's step limit, one resampled recording episode)."""
+MAX_EPISODES = 100_000
+"""Episodes one command collects, evaluates, imports or exports."""
+MAX_ITERATIONS = 1000
+"""DIPA iterations of one run or one dataset."""
+MAX_SEEDS = 1000
+"""Training seeds of one call, runs per method and variant of one experiment."""
+MAX_SEED = 2**63 - 1
+"""Root seeds are stored as int64."""
+MAX_EPOCHS = 1_000_000
+MAX_WORKERS = 256
+MAX_LAYER_WIDTH = 65_536
+MAX_LAYERS = 64
+MAX_BATCH_SIZE = 1 << 24
+MAX_VECTOR_WIDTH = 4096
+"""Dimensions of a state or an action vector."""
+MAX_MODES = 256
+MAX_RECORDING_BYTES = 8 << 30
+"""Decompressed size of the chunks of one MCAP recording."""
+
+
+def check_range(what: str, value, low, high) -> None:
+    """Refuse ``value`` unless it is an integer with ``low <= value <= high``."""
+    if type(value) is not int or not low <= value <= high:
+        raise DipaError(f"{what} must be an integer from {low} to {high}, got {value!r}")

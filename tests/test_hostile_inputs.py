@@ -1,0 +1,824 @@
+"""Hostile input to every command: one line on stderr starting ``error:``, exit status 2, no
+traceback, and nothing changed on disk.
+
+Each probe starts from a fresh copy of one workspace (small reach datasets ``ds`` and
+``other``, a dataset of another configuration ``odd``, ``ds``'s MCAP export ``rec.mcap``,
+a plain LeRobot copy ``plain`` and a ``sentinel`` folder), breaks something in it, runs the
+command from inside it and compares every file and folder of the workspace before and after.
+``PROBES`` lists every hostile input tried; ``len(PROBES)`` is their number.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import signal
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
+from dipa_cli.dataset.mcap_io import export_mcap
+from dipa_cli.tasks.registry import load_task
+
+DATA = "ds/data/chunk-000/file-000.parquet"
+EPISODES = "ds/meta/episodes/chunk-000/file-000.parquet"
+
+
+@dataclass(frozen=True)
+class Probe:
+    name: str
+    args: tuple[str, ...]
+    setup: Callable[[Path], None] | None = None
+    """Breaks something in the workspace before the command runs."""
+    says: str | None = None
+    """A fragment the error line must hold."""
+    xfail: str | None = None
+    """Why this probe still fails, when the cause is outside the code it covers."""
+
+
+PROBES: list[Probe] = []
+
+
+def probe(name: str, *args, setup=None, says=None, xfail=None) -> None:
+    assert name not in {p.name for p in PROBES}, name
+    PROBES.append(Probe(name, tuple(str(a) for a in args), setup, says, xfail))
+
+
+# Workspace -------------------------------------------------------------------------------
+
+def reach_episode(rng: np.random.Generator, length: int, seed: int) -> Episode:
+    mode = (np.arange(length) >= length - 3).astype(np.int64)
+    return Episode(state=rng.normal(size=(length, 5)), action=rng.normal(size=(length, 3)),
+                   disturbance=rng.normal(scale=0.1, size=(length, 3)) * (mode == 0)[:, None], mode=mode,
+                   iteration=1, seed=seed, success=seed % 2 == 1)
+
+
+def make_reach_dataset(root: Path, seeds, **options) -> None:
+    rng = np.random.default_rng(seeds[0])
+    with DipaDataset.create(root, DatasetSpec.from_task(load_task("reach", **options), method="dipa")) as ds:
+        ds.append_episodes([reach_episode(rng, 8 + s, s) for s in seeds])
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> Path:
+    ws = tmp_path_factory.mktemp("template")
+    make_reach_dataset(ws / "ds", [0, 1, 2])
+    make_reach_dataset(ws / "other", [5, 6])
+    make_reach_dataset(ws / "odd", [3], max_steps=30)
+    export_mcap(ws / "ds", ws / "rec.mcap")
+    shutil.copytree(ws / "ds", ws / "plain")
+    (ws / "plain/meta/dipa.json").unlink()
+    (ws / "sentinel/sub").mkdir(parents=True)
+    (ws / "sentinel/notes.txt").write_text("keep me\n")
+    (ws / "sentinel/sub/blob.bin").write_bytes(bytes(range(256)))
+    return ws
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """Every file (sha256) and folder under ``root``, the writer lock aside."""
+    return {str(p.relative_to(root)): "folder" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.name != ".dipa.lock"}
+
+
+# Helpers that break things ---------------------------------------------------------------
+
+def edit_json(path: str, change: Callable[[dict], object]) -> Callable[[Path], None]:
+    def setup(ws: Path) -> None:
+        data = json.loads((ws / path).read_text())
+        result = change(data)
+        (ws / path).write_text(json.dumps(data if result is None else result))
+    return setup
+
+
+def write(path: str, content: str | bytes) -> Callable[[Path], None]:
+    def setup(ws: Path) -> None:
+        target = ws / path
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return setup
+
+
+def edit_table(path: str, change: Callable[[pa.Table], pa.Table]) -> Callable[[Path], None]:
+    def setup(ws: Path) -> None:
+        pq.write_table(change(pq.read_table(ws / path)), ws / path)
+    return setup
+
+
+def replace_column(name: str, array: Callable[[pa.Table], pa.Array]) -> Callable[[pa.Table], pa.Table]:
+    return lambda t: t.set_column(t.schema.get_field_index(name), name, array(t))
+
+
+def both(*setups) -> Callable[[Path], None]:
+    def setup(ws: Path) -> None:
+        for s in setups:
+            s(ws)
+    return setup
+
+
+def sidecar(change) -> Callable[[Path], None]:
+    return edit_json("ds/meta/dipa.json", change)
+
+
+def info(change) -> Callable[[Path], None]:
+    return edit_json("ds/meta/info.json", change)
+
+
+def read_recording(path: Path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        messages = [(channel.topic, message.log_time, json.loads(message.data))
+                    for _, channel, message in reader.iter_messages(log_time_order=True)]
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    return messages, metadata
+
+
+def recording(name: str, *, task=None, metadata=None, message=None) -> Callable[[Path], None]:
+    """``name``: ``rec.mcap`` rewritten; ``task`` changes the dipa.task metadata record, ``message``
+    maps (topic, log time, body) to a new (log time, body) or None to drop it."""
+    def setup(ws: Path) -> None:
+        messages, meta = read_recording(ws / "rec.mcap")
+        if task:
+            task(meta["dipa.task"])
+        if metadata:
+            metadata(meta)
+        with open(ws / name, "wb") as f:
+            writer = Writer(f)
+            writer.start()
+            channels = {}
+            for topic, time, body in messages:
+                if message:
+                    changed = message(topic, time, body)
+                    if changed is None:
+                        continue
+                    time, body = changed
+                if topic not in channels:
+                    schema = writer.register_schema(name=topic, encoding="jsonschema", data=b"{}")
+                    channels[topic] = writer.register_channel(topic=topic, message_encoding="json",
+                                                              schema_id=schema)
+                writer.add_message(channel_id=channels[topic], log_time=time, publish_time=time,
+                                   data=json.dumps(body).encode())
+            for record, values in meta.items():
+                writer.add_metadata(record, values)
+            writer.finish()
+    return setup
+
+
+def task_meta(**values) -> Callable[[Path], None]:
+    return recording("bad.mcap", task=lambda t: t.update(values))
+
+
+def on_topic(topic: str, change: Callable[[dict], None], when=lambda body: True):
+    def message(t, time, body):
+        if t == topic and when(body):
+            change(body)
+        return time, body
+    return message
+
+
+def first_frame(body) -> bool:
+    return body.get("episode_index") == 0 and body.get("frame_index") == 0
+
+
+EXPORT_MAPPING = {
+    "encoding": "json",
+    "state": {"topic": "/dipa/state", "field": "values"},
+    "action": {"topic": "/dipa/action", "field": "values"},
+    "disturbance": {"topic": "/dipa/disturbance", "field": "values"},
+    "mode": {"topic": "/dipa/mode", "field": "mode"},
+    "success": {"topic": "/dipa/success", "field": "success"},
+    "episode": {"topic": "/dipa/state", "field": "episode_index"},
+    "task": {"name": "reach"},
+}
+
+
+def mapping(**changes) -> Callable[[Path], None]:
+    body = {k: v for k, v in (EXPORT_MAPPING | changes).items() if v is not None}
+    return write("map.json", json.dumps(body))
+
+
+def mode_table(modes, cycle=(0, 1)) -> Callable[[Path], None]:
+    return task_meta(modes=json.dumps(modes), cycle=json.dumps(list(cycle)))
+
+
+REACH_MODES = [{"id": 0, "name": "reach", "manual": True}, {"id": 1, "name": "press", "manual": False}]
+
+
+# Options ---------------------------------------------------------------------------------
+
+COLLECT = ("collect", "--task", "reach", "--iter", 1, "--episodes", 1)
+for name, extra in [
+    ("seed -1", ["--seed", -1]),
+    ("seed 2**64", ["--seed", 2**64]),
+    ("seed abc", ["--seed", "abc"]),
+    ("episodes 0", ["--episodes", 0]),
+    ("episodes -1", ["--episodes", -1]),
+    ("episodes absurd", ["--episodes", 10**12]),
+    ("episodes 1.5", ["--episodes", 1.5]),
+    ("iter 0", ["--iter", 0]),
+    ("iter -2", ["--iter", -2]),
+    ("iter 2 of a new dataset", ["--iter", 2]),
+    ("iter absurd", ["--iter", 10**9]),
+    ("task nope", ["--task", "nope"]),
+    ("task empty", ["--task", ""]),
+    ("method nope", ["--method", "nope"]),
+    ("operator nope", ["--operator", "nope"]),
+    ("operator option unknown", ["--operator-option", "nope=1"]),
+    ("operator option without =", ["--operator-option", "nope"]),
+    ("option without =", ["--option", "max_steps"]),
+    ("option empty key", ["--option", "=3"]),
+    ("option unknown", ["--option", "nope=1"]),
+    ("option partial_automation maybe", ["--option", "partial_automation=maybe"]),
+    ("option partial_automation 1", ["--option", "partial_automation=1"]),
+    ("option max_steps abc", ["--option", "max_steps=abc"]),
+    ("option max_steps 0", ["--option", "max_steps=0"]),
+    ("option max_steps -5", ["--option", "max_steps=-5"]),
+    ("option max_steps 2.5", ["--option", "max_steps=2.5"]),
+    ("option max_steps string", ["--option", 'max_steps="10"']),
+    ("option max_steps absurd", ["--option", "max_steps=1000000000000"]),
+    ("option max_steps null list", ["--option", "max_steps=[1]"]),
+    ("objects 0", ["--objects", 0]),
+    ("objects 4", ["--objects", 4]),
+    ("objects for reach", ["--objects", 2]),
+    ("threshold xx", ["--threshold", "xx"]),
+    ("commit-every -1", ["--commit-every", -1]),
+    ("commit-every nan", ["--commit-every", "nan"]),
+    ("unknown flag", ["--frobnicate"]),
+]:
+    probe(f"collect {name}", *COLLECT, "--dataset", "new", *extra)
+
+for name, extra in [
+    ("objects abc", ["--option", "n_objects=abc"]),
+    ("objects true", ["--option", "n_objects=true"]),
+    ("objects 7 by option", ["--option", "n_objects=7"]),
+    ("threshold 3", ["--option", "threshold=3"]),
+]:
+    probe(f"collect pick_place {name}", "collect", "--task", "pick_place", "--iter", 1, "--episodes", 1,
+          "--dataset", "new", *extra)
+
+probe("collect into a folder that is not a dataset", *COLLECT, "--dataset", "sentinel")
+probe("collect into a file", *COLLECT, "--dataset", "sentinel/notes.txt")
+probe("collect below a file", *COLLECT, "--dataset", "sentinel/notes.txt/new")
+probe("collect into a dataset of another method", *COLLECT, "--dataset", "ds", "--method", "bc")
+probe("collect into a dataset of another configuration", *COLLECT, "--dataset", "ds", "--option", "max_steps=30")
+probe("collect skipping an iteration", *COLLECT[:3], "--iter", 3, "--episodes", 1, "--dataset", "ds")
+probe("collect without its Σ", *COLLECT[:3], "--iter", 2, "--episodes", 1, "--dataset", "ds", says="Σ_2")
+probe("collect into a dataset with a garbage sidecar", *COLLECT, "--dataset", "ds",
+      setup=write("ds/meta/dipa.json", "{not json"))
+probe("collect into the default folder, iter 2", "collect", "--task", "reach", "--iter", 2, "--episodes", 1)
+
+RUN = ("run", "--task", "reach", "--methods", "bc", "--iters", 1, "--episodes", 1, "--seeds", 1,
+       "--test-episodes", 1, "--epochs", 1, "--workers", 1)
+for name, extra in [
+    ("task nope", ["--task", "nope"]),
+    ("methods nope", ["--methods", "nope"]),
+    ("methods empty", ["--methods", ""]),
+    ("methods commas", ["--methods", ",,"]),
+    ("methods bad mask", ["--methods", "dipa:nope"]),
+    ("methods mask for bc", ["--methods", "bc:union"]),
+    ("iters 0", ["--iters", 0]),
+    ("iters -1", ["--iters", -1]),
+    ("iters absurd", ["--iters", 10**9]),
+    ("episodes 0", ["--episodes", 0]),
+    ("episodes absurd", ["--episodes", 10**12]),
+    ("seeds 0", ["--seeds", 0]),
+    ("seeds -3", ["--seeds", -3]),
+    ("seeds absurd", ["--seeds", 10**9]),
+    ("first-seed -1", ["--first-seed", -1]),
+    ("test-episodes 0", ["--test-episodes", 0]),
+    ("test-episodes absurd", ["--test-episodes", 10**12]),
+    ("epochs 0", ["--epochs", 0]),
+    ("epochs -5", ["--epochs", -5]),
+    ("epochs absurd", ["--epochs", 10**12]),
+    ("patience -1", ["--patience", -1]),
+    ("stall-steps -1", ["--stall-steps", -1]),
+    ("workers 0", ["--workers", 0]),
+    ("workers -1", ["--workers", -1]),
+    ("workers absurd", ["--workers", 10**6]),
+    ("decoding nope", ["--decoding", "nope"]),
+    ("decoding empty", ["--decoding", ""]),
+    ("objects abc", ["--objects", "a,b"]),
+    ("objects 4 for pick_place", ["--task", "pick_place", "--objects", "4"]),
+    ("threshold zz for pick_place", ["--task", "pick_place", "--threshold", "zz"]),
+    ("option unknown", ["--option", "nope=1,2"]),
+    ("option without =", ["--option", "max_steps"]),
+    ("option max_steps abc", ["--option", "max_steps=abc"]),
+    ("option partial_automation against bc", ["--option", "partial_automation=true"]),
+]:
+    probe(f"run {name}", *RUN, "--out", "study", *extra)
+probe("run into a folder that is not an experiment", *RUN, "--out", "sentinel")
+probe("run into a dataset", *RUN, "--out", "ds")
+probe("run into a file", *RUN, "--out", "sentinel/notes.txt")
+probe("run with a garbage experiment.json", *RUN, "--out", "study",
+      setup=write("study/experiment.json", "{garbage"))
+probe("run with an experiment.json of the wrong shape", *RUN, "--out", "study",
+      setup=write("study/experiment.json", "[1, 2]"))
+
+TRAIN = ("train", "--dataset", "ds", "--iter", 1, "--seeds", 1, "--epochs", 1)
+for name, extra in [
+    ("seeds 0", ["--seeds", 0]),
+    ("seeds -1", ["--seeds", -1]),
+    ("seeds absurd", ["--seeds", 10**9]),
+    ("first-seed -1", ["--first-seed", -1]),
+    ("epochs 0", ["--epochs", 0]),
+    ("epochs absurd", ["--epochs", 10**12]),
+    ("patience -1", ["--patience", -1]),
+    ("batch-size 0", ["--batch-size", 0]),
+    ("batch-size absurd", ["--batch-size", 10**12]),
+    ("lr 0", ["--lr", 0]),
+    ("lr -1", ["--lr", -1]),
+    ("lr nan", ["--lr", "nan"]),
+    ("lr inf", ["--lr", "inf"]),
+    ("val-fraction 1.5", ["--val-fraction", 1.5]),
+    ("val-fraction -0.1", ["--val-fraction", -0.1]),
+    ("val-fraction nan", ["--val-fraction", "nan"]),
+    ("hidden abc", ["--hidden", "abc"]),
+    ("hidden 0", ["--hidden", "0"]),
+    ("hidden negative", ["--hidden", "64,-1"]),
+    ("hidden empty", ["--hidden", ""]),
+    ("hidden absurd width", ["--hidden", str(10**9)]),
+    ("hidden absurd depth", ["--hidden", ",".join(["8"] * 1000)]),
+    ("iter 0", ["--iter", 0]),
+    ("iter 5 beyond the data", ["--iter", 5]),
+    ("device tpu", ["--device", "tpu"]),
+    ("dataset missing", ["--dataset", "missing"]),
+    ("dataset not a dataset", ["--dataset", "sentinel"]),
+]:
+    probe(f"train {name}", *TRAIN, *extra)
+
+EVALUATE = ("evaluate", "--dataset", "ds", "--iter", 1, "--episodes", 1, "--workers", 1)
+for name, extra in [
+    ("episodes 0", ["--episodes", 0]),
+    ("episodes absurd", ["--episodes", 10**12]),
+    ("workers 0", ["--workers", 0]),
+    ("workers absurd", ["--workers", 10**6]),
+    ("seed -1", ["--seed", -1]),
+    ("stall-steps -1", ["--stall-steps", -1]),
+    ("iter 0", ["--iter", 0]),
+    ("without policies", []),
+    ("option unknown", ["--option", "nope=1"]),
+    ("dataset not a dataset", ["--dataset", "sentinel"]),
+]:
+    probe(f"evaluate {name}", *EVALUATE, *extra)
+
+UPDATE = ("update-disturbance", "--dataset", "ds", "--iter", 1)
+for name, extra in [
+    ("iter 0", ["--iter", 0]),
+    ("without policies", []),
+    ("folds 1", ["--held-out", "--folds", 1]),
+    ("folds 0", ["--held-out", "--folds", 0]),
+    ("folds absurd", ["--held-out", "--folds", 10**9]),
+    ("mask nope", ["--mask", "nope"]),
+]:
+    probe(f"update-disturbance {name}", *UPDATE, *extra)
+
+probe("report of a missing folder", "report", "missing")
+probe("report of a folder that is not an experiment", "report", "sentinel")
+probe("unknown command", "frobnicate")
+probe("dataset unknown subcommand", "dataset", "frobnicate")
+
+
+# MCAP import -----------------------------------------------------------------------------
+
+IMPORT_NEW = ("import-mcap", "bad.mcap", "--dataset", "new", "--iter", 1)
+for name, values in [
+    ("fps 0", {"fps": "0"}), ("fps -10", {"fps": "-10"}), ("fps nan", {"fps": "nan"}),
+    ("fps 1e7", {"fps": "1e7"}), ("fps 10000000", {"fps": "10000000"}), ("fps abc", {"fps": "abc"}),
+    ("fps empty", {"fps": ""}), ("fps 10.5", {"fps": "10.5"}), ("fps inf", {"fps": "inf"}),
+    ("config not an object", {"config": "[]"}), ("config not JSON", {"config": "{"}),
+    ("config with an unknown option", {"config": json.dumps({"nope": 1, "partial_automation": True})}),
+    ("config with a bad max_steps", {"config": json.dumps({"max_steps": -1, "partial_automation": True})}),
+    ("config against the mode table", {"config": json.dumps({"partial_automation": False})}),
+    ("method nope", {"method": json.dumps("nope")}), ("method a number", {"method": "5"}),
+    ("name empty", {"name": ""}),
+    ("state names empty", {"state_names": "[]"}), ("state names not a list", {"state_names": '"abc"'}),
+    ("state names numbers", {"state_names": "[1, 2, 3, 4, 5]"}),
+    ("state names absurd", {"state_names": json.dumps([f"s{i}" for i in range(100_000)])}),
+    ("action names too few", {"action_names": '["dx"]'}),
+    ("modes not JSON", {"modes": "abc"}), ("modes a number", {"modes": "5"}), ("modes numbers", {"modes": "[1, 2]"}),
+    ("modes empty", {"modes": "[]"}),
+    ("modes id a string", {"modes": json.dumps([{"id": "x", "name": "reach", "manual": True}])}),
+    ("modes manual a string", {"modes": json.dumps([dict(REACH_MODES[0], manual="yes"), REACH_MODES[1]])}),
+    ("cycle empty", {"cycle": "[]"}), ("cycle a string", {"cycle": '"0"'}),
+]:
+    probe(f"import-mcap metadata {name}", *IMPORT_NEW, setup=task_meta(**values))
+probe("import-mcap metadata fps missing", *IMPORT_NEW, setup=recording("bad.mcap", task=lambda t: t.pop("fps")))
+probe("import-mcap metadata not written by dipa", *IMPORT_NEW,
+      setup=recording("bad.mcap", metadata=lambda m: m.pop("dipa.task")))
+for name, modes, cycle in [
+    ("duplicate ids", [REACH_MODES[0], dict(REACH_MODES[1], id=0)], [0]),
+    ("ids not from 0", [dict(REACH_MODES[0], id=1), dict(REACH_MODES[1], id=2)], [1, 2]),
+    ("cycle names a missing mode", REACH_MODES, [0, 5]),
+    ("cycle repeats a mode", REACH_MODES, [0, 1, 0]),
+    ("no manual mode", [dict(REACH_MODES[0], manual=False), REACH_MODES[1]], [0, 1]),
+    ("absurd mode count", [{"id": i, "name": f"m{i}", "manual": True} for i in range(5000)], [0, 1]),
+]:
+    probe(f"import-mcap mode table {name}", *IMPORT_NEW, setup=mode_table(modes, cycle))
+
+
+def set_values(value):
+    return lambda body: body.update(values=value)
+
+
+for name, topic, change, when in [
+    ("state NaN", "/dipa/state", set_values([float("nan")] * 5), first_frame),
+    ("state infinite", "/dipa/state", set_values([float("inf")] * 5), first_frame),
+    ("state too narrow", "/dipa/state", set_values([1.0, 2.0]), lambda b: True),
+    ("state ragged", "/dipa/state", set_values([1.0, 2.0]), first_frame),
+    ("state strings", "/dipa/state", set_values(["a"] * 5), first_frame),
+    ("state null", "/dipa/state", set_values(None), first_frame),
+    ("state a dict", "/dipa/state", set_values({"x": 1}), first_frame),
+    ("state empty", "/dipa/state", set_values([]), lambda b: True),
+    ("action NaN", "/dipa/action", set_values([float("nan")] * 3), first_frame),
+    ("action too wide", "/dipa/action", set_values([0.0] * 4), lambda b: True),
+    ("disturbance NaN", "/dipa/disturbance", set_values([float("nan")] * 3), first_frame),
+    ("disturbance too narrow", "/dipa/disturbance", set_values([0.0]), lambda b: True),
+    ("mode 7", "/dipa/mode", lambda b: b.update(mode=7), first_frame),
+    ("mode -1", "/dipa/mode", lambda b: b.update(mode=-1), first_frame),
+    ("mode 0.5", "/dipa/mode", lambda b: b.update(mode=0.5), first_frame),
+    ("mode NaN", "/dipa/mode", lambda b: b.update(mode=float("nan")), first_frame),
+    ("mode a string", "/dipa/mode", lambda b: b.update(mode="reach"), first_frame),
+    ("mode null", "/dipa/mode", lambda b: b.update(mode=None), first_frame),
+    ("mode a list", "/dipa/mode", lambda b: b.update(mode=[0, 1]), first_frame),
+    ("episode index a list", "/dipa/state", lambda b: b.update(episode_index=[b["episode_index"]]), lambda b: True),
+    ("episode index a dict", "/dipa/state", lambda b: b.update(episode_index={"e": 1}), first_frame),
+    ("success a string", "/dipa/success", lambda b: b.update(success="yes"), lambda b: True),
+]:
+    probe(f"import-mcap message {name}", *IMPORT_NEW, setup=recording("bad.mcap", message=on_topic(topic, change, when)))
+
+
+def late(seconds: float):
+    """The last state message of the recording ``seconds`` after the others."""
+    def message(topic, time, body):
+        if topic == "/dipa/state" and body["episode_index"] == 2 and body["frame_index"] == 9:
+            return time + int(seconds * 1e9), body
+        return time, body
+    return message
+
+
+probe("import-mcap an episode spanning a year", *IMPORT_NEW,
+      setup=recording("bad.mcap", message=late(365 * 86400)), says="frames")
+probe("import-mcap an episode spanning centuries", *IMPORT_NEW,
+      setup=recording("bad.mcap", message=late(9e9)), says="frames")
+probe("import-mcap fps 1000 over a day", *IMPORT_NEW,
+      setup=recording("bad.mcap", task=lambda t: t.update(fps="1000"), message=late(86400)), says="frames")
+probe("import-mcap no state messages", *IMPORT_NEW,
+      setup=recording("bad.mcap", message=lambda t, time, b: None if t == "/dipa/state" else (time, b)))
+probe("import-mcap no messages at all", *IMPORT_NEW, setup=recording("bad.mcap", message=lambda t, time, b: None))
+
+for name, content in [
+    ("empty file", b""),
+    ("garbage bytes", bytes(range(256)) * 4),
+    ("only the magic", b"\x89MCAP0\r\n"),
+    ("text", b"hello, world\n"),
+]:
+    probe(f"import-mcap recording {name}", *IMPORT_NEW, setup=write("bad.mcap", content))
+
+
+def cut(size: Callable[[int], int]) -> Callable[[Path], None]:
+    def setup(ws: Path) -> None:
+        data = (ws / "rec.mcap").read_bytes()
+        (ws / "bad.mcap").write_bytes(data[:size(len(data))])
+    return setup
+
+
+probe("import-mcap recording truncated by half", *IMPORT_NEW, setup=cut(lambda n: n // 2))
+probe("import-mcap recording truncated to its header", *IMPORT_NEW, setup=cut(lambda n: 40))
+probe("import-mcap recording without its last byte", *IMPORT_NEW, setup=cut(lambda n: n - 1))
+probe("import-mcap recording with junk appended", *IMPORT_NEW,
+      setup=lambda ws: (ws / "bad.mcap").write_bytes((ws / "rec.mcap").read_bytes() + b"junk" * 10))
+probe("import-mcap recording missing", "import-mcap", "missing.mcap", "--dataset", "new", "--iter", 1)
+probe("import-mcap recording a folder", "import-mcap", "sentinel", "--dataset", "new", "--iter", 1)
+probe("import-mcap iter 0", "import-mcap", "rec.mcap", "--dataset", "new", "--iter", 0)
+probe("import-mcap iter 2 of a new dataset", "import-mcap", "rec.mcap", "--dataset", "new", "--iter", 2)
+probe("import-mcap into a folder that is not a dataset", "import-mcap", "rec.mcap", "--dataset", "sentinel",
+      "--iter", 1)
+probe("import-mcap into a file", "import-mcap", "rec.mcap", "--dataset", "sentinel/notes.txt", "--iter", 1)
+probe("import-mcap into a dataset's folder", "import-mcap", "rec.mcap", "--dataset", "ds/data", "--iter", 1)
+probe("import-mcap into a dataset of another configuration", "import-mcap", "rec.mcap", "--dataset", "odd",
+      "--iter", 1)
+probe("import-mcap into a dataset with an odd Σ", "import-mcap", "rec.mcap", "--dataset", "ds", "--iter", 1,
+      setup=sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0])))
+
+IMPORT_MAPPED = ("import-mcap", "rec.mcap", "--dataset", "ds", "--iter", 1, "--map", "map.json")
+for name, content in [
+    ("not JSON", "{encoding: json"),
+    ("TOML", 'encoding = "json"\n[state]\ntopic = "/dipa/state"\nfield = "values"\n'),
+    ("binary", b"\xff\xfe\x00garbage"),
+    ("empty", ""),
+    ("a list", "[]"),
+    ("null", "null"),
+    ("a string", '"json"'),
+    ("NaN", "NaN"),
+    ("deeply nested", "[" * 100_000 + "]" * 100_000),
+]:
+    probe(f"import-mcap mapping {name}", *IMPORT_MAPPED, setup=write("map.json", content))
+probe("import-mcap mapping missing", "import-mcap", "rec.mcap", "--dataset", "ds", "--iter", 1, "--map", "nope.json")
+probe("import-mcap mapping a folder", "import-mcap", "rec.mcap", "--dataset", "ds", "--iter", 1, "--map", "sentinel")
+for name, changes in [
+    ("encoding missing", {"encoding": None}),
+    ("encoding protobuf", {"encoding": "protobuf"}),
+    ("encoding a list", {"encoding": ["json"]}),
+    ("state missing", {"state": None}),
+    ("state a string", {"state": "/dipa/state"}),
+    ("state topic a number", {"state": {"topic": 5, "field": "values"}}),
+    ("state topic missing", {"state": {"topic": "/robot/joints", "field": "values"}}),
+    ("state field a number", {"state": {"topic": "/dipa/state", "field": 5}}),
+    ("state field missing", {"state": {"topic": "/dipa/state", "field": "position"}}),
+    ("state field too deep", {"state": {"topic": "/dipa/state", "field": "values.0.x"}}),
+    ("state field index out of range", {"state": {"topic": "/dipa/state", "field": "values.99"}}),
+    ("state fields empty", {"state": {"topic": "/dipa/state", "fields": []}}),
+    ("state fields empty string", {"state": {"topic": "/dipa/state", "fields": [""]}}),
+    ("state field and fields", {"state": {"topic": "/dipa/state", "field": "values", "fields": ["values"]}}),
+    ("state interpolation cubic", {"state": {"topic": "/dipa/state", "field": "values", "interpolation": "cubic"}}),
+    ("state unknown key", {"state": {"topic": "/dipa/state", "field": "values", "scale": 2}}),
+    ("state a string field", {"state": {"topic": "/dipa/mode", "fields": ["name"] * 5}}),
+    ("action too narrow", {"action": {"topic": "/dipa/action", "fields": ["values.0", "values.1"]}}),
+    ("mode as toggles", {"mode": {"topic": "/dipa/mode", "field": "mode", "as": "toggles"}}),
+    ("mode a list field", {"mode": {"topic": "/dipa/state", "field": "values"}}),
+    ("mode names", {"mode": {"topic": "/dipa/mode", "field": "name"}}),
+    ("mode interpolation", {"mode": {"topic": "/dipa/mode", "field": "mode", "interpolation": "linear"}}),
+    ("disturbance too narrow", {"disturbance": {"topic": "/dipa/disturbance", "fields": ["values.0"]}}),
+    ("success a name", {"success": {"topic": "/dipa/mode", "field": "name"}}),
+    ("episode a list", {"episode": {"topic": "/dipa/state", "field": "values"}}),
+    ("unknown key", {"camera": {"topic": "/cam"}}),
+    ("task a string", {"task": "reach"}),
+    ("task name a number", {"task": {"name": 5}}),
+    ("task name nope", {"task": {"name": "nope"}}),
+    ("task config a list", {"task": {"name": "reach", "config": []}}),
+    ("task config unknown option", {"task": {"name": "reach", "config": {"nope": 1}}}),
+    ("task config bad max_steps", {"task": {"name": "reach", "config": {"max_steps": -1}}}),
+    ("task config partial_automation maybe", {"task": {"name": "reach", "config": {"partial_automation": "maybe"}}}),
+    ("task method nope", {"task": {"name": "reach", "method": "nope"}}),
+    ("task method a number", {"task": {"name": "reach", "method": 5}}),
+    ("task unknown key", {"task": {"name": "reach", "robot": "ur5e"}}),
+    ("operator kind robot", {"operator": {"kind": "robot"}}),
+    ("operator id a number", {"operator": {"id": 5}}),
+    ("operator a string", {"operator": "alice"}),
+]:
+    probe(f"import-mcap mapping {name}", *IMPORT_MAPPED, setup=mapping(**changes))
+probe("import-mcap mapping task nope into a new dataset", "import-mcap", "rec.mcap", "--dataset", "new", "--iter", 1,
+      "--map", "map.json", setup=mapping(task={"name": "nope"}))
+probe("import-mcap mapping a pick_place task into a new dataset", "import-mcap", "rec.mcap", "--dataset", "new",
+      "--iter", 1, "--map", "map.json", setup=mapping(task={"name": "pick_place"}))
+
+
+# validate --------------------------------------------------------------------------------
+
+VALIDATE = ("dataset", "validate", "ds")
+
+
+def data_file(change) -> Callable[[Path], None]:
+    return edit_table(DATA, change)
+
+
+def ragged_state(t: pa.Table) -> pa.Array:
+    rows = t.column("observation.state").to_pylist()
+    rows[0] = rows[0][:2]
+    return pa.array(rows, pa.list_(pa.float32()))
+
+
+for name, setup in [
+    ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
+    ("Σ too long", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0] * 4))),
+    ("Σ negative", sidecar(lambda m: m["sigma_history"][0].update(sigma=[-1.0, 0.0, 0.0]))),
+    ("Σ NaN", lambda ws: (ws / "ds/meta/dipa.json").write_text(
+        (ws / "ds/meta/dipa.json").read_text().replace('"sigma": [0.0, 0.0, 0.0]', '"sigma": [NaN, 0.0, 0.0]'))),
+    ("Σ a vector marked full", sidecar(lambda m: m["sigma_history"][0].update(full_covariance=True))),
+    ("Σ a matrix of the wrong size", sidecar(lambda m: m["sigma_history"][0].update(
+        sigma=[[0.0, 0.0], [0.0, 0.0]], full_covariance=True))),
+    ("Σ a ragged matrix", sidecar(lambda m: m["sigma_history"][0].update(
+        sigma=[[0.0], [0.0, 0.0, 0.0], [0.0]], full_covariance=True))),
+    ("Σ a matrix not marked full", sidecar(lambda m: m["sigma_history"][0].update(sigma=[[0.0] * 3] * 3))),
+    ("Σ history starting at 2", sidecar(lambda m: m["sigma_history"][0].update(iteration=2))),
+    ("task config with an unknown option", sidecar(lambda m: m["task"]["config"].update(nope=1))),
+    ("task config with a bad max_steps", sidecar(lambda m: m["task"]["config"].update(max_steps=-1))),
+    ("task config with an absurd max_steps", sidecar(lambda m: m["task"]["config"].update(max_steps=10**15))),
+    ("task config against the mode table", sidecar(lambda m: m["task"]["config"].update(partial_automation=False))),
+    ("method nope", sidecar(lambda m: m.update(method="nope"))),
+    ("state names against the task", both(sidecar(lambda m: m["state_names"].reverse()),
+                                         info(lambda i: i["features"]["observation.state"]["names"].reverse()))),
+    ("mode ids repeated", sidecar(lambda m: m["modes"][1].update(id=0))),
+    ("cycle names a missing mode", sidecar(lambda m: m.update(cycle=[0, 5]))),
+    ("cycle repeats a mode", sidecar(lambda m: m.update(cycle=[0, 1, 0]))),
+    ("no manual mode", sidecar(lambda m: m["modes"][0].update(manual=False))),
+    ("sidecar episode length", sidecar(lambda m: m["episodes"][0].update(length=99))),
+    ("sidecar episode repeated", sidecar(lambda m: m["episodes"].append(m["episodes"][0]))),
+    ("sidecar a list", write("ds/meta/dipa.json", "[]")),
+    ("sidecar not JSON", write("ds/meta/dipa.json", "{")),
+    ("sidecar binary", write("ds/meta/dipa.json", b"\xff\xfe")),
+    ("feature shape wrong", info(lambda i: i["features"]["observation.state"].update(shape=[4]))),
+    ("feature shape a number", info(lambda i: i["features"]["observation.state"].update(shape=5))),
+    ("feature shape a string", info(lambda i: i["features"]["action"].update(shape="abc"))),
+    ("feature dtype float64", info(lambda i: i["features"]["action"].update(dtype="float64"))),
+    ("feature dtype missing", info(lambda i: i["features"]["mode"].pop("dtype"))),
+    ("feature a string", info(lambda i: i["features"].update({"observation.state": "x"}))),
+    ("feature names differ", info(lambda i: i["features"]["action"].update(names=["a", "b", "c"]))),
+    ("timestamp feature missing", info(lambda i: i["features"].pop("timestamp"))),
+    ("features a list", info(lambda i: i.update(features=["mode", "iteration", "disturbance"]))),
+    ("features a number", info(lambda i: i.update(features=5))),
+    ("fps missing", info(lambda i: i.pop("fps"))),
+    ("fps a string", info(lambda i: i.update(fps="abc"))),
+    ("fps 0", info(lambda i: i.update(fps=0))),
+    ("fps -10", info(lambda i: i.update(fps=-10))),
+    ("fps 10.5", info(lambda i: i.update(fps=10.5))),
+    ("fps absurd", info(lambda i: i.update(fps=10**7))),
+    ("fps true", info(lambda i: i.update(fps=True))),
+    ("total_episodes missing", info(lambda i: i.pop("total_episodes"))),
+    ("total_frames a string", info(lambda i: i.update(total_frames="x"))),
+    ("total_episodes wrong", info(lambda i: i.update(total_episodes=7))),
+    ("info.json a list", write("ds/meta/info.json", "[]")),
+    ("stats.json garbage", write("ds/meta/stats.json", "{garbage")),
+    ("stats.json a list", write("ds/meta/stats.json", "[]")),
+    ("stats.json empty object", write("ds/meta/stats.json", "{}")),
+    ("stats.json binary", write("ds/meta/stats.json", b"\xff\x00")),
+    ("stats.json feature missing", edit_json("ds/meta/stats.json", lambda s: s.pop("action"))),
+    ("stats.json mean of the wrong width", edit_json("ds/meta/stats.json", lambda s: s["action"].update(mean=[0.0]))),
+    ("stats.json mean a string", edit_json("ds/meta/stats.json", lambda s: s["action"].update(mean="x"))),
+    ("stats.json count missing", edit_json("ds/meta/stats.json", lambda s: s["action"].pop("count"))),
+    ("tasks.parquet garbage", write("ds/meta/tasks.parquet", b"PAR1garbagePAR1")),
+    ("tasks.parquet empty", edit_table("ds/meta/tasks.parquet", lambda t: t.slice(0, 0))),
+    ("tasks.parquet without task", edit_table("ds/meta/tasks.parquet", lambda t: t.drop(["task"]))),
+    ("tasks.parquet task a number", edit_table("ds/meta/tasks.parquet", replace_column(
+        "task", lambda t: pa.array([5], pa.int64())))),
+    ("tasks.parquet task_index 3", edit_table("ds/meta/tasks.parquet", replace_column(
+        "task_index", lambda t: pa.array([3], pa.int64())))),
+    ("data truncated", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
+    ("data without rows", data_file(lambda t: t.slice(0, 0))),
+    ("data state ragged", data_file(replace_column("observation.state", ragged_state))),
+    ("data mode float", data_file(replace_column("mode", lambda t: pa.array(
+        t.column("mode").to_numpy().astype(np.float64))))),
+    ("data mode 9", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("data episode index negative", data_file(replace_column("episode_index", lambda t: pa.array(
+        t.column("episode_index").to_numpy() - 5)))),
+    ("data without a column", data_file(lambda t: t.drop(["iteration"]))),
+    ("data a second file", lambda ws: shutil.copy(ws / DATA, ws / "ds/data/chunk-000/file-001.parquet")),
+    ("episodes truncated", lambda ws: (ws / EPISODES).write_bytes((ws / EPISODES).read_bytes()[:100])),
+    ("episodes without episode_index", edit_table(EPISODES, lambda t: t.drop(["episode_index"]))),
+    ("episodes without dataset_from_index", edit_table(EPISODES, lambda t: t.drop(["dataset_from_index"]))),
+    ("episodes index a string", edit_table(EPISODES, replace_column(
+        "episode_index", lambda t: pa.array([str(i) for i in range(t.num_rows)])))),
+    ("episodes without rows", edit_table(EPISODES, lambda t: t.slice(0, 0))),
+]:
+    probe(f"validate {name}", *VALIDATE, setup=setup)
+
+
+# merge, export, compact, import-lerobot ----------------------------------------------------
+
+MERGE = ("dataset", "merge", "ds", "other", "--out", "merged")
+probe("merge a dataset with itself", "dataset", "merge", "ds", "ds", "--out", "merged")
+probe("merge a dataset with its own path spelled otherwise", "dataset", "merge", "ds", "./ds/", "--out", "merged")
+probe("merge a missing dataset", "dataset", "merge", "ds", "missing", "--out", "merged")
+probe("merge a folder that is not a dataset", "dataset", "merge", "ds", "sentinel", "--out", "merged")
+probe("merge another configuration", "dataset", "merge", "ds", "odd", "--out", "merged")
+probe("merge into a folder that is not empty", "dataset", "merge", "ds", "other", "--out", "sentinel")
+probe("merge into a file", "dataset", "merge", "ds", "other", "--out", "sentinel/notes.txt")
+probe("merge into a source", "dataset", "merge", "ds", "other", "--out", "ds/merged")
+probe("merge into the other source", "dataset", "merge", "ds", "other", "--out", "other/meta/merged")
+for name, setup in [
+    ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
+    ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
+    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("NaN state", data_file(replace_column("observation.state", lambda t: pa.array(
+        [[float("nan")] * 5] * t.num_rows, pa.list_(pa.float32(), 5))))),
+    ("garbage stats", write("ds/meta/stats.json", "{garbage")),
+    ("garbage tasks", write("ds/meta/tasks.parquet", b"PAR1garbagePAR1")),
+    ("an unknown task option", sidecar(lambda m: m["task"]["config"].update(nope=1))),
+    ("no rows in data", data_file(lambda t: t.slice(0, 0))),
+    ("episodes without rows", edit_table(EPISODES, lambda t: t.slice(0, 0))),
+    ("fps a string", info(lambda i: i.update(fps="abc"))),
+]:
+    probe(f"merge a source with {name}", *MERGE, setup=setup)
+
+EXPORT = ("export-mcap", "ds", "out.mcap")
+for name, spec in [("abc", "abc"), ("reversed range", "5-2"), ("out of range", "99"), ("negative", "-1"),
+                   ("absurd range", "0-99999999999999"), ("empty", ""), ("double comma", "1,,2"), ("dash", "-"),
+                   ("huge index", str(2**70))]:
+    probe(f"export-mcap episodes {name}", *EXPORT, "--episodes", spec)
+probe("export-mcap a missing dataset", "export-mcap", "missing", "out.mcap")
+probe("export-mcap a folder that is not a dataset", "export-mcap", "sentinel", "out.mcap")
+probe("export-mcap onto a folder", "export-mcap", "ds", "sentinel")
+probe("export-mcap below a file", "export-mcap", "ds", "sentinel/notes.txt/out.mcap")
+probe("export-mcap into the dataset", "export-mcap", "ds", "ds/meta/out.mcap")
+probe("export-mcap into a new folder from a missing dataset", "export-mcap", "missing", "new/dir/out.mcap")
+for name, setup in [
+    ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
+    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
+    ("a ragged state", data_file(replace_column("observation.state", ragged_state))),
+    ("no rows in data", data_file(lambda t: t.slice(0, 0))),
+    ("garbage tasks", write("ds/meta/tasks.parquet", b"PAR1garbagePAR1")),
+]:
+    probe(f"export-mcap a dataset with {name}", "export-mcap", "ds", "new/out.mcap", setup=setup)
+
+for name, setup in [
+    ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
+    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("a second data file without episodes", lambda ws: shutil.copy(ws / DATA, ws / "ds/data/chunk-000/file-001.parquet")),
+    ("garbage stats", write("ds/meta/stats.json", "{garbage")),
+]:
+    probe(f"compact a dataset with {name}", "dataset", "compact", "ds", setup=setup)
+
+LEROBOT = ("dataset", "import-lerobot", "plain", "--out", "new")
+PLAIN_INFO = "plain/meta/info.json"
+PLAIN_DATA = "plain/data/chunk-000/file-000.parquet"
+for name, setup in [
+    ("info.json garbage", write(PLAIN_INFO, "{garbage")),
+    ("info.json binary", write(PLAIN_INFO, b"\xff\xfe")),
+    ("info.json a list", write(PLAIN_INFO, "[]")),
+    ("fps a string", edit_json(PLAIN_INFO, lambda i: i.update(fps="abc"))),
+    ("fps 0", edit_json(PLAIN_INFO, lambda i: i.update(fps=0))),
+    ("fps -5", edit_json(PLAIN_INFO, lambda i: i.update(fps=-5))),
+    ("fps absurd", edit_json(PLAIN_INFO, lambda i: i.update(fps=10**7))),
+    ("fps 10.5", edit_json(PLAIN_INFO, lambda i: i.update(fps=10.5))),
+    ("fps missing", edit_json(PLAIN_INFO, lambda i: i.pop("fps"))),
+    ("features a list", edit_json(PLAIN_INFO, lambda i: i.update(features=[]))),
+    ("state missing", edit_json(PLAIN_INFO, lambda i: i["features"].pop("observation.state"))),
+    ("state a string", edit_json(PLAIN_INFO, lambda i: i["features"].update({"observation.state": "x"}))),
+    ("state shape [0]", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(shape=[0]))),
+    ("state shape absurd", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(
+        shape=[10**9], names=None))),
+    ("state shape a string", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(shape="ab"))),
+    ("state shape [5, 2]", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(shape=[5, 2]))),
+    ("state names too few", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(names=["x"]))),
+    ("state names numbers", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(
+        names=[1, 2, 3, 4, 5]))),
+    ("state shape against the data", edit_json(PLAIN_INFO, lambda i: i["features"]["observation.state"].update(
+        shape=[4], names=None))),
+    ("no data files", lambda ws: shutil.rmtree(ws / "plain/data")),
+    ("truncated data", lambda ws: (ws / PLAIN_DATA).write_bytes((ws / PLAIN_DATA).read_bytes()[:300])),
+    ("data without action", edit_table(PLAIN_DATA, lambda t: t.drop(["action"]))),
+    ("data with a NaN action", edit_table(PLAIN_DATA, replace_column("action", lambda t: pa.array(
+        [[float("nan")] * 3] * t.num_rows, pa.list_(pa.float32(), 3))))),
+    ("data with a ragged state", edit_table(PLAIN_DATA, replace_column("observation.state", ragged_state))),
+]:
+    probe(f"import-lerobot {name}", *LEROBOT, setup=setup)
+probe("import-lerobot a missing source", "dataset", "import-lerobot", "missing", "--out", "new")
+probe("import-lerobot a folder that is not a dataset", "dataset", "import-lerobot", "sentinel", "--out", "new")
+probe("import-lerobot into a folder that is not empty", "dataset", "import-lerobot", "plain", "--out", "sentinel")
+probe("import-lerobot into a dataset", "dataset", "import-lerobot", "plain", "--out", "ds")
+probe("import-lerobot into its source", "dataset", "import-lerobot", "plain", "--out", "plain/copy")
+probe("import-lerobot into a file", "dataset", "import-lerobot", "plain", "--out", "sentinel/notes.txt")
+probe("import-lerobot an empty mode name", *LEROBOT, "--mode-name", "")
+probe("import-lerobot an empty task name", *LEROBOT, "--task-name", "")
+
+
+# The check ---------------------------------------------------------------------------------
+
+DEADLINE_S = 20
+
+
+class DeadlineExceeded(Exception):
+    """A refusal takes milliseconds: a probe still running is doing unbounded work."""
+
+
+def invoke_with_deadline(args: list[str]):
+    def expire(signum, frame):
+        raise DeadlineExceeded(f"still running after {DEADLINE_S} s")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(DEADLINE_S)
+    try:
+        return CliRunner().invoke(cli, args)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.mark.parametrize("case", [pytest.param(p, id=p.name, marks=[pytest.mark.xfail(reason=p.xfail, strict=True)]
+                                               if p.xfail else []) for p in PROBES])
+def test_hostile_input_is_one_line_exit_2_and_changes_nothing(case: Probe, template, tmp_path, monkeypatch):
+    ws = tmp_path / "ws"
+    shutil.copytree(template, ws)
+    if case.setup:
+        case.setup(ws)
+    monkeypatch.chdir(ws)  # default output folders (datasets/...) land in the workspace too
+    before = snapshot(ws)
+    result = invoke_with_deadline(list(case.args))
+    trace = "".join(traceback.format_exception(*result.exc_info)) if result.exc_info else ""
+    assert isinstance(result.exception, SystemExit), trace
+    assert result.exit_code == 2, (result.stdout, result.stderr)
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr
+    if case.says:
+        assert case.says in lines[0]
+    assert snapshot(ws) == before
+
+
+def test_the_probes_cover_every_class():
+    commands = {p.args[0] if p.args[0] != "dataset" else " ".join(p.args[:2]) for p in PROBES}
+    assert {"collect", "run", "train", "evaluate", "update-disturbance", "import-mcap", "export-mcap",
+            "dataset validate", "dataset merge", "dataset import-lerobot"} <= commands
+    assert len(PROBES) >= 300
