@@ -13,6 +13,8 @@ MAX_FPS = 1000
 """Frames per second of a dataset or a task."""
 MAX_EPISODE_FRAMES = 1_000_000
 """Frames of one episode (a task's step limit, one resampled recording episode)."""
+MAX_IMPORT_FRAMES = 10 * MAX_EPISODE_FRAMES
+"""Frames one import appends."""
 MAX_EPISODES = 100_000
 """Episodes one command collects, evaluates, imports or exports."""
 MAX_ITERATIONS = 1000

@@ -459,9 +459,9 @@ for name, topic, change, when in [
 
 
 def late(seconds: float):
-    """The last state message of the recording ``seconds`` after the others."""
+    """The last frame of the recording ``seconds`` after the others, on every topic."""
     def message(topic, time, body):
-        if topic == "/dipa/state" and body["episode_index"] == 2 and body["frame_index"] == 9:
+        if body["episode_index"] == 2 and body["frame_index"] == 9:
             return time + int(seconds * 1e9), body
         return time, body
     return message
@@ -472,7 +472,8 @@ probe("import-mcap an episode spanning a year", *IMPORT_NEW,
 probe("import-mcap an episode spanning centuries", *IMPORT_NEW,
       setup=recording("bad.mcap", message=late(9e9)), says="frames")
 probe("import-mcap fps 1000 over a day", *IMPORT_NEW,
-      setup=recording("bad.mcap", task=lambda t: t.update(fps="1000"), message=late(86400)), says="frames")
+      setup=recording("bad.mcap", task=lambda t: t.update(fps="1000", name="teleop"), message=late(86400)),
+      says="frames")
 probe("import-mcap no state messages", *IMPORT_NEW,
       setup=recording("bad.mcap", message=lambda t, time, b: None if t == "/dipa/state" else (time, b)))
 probe("import-mcap no messages at all", *IMPORT_NEW, setup=recording("bad.mcap", message=lambda t, time, b: None))

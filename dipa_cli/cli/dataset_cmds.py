@@ -73,7 +73,9 @@ def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str |
 def compact_cmd(root: Path):
     """Merge a dataset's data and episode files into one of each (atomic)."""
     from dipa_cli.dataset import DipaDataset
+    from dipa_cli.dataset.validate import check_valid
 
+    check_valid(root)  # compacting rewrites every file: not from files validate rejects
     with DipaDataset.open(root, write=True) as ds:
         before = ds.compact_all()
     click.echo(f"{root}: merged {before} data files into 1")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from dipa_cli import limits
 from dipa_cli.errors import DipaError
 
 PATH = click.Path(path_type=Path)
@@ -19,10 +20,16 @@ def parse_episodes(spec: str | None) -> list[int] | None:
     for item in spec.split(","):
         lo, sep, hi = item.strip().partition("-")
         try:
-            episodes += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+            first, last = int(lo), int(hi) if sep else int(lo)
         except ValueError:
             raise click.BadParameter(f"{item!r} is not an episode index or range (e.g. 0,3,5-9)",
                                      param_hint="--episodes") from None
+        if last < first:
+            raise click.BadParameter(f"{item!r} is an empty range", param_hint="--episodes")
+        if last >= limits.MAX_EPISODES:
+            raise click.BadParameter(f"{item!r} goes beyond episode {limits.MAX_EPISODES - 1}, the most dipa exports",
+                                     param_hint="--episodes")
+        episodes += range(first, last + 1)
     return episodes
 
 

@@ -11,39 +11,77 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset, column_to_numpy, read_parquet
 from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.storage import new_folder
+from dipa_cli.dataset.validate import spec_problems
 from dipa_cli.errors import DatasetError
+
+
+def _vector_feature(source: Path, features: dict, key: str) -> tuple[int, list[str] | None]:
+    """The width and the names of the vector feature ``key`` of a LeRobot info.json."""
+    feature = features.get(key)
+    shape = feature.get("shape") if isinstance(feature, dict) else None
+    if not (isinstance(shape, list) and len(shape) == 1 and type(shape[0]) is int):
+        raise DatasetError(f"{source} has no vector feature {key}; dipa needs a state and an action vector")
+    width, names = shape[0], feature.get("names")
+    if not 1 <= width <= limits.MAX_VECTOR_WIDTH:
+        raise DatasetError(f"{source}: feature {key} has {width} dimensions; dipa takes 1 to {limits.MAX_VECTOR_WIDTH}")
+    if names is not None and not (isinstance(names, list) and len(names) == width):
+        raise DatasetError(f"{source}: feature {key} has {width} dimensions but names {names!r}")
+    return width, names
+
+
+def _read_info(source: Path) -> dict:
+    info_path = source / layout.INFO
+    try:
+        info = json.loads(info_path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{source} is not a LeRobot dataset (no meta/info.json)") from None
+    except (ValueError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{info_path} is not valid JSON: {err}") from None
+    if not isinstance(info, dict):
+        raise DatasetError(f"{info_path} is not a JSON object")
+    if info.get("codebase_version") != layout.CODEBASE_VERSION:
+        raise DatasetError(f"{source} is a LeRobot {info.get('codebase_version')} dataset; import reads v3.0")
+    if not isinstance(info.get("features"), dict):
+        raise DatasetError(f"{info_path}: features must be an object")
+    return info
 
 
 def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
                    task_name: str | None = None) -> DipaDataset:
     source, out = Path(source), Path(out)
-    info_path = source / layout.INFO
-    if not info_path.exists():
-        raise DatasetError(f"{source} is not a LeRobot dataset (no meta/info.json)")
-    info = json.loads(info_path.read_text())
-    if info.get("codebase_version") != layout.CODEBASE_VERSION:
-        raise DatasetError(f"{source} is a LeRobot {info.get('codebase_version')} dataset; import reads v3.0")
-    features = info.get("features", {})
-    for key in (layout.STATE, layout.ACTION):
-        if key not in features or len(features[key].get("shape", [])) != 1:
-            raise DatasetError(f"{source} has no vector feature {key}; dipa needs a state and an action vector")
-    state_dim, action_dim = features[layout.STATE]["shape"][0], features[layout.ACTION]["shape"][0]
-    names = lambda key, n, prefix: list(features[key].get("names") or [f"{prefix}{i}" for i in range(n)])  # noqa: E731
-    spec = DatasetSpec(task_name=task_name or "imported",
+    info = _read_info(source)
+    if out.resolve().is_relative_to(source.resolve()):
+        raise DatasetError(f"{out} is inside {source}; import writes a new dataset beside its source")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"{out} already exists; import writes a new dataset")
+    features = info["features"]
+    state_dim, state_names = _vector_feature(source, features, layout.STATE)
+    action_dim, action_names = _vector_feature(source, features, layout.ACTION)
+    spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
                        task_config={"source": str(source.resolve()), "labelling": "single manual mode"},
                        modes=[{"id": 0, "name": mode_name, "manual": True}], cycle=[0],
-                       state_names=names(layout.STATE, state_dim, "state_"),
-                       action_names=names(layout.ACTION, action_dim, "action_"), fps=int(info["fps"]))
+                       state_names=state_names or [f"state_{i}" for i in range(state_dim)],
+                       action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"))
+    problems = spec_problems(spec)
+    if problems:
+        raise DatasetError(f"{source} cannot be imported: {problems[0]}")
     episodes = []
     for path in layout.parquet_files(source, layout.DATA_DIR):
         table = read_parquet(path, columns=[layout.STATE, layout.ACTION, "episode_index"])
-        ep_index = column_to_numpy(table.column("episode_index"), None)
-        state = column_to_numpy(table.column(layout.STATE), state_dim)
-        action = column_to_numpy(table.column(layout.ACTION), action_dim)
+        try:
+            ep_index = column_to_numpy(table.column("episode_index"), None)
+            state = column_to_numpy(table.column(layout.STATE), state_dim)
+            action = column_to_numpy(table.column(layout.ACTION), action_dim)
+        except (ValueError, TypeError, pa.ArrowException):
+            raise DatasetError(f"{path}: the columns do not hold {state_dim}-wide states and {action_dim}-wide "
+                               f"actions, as meta/info.json says") from None
         bounds = np.flatnonzero(np.diff(ep_index)) + 1
         for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
             episodes.append(Episode(state=state[lo:hi], action=action[lo:hi], disturbance=np.zeros((hi - lo, action_dim)),
@@ -51,9 +89,7 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
                                     operator_id=f"lerobot:{source.name}", success=False))
     if not episodes:
         raise DatasetError(f"{source} holds no frames")
-    ds = DipaDataset.create(out, spec)
-    try:
-        ds.append_episodes(episodes)
-    finally:
-        ds.close()
+    with new_folder(out) as staging:
+        with DipaDataset.create(staging, spec) as ds:
+            ds.append_episodes(episodes)
     return DipaDataset.open(out)

@@ -39,10 +39,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from dipa_cli import limits
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import new_folder, tmp_name
+from dipa_cli.dataset.validate import check_valid, spec_problems
 from dipa_cli.errors import DatasetError, DipaError
+from dipa_cli.limits import check_range
 
 STATE_TOPIC, ACTION_TOPIC, DISTURBANCE_TOPIC = "/dipa/state", "/dipa/action", "/dipa/disturbance"
 MODE_TOPIC, ITERATION_TOPIC, SUCCESS_TOPIC = "/dipa/mode", "/dipa/iteration", "/dipa/success"
@@ -106,14 +109,17 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
 
     from mcap.writer import CompressionType, Writer
 
+    check_valid(root)  # an export must not carry over what validate rejects
     ds = DipaDataset.open(root)
+    out = Path(out)
+    if out.resolve().is_relative_to(ds.root.resolve()):
+        raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
     wanted = set(range(ds.num_episodes)) if episodes is None else {int(e) for e in episodes}
     missing = sorted(e for e in wanted if not 0 <= e < ds.num_episodes)
     if missing:
         raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {missing[0]}")
     modes = {m["id"]: m for m in ds.modes}
     entries = {e["episode_index"]: e for e in ds.episodes_meta}
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(out)
     exported = []
@@ -239,6 +245,8 @@ def load_mapping(path: str | Path) -> Mapping:
         raise RecordingError(f"mapping {path}: {err.strerror}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RecordingError(f"mapping {path} is not valid JSON: {err}") from None
+    except RecursionError:
+        raise RecordingError(f"mapping {path} is nested too deeply to be a mapping") from None
     where = f"mapping {path}"
     if not isinstance(raw, dict):
         raise RecordingError(f"{where}: expected a JSON object")
@@ -249,7 +257,7 @@ def load_mapping(path: str | Path) -> Mapping:
     missing = [k for k in ("encoding", "state", "action", "mode") if k not in raw]
     if missing:
         raise RecordingError(f"{where}: {', '.join(missing)} missing")
-    if raw["encoding"] not in ENCODINGS:
+    if not isinstance(raw["encoding"], str) or raw["encoding"] not in ENCODINGS:
         raise RecordingError(f"{where}: unknown encoding {raw['encoding']!r}; dipa reads {', '.join(ENCODINGS)}")
     task = raw.get("task")
     if task is not None and (not isinstance(task, dict) or not isinstance(task.get("name"), str)
@@ -327,6 +335,10 @@ def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]
             summary = reader.get_summary()
             if summary is None:
                 raise RecordingError(f"{damaged}: it has no summary section)")
+            unpacked = sum(c.uncompressed_size for c in summary.chunk_indexes)
+            if unpacked > limits.MAX_RECORDING_BYTES:
+                raise RecordingError(f"{path} unpacks to {unpacked} bytes; dipa reads recordings of at most "
+                                     f"{limits.MAX_RECORDING_BYTES}")
             channels = {c.topic: c for c in summary.channels.values()}
             absent = [t for t in topics if t not in channels]
             if absent:
@@ -362,13 +374,17 @@ def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
         raise RecordingError(f"{path} was not written by `dipa export-mcap` (no dipa.task metadata); "
                              f"give a mapping with --map")
     try:
-        return DatasetSpec(task_name=task["name"], task_config=json.loads(task["config"]),
+        spec = DatasetSpec(task_name=task["name"], task_config=json.loads(task["config"]),
                            modes=json.loads(task["modes"]), cycle=json.loads(task["cycle"]),
                            state_names=json.loads(task["state_names"]),
                            action_names=json.loads(task["action_names"]), fps=int(task["fps"]),
                            method=json.loads(task["method"]))
     except (KeyError, ValueError) as err:
         raise RecordingError(f"{path}: its dipa.task metadata is incomplete ({err})") from None
+    problems = spec_problems(spec)
+    if problems:
+        raise RecordingError(f"{path}: its dipa.task metadata describes no valid dataset: {problems[0]}")
+    return spec
 
 
 def _extract(name: str, stream: Stream, messages: list[tuple[int, Any]]) -> _Samples:
@@ -393,8 +409,8 @@ def _extract(name: str, stream: Stream, messages: list[tuple[int, Any]]) -> _Sam
         raise RecordingError(f"mapping: {name}: the values on {stream.topic} are not numbers of one width") from None
     if name in ("state", "action", "disturbance"):
         values = values.reshape(len(rows), -1 if rows else 0)
-    elif values.ndim != 1:
-        raise RecordingError(f"mapping: {name}: the field on {stream.topic} holds a list, not one value")
+    elif values.ndim != 1 or (name == "episode" and not all(type(v) in (int, float, str, bool) for v in rows)):
+        raise RecordingError(f"mapping: {name}: the field on {stream.topic} holds a list or an object, not one value")
     return _Samples(times, values)
 
 
@@ -450,7 +466,10 @@ def episodes_from(path: Path, messages: dict[str, list[tuple[int, Any]]], mappin
         windows = [(never.min, never.max)]
     required = ["state", "action"] + ([] if mapping.mode.presses else ["mode"])
     operator_id = mapping.operator_id or f"mcap:{path.stem}"
+    if len(windows) > limits.MAX_EPISODES:
+        raise RecordingError(f"{path} holds {len(windows)} episodes; dipa imports at most {limits.MAX_EPISODES}")
     episodes = []
+    total = 0
     for number, (lo, hi) in enumerate(windows):
         part = {name: _window(s, lo, hi) for name, s in samples.items()}
         for name in required:
@@ -462,7 +481,13 @@ def episodes_from(path: Path, messages: dict[str, list[tuple[int, Any]]], mappin
         if end < start:
             raise RecordingError(f"{path}: in episode {number}, {' and '.join(required)} are never all "
                                  f"received at once")
-        grid = start + frame_time_ns(np.arange(_steps(end - start, target.fps)), target.fps)
+        steps = _steps(end - start, target.fps)
+        total += steps
+        if steps > limits.MAX_EPISODE_FRAMES or total > limits.MAX_IMPORT_FRAMES:
+            raise RecordingError(f"{path}: episode {number} lasts {(end - start) / 1e9:.6g} s, {steps} frames at "
+                                 f"{target.fps} fps; dipa imports at most {limits.MAX_EPISODE_FRAMES} frames an "
+                                 f"episode and {limits.MAX_IMPORT_FRAMES} a recording")
+        grid = start + frame_time_ns(np.arange(steps), target.fps)
         if mapping.mode.presses:
             pressed = part["mode"].values.astype(bool)
             rises = part["mode"].times[pressed & ~np.r_[False, pressed[:-1]]]
@@ -491,17 +516,22 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
     dataset is created from ``spec`` (the mapping's task), or from a dipa export's metadata.
     """
     recording, root = Path(recording), Path(root)
-    if iteration < 1:
-        raise RecordingError(f"--iter must be ≥ 1, got {iteration}")
+    check_range("--iter", iteration, 1, limits.MAX_ITERATIONS)
+    if root.exists() and not root.is_dir():
+        raise RecordingError(f"{root} is not a folder")
     messages, metadata = _read(recording, mapping or dipa_export_mapping())
     exists = root.is_dir() and any(root.iterdir())
     if exists:
-        ds = DipaDataset.open(root)  # refuses a folder that is not a dataset
-        if spec is not None and (ds.task_name, ds.task_config, ds.method) != (
-                spec.task_name, json.loads(json.dumps(spec.task_config)), spec.method):
+        check_valid(root, frames=False)  # refuses a folder that is not a dataset, and damaged metadata
+        ds = DipaDataset.open(root)
+        source, named = (spec, "the mapping names") if mapping is not None else (
+            (recording_spec(metadata, recording), "the recording was exported from")
+            if "dipa.task" in metadata else (None, None))
+        if source is not None and (ds.task_name, ds.task_config, ds.method) != (
+                source.task_name, json.loads(json.dumps(source.task_config)), source.method):
             raise RecordingError(f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)} "
-                                 f"({ds.method}), the mapping names {spec.task_name} "
-                                 f"{json.dumps(spec.task_config, sort_keys=True)} ({spec.method})")
+                                 f"({ds.method}), {named} {source.task_name} "
+                                 f"{json.dumps(source.task_config, sort_keys=True)} ({source.method})")
         last = max(ds.iterations, default=0)
         if iteration > last + 1:
             raise RecordingError(f"{root}'s last iteration is {last}; import as iteration {last + 1} at most")
@@ -517,6 +547,9 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
         if iteration != 1:
             raise RecordingError(f"{root} does not exist yet; a new dataset starts at iteration 1, not {iteration}")
         target = spec or recording_spec(metadata, recording)
+        problems = spec_problems(target)
+        if problems:
+            raise RecordingError(f"the dataset to create is not valid: {problems[0]}")
     episodes = episodes_from(recording, messages, mapping or dipa_export_mapping(), target, iteration)
     if exists:
         with DipaDataset.open(root, write=True) as ds:

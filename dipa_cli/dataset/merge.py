@@ -18,6 +18,7 @@ from pathlib import Path
 
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.storage import new_folder
+from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError
 
 # Where and when an entry was recorded says nothing about the Σ that was used.
@@ -70,6 +71,10 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
     a, b = DipaDataset.open(a_root), DipaDataset.open(b_root)
     if a.root.resolve() == b.root.resolve():
         raise DatasetError(f"{a.root} and {b.root} are the same dataset")
+    for source in (a, b):
+        if out.resolve().is_relative_to(source.root.resolve()):
+            raise DatasetError(f"{out} is inside {source.root}; merge writes a new dataset beside its sources")
+        check_valid(source.root)  # a merge must not carry over what validate rejects
     conflicts = configuration_conflicts(a, b)
     if conflicts:
         more = f" (and {len(conflicts) - 1} more differences)" if len(conflicts) > 1 else ""

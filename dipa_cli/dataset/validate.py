@@ -1,19 +1,227 @@
-"""``validate(root)``: every way a dipa dataset can be broken, as a list of problems."""
+"""``validate(root)``: every way a dipa dataset can be broken, as a list of problems.
+
+Everything here reads files from elsewhere, so no check trusts a type: a number where a list
+belongs, or a missing key, is one more problem, never an exception.
+"""
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout, sidecar
-from dipa_cli.dataset.dataset import column_to_numpy, dipa_features
+from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features
 from dipa_cli.errors import DatasetError
 
 _ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64()}
+_STATISTICS = ("min", "max", "mean", "std", "count")
+_EPISODE_COLUMNS = ("episode_index", "dataset_from_index", "dataset_to_index")
 
+
+def _is_int(value) -> bool:
+    return type(value) is int
+
+
+def _finite_numbers(values, count: int) -> bool:
+    return (isinstance(values, list) and len(values) == count
+            and all(type(v) in (int, float) and math.isfinite(v) for v in values))
+
+
+# The layout: task, modes, names, fps, method ------------------------------------------------
+
+def mode_table_problems(modes, cycle) -> list[str]:
+    """What is wrong with a mode table and its cycle (ids 0..M-1 in order, at least one manual
+    mode, a cycle of distinct modes of the table)."""
+    if not (isinstance(modes, list) and modes and all(
+            isinstance(m, dict) and _is_int(m.get("id")) and isinstance(m.get("name"), str) and m["name"]
+            and type(m.get("manual")) is bool for m in modes)):
+        return ["the mode table must be a non-empty list of {id: integer, name: non-empty string, manual: boolean}"]
+    problems = []
+    if len(modes) > limits.MAX_MODES:
+        problems.append(f"the mode table has {len(modes)} modes, more than {limits.MAX_MODES}")
+    if [m["id"] for m in modes] != list(range(len(modes))):
+        problems.append("mode ids must be 0..M-1, in order")
+    if len({m["name"] for m in modes}) != len(modes):
+        problems.append("two modes have the same name")
+    if not any(m["manual"] for m in modes):
+        problems.append("no mode is manual: an operator's demonstrations need at least one")
+    if not (isinstance(cycle, list) and cycle and all(_is_int(c) for c in cycle)):
+        problems.append("the cycle must be a non-empty list of mode ids")
+    elif any(c not in {m["id"] for m in modes} for c in cycle):
+        problems.append("the cycle names a mode that is not in the mode table")
+    elif len(set(cycle)) != len(cycle):
+        problems.append("the cycle names a mode twice")
+    return problems
+
+
+def _names_problems(what: str, names) -> list[str]:
+    if not (isinstance(names, list) and 1 <= len(names) <= limits.MAX_VECTOR_WIDTH
+            and all(isinstance(n, str) for n in names)):
+        return [f"the {what} names must be a list of 1 to {limits.MAX_VECTOR_WIDTH} strings"]
+    if len(set(names)) != len(names):
+        return [f"two {what} dimensions have the same name"]
+    return []
+
+
+def spec_problems(spec: DatasetSpec) -> list[str]:
+    """What is wrong with a dataset layout, whether read from a dataset, a recording's metadata
+    or another dataset: types, the mode table, bounds, the method, and, for an installed task,
+    whether the task with this configuration has exactly this layout."""
+    from dipa_cli.methods import METHODS
+
+    problems = []
+    if not (isinstance(spec.task_name, str) and spec.task_name):
+        problems.append("the task name must be a non-empty string")
+    if not isinstance(spec.task_config, dict):
+        problems.append("the task configuration must be an object")
+    if not (_is_int(spec.fps) and 1 <= spec.fps <= limits.MAX_FPS):
+        problems.append(f"fps must be an integer from 1 to {limits.MAX_FPS}, got {spec.fps!r}")
+    if spec.method is not None and (not isinstance(spec.method, str) or spec.method not in METHODS):
+        problems.append(f"unknown method {spec.method!r}; dipa knows {', '.join(METHODS)}")
+    problems += _names_problems("state", spec.state_names) + _names_problems("action", spec.action_names)
+    problems += mode_table_problems(spec.modes, spec.cycle)
+    return problems or _task_problems(spec)
+
+
+def _task_problems(spec: DatasetSpec) -> list[str]:
+    """An installed task must accept the configuration and declare the same layout."""
+    from dipa_cli.methods import METHODS
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import available_tasks, task_from_config
+
+    if spec.task_name not in available_tasks():
+        return []  # recorded elsewhere (an import, a task not installed here): nothing to compare
+    try:
+        task = task_from_config(spec.task_name, spec.task_config)
+    except TaskConfigError as err:
+        return [f"the task configuration is not one the task accepts: {err}"]
+    declared = DatasetSpec.from_task(task, method=spec.method)
+    problems = [f"the {what} differs from what task {spec.task_name} declares with this configuration"
+                for what, field in (("mode table", "modes"), ("mode cycle", "cycle"), ("state names", "state_names"),
+                                    ("action names", "action_names"), ("fps", "fps"))
+                if getattr(declared, field) != getattr(spec, field)]
+    method = METHODS.get(spec.method)
+    if method is not None and method.partial_automation != task.partial_automation:
+        problems.append(f"method {method.name} {'needs' if method.partial_automation else 'excludes'} partial "
+                        f"automation, the task configuration {'has' if task.partial_automation else 'has none'}")
+    return problems
+
+
+def sigma_problems(history: list[dict], action_dim: int) -> list[str]:
+    """Each Σ_k must be A non-negative variances, or an A × A symmetric covariance."""
+    problems = []
+    for entry in history:
+        k, full = entry["iteration"], entry["full_covariance"]
+        want = (action_dim, action_dim) if full else (action_dim,)
+        try:
+            sigma = np.asarray(entry["sigma"], np.float64)
+        except (ValueError, TypeError):
+            problems.append(f"meta/dipa.json: Σ_{k} is not a vector or a matrix of numbers")
+            continue
+        if sigma.shape != want:
+            problems.append(f"meta/dipa.json: Σ_{k} has shape {sigma.shape}, expected {want} "
+                            f"({'a full covariance' if full else 'one variance per action dimension'})")
+        elif not np.all(np.isfinite(sigma)):
+            problems.append(f"meta/dipa.json: Σ_{k} has NaN or infinite entries")
+        elif np.any((np.diag(sigma) if full else sigma) < 0):
+            problems.append(f"meta/dipa.json: Σ_{k} has a negative variance")
+        elif full and not np.allclose(sigma, sigma.T):
+            problems.append(f"meta/dipa.json: Σ_{k} is not symmetric")
+    return problems
+
+
+# info.json, stats.json, tasks.parquet ---------------------------------------------------------
+
+def _info_problems(root: Path) -> list[str]:
+    """Wrong types in info.json, found before anything else reads it. A file that is not a v3.0
+    info.json at all is left to ``DipaDataset.open``, which says what the folder is."""
+    try:
+        info = json.loads((root / layout.INFO).read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(info, dict) or info.get("codebase_version") != layout.CODEBASE_VERSION:
+        return []
+    problems = []
+    features = info.get("features")
+    if not (isinstance(features, dict) and all(isinstance(f, dict) for f in features.values())):
+        problems.append("meta/info.json: features must be an object of feature objects")
+    fps = info.get("fps")
+    if not (_is_int(fps) and 1 <= fps <= limits.MAX_FPS):
+        problems.append(f"meta/info.json: fps must be an integer from 1 to {limits.MAX_FPS}, got {fps!r}")
+    for key in ("total_episodes", "total_frames"):
+        if not (_is_int(info.get(key)) and info[key] >= 0):
+            problems.append(f"meta/info.json: {key} must be a non-negative integer, got {info.get(key)!r}")
+    return problems
+
+
+def _feature_problems(features: dict, expected: dict) -> list[str]:
+    problems = []
+    for key, want in expected.items():
+        have = features.get(key)
+        if have is None:
+            problems.append(f"meta/info.json: feature {key} is missing")
+        elif have.get("dtype") != want["dtype"] or have.get("shape") != want["shape"]:
+            problems.append(f"meta/info.json: feature {key} is {have.get('dtype')} {have.get('shape')}, "
+                            f"expected {want['dtype']} {want['shape']}")
+        elif want["names"] is not None and have.get("names") != want["names"]:
+            problems.append(f"meta/info.json: feature {key} names differ from meta/dipa.json")
+    return problems
+
+
+def _stats_problems(root: Path, expected: dict) -> list[str]:
+    path = root / layout.STATS
+    try:
+        raw = json.loads(path.read_text())
+    except OSError:
+        return [f"{layout.STATS} is missing"]
+    except (ValueError, UnicodeDecodeError) as err:
+        return [f"{layout.STATS} is not valid JSON: {err}"]
+    if not isinstance(raw, dict):
+        return [f"{layout.STATS} is not a JSON object"]
+    problems = []
+    for key, feature in expected.items():
+        entry = raw.get(key)
+        if not isinstance(entry, dict):
+            problems.append(f"{layout.STATS} has no statistics of {key}")
+            continue
+        for name in _STATISTICS:
+            width = 1 if name == "count" else feature["shape"][0]
+            if not _finite_numbers(entry.get(name), width):
+                problems.append(f"{layout.STATS}: {key}/{name} is not a list of {width} finite numbers")
+    return problems
+
+
+def _task_indices(root: Path, problems: list[str]) -> set[int]:
+    """The task indices of ``meta/tasks.parquet`` (empty, with a problem, when it is unusable)."""
+    try:
+        table = pq.read_table(root / layout.TASKS)
+    except (pa.ArrowException, OSError) as err:
+        problems.append(f"{layout.TASKS} cannot be read: {str(err).splitlines()[0] if str(err) else err}")
+        return set()
+    schema = table.schema
+    if "task" not in schema.names or "task_index" not in schema.names:
+        problems.append(f"{layout.TASKS} must have the columns task and task_index")
+    elif not (pa.types.is_string(schema.field("task").type) or pa.types.is_large_string(schema.field("task").type)):
+        problems.append(f"{layout.TASKS}: column task is {schema.field('task').type}, expected strings")
+    elif not pa.types.is_integer(schema.field("task_index").type):
+        problems.append(f"{layout.TASKS}: column task_index is {schema.field('task_index').type}, expected integers")
+    elif table.num_rows == 0:
+        problems.append(f"{layout.TASKS} holds no task")
+    elif sorted(table.column("task_index").to_pylist()) != list(range(table.num_rows)):
+        problems.append(f"{layout.TASKS}: task indices are not 0..{table.num_rows - 1}")
+    else:
+        return set(range(table.num_rows))
+    return set()
+
+
+# Frames ---------------------------------------------------------------------------------------
 
 def _read_parquet(path: Path, problems: list[str]) -> pa.Table | None:
     try:
@@ -27,15 +235,23 @@ def _read_parquet(path: Path, problems: list[str]) -> pa.Table | None:
 def _check_column_type(name: str, column: pa.ChunkedArray, feature: dict, problems: list[str], where: str) -> bool:
     want = _ARROW_TYPES.get(feature["dtype"])
     typ = column.type
+    if column.null_count:
+        problems.append(f"{where}: column {name} has {column.null_count} missing values")
+        return False
     if feature["names"] is not None or feature["shape"] != [1]:
+        width = feature["shape"][0]
         if not (pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ)):
             problems.append(f"{where}: column {name} is {typ}, expected a list of {feature['dtype']}")
             return False
         if typ.value_type != want:
             problems.append(f"{where}: column {name} holds {typ.value_type}, expected {feature['dtype']}")
             return False
-        if pa.types.is_fixed_size_list(typ) and typ.list_size != feature["shape"][0]:
-            problems.append(f"{where}: column {name} has width {typ.list_size}, expected {feature['shape'][0]}")
+        if pa.types.is_fixed_size_list(typ) and typ.list_size != width:
+            problems.append(f"{where}: column {name} has width {typ.list_size}, expected {width}")
+            return False
+        if pa.types.is_list(typ) and len(column) and pc.min_max(pc.list_value_length(column)).as_py() != {
+                "min": width, "max": width}:
+            problems.append(f"{where}: column {name} has rows that are not {width} wide")
             return False
     elif typ != want:
         problems.append(f"{where}: column {name} is {typ}, expected {feature['dtype']}")
@@ -43,48 +259,73 @@ def _check_column_type(name: str, column: pa.ChunkedArray, feature: dict, proble
     return True
 
 
-def validate(root: str | Path) -> list[str]:
-    """All problems found in the dataset at ``root`` (empty when it is valid).
+def _episode_rows(root: Path, problems: list[str]) -> list[dict] | None:
+    """The rows of ``meta/episodes`` (without statistics), or None when a file is unusable."""
+    rows = []
+    for path in layout.parquet_files(root, layout.EPISODES_DIR):
+        table = _read_parquet(path, problems)
+        if table is None:
+            return None
+        where = path.relative_to(root)
+        missing = [c for c in _EPISODE_COLUMNS if c not in table.column_names]
+        if missing:
+            problems.append(f"{where}: columns {missing} are missing")
+            return None
+        wrong = [c for c in _EPISODE_COLUMNS if not pa.types.is_integer(table.schema.field(c).type)
+                 or table.column(c).null_count]
+        if wrong:
+            problems.append(f"{where}: columns {wrong} must hold integers")
+            return None
+        rows += table.select(list(_EPISODE_COLUMNS)).to_pylist()
+    rows.sort(key=lambda r: r["episode_index"])
+    return rows
+
+
+# The whole dataset ----------------------------------------------------------------------------
+
+def validate(root: str | Path, *, frames: bool = True) -> list[str]:
+    """All problems found in the dataset at ``root`` (empty when it is valid); with
+    ``frames=False`` only its metadata is checked, not the data files (before an append).
 
     Raises ``DatasetError`` only when ``root`` is not a dipa dataset at all.
     """
     from dipa_cli.dataset.dataset import DipaDataset
 
     root = Path(root)
-    ds = DipaDataset.open(root)  # recovers an interrupted commit; checks what the folder is
-    problems: list[str] = []
-    problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]
-    info = ds.info
-    features = info.get("features", {})
-    expected = dipa_features(ds.state_names, ds.action_names)
-    for key, want in expected.items():
-        have = features.get(key)
-        if have is None:
-            problems.append(f"meta/info.json: feature {key} is missing")
-        elif have.get("dtype") != want["dtype"] or list(have.get("shape", [])) != want["shape"]:
-            problems.append(f"meta/info.json: feature {key} is {have.get('dtype')} {have.get('shape')}, "
-                            f"expected {want['dtype']} {want['shape']}")
-        elif want["names"] is not None and have.get("names") != want["names"]:
-            problems.append(f"meta/info.json: feature {key} names differ from meta/dipa.json")
-    for required in (layout.STATS, layout.TASKS):
-        if not (root / required).exists():
-            problems.append(f"{required} is missing")
+    problems = _info_problems(root)
     if problems:
         return problems
+    ds = DipaDataset.open(root)  # recovers an interrupted commit; checks what the folder is
+    problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]
+    if problems:
+        return problems
+    spec = DatasetSpec(ds.task_name, ds.task_config, ds.modes, ds.cycle, ds.state_names, ds.action_names,
+                       ds.fps, ds.method)
+    problems += [f"meta/dipa.json: {p}" for p in spec_problems(spec)]
+    problems += sigma_problems(ds.sigma_history, len(ds.action_names))
+    info = ds.info
+    expected = dipa_features(ds.state_names, ds.action_names)
+    problems += _feature_problems(info["features"], expected)
+    if info["total_episodes"] > 0:  # a new dataset has no statistics yet
+        problems += _stats_problems(root, expected)
+    task_indices = _task_indices(root, problems)
+    side = {e["episode_index"]: e for e in ds.episodes_meta}
+    if len(side) != len(ds.episodes_meta):
+        problems.append("meta/dipa.json lists an episode twice")
+    sigma_iters = [s["iteration"] for s in ds.sigma_history]
+    if sigma_iters != list(range(1, len(sigma_iters) + 1)):
+        problems.append(f"meta/dipa.json: Σ history iterations {sigma_iters} are not 1..K")
+    if problems or not frames:
+        return problems
+    return _frame_problems(ds, expected, task_indices, side, sigma_iters)
 
+
+def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigma_iters: list[int]) -> list[str]:
+    root, info, problems = ds.root, ds.info, []
     mode_ids = {m["id"] for m in ds.modes}
-    manual = ds.manual_modes
-    if sorted(mode_ids) != list(range(len(ds.modes))):
-        problems.append("meta/dipa.json: mode ids must be 0..M-1")
-    if any(c not in mode_ids for c in ds.cycle):
-        problems.append("meta/dipa.json: the cycle names a mode that is not in the mode table")
-
-    episode_rows = []
-    for path in layout.parquet_files(root, layout.EPISODES_DIR):
-        table = _read_parquet(path, problems)
-        if table is not None:
-            episode_rows += table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pylist()
-    episode_rows.sort(key=lambda r: r["episode_index"])
+    episode_rows = _episode_rows(root, problems)
+    if episode_rows is None:
+        return problems
     if [r["episode_index"] for r in episode_rows] != list(range(len(episode_rows))):
         problems.append("meta/episodes: episode indices are not 0..N-1 without gaps")
 
@@ -99,6 +340,9 @@ def validate(root: str | Path) -> list[str]:
         if missing:
             problems.append(f"{where}: columns {missing} are missing")
             continue
+        if table.num_rows == 0:
+            problems.append(f"{where} holds no frames")
+            continue
         if not all(_check_column_type(k, table.column(k), expected[k], problems, where) for k in expected):
             continue
         cols = {k: column_to_numpy(table.column(k), expected[k]["shape"][0] if expected[k]["names"] else None)
@@ -110,9 +354,12 @@ def validate(root: str | Path) -> list[str]:
         if bad_modes:
             problems.append(f"{where}: modes {bad_modes} are not in the mode table {sorted(mode_ids)}")
         else:
-            auto = ~np.isin(cols[layout.MODE], manual)
+            auto = ~np.isin(cols[layout.MODE], ds.manual_modes)
             if np.any(cols[layout.DISTURBANCE][auto] != 0):
                 problems.append(f"{where}: disturbance is non-zero on automatic steps")
+        bad_tasks = sorted(set(np.unique(cols["task_index"]).tolist()) - task_indices)
+        if bad_tasks:
+            problems.append(f"{where}: task indices {bad_tasks} are not in {layout.TASKS}")
         ep = cols["episode_index"]
         bounds = np.flatnonzero(np.diff(ep)) + 1
         for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep)]):
@@ -147,7 +394,6 @@ def validate(root: str | Path) -> list[str]:
     if (info["total_episodes"], info["total_frames"]) != (len(episode_rows), total):
         problems.append(f"meta/info.json says {info['total_episodes']} episodes / {info['total_frames']} frames, "
                         f"the files hold {len(episode_rows)} / {total}")
-    side = {e["episode_index"]: e for e in ds.episodes_meta}
     if sorted(side) != sorted(frames):
         problems.append(f"meta/dipa.json lists {len(side)} episodes, data/ holds {len(frames)}")
     for e, (_, length, iteration) in frames.items():
@@ -155,19 +401,15 @@ def validate(root: str | Path) -> list[str]:
         if entry and (entry["length"], entry["iteration"]) != (length, iteration):
             problems.append(f"episode {e}: meta/dipa.json length/iteration {entry['length']}/{entry['iteration']} "
                             f"differ from data/ {length}/{iteration}")
-    sigma_iters = [s["iteration"] for s in ds.sigma_history]
-    if sigma_iters != list(range(1, len(sigma_iters) + 1)):
-        problems.append(f"meta/dipa.json: Σ history iterations {sigma_iters} are not 1..K")
     for it in {i for _, _, i in frames.values()}:
         if it not in sigma_iters:
             problems.append(f"iteration {it} has episodes but no Σ_{it} in the history")
     return problems
 
 
-def check_valid(root: str | Path) -> None:
-    problems = validate(root)
+def check_valid(root: str | Path, *, frames: bool = True) -> None:
+    """Raise a one-line ``DatasetError`` naming the first problem of the dataset at ``root``."""
+    problems = validate(root, frames=frames)
     if problems:
         more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
         raise DatasetError(f"{root} is not valid: {problems[0]}{more}")
-
-
