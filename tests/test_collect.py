@@ -103,7 +103,7 @@ def test_refusals_leave_the_dataset_unchanged(tmp_path):
 
 
 def test_iteration_must_be_positive():
-    with pytest.raises(DipaError, match="≥ 1"):
+    with pytest.raises(DipaError, match="--iter must be an integer from 1 to"):
         CollectConfig(task="reach", iteration=0, dataset="x")
 
 

@@ -276,6 +276,9 @@ probe("collect skipping an iteration", *COLLECT[:3], "--iter", 3, "--episodes", 
 probe("collect without its Σ", *COLLECT[:3], "--iter", 2, "--episodes", 1, "--dataset", "ds", says="Σ_2")
 probe("collect into a dataset with a garbage sidecar", *COLLECT, "--dataset", "ds",
       setup=write("ds/meta/dipa.json", "{not json"))
+probe("collect into a dataset with an odd Σ", *COLLECT, "--dataset", "ds",
+      setup=sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0])))
+probe("collect into a dataset with garbage stats", *COLLECT, "--dataset", "ds", setup=write("ds/meta/stats.json", "{"))
 probe("collect into the default folder, iter 2", "collect", "--task", "reach", "--iter", 2, "--episodes", 1)
 
 RUN = ("run", "--task", "reach", "--methods", "bc", "--iters", 1, "--episodes", 1, "--seeds", 1,
@@ -675,6 +678,41 @@ for name, setup in [
     probe(f"validate {name}", *VALIDATE, setup=setup)
 
 
+# Other readers of a damaged dataset: info, verify, train, evaluate -----------------------------
+
+OPEN_TRUSTS_INFO = ("DipaDataset.open (dataset.py, check_is_dipa_dataset) tests `key in info['features']` without "
+                    "checking that features is an object: TypeError")
+PROPERTIES_TRUST_INFO = "DipaDataset.fps / num_frames (dataset.py) call int() on info.json values: ValueError"
+for name, setup, xfail in [
+    ("features a number", info(lambda i: i.update(features=5)), OPEN_TRUSTS_INFO),
+    ("fps a string", info(lambda i: i.update(fps="abc")), PROPERTIES_TRUST_INFO),
+    ("total_frames a string", info(lambda i: i.update(total_frames="x")), PROPERTIES_TRUST_INFO),
+    ("fps missing", info(lambda i: i.pop("fps")), None),
+    ("total_episodes missing", info(lambda i: i.pop("total_episodes")), None),
+    ("info.json binary", write("ds/meta/info.json", b"\xff\xfe"), None),
+    ("sidecar binary", write("ds/meta/dipa.json", b"\xff\xfe"), None),
+]:
+    probe(f"info with {name}", "dataset", "info", "ds", setup=setup, xfail=xfail)
+for name, content, xfail in [
+    ("garbage", "{garbage", None), ("a list", "[]", None), ("binary", b"\xff\xfe", None),
+    ("entries of the wrong type", '{"format": "dipa-manifest", "files": {"meta/info.json": 5}}',
+     "manifest.verify (manifest.py) indexes each entry as a dict without checking its type: TypeError"),
+]:
+    probe(f"verify with a manifest that is {name}", "dataset", "verify", "ds",
+          setup=write("ds/meta/manifest.json", content), xfail=xfail)
+probe("train on a dataset with truncated data", *TRAIN,
+      setup=lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300]))
+probe("train on a dataset with fps a string", *TRAIN, setup=info(lambda i: i.update(fps="abc")),
+      xfail="train (loop/steps.py, learning/) reads a dataset without validating its metadata, and writes "
+            "checkpoints into a dataset whose info.json validate rejects")
+probe("train on a dataset with modes outside the table", *TRAIN,
+      setup=data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64)))),
+      xfail="learning/train.py refuses with a DipaError of several lines ('episodes do not fit the task:' then "
+            "one line per episode)")
+probe("evaluate with a name leaving the dataset", *EVALUATE, "--name", "../../escape")
+probe("evaluate with an absolute name", *EVALUATE, "--name", "/tmp/escape")
+
+
 # merge, export, compact, import-lerobot ----------------------------------------------------
 
 MERGE = ("dataset", "merge", "ds", "other", "--out", "merged")
@@ -822,4 +860,4 @@ def test_the_probes_cover_every_class():
     commands = {p.args[0] if p.args[0] != "dataset" else " ".join(p.args[:2]) for p in PROBES}
     assert {"collect", "run", "train", "evaluate", "update-disturbance", "import-mcap", "export-mcap",
             "dataset validate", "dataset merge", "dataset import-lerobot"} <= commands
-    assert len(PROBES) >= 300
+    assert len(PROBES) >= 400

@@ -16,6 +16,7 @@ import numpy as np
 
 from dipa_cli import limits
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout
+from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DipaError
 from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, get_method
@@ -92,6 +93,7 @@ def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     refuses a dataset recorded for another task configuration or method."""
     if not (root / layout.INFO).exists():
         return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name))
+    check_valid(root, frames=False)  # appending must not extend what validate rejects
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
     problem = None
@@ -150,7 +152,11 @@ def undo_new_folder(root: Path) -> Callable[[], None] | None:
 
         def empty_again() -> None:
             for p in list(root.iterdir()):
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+
         return empty_again
     if root.exists() or root.is_symlink():
         return None
