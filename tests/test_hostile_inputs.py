@@ -861,3 +861,21 @@ def test_the_probes_cover_every_class():
     assert {"collect", "run", "train", "evaluate", "update-disturbance", "import-mcap", "export-mcap",
             "dataset validate", "dataset merge", "dataset import-lerobot"} <= commands
     assert len(PROBES) >= 400
+
+
+@pytest.mark.parametrize("setup", [
+    task_meta(name="teleop", fps="30"),
+    recording("bad.mcap", message=late(5)),
+    recording("bad.mcap", task=lambda t: t.update(name="teleop", modes=json.dumps(REACH_MODES + [
+        {"id": 2, "name": "hold", "manual": False}]), cycle="[0, 1, 2]")),
+], ids=["a task not installed here, at 30 fps", "a last frame five seconds late", "a mode the data never uses"])
+def test_an_odd_but_sound_recording_imports_into_a_valid_dataset(setup, template, tmp_path, monkeypatch):
+    from dipa_cli.dataset.validate import validate
+
+    ws = tmp_path / "ws"
+    shutil.copytree(template, ws)
+    setup(ws)
+    monkeypatch.chdir(ws)
+    result = CliRunner().invoke(cli, ["import-mcap", "bad.mcap", "--dataset", "new", "--iter", "1"])
+    assert result.exit_code == 0, result.output
+    assert validate(ws / "new") == []
