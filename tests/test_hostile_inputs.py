@@ -10,10 +10,12 @@ command from inside it and compares every file and folder of the workspace befor
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
 import signal
+import struct
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
+from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -497,6 +500,28 @@ def cut(size: Callable[[int], int]) -> Callable[[Path], None]:
     return setup
 
 
+def chunk_claiming(size: int) -> Callable[[Path], None]:
+    """``rec.mcap`` with its first chunk, and the summary's index of it, claiming to unpack to ``size`` bytes."""
+    def setup(ws: Path) -> None:
+        data = bytearray((ws / "rec.mcap").read_bytes())
+        with open(ws / "rec.mcap", "rb") as f:
+            index = make_reader(f).get_summary().chunk_indexes[0]
+
+        def encoded(record) -> bytes:
+            builder = RecordBuilder()
+            record.write(builder)
+            return builder.end()
+
+        old, new = encoded(index), encoded(dataclasses.replace(index, uncompressed_size=size))
+        assert data.count(old) == 1
+        data = data.replace(old, new)
+        at = index.chunk_start_offset + 9 + 16  # opcode and length, start and end times
+        data[at:at + 8] = struct.pack("<Q", size)
+        (ws / "bad.mcap").write_bytes(bytes(data))
+    return setup
+
+
+probe("import-mcap a chunk claiming 2**62 bytes", *IMPORT_NEW, setup=chunk_claiming(2**62), says="unpacks to")
 probe("import-mcap recording truncated by half", *IMPORT_NEW, setup=cut(lambda n: n // 2))
 probe("import-mcap recording truncated to its header", *IMPORT_NEW, setup=cut(lambda n: 40))
 probe("import-mcap recording without its last byte", *IMPORT_NEW, setup=cut(lambda n: n - 1))
