@@ -461,7 +461,8 @@ for name, topic, change, when in [
     ("episode index a dict", "/dipa/state", lambda b: b.update(episode_index={"e": 1}), first_frame),
     ("success a string", "/dipa/success", lambda b: b.update(success="yes"), lambda b: True),
 ]:
-    probe(f"import-mcap message {name}", *IMPORT_NEW, setup=recording("bad.mcap", message=on_topic(topic, change, when)))
+    probe(f"import-mcap message {name}", *IMPORT_NEW,
+          setup=recording("bad.mcap", message=on_topic(topic, change, when)))
 
 
 def late(seconds: float):
@@ -618,6 +619,8 @@ def ragged_state(t: pa.Table) -> pa.Array:
     return pa.array(rows, pa.list_(pa.float32()))
 
 
+MODES_OUTSIDE = data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))
+SECOND_DATA_FILE = lambda ws: shutil.copy(ws / DATA, ws / "ds/data/chunk-000/file-001.parquet")  # noqa: E731
 for name, setup in [
     ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
     ("Σ too long", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0] * 4))),
@@ -688,11 +691,11 @@ for name, setup in [
     ("data state ragged", data_file(replace_column("observation.state", ragged_state))),
     ("data mode float", data_file(replace_column("mode", lambda t: pa.array(
         t.column("mode").to_numpy().astype(np.float64))))),
-    ("data mode 9", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("data mode 9", MODES_OUTSIDE),
     ("data episode index negative", data_file(replace_column("episode_index", lambda t: pa.array(
         t.column("episode_index").to_numpy() - 5)))),
     ("data without a column", data_file(lambda t: t.drop(["iteration"]))),
-    ("data a second file", lambda ws: shutil.copy(ws / DATA, ws / "ds/data/chunk-000/file-001.parquet")),
+    ("data a second file", SECOND_DATA_FILE),
     ("episodes truncated", lambda ws: (ws / EPISODES).write_bytes((ws / EPISODES).read_bytes()[:100])),
     ("episodes without episode_index", edit_table(EPISODES, lambda t: t.drop(["episode_index"]))),
     ("episodes without dataset_from_index", edit_table(EPISODES, lambda t: t.drop(["dataset_from_index"]))),
@@ -731,7 +734,7 @@ probe("train on a dataset with fps a string", *TRAIN, setup=info(lambda i: i.upd
       xfail="train (loop/steps.py, learning/) reads a dataset without validating its metadata, and writes "
             "checkpoints into a dataset whose info.json validate rejects")
 probe("train on a dataset with modes outside the table", *TRAIN,
-      setup=data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64)))),
+      setup=MODES_OUTSIDE,
       xfail="learning/train.py refuses with a DipaError of several lines ('episodes do not fit the task:' then "
             "one line per episode)")
 probe("evaluate with a name leaving the dataset", *EVALUATE, "--name", "../../escape")
@@ -753,7 +756,7 @@ probe("merge into the other source", "dataset", "merge", "ds", "other", "--out",
 for name, setup in [
     ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
-    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("modes outside the table", MODES_OUTSIDE),
     ("NaN state", data_file(replace_column("observation.state", lambda t: pa.array(
         [[float("nan")] * 5] * t.num_rows, pa.list_(pa.float32(), 5))))),
     ("garbage stats", write("ds/meta/stats.json", "{garbage")),
@@ -778,7 +781,7 @@ probe("export-mcap into the dataset", "export-mcap", "ds", "ds/meta/out.mcap")
 probe("export-mcap into a new folder from a missing dataset", "export-mcap", "missing", "new/dir/out.mcap")
 for name, setup in [
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
-    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("modes outside the table", MODES_OUTSIDE),
     ("Σ too short", sidecar(lambda m: m["sigma_history"][0].update(sigma=[0.0]))),
     ("a ragged state", data_file(replace_column("observation.state", ragged_state))),
     ("no rows in data", data_file(lambda t: t.slice(0, 0))),
@@ -788,8 +791,8 @@ for name, setup in [
 
 for name, setup in [
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
-    ("modes outside the table", data_file(replace_column("mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
-    ("a second data file without episodes", lambda ws: shutil.copy(ws / DATA, ws / "ds/data/chunk-000/file-001.parquet")),
+    ("modes outside the table", MODES_OUTSIDE),
+    ("a second data file without episodes", SECOND_DATA_FILE),
     ("garbage stats", write("ds/meta/stats.json", "{garbage")),
 ]:
     probe(f"compact a dataset with {name}", "dataset", "compact", "ds", setup=setup)
