@@ -343,9 +343,9 @@ def test_an_evaluation_folder_that_is_a_link_is_refused(dataset_copy):
 # train checks everything before it changes anything ----------------------------------------
 
 @pytest.mark.parametrize("options, match", [
-    (["--lr", "0"], "lr must be > 0"),
-    (["--first-seed", "-1"], "--first-seed must be ≥ 0"),
-    (["--val-fraction", "1"], "val_fraction must be in [0, 1)"),
+    (["--lr", "0"], "Invalid value for '--lr'"),
+    (["--first-seed", "-1"], "Invalid value for '--first-seed'"),
+    (["--val-fraction", "1"], "Invalid value for '--val-fraction'"),
     (["--device", "cuda"], "no CUDA device"),
 ])
 def test_train_with_bad_options_keeps_the_old_set(dataset_copy, options, match):

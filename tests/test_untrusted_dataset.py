@@ -14,6 +14,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import make_episode, tree_digest
 
+from dipa_cli import limits
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset, layout
 from dipa_cli.dataset.storage import tmp_name
@@ -159,7 +160,7 @@ def test_a_hostile_journal_is_reported_and_never_applied(world, make, command):
 
 def test_an_oversized_journal_is_not_read(world, monkeypatch):
     root, sentinel = world
-    monkeypatch.setattr(layout, "MAX_JOURNAL_BYTES", 1000)
+    monkeypatch.setattr(limits, "MAX_JOURNAL_BYTES", 1000)
     write_journal(root, {"renames": [], "deletes": [DATA_FILE] * 100})
     assert_refused(commands(root)["info"], root, sentinel, expect="larger than any commit journal")
 
@@ -386,7 +387,7 @@ def test_the_files_of_killed_collections_are_merged_by_the_next_one(tmp_path, sp
     root = tmp_path / "ds"
     rng = np.random.default_rng(0)
     with DipaDataset.create(root, spec) as ds:
-        for _ in range(layout.MAX_LOOSE_FILES + 3):  # one commit each, never compacted: a killed collection
+        for _ in range(limits.MAX_LOOSE_FILES + 3):  # one commit each, never compacted: a killed collection
             ds.append_episode(make_episode(rng))
     before = DipaDataset.open(root).episodes()
     with DipaDataset.open(root, write=True) as ds:
@@ -406,7 +407,7 @@ def test_a_parquet_file_that_decodes_beyond_the_bound_is_not_read(world, monkeyp
     import pyarrow.parquet as pq
 
     pq.write_table(pa.table({"task_index": zeros}), root / "meta/tasks.parquet", compression="zstd")
-    monkeypatch.setattr(layout, "MAX_DECODED_BYTES", 1 << 20)  # 200,000 rows of int64 declare 1.6 MB
+    monkeypatch.setattr(limits, "MAX_DECODED_BYTES", 1 << 20)  # 200,000 rows of int64 declare 1.6 MB
     assert_refused(commands(root)["collect"], root, sentinel, expect="once decoded")
 
 

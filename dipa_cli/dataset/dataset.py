@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, sidecar, stats
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, reading, roll_forward
@@ -337,12 +338,12 @@ class DipaDataset:
     def compact(self) -> None:
         """Merge the files this writer appended into one data and one episodes file, as
         LeRobot's own writer leaves them; one atomic commit. Collection calls it at the end.
-        When the dataset would still hold more than ``layout.MAX_LOOSE_FILES`` data files (left
+        When the dataset would still hold more than ``limits.MAX_LOOSE_FILES`` data files (left
         by collections that were killed before their end), every file is merged."""
         self._require_writer("compact")
         if len(self._written) > 1:
             self._merge(self._written)
-        if len(layout.parquet_files(self.root, layout.DATA_DIR)) > layout.MAX_LOOSE_FILES:
+        if len(layout.parquet_files(self.root, layout.DATA_DIR)) > limits.MAX_LOOSE_FILES:
             self.compact_all()
 
     def compact_all(self) -> int:
@@ -512,9 +513,9 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     try:
         metadata = pq.read_metadata(path)
         size = _decoded_bytes(metadata)
-        if size > layout.MAX_DECODED_BYTES:
+        if size > limits.MAX_DECODED_BYTES:
             raise DatasetError(f"{path} declares {metadata.num_rows} rows, {size} bytes once decoded (more than "
-                               f"the {layout.MAX_DECODED_BYTES} one file may take); it was not read")
+                               f"the {limits.MAX_DECODED_BYTES} one file may take); it was not read")
         return pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
@@ -610,13 +611,13 @@ def info_problems(info: dict, meta: dict) -> list[str]:
     the vector widths and the episode count)."""
     def count(key: str) -> bool:
         value = info.get(key)
-        return type(value) is int and 0 <= value <= layout.MAX_COUNT
+        return type(value) is int and 0 <= value <= limits.MAX_COUNT
 
     problems = []
     fps = info.get("fps")
-    if type(fps) is not int or not 1 <= fps <= layout.MAX_FPS:
-        problems.append(f"fps is {fps!r}, expected a whole number from 1 to {layout.MAX_FPS}")
-    problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {layout.MAX_COUNT}"
+    if type(fps) is not int or not 1 <= fps <= limits.MAX_FPS:
+        problems.append(f"fps is {fps!r}, expected a whole number from 1 to {limits.MAX_FPS}")
+    problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {limits.MAX_COUNT}"
                  for key in ("total_episodes", "total_frames") if not count(key)]
     features = info["features"]
     widths = {layout.STATE: len(meta["state_names"]), layout.ACTION: len(meta["action_names"]),

@@ -42,20 +42,6 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 TMP_MARK = ".tmp-"
 
-MAX_JOURNAL_BYTES = 16 << 20
-"""A commit journal names a few files per commit; anything larger is not one."""
-MAX_FPS = 1000
-"""Control rates above this are not a machine's operation (and would make timestamps meaningless)."""
-MAX_COUNT = 10**9
-"""Episodes or frames a dataset may count."""
-MAX_LOOSE_FILES = 16
-"""Data files a collection leaves before its end merges them all (see ``DipaDataset.compact``)."""
-MAX_DECODED_BYTES = 4 << 30
-"""Memory one parquet file may take once read, judged from its footer before reading it (a few
-kilobytes of run-length-encoded zeros can declare billions of rows)."""
-MAX_METADATA_BYTES = 256 << 20
-"""``info.json``, ``stats.json``, ``dipa.json`` and the manifest are read whole: larger ones are refused."""
-
 
 def chunk_and_file(number: int) -> tuple[int, int]:
     """The (chunk_index, file_index) of the ``number``-th file, LeRobot's numbering."""

@@ -15,7 +15,7 @@ import os
 import stat
 from pathlib import Path, PurePosixPath
 
-from dipa_cli.dataset import layout
+from dipa_cli import limits
 from dipa_cli.errors import DatasetError
 
 
@@ -118,5 +118,5 @@ def loads_json(data: bytes, path: Path):
 
 def read_json(path: Path, max_bytes: int | None = None):
     """The strict JSON value in the regular file ``path`` of at most ``max_bytes``
-    (``layout.MAX_METADATA_BYTES``), each failure as one line."""
-    return loads_json(read_file(path, layout.MAX_METADATA_BYTES if max_bytes is None else max_bytes), path)
+    (``limits.MAX_METADATA_BYTES``), each failure as one line."""
+    return loads_json(read_file(path, limits.MAX_METADATA_BYTES if max_bytes is None else max_bytes), path)

@@ -31,6 +31,7 @@ import uuid
 from pathlib import Path
 from typing import Iterator
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.errors import DatasetError, DatasetLockedError
 
@@ -248,13 +249,13 @@ def load_journal(root: Path) -> dict | None:
     paths.check_no_links(root, layout.JOURNAL, "the commit journal")
     if not path.exists():
         return None
-    if path.stat().st_size > layout.MAX_JOURNAL_BYTES:
+    if path.stat().st_size > limits.MAX_JOURNAL_BYTES:
         raise DatasetError(f"{path} is {path.stat().st_size} bytes, larger than any commit journal; "
                            f"nothing of it was applied")
     try:
-        journal = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON ({err}); nothing of it was applied") from None
+        journal = paths.read_json(path, limits.MAX_JOURNAL_BYTES)
+    except DatasetError as err:
+        raise DatasetError(f"{err}; nothing of it was applied") from None
     check_journal(root, journal)
     return journal
 
