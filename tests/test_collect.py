@@ -118,3 +118,13 @@ def test_a_partial_automation_option_against_the_method_is_refused(tmp_path):
                                    "partial_automation=false", "--iter", "1", "--episodes", "1",
                                    "--dataset", str(tmp_path / "b")])
     assert agreeing.exit_code == 0, agreeing.output
+
+
+@pytest.mark.parametrize("commit_every, committed", [(0.0, [1, 2, 3]), (3600.0, [0, 0, 0])])
+def test_progress_counts_committed_episodes_apart_from_recorded_ones(tmp_path, commit_every, committed):
+    seen = []
+    summary = collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=3,
+                                    commit_every_s=commit_every),
+                      progress=lambda ep, n: seen.append(n))
+    assert seen == committed
+    assert summary.episodes == 3 and DipaDataset.open(tmp_path / "ds").num_episodes == 3  # the rest at the end

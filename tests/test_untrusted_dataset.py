@@ -432,3 +432,45 @@ def test_the_report_reads_the_dataset_it_names_through_the_same_checks(world, tm
     root, sentinel, _ = evaluated(world)
     write_journal(root, journal_absolute(root, sentinel))
     assert_refused(("report", root, "--out", tmp_path / "report"), root, sentinel)
+
+
+KILLED_CHILD = """
+import sys, time
+from pathlib import Path
+import dipa_cli.dataset.dataset as dataset
+import mcap.writer
+from dipa_cli.dataset.merge import merge_datasets
+from dipa_cli.dataset.mcap_io import export_mcap
+
+def stall(*args, **kwargs):
+    print("staged", flush=True)
+    time.sleep(60)
+
+what, a, b, out = sys.argv[1:]
+if what == "merge":
+    dataset.DipaDataset.append_episodes = stall
+    merge_datasets(a, b, out)
+else:
+    mcap.writer.Writer.finish = stall
+    export_mcap(a, out)
+"""
+
+
+@pytest.mark.parametrize("what", ["merge", "export"])
+def test_killed_merges_and_exports_leave_nothing_after_the_next_command(world, tmp_path, what):
+    root, _ = world
+    other = tmp_path / "b"
+    shutil.copytree(root, other)
+    out = tmp_path / ("merged" if what == "merge" else "all.mcap")
+    child = subprocess.Popen([sys.executable, "-c", KILLED_CHILD, what, str(root), str(other), str(out)],
+                             stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "staged"
+    child.kill()
+    child.wait()
+    leftovers = [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+    assert leftovers and not out.exists()  # the kill left a staging folder or a partial file
+    args = ("dataset", "merge", root, other, "--out", out) if what == "merge" else ("export-mcap", root, out)
+    code, _, err = run(*args)
+    assert code == 0, err
+    assert [p for p in tmp_path.iterdir() if ".tmp-" in p.name] == []
+    assert out.exists()

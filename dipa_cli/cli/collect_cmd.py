@@ -65,7 +65,7 @@ class ProgressLine:
     def __enter__(self):
         return self
 
-    def _tick(self, steps: int, success: bool) -> None:
+    def _tick(self, steps: int, success: bool, committed: int | None = None) -> None:
         import time
 
         if self._bar is None:
@@ -77,10 +77,12 @@ class ProgressLine:
         self.successes += bool(success)
         self._bar.update(1)
         rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
-        self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}")
+        saved = "" if committed is None else f", {committed} committed"
+        self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}{saved}")
 
-    def episode_done(self, ep) -> None:
-        self._tick(len(ep), ep.success)
+    def episode_done(self, ep, committed: int) -> None:
+        """A collected episode finished; ``committed`` of them are safely in the dataset."""
+        self._tick(len(ep), ep.success, committed)
 
     def result_done(self, result: dict) -> None:
         """An evaluation episode (a ``metrics['per_episode']`` row) finished."""

@@ -11,7 +11,6 @@ count, the run's seed in the iteration's checkpoint set, a Σ entry, an evaluati
 from __future__ import annotations
 
 import itertools
-import json
 import multiprocessing
 import os
 import time
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from dipa_cli import limits
+from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.limits import check_range
@@ -193,7 +193,9 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
 def _add_run_time(root: Path, step: str, seconds: float) -> None:
     """Accumulate wall time per step in ``<run>/dipa/timing.json`` (read by the report)."""
     path = root / "dipa" / "timing.json"
-    timing = json.loads(path.read_text()) if path.exists() else {s: 0.0 for s in STEPS}
+    timing = paths.read_json(path) if path.exists() else {s: 0.0 for s in STEPS}
+    if not (isinstance(timing, dict) and all(isinstance(v, (int, float)) for v in timing.values())):
+        raise DipaError(f"{path} is not a table of seconds; move it aside to resume")
     timing[step] = timing.get(step, 0.0) + seconds
     write_bytes_atomic(path, dumps_json(timing))
 
@@ -223,10 +225,7 @@ def read_experiment(out: Path) -> dict:
             raise DipaError(f"{out} holds files but no {EXPERIMENT_FILE}: not an experiment folder; "
                             f"choose a new or empty --out")
         return fresh
-    try:
-        existing = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise DipaError(f"{path} cannot be read: {err}") from None
+    existing = paths.read_json(path)
     if not (isinstance(existing, dict) and existing.get("format") == fresh["format"]
             and isinstance(existing.get("invocations"), list)):
         raise DipaError(f"{path} is not a dipa experiment record")
@@ -330,7 +329,9 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
                "steps_done_before": already, "steps_total": total, "workers": workers}
     timing = out / "timing.json"
-    history = json.loads(timing.read_text()) if timing.exists() else []
+    history = paths.read_json(timing) if timing.exists() else []
+    if not isinstance(history, list):
+        raise DipaError(f"{timing} is not a list of invocations' timings; move it aside")
     write_bytes_atomic(timing, dumps_json(history + [summary]))
     if failures:
         raise DipaError(f"{len(failures)} of {len(plan)} runs failed (run again to resume): {failures[0]}")

@@ -125,8 +125,10 @@ def sigma_for_iteration(ds: DipaDataset, k: int, method: Method) -> np.ndarray:
     return zero
 
 
-def collect(config: CollectConfig, progress: Callable[[Episode], None] | None = None) -> CollectSummary:
-    """Run ``config.episodes`` operator episodes with Σ_k on manual steps and append them."""
+def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | None = None) -> CollectSummary:
+    """Run ``config.episodes`` operator episodes with Σ_k on manual steps and append them.
+    ``progress(episode, committed)`` follows each recorded episode with the number of this
+    call's episodes committed so far (recorded ones wait up to ``commit_every_s``)."""
     from dipa_cli.operators.registry import load_operator
 
     method = get_method(config.method)
@@ -174,7 +176,7 @@ def _holds_episodes(root: Path) -> bool:
 
 
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
-             progress: Callable[[Episode], None] | None) -> CollectSummary:
+             progress: Callable[[Episode, int], None] | None) -> CollectSummary:
     with open_for_collection(root, task, method) as ds:
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
@@ -182,7 +184,7 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
         env = task.make_env()
         pending: list[Episode] = []
-        frames = successes = manual = 0
+        frames = successes = manual = committed = 0
         started = last_commit = time.perf_counter()
         try:
             operator.attach(env, iteration=config.iteration, sigma=np.asarray(sigma))
@@ -197,9 +199,10 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
                 if commit_each or time.perf_counter() - last_commit >= config.commit_every_s:
                     batch, pending = pending, []
                     ds.append_episodes(batch)
+                    committed += len(batch)
                     last_commit = time.perf_counter()
                 if progress:
-                    progress(ep)
+                    progress(ep, committed)
                 if operator.stopped():
                     break
         finally:
