@@ -1,5 +1,6 @@
 """The human operator without a screen: scripted key presses → command → disturbance → step →
-record; the viewer path with a stand-in for MuJoCo's window; the replay operator."""
+record; the viewer path with a stand-in for MuJoCo's window; the viewer refused where no window
+can open; the replay operator. The real window is in test_viewer.py."""
 
 import json
 from types import SimpleNamespace
@@ -7,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import tree_digest
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
@@ -112,6 +114,8 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
     """MuJoCo's passive viewer replaced by a stand-in that presses keys as a person would."""
     import mujoco.viewer
 
+    from dipa_cli.operators import human
+
     shown = []
     # a person's keys during each sync of the window (the first when it opens); then the
     # person closes the window
@@ -123,6 +127,7 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None)
 
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
+    monkeypatch.setattr(human, "screen_problem", lambda: None)  # the stand-in needs no screen
     root = tmp_path / "ds"
     collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=2, operator="human"))
     ep = DipaDataset.open(root).episodes()[0]
@@ -142,6 +147,21 @@ def test_bad_operator_options_are_one_line_and_create_nothing(tmp_path):
                        "human", "--operator-option", "speed=3")
     assert code == 2 and "operator 'human'" in err and "speed" in err
     assert not (tmp_path / "ds").exists()
+
+
+def test_without_a_screen_the_viewer_is_refused_in_one_line_before_any_write(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    human = ("--operator", "human", "--operator-option", "operator_id=alice")
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "new", *human)
+    assert code == 2 and err.startswith("error: human operator: ") and err.count("\n") == 1
+    assert "DISPLAY" in err and "--operator-option events=FILE" in err  # GLFW's reason and the way out
+    assert not (tmp_path / "new").exists()
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "old", episodes=1))
+    before = tree_digest(tmp_path / "old")
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "old", *human)
+    assert code == 2 and "events=FILE" in err
+    assert tree_digest(tmp_path / "old") == before
 
 
 def test_key_maps():

@@ -37,6 +37,8 @@ import abc
 import getpass
 import json
 import queue
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -150,14 +152,50 @@ class ScriptedEvents(InputSource):
         return self._presses.get((episode, step), [])
 
 
+def screen_problem() -> str | None:
+    """Why no window can be opened here, in GLFW's words (no display, no OpenGL), or None.
+
+    MuJoCo's viewer opens its window in a thread of its own, and there a failure ends the
+    process (exit 1) instead of raising; a hidden window made here first turns it into a
+    message before anything is written. Not on macOS, where GLFW belongs to the mjpython
+    launcher's main thread and must not be started from this one."""
+    if sys.platform == "darwin":
+        return None
+    try:
+        import glfw
+    except ImportError as err:  # no GLFW library for this platform
+        return str(err)
+    messages: list[str] = []
+    previous = glfw.set_error_callback(lambda code, text: messages.append(text.decode(errors="replace")))
+    try:
+        if not glfw.init():
+            return "; ".join(messages) or "GLFW cannot start"
+        try:
+            glfw.window_hint(glfw.VISIBLE, glfw.FALSE)
+            window = glfw.create_window(16, 16, "dipa", None, None)
+            if not window:
+                return "; ".join(messages) or "GLFW cannot create an OpenGL window"
+            glfw.destroy_window(window)
+        finally:
+            glfw.terminate()
+    finally:
+        glfw.set_error_callback(previous)
+    return None
+
+
 class ViewerKeyboard(InputSource):
     """Presses from MuJoCo's passive viewer; ``poll`` shows the latest state and waits for
     the next control tick, so the person sees and acts in real time."""
 
     def __init__(self, fps: int):
+        problem = screen_problem()
+        if problem:
+            raise OperatorConfigError(f"human operator: MuJoCo's viewer cannot open a window here ({problem}); "
+                                      f"without a screen give scripted presses: --operator-option events=FILE")
         self.period = 1.0 / fps
         self._presses: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._viewer = None
+        self._window_threads: list[threading.Thread] = []
         self._next_tick = 0.0
 
     def on_key(self, keycode: int) -> None:
@@ -169,12 +207,14 @@ class ViewerKeyboard(InputSource):
         import mujoco
         import mujoco.viewer
 
+        before = set(threading.enumerate())
         try:
             self._viewer = mujoco.viewer.launch_passive(env.unwrapped.model, env.unwrapped.data,
                                                         key_callback=self.on_key)
-        except Exception as err:  # no display, no OpenGL: say so in one line
-            raise OperatorConfigError(f"human operator: cannot open MuJoCo's viewer ({err}); "
-                                      f"on a machine without a screen use events=FILE") from None
+        except RuntimeError as err:  # macOS outside the mjpython launcher
+            raise OperatorConfigError(f"human operator: cannot open MuJoCo's viewer ({err})") from None
+        # The window lives in a daemon thread that launch_passive starts; close() waits for it.
+        self._window_threads = [t for t in threading.enumerate() if t not in before]
         self._status_grid = mujoco.mjtGridPos.mjGRID_TOPLEFT
         self._show(status)
 
@@ -199,9 +239,14 @@ class ViewerKeyboard(InputSource):
         return self._viewer is not None and not self._viewer.is_running()
 
     def close(self) -> None:
+        """Closes the window and waits until its thread has destroyed it: ``Handle.close`` only
+        asks, and a window still drawing when the interpreter exits (GLFW's terminate runs at
+        exit) crashes the process or aborts it with an X error."""
         if self._viewer is not None:
             self._viewer.close()
-            self._viewer = None
+            for thread in self._window_threads:
+                thread.join()
+            self._viewer, self._window_threads = None, []
 
 
 def _login_name() -> str:

@@ -1,0 +1,106 @@
+"""The human operator with MuJoCo's real viewer on a virtual X display (Xvfb), keys pressed
+through the window (xdotool): the collection records the presses and ends cleanly — exit 0,
+the summary line and nothing after it — however it ends and whatever keys are still arriving.
+A viewer torn down carelessly crashes only now and then, so the collection is repeated."""
+
+import os
+import select
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.dataset.validate import validate
+
+REPO = Path(__file__).resolve().parents[1]
+REPETITIONS = 5
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(shutil.which("Xvfb") is None, reason="needs Xvfb (Debian: apt-get install xvfb)"),
+    pytest.mark.skipif(shutil.which("xdotool") is None, reason="needs xdotool (Debian: apt-get install xdotool)"),
+]
+
+
+@pytest.fixture(scope="module")
+def display():
+    """A fresh X server on a free display number; its name, e.g. ":3"."""
+    read, write = os.pipe()
+    server = subprocess.Popen(["Xvfb", "-displayfd", str(write), "-screen", "0", "1280x900x24", "-nolisten", "tcp",
+                               "-noreset"], pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(write)
+    try:
+        ready, _, _ = select.select([read], [], [], 30)
+        number = os.read(read, 32).decode().strip() if ready else ""
+        if not number:
+            pytest.fail("Xvfb did not start within 30 s")
+        yield f":{number}"
+    finally:
+        os.close(read)
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def xdotool(display, *args, timeout=30):
+    return subprocess.run(["xdotool", *args], env={**os.environ, "DISPLAY": display}, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def press(display, *keys, pause=0.5):
+    """Press ``keys`` in the focused window, then let the 10 Hz control loop take them in."""
+    xdotool(display, "key", *keys)
+    time.sleep(pause)
+
+
+def start_collection(display, root):
+    env = {key: value for key, value in os.environ.items() if key != "WAYLAND_DISPLAY"}
+    env.update(DISPLAY=display, PYGLFW_LIBRARY_VARIANT="x11", HF_HUB_OFFLINE="1",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")])))
+    # max_steps: an episode whose ending key got lost still ends, after 20 s
+    return subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "dipa_cli", "collect", "--task", "reach",
+                             "--iter", "1", "--episodes", "2", "--option", "max_steps=200", "--operator", "human",
+                             "--operator-option", "operator_id=tester", "--dataset", str(root)],
+                            env=env, cwd=root.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("ending", ["END", "close"])
+def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path, ending):
+    for repetition in range(REPETITIONS):
+        root = tmp_path / f"ds{repetition}"
+        collection = start_collection(display, root)
+        try:
+            found = xdotool(display, "search", "--sync", "--onlyvisible", "--name", "^MuJoCo", timeout=60)
+            assert found.returncode == 0, collection.communicate(timeout=60)
+            assert xdotool(display, "windowfocus", "--sync", found.stdout.split()[0]).returncode == 0
+            # episode 0: two steps right by hand, ENTER for the automatic press (a second apart: in
+            # one control step with ENTER a RIGHT would not count), keys the automation ignores, END
+            press(display, "Right")
+            press(display, "Right", pause=1.0)
+            press(display, "Return")
+            press(display, "Right", "Right", "End")
+            # episode 1: ended by END or by closing the window (the viewer's Ctrl-Q), keys still coming
+            press(display, "End" if ending == "END" else "ctrl+q", "Right", "Left", "Right", pause=0)
+            out, err = collection.communicate(timeout=60)
+        finally:
+            if collection.poll() is None:
+                collection.kill()
+                collection.wait()
+        assert collection.returncode == 0, f"repetition {repetition}: exit {collection.returncode}\n{err}"
+        assert out.splitlines() == [out.strip()] and out.startswith(f"{root}: iteration 1: 2 episodes, ")
+        # stderr holds the progress bar and nothing else (no X error, no crash report)
+        extra = [part for part in err.replace("\r", "\n").splitlines() if part.strip()
+                 and not part.startswith("collect iter 1:")]
+        assert extra == [], f"repetition {repetition}: {extra}"
+
+        assert validate(root) == []
+        ds = DipaDataset.open(root)
+        assert ds.num_episodes == 2 and ds.episodes_meta[0]["operator"] == {"kind": "human", "id": "tester"}
+        first = ds.episodes()[0]
+        by_hand = first.mode == 0
+        assert len(first) < 200 and first.mode.tolist() == sorted(first.mode.tolist())  # END, after ENTER
+        assert by_hand.sum() >= 2 and (~by_hand).any()
+        assert first.action[by_hand, 0].sum() == 2.0 and not first.action[by_hand, 1:].any()  # RIGHT twice
