@@ -56,13 +56,21 @@ def press(display, *keys, pause=0.5):
     time.sleep(pause)
 
 
+def wait_for_episodes(root, count, collection):
+    """Until ``count`` episodes are committed: the control loop has taken every key pressed so far."""
+    deadline = time.monotonic() + 60
+    while DipaDataset.open(root).num_episodes < count:
+        assert collection.poll() is None and time.monotonic() < deadline, f"episode {count - 1} did not end"
+        time.sleep(0.1)
+
+
 def start_collection(display, root):
     env = {key: value for key, value in os.environ.items() if key != "WAYLAND_DISPLAY"}
     env.update(DISPLAY=display, PYGLFW_LIBRARY_VARIANT="x11", HF_HUB_OFFLINE="1",
                PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")])))
     # max_steps: an episode whose ending key got lost still ends, after 20 s
     return subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "dipa_cli", "collect", "--task", "reach",
-                             "--iter", "1", "--episodes", "2", "--option", "max_steps=200", "--operator", "human",
+                             "--iter", "1", "--episodes", "3", "--option", "max_steps=200", "--operator", "human",
                              "--operator-option", "operator_id=tester", "--dataset", str(root)],
                             env=env, cwd=root.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -76,13 +84,17 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
             found = xdotool(display, "search", "--sync", "--onlyvisible", "--name", "^MuJoCo", timeout=60)
             assert found.returncode == 0, collection.communicate(timeout=60)
             assert xdotool(display, "windowfocus", "--sync", found.stdout.split()[0]).returncode == 0
-            # episode 0: two steps right by hand, ENTER for the automatic press (a second apart: in
+            # episode 0 ends once the control loop runs (the first frames can take seconds)
+            press(display, "End", pause=0)
+            wait_for_episodes(root, 1, collection)
+            # episode 1: two steps right by hand, ENTER for the automatic press (a second apart: in
             # one control step with ENTER a RIGHT would not count), keys the automation ignores, END
             press(display, "Right")
             press(display, "Right", pause=1.0)
             press(display, "Return")
-            press(display, "Right", "Right", "End")
-            # episode 1: ended by END or by closing the window (the viewer's Ctrl-Q), keys still coming
+            press(display, "Right", "Right", "End", pause=0)
+            wait_for_episodes(root, 2, collection)
+            # episode 2: ended by END or by closing the window (the viewer's Ctrl-Q), keys still coming
             press(display, "End" if ending == "END" else "ctrl+q", "Right", "Left", "Right", pause=0)
             out, err = collection.communicate(timeout=60)
         finally:
@@ -90,7 +102,7 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
                 collection.kill()
                 collection.wait()
         assert collection.returncode == 0, f"repetition {repetition}: exit {collection.returncode}\n{err}"
-        assert out.splitlines() == [out.strip()] and out.startswith(f"{root}: iteration 1: 2 episodes, ")
+        assert out.splitlines() == [out.strip()] and out.startswith(f"{root}: iteration 1: 3 episodes, ")
         # stderr holds the progress bar and nothing else (no X error, no crash report)
         extra = [part for part in err.replace("\r", "\n").splitlines() if part.strip()
                  and not part.startswith("collect iter 1:")]
@@ -98,9 +110,9 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
 
         assert validate(root) == []
         ds = DipaDataset.open(root)
-        assert ds.num_episodes == 2 and ds.episodes_meta[0]["operator"] == {"kind": "human", "id": "tester"}
-        first = ds.episodes()[0]
-        by_hand = first.mode == 0
-        assert len(first) < 200 and first.mode.tolist() == sorted(first.mode.tolist())  # END, after ENTER
+        assert ds.num_episodes == 3 and ds.episodes_meta[1]["operator"] == {"kind": "human", "id": "tester"}
+        keyed = ds.episodes()[1]
+        by_hand = keyed.mode == 0
+        assert len(keyed) < 200 and keyed.mode.tolist() == sorted(keyed.mode.tolist())  # END, after ENTER
         assert by_hand.sum() >= 2 and (~by_hand).any()
-        assert first.action[by_hand, 0].sum() == 2.0 and not first.action[by_hand, 1:].any()  # RIGHT twice
+        assert keyed.action[by_hand, 0].sum() == 2.0 and not keyed.action[by_hand, 1:].any()  # RIGHT twice
