@@ -213,3 +213,12 @@ def test_grids_sharing_a_run_run_it_once_with_both_decodings(tmp_path):
     other_episodes = RunConfig(methods=["dipa"], task_grid={"max_steps": [40]}, **{**base, "episodes": 3})
     with pytest.raises(DipaError, match="two grids with different settings"):
         plan_runs([short_and_long, other_episodes])
+
+
+def test_the_last_iteration_can_be_tested_on_more_episodes(tmp_path):
+    config = small_run(tmp_path / "exp", final_test_episodes=5)
+    run_experiment(config)
+    root = tmp_path / "exp" / config.runs()[0].name
+    counts = {k: json.loads((root / f"dipa/evaluations/iter-00{k}/metrics.json").read_text())["episodes"]
+              for k in (1, 2)}
+    assert counts == {1: 2, 2: 5}

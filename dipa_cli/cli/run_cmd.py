@@ -32,6 +32,8 @@ def _int_list(value: str | None, what: str) -> list[int] | None:
 @click.option("--option", "grid_options", multiple=True, metavar="KEY=V1,V2",
               help="Any other task option and its values (repeatable; values parsed as JSON when they can be).")
 @click.option("--test-episodes", type=int, default=10, show_default=True, help="Evaluation episodes per iteration.")
+@click.option("--final-test-episodes", type=int,
+              help="Evaluation episodes at the last iteration, the one the report compares [default: --test-episodes].")
 @click.option("--decoding", default="constrained", show_default=True,
               help="Mode decodings to evaluate: constrained, free or constrained,free.")
 @click.option("--epochs", type=int, default=300, show_default=True)
@@ -41,7 +43,7 @@ def _int_list(value: str | None, what: str) -> list[int] | None:
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
 def run(task, methods, iters, episodes, seeds, first_seed, objects, threshold, grid_options, test_episodes,
-        decoding, epochs, patience, stall_steps, out, workers):
+        final_test_episodes, decoding, epochs, patience, stall_steps, out, workers):
     """Run Alg. 1 for every (method, task variant, seed); resumable and parallel.
 
     For each run: collect iteration k with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate
@@ -72,7 +74,7 @@ def run(task, methods, iters, episodes, seeds, first_seed, objects, threshold, g
         grid[key] = parsed
     config = RunConfig(task=task, methods=parse_methods(methods), out=out or Path("datasets") / f"{task}-study",
                        iterations=iters, episodes=episodes, seeds=seeds, first_seed=first_seed, task_grid=grid,
-                       test_episodes=test_episodes, decodings=[d.strip() for d in decoding.split(",")],
+                       test_episodes=test_episodes, final_test_episodes=final_test_episodes, decodings=[d.strip() for d in decoding.split(",")],
                        train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps, workers=workers)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "

@@ -66,6 +66,9 @@ class RunConfig:
     task_grid: dict[str, list] = field(default_factory=dict)
     """Task option → values; runs cover the product (e.g. n_objects: [1, 2, 3])."""
     test_episodes: int = 10
+    """Test episodes per training seed at every iteration but the last."""
+    final_test_episodes: int | None = None
+    """Test episodes at the last iteration, the one a study's verdicts read [default: test_episodes]."""
     decodings: list[str] = field(default_factory=lambda: ["constrained"])
     """Mode decodings to evaluate each iteration with: constrained and/or free."""
     train: dict = field(default_factory=dict)
@@ -92,6 +95,8 @@ class RunConfig:
         check_range("iterations", self.iterations, 1, limits.MAX_ITERATIONS)
         check_range("episodes", self.episodes, 1, limits.MAX_EPISODES)
         check_range("test episodes", self.test_episodes, 1, limits.MAX_EPISODES)
+        if self.final_test_episodes is not None:
+            check_range("final test episodes", self.final_test_episodes, 1, limits.MAX_EPISODES)
         check_range("seeds", self.seeds, 1, limits.MAX_SEEDS)
         check_range("the first seed", self.first_seed, 0, limits.MAX_SEED - self.seeds)
         check_range("stall steps", self.stall_steps, 0, limits.MAX_EPISODE_FRAMES)
@@ -114,6 +119,11 @@ class RunConfig:
         for values in itertools.product(*(self.task_grid[k] for k in keys)):
             for method in {m.partial_automation: m for m in methods}.values():
                 resolve_task(self.task, dict(zip(keys, values)), method)
+
+    def episodes_tested(self, iteration: int) -> int:
+        if iteration == self.iterations and self.final_test_episodes is not None:
+            return self.final_test_episodes
+        return self.test_episodes
 
     def runs(self) -> list[RunSpec]:
         keys = sorted(self.task_grid)
@@ -181,7 +191,7 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
                 update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
             else:
                 for decoding in config.decodings:
-                    evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.test_episodes,
+                    evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.episodes_tested(k),
                                             constrained=decoding == "constrained", seed=run.seed, workers=1,
                                             name=_evaluation_name(k, decoding), stall_steps=config.stall_steps))
             seconds[step] += time.perf_counter() - start
@@ -246,7 +256,8 @@ def record_experiment(config: RunConfig) -> None:
 
 def _run_settings(config: RunConfig) -> tuple:
     """What a run's results depend on besides its own (method, task variant, seed)."""
-    return (config.iterations, config.episodes, config.test_episodes, config.train, config.stall_steps)
+    return (config.iterations, config.episodes, config.test_episodes, config.final_test_episodes, config.train,
+            config.stall_steps)
 
 
 def plan_runs(configs: Sequence[RunConfig]) -> list[tuple[RunSpec, RunConfig]]:
