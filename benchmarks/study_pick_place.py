@@ -1,14 +1,15 @@
-"""The paper's pick-and-place study at its scale, with wall time, then the report.
+"""The resolving pick-and-place study: the paper's scale per run, enough runs per cell for the
+pre-registered comparisons of docs/results-pick-place.md to be decided by intervals.
 
     python benchmarks/study_pick_place.py [--out datasets/pick_place-study] [--scale 1.0]
 
 Grids, run together in one pool of workers (resumable: run again after a kill and it continues):
-  1. six methods × N = 1, 2, 3 × 3 seeds, 5 iterations × 10 episodes, 10 test episodes;
-  2. the X_M / X_S threshold runs at N = 2 (X_L is in grid 1);
-  3. DIPA at N = 3 with the predicted-recorded, union-recorded and demonstrated Σ masks (its
-     default, the paper's predicted-manual, is in grid 1), and every DIPA variant at N = 3 also
-     evaluated with free (unconstrained) mode decoding.
---scale < 1 shrinks episodes, iterations and seeds proportionally for a quick look.
+  1. six methods × N = 1, 3 × 10 runs;
+  2. DIPA with the predicted-recorded and union-recorded Σ (the estimators dipa used before the
+     paper's) × N = 1, 3 × 10 runs;
+  3. DIPA, DIPA(-) and BCPA × thresholds X_L, X_M, X_S at N = 2 × 5 runs.
+Every run: 5 iterations × 10 episodes at the paper's pace, 10 test episodes per iteration and 30
+at the last. --scale < 1 shrinks runs, episodes and iterations proportionally for a quick look.
 """
 
 from __future__ import annotations
@@ -22,19 +23,21 @@ from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.report.document import write_report
 
 ALL = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc"]
-DIPA_VARIANTS = ["dipa", "dipa:predicted-recorded", "dipa:union-recorded", "dipa:demonstrated"]
 
 
 def grids(out: Path, scale: float, workers: int | None) -> list[RunConfig]:
-    size = dict(iterations=max(1, round(5 * scale)), episodes=max(2, round(10 * scale)),
-                seeds=max(1, round(3 * scale)), test_episodes=max(2, round(10 * scale)), workers=workers,
-                train={"epochs": 300, "patience": 20})
+    def size(runs: int) -> dict:
+        return dict(iterations=max(1, round(5 * scale)), episodes=max(2, round(10 * scale)),
+                    seeds=max(1, round(runs * scale)), test_episodes=max(2, round(10 * scale)),
+                    final_test_episodes=max(2, round(30 * scale)), workers=workers,
+                    train={"epochs": 300, "patience": 20})
+
     return [
-        RunConfig(task="pick_place", methods=ALL, out=out, task_grid={"n_objects": [1, 2, 3]}, **size),
-        RunConfig(task="pick_place", methods=ALL, out=out, task_grid={"n_objects": [2], "threshold": ["xm", "xs"]},
-                  **size),
-        RunConfig(task="pick_place", methods=DIPA_VARIANTS, out=out, task_grid={"n_objects": [3]},
-                  decodings=["constrained", "free"], **size),
+        RunConfig(task="pick_place", methods=ALL, out=out, task_grid={"n_objects": [1, 3]}, **size(10)),
+        RunConfig(task="pick_place", methods=["dipa:predicted-recorded", "dipa:union-recorded"], out=out,
+                  task_grid={"n_objects": [1, 3]}, **size(10)),
+        RunConfig(task="pick_place", methods=["dipa", "dipa-minus", "bcpa"], out=out,
+                  task_grid={"n_objects": [2], "threshold": ["xl", "xm", "xs"]}, **size(5)),
     ]
 
 
