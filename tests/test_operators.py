@@ -31,7 +31,24 @@ def test_scripted_operator_moves_every_box_following_the_mode_cycle(n):
         ep = run(task, seed=seed)
         assert ep.success, f"N={n} seed={seed} failed after {len(ep)} steps"
         assert runs_of(ep.mode) == [0, 1, 2, 3] * n + [0]
-        assert ep.state[-1, -1] == n - 1 and len(ep) < task.max_steps / 2
+        assert ep.state[-1, -1] == n - 1
+        # the paper's length, 100 to 500 steps, and a time limit with room for corrections
+        assert 100 * n <= len(ep) <= 170 * n and len(ep) < task.max_steps / 1.3
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_fast_pace_does_the_same_segments_in_a_third_of_the_steps(n):
+    paper, fast = load_task("pick_place", n_objects=n), load_task("pick_place", n_objects=n, pace="fast")
+    for seed in range(2):
+        slow_ep, fast_ep = run(paper, seed=seed), run(fast, seed=seed)
+        assert slow_ep.success and fast_ep.success
+        assert runs_of(fast_ep.mode) == runs_of(slow_ep.mode)
+        assert 2.5 * len(fast_ep) < len(slow_ep) and len(fast_ep) < fast.max_steps / 2
+        for ep, limit in ((slow_ep, 0.5), (fast_ep, 3.0)):
+            moves = np.abs(ep.action[np.isin(ep.mode, paper.manual_modes), :3])
+            assert moves.max() == pytest.approx(limit)  # saturated, and never beyond
+        automatic = ~np.isin(slow_ep.mode, paper.manual_modes)
+        np.testing.assert_array_equal(np.abs(slow_ep.action[automatic, 0]), 5.0)  # the paper's moves
 
 
 @pytest.mark.parametrize("threshold", ["xm", "xs"])

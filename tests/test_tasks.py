@@ -132,7 +132,9 @@ def test_pick_place_state_and_action_names(n):
     assert task.action_names == ("delta.x", "delta.y", "delta.z", "delta.theta")
     assert task.action_policy_inputs == tuple(s for s in task.state_names if s != "gripper.theta")
     assert task.mode_policy_inputs == task.state_names
-    assert task.max_steps == 100 * n + 50 and task.fps == 10
+    assert task.fps == 10 and task.pace == "paper" and task.config["pace"] == "paper"
+    assert task.max_steps == 200 * n and PickPlaceTask(n_objects=n, pace="fast").max_steps == 100 * n + 50
+    assert PickPlaceTask(n_objects=n, pace="fast", max_steps=70).max_steps == 70
 
 
 def test_reach_is_a_two_mode_task():
@@ -147,7 +149,7 @@ def test_reach_is_a_two_mode_task():
 
 @pytest.mark.parametrize("name,options", [
     ("pick_place", {}), ("pick_place", {"n_objects": 3, "threshold": "xs"}),
-    ("pick_place", {"partial_automation": False, "max_steps": 90}),
+    ("pick_place", {"partial_automation": False, "max_steps": 90}), ("pick_place", {"pace": "fast"}),
     ("reach", {}), ("reach", {"partial_automation": False, "max_steps": 12})])
 def test_config_round_trips(name, options):
     task = load_task(name, **options)
@@ -175,6 +177,7 @@ def test_discovery_lists_and_loads_tasks():
     ("pick_place", {"threshold": "xxl"}, "threshold must be one of xl, xm, xs"),
     ("pick_place", {"partial_automation": "yes"}, "partial_automation must be true or false"),
     ("pick_place", {"max_steps": 0}, "max_steps must be a positive integer"),
+    ("pick_place", {"pace": "slow"}, "^task 'pick_place': pace must be one of paper, fast, got 'slow'$"),
     ("pick_place", {"colour": "red"}, "task 'pick_place': .*colour.*; its options are n_objects, threshold"),
     ("reach", {"n_objects": 2}, "task 'reach': .*n_objects"),
 ])
@@ -190,7 +193,7 @@ def test_task_from_config_rejects_a_non_mapping():
 
 
 def test_env_ids_are_registered_with_time_limits():
-    assert [gymnasium.spec(f"dipa/PickPlace{n}-v0").max_episode_steps for n in (1, 2, 3)] == [150, 250, 350]
+    assert [gymnasium.spec(f"dipa/PickPlace{n}-v0").max_episode_steps for n in (1, 2, 3)] == [200, 400, 600]
     assert gymnasium.spec("dipa/Reach-v0").max_episode_steps == 40
 
 

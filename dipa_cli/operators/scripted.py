@@ -40,7 +40,11 @@ class PickPlaceController:
     it goes to ``task.targets[i]``.
     """
 
-    GAIN, MAX_STEP = 0.7, 3.0
+    GAIN = 0.7
+    # The most a manual action moves the gripper along any axis, by the task's pace: 5 cm/s, a
+    # careful person's speed with a joystick, makes episodes of the paper's length (about 100 to
+    # 140 steps per box); 30 cm/s makes them three to four times shorter.
+    MAX_STEP = {"paper": 0.5, "fast": 3.0}
     HOVER_Z = 7.0          # fingertips 3 cm above the box tops
     CLEAR_Z = 5.0          # below this, a long sideways move could push a box: rise first
     GRASP_Z = 1.5          # fingertips 1.5 cm above the floor, 2.5 cm up the box's sides
@@ -115,8 +119,9 @@ class PickPlaceController:
             else:
                 z_goal = max(gripper[2], self.CARRY_Z)
             action[3] = -1.0  # keep squeezing
-        action[:2] = _saturated(self.GAIN, error, self.MAX_STEP)
-        action[2] = _saturated(self.GAIN, z_goal - gripper[2], self.MAX_STEP)
+        limit = self.MAX_STEP[self.task.pace]
+        action[:2] = _saturated(self.GAIN, error, limit)
+        action[2] = _saturated(self.GAIN, z_goal - gripper[2], limit)
         return action
 
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:

@@ -19,7 +19,7 @@ __all__ = ["Mode", "Task", "TaskConfigError", "available_tasks", "load_task", "t
 for _n_objects in (1, 2, 3):
     gymnasium.register(id=f"dipa/PickPlace{_n_objects}-v0",
                        entry_point="dipa_cli.tasks.pick_place:PickPlaceEnv",
-                       kwargs={"n_objects": _n_objects}, max_episode_steps=100 * _n_objects + 50)
+                       kwargs={"n_objects": _n_objects}, max_episode_steps=200 * _n_objects)
 gymnasium.register(id="dipa/Reach-v0", entry_point="dipa_cli.tasks.reach:ReachEnv", max_episode_steps=40)
 gymnasium.register(id="dipa/SoilFlatten-v0", entry_point="dipa_cli.tasks.soil_flatten:SoilFlattenEnv",
                    max_episode_steps=400)

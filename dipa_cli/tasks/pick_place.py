@@ -65,6 +65,17 @@ SUBSTEPS = FINGER_SUBSTEPS + RAMP_CHUNKS * RAMP_CHUNK_SUBSTEPS + SETTLE_SUBSTEPS
 
 MAX_OBJECTS = 3
 
+PACES = ("paper", "fast")
+"""How fast the scripted operator moves by hand (``operators/scripted.py``): ``paper`` at a
+careful person's speed, for episodes of the paper's length; ``fast`` up to 3 cm per step, for
+quick tests and the demo. The learned policies imitate that motion, so it is part of the task's
+config and every dataset records it."""
+
+
+def fast_step_limit(n_objects: int) -> int:
+    """The default ``max_steps`` at the fast pace; at the paper's, the registered env's limit."""
+    return 100 * n_objects + 50
+
 
 def row_y(n_objects: int) -> np.ndarray:
     """Y of each object's row (start and target), centred on y = 0."""
@@ -97,21 +108,25 @@ class PickPlaceTask(ConstantAutomation, Task):
     name = "pick_place"
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
-                 max_steps: int | None = None):
+                 pace: str = "paper", max_steps: int | None = None):
         if type(n_objects) is not int or not 1 <= n_objects <= MAX_OBJECTS:
             raise TaskConfigError(f"n_objects must be 1, 2 or 3, got {n_objects!r}")
         if threshold not in THRESHOLDS:
             raise TaskConfigError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
         if not isinstance(partial_automation, bool):
             raise TaskConfigError(f"partial_automation must be true or false, got {partial_automation!r}")
+        if pace not in PACES:
+            raise TaskConfigError(f"pace must be one of {', '.join(PACES)}, got {pace!r}")
         self.env_id = f"dipa/PickPlace{n_objects}-v0"
         if max_steps is None:
-            max_steps = gymnasium.spec(self.env_id).max_episode_steps
+            max_steps = (gymnasium.spec(self.env_id).max_episode_steps if pace == "paper"
+                         else fast_step_limit(n_objects))
         elif type(max_steps) is not int or max_steps < 1:
             raise TaskConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
         self.n_objects = n_objects
         self.threshold = threshold
         self._partial_automation = partial_automation
+        self.pace = pace
         self._max_steps = max_steps
         self.threshold_x = THRESHOLDS[threshold]
         self.targets = np.stack([np.full(n_objects, PLACE_X), row_y(n_objects)], axis=1)
@@ -133,7 +148,8 @@ class PickPlaceTask(ConstantAutomation, Task):
     @property
     def config(self) -> dict[str, Any]:
         return {"n_objects": self.n_objects, "threshold": self.threshold,
-                "partial_automation": self._partial_automation, "max_steps": self._max_steps}
+                "partial_automation": self._partial_automation, "pace": self.pace,
+                "max_steps": self._max_steps}
 
     @property
     def modes(self) -> tuple[Mode, ...]:
