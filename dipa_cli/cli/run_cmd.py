@@ -105,20 +105,21 @@ def run_and_show(config) -> dict:
 def demo(out: Path, workers: int | None):
     """A small DIPA-vs-BC study on pick-and-place (N = 1), ending in a report.
 
-    Two methods, three iterations of eight episodes, one seed each: a few minutes on two
-    cores. The same as:
+    Two methods, three iterations of eight episodes, one seed each, with the operator at the
+    fast pace (episodes about a third of the paper's length): about a minute on two cores.
+    The same as:
 
     \b
       dipa run --task pick_place --methods dipa,bc --iters 3 --episodes 8 --seeds 1 \\
-               --objects 1 --test-episodes 8 --out datasets/demo
+               --objects 1 --option pace=fast --test-episodes 8 --out datasets/demo
       dipa report datasets/demo
     """
     from dipa_cli.loop.run import RunConfig
     from dipa_cli.report.document import write_report
 
     config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=8, seeds=1,
-                       task_grid={"n_objects": [1]}, test_episodes=8, train={"epochs": 300, "patience": 20},
-                       workers=workers)
+                       task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=8,
+                       train={"epochs": 300, "patience": 20}, workers=workers)
     summary = run_and_show(config)
     paths = write_report(out)
     click.echo(f"{out}: {summary['runs']} runs in {summary['wall_seconds']:.0f} s")

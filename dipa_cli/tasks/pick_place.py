@@ -103,6 +103,8 @@ class PickPlaceTask(ConstantAutomation, Task):
     threshold (``xl`` +15 cm, ``xm`` 0, ``xs`` −15 cm) and the action policy does not see θ.
     Without it there is one manual mode and the operator does every segment by hand.
     An episode succeeds when every box rests in the blue area (``resting_in_blue_area``).
+    ``pace`` is the scripted operator's speed by hand (``PACES``); ``max_steps`` defaults to
+    the registered limit at the paper's pace and to ``fast_step_limit`` at the fast one.
     """
 
     name = "pick_place"
@@ -328,7 +330,7 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
     ## Episode End
     Terminated (reward 1) when every box rests in the blue area: its centre inside the area's
     rectangle and at most 3 mm above its resting height (a box held against the floor counts).
-    Truncated by the registered time limit, 100·N + 50 steps.
+    Truncated by the registered time limit, 200·N steps.
 
     ## Arguments
     ``gymnasium.make("dipa/PickPlace{N}-v0", threshold="xl", render_mode=None)``, N = 1, 2, 3.
