@@ -42,8 +42,8 @@ class PickPlaceController:
 
     GAIN = 0.7
     # The most a manual action moves the gripper along any axis, by the task's pace: 5 cm/s, a
-    # careful person's speed with a joystick, makes episodes of the paper's length (about 100 to
-    # 140 steps per box); 30 cm/s makes them three to four times shorter.
+    # careful person's speed with a joystick, makes episodes of the paper's length (100 to 145
+    # steps per box); 30 cm/s makes them about three times shorter.
     MAX_STEP = {"paper": 0.5, "fast": 3.0}
     HOVER_Z = 7.0          # fingertips 3 cm above the box tops
     CLEAR_Z = 5.0          # below this, a long sideways move could push a box: rise first
