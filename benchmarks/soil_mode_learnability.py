@@ -4,7 +4,7 @@ learned soil systems fail?
     python benchmarks/soil_mode_learnability.py demos --task soil_fill --train 10 --test 10
     python benchmarks/soil_mode_learnability.py demos --task soil_fill --train 3 --level 0.1
     python benchmarks/soil_mode_learnability.py rollouts datasets/soil_fill-study
-    python benchmarks/soil_mode_learnability.py action-memory --train 10 --test 10
+    python benchmarks/soil_mode_learnability.py action-error --task soil_fill --train 10 --test 10
 
 ``demos``: records ``--train`` + ``--test`` scripted episodes (env seeds 1000, 1001, ...; ε ~
 N(0, diag((level · action limit)²)) on manual steps), checks that the operator's rule applied
@@ -20,10 +20,10 @@ by the operator's rule (right when the rule ends mode a at the state before, at 
 switch), counts the steps where the rule says "advance" and the system stays, and reports the
 fullest bucket of mode 0 and the mode each failed episode ends in.
 
-``action-memory`` (soil filling): what the scripted operator keeps between steps — the
-excavation's phase and planned stroke, the drop point and whether the tipping has begun —
-appended to the state of the same demonstrations: the held-out action error per phase of a
-policy trained without and with it (RMS, in units of the operator's action standard deviation).
+``action-error``: the held-out action error of an action policy (BCPA's, default training,
+seed 1) trained on the first ``--train`` demonstrations, on the held-out ones' manual steps,
+by the phase the operator's ``phase`` gives each state (RMS, in units of the operator's action
+standard deviation); once on the whole state, once without ``ahead.height``.
 """
 
 from __future__ import annotations
@@ -42,23 +42,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def record(task, episodes: int, level: float, observe=None):
-    """``episodes`` scripted episodes; ``observe(operator, state, mode)`` is called after each
-    manual action."""
+def record(task, episodes: int, level: float):
+    """``episodes`` scripted episodes."""
     from dipa_cli.operators.scripted import ScriptedOperator
     from dipa_cli.rollout.episode import Disturbance, run_operator_episode
 
     env = task.make_env()
     limit = np.asarray(env.unwrapped.site.action_limit)
     operator = ScriptedOperator(task)
-    if observe is not None:
-        act = operator.act
-
-        def observed_act(state, mode):
-            action = act(state, mode)
-            observe(operator, state, mode)
-            return action
-        operator.act = observed_act
     out = [run_operator_episode(task, env, operator, seed=1000 + i, disturbance=Disturbance((level * limit) ** 2, 4),
                                 rng=np.random.default_rng(i), iteration=1) for i in range(episodes)]
     env.close()
@@ -169,68 +160,37 @@ def rollouts(args) -> None:
               f"{np.mean([r['fullest'] for r in runs]):.2f} |")
 
 
-MEMORY = ("memory.approach", "memory.stroke", "memory.lift", "memory.stroke_end_x", "memory.stroke_y",
-          "memory.stroke_z", "memory.drop_x", "memory.drop_y", "memory.tipping")
-
-
-def action_memory(args) -> None:
-    from dipa_cli.dataset.episode import Episode
+def action_error(args) -> None:
+    from dipa_cli.operators.scripted import CONTROLLERS
     from dipa_cli.tasks import load_task
-    from dipa_cli.tasks.soil_fill import SoilFillTask
 
-    task = load_task("soil_fill")
-    memory: list[list[float]] = []
-
-    def observe(operator, state, mode):
-        controller = operator._controller
-        excavation = controller._excavation
-        plan = excavation._plan if mode == 0 and excavation._plan is not None else (0.0, 0.0, 0.0)
-        drop = controller._drop_at if mode == 2 and controller._drop_at is not None else (0.0, 0.0)
-        memory.append([excavation.phase == "approach", excavation.phase == "stroke", excavation.phase == "lift",
-                       *plan, *drop, float(controller._tipping)])
-
-    episodes = record(task, args.train + args.test, args.level, observe)
-    memories, rows = [], iter(memory)
-    for ep in episodes:
-        m = np.zeros((len(ep), len(MEMORY)), np.float32)
-        for t in np.flatnonzero(np.isin(ep.mode, task.manual_modes)):
-            m[t] = next(rows)
-        memories.append(m)
-
-    class WithMemory(SoilFillTask):
-        @property
-        def state_names(self):
-            return (*super().state_names, *MEMORY)
-
-        @property
-        def action_policy_inputs(self):
-            return self.state_names
-
-        @property
-        def mode_policy_inputs(self):
-            return super().state_names
-
-    with_memory = [Episode(state=np.hstack([ep.state, m]), action=ep.action, disturbance=ep.disturbance,
-                           mode=ep.mode, iteration=1, operator_kind=ep.operator_kind, operator_id=ep.operator_id,
-                           seed=ep.seed, success=ep.success, duration_s=ep.duration_s)
-                   for ep, m in zip(episodes, memories)]
+    task = load_task(args.task)
+    rule = CONTROLLERS[task.name](task)
+    episodes = record(task, args.train + args.test, args.level)
     manual = [np.isin(ep.mode, task.manual_modes) for ep in episodes]
     scale = np.concatenate([ep.action[k] for ep, k in zip(episodes[:args.train], manual)]).std(0)
-    print(f"soil_fill, level {args.level:g}, {args.train} training / {args.test} held-out episodes; "
-          f"RMS action error / operator's action std, per dimension (x, y, z, θ):")
-    for label, variant, eps in (("state", task, episodes), ("state + operator memory", WithMemory(), with_memory)):
-        system = train(variant, eps[:args.train])
+
+    class WithoutAhead(type(task)):
+        @property
+        def action_policy_inputs(self):
+            return tuple(n for n in super().action_policy_inputs if n != "ahead.height")
+
+    print(f"{args.task}, level {args.level:g}, {args.train} training / {args.test} held-out episodes; "
+          f"RMS action error / operator's action std, per dimension (x, y, z, θ), by the operator's phase:")
+    for label, variant in (("state", task), ("state without ahead.height", WithoutAhead())):
+        system = train(variant, episodes[:args.train])
         errors = defaultdict(list)
-        for ep, m, k in zip(eps[args.train:], memories[args.train:], manual[args.train:]):
+        for ep, k in zip(episodes[args.train:], manual[args.train:]):
             error = (system.manual_actions(ep.state[k], ep.mode[k]) - ep.action[k]) / scale
-            phase = np.where(ep.mode[k] == 2, np.where(m[k, 8] > 0, "drop: tipping", "drop: to the point"),
-                             np.array(["excavate: approach", "excavate: stroke", "excavate: lift"])[m[k, :3].argmax(1)])
+            phase = np.array([f"{task.modes[int(m)].name}: {rule.phase(int(m), s)}"
+                              for s, m in zip(ep.state[k], ep.mode[k])])
+            errors["all manual steps"].append(error)
             for name in np.unique(phase):
                 errors[name].append(error[phase == name])
         print(f"  {label}:")
         for name, e in sorted(errors.items()):
             e = np.concatenate(e)
-            print(f"    {name:20s} {len(e):5d} steps  {np.array2string(np.sqrt((e ** 2).mean(0)), precision=2)}")
+            print(f"    {name:24s} {len(e):5d} steps  {np.array2string(np.sqrt((e ** 2).mean(0)), precision=2)}")
 
 
 def main() -> None:
@@ -245,11 +205,12 @@ def main() -> None:
     p = commands.add_parser("rollouts")
     p.add_argument("folder")
     p.set_defaults(run=rollouts)
-    p = commands.add_parser("action-memory")
+    p = commands.add_parser("action-error")
+    p.add_argument("--task", default="soil_fill", choices=("soil_fill", "soil_flatten"))
     p.add_argument("--train", type=int, default=10)
     p.add_argument("--test", type=int, default=10)
-    p.add_argument("--level", type=float, default=0.0)
-    p.set_defaults(run=action_memory)
+    p.add_argument("--level", type=float, default=0.0, help="disturbance level c (σ = c × action limit)")
+    p.set_defaults(run=action_error)
     args = parser.parse_args()
     args.run(args)
 

@@ -152,15 +152,15 @@ def test_seeded_and_deterministic(name):
 
 def test_automatic_actions_are_the_papers_velocities_applied_over_the_control_period():
     flatten, fill = load_task("soil_flatten"), load_task("soil_fill")
-    state = np.zeros(len(flatten.state_names), np.float32)
+    state, fill_state = np.zeros(len(flatten.state_names), np.float32), np.zeros(len(fill.state_names))
     paper = lambda *v: np.array(v, np.float32)
     np.testing.assert_array_equal(flatten.auto_action(1, state), paper(0.6, 0.0, 1.0, -0.1))
-    np.testing.assert_array_equal(fill.auto_action(1, np.zeros(38)), paper(0.5, 0, 0, 0))
-    np.testing.assert_array_equal(fill.auto_action(3, np.zeros(38)), paper(-0.5, 0, 0, 0))
+    np.testing.assert_array_equal(fill.auto_action(1, fill_state), paper(0.5, 0, 0, 0))
+    np.testing.assert_array_equal(fill.auto_action(3, fill_state), paper(-0.5, 0, 0, 0))
     with pytest.raises(ValueError, match="manual"):
-        fill.auto_action(2, np.zeros(38))
+        fill.auto_action(2, fill_state)
     modes = np.array([0, 1, 2, 3, 1])
-    batch = fill.auto_actions(modes, np.zeros((5, 38)))
+    batch = fill.auto_actions(modes, np.zeros((5, len(fill.state_names))))
     np.testing.assert_array_equal(batch, [np.zeros(4) if m in (0, 2) else fill.auto_action(m, None) for m in modes])
     assert flatten.fps == fill.fps == 10
 
@@ -174,6 +174,46 @@ def test_automatic_actions_are_the_papers_velocities_applied_over_the_control_pe
     lag = targets - state[:4]  # the joints follow 2 v / ω behind
     np.testing.assert_allclose(lag, 2 * dump / soil_env.SERVO_OMEGA, atol=2e-3)
     np.testing.assert_allclose(state[4:8], dump, atol=0.01)
+
+
+def test_fill_moves_its_pile_by_up_to_2_cm_per_episode_and_flatten_keeps_the_papers():
+    centres = {}
+    for name in TASKS:
+        env = load_task(name).make_env().unwrapped
+        for seed in range(8):
+            obs, info = env.reset(seed=seed)
+            centre = info["pile_centre"]
+            centres.setdefault(name, []).append(centre)
+            site = env.site
+            np.testing.assert_array_equal(env.soil.height, np.maximum(site.base + site.initial_soil(centre), site.base))
+            assert np.hypot(obs[9] - centre[0], obs[10] - centre[1]) <= site.grid.cell  # the top is its centre's cell
+        assert env.reset(seed=3)[1]["pile_centre"] == centres[name][3]
+        env.close()
+    fill = np.array(centres["soil_fill"]) - soil_fill.PILE_CENTRE
+    assert np.all(np.abs(fill) <= soil_fill.PILE_SHIFT) and len({tuple(c) for c in fill}) == 8
+    assert np.abs(fill).max() > soil_fill.PILE_SHIFT / 2
+    assert set(centres["soil_flatten"]) == {soil_flatten.PILE_CENTRE}
+
+
+def test_ahead_height_is_the_highest_surface_one_footprint_length_on_the_minus_x_side():
+    task = load_task("soil_fill")
+    env = task.make_env().unwrapped
+    env.reset(seed=0)
+    grid, bucket = soil_fill.GRID, soil_fill.BUCKET
+    xs, ys = grid.centres()
+    x, y = -0.205, 0.05  # no cell centre on the strip's edges
+    strip = ((xs >= x - 1.5 * bucket.length) & (xs <= x - 0.5 * bucket.length)
+             & (np.abs(ys - y) <= bucket.width / 2))
+    env.soil.height[:] = np.where(strip, 0.0, 0.09)  # higher soil everywhere but the strip
+    env.soil.height[strip.nonzero()[0][-1], strip.nonzero()[1][-1]] = 0.03
+    env.data.qpos[:2] = x, y
+    assert strip.sum() == 15  # 3 columns of 2 cm by the bucket's 5 rows
+    assert env._observation()[task.index("ahead.height")] == pytest.approx(0.03)
+    env.data.qpos[0] = -0.42  # the strip partly off the grid: what of it is on the grid
+    env.soil.height[:] = 0.0
+    env.soil.height[:, 0] = 0.02
+    assert env._observation()[task.index("ahead.height")] == pytest.approx(0.02)
+    env.close()
 
 
 def test_fill_succeeds_only_with_more_than_85_percent_of_the_dump_area_covered():
@@ -243,23 +283,58 @@ def test_next_mode_depends_on_state_and_mode_only(name):
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_the_manual_action_query_answers_from_the_state_what_act_did(name):
+@pytest.mark.parametrize("sigma", [0.0, 0.1])
+def test_the_manual_action_follows_from_what_the_action_policy_sees(name, sigma):
+    """A new operator for every step (no memory at all), shown only the action policy's inputs
+    (every other dimension NaN), gives the recorded clean action at every manual step, and
+    answers the manual-action query in every manual mode at every state."""
     task = load_task(name)
-    judge = ScriptedOperator(task)  # fresh: no memory of the episodes
-    answered = manual_steps = 0
-    for seed in range(2):
-        ep, _ = run(task, seed=seed)
-        for t in range(len(ep)):
-            mode = int(ep.mode[t])
-            if task.is_manual(mode):
-                manual_steps += 1
-                action = judge.manual_action(ep.state[t], mode)
-                if action is not None:  # None: possibly mid-stroke, whose plan is not in the state
-                    answered += 1
-                    np.testing.assert_array_equal(action, ep.action[t])
-            else:  # where the Σ update asks: always answered
-                assert all(judge.manual_action(ep.state[t], m) is not None for m in task.manual_modes)
-    assert answered > 0.25 * manual_steps
+    ep, _ = run(task, seed=7, sigma=sigma)
+    hidden = [i for i, n in enumerate(task.state_names) if n not in task.action_policy_inputs]
+    states = ep.state.copy()
+    states[:, hidden] = np.nan
+    phases = set()
+    for state, mode, recorded in zip(states, ep.mode, ep.action):
+        for manual in task.manual_modes:
+            action = ScriptedOperator(task).manual_action(state, manual)
+            assert action is not None and action.shape == (4,) and np.all(np.isfinite(action))
+            if manual == mode:
+                np.testing.assert_array_equal(action, recorded)
+                phases.add(ScriptedOperator(task)._controller.phase(int(mode), state))
+    assert {"approach", "lower", "stroke", "lift"} <= phases  # the episode digs, stroke and all
+    if name == "soil_fill":
+        assert {"to the point", "tip"} <= phases
+
+
+def test_a_stroke_holds_the_edge_below_the_soil_ahead_and_ends_on_what_the_state_shows():
+    task = load_task("soil_fill")
+    controller = ScriptedOperator(task)._controller
+    excavation = controller._excavation
+    base = np.zeros(len(task.state_names), np.float32)
+    base[[task.index("bucket.x"), task.index("pile.x")]] = -0.3, -0.25  # mid-stroke, 11 cm past its start
+    base[[task.index("bucket.theta"), task.index("ahead.height"), task.index("bucket.z")]] = (
+        excavation.dig_angle, 0.06, 0.031)
+
+    def at(**values):
+        state = base.copy()
+        for key, value in values.items():
+            state[task.index(key)] = value
+        return controller.phase(0, state), controller.manual_action(0, state)
+
+    phase, action = at()
+    assert phase == "stroke" and action[0] == -excavation.stroke_speed  # 3 cm below the soil ahead: pull
+    phase, action = at(**{"bucket.z": 0.052})
+    assert phase == "stroke" and action[0] == 0  # 8 mm below it: lower first, to 3 cm below
+    assert action[2] == pytest.approx(excavation.gain * (0.06 - excavation.depth - 0.052), rel=1e-5)
+    assert at(**{"bucket.load": 0.5})[0] == "stroke"  # not enough yet
+    assert at(**{"bucket.load": excavation.FULL})[0] == "lift"
+    assert at(**{"bucket.load": 0.6, "bucket.z": 0.058})[0] == "lift"  # enough, and out of the soil
+    assert at(**{"ahead.height": 0.004, "bucket.z": 0.0})[0] == "approach"  # no soil left ahead
+    assert at(**{"bucket.x": -0.415})[0] == "approach"  # the end of the reach
+    phase, action = at(**{"bucket.z": 0.07})  # pushed out of the soil: back down where it is
+    assert phase == "lower" and np.all(action[:2] == 0) and action[2] < 0
+    assert at(**{"bucket.z": 0.12})[0] == "approach"  # high up, away from the start
+    assert at(**{"bucket.z": 0.12, "bucket.x": -0.19})[0] == "lower"  # high up, over the start
 
 
 @pytest.mark.parametrize("name", TASKS)

@@ -2,13 +2,11 @@
 
 Both tasks dig the same way (``Excavation``); each task's controller adds its other segments.
 The controllers follow ``scripted.py``'s interface: ``finished(segment, state)`` is a pure
-function of the state (the mode switches), ``manual_action(segment, state)`` a saturated
-proportional controller on the state, ``start(segment)`` clears the little memory the
-actions keep (the excavation's phase and planned stroke, the planned drop point and whether
-the tipping has begun), and ``derive_memory(segment, state)`` sets that memory from the state
-alone. The one piece the state cannot tell is a stroke's plan, fixed when the stroke began from
-a pile top the stroke then cuts away: in a state that may be mid-stroke ``derive_memory`` says
-False and the operator does not answer the query.
+function of the state (the mode switches), and so is ``manual_action(segment, state)``, a
+saturated proportional controller on the state whose phase (approach, stroke, lift; on the way
+to the drop point or tipping) is itself decided from the state at every step (``phase``). The
+controllers keep no memory between steps: ``start(segment)`` only notes the segment, and
+``derive_memory`` has nothing to derive.
 
 Lengths in m, angles in rad, actions in m/s and rad/s.
 """
@@ -18,10 +16,11 @@ from __future__ import annotations
 import numpy as np
 
 from dipa_cli.tasks import soil_fill, soil_flatten
-from dipa_cli.tasks.soil_env import COMMON_STATE
+from dipa_cli.tasks.soil_env import COMMON_STATE, SoilSite
 
-X, Y, Z, THETA, LOAD, PILE_X, PILE_Y, PILE_HEIGHT = (COMMON_STATE.index(name) for name in (
-    "bucket.x", "bucket.y", "bucket.z", "bucket.theta", "bucket.load", "pile.x", "pile.y", "pile.height"))
+X, Y, Z, THETA, LOAD, PILE_X, PILE_Y, PILE_HEIGHT, AHEAD = (COMMON_STATE.index(name) for name in (
+    "bucket.x", "bucket.y", "bucket.z", "bucket.theta", "bucket.load", "pile.x", "pile.y", "pile.height",
+    "ahead.height"))
 EMPTY = 0.02
 """A bucket holding less than this share of its capacity has dumped its load."""
 
@@ -31,50 +30,66 @@ def _toward(goal, now, gain: float, limit: float) -> np.ndarray:
 
 
 class Excavation:
-    """One stroke through the pile's highest point: approach its +X side at travel height with
-    the bucket at the dig angle, lower the edge ``depth`` below the top (not below ``floor``),
-    pull it ``stroke`` along −X, then curl to the carry angle and rise to travel height.
+    """Strokes along −X through the pile's highest point, each step's phase decided from the state.
 
-    The stroke is planned when it begins and then kept, so that it does not chase a highest
-    point that its own cut moves. A stroke that ends with less than ``min_load`` is followed by
-    another; ending the mode with enough is the task controller's ``finished``. A lift that
-    finds the bucket emptied (dumped while the operator was not acting, in an automatic mode)
-    starts a new dig: the phase follows from the state whether or not ``start`` was called.
+    With *soil ahead* meaning that the strip the bucket cuts next (``ahead.height``) stands at
+    least ``min_cut`` above ``floor`` and the bucket is not at the −X end of its reach, and *in
+    the soil* that it also stands at least ``min_cut`` above the edge:
+
+    - **lift** when the bucket is ``FULL``, or holds at least ``min_load`` and is not in the
+      soil: curl to the carry angle and rise to travel height;
+    - **stroke** when in the soil: hold the edge ``depth`` below the soil ahead (not below
+      ``floor``) at the dig angle, and pull along −X once the edge is within ``LOWERED`` of that
+      height. The stroke follows the pile's profile, so it does not chase a highest point its own
+      cut moves; it ends where no soil is left ahead or the bucket fills;
+    - **lower** the edge to that height, with soil ahead, when the bucket is over the stroke's
+      start (within ``aligned``, at the dig angle), or still near it (within twice ``aligned``)
+      below travel height — the hysteresis of the pick-and-place grasp, kept in the observed
+      height rather than in memory — or when its edge is less than ``HEIGHT_TOLERANCE`` above
+      the soil ahead (pushed out of it mid-stroke: it goes back down where it is);
+    - **approach** otherwise: to the stroke's start, one footprint length on the +X side of the
+      highest point (so that the strip ahead covers it), at travel height and the dig angle,
+      rising first when below travel height so as not to drag through the soil.
     """
 
-    ALIGNED = 0.03       # XY error (m) at which the approach ends
-    LOWERED = 0.02       # the edge this close above the cut height starts pulling
+    LOWERED = 0.02       # the edge this close above the cut height pulls
     ANGLE_TOLERANCE = 0.02
     HEIGHT_TOLERANCE = 0.03
-    FULL = 0.95          # a stroke ends early with the bucket this full
+    REACH_TOLERANCE = 0.01
+    FULL = 0.95          # the bucket this full lifts whatever the soil ahead
 
-    def __init__(self, *, depth: float, floor: float, stroke: float, stroke_speed: float, dig_angle: float,
-                 carry_angle: float, min_load: float, gain: float, speed: float, angle_speed: float):
-        self.depth, self.floor, self.stroke, self.stroke_speed = depth, floor, stroke, stroke_speed
+    def __init__(self, site: SoilSite, *, aligned: float, depth: float, floor: float, min_cut: float,
+                 stroke_speed: float, dig_angle: float, carry_angle: float, min_load: float, gain: float,
+                 speed: float, angle_speed: float):
+        self.length, self.aligned = site.bucket.length, aligned
+        self.reach = np.array(site.limits[:2])
+        self.depth, self.floor, self.min_cut, self.stroke_speed = depth, floor, min_cut, stroke_speed
         self.dig_angle, self.carry_angle, self.min_load = dig_angle, carry_angle, min_load
         self.gain, self.speed, self.angle_speed = gain, speed, angle_speed
-        self.start()
 
-    def start(self) -> None:
-        self.phase = "approach"
-        self._plan: tuple[float, float, float] | None = None
+    def start_point(self, state: np.ndarray) -> np.ndarray:
+        """X, Y where a stroke through the highest point begins, within the reach."""
+        return np.clip((state[PILE_X] + self.length, state[PILE_Y]), self.reach[:, 0], self.reach[:, 1])
 
-    def derive_phase(self, state: np.ndarray, travel_z: float) -> bool:
-        """The phase from the state alone: False in a state that may be mid-stroke (the bucket
-        at the dig angle and below travel height, or over the stroke's start), whose plan is not
-        in the state; otherwise lifting when the bucket holds at least ``min_load`` and
-        approaching when it does not — what ``action`` does in every such state of an
-        undisturbed episode (an approach begins with less than ``min_load``, a lift that finds
-        less turns into one)."""
-        self.start()
-        at_dig_angle = abs(state[THETA] - self.dig_angle) < self.ANGLE_TOLERANCE
-        over_start = max(abs(state[PILE_X] + self.stroke / 2 - state[X]),
-                         abs(state[PILE_Y] - state[Y])) < self.ALIGNED
-        if at_dig_angle and (state[Z] < travel_z - self.HEIGHT_TOLERANCE or over_start):
-            return False
-        if state[LOAD] >= self.min_load:
-            self.phase = "lift"
-        return True
+    def cut_height(self, state: np.ndarray) -> float:
+        return max(float(state[AHEAD]) - self.depth, self.floor)
+
+    def phase(self, state: np.ndarray, travel_z: float) -> str:
+        """"lift", "stroke", "lower" or "approach" at ``state``; see the class docstring."""
+        soil_ahead = (state[AHEAD] >= self.floor + self.min_cut
+                      and state[X] > self.reach[0, 0] + self.REACH_TOLERANCE)
+        in_soil = soil_ahead and state[AHEAD] - state[Z] >= self.min_cut
+        if state[LOAD] >= self.FULL or (state[LOAD] >= self.min_load and not in_soil):
+            return "lift"
+        if in_soil:
+            return "stroke"
+        if soil_ahead:
+            misalignment = np.max(np.abs(self.start_point(state) - state[[X, Y]]))
+            over_start = misalignment < self.aligned and abs(self.dig_angle - state[THETA]) < self.ANGLE_TOLERANCE
+            near_start = misalignment < 2 * self.aligned and state[Z] < travel_z - self.HEIGHT_TOLERANCE
+            if over_start or near_start or state[Z] < state[AHEAD] + self.HEIGHT_TOLERANCE:
+                return "lower"
+        return "approach"
 
     def carrying(self, state: np.ndarray, travel_z: float) -> bool:
         """Curled, at travel height and holding at least ``min_load``: the dig is over."""
@@ -82,30 +97,29 @@ class Excavation:
                     and state[Z] >= travel_z - self.HEIGHT_TOLERANCE)
 
     def action(self, state: np.ndarray, travel_z: float) -> np.ndarray:
-        x, y, z, theta = state[X], state[Y], state[Z], state[THETA]
+        xy, z, theta = state[[X, Y]], state[Z], state[THETA]
         action = np.zeros(4, np.float32)
-        if self.phase == "lift" and state[LOAD] < self.min_load:
-            self.start()
-        if self.phase == "approach":
-            goal = (state[PILE_X] + self.stroke / 2, state[PILE_Y], travel_z)
-            action[:3] = _toward(goal, (x, y, z), self.gain, self.speed)
-            action[3] = _toward(self.dig_angle, theta, self.gain, self.angle_speed)
-            if (max(abs(goal[0] - x), abs(goal[1] - y)) < self.ALIGNED
-                    and abs(self.dig_angle - theta) < self.ANGLE_TOLERANCE):
-                cut_z = max(state[PILE_HEIGHT] - self.depth, self.floor)
-                self._plan = (goal[0] - self.stroke, goal[1], cut_z)
-                self.phase = "stroke"
-        elif self.phase == "stroke":
-            end_x, plan_y, cut_z = self._plan
-            action[1:3] = _toward((plan_y, cut_z), (y, z), self.gain, self.speed)
-            action[3] = _toward(self.dig_angle, theta, self.gain, self.angle_speed)
-            if z <= cut_z + self.LOWERED:
-                action[0] = _toward(end_x, x, self.gain, self.stroke_speed)
-            if x <= end_x + self.ALIGNED or state[LOAD] >= self.FULL:
-                self.phase = "lift"
-        else:
+        phase = self.phase(state, travel_z)
+        if phase == "lift":
             action[2] = _toward(travel_z, z, self.gain, self.speed)
             action[3] = _toward(self.carry_angle, theta, self.gain, self.angle_speed)
+            return action
+        action[3] = _toward(self.dig_angle, theta, self.gain, self.angle_speed)
+        if phase == "stroke":
+            cut_z = self.cut_height(state)
+            action[2] = _toward(cut_z, z, self.gain, self.speed)
+            if z <= cut_z + self.LOWERED:
+                action[0] = -self.stroke_speed
+            return action
+        start = self.start_point(state)
+        if phase == "lower":
+            if np.max(np.abs(start - xy)) < 2 * self.aligned:
+                action[:2] = _toward(start, xy, self.gain, self.speed)
+            action[2] = _toward(self.cut_height(state), z, self.gain, self.speed)
+            return action
+        if z >= travel_z - self.HEIGHT_TOLERANCE:
+            action[:2] = _toward(start, xy, self.gain, self.speed)
+        action[2] = _toward(travel_z, z, self.gain, self.speed)
         return action
 
 
@@ -118,18 +132,17 @@ class SoilFlattenController:
     def __init__(self, task: soil_flatten.SoilFlattenTask):
         self.task = task
         self.segment: int | None = None
-        self._excavation = Excavation(depth=0.15, floor=soil_flatten.TARGET_HEIGHT - 0.05, stroke=0.4,
-                                      stroke_speed=0.3, dig_angle=0.1, carry_angle=0.25, min_load=self.MIN_LOAD,
-                                      gain=4.0, speed=1.0, angle_speed=0.4)
+        self._excavation = Excavation(soil_flatten.SITE, aligned=0.05, depth=0.15, floor=soil_flatten.TARGET_HEIGHT - 0.05,
+                                      min_cut=0.025, stroke_speed=0.3, dig_angle=0.1, carry_angle=0.25,
+                                      min_load=self.MIN_LOAD, gain=4.0, speed=1.0, angle_speed=0.4)
 
     def start(self, segment: int) -> None:
         self.segment = segment
-        self._excavation.start()
 
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:
-        """Excavation, the one manual segment: ``Excavation.derive_phase``."""
+        """Nothing to derive: the action is a function of the state."""
         self.start(segment)
-        return self._excavation.derive_phase(state, self._travel_z(state))
+        return True
 
     def _travel_z(self, state: np.ndarray) -> float:
         return float(state[PILE_HEIGHT] + self.CLEARANCE)
@@ -138,6 +151,10 @@ class SoilFlattenController:
         if segment == 0:
             return self._excavation.carrying(state, self._travel_z(state))
         return bool(state[LOAD] < EMPTY)
+
+    def phase(self, segment: int, state: np.ndarray) -> str:
+        """The manual segment's phase at ``state`` (``Excavation.phase``)."""
+        return self._excavation.phase(state, self._travel_z(state))
 
     def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
         return self._excavation.action(state, self._travel_z(state))
@@ -148,9 +165,11 @@ class SoilFillController:
     near edge), 2 drop, 3 move right (automatic; over back at the pile's side).
 
     The drop goes where the dump area is emptiest: the block whose 3 × 3 neighbourhood of
-    blocks lacks the most occupancy (blocks beyond the area count as full), chosen when the
-    segment begins. The bucket is tilted to the brink of spilling on the way and tipped out
-    once over the block, with the same kind of hysteresis as the pick-and-place grasp.
+    blocks lacks the most occupancy (blocks beyond the area count as full). On the way the
+    bucket is tilted to the brink of spilling; it tips out once over the block. A bucket tilted
+    below the brink has begun tipping — only a tipping operator takes it there — and goes on
+    tipping over the block nearest to it unless pushed more than ``DROP_ABANDON`` off it: the
+    hysteresis of the pick-and-place grasp, kept in the observed θ rather than in memory.
     """
 
     CARRY_Z = 0.15
@@ -166,32 +185,17 @@ class SoilFillController:
     def __init__(self, task: soil_fill.SoilFillTask):
         self.task = task
         self.segment: int | None = None
-        self._excavation = Excavation(depth=0.03, floor=0.0, stroke=0.10, stroke_speed=0.1, dig_angle=0.5,
-                                      carry_angle=0.8, min_load=self.MIN_LOAD, gain=self.GAIN, speed=self.SPEED,
-                                      angle_speed=self.ANGLE_SPEED)
+        self._excavation = Excavation(soil_fill.SITE, aligned=0.03, depth=0.03, floor=0.0, min_cut=0.005, stroke_speed=0.1,
+                                      dig_angle=0.5, carry_angle=0.8, min_load=self.MIN_LOAD, gain=self.GAIN,
+                                      speed=self.SPEED, angle_speed=self.ANGLE_SPEED)
         self._centres = soil_fill.block_centres()
-        self._drop_at: np.ndarray | None = None
-        self._tipping = False
 
     def start(self, segment: int) -> None:
         self.segment = segment
-        self._excavation.start()
-        self._drop_at = None
-        self._tipping = False
 
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:
-        """Excavation: ``Excavation.derive_phase``. Drop: a bucket tilted below the brink has
-        begun tipping — only a tipping operator takes it there — over the block nearest to it
-        (the one it was aligned with, blocks being 4 cm apart and the tipping starting within
-        1 cm); otherwise the drop is still to come, at ``drop_point`` of the state as on
-        entering the segment (no soil has fallen since, so the occupancy is unchanged)."""
+        """Nothing to derive: the action is a function of the state."""
         self.start(segment)
-        if segment == 0:
-            return self._excavation.derive_phase(state, self.CARRY_Z)
-        if state[THETA] < self.BRINK_ANGLE - self.ANGLE_TOLERANCE:
-            centres = self._centres.reshape(-1, 2)
-            self._drop_at = centres[np.argmin(np.linalg.norm(centres - state[[X, Y]], axis=1))]
-            self._tipping = True
         return True
 
     def finished(self, segment: int, state: np.ndarray) -> bool:
@@ -211,20 +215,29 @@ class SoilFillController:
         r, c = np.unravel_index(np.argmax(score), score.shape)
         return self._centres[r, c]
 
+    def _drop(self, state: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The point the drop aims at and whether the bucket tips there."""
+        if state[THETA] < self.BRINK_ANGLE - self.ANGLE_TOLERANCE:
+            centres = self._centres.reshape(-1, 2)
+            point = centres[np.argmin(np.linalg.norm(centres - state[[X, Y]], axis=1))]
+            return point, bool(np.max(np.abs(point - state[[X, Y]])) <= self.DROP_ABANDON)
+        point = self.drop_point(state)
+        return point, bool(np.max(np.abs(point - state[[X, Y]])) < self.DROP_ALIGNED)
+
+    def phase(self, segment: int, state: np.ndarray) -> str:
+        """The manual segment's phase at ``state``: ``Excavation.phase`` in segment 0, "tip" or
+        "to the point" in segment 2."""
+        if segment == 0:
+            return self._excavation.phase(state, self.CARRY_Z)
+        return "tip" if self._drop(state)[1] else "to the point"
+
     def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
         if segment == 0:
             return self._excavation.action(state, self.CARRY_Z)
-        if self._drop_at is None:
-            self._drop_at = self.drop_point(state)
+        point, tipping = self._drop(state)
         action = np.zeros(4, np.float32)
-        error = self._drop_at - state[[X, Y]]
-        action[:2] = _toward(self._drop_at, state[[X, Y]], self.GAIN, self.SPEED)
+        action[:2] = _toward(point, state[[X, Y]], self.GAIN, self.SPEED)
         action[2] = _toward(self.CARRY_Z, state[Z], self.GAIN, self.SPEED)
-        misalignment = np.max(np.abs(error))
-        if misalignment < self.DROP_ALIGNED:
-            self._tipping = True
-        elif misalignment > self.DROP_ABANDON:
-            self._tipping = False
-        angle = self.TIPPED_ANGLE if self._tipping else self.BRINK_ANGLE
+        angle = self.TIPPED_ANGLE if tipping else self.BRINK_ANGLE
         action[3] = _toward(angle, state[THETA], self.GAIN, self.ANGLE_SPEED)
         return action

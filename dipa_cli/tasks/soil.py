@@ -168,6 +168,19 @@ class SoilModel:
         return (g.cells_between(y - b.width / 2, y + b.width / 2, "y"),
                 g.cells_between(x - b.length / 2, x + b.length / 2, "x"))
 
+    def ahead(self, x: float, y: float) -> tuple[slice, slice]:
+        """(rows, columns) of the strip a stroke along −X cuts next: the footprint's rows, the
+        cells one footprint length on its −X side (the grid's first column where that strip lies
+        beyond the grid)."""
+        b, g = self.bucket, self.grid
+        rows, _ = self.footprint(x, y)
+        columns = g.cells_between(x - 1.5 * b.length, x - 0.5 * b.length, "x")
+        return rows, slice(columns.start, max(columns.stop, 1))
+
+    def ahead_height(self, x: float, y: float) -> float:
+        """Surface height (m) of the highest cell of ``ahead(x, y)``."""
+        return float(self.height[self.ahead(x, y)].max())
+
     def step(self, x: float, y: float, z: float, theta: float) -> None:
         cells = self.footprint(x, y)
         under = self.height[cells]

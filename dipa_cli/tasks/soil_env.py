@@ -38,8 +38,9 @@ reached within about 0.1 s, and a joint then follows 2v/ω behind its target."""
 
 COMMON_STATE = ("bucket.x", "bucket.y", "bucket.z", "bucket.theta",
                 "bucket.vx", "bucket.vy", "bucket.vz", "bucket.vtheta",
-                "bucket.load", "pile.x", "pile.y", "pile.height", "excavations")
-"""The state's first dimensions in both tasks; ``bucket.load`` is a fraction of the capacity."""
+                "bucket.load", "pile.x", "pile.y", "pile.height", "excavations", "ahead.height")
+"""The state's first dimensions in both tasks; ``bucket.load`` is a fraction of the capacity,
+``ahead.height`` the highest surface in the strip a stroke cuts next (``SoilModel.ahead``)."""
 ACTION_NAMES = ("velocity.x", "velocity.y", "velocity.z", "velocity.theta")
 ACTION_UNITS = ("m/s", "m/s", "m/s", "rad/s")
 
@@ -55,8 +56,12 @@ class SoilSite:
     """Angle of repose of the soil (rad)."""
     base: np.ndarray
     """(ny, nx) rigid floor (m)."""
-    initial_soil: np.ndarray
-    """(ny, nx) soil depth above the base at the start of an episode (m)."""
+    pile_centre: tuple[float, float]
+    pile_height: float
+    pile_radius: float
+    """The initial soil is a cone (``cone``) of this centre, height and radius (m) ..."""
+    soil_area: np.ndarray
+    """... on the cells of this (ny, nx) bool mask (none in a hole)."""
     pile_region: np.ndarray
     """(ny, nx) bool: where the pile's highest point is looked for."""
     limits: tuple[tuple[float, float], ...]
@@ -65,6 +70,14 @@ class SoilSite:
     action_limit: tuple[float, float, float, float]
     markers: str = ""
     """Extra visual MJCF in the world body (areas drawn on the ground)."""
+    pile_shift: float = 0.0
+    """Each episode moves the pile's centre by U(−pile_shift, pile_shift) in X and in Y (m)."""
+
+    def initial_soil(self, centre: tuple[float, float] | None = None) -> np.ndarray:
+        """(ny, nx) soil depth above the base at the start of an episode (m), the pile centred at
+        ``centre`` (default: ``pile_centre``)."""
+        cells = cone(self.grid, centre or self.pile_centre, self.pile_height, self.pile_radius)
+        return np.where(self.soil_area, cells, 0.0)
 
 
 class SoilTask(ConstantAutomation, Task):
@@ -162,7 +175,7 @@ def site_xml(site: SoilSite) -> str:
     (x0, x1), (y0, y1), (z0, z1), (t0, t1) = site.limits
     z_low = float(site.base.min())
     # Room above the initial top for dumped soil; the observation space's height bounds too.
-    z_high = z_low + 2.0 * float((site.base + site.initial_soil).max() - z_low)
+    z_high = z_low + 2.0 * float((site.base + site.initial_soil()).max() - z_low)
     cx, cy = g.x0 + g.nx * g.cell / 2, g.y0 + g.ny * g.cell / 2
     # Heightfield samples sit on its grid's vertices: spanning the cell centres puts one sample
     # on each cell.
@@ -248,6 +261,7 @@ class SoilEnv(gymnasium.Env):
         self.soil = SoilModel(site.grid, site.base, site.bucket, repose_angle=site.repose_angle)
         self.height_map = height_map
         self.density = DENSITY
+        self.pile_centre = site.pile_centre
 
         hfield = self.model.hfield("soil")
         self._hfield_low = float(self.model.geom("soil").pos[2])
@@ -266,7 +280,7 @@ class SoilEnv(gymnasium.Env):
                 (z_low, z_high)]
         # The joint ranges are soft constraints: a joint driven into one goes a little past it.
         pose = [(low - 0.05, high + 0.05) for low, high in site.limits]
-        bounds = [*pose, *velocity, (0.0, 1.0), *pile, (0.0, MAX_EXCAVATIONS),
+        bounds = [*pose, *velocity, (0.0, 1.0), *pile, (0.0, MAX_EXCAVATIONS), (z_low, z_high),
                   *self.task_state_bounds, *[(z_low, z_high)] * height_map**2]
         low, high = np.array(bounds, np.float32).T
         self.observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
@@ -287,7 +301,7 @@ class SoilEnv(gymnasium.Env):
         heights = soil.height.ravel()[self._pile_cells]
         top = int(np.argmax(heights))
         common = [*data.qpos, *data.qvel, soil.load / soil.bucket.capacity, *self._pile_xy[top], heights[top],
-                  soil.excavations]
+                  soil.excavations, soil.ahead_height(*data.qpos[:2])]
         parts = [np.array(common), self._task_observation()]
         if self.height_map:
             parts.append(block_means(soil.height, self.height_map).ravel())
@@ -305,10 +319,15 @@ class SoilEnv(gymnasium.Env):
         self.data.qpos[:] = site.start
         self.data.act[:] = site.start
         self.density = DENSITY + float(self.np_random.uniform(-DENSITY_NOISE, DENSITY_NOISE))
-        self.soil.reset(site.base + site.initial_soil, self.density)
+        self.pile_centre = site.pile_centre
+        if site.pile_shift:
+            shift = self.np_random.uniform(-site.pile_shift, site.pile_shift, 2)
+            self.pile_centre = (site.pile_centre[0] + float(shift[0]), site.pile_centre[1] + float(shift[1]))
+        self.soil.reset(site.base + site.initial_soil(self.pile_centre), self.density)
         self._mujoco.mj_forward(self.model, self.data)
         self._write_hfield()
-        return self._observation(), {"is_success": False, "density": self.density}
+        return self._observation(), {"is_success": False, "density": self.density,
+                                     "pile_centre": self.pile_centre}
 
     def step(self, action):
         self.data.ctrl[:] = np.clip(np.asarray(action, np.float64), -self._action_limit, self._action_limit)
@@ -317,7 +336,8 @@ class SoilEnv(gymnasium.Env):
         self._write_hfield()
         obs = self._observation()
         success = self._success(obs)
-        return obs, float(success), success, False, {"is_success": success, "density": self.density}
+        return obs, float(success), success, False, {"is_success": success, "density": self.density,
+                                                     "pile_centre": self.pile_centre}
 
     def render(self):
         if self.render_mode is None:

@@ -28,11 +28,12 @@ from dipa_cli.tasks.soil_env import (
     SoilSite,
     SoilTask,
     area_outline,
-    cone,
 )
 
 GRID = SoilGrid(nx=48, ny=32, cell=0.02, x0=-0.48, y0=-0.32)
 PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS = (-0.25, 0.0), 0.08, 0.18
+PILE_SHIFT = 0.02
+"""Each episode moves the pile's centre by U(−2 cm, 2 cm) in X and in Y."""
 DUMP_AREA = (0.16, 0.36, -0.10, 0.10)
 """(x_min, x_max, y_min, y_max) of the dump area (m): 10 × 10 cells."""
 BLOCKS = 5
@@ -51,7 +52,8 @@ DUMP_CELLS = (DUMP_ROWS.stop - DUMP_ROWS.start) * (DUMP_COLUMNS.stop - DUMP_COLU
 _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_fill", grid=GRID, bucket=BUCKET, repose_angle=math.radians(25),
-    base=np.zeros(GRID.shape), initial_soil=cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS),
+    base=np.zeros(GRID.shape), pile_centre=PILE_CENTRE, pile_height=PILE_HEIGHT, pile_radius=PILE_RADIUS,
+    soil_area=np.ones(GRID.shape, bool), pile_shift=PILE_SHIFT,
     pile_region=_xs < 0.0,
     limits=((-0.42, 0.42), (-0.25, 0.25), (-0.02, 0.25), (-0.4, 1.0)),
     start=(-0.05, 0.0, 0.15, 0.5),

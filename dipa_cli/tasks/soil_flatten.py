@@ -25,7 +25,6 @@ from dipa_cli.tasks.soil_env import (
     SoilTask,
     area_mask,
     area_outline,
-    cone,
 )
 
 GRID = SoilGrid(nx=48, ny=48, cell=0.05, x0=-1.2, y0=-1.2)
@@ -44,7 +43,7 @@ _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_flatten", grid=GRID, bucket=BUCKET, repose_angle=math.radians(35),
     base=np.where(_in_hole, -HOLE_DEPTH, 0.0),
-    initial_soil=np.where(_in_hole, 0.0, cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS)),
+    pile_centre=PILE_CENTRE, pile_height=PILE_HEIGHT, pile_radius=PILE_RADIUS, soil_area=~_in_hole,
     pile_region=_xs < HOLE[0],
     limits=((-1.0, 0.8), (-0.9, 0.9), (-0.1, 0.8), (-0.1, 0.4)),
     start=(0.2, 0.0, 0.6, 0.1),
