@@ -185,7 +185,7 @@ def test_fill_moves_its_pile_by_up_to_2_cm_per_episode_and_flatten_keeps_the_pap
             centre = info["pile_centre"]
             centres.setdefault(name, []).append(centre)
             site = env.site
-            np.testing.assert_array_equal(env.soil.height, np.maximum(site.base + site.initial_soil(centre), site.base))
+            np.testing.assert_array_equal(env.soil.height, site.base + site.initial_soil(centre))
             assert np.hypot(obs[9] - centre[0], obs[10] - centre[1]) <= site.grid.cell  # the top is its centre's cell
         assert env.reset(seed=3)[1]["pile_centre"] == centres[name][3]
         env.close()

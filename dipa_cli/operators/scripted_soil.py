@@ -3,10 +3,10 @@
 Both tasks dig the same way (``Excavation``); each task's controller adds its other segments.
 The controllers follow ``scripted.py``'s interface: ``finished(segment, state)`` is a pure
 function of the state (the mode switches), and so is ``manual_action(segment, state)``, a
-saturated proportional controller on the state whose phase (approach, stroke, lift; on the way
-to the drop point or tipping) is itself decided from the state at every step (``phase``). The
-controllers keep no memory between steps: ``start(segment)`` only notes the segment, and
-``derive_memory`` has nothing to derive.
+saturated proportional controller on the state whose phase (approach, lower, stroke, lift; on
+the way to the drop point or tipping) is itself decided from the state at every step
+(``phase``). The controllers keep no memory between steps: ``start(segment)`` only notes the
+segment, and ``derive_memory`` has nothing to derive.
 
 Lengths in m, angles in rad, actions in m/s and rad/s.
 """
@@ -132,9 +132,10 @@ class SoilFlattenController:
     def __init__(self, task: soil_flatten.SoilFlattenTask):
         self.task = task
         self.segment: int | None = None
-        self._excavation = Excavation(soil_flatten.SITE, aligned=0.05, depth=0.15, floor=soil_flatten.TARGET_HEIGHT - 0.05,
-                                      min_cut=0.025, stroke_speed=0.3, dig_angle=0.1, carry_angle=0.25,
-                                      min_load=self.MIN_LOAD, gain=4.0, speed=1.0, angle_speed=0.4)
+        self._excavation = Excavation(soil_flatten.SITE, aligned=0.05, depth=0.15,
+                                      floor=soil_flatten.TARGET_HEIGHT - 0.05, min_cut=0.025, stroke_speed=0.3,
+                                      dig_angle=0.1, carry_angle=0.25, min_load=self.MIN_LOAD, gain=4.0, speed=1.0,
+                                      angle_speed=0.4)
 
     def start(self, segment: int) -> None:
         self.segment = segment
@@ -185,9 +186,9 @@ class SoilFillController:
     def __init__(self, task: soil_fill.SoilFillTask):
         self.task = task
         self.segment: int | None = None
-        self._excavation = Excavation(soil_fill.SITE, aligned=0.03, depth=0.03, floor=0.0, min_cut=0.005, stroke_speed=0.1,
-                                      dig_angle=0.5, carry_angle=0.8, min_load=self.MIN_LOAD, gain=self.GAIN,
-                                      speed=self.SPEED, angle_speed=self.ANGLE_SPEED)
+        self._excavation = Excavation(soil_fill.SITE, aligned=0.03, depth=0.03, floor=0.0, min_cut=0.005,
+                                      stroke_speed=0.1, dig_angle=0.5, carry_angle=0.8, min_load=self.MIN_LOAD,
+                                      gain=self.GAIN, speed=self.SPEED, angle_speed=self.ANGLE_SPEED)
         self._centres = soil_fill.block_centres()
 
     def start(self, segment: int) -> None:

@@ -83,6 +83,12 @@ class SoilSite:
 class SoilTask(ConstantAutomation, Task):
     """The common part of the soil tasks; subclasses set the class attributes.
 
+    The common state (``COMMON_STATE``) holds what the scripted operator's decisions read, so
+    that they are functions of what the learned policies see: the bucket's pose, velocities and
+    load, the pile's highest point, and ``ahead.height`` — the surface of the soil in front of
+    the bucket (the strip a stroke along −X cuts next), which the depth image shows and which
+    sets how deep the operator's edge cuts and when its stroke ends.
+
     Options: ``partial_automation`` (the paper's modes, or one manual mode for DART and BC),
     ``max_steps`` (default: the registered limit) and ``height_map`` (k: append the k × k
     block means of the surface height to the state, 0: none).

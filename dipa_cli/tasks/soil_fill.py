@@ -10,6 +10,10 @@ in the bucket and released only by the operator tilting it in mode 2.
 The dump area's state is what the paper's depth features give: the occupancy (share of
 cells covered by at least 5 mm of soil) of each of its 5 × 5 blocks.
 
+The pile's centre moves by up to 2 cm in X and Y from episode to episode (``PILE_SHIFT``): the
+paper's real pile of beads, heaped again by hand, never lay the same way twice, and ±2 cm is the
+paper's start noise of pick-and-place's objects.
+
 Units and the soil model: ``soil_env`` and ``soil``. The task class is pure description; the
 env builds the MuJoCo scene when constructed.
 """
@@ -111,7 +115,7 @@ class SoilFillEnv(SoilEnv):
     | 3   | `velocity.theta` | rad/s | θ̇ · 0.1 s              | θ ∈ [−0.4, 1.0]   |
 
     ## Observation Space
-    ``Box(low, high, (38 + k², ), float32)``:
+    ``Box(low, high, (39 + k², ), float32)``:
 
     | Num   | Observation | Unit | Meaning |
     |-------|-------------|------|---------|
@@ -121,12 +125,14 @@ class SoilFillEnv(SoilEnv):
     | 8     | `bucket.load` | – | load / capacity, 0…1 |
     | 9–11  | `pile.x/y/height` | m | centre and surface height of the highest cell at x < 0 |
     | 12    | `excavations` | – | passes of the edge through the soil that cut some |
-    | 13–37 | `dump.occupancy.r.c` | – | occupied share of block (r along Y, c along X), 0…1 |
-    | 38…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface |
+    | 13    | `ahead.height` | m | highest surface one footprint length on the bucket's −X side |
+    | 14–38 | `dump.occupancy.r.c` | – | occupied share of block (r along Y, c along X), 0…1 |
+    | 39…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface |
 
     ## Starting State
-    Bucket at (−0.05, 0, 0.15) m, θ = 0.5, at rest; the pile as above, the dump area empty;
-    soil density 0.65 + U(−0.05, 0.05) (``info["density"]``), drawn from ``self.np_random``.
+    Bucket at (−0.05, 0, 0.15) m, θ = 0.5, at rest; the pile as above, its centre moved by
+    U(−2 cm, 2 cm) in X and in Y (``info["pile_centre"]``); the dump area empty; soil density
+    0.65 + U(−0.05, 0.05) (``info["density"]``); both drawn from ``self.np_random``.
 
     ## Episode End
     Terminated (reward 1) when more than 85 % of the dump area's 100 cells (86 or more) are

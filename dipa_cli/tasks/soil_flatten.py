@@ -85,7 +85,7 @@ class SoilFlattenEnv(SoilEnv):
     | 3   | `velocity.theta` | rad/s | θ̇ · 0.1 s              | θ ∈ [−0.1, 0.4]  |
 
     ## Observation Space
-    ``Box(low, high, (13 + k², ), float32)``:
+    ``Box(low, high, (14 + k², ), float32)``:
 
     | Num   | Observation | Unit | Meaning |
     |-------|-------------|------|---------|
@@ -95,7 +95,8 @@ class SoilFlattenEnv(SoilEnv):
     | 8     | `bucket.load` | – | load / capacity, 0…1 |
     | 9–11  | `pile.x/y/height` | m | centre and surface height of the work area's highest cell |
     | 12    | `excavations` | – | passes of the edge through the soil that cut some |
-    | 13…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface (row r along Y) |
+    | 13    | `ahead.height` | m | highest surface one footprint length on the bucket's −X side |
+    | 14…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface (row r along Y) |
 
     ## Starting State
     Bucket at (0.2, 0, 0.6) m, θ = 0.1, at rest; the pile as above; soil density
