@@ -10,6 +10,10 @@ in the bucket and released only by the operator tilting it in mode 2.
 The dump area's state is what the paper's depth features give: the occupancy (share of
 cells covered by at least 5 mm of soil) of each of its 5 × 5 blocks.
 
+The pile's centre moves by up to 2 cm in X and Y from episode to episode (``PILE_SHIFT``): the
+paper's real pile of beads, heaped again by hand, never lay the same way twice, and ±2 cm is the
+paper's start noise of pick-and-place's objects.
+
 Units and the soil model: ``soil_env`` and ``soil``. The task class is pure description; the
 env builds the MuJoCo scene when constructed.
 """
@@ -28,11 +32,12 @@ from dipa_cli.tasks.soil_env import (
     SoilSite,
     SoilTask,
     area_outline,
-    cone,
 )
 
 GRID = SoilGrid(nx=48, ny=32, cell=0.02, x0=-0.48, y0=-0.32)
 PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS = (-0.25, 0.0), 0.08, 0.18
+PILE_SHIFT = 0.02
+"""Each episode moves the pile's centre by U(−2 cm, 2 cm) in X and in Y."""
 DUMP_AREA = (0.16, 0.36, -0.10, 0.10)
 """(x_min, x_max, y_min, y_max) of the dump area (m): 10 × 10 cells."""
 BLOCKS = 5
@@ -51,7 +56,8 @@ DUMP_CELLS = (DUMP_ROWS.stop - DUMP_ROWS.start) * (DUMP_COLUMNS.stop - DUMP_COLU
 _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_fill", grid=GRID, bucket=BUCKET, repose_angle=math.radians(25),
-    base=np.zeros(GRID.shape), initial_soil=cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS),
+    base=np.zeros(GRID.shape), pile_centre=PILE_CENTRE, pile_height=PILE_HEIGHT, pile_radius=PILE_RADIUS,
+    soil_area=np.ones(GRID.shape, bool), pile_shift=PILE_SHIFT,
     pile_region=_xs < 0.0,
     limits=((-0.42, 0.42), (-0.25, 0.25), (-0.02, 0.25), (-0.4, 1.0)),
     start=(-0.05, 0.0, 0.15, 0.5),
@@ -109,7 +115,7 @@ class SoilFillEnv(SoilEnv):
     | 3   | `velocity.theta` | rad/s | θ̇ · 0.1 s              | θ ∈ [−0.4, 1.0]   |
 
     ## Observation Space
-    ``Box(low, high, (38 + k², ), float32)``:
+    ``Box(low, high, (39 + k², ), float32)``:
 
     | Num   | Observation | Unit | Meaning |
     |-------|-------------|------|---------|
@@ -119,12 +125,14 @@ class SoilFillEnv(SoilEnv):
     | 8     | `bucket.load` | – | load / capacity, 0…1 |
     | 9–11  | `pile.x/y/height` | m | centre and surface height of the highest cell at x < 0 |
     | 12    | `excavations` | – | passes of the edge through the soil that cut some |
-    | 13–37 | `dump.occupancy.r.c` | – | occupied share of block (r along Y, c along X), 0…1 |
-    | 38…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface |
+    | 13    | `ahead.height` | m | highest surface one footprint length on the bucket's −X side |
+    | 14–38 | `dump.occupancy.r.c` | – | occupied share of block (r along Y, c along X), 0…1 |
+    | 39…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface |
 
     ## Starting State
-    Bucket at (−0.05, 0, 0.15) m, θ = 0.5, at rest; the pile as above, the dump area empty;
-    soil density 0.65 + U(−0.05, 0.05) (``info["density"]``), drawn from ``self.np_random``.
+    Bucket at (−0.05, 0, 0.15) m, θ = 0.5, at rest; the pile as above, its centre moved by
+    U(−2 cm, 2 cm) in X and in Y (``info["pile_centre"]``); the dump area empty; soil density
+    0.65 + U(−0.05, 0.05) (``info["density"]``); both drawn from ``self.np_random``.
 
     ## Episode End
     Terminated (reward 1) when more than 85 % of the dump area's 100 cells (86 or more) are

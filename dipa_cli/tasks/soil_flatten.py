@@ -25,7 +25,6 @@ from dipa_cli.tasks.soil_env import (
     SoilTask,
     area_mask,
     area_outline,
-    cone,
 )
 
 GRID = SoilGrid(nx=48, ny=48, cell=0.05, x0=-1.2, y0=-1.2)
@@ -44,7 +43,7 @@ _xs, _ = GRID.centres()
 SITE = SoilSite(
     name="soil_flatten", grid=GRID, bucket=BUCKET, repose_angle=math.radians(35),
     base=np.where(_in_hole, -HOLE_DEPTH, 0.0),
-    initial_soil=np.where(_in_hole, 0.0, cone(GRID, PILE_CENTRE, PILE_HEIGHT, PILE_RADIUS)),
+    pile_centre=PILE_CENTRE, pile_height=PILE_HEIGHT, pile_radius=PILE_RADIUS, soil_area=~_in_hole,
     pile_region=_xs < HOLE[0],
     limits=((-1.0, 0.8), (-0.9, 0.9), (-0.1, 0.8), (-0.1, 0.4)),
     start=(0.2, 0.0, 0.6, 0.1),
@@ -86,7 +85,7 @@ class SoilFlattenEnv(SoilEnv):
     | 3   | `velocity.theta` | rad/s | θ̇ · 0.1 s              | θ ∈ [−0.1, 0.4]  |
 
     ## Observation Space
-    ``Box(low, high, (13 + k², ), float32)``:
+    ``Box(low, high, (14 + k², ), float32)``:
 
     | Num   | Observation | Unit | Meaning |
     |-------|-------------|------|---------|
@@ -96,7 +95,8 @@ class SoilFlattenEnv(SoilEnv):
     | 8     | `bucket.load` | – | load / capacity, 0…1 |
     | 9–11  | `pile.x/y/height` | m | centre and surface height of the work area's highest cell |
     | 12    | `excavations` | – | passes of the edge through the soil that cut some |
-    | 13…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface (row r along Y) |
+    | 13    | `ahead.height` | m | highest surface one footprint length on the bucket's −X side |
+    | 14…   | `height_map.r.c` | m | with ``height_map`` = k: k × k block means of the surface (row r along Y) |
 
     ## Starting State
     Bucket at (0.2, 0, 0.6) m, θ = 0.1, at rest; the pile as above; soil density
