@@ -47,11 +47,12 @@ def cli():
 
     \b
     Typical loop:
-      dipa collect --task pick_place --iter 1
-      dipa train --iter 1
-      dipa update-disturbance --iter 1
-      dipa collect --task pick_place --iter 2
-      dipa evaluate --iter 2
+      dipa collect --task pick_place --iter 1 --dataset datasets/pp
+      dipa train --dataset datasets/pp --iter 1
+      dipa update-disturbance --dataset datasets/pp --iter 1
+      dipa collect --task pick_place --iter 2 --dataset datasets/pp
+      dipa train --dataset datasets/pp --iter 2
+      dipa evaluate --dataset datasets/pp --iter 2
     """
 
 

@@ -63,6 +63,9 @@ class ProgressLine:
         self._bar = None
 
     def __enter__(self):
+        import time
+
+        self._start = time.perf_counter()
         return self
 
     def _tick(self, steps: int, success: bool, committed: int | None = None) -> None:
@@ -71,7 +74,6 @@ class ProgressLine:
         if self._bar is None:
             from tqdm import tqdm
 
-            self._start = time.perf_counter()
             self._bar = tqdm(total=self.total, desc=self.label, unit="ep", dynamic_ncols=True)
         self.steps += steps
         self.successes += bool(success)

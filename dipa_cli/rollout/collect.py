@@ -118,8 +118,8 @@ def sigma_for_iteration(ds: DipaDataset, k: int, method: Method) -> np.ndarray:
     if sigma is not None:
         return sigma
     if method.disturbance:
-        raise DipaError(f"Σ_{k} has not been estimated; run `dipa train --iter {k - 1}` and "
-                        f"`dipa update-disturbance --iter {k - 1}` first")
+        raise DipaError(f"Σ_{k} has not been estimated; run `dipa train --dataset {ds.root} --iter {k - 1}` and "
+                        f"`dipa update-disturbance --dataset {ds.root} --iter {k - 1}` first")
     zero = np.zeros(len(ds.action_names))
     ds.set_sigma(k, zero, full_covariance=False, provenance={"source": "initial", "method": method.name})
     return zero
