@@ -11,6 +11,7 @@ _EXPORTS = {
     "TrainResult": "train",
     "NetworkFit": "train",
     "train_system": "train",
+    "train_systems": "train",
     "LearnedSystem": "system",
     "SigmaEstimate": "disturbance",
     "estimate_sigma": "disturbance",
