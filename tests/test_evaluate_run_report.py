@@ -195,3 +195,37 @@ def test_grids_sharing_a_run_run_it_once_with_both_decodings(tmp_path):
     other_episodes = RunConfig(methods=["dipa"], task_grid={"max_steps": [40]}, **{**base, "episodes": 3})
     with pytest.raises(DipaError, match="two grids with different settings"):
         plan_runs([short_and_long, other_episodes])
+
+
+def run_results(root):
+    """What a run produced, less where and how long: its episodes, Σ history, checkpoints and
+    evaluations."""
+    from dipa_cli.dataset import DipaDataset
+
+    ds = DipaDataset.open(root)
+    episodes = [(ep.iteration, ep.state.tolist(), ep.action.tolist(), ep.disturbance.tolist(), ep.mode.tolist())
+                for ep in ds.episodes()]
+    checkpoints = {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.glob("dipa/policies/*/*/*"))}
+    evaluations = {}
+    for path in sorted(root.glob("dipa/evaluations/*/metrics.json")):
+        metrics = json.loads(path.read_text())
+        evaluations[path.parent.name] = {k: v for k, v in metrics.items() if k not in ("dataset", "seconds")}
+    return episodes, [entry["sigma"] for entry in ds.sigma_history], checkpoints, evaluations
+
+
+def test_a_runs_results_depend_on_neither_worker_count_nor_grouping(tmp_path):
+    """The same four runs, once as one grid on one worker and once as three grids (so planned and
+    finished in another order) on two workers: every run ends with the same data, Σ,
+    checkpoints and evaluations."""
+    base = dict(task="reach", iterations=2, episodes=2, test_episodes=2, train=TINY_TRAIN)
+    one = RunConfig(methods=["dipa", "bc"], seeds=2, out=tmp_path / "one", workers=1, **base)
+    run_experiment(one)
+    grids = [RunConfig(methods=["bc"], seeds=2, out=tmp_path / "three", workers=2, **base),
+             RunConfig(methods=["dipa"], seeds=1, first_seed=1, out=tmp_path / "three", workers=2, **base),
+             RunConfig(methods=["dipa"], seeds=1, out=tmp_path / "three", workers=2, **base)]
+    summary = run_experiment(grids)
+    assert summary["workers"] == 2 and summary["runs"] == 4
+    names = sorted(run.name for run in one.runs())
+    assert names == sorted(p.name for p in (tmp_path / "three").iterdir() if p.is_dir())
+    for name in names:
+        assert run_results(tmp_path / "one" / name) == run_results(tmp_path / "three" / name), name
