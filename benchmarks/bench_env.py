@@ -8,11 +8,13 @@ For each variant a few scripted-operator episodes are recorded once, together wi
 step is a few calls, the targets ramping, ``substeps`` physics steps in all). The env then
 replays the actions open loop; the bare loop starts from the same reset state and makes the same
 calls with the same targets. Both therefore compute the identical trajectory, and the ratio is
-what the env's Python costs. Both run on ``env.unwrapped``, alternating; medians of the repeats.
+what the env's Python costs. Both run on ``env.unwrapped``, alternating; medians of the repeats,
+in this process's CPU time (on a shared machine wall time also counts other work's turns).
 
 pick_place's physics options are measured the same way: its env replayed with sleeping switched
-off ("sleep" = rate with ÷ rate without), and with the scene's former options, ``implicitfast``
-and no sleeping ("vs former"). Those replays leave the recorded trajectory by the sleeping
+off ("sleep" = rate with ÷ rate without), with the scene's former options, ``implicitfast``
+and no sleeping ("vs former"), and with its former control step, 50 physics steps of 2 ms
+instead of 40 of 2.5 ms ("vs 2 ms"). Those replays leave the recorded trajectory by the sleeping
 bodies' residual motion and the integrators' difference, so they are the same work, not
 bit-identical work.
 """
@@ -71,10 +73,10 @@ def env_rate(env, episodes) -> float:
     steps, elapsed = 0, 0.0
     for seed, actions, _, _ in episodes:
         env.reset(seed=seed)
-        started = time.perf_counter()
+        started = time.process_time()
         for a in actions:
             env.step(a)
-        elapsed += time.perf_counter() - started
+        elapsed += time.process_time() - started
         steps += len(actions)
     return steps / elapsed
 
@@ -86,11 +88,11 @@ def bare_rate(env, episodes) -> float:
     steps, elapsed = 0, 0.0
     for seed, actions, calls, final_qpos in episodes:
         env.reset(seed=seed)
-        started = time.perf_counter()
+        started = time.process_time()
         for ctrl, nstep in calls:
             data.ctrl[:] = ctrl
             mujoco.mj_step(model, data, nstep=nstep)
-        elapsed += time.perf_counter() - started
+        elapsed += time.process_time() - started
         steps += len(actions)
         if not np.array_equal(data.qpos, final_qpos):
             raise RuntimeError(f"the bare replay of seed {seed} left the env's trajectory")
@@ -112,6 +114,30 @@ def awake_rate(env, episodes, integrator: int | None = None) -> float:
         opt.enableflags, opt.integrator = flags, original
 
 
+FORMER_STEP = {"TIMESTEP": 0.002, "FINGER_SUBSTEPS": 10, "RAMP_CHUNK_SUBSTEPS": 5, "SETTLE_SUBSTEPS": 15}
+"""pick_place's former control step: 50 physics steps of 2 ms, contacts of 4 ms."""
+
+
+def former_step_rate(env, episodes) -> float:
+    """env_rate with pick_place's former timestep and substeps, then restored."""
+    from dipa_cli.tasks import pick_place
+
+    model = env.model
+    saved = {name: getattr(pick_place, name) for name in FORMER_STEP}
+    solref = model.geom_solref.copy(), model.eq_solref.copy()
+    for name, value in FORMER_STEP.items():
+        setattr(pick_place, name, value)
+    model.opt.timestep = FORMER_STEP["TIMESTEP"]
+    model.geom_solref[:, 0] = model.eq_solref[:, 0] = 2 * FORMER_STEP["TIMESTEP"]
+    try:
+        return env_rate(env, episodes)
+    finally:
+        for name, value in saved.items():
+            setattr(pick_place, name, value)
+        model.opt.timestep = saved["TIMESTEP"]
+        model.geom_solref[:], model.eq_solref[:] = solref
+
+
 def sleeps(env) -> bool:
     import mujoco
 
@@ -128,23 +154,26 @@ def main() -> None:
 
     from dipa_cli.tasks import load_task
 
-    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'sleep':>6} {'vs former':>10}")
+    print(f"{'variant':<28} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'sleep':>6} {'vs former':>10} "
+          f"{'vs 2 ms':>8}")
     for name, options in VARIANTS:
         task = load_task(name, **options)
         env = task.make_env().unwrapped
         episodes = record(task, env, args.episodes)
-        env_rates, bare_rates, awake_rates, former_rates = [], [], [], []
+        env_rates, bare_rates, awake_rates, former_rates, two_ms_rates = [], [], [], [], []
         for _ in range(args.repeats):
             env_rates.append(env_rate(env, episodes))
             bare_rates.append(bare_rate(env, episodes))
             if sleeps(env):
                 awake_rates.append(awake_rate(env, episodes))
                 former_rates.append(awake_rate(env, episodes, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)))
+                two_ms_rates.append(former_step_rate(env, episodes))
         e, b = statistics.median(env_rates), statistics.median(bare_rates)
         sleep = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
         former = f"{e / statistics.median(former_rates):.2f}" if former_rates else "–"
+        two_ms = f"{e / statistics.median(two_ms_rates):.2f}" if two_ms_rates else "–"
         label = f"{name} {' '.join(f'{k}={v}' for k, v in options.items())}"
-        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f} {sleep:>6} {former:>10}")
+        print(f"{label:<28} {e:>12.0f} {b:>13.0f} {e / b:>6.2f} {sleep:>6} {former:>10} {two_ms:>8}")
         env.close()
 
 

@@ -52,16 +52,19 @@ is executed as recorded instead of clipped on one side; a θ target beyond [0, 1
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
 MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
 
-# Control step: 50 physics steps of 2 ms. The finger targets change first and get 20 ms alone,
+# Control step: 40 physics steps of 2.5 ms. The finger targets change first and get 20 ms alone,
 # so a grasp closes before the arm lifts and a release opens before the arm moves away; then the
 # arm targets move linearly to their new values over 50 ms (a 5 cm jump of a stiff servo's target
 # whips the arm and whatever it holds); 30 ms let the arm settle, so each state is nearly at rest.
-TIMESTEP = 0.002
-FINGER_SUBSTEPS = 10
+TIMESTEP = 0.0025
+FINGER_SUBSTEPS = 8
 RAMP_CHUNKS = 5
-RAMP_CHUNK_SUBSTEPS = 5
-SETTLE_SUBSTEPS = 15
+RAMP_CHUNK_SUBSTEPS = 4
+SETTLE_SUBSTEPS = 12
 SUBSTEPS = FINGER_SUBSTEPS + RAMP_CHUNKS * RAMP_CHUNK_SUBSTEPS + SETTLE_SUBSTEPS
+SOLREF = 2 * TIMESTEP
+"""Time constant (s) of contacts and of the finger mirror: as stiff as MuJoCo allows at this
+timestep (it raises a shorter one to twice the timestep)."""
 
 MAX_OBJECTS = 3
 
@@ -185,10 +188,14 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
 
     Sleeping is on: a box left at rest is not simulated until something touches it, which
     makes a control step with three boxes about 1.5× cheaper (``benchmarks/bench_env.py``).
-    The integrator is MuJoCo's default, Euler, under which the servos' damping is explicit:
-    stable while dt·kv/m < 2 (0.6 for the arm, 1.1 for a finger), and a physics step is about
-    1.5× cheaper than with ``implicitfast``; the scripted operator's success and episode lengths
-    are the same with either (docs/tasks.md)."""
+    The integrator is MuJoCo's default, Euler, under which a servo's damping is explicit: a
+    critically damped servo is stable while b = dt·kv/m < 2, and its velocity starts to
+    alternate in sign from one step to the next as b grows past 1. At 2.5 ms the arm has
+    b = 0.75 and a finger b = 1.41, and while opening a finger's velocity changes sign 3 times,
+    as at 2 ms; at 4 ms (finger b = 2.26) it changed sign 61 times, and contacts could be no
+    stiffer than 8 ms (docs/tasks.md). The gripper's geoms collide with the boxes only (the
+    joint limits keep them off the floor and the walls): fewer collision tests, the same
+    trajectories."""
     u = UNIT_M
     r = FINGER_TRAVEL * u
     hand_mass, finger_mass = 0.1, 0.05
@@ -210,11 +217,11 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     boxes = "\n".join(
         f'<body name="object{i}" pos="{PICK_X * u} {y * u} {BOX_HALF * u}"><freejoint name="object{i}"/>'
         f'<geom name="object{i}" type="box" size="{BOX_HALF * u} {BOX_HALF * u} {BOX_HALF * u}" '
-        f'mass="0.05" friction="0.5 0.005 0.0001" rgba="{colours[i]}"/></body>'
+        f'mass="0.05" friction="0.5 0.005 0.0001" rgba="{colours[i]}" class="box"/></body>'
         for i, y in enumerate(row_y(n_objects)))
     wall_x, wall_y = 0.5, 0.32
     walls = "\n".join(
-        f'<geom type="box" size="{sx} {sy} 0.025" pos="{px} {py} 0.025" rgba="0.5 0.5 0.5 1"/>'
+        f'<geom type="box" size="{sx} {sy} 0.025" pos="{px} {py} 0.025" rgba="0.5 0.5 0.5 1" class="scenery"/>'
         for sx, sy, px, py in ((0.005, wall_y, -wall_x - 0.005, 0), (0.005, wall_y, wall_x + 0.005, 0),
                                (wall_x, 0.005, 0, -wall_y - 0.005), (wall_x, 0.005, 0, wall_y + 0.005)))
     half_gap, length = FINGER_CLOSED_HALF_GAP * u, FINGER_LENGTH * u
@@ -237,13 +244,17 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
   </option>
   <visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="480"/></visual>
   <default>
-    <geom solref="0.004 1"/>
+    <geom solref="{SOLREF} 1"/>
     <default class="visual"><geom contype="0" conaffinity="0"/></default>
+    <!-- collision bits: the gripper 1, the floor and the walls 2, the boxes both -->
+    <default class="scenery"><geom contype="2" conaffinity="2"/></default>
+    <default class="box"><geom contype="3" conaffinity="3"/></default>
   </default>
   <worldbody>
     <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
     <camera name="overview" pos="0 -0.85 0.75" xyaxes="1 0 0 0 0.66 0.75"/>
-    <geom name="floor" type="plane" size="0.6 0.4 0.01" friction="0.5 0.005 0.0001" rgba="0.55 0.55 0.5 1"/>
+    <geom name="floor" type="plane" size="0.6 0.4 0.01" friction="0.5 0.005 0.0001" rgba="0.55 0.55 0.5 1"
+          class="scenery"/>
     {area("white_area", WHITE_AREA, "1 1 1 1")}
     {area("blue_area", BLUE_AREA, "0.2 0.35 0.85 1")}
     <geom name="threshold" type="box" size="0.001 {wall_y} 0.0006" pos="{threshold_x * u} 0 0.0006"
@@ -265,7 +276,7 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     <position name="z" joint="z" {arm} ctrlrange="{z0} {z1}"/>
     <position name="theta" joint="finger_left" {finger}/>
   </actuator>
-  <equality><joint joint1="finger_right" joint2="finger_left" solref="0.004 1"/></equality>
+  <equality><joint joint1="finger_right" joint2="finger_left" solref="{SOLREF} 1"/></equality>
 </mujoco>"""
 
 
