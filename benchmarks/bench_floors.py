@@ -6,7 +6,8 @@ physics of an evaluation batch and of a collection batch.
 
 Set-up (once per ``--work`` folder, resumable): one run of the pick-and-place study's loop,
 ``dipa run`` for DIPA at N objects, 5 iterations × 10 episodes, 300 epochs with patience 20.
-Then, each measured ``--repeats`` times, interleaved, medians:
+Then, each measured ``--repeats`` times, interleaved, medians of this process's CPU time (on a
+shared machine wall time also counts the time other work holds the core):
 
 - training: ``train_system`` on the episodes of iterations 1..k, as the study trains it, against
   the same networks' matrix products alone (``torch.mm`` of each layer's shapes, the forward
@@ -111,28 +112,30 @@ def epoch_products(dims: list[int], train_rows: int, val_rows: int, batch: int):
     return run, flops
 
 
-def time_call(fn, repeats: int) -> float:
-    started = time.perf_counter()
+def cpu_time(fn, repeats: int = 1) -> float:
+    """This process's CPU seconds per call of ``fn``: on a shared machine, unlike wall time,
+    they do not count the time other work holds the core."""
+    started = time.process_time()
     for _ in range(repeats):
         fn()
-    return (time.perf_counter() - started) / repeats
+    return (time.process_time() - started) / repeats
 
 
 # Rollouts -------------------------------------------------------------------------------
 
 def bare_physics(env, episodes: list[tuple[int, list, np.ndarray]]) -> float:
-    """Seconds of the recorded ``mj_step`` calls replayed from each episode's reset state."""
+    """CPU seconds of the recorded ``mj_step`` calls replayed from each episode's reset state."""
     import mujoco
 
     model, data = env.model, env.data
     elapsed = 0.0
     for seed, calls, final_qpos in episodes:
         env.reset(seed=seed)
-        started = time.perf_counter()
+        started = time.process_time()
         for ctrl, nstep in calls:
             data.ctrl[:] = ctrl
             mujoco.mj_step(model, data, nstep=nstep)
-        elapsed += time.perf_counter() - started
+        elapsed += time.process_time() - started
         if not np.array_equal(data.qpos, final_qpos):
             raise RuntimeError(f"the bare replay of seed {seed} left the recorded trajectory")
     return elapsed
@@ -238,28 +241,24 @@ def main() -> None:
         coll_env, coll_calls, coll_steps = collection_calls(args.objects, args.episodes, seed=1)
 
         times = {key: [] for key in ("train", "products", "evaluate", "eval_bare", "collect", "collect_bare")}
-        for r in range(args.repeats):
-            started = time.perf_counter()
-            train_system(episodes, task, method, config, scratch / "system")
-            times["train"].append(time.perf_counter() - started)
-            times["products"].append(sum(epochs * time_call(run_epoch, 3) for run_epoch, epochs in products))
-            started = time.perf_counter()
-            evaluate(EvaluateConfig(dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1,
-                                    name="floors"))
-            times["evaluate"].append(time.perf_counter() - started)
+        for _ in range(args.repeats):
+            times["train"].append(cpu_time(lambda: train_system(episodes, task, method, config,
+                                                                scratch / "system")))
+            times["products"].append(sum(epochs * cpu_time(run_epoch, 3) for run_epoch, epochs in products))
+            times["evaluate"].append(cpu_time(lambda: evaluate(EvaluateConfig(
+                dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name="floors"))))
             times["eval_bare"].append(bare_physics(eval_env, eval_calls))
             shutil.rmtree(scratch / "collect", ignore_errors=True)
-            started = time.perf_counter()
-            collect(CollectConfig(task="pick_place", iteration=1, dataset=scratch / "collect",
-                                  episodes=args.episodes, task_options={"n_objects": args.objects}, seed=1))
-            times["collect"].append(time.perf_counter() - started)
+            times["collect"].append(cpu_time(lambda: collect(CollectConfig(
+                task="pick_place", iteration=1, dataset=scratch / "collect", episodes=args.episodes,
+                task_options={"n_objects": args.objects}, seed=1))))
             times["collect_bare"].append(bare_physics(coll_env, coll_calls))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     med = {key: statistics.median(v) for key, v in times.items()}
 
     fits = ", ".join(f"{n}: {f.train_steps} rows, {f.epochs_run} epochs" for n, f in result.networks.items())
-    print(f"pick_place N={args.objects}, DIPA iteration {k} ({len(episodes)} episodes); "
+    print(f"pick_place N={args.objects}, DIPA iteration {k} ({len(episodes)} episodes); CPU seconds, "
           f"median of {args.repeats} interleaved repeats, {config.threads} torch thread(s)")
     print(f"training ({fits}):")
     print(f"  train_system {med['train']:7.2f} s   products alone {med['products']:6.2f} s "

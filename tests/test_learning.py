@@ -228,6 +228,10 @@ def test_constrained_and_unconstrained_decoding(dipa_run):
     current = np.roll(np.floor(states[:, 0]).astype(int), 1) % 4
     batch = system.decide_modes(states, current)
     assert batch.tolist() == [system.decide_mode(s, c) for s, c in zip(states, current)]
+    start = np.zeros(len(states), int)  # from mode 0 the two decodings part on later states
+    free = system.decide_modes(states, start, constrained=False)
+    assert free.tolist() == [system.decide_mode(s, 0, constrained=False) for s in states]
+    assert (free != system.decide_modes(states, start)).any()
     with pytest.raises(ValueError, match="not a manual mode"):
         system.manual_action(late, 1)
 

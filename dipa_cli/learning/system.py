@@ -190,8 +190,12 @@ class LearnedSystem:
     def decide_mode(self, state: np.ndarray, current_mode: int, constrained: bool = True) -> int:
         """The mode for this step. Constrained: stay in ``current_mode`` or advance to the next
         mode of the cycle, whichever is more probable; unconstrained: arg-max over all modes."""
-        probs = self.mode_probs(np.asarray(state)[None])
-        return int(choose_modes(probs, np.array([current_mode]), self.cycle, constrained)[0])
+        probs = self.mode_probs(np.asarray(state)[None])[0]
+        if not constrained:
+            return int(probs.argmax())
+        # choose_modes for one row, without its array set-up (a rollout asks once per step)
+        following = int(_following(self.cycle, len(probs))[current_mode])
+        return following if probs[following] > probs[current_mode] else int(current_mode)
 
     # Action policy -----------------------------------------------------------------------
 

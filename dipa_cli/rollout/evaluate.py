@@ -216,8 +216,9 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     systems = trained_systems(config.dataset, config.iteration)
     task_config = {**ds.task_config, **config.task_options}
     workers = config.workers or os.cpu_count() or 1
-    # a few episodes per job: fine-grained progress, and both cores busy even with one seed
-    per_job = max(1, config.episodes // (2 * workers))
+    # Several workers: a few episodes per job, so both cores stay busy even with one seed. One:
+    # one job per seed, as every job builds its own env, system and judge.
+    per_job = max(1, config.episodes // (2 * workers)) if workers > 1 else config.episodes
     jobs = [{"system": str(p), "task": ds.task_name, "task_config": task_config,
              "episodes": list(range(lo, min(lo + per_job, config.episodes))),
              "seed": config.seed, "constrained": config.constrained, "stall_steps": config.stall_steps}

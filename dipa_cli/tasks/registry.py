@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 from collections.abc import Mapping
 from importlib.metadata import entry_points
@@ -12,7 +13,10 @@ from dipa_cli.tasks.base import Task, TaskConfigError
 GROUP = "dipa.tasks"
 
 
+@functools.cache
 def _entry_points() -> dict:
+    """Read once per process: ``entry_points`` scans every installed distribution (tens of ms
+    in an environment with lerobot), and a study builds tasks thousands of times."""
     return {ep.name: ep for ep in entry_points(group=GROUP)}
 
 
