@@ -17,8 +17,8 @@ shared machine wall time also counts the time other work holds the core):
 - evaluation: ``evaluate`` (one worker, as the study runs it) of the iteration-k system against
   bare ``mj_step`` calls making the same physics steps: every call the env made, recorded with
   its actuator targets, replayed from the same reset states (checked to end in the same state);
-- collection: ``collect`` of fresh episodes with the scripted operator (iteration 1, into a new
-  dataset) against its bare physics, recorded and replayed the same way.
+- collection: ``collect`` of fresh episodes with the scripted operator (iteration 1, into an
+  empty dataset made beforehand) against its bare physics, recorded and replayed the same way.
 """
 
 from __future__ import annotations
@@ -203,6 +203,17 @@ def collection_calls(n_objects: int, episodes: int, seed: int):
     return env.unwrapped, recorded(env.unwrapped, episode, list(rngs)), steps[0]
 
 
+def fresh_dataset(root: Path, n_objects: int) -> None:
+    """An empty DIPA pick-and-place dataset at ``root``: ``collect`` then appends to it, as every
+    collection of a run but its first does (creating the dataset costs more than appending)."""
+    from dipa_cli.methods import get_method
+    from dipa_cli.rollout.collect import open_for_collection, resolve_task
+
+    shutil.rmtree(root, ignore_errors=True)
+    method = get_method("dipa")
+    open_for_collection(root, resolve_task("pick_place", {"n_objects": n_objects}, method), method).close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "dipa-floors")
@@ -248,7 +259,7 @@ def main() -> None:
             times["evaluate"].append(cpu_time(lambda: evaluate(EvaluateConfig(
                 dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name="floors"))))
             times["eval_bare"].append(bare_physics(eval_env, eval_calls))
-            shutil.rmtree(scratch / "collect", ignore_errors=True)
+            fresh_dataset(scratch / "collect", args.objects)
             times["collect"].append(cpu_time(lambda: collect(CollectConfig(
                 task="pick_place", iteration=1, dataset=scratch / "collect", episodes=args.episodes,
                 task_options={"n_objects": args.objects}, seed=1))))

@@ -24,14 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_floors import TRAIN, epoch_products, prepare  # noqa: E402
-
-
-def cpu_time(fn, repeats: int) -> float:
-    started = time.process_time()
-    for _ in range(repeats):
-        fn()
-    return (time.process_time() - started) / repeats
+from bench_floors import TRAIN, cpu_time, epoch_products, prepare  # noqa: E402
 
 
 def main() -> None:

@@ -83,7 +83,7 @@ def resting_in_blue_area(objects: np.ndarray) -> np.ndarray:
 
     ``objects`` has shape (..., N, 3) in task units; held against the floor counts as resting.
     """
-    return np.all((objects >= _RESTING_LOW) & (objects <= _RESTING_HIGH), axis=-1)
+    return ((objects >= _RESTING_LOW) & (objects <= _RESTING_HIGH)).all(axis=-1)
 
 
 class PickPlaceTask(ConstantAutomation, Task):
