@@ -10,7 +10,7 @@ from safetensors.torch import load_file
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning import (LearnedSystem, TrainConfig, crossfit_sigma, train_system, train_systems,
+from dipa_cli.learning import (LearnedSystem, TrainConfig, crossfit_sigma, train_system,
                                update_disturbance)
 from dipa_cli.learning.disturbance import sigma_inputs
 from dipa_cli.learning.networks import MLP
@@ -314,25 +314,3 @@ def test_crossfit_scores_each_episode_with_systems_that_never_saw_it(tmp_path):
     manual_steps = sum(int(np.isin(ep.mode, (0, 2)).sum()) for ep in episodes[2:])
     assert est.steps == 2 * manual_steps  # two seeds, demonstrated mask
     assert est.provenance["estimate"] == "cross-fitted by episode"
-
-
-def test_seeds_trained_together_give_the_files_of_seeds_trained_alone(tmp_path):
-    """train_systems stacks the seeds' networks; each seed's checkpoint is byte for byte the
-    one train_system writes, early stopping included (the seeds stop at different epochs), and
-    a configuration differing in more than the seed goes into a stack of its own."""
-    episodes = make_episodes(8, seed=6)
-    base = TrainConfig(epochs=60, batch_size=32, lr=3e-3, patience=4)
-    configs = [replace(base, seed=s) for s in range(3)] + [replace(base, seed=0, lr=1e-3)]
-    dirs = [tmp_path / "together" / str(i) for i in range(len(configs))]
-    together = train_systems(episodes, PointTask(), get_method("s-dipa-minus"), configs, dirs)
-    alone = [train_system(episodes, PointTask(), get_method("s-dipa-minus"), c, tmp_path / "alone" / str(i))
-             for i, c in enumerate(configs)]
-    epochs = {(r.seed, name): fit.epochs_run for r in together for name, fit in r.networks.items()}
-    assert len(set(epochs.values())) > 1 and min(epochs.values()) < base.epochs
-    for mine, theirs in zip(together, alone):
-        assert mine.out_dir != theirs.out_dir and mine.seed == theirs.seed
-        assert mine.networks == theirs.networks and mine.val_episodes == theirs.val_episodes
-        files = sorted(p.name for p in theirs.out_dir.iterdir())
-        assert sorted(p.name for p in mine.out_dir.iterdir()) == files
-        for name in files:
-            assert (mine.out_dir / name).read_bytes() == (theirs.out_dir / name).read_bytes(), name

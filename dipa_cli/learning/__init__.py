@@ -11,7 +11,6 @@ _EXPORTS = {
     "TrainResult": "train",
     "NetworkFit": "train",
     "train_system": "train",
-    "train_systems": "train",
     "LearnedSystem": "system",
     "SigmaEstimate": "disturbance",
     "estimate_sigma": "disturbance",

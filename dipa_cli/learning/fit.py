@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
 from dipa_cli.learning.networks import MLP
@@ -21,15 +20,6 @@ from dipa_cli.learning.networks import MLP
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 """torch.optim.Adam's defaults."""
-
-
-@torch.no_grad()
-def mean_loss(net: MLP, x: torch.Tensor, y: torch.Tensor, *, classifier: bool) -> float:
-    """The training loss of ``net``'s current weights on (x, y), as a mean per row."""
-    out = net(x)
-    if classifier:
-        return torch.nn.functional.cross_entropy(out, y).item()
-    return torch.nn.functional.mse_loss(out, y).item()
 
 
 class MLPFit:
@@ -135,9 +125,13 @@ class MLPFit:
         self._adam()
         return loss_sum
 
+    @torch.no_grad()
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> float:
         """The mean loss of the current weights on (x, y) (the validation loss)."""
-        return mean_loss(self.net, x, y, classifier=self.classifier)
+        out = self.net(x)
+        if self.classifier:
+            return torch.nn.functional.cross_entropy(out, y).item()
+        return torch.nn.functional.mse_loss(out, y).item()
 
     def _adam(self) -> None:
         """torch.optim.Adam's update (no weight decay, no amsgrad) on the flat buffers."""
@@ -148,209 +142,3 @@ class MLPFit:
         self._exp_avg_sq.mul_(self._beta2).addcmul_(self.grads, self.grads, value=1 - beta2)
         torch.sqrt(self._exp_avg_sq, out=self._denom).div_(self._bias_correction2_sqrt).add_(self._eps)
         self.params.addcdiv_(self._exp_avg, self._denom, value=-self.lr / (1 - beta1 ** self._steps))
-
-
-class StackedMLPFit:
-    """Several ``MLP``s of one shape trained at once, each on its own data with its own
-    minibatch order, computing for each exactly what ``MLPFit`` computes for it alone (the same
-    weights bit for bit: ``tests/test_fit.py``), with the elementwise kernels and the Adam update
-    run once for the whole stack instead of once per network.
-
-    The products stay one ``mm`` per network, on that network's rows: torch's ``bmm`` of matrices
-    this small is no faster on the CPU (it loops itself and copies strided outputs), and a product
-    over padded rows could round differently.
-
-    Data sizes may differ. A network's minibatches hold ``batch_size`` rows (all of its rows when
-    it has fewer), and a network whose epoch has fewer minibatches sits the remaining steps of the
-    epoch out (the stack is ordered by minibatch count, so the networks of a step are a prefix of
-    it). Each network keeps its own Adam step count. ``freeze`` takes a network out of the stack
-    (early stopping); the others go on as before.
-    """
-
-    def __init__(self, nets: list[MLP], xs: list[torch.Tensor], ys: list[torch.Tensor], *,
-                 classifier: bool, lr: float, batch_size: int):
-        self.nets, self.classifier, self.lr = nets, classifier, lr
-        shapes = [[tuple(lin.weight.shape) for lin in net.linears] for net in nets]
-        if any(shape != shapes[0] for shape in shapes):
-            raise ValueError("stacked networks must share one shape")
-        linears = list(nets[0].linears)
-        self._dims = [linears[0].in_features] + [lin.out_features for lin in linears]
-        self._device = linears[0].weight.device
-        self._x, self._y = xs, ys
-        self._rows = [len(x) for x in xs]
-        self.batch_size = min(batch_size, max(self._rows))
-        self._minibatches = [-(-n // self.batch_size) for n in self._rows]
-        self._flat: dict[int, torch.Tensor] = {}
-        """A network taken out of the stack: its parameters in their own flat tensor."""
-        order = sorted(range(len(nets)), key=lambda p: -self._minibatches[p])
-        params = torch.stack([torch.cat([t.detach().reshape(-1) for lin in nets[p].linears
-                                         for t in (lin.weight, lin.bias)]) for p in order])
-        self._build(order, params, torch.zeros_like(params), torch.zeros_like(params),
-                    np.zeros(len(order), np.int64))
-
-    @property
-    def active(self) -> list[int]:
-        """The networks still in the stack (indices into ``nets``)."""
-        return list(self._stack)
-
-    def flat_params(self, p: int) -> torch.Tensor:
-        """Network ``p``'s parameters as one flat tensor (a view: writing it sets the net)."""
-        if p in self._flat:
-            return self._flat[p]
-        return self.params[self._stack.index(p)]
-
-    def freeze(self, p: int) -> None:
-        """Take network ``p`` out of the stack; its parameters stay as they are."""
-        q = self._stack.index(p)
-        self._flat[p] = self.params[q].clone()
-        _point(self.nets[p], self._flat[p])
-        keep = [i for i in range(len(self._stack)) if i != q]
-        if keep:
-            index = torch.tensor(keep, device=self._device)
-            self._build([self._stack[i] for i in keep], self.params.index_select(0, index),
-                        self._exp_avg.index_select(0, index), self._exp_avg_sq.index_select(0, index),
-                        self._steps[keep])
-        else:
-            self._stack = []
-
-    def _build(self, stack: list[int], params, exp_avg, exp_avg_sq, steps) -> None:
-        """Buffers, views and the step plan for the networks ``stack``, in stack order."""
-        self._stack, m, b, dev = stack, len(stack), self.batch_size, self._device
-        self.params, self._exp_avg, self._exp_avg_sq, self._steps = params, exp_avg, exp_avg_sq, steps
-        self.grads = torch.zeros_like(params)
-        self._denom = torch.empty_like(params)
-        for q, p in enumerate(stack):
-            _point(self.nets[p], params[q])
-        dims = self._dims
-        length = self._minibatches[stack[0]] * b
-        self._xs = torch.zeros(m, length, dims[0], device=dev)
-        self._ys = torch.zeros(m, length, dims[-1], device=dev)
-        # zeros: rows past a short minibatch are never read by a product, but stay finite
-        self._acts = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
-        self._deltas = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
-        self._batch_loss = torch.zeros(m, device=dev)
-        self._epoch_loss = torch.zeros(m, device=dev)
-        per_output = torch.full((), 1.0 / dims[-1], device=dev)
-        rows = np.array([self._rows[p] for p in stack])
-        self._plan = []
-        for j in range(self._minibatches[stack[0]]):
-            taking = int(np.count_nonzero(rows > j * b))
-            counts = np.minimum(rows[:taking] - j * b, b).tolist()
-            self._plan.append(self._step_views(taking, counts, j * b, per_output))
-
-    def _step_views(self, m: int, counts: list[int], start: int, per_output: torch.Tensor) -> tuple:
-        """Everything one step touches: the first ``m`` networks, network q taking ``counts[q]``
-        rows from ``start`` of its shuffled data. Each product's arguments are listed per network,
-        made once (a view costs as much as a small kernel)."""
-        weights, biases, grad_w, grad_b = [], [], [], []
-        offset = 0
-        for a, d in zip(self._dims[:-1], self._dims[1:]):
-            weights.append(self.params[:m, offset:offset + a * d].view(m, d, a).unbind(0))
-            grad_w.append(self.grads[:m, offset:offset + a * d].view(m, d, a).unbind(0))
-            offset += a * d
-            biases.append(self.params[:m, offset:offset + d].unbind(0))
-            grad_b.append(self.grads[:m, offset:offset + d])
-            offset += d
-        b = self.batch_size
-        full = all(r == b for r in counts)
-        x = [self._xs[q, start:start + r] for q, r in enumerate(counts)]
-        y = self._ys[:m, start:start + b]
-        acts = [[a[q, :r] for q, r in enumerate(counts)] for a in self._acts]
-        deltas = [[d[q, :r] for q, r in enumerate(counts)] for d in self._deltas]
-        layers = len(weights)
-        forward = [list(zip(biases[i], [x, *acts][i], [w.t() for w in weights[i]], acts[i]))
-                   for i in range(layers)]
-        weight_grads = [list(zip([d.t() for d in deltas[i]], [x, *acts][i], grad_w[i])) for i in range(layers)]
-        back = [list(zip(deltas[i], weights[i], deltas[i - 1])) for i in range(1, layers)]
-        # per network: its output delta and targets as flat vectors, and its loss accumulator
-        loss_terms = list(zip([d.reshape(-1) for d in deltas[-1]],
-                              [t[:r].reshape(-1) for t, r in zip(y.unbind(0), counts)],
-                              self._batch_loss[:m].unbind(0)))
-        per_row = [1.0 / r if self.classifier else 2.0 / (r * self._dims[-1]) for r in counts]
-        if full:
-            scale = torch.full((), per_row[0], device=self._device)
-            bias_grads = [(self._deltas[i][:m], grad_b[i]) for i in range(layers)]
-        else:  # short minibatches: per-network scales, and the bias sums over each one's rows
-            scale = torch.tensor(per_row, dtype=torch.float32, device=self._device).view(m, 1, 1)
-            bias_grads = [list(zip(deltas[i], grad_b[i].unbind(0))) for i in range(layers)]
-        return (full, forward, weight_grads, back, bias_grads, loss_terms, scale, per_output, y,
-                [a[:m] for a in self._acts], [d[:m] for d in self._deltas], self._batch_loss[:m],
-                self._epoch_loss[:m], self.params[:m], self.grads[:m], self._exp_avg[:m],
-                self._exp_avg_sq[:m], self._denom[:m])
-
-    @torch.no_grad()
-    def epoch(self, orders: dict[int, torch.Tensor]) -> dict[int, float]:
-        """One pass of every network in the stack over its data, network ``p`` taking its rows
-        in ``orders[p]``; returns each one's mean loss per row during the pass."""
-        for q, p in enumerate(self._stack):
-            n = self._rows[p]
-            torch.index_select(self._x[p], 0, orders[p], out=self._xs[q, :n])
-            torch.index_select(self._y[p], 0, orders[p], out=self._ys[q, :n])
-        self._epoch_loss.zero_()
-        for views in self._plan:
-            self._step(*views)
-        return {p: total / self._rows[p] for p, total in zip(self._stack, self._epoch_loss.tolist())}
-
-    def _step(self, full, forward, weight_grads, back, bias_grads, loss_terms, scale, per_output, y,
-              acts, deltas, batch_loss, epoch_loss, params, grads, exp_avg, exp_avg_sq, denom) -> None:
-        """``MLPFit.step`` for the networks of one step."""
-        for layer, calls in enumerate(forward):
-            if layer:
-                acts[layer - 1].relu_()
-            for bias, below, weight_t, out in calls:
-                torch.addmm(bias, below, weight_t, out=out)
-
-        delta = deltas[-1]
-        if self.classifier:
-            torch.log_softmax(acts[-1], dim=2, out=delta)
-            for delta_flat, target, loss in loss_terms:
-                torch.dot(delta_flat, target, out=loss)
-            epoch_loss.sub_(batch_loss)
-            delta.exp_().sub_(y)
-        else:
-            torch.sub(acts[-1], y, out=delta)
-            for delta_flat, _, loss in loss_terms:
-                torch.dot(delta_flat, delta_flat, out=loss)
-            epoch_loss.add_(batch_loss.mul_(per_output))
-        delta.mul_(scale)
-
-        for i in range(len(forward) - 1, -1, -1):
-            for delta_t, below, grad in weight_grads[i]:
-                torch.mm(delta_t, below, out=grad)
-            if full:
-                torch.sum(bias_grads[i][0], dim=1, out=bias_grads[i][1])
-            else:
-                for d, grad in bias_grads[i]:
-                    torch.sum(d, dim=0, out=grad)
-            if i:
-                for d, weight, below in back[i - 1]:
-                    torch.mm(d, weight, out=below)
-                # ReLU' from its output; the same values as MLPFit's multiplication by the sign
-                torch.ops.aten.threshold_backward.grad_input(deltas[i - 1], acts[i - 1], 0,
-                                                             grad_input=deltas[i - 1])
-        self._adam(len(batch_loss), params, grads, exp_avg, exp_avg_sq, denom)
-
-    def _adam(self, m, params, grads, exp_avg, exp_avg_sq, denom) -> None:
-        """``MLPFit._adam`` for the first ``m`` networks, each with its own step count; networks
-        with the same count are neighbours in the stack, and each such group takes its step
-        sizes as scalars, as ``MLPFit`` does."""
-        beta1, beta2 = ADAM_BETAS
-        self._steps[:m] += 1
-        exp_avg.lerp_(grads, 1 - beta1)
-        exp_avg_sq.mul_(beta2).addcmul_(grads, grads, value=1 - beta2)
-        torch.sqrt(exp_avg_sq, out=denom)
-        steps = self._steps[:m]
-        bounds = [0, *(np.flatnonzero(steps[1:] != steps[:-1]) + 1).tolist(), m]
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            t = int(steps[lo])
-            denom[lo:hi].div_(math.sqrt(1 - beta2 ** t)).add_(ADAM_EPS)
-            params[lo:hi].addcdiv_(exp_avg[lo:hi], denom[lo:hi], value=-self.lr / (1 - beta1 ** t))
-
-
-def _point(net: MLP, flat: torch.Tensor) -> None:
-    """Make ``net``'s parameters views of ``flat`` (weight, bias of each layer in turn)."""
-    offset = 0
-    for lin in net.linears:
-        for t in (lin.weight, lin.bias):
-            t.data = flat[offset:offset + t.numel()].view_as(t)
-            offset += t.numel()

@@ -22,7 +22,7 @@ import os
 import tempfile
 import time
 import zlib
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -32,7 +32,7 @@ from safetensors.torch import save as save_safetensors
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.fit import MLPFit, StackedMLPFit, mean_loss
+from dipa_cli.learning.fit import MLPFit
 from dipa_cli.learning.networks import MLP
 from dipa_cli.learning.normalize import Normalizer
 from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
@@ -178,82 +178,26 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
     checkpoint folder ``out_dir`` (layout in ``system.py``)."""
     started = time.perf_counter()
     _check_inputs(episodes, task, method)
-    out_dir = _fresh_checkpoint_dir(out_dir)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # An older system.json would vouch for files this run is about to replace.
+    (out_dir / SYSTEM_FILE).unlink(missing_ok=True)
     device = resolve_device(config.device)
-    split = split_episodes(len(episodes), config.val_fraction, config.seed)
-    steps = _Steps.stack(episodes, *split[:2])
-    networks: dict[str, tuple] = {}
+    ids = episode_ids(episodes)
+    train_pos, val_pos, validation = split_episodes(len(episodes), config.val_fraction,
+                                                    config.seed)
+    steps = _Steps.stack(episodes, train_pos, val_pos)
+
+    entries: dict[str, dict[str, Any]] = {}
+    losses: dict[str, dict[str, Any]] = {}
+    fits: dict[str, NetworkFit] = {}
     with _training_torch(config.threads):
         threads = torch.get_num_threads()
         for spec in network_specs(task, method):
             fit, entry, curves, data = _train_network(spec, task, steps, config, device)
             _write_atomic(out_dir / spec.file, data)
-            networks[spec.name] = (fit, entry, curves)
-    return _write_checkpoint(out_dir, episodes, task, method, config, device, threads, split, networks,
-                             started)
+            entries[spec.name], losses[spec.name], fits[spec.name] = entry, curves, fit
 
-
-def train_systems(episodes: Sequence[Episode], task: Task, method: Method,
-                  configs: Sequence[TrainConfig], out_dirs: Sequence[Path]) -> list[TrainResult]:
-    """``train_system`` for several configurations (typically seeds) on the same episodes, with
-    the same results file for file: each network is trained together with its counterparts of
-    the other configurations as one stack (``fit.StackedMLPFit``: one elementwise kernel and one
-    optimiser step for all), each keeping its own split, normalisation, initialisation,
-    minibatch order and early stopping. Configurations that differ in more than the seed go into
-    separate stacks. Each result's ``seconds`` is its share of its stack's time.
-
-    On this project's CPU a stack is not faster than one by one (``benchmarks/bench_stacked.py``:
-    one by one already runs within 1.4× of its matrix products, and a stack's larger working set
-    costs more in cache than the kernel launches it saves), so ``dipa train`` trains its seeds one
-    by one."""
-    if len(configs) != len(out_dirs):
-        raise ValueError("one output folder per configuration")
-    _check_inputs(episodes, task, method)
-    stacks: dict[TrainConfig, list[int]] = {}
-    for i, config in enumerate(configs):
-        stacks.setdefault(replace(config, seed=0), []).append(i)
-    results: list[TrainResult | None] = [None] * len(configs)
-    for members in stacks.values():
-        if len(members) == 1:
-            results[members[0]] = train_system(episodes, task, method, configs[members[0]], out_dirs[members[0]])
-            continue
-        started = time.perf_counter()
-        group = [configs[i] for i in members]
-        dirs = [_fresh_checkpoint_dir(out_dirs[i]) for i in members]
-        device = resolve_device(group[0].device)
-        splits = [split_episodes(len(episodes), c.val_fraction, c.seed) for c in group]
-        steps = [_Steps.stack(episodes, *split[:2]) for split in splits]
-        networks: list[dict[str, tuple]] = [{} for _ in members]
-        with _training_torch(group[0].threads):
-            threads = torch.get_num_threads()
-            for spec in network_specs(task, method):
-                for member, (fit, entry, curves, data) in enumerate(
-                        _train_stacked_network(spec, task, steps, group, device)):
-                    _write_atomic(dirs[member] / spec.file, data)
-                    networks[member][spec.name] = (fit, entry, curves)
-        for member, i in enumerate(members):
-            results[i] = _write_checkpoint(dirs[member], episodes, task, method, group[member], device,
-                                           threads, splits[member], networks[member], started,
-                                           share=len(members))
-    return results
-
-
-def _fresh_checkpoint_dir(out_dir: Path) -> Path:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # An older system.json would vouch for files this run is about to replace.
-    (out_dir / SYSTEM_FILE).unlink(missing_ok=True)
-    return out_dir
-
-
-def _write_checkpoint(out_dir: Path, episodes: Sequence[Episode], task: Task, method: Method,
-                      config: TrainConfig, device: torch.device, threads: int, split: tuple,
-                      networks: dict[str, tuple], started: float, share: int = 1) -> TrainResult:
-    """losses.json, then system.json (last: a folder with a system.json is a complete
-    checkpoint), for networks already written; returns the TrainResult, whose seconds are the
-    time since ``started`` divided among ``share`` systems trained together."""
-    ids = episode_ids(episodes)
-    train_pos, val_pos, validation = split
     meta = {
         "format": SYSTEM_FORMAT,
         "version": SYSTEM_FORMAT_VERSION,
@@ -262,7 +206,7 @@ def _write_checkpoint(out_dir: Path, episodes: Sequence[Episode], task: Task, me
         **task.mode_table(),
         "state_names": list(task.state_names),
         "action_names": list(task.action_names),
-        "networks": {name: entry for name, (_, entry, _) in networks.items()},
+        "networks": entries,
         "training": {
             "seed": config.seed,
             "config": asdict(config),
@@ -275,13 +219,13 @@ def _write_checkpoint(out_dir: Path, episodes: Sequence[Episode], task: Task, me
             "iterations": sorted({int(ep.iteration) for ep in episodes}),
         },
     }
-    _write_atomic(out_dir / LOSSES_FILE, _json_bytes({name: curves for name, (_, _, curves) in networks.items()}))
+    _write_atomic(out_dir / LOSSES_FILE, _json_bytes(losses))
+    # Written last: a folder with a system.json is a complete checkpoint.
     _write_atomic(out_dir / SYSTEM_FILE, _json_bytes(meta))
     return TrainResult(out_dir=out_dir, method=method.name, seed=config.seed,
                        device=device.type, train_episodes=meta["training"]["train_episodes"],
                        val_episodes=meta["training"]["val_episodes"], validation=validation,
-                       networks={name: fit for name, (fit, _, _) in networks.items()},
-                       seconds=(time.perf_counter() - started) / share)
+                       networks=fits, seconds=time.perf_counter() - started)
 
 
 # Data ------------------------------------------------------------------------------------
@@ -329,22 +273,9 @@ def _check_inputs(episodes: Sequence[Episode], task: Task, method: Method) -> No
 
 # Training --------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class _NetworkData:
-    """One network's training and validation tensors and its normalisation."""
-
-    x: torch.Tensor
-    y: torch.Tensor
-    x_val: torch.Tensor | None
-    y_val: torch.Tensor | None
-    input_norm: Normalizer
-    output_norm: Normalizer | None
-    seed: int
-    """Seeds the weight initialisation and the minibatch order."""
-
-
-def _network_data(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
-                  device: torch.device) -> _NetworkData:
+def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
+                   device: torch.device):
+    """Fit one network; returns its NetworkFit, system.json entry, loss curves and file bytes."""
     rows = (np.ones(len(steps.mode), bool) if spec.modes is None
             else np.isin(steps.mode, spec.modes))
     train_rows, val_rows = rows & steps.in_train, rows & steps.in_val
@@ -365,59 +296,32 @@ def _network_data(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCon
         return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
     has_val = bool(val_rows.any())
-    return _NetworkData(tensor(x[train_rows]), tensor(y[train_rows]),
-                        tensor(x[val_rows]) if has_val else None, tensor(y[val_rows]) if has_val else None,
-                        input_norm, output_norm, zlib.crc32(f"{config.seed}/{spec.name}".encode()))
-
-
-def _new_network(spec: NetworkSpec, config: TrainConfig, data: _NetworkData, device: torch.device) -> MLP:
+    seed = zlib.crc32(f"{config.seed}/{spec.name}".encode())
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(data.seed)
-        return MLP(len(spec.inputs), len(spec.outputs), config.hidden).to(device)
+        torch.manual_seed(seed)
+        net = MLP(len(spec.inputs), len(spec.outputs), config.hidden).to(device)
+    curves = _fit(net, tensor(x[train_rows]), tensor(y[train_rows]),
+                  tensor(x[val_rows]) if has_val else None,
+                  tensor(y[val_rows]) if has_val else None,
+                  spec.classifier, config, torch.Generator().manual_seed(seed))
 
-
-def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
-                   device: torch.device):
-    """Fit one network; returns its NetworkFit, system.json entry, loss curves and file bytes."""
-    data = _network_data(spec, task, steps, config, device)
-    net = _new_network(spec, config, data, device)
-    curves = _fit(net, data.x, data.y, data.x_val, data.y_val, spec.classifier, config,
-                  torch.Generator().manual_seed(data.seed))
-    return _network_result(spec, net, data, curves, config)
-
-
-def _train_stacked_network(spec: NetworkSpec, task: Task, steps: Sequence[_Steps],
-                           configs: Sequence[TrainConfig], device: torch.device) -> list[tuple]:
-    """``_train_network`` for each configuration (same but for the seed) and its steps, as one
-    stack."""
-    data = [_network_data(spec, task, s, c, device) for s, c in zip(steps, configs)]
-    nets = [_new_network(spec, c, d, device) for c, d in zip(configs, data)]
-    curves = _fit_stacked(nets, data, spec.classifier, configs[0],
-                          [torch.Generator().manual_seed(d.seed) for d in data])
-    return [_network_result(spec, net, d, c, config)
-            for net, d, c, config in zip(nets, data, curves, configs)]
-
-
-def _network_result(spec: NetworkSpec, net: MLP, data: _NetworkData, curves: dict[str, Any],
-                    config: TrainConfig) -> tuple:
     # clone: the parameters are views of one flat training buffer, which safetensors refuses
-    tensors = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
-    has_val = data.x_val is not None
+    data = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
     best_val = curves["val"][curves["best_epoch"] - 1] if has_val else None
-    fit = NetworkFit(name=spec.name, file=spec.file, train_steps=len(data.x),
-                     val_steps=len(data.x_val) if has_val else 0, epochs_run=len(curves["train"]),
+    fit = NetworkFit(name=spec.name, file=spec.file, train_steps=int(train_rows.sum()),
+                     val_steps=int(val_rows.sum()), epochs_run=len(curves["train"]),
                      best_epoch=curves["best_epoch"], best_val_loss=best_val,
                      final_train_loss=curves["train"][-1])
     entry = {
         "file": spec.file,
-        "sha256": sha256_hex(tensors),
+        "sha256": sha256_hex(data),
         "modes": None if spec.modes is None else list(spec.modes),
         "inputs": list(spec.inputs),
         "outputs": list(spec.outputs),
         "hidden": list(config.hidden),
         "classifier": spec.classifier,
-        "input_norm": data.input_norm.to_dict(),
-        "output_norm": None if data.output_norm is None else data.output_norm.to_dict(),
+        "input_norm": input_norm.to_dict(),
+        "output_norm": None if output_norm is None else output_norm.to_dict(),
         "train_steps": fit.train_steps,
         "val_steps": fit.val_steps,
         "epochs_run": fit.epochs_run,
@@ -425,7 +329,7 @@ def _network_result(spec: NetworkSpec, net: MLP, data: _NetworkData, curves: dic
     }
     curves["loss"] = ("cross-entropy (nats)" if spec.classifier
                       else "MSE of the normalised action, mean over dimensions")
-    return fit, entry, curves, tensors
+    return fit, entry, curves, data
 
 
 def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
@@ -454,39 +358,6 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
         fit.params.copy_(best_params)
     return {"train": train_curve, "val": val_curve if x_val is not None else None,
             "best_epoch": best_epoch}
-
-
-def _fit_stacked(nets: list[MLP], data: list[_NetworkData], classifier: bool, config: TrainConfig,
-                 generators: list[torch.Generator]) -> list[dict[str, Any]]:
-    """``_fit`` for each network at once (``StackedMLPFit``); a network whose patience runs out
-    leaves the stack, frozen, while the others go on."""
-    fit = StackedMLPFit(nets, [d.x for d in data], [d.y for d in data], classifier=classifier,
-                        lr=config.lr, batch_size=config.batch_size)
-    curves = [{"train": [], "val": [] if d.x_val is not None else None, "best_epoch": 0} for d in data]
-    best_loss, best_params = [math.inf] * len(nets), [None] * len(nets)
-    device = data[0].x.device
-    for epoch in range(1, config.epochs + 1):
-        orders = {p: torch.randperm(len(data[p].x), generator=generators[p]).to(device) for p in fit.active}
-        for p, train_loss in fit.epoch(orders).items():
-            curves[p]["train"].append(train_loss)
-            if data[p].x_val is None:
-                continue
-            curves[p]["val"].append(mean_loss(nets[p], data[p].x_val, data[p].y_val, classifier=classifier))
-            if curves[p]["val"][-1] < best_loss[p]:
-                best_loss[p], curves[p]["best_epoch"] = curves[p]["val"][-1], epoch
-                best_params[p] = fit.flat_params(p).clone()
-            elif config.patience is not None and epoch - curves[p]["best_epoch"] >= config.patience:
-                fit.freeze(p)
-        if not fit.active:
-            break
-    for p in fit.active:
-        fit.freeze(p)
-    for p, best in enumerate(best_params):
-        if best is None:
-            curves[p]["best_epoch"] = len(curves[p]["train"])
-        else:
-            fit.flat_params(p).copy_(best)
-    return curves
 
 
 @contextlib.contextmanager
