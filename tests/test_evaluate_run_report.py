@@ -222,3 +222,41 @@ def test_the_last_iteration_can_be_tested_on_more_episodes(tmp_path):
     counts = {k: json.loads((root / f"dipa/evaluations/iter-00{k}/metrics.json").read_text())["episodes"]
               for k in (1, 2)}
     assert counts == {1: 2, 2: 5}
+
+
+def run_results(root):
+    """What a run produced, less where and how long: its episodes, Σ history, checkpoints and
+    evaluations."""
+    from dipa_cli.dataset import DipaDataset
+
+    ds = DipaDataset.open(root)
+    episodes = [(ep.iteration, ep.state.tolist(), ep.action.tolist(), ep.disturbance.tolist(), ep.mode.tolist())
+                for ep in ds.episodes()]
+    checkpoints = {(p.parts[-4], p.parts[-2], p.name): p.read_bytes()  # the set's random id aside
+                   for p in sorted(root.glob("dipa/policies/iter-*/set-*/seed-*/*"))}
+    assert checkpoints
+    evaluations = {}
+    for path in sorted(root.glob("dipa/evaluations/*/metrics.json")):
+        metrics = json.loads(path.read_text())
+        metrics["policies"] = [{k: v for k, v in p.items() if k != "path"} for p in metrics["policies"]]
+        evaluations[path.parent.name] = {k: v for k, v in metrics.items()
+                                         if k not in ("dataset", "seconds", "policy_set")}
+    return episodes, [entry["sigma"] for entry in ds.sigma_history], checkpoints, evaluations
+
+
+def test_a_runs_results_depend_on_neither_worker_count_nor_grouping(tmp_path):
+    """The same four runs, once as one grid on one worker and once as three grids (so planned and
+    finished in another order) on two workers: every run ends with the same data, Σ,
+    checkpoints and evaluations."""
+    base = dict(task="reach", iterations=2, episodes=2, test_episodes=2, train=TINY_TRAIN)
+    one = RunConfig(methods=["dipa", "bc"], seeds=2, out=tmp_path / "one", workers=1, **base)
+    run_experiment(one)
+    grids = [RunConfig(methods=["bc"], seeds=2, out=tmp_path / "three", workers=2, **base),
+             RunConfig(methods=["dipa"], seeds=1, first_seed=1, out=tmp_path / "three", workers=2, **base),
+             RunConfig(methods=["dipa"], seeds=1, out=tmp_path / "three", workers=2, **base)]
+    summary = run_experiment(grids)
+    assert summary["workers"] == 2 and summary["runs"] == 4
+    names = sorted(run.name for run in one.runs())
+    assert names == sorted(p.name for p in (tmp_path / "three").iterdir() if p.is_dir())
+    for name in names:
+        assert run_results(tmp_path / "one" / name) == run_results(tmp_path / "three" / name), name
