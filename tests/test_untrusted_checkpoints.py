@@ -318,9 +318,21 @@ def test_train_does_not_write_through_a_linked_dipa_folder(dataset_copy):
     refused(read_commands(ds)[0], [ds, outside], "is a symbolic link")
 
 
-def test_the_layout_before_sets_with_a_linked_seed_folder_is_refused(tmp_path):
-    ds, outside = tmp_path / "sample", tmp_path / "outside"
+def legacy_sample(tmp_path: Path) -> Path:
+    """A copy of the sample with its checkpoint set moved back to the layout datasets written
+    before sets have: ``iter-001/seed-0/`` and no ``current.json``."""
+    ds = tmp_path / "sample"
     shutil.copytree(SAMPLE, ds)
+    iteration = ds / "dipa/policies/iter-001"
+    (set_dir,) = iteration.glob("set-*")
+    (set_dir / "seed-0").rename(iteration / "seed-0")
+    set_dir.rmdir()
+    (iteration / "current.json").unlink()
+    return ds
+
+
+def test_the_layout_before_sets_with_a_linked_seed_folder_is_refused(tmp_path):
+    ds, outside = legacy_sample(tmp_path), tmp_path / "outside"
     shutil.move(ds / "dipa/policies/iter-001/seed-0", outside)
     (ds / "dipa/policies/iter-001/seed-0").symlink_to(outside)
     for args in read_commands(ds):
@@ -433,8 +445,7 @@ def test_a_set_being_read_is_kept_until_the_next_training(dataset_copy, failing_
 
 
 def test_the_layout_before_sets_is_read_then_replaced(tmp_path):
-    ds = tmp_path / "sample"
-    shutil.copytree(SAMPLE, ds)
+    ds = legacy_sample(tmp_path)
     legacy = ds / "dipa/policies/iter-001/seed-0"
     result = CliRunner().invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--episodes", "1",
                                       "--workers", "1"])
