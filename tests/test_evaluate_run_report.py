@@ -12,6 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
+from dipa_cli.errors import DipaError
 from dipa_cli.loop.run import RunConfig, run_experiment, run_steps_done
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
 from dipa_cli.report.document import write_report
@@ -260,3 +261,18 @@ def test_a_runs_results_depend_on_neither_worker_count_nor_grouping(tmp_path):
     assert names == sorted(p.name for p in (tmp_path / "three").iterdir() if p.is_dir())
     for name in names:
         assert run_results(tmp_path / "one" / name) == run_results(tmp_path / "three" / name), name
+
+
+def test_resuming_with_other_settings_is_refused_and_extending_is_not(tmp_path):
+    out = tmp_path / "exp"
+    base = dict(task="reach", methods=["dipa", "bc"], out=out, iterations=2, episodes=2, seeds=1, test_episodes=2,
+                train=TINY_TRAIN, workers=2)
+    run_experiment(RunConfig(**base))
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    for change in ({"episodes": 3}, {"test_episodes": 3}, {"train": {**TINY_TRAIN, "epochs": 3}}):
+        with pytest.raises(DipaError, match=f"was run with {next(iter(change))} = .*choose another --out"):
+            run_experiment(RunConfig(**{**base, **change}))
+        assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    summary = run_experiment(RunConfig(**{**base, "iterations": 3, "seeds": 2}))  # extends: only new work
+    # iterations 1 and 2 of both runs, and bc's iteration-3 Σ step, which has nothing to do
+    assert summary["runs"] == 4 and summary["steps_done_before"] == 2 * 2 * 4 + 1

@@ -11,6 +11,7 @@ count, the run's seed in the iteration's checkpoint set, a Σ entry, an evaluati
 from __future__ import annotations
 
 import itertools
+import json
 import multiprocessing
 import os
 import time
@@ -254,10 +255,32 @@ def record_experiment(config: RunConfig) -> None:
     write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))
 
 
+SETTINGS = ("episodes", "test_episodes", "final_test_episodes", "train", "stall_steps")
+"""What a run's stored results depend on, besides its own (method, task variant, seed) and the
+number of iterations (more iterations extend a run; they do not change what it holds)."""
+
+
+def check_settings_unchanged(experiment: dict, plan: list[tuple[RunSpec, RunConfig]]) -> None:
+    """Refuse to continue a run of the experiment under settings other than those it was run
+    with: resuming would mix, e.g., episodes collected at two sizes in one dataset."""
+    recorded = {name: invocation for invocation in experiment["invocations"]
+                for name in invocation.get("runs", [])}
+    for run, config in plan:
+        before = recorded.get(run.name)
+        if before is None:
+            continue
+        now = json.loads(json.dumps(asdict(config), default=str))
+        changed = [key for key in SETTINGS if before.get(key) != now.get(key)]
+        if changed:
+            key = changed[0]
+            raise DipaError(f"{run.name} was run with {key} = {before.get(key)!r}, this call asks for "
+                            f"{now.get(key)!r}: a run keeps its settings (more iterations, seeds, methods or "
+                            f"task variants only add work); choose another --out to change them")
+
+
 def _run_settings(config: RunConfig) -> tuple:
     """What a run's results depend on besides its own (method, task variant, seed)."""
-    return (config.iterations, config.episodes, config.test_episodes, config.final_test_episodes, config.train,
-            config.stall_steps)
+    return (config.iterations, *(getattr(config, key) for key in SETTINGS))
 
 
 def plan_runs(configs: Sequence[RunConfig]) -> list[tuple[RunSpec, RunConfig]]:
@@ -298,9 +321,10 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     if not configs or len({Path(c.out) for c in configs}) != 1:
         raise DipaError("the grids of one experiment must share one output folder")
     out = Path(configs[0].out)
+    plan = plan_runs(configs)
+    check_settings_unchanged(read_experiment(out), plan)
     for config in configs:
         record_experiment(config)
-    plan = plan_runs(configs)
     total = sum(c.iterations for _, c in plan) * len(STEPS)
     already = sum(len(run_steps_done(out / r.name, r, c)) for r, c in plan)
     count = already
