@@ -474,3 +474,12 @@ def test_killed_merges_and_exports_leave_nothing_after_the_next_command(world, t
     assert code == 0, err
     assert [p for p in tmp_path.iterdir() if ".tmp-" in p.name] == []
     assert out.exists()
+
+
+def test_a_report_of_one_dataset_leaves_its_manifest_check_clean(world):
+    root, _, _ = evaluated(world)
+    code, out, err = run("report", root)
+    assert code == 0, err
+    assert (root / "dipa/report/report.md").exists()
+    report = verify(root)
+    assert not report.problems and all("dipa/" in note for note in report.notes)

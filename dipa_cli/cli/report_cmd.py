@@ -9,7 +9,7 @@ import click
 
 @click.command()
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--out", type=click.Path(path_type=Path), help="Output folder [default: PATH/report].")
+@click.option("--out", type=click.Path(path_type=Path), help="Output folder [default: PATH/report; PATH/dipa/report for a dataset].")
 def report(path: Path, out: Path | None):
     """Markdown and HTML report (with PNG figures) of an experiment folder or one dataset.
 

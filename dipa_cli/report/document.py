@@ -138,10 +138,13 @@ DIMENSION_HEADER = ["method", "variant", "runs", "σ per step, by action dimensi
 
 
 def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, Path]:
-    """Write ``report.md``, ``report.html`` and ``figures/*.png`` for the runs under ``path``."""
+    """Write ``report.md``, ``report.html`` and ``figures/*.png`` for the runs under ``path``
+    (into ``out``; by default ``path/report``, or ``path/dipa/report`` when ``path`` is a dataset)."""
     path = Path(path)
     runs, info = load_results(path)
-    out = Path(out) if out else path / "report"
+    if out is None:  # inside a dataset, beside its evaluations, where the manifest expects notes
+        out = path / "dipa" / "report" if (path / "meta" / "dipa.json").exists() else path / "report"
+    out = Path(out)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
 
