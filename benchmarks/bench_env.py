@@ -81,22 +81,28 @@ def env_rate(env, episodes) -> float:
     return steps / elapsed
 
 
-def bare_rate(env, episodes) -> float:
+def bare_replay_seconds(env, replays) -> float:
+    """CPU seconds of the bare ``mj_step`` calls of recorded episodes, ``(seed, calls,
+    final_qpos)`` each (``final_qpos`` None: not checked), replayed on the env's own model."""
     import mujoco
 
     model, data = env.model, env.data
-    steps, elapsed = 0, 0.0
-    for seed, actions, calls, final_qpos in episodes:
+    elapsed = 0.0
+    for seed, calls, final_qpos in replays:
         env.reset(seed=seed)
         started = time.process_time()
         for ctrl, nstep in calls:
             data.ctrl[:] = ctrl
             mujoco.mj_step(model, data, nstep=nstep)
         elapsed += time.process_time() - started
-        steps += len(actions)
-        if not np.array_equal(data.qpos, final_qpos):
-            raise RuntimeError(f"the bare replay of seed {seed} left the env's trajectory")
-    return steps / elapsed
+        if final_qpos is not None and not np.array_equal(data.qpos, final_qpos):
+            raise RuntimeError(f"the bare replay of seed {seed} left the recorded trajectory")
+    return elapsed
+
+
+def bare_rate(env, episodes) -> float:
+    steps = sum(len(actions) for _, actions, _, _ in episodes)
+    return steps / bare_replay_seconds(env, [(seed, calls, qpos) for seed, _, calls, qpos in episodes])
 
 
 def awake_rate(env, episodes, integrator: int | None = None) -> float:

@@ -39,7 +39,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import StepRecorder  # noqa: E402
+from bench_env import StepRecorder, bare_replay_seconds  # noqa: E402
 
 TRAIN = {"epochs": 300, "patience": 20}
 
@@ -122,24 +122,6 @@ def cpu_time(fn, repeats: int = 1) -> float:
 
 
 # Rollouts -------------------------------------------------------------------------------
-
-def bare_physics(env, episodes: list[tuple[int, list, np.ndarray]]) -> float:
-    """CPU seconds of the recorded ``mj_step`` calls replayed from each episode's reset state."""
-    import mujoco
-
-    model, data = env.model, env.data
-    elapsed = 0.0
-    for seed, calls, final_qpos in episodes:
-        env.reset(seed=seed)
-        started = time.process_time()
-        for ctrl, nstep in calls:
-            data.ctrl[:] = ctrl
-            mujoco.mj_step(model, data, nstep=nstep)
-        elapsed += time.process_time() - started
-        if not np.array_equal(data.qpos, final_qpos):
-            raise RuntimeError(f"the bare replay of seed {seed} left the recorded trajectory")
-    return elapsed
-
 
 def recorded(env, run_episode, seeds) -> list[tuple[int, list, np.ndarray]]:
     """Runs ``run_episode(seed)`` for each seed with the env's mj_step calls logged."""
@@ -258,12 +240,12 @@ def main() -> None:
             times["products"].append(sum(epochs * cpu_time(run_epoch, 3) for run_epoch, epochs in products))
             times["evaluate"].append(cpu_time(lambda: evaluate(EvaluateConfig(
                 dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name="floors"))))
-            times["eval_bare"].append(bare_physics(eval_env, eval_calls))
+            times["eval_bare"].append(bare_replay_seconds(eval_env, eval_calls))
             fresh_dataset(scratch / "collect", args.objects)
             times["collect"].append(cpu_time(lambda: collect(CollectConfig(
                 task="pick_place", iteration=1, dataset=scratch / "collect", episodes=args.episodes,
                 task_options={"n_objects": args.objects}, seed=1))))
-            times["collect_bare"].append(bare_physics(coll_env, coll_calls))
+            times["collect_bare"].append(bare_replay_seconds(coll_env, coll_calls))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     med = {key: statistics.median(v) for key, v in times.items()}

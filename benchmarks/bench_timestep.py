@@ -18,7 +18,6 @@ import argparse
 import os
 import statistics
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -26,7 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import record  # noqa: E402
+from bench_env import bare_replay_seconds, record  # noqa: E402
 
 STEPS = {  # timestep: finger, ramp chunks, steps per chunk, settle
     0.002: (10, 5, 5, 15),
@@ -46,19 +45,9 @@ def use(timestep: float) -> None:
 
 
 def bare_cpu(env, episodes) -> float:
-    import mujoco
-
-    model, data = env.model, env.data
-    elapsed, steps = 0.0, 0
-    for seed, actions, calls, _ in episodes:
-        env.reset(seed=seed)
-        started = time.process_time()
-        for ctrl, nstep in calls:
-            data.ctrl[:] = ctrl
-            mujoco.mj_step(model, data, nstep=nstep)
-        elapsed += time.process_time() - started
-        steps += len(actions)
-    return elapsed / steps
+    """Physics CPU seconds per control step of the recorded episodes."""
+    steps = sum(len(actions) for _, actions, _, _ in episodes)
+    return bare_replay_seconds(env, [(seed, calls, None) for seed, _, calls, _ in episodes]) / steps
 
 
 def finger_damping_rate(task) -> float:
