@@ -53,3 +53,11 @@ def test_a_cell_without_runs_is_not_measured():
     claim = Claim("x", "", SIGMA, Cell("dart", 1), Cell("dipa", 1))
     (v,) = decide([fake_run("dipa", 1, 0, [1])], [claim])
     assert v.verdict == "not measured" and v.comparison is None
+
+
+def test_cells_of_fewer_runs_than_the_minimum_get_no_verdict():
+    runs = [fake_run("dart", 1, s, [1] * 30, sigma=(9, 9, 9, 0)) for s in range(4)]
+    runs += [fake_run("dipa", 1, s, [1] * 30, sigma=(1, 1, 1, 0)) for s in range(10)]
+    claim = Claim("x", "", SIGMA, Cell("dart", 1), Cell("dipa", 1))
+    (v,) = decide(runs, [claim])
+    assert v.comparison.verdict == HELD and v.verdict.startswith("too few runs")

@@ -18,6 +18,10 @@ from dipa_cli.report import intervals
 from dipa_cli.report.results import RunResult
 
 SUCCESS, SIGMA = "final success", "final Σ (position)"
+MIN_RUNS = 5
+"""A comparison with a cell of fewer runs gets no verdict: a bootstrap over two or three runs
+cannot see how much runs vary."""
+TOO_FEW = f"too few runs (< {MIN_RUNS} in a cell)"
 POSITION_ACTIONS = ("delta.x", "delta.y", "delta.z")
 """Σ is compared on the position deltas (cm² per step²): θ's unit differs, and only PA methods leave it out."""
 
@@ -28,10 +32,12 @@ class Cell:
     """A run label: the method, with its Σ mask when it is not the method's own."""
     n_objects: int
     threshold: str = "xl"
+    pace: str = "paper"
 
     def holds(self, run: RunResult) -> bool:
         return (run.label == self.method and run.task_config.get("n_objects") == self.n_objects
-                and run.task_config.get("threshold", "xl") == self.threshold)
+                and run.task_config.get("threshold", "xl") == self.threshold
+                and run.task_config.get("pace", "paper") == self.pace)
 
     def __str__(self) -> str:
         return f"{self.method} N={self.n_objects}" + (f" {self.threshold.upper()}" if self.threshold != "xl" else "")
@@ -113,7 +119,11 @@ class Verdict:
 
     @property
     def verdict(self) -> str:
-        return self.comparison.verdict if self.comparison else "not measured"
+        if self.comparison is None:
+            return "not measured"
+        if min(iv.runs for iv in self.cells.values()) < MIN_RUNS:
+            return TOO_FEW
+        return self.comparison.verdict
 
 
 def decide(runs: list[RunResult], claims=PICK_PLACE_CLAIMS, *, seed: int = 0) -> list[Verdict]:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dipa_cli.report.results import VARIANT_KEYS
+
 METHOD_ORDER = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc"]
 COLORS = {"dipa": "#d62728", "dipa-minus": "#1f77b4", "s-dipa-minus": "#17becf", "bcpa": "#2ca02c",
           "dart": "#ff7f0e", "bc": "#7f7f7f"}
@@ -43,12 +45,14 @@ def _color(label: str, i: int = 0):
 
 
 def _variant_title(variant: tuple) -> str:
-    n, threshold = variant
+    n, threshold, pace = variant
     parts = []
     if n is not None:
         parts.append(f"N = {n}")
     if threshold is not None:
         parts.append(f"threshold {threshold.upper()}")
+    if pace is not None and pace != "paper":
+        parts.append(f"{pace} pace")
     return ", ".join(parts) or "all runs"
 
 
@@ -91,7 +95,7 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     others = defaultdict(set)
     for r in runs:
         if group_key in r.task_config:
-            rest = tuple((k, v) for k, v in zip(("n_objects", "threshold"), r.variant()) if k != group_key)
+            rest = tuple((k, v) for k, v in zip(VARIANT_KEYS, r.variant()) if k != group_key)
             others[rest].add(r.task_config[group_key])
     if not others:
         return None
@@ -101,7 +105,7 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     table = defaultdict(lambda: defaultdict(list))
     for r in runs:
         curve = r.success_by_iteration()
-        same = tuple((k, v) for k, v in zip(("n_objects", "threshold"), r.variant()) if k != group_key) == rest
+        same = tuple((k, v) for k, v in zip(VARIANT_KEYS, r.variant()) if k != group_key) == rest
         if curve and same and group_key in r.task_config:
             table[r.label][r.task_config[group_key]].append(curve[max(curve)] * 100)
     fixed = dict(rest)

@@ -12,6 +12,10 @@ from dipa_cli.errors import DipaError
 from dipa_cli.methods import METHODS, canonical_sigma_mask
 
 
+VARIANT_KEYS = ("n_objects", "threshold", "pace")
+"""Task options that make runs different cells (absent ones are None)."""
+
+
 @dataclass
 class RunResult:
     """One dataset (one run of Alg. 1) and everything stored with it."""
@@ -37,7 +41,7 @@ class RunResult:
     def label(self) -> str:
         return self.method + (f" ({self.mask})" if self.mask and self.mask != default_mask(self.method) else "")
 
-    def variant(self, keys=("n_objects", "threshold")) -> tuple:
+    def variant(self, keys=VARIANT_KEYS) -> tuple:
         return tuple(self.task_config.get(k) for k in keys)
 
     def success_by_iteration(self, decoding: str = "constrained") -> dict[int, float]:
