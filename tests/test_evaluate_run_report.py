@@ -153,6 +153,11 @@ def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
     assert "| dipa |" in md and "| bc |" in md and "Disturbance level" in md
     assert (paths["figures"] / "success_vs_iteration.png").stat().st_size > 1000
     assert "data:image/png;base64," in paths["html"].read_text()
+    tables = json.loads((paths["tables"] / "tables.json").read_text())
+    assert {"summary", "test-success-per-iteration"} <= set(tables)
+    csv_rows = (paths["tables"] / "summary.csv").read_text().splitlines()
+    assert len(csv_rows) == 1 + len(tables["summary"]["rows"]) == 3  # header, dipa, bc
+    assert "k = 2" in tables["test-success-per-iteration"]["header"]
     assert "predicted-manual" in md and "slips" in md
     dims = md.split("## Last estimated Σ per action dimension")[1].split("\n## ")[0]
     assert "| dipa |" in dims and "delta.x " in dims and " cm, delta.y " in dims and "| bc |" not in dims

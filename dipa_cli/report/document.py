@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.dataset.storage import write_bytes_atomic
+from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
 from dipa_cli.report import claims, figures, intervals
 from dipa_cli.report.results import RunResult, load_results, load_rollouts
@@ -154,7 +154,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         if fig is not None:
             made.append((title, fig))
 
-    add("Test success against iteration (mean ± std over seeds) — cf. paper Fig. 3(b) / 4(b)",
+    add("Test success against iteration (mean over runs, 95 % interval band, thin lines per run) — cf. paper "
+        "Fig. 3(b) / 4(b)",
         figures.success_vs_iteration(runs, fig_dir / "success_vs_iteration.png"))
     add("Final success per method at each N", figures.final_success_bars(
         runs, fig_dir / "success_by_n.png", "n_objects", "final-iteration success by N"))
@@ -197,16 +198,18 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     verdicts = [v for v in claims.decide(runs) if v.comparison is not None] if runs[0].task == "pick_place" else []
     verdict_rows = claims.verdict_rows(verdicts)
     claims_caption = "Pre-registered comparisons (docs/results-pick-place.md)"
+    tables = [("Summary", SUMMARY_HEADER, rows),
+              (claims_caption, claims.VERDICT_HEADER, verdict_rows),
+              ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
+              ("Disturbance level per iteration", sigma_header,
+               [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]),
+              (dimension_caption, DIMENSION_HEADER, dimension_rows)]
+    tables = [(caption, header, body) for caption, header, body in tables if body]
     md = [f"# {title}", "", intro, ""]
     if timing_text:
         md += [timing_text, ""]
-    md += ["## Summary", "", _md_table(SUMMARY_HEADER, rows), ""]
-    if verdict_rows:
-        md += [f"## {claims_caption}", "", _md_table(claims.VERDICT_HEADER, verdict_rows), ""]
-    md += ["## Disturbance level per iteration", "",
-           _md_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]), ""]
-    if dimension_rows:
-        md += [f"## {dimension_caption}", "", _md_table(DIMENSION_HEADER, dimension_rows), ""]
+    for caption, header, body in tables:
+        md += [f"## {caption}", "", _md_table(header, body), ""]
     for caption, fig in made:
         md += [f"## {caption}", "", f"![{caption}](figures/{fig.name})", ""]
     write_bytes_atomic(out / "report.md", "\n".join(md).encode())
@@ -216,21 +219,59 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
             "th{background:#f3f3f3}img{max-width:100%}</style></head><body>",
             f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p>",
-            f"<p>{html.escape(timing_text)}</p>" if timing_text else "",
-            "<h2>Summary</h2>", _html_table(SUMMARY_HEADER, rows),
-            *([f"<h2>{html.escape(claims_caption)}</h2>", _html_table(claims.VERDICT_HEADER, verdict_rows)]
-              if verdict_rows else []),
-            "<h2>Disturbance level per iteration</h2>",
-            _html_table(sigma_header, [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows])]
-    if dimension_rows:
-        page += [f"<h2>{html.escape(dimension_caption)}</h2>", _html_table(DIMENSION_HEADER, dimension_rows)]
+            f"<p>{html.escape(timing_text)}</p>" if timing_text else ""]
+    for caption, header, body in tables:
+        page += [f"<h2>{html.escape(caption)}</h2>", _html_table(header, body)]
     for caption, fig in made:
         data = base64.b64encode(fig.read_bytes()).decode()
         page.append(f"<h2>{html.escape(caption)}</h2><img alt='{html.escape(caption)}' "
                     f"src='data:image/png;base64,{data}'>")
     page.append("</body></html>")
     write_bytes_atomic(out / "report.html", "".join(page).encode())
-    return {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir}
+    write_tables(out, tables)
+    return {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir,
+            "tables": out / "tables"}
+
+
+def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
+    """Per method and variant, each iteration's test success: mean over runs [95 % interval]."""
+    groups = defaultdict(list)
+    for r in runs:
+        outcomes = r.outcomes_by_iteration()
+        if outcomes:
+            groups[(r.label, figures._variant_title(r.variant()))].append(outcomes)
+    iterations = sorted({k for per_run in groups.values() for run in per_run for k in run})
+    rows = []
+    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
+        per_run = groups[(label, variant)]
+        cells = []
+        for k in iterations:
+            values = [run[k] for run in per_run if k in run]
+            if not values:
+                cells.append("-")
+                continue
+            iv = intervals.interval(values, replicates=2000)
+            cells.append(f"{iv.mean * 100:.0f} [{iv.low * 100:.0f}, {iv.high * 100:.0f}]")
+        rows.append([label, variant, str(len(per_run))] + cells)
+    return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
+
+
+def write_tables(out: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:
+    """Every table of the report as ``tables/<name>.csv`` and all of them in ``tables/tables.json``."""
+    import csv
+    import io
+    import re
+
+    folder = out / "tables"
+    folder.mkdir(parents=True, exist_ok=True)
+    record = {}
+    for caption, header, body in tables:
+        name = re.sub(r"[^a-z0-9]+", "-", caption.lower().split(",")[0].split("(")[0]).strip("-")
+        text = io.StringIO()
+        csv.writer(text).writerows([header, *body])
+        write_bytes_atomic(folder / f"{name}.csv", text.getvalue().encode())
+        record[name] = {"caption": caption, "header": header, "rows": body}
+    write_bytes_atomic(folder / "tables.json", dumps_json(record))
 
 
 def _trajectory_runs(runs: list[RunResult]) -> list[RunResult]:

@@ -57,12 +57,15 @@ def _variant_title(variant: tuple) -> str:
 
 
 def success_vs_iteration(runs, path: Path) -> Path | None:
-    """Success rate against iteration per method, mean ± std over seeds, one panel per variant."""
+    """Success rate against iteration per method, one panel per variant: the mean over runs
+    with its 95 % interval (runs and episodes resampled) as a band, each run a thin line."""
+    from dipa_cli.report.intervals import interval
+
     by_variant = defaultdict(lambda: defaultdict(list))
     for r in runs:
-        curve = r.success_by_iteration()
-        if curve:
-            by_variant[r.variant()][r.label].append(curve)
+        outcomes = r.outcomes_by_iteration()
+        if outcomes:
+            by_variant[r.variant()][r.label].append(outcomes)
     if not by_variant:
         return None
     plt = _plt()
@@ -70,12 +73,17 @@ def success_vs_iteration(runs, path: Path) -> Path | None:
     fig, axes = plt.subplots(1, len(variants), figsize=(4.2 * len(variants), 3.4), squeeze=False, sharey=True)
     for ax, variant in zip(axes[0], variants):
         for i, label in enumerate(_order(by_variant[variant])):
-            curves = by_variant[variant][label]
-            iters = sorted(set().union(*curves))
-            values = np.array([[c.get(k, np.nan) for k in iters] for c in curves]) * 100
-            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-            ax.plot(iters, mean, marker="o", label=label, color=_color(label, i))
-            ax.fill_between(iters, mean - std, mean + std, alpha=0.15, color=_color(label, i))
+            per_run = by_variant[variant][label]
+            iters = sorted(set().union(*per_run))
+            color = _color(label, i)
+            for run in per_run:
+                ks = sorted(run)
+                ax.plot(ks, [100 * np.mean(run[k]) for k in ks], color=color, alpha=0.25, lw=0.7)
+            cells = [interval([run[k] for run in per_run if k in run], replicates=2000) for k in iters]
+            ax.plot(iters, [100 * c.mean for c in cells], marker="o", label=f"{label} (n = {len(per_run)})",
+                    color=color)
+            ax.fill_between(iters, [100 * c.low for c in cells], [100 * c.high for c in cells], alpha=0.15,
+                            color=color)
         ax.set_title(_variant_title(variant))
         ax.set_xlabel("iteration")
         _integer_x(ax)

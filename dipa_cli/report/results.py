@@ -49,6 +49,12 @@ class RunResult:
         out = {int(m["iteration"]): float(m["success_rate"]) for m in self.evaluations_with(decoding)}
         return dict(sorted(out.items()))
 
+    def outcomes_by_iteration(self, decoding: str = "constrained") -> dict[int, list[float]]:
+        """Iteration k → the per-episode test outcomes (1 success, 0 failure) of k's policies."""
+        out = {int(m["iteration"]): [float(e["success"]) for e in m["per_episode"]]
+               for m in self.evaluations_with(decoding) if m["per_episode"]}
+        return dict(sorted(out.items()))
+
     def evaluations_with(self, decoding: str = "constrained") -> list[dict]:
         return [m for m in self.evaluations.values()
                 if m.get("constrained_decoding", True) == (decoding == "constrained")
