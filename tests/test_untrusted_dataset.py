@@ -483,3 +483,21 @@ def test_a_report_of_one_dataset_leaves_its_manifest_check_clean(world):
     assert (root / "dipa/report/report.md").exists()
     report = verify(root)
     assert not report.problems and all("dipa/" in note for note in report.notes)
+
+
+def test_a_commit_waiting_on_a_reader_of_its_own_thread_ends_in_an_error(tmp_path, spec, monkeypatch):
+    import dipa_cli.dataset.storage as storage
+    from dipa_cli.errors import DatasetError
+
+    root = tmp_path / "ds"
+    rng = np.random.default_rng(0)
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episode(make_episode(rng))
+    monkeypatch.setattr(storage, "COMMIT_WAIT_S", 0.2)
+    reader = DipaDataset.open(root).iter_episodes()
+    next(reader)  # holds the snapshot lock while the generator is open
+    with DipaDataset.open(root, write=True) as ds, pytest.raises(DatasetError, match="readers held the dataset"):
+        ds.append_episode(make_episode(rng))
+    reader.close()
+    assert validate(root) == [] and DipaDataset.open(root).num_episodes == 1
+    assert not [p for p in root.rglob("*") if ".tmp-" in p.name]  # the refused commit's files are gone

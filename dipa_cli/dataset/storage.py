@@ -120,10 +120,25 @@ def _meta_flock(root: Path, operation: int) -> Iterator[None]:
         yield
         return
     try:
-        fcntl.flock(fd, operation)
+        deadline = time.monotonic() + COMMIT_WAIT_S
+        while True:
+            try:
+                fcntl.flock(fd, operation | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    what = "readers" if operation == fcntl.LOCK_EX else "a writer"
+                    raise DatasetError(f"{root}: {what} held the dataset for over {COMMIT_WAIT_S:.0f} s; "
+                                       f"nothing was changed, try again") from None
+                time.sleep(0.005)
         yield
     finally:
         os.close(fd)  # closing releases the flock
+
+
+COMMIT_WAIT_S = 120.0
+"""How long a commit waits for readers to finish (and a reader for a commit): a reader that
+iterates episodes while its own thread writes the same dataset would otherwise wait forever."""
 
 
 def committing(root: Path):
@@ -189,10 +204,17 @@ class Transaction:
         except BaseException:
             self.abort()
             raise
-        with committing(self.root):
-            write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
-            # no sweep for leftovers here: the writer swept them when it opened the dataset
-            _apply(self.root, journal)
+        landed = False
+        try:
+            with committing(self.root):
+                write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
+                landed = True
+                # no sweep for leftovers here: the writer swept them when it opened the dataset
+                _apply(self.root, journal)
+        except BaseException:
+            if not landed:  # after the commit point the journal owns the temporaries
+                self.abort()
+            raise
 
     def _stage_manifest(self) -> None:
         files = manifest.load(self.root)
