@@ -2,6 +2,7 @@
 record; the viewer path with a stand-in for MuJoCo's window; the viewer refused where no window
 can open; the replay operator. The real window is in test_viewer.py."""
 
+import contextlib
 import json
 from types import SimpleNamespace
 
@@ -117,14 +118,15 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
     from dipa_cli.operators import human
 
     shown = []
-    # a person's keys during each sync of the window (the first when it opens); then the
-    # person closes the window
-    keys = [[], [262, 262], [257], [], []]  # RIGHT RIGHT, ENTER
+    # a person's keys during each sync of the window (the first when it opens, the second while
+    # the episode waits for Space); then the person closes the window
+    keys = [[], [32], [262, 262], [257], [], []]  # SPACE, RIGHT RIGHT, ENTER
 
     def launch_passive(model, data, *, key_callback):
         assert model.nq == 3  # the reach scene
         return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
-                               sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None)
+                               sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
+                               m=model, d=data, lock=contextlib.nullcontext)
 
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr(human, "screen_problem", lambda: None)  # the stand-in needs no screen
@@ -139,13 +141,17 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
 
 
 def test_bad_operator_options_are_one_line_and_create_nothing(tmp_path):
-    (tmp_path / "events.json").write_text(json.dumps([{"step": 0, "key": "SPACE"}]))
+    (tmp_path / "events.json").write_text(json.dumps([{"step": 0, "key": "F1"}]))
     code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
                        "human", "--operator-option", f"events={tmp_path / 'events.json'}")
-    assert code == 2 and "unknown key 'SPACE'" in err and err.count("\n") == 1
+    assert code == 2 and "unknown key 'F1'" in err and err.count("\n") == 1
     code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
                        "human", "--operator-option", "speed=3")
     assert code == 2 and "operator 'human'" in err and "speed" in err
+    for rate in ("0", "1000", "fast"):
+        code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
+                           "human", "--operator-option", f"rate_hz={rate}")
+        assert code == 2 and "rate_hz must be a number of steps per second" in err and err.count("\n") == 1
     assert not (tmp_path / "ds").exists()
 
 
@@ -201,3 +207,60 @@ def test_replay_reproduces_a_recorded_episode(tmp_path):
                        "--operator", "replay", "--operator-option", f"dataset={source}", "--operator-option",
                        "episode=5")
     assert code == 2 and "has episodes 0..2, not 5" in err
+
+
+def test_backspace_throws_the_episode_away_and_redoes_the_same_scene(tmp_path):
+    botched = [{"step": 0, "key": "LEFT", "repeat": 3}, {"step": 3, "key": "BACKSPACE"}]
+    redo, enter = presses_to_button(initial_state(1, 0), episode=1)  # attempts count: the redo is episode 1
+    second = [{"episode": 2, "step": 0, "key": "END"}]
+    summary = collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=2,
+                                    operator="human", operator_options={"events": botched + redo + second}))
+    assert summary.episodes == 2
+    ds = DipaDataset.open(tmp_path / "ds")
+    kept, ended = ds.episodes()
+    assert ds.num_episodes == 2 and summary.frames == len(kept) + len(ended) == ds.num_frames
+    assert np.array_equal(kept.state[0], initial_state(1, 0))  # the botched episode's scene again
+    assert np.array_equal(kept.action[:enter], commands(redo, enter))  # nothing of the LEFTs
+    assert ds.episodes_meta[0]["success"] and len(ended) == 1
+    assert np.array_equal(ended.state[0], initial_state(1, 1))
+
+
+def viewer_stand_in(monkeypatch, keys, shown):
+    """MuJoCo's passive viewer replaced by one that presses ``keys`` (a list per sync)."""
+    import mujoco.viewer
+
+    from dipa_cli.operators import human
+
+    def launch_passive(model, data, *, key_callback):
+        return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
+                               sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
+                               m=model, d=data, lock=contextlib.nullcontext)
+
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
+    monkeypatch.setattr(human, "screen_problem", lambda: None)
+
+
+def test_each_episode_waits_for_space_and_runs_at_the_persons_rate(tmp_path, monkeypatch):
+    shown = []
+    # while waiting: RIGHT (dropped), then SPACE RIGHT (counts for step 0); RIGHT at step 1, END
+    # at step 2; then, while the second episode waits, the person closes the window
+    keys = [[], [262], [], [32, 262], [], [262], [269], []]
+    viewer_stand_in(monkeypatch, keys, shown)
+    root = tmp_path / "ds"
+    summary = collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=3, operator="human",
+                                    operator_options={"rate_hz": 4}))
+    ds = DipaDataset.open(root)
+    assert summary.episodes == ds.num_episodes == 1  # closed while waiting: nothing more recorded
+    ep = ds.episodes()[0]
+    assert ep.action[:, 0].tolist() == [1.0, 1.0, 0.0] and not ep.action[:, 1:].any()
+    assert 0.4 < ds.episodes_meta[0]["duration_s"] < 1.2  # 3 steps at 4 Hz, not the task's 10
+    waiting = ["press Space" in text for text in shown]
+    assert waiting[1:4] == [True] * 3 and waiting[4:7] == [False] * 3 and waiting[7]
+
+
+def test_wait_false_starts_at_once(tmp_path, monkeypatch):
+    viewer_stand_in(monkeypatch, [[], [262], [], [269], []], shown := [])  # RIGHT before the first step counts
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=1, operator="human",
+                          operator_options={"wait": False}))
+    assert DipaDataset.open(tmp_path / "ds").episodes()[0].action[0].tolist() == [1.0, 0.0, 0.0]
+    assert not any("press Space" in text for text in shown)

@@ -11,10 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate
+from dipa_cli.rollout.seeding import episode_seed
+from dipa_cli.tasks.registry import load_task
 
 REPO = Path(__file__).resolve().parents[1]
 REPETITIONS = 5
@@ -43,6 +46,13 @@ def display():
         os.close(read)
         server.terminate()
         server.wait(timeout=10)
+
+
+def initial_state(episode):
+    env = load_task("reach", max_steps=200).make_env()
+    state, _ = env.reset(seed=episode_seed(0, "collect", 1, episode)[0])
+    env.close()
+    return state
 
 
 def xdotool(display, *args, timeout=30):
@@ -84,17 +94,23 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
             found = xdotool(display, "search", "--sync", "--onlyvisible", "--name", "^MuJoCo", timeout=60)
             assert found.returncode == 0, collection.communicate(timeout=60)
             assert xdotool(display, "windowfocus", "--sync", found.stdout.split()[0]).returncode == 0
-            # episode 0 ends once the control loop runs (the first frames can take seconds)
-            press(display, "End", pause=0)
+            # episode 0 starts on Space and ends on End once the control loop runs (the first
+            # frames can take seconds; keys pressed after Space count for the episode)
+            press(display, "space", "End", pause=0)
             wait_for_episodes(root, 1, collection)
-            # episode 1: two steps right by hand, ENTER for the automatic press (a second apart: in
-            # one control step with ENTER a RIGHT would not count), keys the automation ignores, END
-            press(display, "Right")
+            # episode 1: a botched start thrown away with Backspace (MuJoCo's own reset of the
+            # scene), then on Space again two steps right by hand, ENTER for the automatic press
+            # (a second apart: in one control step with ENTER a RIGHT would not count), keys the
+            # automation ignores, END
+            press(display, "space", "Left", "Up")
+            press(display, "BackSpace", pause=1.0)
+            press(display, "space", "Right")
             press(display, "Right", pause=1.0)
             press(display, "Return")
             press(display, "Right", "Right", "End", pause=0)
             wait_for_episodes(root, 2, collection)
             # episode 2: ended by END or by closing the window (the viewer's Ctrl-Q), keys still coming
+            press(display, "space", pause=1.0)
             press(display, "End" if ending == "END" else "ctrl+q", "Right", "Left", "Right", pause=0)
             out, err = collection.communicate(timeout=60)
         finally:
@@ -116,3 +132,4 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
         assert len(keyed) < 200 and keyed.mode.tolist() == sorted(keyed.mode.tolist())  # END, after ENTER
         assert by_hand.sum() >= 2 and (~by_hand).any()
         assert keyed.action[by_hand, 0].sum() == 2.0 and not keyed.action[by_hand, 1:].any()  # RIGHT twice
+        assert np.array_equal(keyed.state[0], initial_state(1))  # the redo starts from the episode's scene

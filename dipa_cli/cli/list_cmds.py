@@ -32,5 +32,10 @@ def operators():
     """Installed operator backends (entry points in the group ``dipa.operators``)."""
     from dipa_cli.operators.registry import available_operators
 
+    from dipa_cli.operators.human import KEY_HELP
+    from dipa_cli.report.tables import format_table
+
     for name in available_operators():
         click.echo(name)
+    click.echo("\nhuman: keys in MuJoCo's viewer (options: operator_id, rate_hz, wait, step, keys, events):")
+    click.echo(format_table(["key", "command"], [list(row) for row in KEY_HELP]))

@@ -58,6 +58,11 @@ class Operator(abc.ABC):
         """True when the operator wants to end the current episode now (checked after every step)."""
         return False
 
+    def discarded(self) -> bool:
+        """True when the episode that just ended is to be thrown away and run again (a person's
+        botched demonstration); checked after each episode, before it is recorded."""
+        return False
+
     def stopped(self) -> bool:
         """True when the operator wants no more episodes (a person closing the window, a replay
         out of recordings); checked after each episode."""

@@ -1,6 +1,8 @@
-"""A person as the operator: keys for motion, one key for "next mode", one to end the episode.
+"""A person as the operator: keys for motion, one key for "next mode", one to end the episode,
+one to throw the episode away and redo it; each episode starts when the person presses Space.
 
     dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+    dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option rate_hz=5
     dipa collect --task reach --iter 1 --operator human --operator-option events=presses.json
 
 In manual modes the person's command is executed, plus the injected disturbance; in automatic
@@ -8,10 +10,14 @@ modes the automation drives and the person only watches and presses "next mode" 
 time. Key presses come from an input source:
 
 - ``ViewerKeyboard`` (default): MuJoCo's passive viewer window; the loop runs in real time at
-  the task's fps and the window shows the mode, the iteration and the disturbance level.
+  ``rate_hz`` control steps per second (default the task's fps; fewer give a person more time
+  per step, the recorded steps are the same) and the window shows the mode, the iteration and
+  the disturbance level. Before each episode the scene waits until Space is pressed
+  (``wait=false``: episodes start at once).
 - ``ScriptedEvents`` (``events=FILE``): a JSON list of presses, for tests and headless runs,
   ``[{"episode": 0, "step": 3, "key": "RIGHT", "repeat": 4}, {"step": 9, "key": "ENTER"}]``
-  (``episode`` defaults to 0, ``repeat`` presses the key on that many consecutive steps).
+  (``episode`` defaults to 0 and counts attempts, a discarded one included; ``repeat`` presses
+  the key on that many consecutive steps). Scripted episodes start at once.
 
 Both go through the same key map. The default map suits tasks whose actions are position
 deltas (names ending in x, y, z, theta): each press moves ``step`` action units along an
@@ -26,9 +32,11 @@ axis, presses between two control steps add up, and the sum is clipped to the ac
 | INSERT / DELETE       | +theta / −theta (open/close) |
 | ENTER                 | next mode of the cycle       |
 | END                   | end the episode (the next one starts) |
+| BACKSPACE             | throw this episode away and redo it (same scene; nothing of it is recorded) |
+| SPACE                 | start the episode (while the window says "press Space") |
 
 Closing the window ends the episode and the collection (as Ctrl-C in the terminal does);
-every finished episode is kept.
+every finished episode is kept; closing it while waiting for Space records nothing more.
 """
 
 from __future__ import annotations
@@ -47,13 +55,19 @@ import numpy as np
 from dipa_cli.operators.base import Operator
 from dipa_cli.operators.registry import OperatorConfigError
 
-NEXT_MODE, END = "ENTER", "END"
+NEXT_MODE, END, DISCARD, START = "ENTER", "END", "BACKSPACE", "SPACE"
+CONTROL_KEYS = frozenset({NEXT_MODE, END, DISCARD, START})
 AXIS_KEYS = {"x": ("RIGHT", "LEFT"), "y": ("UP", "DOWN"), "z": ("PAGE_UP", "PAGE_DOWN"),
              "theta": ("INSERT", "DELETE")}
 # GLFW key codes, as MuJoCo's viewer passes them to ``key_callback``.
-GLFW_KEYS = {257: "ENTER", 260: "INSERT", 261: "DELETE", 262: "RIGHT", 263: "LEFT", 264: "DOWN",
+GLFW_KEYS = {32: "SPACE", 257: "ENTER", 259: "BACKSPACE", 260: "INSERT", 261: "DELETE", 262: "RIGHT", 263: "LEFT", 264: "DOWN",
              265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 269: "END"}
 KEY_NAMES = frozenset(GLFW_KEYS.values())
+# What ``dipa operators`` shows of the keys (the module docstring has the same table).
+KEY_HELP = (("arrows", "move ±x (RIGHT/LEFT), ±y (UP/DOWN)"), ("PAGE_UP / PAGE_DOWN", "move ±z"),
+            ("INSERT / DELETE", "move ±theta (open/close)"), ("ENTER", "next mode of the cycle"),
+            ("END", "end the episode"), ("BACKSPACE", "throw the episode away and redo it"),
+            ("SPACE", "start the episode"))
 
 
 def _axis(action_name: str) -> str | None:
@@ -86,9 +100,9 @@ def load_key_map(path: str | Path, task) -> dict[str, np.ndarray]:
         raise OperatorConfigError(f"key map {path}: expected an object of KEY: {{action: amount}}")
     keys = {}
     for key, command in raw.items():
-        if key not in KEY_NAMES - {NEXT_MODE, END}:
+        if key not in KEY_NAMES - CONTROL_KEYS:
             raise OperatorConfigError(f"key map {path}: {key!r} is not a motion key; "
-                                      f"use {', '.join(sorted(KEY_NAMES - {NEXT_MODE, END}))}")
+                                      f"use {', '.join(sorted(KEY_NAMES - CONTROL_KEYS))}")
         unknown = sorted(set(command) - set(names)) if isinstance(command, dict) else ["(not an object)"]
         if unknown:
             raise OperatorConfigError(f"key map {path}: {key} names {unknown}, not actions of "
@@ -112,12 +126,19 @@ def _read_json(path: str | Path, what: str):
 class InputSource(abc.ABC):
     """Where a person's key presses come from."""
 
+    wait = False
+    """Whether each episode waits for the person's Space."""
+
     def open(self, env, status: tuple[str, str]) -> None:
         """Called before the first episode with the env and the status to show (labels, values)."""
 
     @abc.abstractmethod
     def poll(self, episode: int, step: int, status: tuple[str, str]) -> list[str]:
         """Key names pressed since the previous control step of this episode."""
+
+    def wait_for_start(self, status: tuple[str, str]) -> None:
+        """Returns when the person is ready for the next episode (or has closed the window);
+        at once unless ``wait``."""
 
     @property
     def closed(self) -> bool:
@@ -187,16 +208,18 @@ class ViewerKeyboard(InputSource):
     """Presses from MuJoCo's passive viewer; ``poll`` shows the latest state and waits for
     the next control tick, so the person sees and acts in real time."""
 
-    def __init__(self, fps: int):
+    def __init__(self, rate_hz: float, *, wait: bool):
         problem = screen_problem()
         if problem:
             raise OperatorConfigError(f"human operator: MuJoCo's viewer cannot open a window here ({problem}); "
                                       f"without a screen give scripted presses: --operator-option events=FILE")
-        self.period = 1.0 / fps
+        self.period = 1.0 / rate_hz
+        self.wait = wait
         self._presses: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._viewer = None
         self._window_threads: list[threading.Thread] = []
         self._next_tick = 0.0
+        self._after_start: list[str] = []
 
     def on_key(self, keycode: int) -> None:
         """The viewer's ``key_callback`` (runs in the viewer's thread)."""
@@ -229,6 +252,35 @@ class ViewerKeyboard(InputSource):
             self._next_tick = now
         time.sleep(max(0.0, self._next_tick - now))
         self._next_tick += self.period
+        presses, self._after_start = self._after_start + self._take_presses(), []
+        return presses
+
+    def wait_for_start(self, status: tuple[str, str]) -> None:
+        """Shows ``status`` until Space is pressed; keys pressed before it are dropped, keys
+        pressed after it count for the episode's first step.
+
+        The episode's starting scene is kept as it is: MuJoCo's viewer answers Backspace (the
+        discard key) with a reset of its own to the model's default pose, which it carries out
+        at a later sync, after the env has set up the redo's scene."""
+        import mujoco
+
+        model, data = self._viewer.m, self._viewer.d
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        scene = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, scene, spec)
+        while not self.closed:
+            self._show(status)
+            if self.wait:
+                time.sleep(self.period)
+            with self._viewer.lock():
+                mujoco.mj_setState(model, data, scene, spec)
+                mujoco.mj_forward(model, data)
+            presses = self._take_presses()
+            if not self.wait or START in presses:
+                self._after_start = presses[presses.index(START) + 1:] if START in presses else presses
+                return
+
+    def _take_presses(self) -> list[str]:
         presses = []
         while not self._presses.empty():
             presses.append(self._presses.get())
@@ -261,23 +313,32 @@ class HumanOperator(Operator):
 
     ``events``: a JSON file (or list) of scripted presses instead of the viewer;
     ``keys``: a key map file; ``step``: action units per press for the default key map;
-    ``operator_id``: who demonstrates (default: the login name). ``attach``, which the
-    collection calls before the first episode, opens the window.
+    ``operator_id``: who demonstrates (default: the login name); ``rate_hz``: control steps
+    per second in the viewer (default the task's fps); ``wait``: whether each episode in the
+    viewer waits for Space (default true). ``attach``, which the collection calls before the
+    first episode, opens the window.
     """
 
     kind = "human"
 
     def __init__(self, task, *, events: str | Path | list | None = None, keys: str | Path | None = None,
-                 step: float = 1.0, operator_id: str | None = None):
+                 step: float = 1.0, operator_id: str | None = None, rate_hz: float | None = None,
+                 wait: bool = True):
         super().__init__(task, operator_id=operator_id or _login_name())
         self.key_map = load_key_map(keys, task) if keys is not None else default_key_map(task, float(step))
-        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(task.fps)
+        rate = task.fps if rate_hz is None else rate_hz
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.1 <= rate <= task.fps:
+            raise OperatorConfigError(f"human operator: rate_hz must be a number of steps per second from 0.1 "
+                                      f"to the task's fps {task.fps}, got {rate!r}")
+        if not isinstance(wait, bool):
+            raise OperatorConfigError(f"human operator: wait must be true or false, got {wait!r}")
+        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(float(rate), wait=wait)
         self._low = self._high = None
         self._iteration, self._sigma_std = None, None
         self._episode = -1
         self._step = 0
         self._command = np.zeros(len(task.action_names), np.float32)
-        self._end_episode = False
+        self._end_episode = self._discard = False
 
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         self._low, self._high = env.action_space.low, env.action_space.high
@@ -292,34 +353,43 @@ class HumanOperator(Operator):
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
         self._episode += 1
         self._step = 0
-        self._end_episode = False
+        self._end_episode = self._discard = False
+        self.source.wait_for_start(self._status(self.task.cycle[0], waiting=self.source.wait))
+        self._discard = self.source.closed  # closed while waiting: this episode never started
 
-    def _status(self, mode: int) -> tuple[str, str]:
+    def _status(self, mode: int, *, waiting: bool = False) -> tuple[str, str]:
         """What the window shows: a column of labels and one of values."""
         m = self.task.modes[mode]
-        role = "manual: you drive" if m.manual else "automatic: watch"
+        if waiting:
+            role = "waiting: press Space to start"
+        else:
+            role = "manual: you drive" if m.manual else "automatic: watch"
         sigma = "-" if self._sigma_std is None else ", ".join(f"{v:.3g}" for v in self._sigma_std)
         labels = "mode\nrole\niteration\ndisturbance σ\nepisode / step\nkeys"
         values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n"
                   f"{self._episode} / {self._step}\narrows, PgUp/PgDn, Ins/Del move; Enter: next mode; "
-                  f"End: end episode")
+                  f"End: end episode; Backspace: discard and redo")
         return labels, values
 
     def next_mode(self, state: np.ndarray, mode: int) -> int:
-        presses = self.source.poll(self._episode, self._step, self._status(mode))
+        presses = [] if self.source.closed else self.source.poll(self._episode, self._step, self._status(mode))
         self._step += 1
         self._command = sum((self.key_map[k] for k in presses if k in self.key_map),
                             np.zeros(len(self.task.action_names), np.float32))
         if self._low is not None:
             self._command = np.clip(self._command, self._low, self._high)
         self._end_episode |= END in presses
+        self._discard |= DISCARD in presses
         return self.task.next_mode(mode) if NEXT_MODE in presses else mode
 
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
         return self._command.astype(np.float32)
 
     def done(self) -> bool:
-        return self._end_episode or self.source.closed
+        return self._end_episode or self._discard or self.source.closed
+
+    def discarded(self) -> bool:
+        return self._discard
 
     def stopped(self) -> bool:
         return self.source.closed

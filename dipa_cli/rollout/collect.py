@@ -188,10 +188,16 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         started = last_commit = time.perf_counter()
         try:
             operator.attach(env, iteration=config.iteration, sigma=np.asarray(sigma))
-            for j in range(already, already + config.episodes):
+            j = already
+            while j < already + config.episodes:
                 env_seed, rng = episode_seed(config.seed, "collect", config.iteration, j)
                 ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
                                           rng=rng, iteration=config.iteration)
+                if operator.discarded():  # redone from the same seed, so the same scene
+                    if operator.stopped():
+                        break
+                    continue
+                j += 1
                 pending.append(ep)
                 frames += len(ep)
                 successes += ep.success
@@ -212,6 +218,6 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
             operator.close()
             env.close()
         ds.compact()
-        return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already + 1,
+        return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already,
                               frames=frames, successes=successes, manual_steps=manual,
                               sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started)
