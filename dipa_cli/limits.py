@@ -17,6 +17,8 @@ MAX_IMPORT_FRAMES = 10 * MAX_EPISODE_FRAMES
 """Frames one import appends."""
 MAX_EPISODES = 100_000
 """Episodes one command collects, evaluates, imports or exports."""
+MAX_COUNT_OF_IDS = 10 * MAX_EPISODES
+"""Ids one option names (``--episode-ids 0-999``)."""
 MAX_ITERATIONS = 1000
 """DIPA iterations of one run or one dataset."""
 MAX_SEEDS = 1000

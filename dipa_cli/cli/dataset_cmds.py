@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from dipa_cli.cli.options import IndexList
+
 DIR = click.Path(path_type=Path)
 
 
@@ -79,6 +81,32 @@ def compact_cmd(root: Path):
     with DipaDataset.open(root, write=True) as ds:
         before = ds.compact_all()
     click.echo(f"{root}: merged {before} data files into 1")
+
+
+@dataset.command(name="drop-episodes")
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
+@click.option("--episode-ids", "episode_ids", type=IndexList(), required=True,
+              help="Episodes to remove: numbers and ranges, e.g. 3,5-7.")
+def drop_episodes_cmd(root: Path, episode_ids: list[int]):
+    """Remove episodes (a botched demonstration, say) in one atomic commit.
+
+    The remaining episodes keep their data and order and are renumbered 0..N-1, as LeRobot
+    expects; metadata, statistics and the manifest follow. Ids that do not exist are refused
+    and nothing is changed. Checkpoints trained on the old numbering are not touched.
+
+    \b
+    Example:
+      dipa dataset drop-episodes --dataset datasets/reach-dipa --episode-ids 3,5-7
+    """
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.dataset.validate import check_valid
+
+    check_valid(root)  # every file is rewritten: not from files validate rejects
+    with DipaDataset.open(root, write=True) as ds:
+        before = ds.num_episodes
+        ds.drop_episodes(episode_ids)
+        click.echo(f"{root}: dropped {before - ds.num_episodes} episodes; {ds.num_episodes} episodes, "
+                   f"{ds.num_frames} frames remain")
 
 
 @dataset.command(name="verify")

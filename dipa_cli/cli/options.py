@@ -74,3 +74,25 @@ def default_dataset(task: str, method: str, options: dict) -> Path:
     if "threshold" in options:
         name += f"-{options['threshold']}"
     return DEFAULT_DATASETS / name
+
+
+class IndexList(click.ParamType):
+    """Whole numbers and ranges, ``3,5-7`` → ``[3, 5, 6, 7]`` (sorted, without repeats)."""
+
+    name = "IDS"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, list):
+            return value
+        ids: set[int] = set()
+        for part in str(value).split(","):
+            first, sep, last = part.strip().partition("-")
+            if not first.isdigit() or (sep and not last.isdigit()):
+                self.fail(f"{value!r} is not a list of numbers and ranges such as 3,5-7", param, ctx)
+            lo, hi = int(first), int(last) if sep else int(first)
+            if hi < lo:
+                self.fail(f"{part.strip()!r} is not a range from a smaller to a larger number", param, ctx)
+            if len(ids) + hi - lo >= limits.MAX_COUNT_OF_IDS:
+                self.fail(f"{value!r} names more than {limits.MAX_COUNT_OF_IDS} ids", param, ctx)
+            ids.update(range(lo, hi + 1))
+        return sorted(ids)

@@ -382,6 +382,70 @@ class DipaDataset:
         tx.commit()
         self._written = [(number, data, episodes)]
 
+    def drop_episodes(self, episode_ids: Sequence[int]) -> None:
+        """Remove episodes in one atomic commit: the remaining ones keep their order and data
+        and are renumbered as LeRobot expects (``episode_index`` 0..N-1, ``index`` and
+        ``dataset_from/to_index`` contiguous), in one data and one episodes file; their
+        ``meta/dipa.json`` entries, ``info.json`` totals and the statistics follow.
+        Unknown ids, or all of them, are refused before anything is written."""
+        self._require_writer("drop episodes")
+        drop = sorted(set(int(i) for i in episode_ids))
+        unknown = [i for i in drop if not 0 <= i < self.num_episodes]
+        if unknown:
+            raise DatasetError(f"{self.root} has episodes 0..{self.num_episodes - 1}; no episode "
+                               f"{', '.join(map(str, unknown))}; nothing was dropped")
+        if len(drop) == self.num_episodes:
+            raise DatasetError(f"dropping every episode of {self.root} would leave an empty dataset; "
+                               f"nothing was dropped")
+        if not drop:
+            return
+        files = layout.parquet_files(self.root, layout.DATA_DIR)
+        numbers = [layout.numbered_file(path) for path in files]
+        data = pa.concat_tables([read_parquet(path) for path in files])
+        old_index = column_to_numpy(data.column("episode_index"), None)
+        kept = ~np.isin(old_index, drop)
+        data = data.filter(pa.array(kept))
+        old_index = old_index[kept]
+        renumbered = np.cumsum(np.r_[0, np.diff(old_index) != 0]).astype(np.int64)
+        for name, values in (("episode_index", renumbered), ("index", np.arange(len(renumbered), dtype=np.int64))):
+            data = data.set_column(data.schema.get_field_index(name), name, pa.array(values))
+
+        number = min(numbers)
+        chunk, file = layout.chunk_and_file(number)
+        widths = {name: feature["shape"][0] if feature.get("names") else None  # vectors have names
+                  for name, feature in self.info["features"].items()}
+        columns = {name: column_to_numpy(data.column(name), widths[name]) for name in data.column_names}
+        bounds = np.r_[0, np.flatnonzero(np.diff(renumbered)) + 1, len(renumbered)]
+        rows, ep_stats = [], []
+        for index, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+            ep_stats.append(stats.episode_stats({name: values[lo:hi] for name, values in columns.items()}))
+            rows.append(self._episode_row(index, int(hi - lo), chunk, file, int(lo), ep_stats[-1]))
+        entries = [entry for entry in self.episodes_meta if entry["episode_index"] not in drop]
+        meta = dict(self.meta, episodes=[{**entry, "episode_index": i} for i, entry in enumerate(entries)])
+        sidecar.validate_sidecar(meta)
+        info = dict(self.info, total_episodes=len(rows), total_frames=len(renumbered),
+                    splits={"train": f"0:{len(rows)}"})
+        new_stats = stats.aggregate(ep_stats)
+
+        episodes_table = _episodes_table(rows)
+        tx = Transaction(self.root)
+        try:
+            _write_data_file(data, tx.stage_path(layout.data_path(number)))
+            _write_episodes_file(episodes_table, tx.stage_path(layout.episodes_path(number)))
+            for other in numbers:
+                if other != number:
+                    tx.stage_delete(layout.data_path(other))
+                    tx.stage_delete(layout.episodes_path(other))
+            tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
+            tx.stage_bytes(layout.INFO, dumps_json(info))
+        except BaseException:
+            tx.abort()
+            raise
+        tx.commit()
+        self.info, self.meta, self._stats = info, meta, new_stats
+        self._written, self._next_number = [(number, data, episodes_table)], None
+
     def _check_episode(self, ep: Episode) -> None:
         s, a = len(self.state_names), len(self.action_names)
         t = len(ep.mode)
