@@ -30,8 +30,10 @@ DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=Tr
               help="Share of episodes held out for early stopping.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--method", type=click.Choice(list(METHODS)), help="Default: the dataset's method.")
+@click.option("--successful-only", is_flag=True,
+              help="Leave out failed demonstrations (episodes recorded with success false).")
 def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch_size, lr, val_fraction, device,
-          method):
+          method, successful_only):
     """Train the action and mode-switching policies on iterations 1..k.
 
     Action policy: manual steps only, clean action as the label (one network for all manual
@@ -58,7 +60,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     config = TrainIterationConfig(dataset=dataset, iteration=iteration, seeds=seeds, first_seed=first_seed,
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,
-                                                            val_fraction=val_fraction, device=device))
+                                                            val_fraction=val_fraction, device=device),
+                                  successful_only=successful_only)
 
     def report(result):
         nets = ", ".join(f"{name}: {fit.epochs_run} epochs (best {fit.best_epoch}, val "

@@ -173,9 +173,11 @@ def resolve_device(device: str) -> torch.device:
 
 
 def train_system(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
-                 out_dir: Path) -> TrainResult:
+                 out_dir: Path, *, selection: dict[str, Any] | None = None) -> TrainResult:
     """Train ``method``'s networks on ``episodes`` (all data of iterations 1..k) and write the
-    checkpoint folder ``out_dir`` (layout in ``system.py``)."""
+    checkpoint folder ``out_dir`` (layout in ``system.py``). ``selection``: how ``episodes``
+    were chosen from those iterations when not all of them, recorded as the training's
+    ``episode_selection``."""
     started = time.perf_counter()
     device = check_training(episodes, task, method, config)
     out_dir = Path(out_dir)
@@ -216,6 +218,7 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
             "train_episodes": [ids[i] for i in train_pos],
             "val_episodes": [ids[i] for i in val_pos],
             "iterations": sorted({int(ep.iteration) for ep in episodes}),
+            **({"episode_selection": selection} if selection is not None else {}),
         },
     }
     _write_atomic(out_dir / LOSSES_FILE, _json_bytes(losses))

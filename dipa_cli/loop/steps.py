@@ -34,6 +34,9 @@ class TrainIterationConfig:
     """Method; default: the one the dataset was collected for."""
     train: dict = field(default_factory=dict)
     """``TrainConfig`` fields (epochs, hidden, batch_size, lr, patience, val_fraction, device)."""
+    successful_only: bool = False
+    """Leave out the episodes whose ``meta/dipa.json`` entry says they failed (botched or
+    timed-out demonstrations); recorded in each checkpoint's training metadata."""
 
     def __post_init__(self):
         if self.seeds < 1:
@@ -80,13 +83,22 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
         seeds = range(config.first_seed, config.first_seed + config.seeds)
         train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]
         episodes = ds.episodes(range(1, config.iteration + 1))
+        selection = None
+        if config.successful_only:
+            failed = [ep.index for ep in episodes if not ep.success]
+            episodes = [ep for ep in episodes if ep.success]
+            if not episodes:
+                raise DipaError(f"{ds.root} has no successful episodes in iterations 1..{config.iteration} "
+                                f"to train on; train without --successful-only")
+            selection = {"successful_only": True, "left_out_episodes": failed}
         check_training(episodes, task, method, train_configs[0])
         check_writable(ds.root, config.iteration)
         _sweep_leftovers(ds)
         results = []
         with new_set(ds.root, config.iteration) as staged:
             for train_config in train_configs:
-                result = train_system(episodes, task, method, train_config, staged.seed_dir(train_config.seed))
+                result = train_system(episodes, task, method, train_config, staged.seed_dir(train_config.seed),
+                                      selection=selection)
                 results.append(result)
                 if progress:
                     progress(result)
