@@ -420,7 +420,8 @@ class DipaDataset:
         for index, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
             ep_stats.append(stats.episode_stats({name: values[lo:hi] for name, values in columns.items()}))
             rows.append(self._episode_row(index, int(hi - lo), chunk, file, int(lo), ep_stats[-1]))
-        entries = [entry for entry in self.episodes_meta if entry["episode_index"] not in drop]
+        dropped = set(drop)
+        entries = [entry for entry in self.episodes_meta if entry["episode_index"] not in dropped]
         meta = dict(self.meta, episodes=[{**entry, "episode_index": i} for i, entry in enumerate(entries)])
         sidecar.validate_sidecar(meta)
         info = dict(self.info, total_episodes=len(rows), total_frames=len(renumbered),
