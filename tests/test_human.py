@@ -67,6 +67,8 @@ def test_scripted_presses_are_recorded_as_a_human_demonstration(tmp_path):
     assert code == 0, err
     ds = DipaDataset.open(root)
     ep, entry = ds.episodes()[0], ds.episodes_meta[0]
+    # printed after the episode: the person's burden
+    assert f"episode 1/1: success, {len(ep)} steps, {enter} manual, 1 switches, " in err
     assert entry["operator"] == {"kind": "human", "id": "alice"} and entry["success"]
     # the burden figures: manual steps, mode switches, episode time
     assert entry["manual_steps"] == enter and entry["mode_switches"] == 1 and entry["duration_s"] > 0
@@ -137,7 +139,9 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
     assert ep.action[0].tolist() == [2.0, 0.0, 0.0] and ep.mode.tolist() == [0, 1, 1, 1]
     assert 0.25 < DipaDataset.open(root).episodes_meta[0]["duration_s"] < 1.0  # 10 Hz
     assert shown[0].startswith("0 reach\nmanual: you drive\n1\n0, 0, 0\n")
-    assert any(text.startswith("1 press\nautomatic: watch") for text in shown)
+    automatic = [text.split("\n") for text in shown if text.startswith("1 press\nautomatic: watch")]
+    assert automatic and all(rows[5] == "drives delta.x +0, delta.y +0, delta.z -2" for rows in automatic)
+    assert "10 steps/s" == shown[0].split("\n")[6]
 
 
 def test_bad_operator_options_are_one_line_and_create_nothing(tmp_path):
@@ -226,13 +230,17 @@ def test_backspace_throws_the_episode_away_and_redoes_the_same_scene(tmp_path):
 
 
 def viewer_stand_in(monkeypatch, keys, shown):
-    """MuJoCo's passive viewer replaced by one that presses ``keys`` (a list per sync)."""
+    """MuJoCo's passive viewer replaced by one that presses ``keys`` (a list per sync) and
+    keeps each overlay shown as a {label: value} dict in ``shown``."""
     import mujoco.viewer
 
     from dipa_cli.operators import human
 
+    def show(texts):
+        shown.append(dict(zip(texts[2].split("\n"), texts[3].split("\n"))))
+
     def launch_passive(model, data, *, key_callback):
-        return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
+        return SimpleNamespace(set_texts=show, is_running=lambda: bool(keys),
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
                                m=model, d=data, lock=contextlib.nullcontext)
 
@@ -254,8 +262,12 @@ def test_each_episode_waits_for_space_and_runs_at_the_persons_rate(tmp_path, mon
     ep = ds.episodes()[0]
     assert ep.action[:, 0].tolist() == [1.0, 1.0, 0.0] and not ep.action[:, 1:].any()
     assert 0.4 < ds.episodes_meta[0]["duration_s"] < 1.2  # 3 steps at 4 Hz, not the task's 10
-    waiting = ["press Space" in text for text in shown]
+    waiting = ["press Space" in text["role"] for text in shown]
     assert waiting[1:4] == [True] * 3 and waiting[4:7] == [False] * 3 and waiting[7]
+    steps = shown[4:7]
+    assert all(text["step rate"] == "4 steps/s (task: 10)" for text in steps)
+    assert all(text["automation"] == "after Enter: press (automatic)" for text in steps)
+    assert steps[0]["ε, last manual step"] == "-" and steps[1]["ε, last manual step"] == "+0, +0, +0"  # Σ_1 = 0
 
 
 def test_wait_false_starts_at_once(tmp_path, monkeypatch):
@@ -263,4 +275,20 @@ def test_wait_false_starts_at_once(tmp_path, monkeypatch):
     collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=1, operator="human",
                           operator_options={"wait": False}))
     assert DipaDataset.open(tmp_path / "ds").episodes()[0].action[0].tolist() == [1.0, 0.0, 0.0]
-    assert not any("press Space" in text for text in shown)
+    assert not any("press Space" in text["role"] for text in shown)
+
+
+def test_the_overlay_shows_the_disturbance_injected_on_the_last_manual_step(tmp_path, monkeypatch):
+    root = tmp_path / "ds"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=1))
+    with DipaDataset.open(root, write=True) as ds:
+        ds.set_sigma(2, [0.04, 0.04, 0.04], full_covariance=False, provenance={"source": "manual"})
+    viewer_stand_in(monkeypatch, [[], [32], [262], [], [269], []], shown := [])
+    collect(CollectConfig(task="reach", iteration=2, dataset=root, episodes=1, operator="human"))
+    ep = DipaDataset.open(root).episodes([2])[0]
+    assert len(ep) == 3 and ep.disturbance.any()
+    steps = shown[2:5]
+    assert steps[0]["ε, last manual step"] == "-"
+    for t in (1, 2):
+        assert steps[t]["ε, last manual step"] == ", ".join(f"{v:+.3g}" for v in ep.disturbance[t - 1])
+    assert steps[0]["disturbance σ"] == "0.2, 0.2, 0.2"

@@ -119,10 +119,12 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
                 collection.wait()
         assert collection.returncode == 0, f"repetition {repetition}: exit {collection.returncode}\n{err}"
         assert out.splitlines() == [out.strip()] and out.startswith(f"{root}: iteration 1: 3 episodes, ")
-        # stderr holds the progress bar and nothing else (no X error, no crash report)
-        extra = [part for part in err.replace("\r", "\n").splitlines() if part.strip()
+        # stderr holds the progress bar and each episode's burden figures and nothing else (no X
+        # error, no crash report)
+        lines = [part for part in err.replace("\r", "\n").splitlines() if part.strip()
                  and not part.startswith("collect iter 1:")]
-        assert extra == [], f"repetition {repetition}: {extra}"
+        burden = [line for line in lines if line.startswith("episode ")]
+        assert lines == burden and len(burden) == 3, f"repetition {repetition}: {lines}"
 
         assert validate(root) == []
         ds = DipaDataset.open(root)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -36,7 +37,8 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
     """
-    from dipa_cli.rollout.collect import CollectConfig
+    from dipa_cli.methods import get_method
+    from dipa_cli.rollout.collect import CollectConfig, resolve_task
     from dipa_cli.rollout.collect import collect as run_collect
 
     options = parse_task_options(objects, threshold, extra_options)
@@ -45,7 +47,18 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
                            operator_options=parse_key_values(operator_options, "--operator-option"),
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
-        summary = run_collect(config, progress=bar.episode_done)
+        progress = bar.episode_done
+        if operator == "human":
+            manual_modes = resolve_task(task, options, get_method(method)).manual_modes
+
+            def progress(ep, committed):
+                """The person's burden in each episode, as the paper counts it."""
+                bar.episode_done(ep, committed)
+                bar.note(f"episode {bar.finished}/{episodes}: {'success' if ep.success else 'failed'}, "
+                         f"{len(ep)} steps, {ep.manual_steps(manual_modes)} manual, {ep.mode_switches} switches, "
+                         f"{ep.duration_s:.1f} s")
+
+        summary = run_collect(config, progress=progress)
     click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "
                f"{summary.frames} frames, success {summary.successes}/{summary.episodes}, "
                f"{summary.manual_steps} manual steps, Σ_{summary.iteration} = "
@@ -85,6 +98,14 @@ class ProgressLine:
     def episode_done(self, ep, committed: int) -> None:
         """A collected episode finished; ``committed`` of them are safely in the dataset."""
         self._tick(len(ep), ep.success, committed)
+
+    @property
+    def finished(self) -> int:
+        return 0 if self._bar is None else self._bar.n
+
+    def note(self, line: str) -> None:
+        """A line on stderr above the bar."""
+        self._bar.write(line, file=sys.stderr)
 
     def result_done(self, result: dict) -> None:
         """An evaluation episode (a ``metrics['per_episode']`` row) finished."""

@@ -54,6 +54,10 @@ class Operator(abc.ABC):
         a replay and imported data cannot answer (None, this default)."""
         return None
 
+    def executed(self, disturbance: np.ndarray) -> None:
+        """Called after each manual step with the disturbance ε added to its clean action
+        (an operator showing the scene to a person shows it)."""
+
     def done(self) -> bool:
         """True when the operator wants to end the current episode now (checked after every step)."""
         return False

@@ -11,8 +11,9 @@ time. Key presses come from an input source:
 
 - ``ViewerKeyboard`` (default): MuJoCo's passive viewer window; the loop runs in real time at
   ``rate_hz`` control steps per second (default the task's fps; fewer give a person more time
-  per step, the recorded steps are the same) and the window shows the mode, the iteration and
-  the disturbance level. Before each episode the scene waits until Space is pressed
+  per step, the recorded steps are the same) and the window shows the mode, the iteration,
+  the disturbance level and the ε added on the last manual step, what the automation does
+  (or, in a manual mode, which mode Enter switches to) and the step rate. Before each episode the scene waits until Space is pressed
   (``wait=false``: episodes start at once).
 - ``ScriptedEvents`` (``events=FILE``): a JSON list of presses, for tests and headless runs,
   ``[{"episode": 0, "step": 3, "key": "RIGHT", "repeat": 4}, {"step": 9, "key": "ENTER"}]``
@@ -332,13 +333,15 @@ class HumanOperator(Operator):
                                       f"to the task's fps {task.fps}, got {rate!r}")
         if not isinstance(wait, bool):
             raise OperatorConfigError(f"human operator: wait must be true or false, got {wait!r}")
-        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(float(rate), wait=wait)
+        self.rate_hz = float(rate)
+        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(self.rate_hz, wait=wait)
         self._low = self._high = None
         self._iteration, self._sigma_std = None, None
         self._episode = -1
         self._step = 0
         self._command = np.zeros(len(task.action_names), np.float32)
         self._end_episode = self._discard = False
+        self._last_disturbance: np.ndarray | None = None
 
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         self._low, self._high = env.action_space.low, env.action_space.high
@@ -354,10 +357,11 @@ class HumanOperator(Operator):
         self._episode += 1
         self._step = 0
         self._end_episode = self._discard = False
-        self.source.wait_for_start(self._status(self.task.cycle[0], waiting=self.source.wait))
+        self._last_disturbance = None
+        self.source.wait_for_start(self._status(self.task.cycle[0], state, waiting=self.source.wait))
         self._discard = self.source.closed  # closed while waiting: this episode never started
 
-    def _status(self, mode: int, *, waiting: bool = False) -> tuple[str, str]:
+    def _status(self, mode: int, state: np.ndarray | None = None, *, waiting: bool = False) -> tuple[str, str]:
         """What the window shows: a column of labels and one of values."""
         m = self.task.modes[mode]
         if waiting:
@@ -365,14 +369,34 @@ class HumanOperator(Operator):
         else:
             role = "manual: you drive" if m.manual else "automatic: watch"
         sigma = "-" if self._sigma_std is None else ", ".join(f"{v:.3g}" for v in self._sigma_std)
-        labels = "mode\nrole\niteration\ndisturbance σ\nepisode / step\nkeys"
-        values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n"
-                  f"{self._episode} / {self._step}\narrows, PgUp/PgDn, Ins/Del move; Enter: next mode; "
-                  f"End: end episode; Backspace: discard and redo")
+        epsilon = "-" if self._last_disturbance is None else ", ".join(f"{v:+.3g}" for v in self._last_disturbance)
+        rate = f"{self.rate_hz:g} steps/s" + (f" (task: {self.task.fps})" if self.rate_hz != self.task.fps else "")
+        labels = ("mode\nrole\niteration\ndisturbance σ\nε, last manual step\nautomation\nstep rate\n"
+                  "episode / step\nkeys")
+        values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n{epsilon}\n"
+                  f"{self._automation(mode, state)}\n{rate}\n{self._episode} / {self._step}\n"
+                  f"arrows, PgUp/PgDn, Ins/Del move; Enter: next mode; End: end episode; "
+                  f"Backspace: discard and redo")
         return labels, values
 
+    def _automation(self, mode: int, state: np.ndarray | None) -> str:
+        """What the automation does now (an automatic mode) or after the next Enter."""
+        if not self.task.modes[mode].manual:
+            if state is None:
+                return "drives"
+            action = self.task.auto_action(mode, state)
+            return "drives " + ", ".join(f"{name} {v:+.3g}" for name, v in zip(self.task.action_names, action))
+        following = self.task.modes[self.task.next_mode(mode)]
+        if following.id == mode:
+            return "-"
+        return f"after Enter: {following.name} ({'you drive' if following.manual else 'automatic'})"
+
+    def executed(self, disturbance: np.ndarray) -> None:
+        self._last_disturbance = np.array(disturbance)
+
     def next_mode(self, state: np.ndarray, mode: int) -> int:
-        presses = [] if self.source.closed else self.source.poll(self._episode, self._step, self._status(mode))
+        presses = [] if self.source.closed else self.source.poll(self._episode, self._step,
+                                                                 self._status(mode, state))
         self._step += 1
         self._command = sum((self.key_map[k] for k in presses if k in self.key_map),
                             np.zeros(len(self.task.action_names), np.float32))

@@ -68,6 +68,7 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
             clean = operator.act(state, mode)
             if not disturbance.is_zero:
                 eps[t] = np.clip(clean + disturbance.sample(rng), low, high) - clean
+            operator.executed(eps[t])
         else:
             clean = task.auto_action(mode, state)
         states[t], actions[t], modes[t] = state, clean, mode
