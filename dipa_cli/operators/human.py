@@ -13,8 +13,8 @@ time. Key presses come from an input source:
   ``rate_hz`` control steps per second (default the task's fps; fewer give a person more time
   per step, the recorded steps are the same) and the window shows the mode, the iteration,
   the disturbance level and the ε added on the last manual step, what the automation does
-  (or, in a manual mode, which mode Enter switches to) and the step rate. Before each episode the scene waits until Space is pressed
-  (``wait=false``: episodes start at once).
+  (or, in a manual mode, which mode Enter switches to) and the step rate. Before each episode
+  the scene waits until Space is pressed (``wait=false``: episodes start at once).
 - ``ScriptedEvents`` (``events=FILE``): a JSON list of presses, for tests and headless runs,
   ``[{"episode": 0, "step": 3, "key": "RIGHT", "repeat": 4}, {"step": 9, "key": "ENTER"}]``
   (``episode`` defaults to 0 and counts attempts, a discarded one included; ``repeat`` presses
@@ -61,8 +61,8 @@ CONTROL_KEYS = frozenset({NEXT_MODE, END, DISCARD, START})
 AXIS_KEYS = {"x": ("RIGHT", "LEFT"), "y": ("UP", "DOWN"), "z": ("PAGE_UP", "PAGE_DOWN"),
              "theta": ("INSERT", "DELETE")}
 # GLFW key codes, as MuJoCo's viewer passes them to ``key_callback``.
-GLFW_KEYS = {32: "SPACE", 257: "ENTER", 259: "BACKSPACE", 260: "INSERT", 261: "DELETE", 262: "RIGHT", 263: "LEFT", 264: "DOWN",
-             265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 269: "END"}
+GLFW_KEYS = {32: "SPACE", 257: "ENTER", 259: "BACKSPACE", 260: "INSERT", 261: "DELETE", 262: "RIGHT",
+             263: "LEFT", 264: "DOWN", 265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 269: "END"}
 KEY_NAMES = frozenset(GLFW_KEYS.values())
 # What ``dipa operators`` shows of the keys (the module docstring has the same table).
 KEY_HELP = (("arrows", "move ±x (RIGHT/LEFT), ±y (UP/DOWN)"), ("PAGE_UP / PAGE_DOWN", "move ±z"),
