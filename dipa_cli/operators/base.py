@@ -54,8 +54,17 @@ class Operator(abc.ABC):
         a replay and imported data cannot answer (None, this default)."""
         return None
 
+    def executed(self, disturbance: np.ndarray) -> None:
+        """Called after each manual step with the disturbance ε added to its clean action
+        (an operator showing the scene to a person shows it)."""
+
     def done(self) -> bool:
         """True when the operator wants to end the current episode now (checked after every step)."""
+        return False
+
+    def discarded(self) -> bool:
+        """True when the episode that just ended is to be thrown away and run again (a person's
+        botched demonstration); checked after each episode, before it is recorded."""
         return False
 
     def stopped(self) -> bool:
