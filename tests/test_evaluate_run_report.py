@@ -160,7 +160,9 @@ def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
     assert "k = 2" in tables["test-success-per-iteration"]["header"]
     assert "predicted-manual" in md and "slips" in md
     dims = md.split("## Last estimated Σ per action dimension")[1].split("\n## ")[0]
-    assert "| dipa |" in dims and "delta.x " in dims and " cm, delta.y " in dims and "| bc |" not in dims
+    assert "| dipa |" in dims and "| delta.x σ [cm] | delta.y σ [cm] |" in dims and "| bc |" not in dims
+    assert "± 0" not in md
+    assert (paths["figures"] / "sigma_per_dimension.png").stat().st_size > 1000
 
     # A dataset written before the paper's estimator: its Σ recorded under the old name "union"
     meta_path = tmp_path / "exp" / "reach_dipa_seed-0" / "meta" / "dipa.json"

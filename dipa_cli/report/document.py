@@ -14,28 +14,30 @@ import numpy as np
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
-from dipa_cli.report import claims, figures, intervals
-from dipa_cli.report.results import RunResult, load_results, load_rollouts
+from dipa_cli.report import claims, episodes, figures, intervals
+from dipa_cli.report.results import RunResult, load_results
 
 
-def _mean_std(values) -> str:
-    values = [v for v in values if v is not None and not np.isnan(v)]
-    if not values:
+def _episode_interval(rs: list[RunResult], value, decoding: str = "constrained", scale: float = 100,
+                      digits: int = 0) -> str:
+    """Mean over runs of ``value(episode record)`` in each run's final evaluation, with its 95 %
+    interval (runs and episodes resampled) and n."""
+    per_run = []
+    for r in rs:
+        final = r.final_evaluation(decoding)
+        if final is not None and final[1]["per_episode"]:
+            per_run.append([float(value(e)) for e in final[1]["per_episode"]])
+    if not per_run:
         return "-"
-    return f"{np.mean(values):.0f} ± {np.std(values):.0f}"
+    iv = intervals.interval(per_run)
+    f = f"{{:.{digits}f}}"
+    return (f"{f.format(iv.mean * scale)} [{f.format(iv.low * scale)}, {f.format(iv.high * scale)}] "
+            f"({iv.runs} runs, {iv.episodes} episodes)")
 
 
 def _success_interval(rs: list[RunResult], decoding: str = "constrained") -> str:
     """Mean final success over runs with its 95 % interval (runs and episodes resampled) and n."""
-    outcomes = []
-    for r in rs:
-        final = r.final_evaluation(decoding)
-        if final is not None and final[1]["per_episode"]:
-            outcomes.append([float(e["success"]) for e in final[1]["per_episode"]])
-    if not outcomes:
-        return "-"
-    iv = intervals.interval(outcomes)
-    return f"{iv.mean * 100:.0f} [{iv.low * 100:.0f}, {iv.high * 100:.0f}] ({iv.runs} runs, {iv.episodes} episodes)"
+    return _episode_interval(rs, lambda e: e["success"], decoding)
 
 
 def summary_rows(runs: list[RunResult]) -> list[list[str]]:
@@ -45,15 +47,13 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
     for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
         rs = groups[(label, variant)]
-        finals, free, switches, wrong, failed, failed_wrong = [], [], [], [], 0, 0
+        finals, free, failed, failed_wrong = [], [], 0, 0
         stuck: dict[str, int] = {}
         for r in rs:
             curve = r.success_by_iteration()
             if curve:
                 finals.append(curve[max(curve)] * 100)
                 last = [m for m in r.evaluations_with() if m["iteration"] == max(curve)][0]
-                switches.append(last["mode_switches"])
-                wrong.append(last["episodes_with_wrong_switch"] / last["episodes"] * 100)
                 failed += last.get("failed_episodes", 0)
                 failed_wrong += last.get("failed_with_wrong_switch", 0)
                 for mode, n in r.failed_final_modes().items():
@@ -68,7 +68,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
         rows.append([label, variant, str(len(rs)), _success_interval(rs),
                      _success_interval(rs, "free") if free else "-",
                      f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
-                     f"{np.mean(switches):.1f}" if switches else "-", _mean_std(wrong) if wrong else "-",
+                     _episode_interval(rs, lambda e: e["mode_switches"], scale=1, digits=1),
+                     _episode_interval(rs, lambda e: e["first_wrong_switch"] is not None),
                      f"{failed_wrong}/{failed}" if finals else "-",
                      ", ".join(f"{m} {n}" for m, n in sorted(stuck.items(), key=lambda kv: -kv[1])) or "-",
                      ", ".join(masks), f"{frames:.0f}", "-" if wall is None else f"{wall:.0f}"])
@@ -77,7 +78,8 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
 
 SUMMARY_HEADER = ["method", "variant", "runs", "final success % [95 % interval]",
                   "free decoding %", "manual steps/ep",
-                  "test mode switches", "episodes with a wrong switch %", "failures with a wrong switch",
+                  "test mode switches per episode [95 % interval]", "episodes with a wrong switch % [95 % interval]",
+                  "failures with a wrong switch",
                   "failures ended in mode",
                   "Σ mask", "frames/run", "wall s/run"]
 
@@ -114,27 +116,37 @@ def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
     return rows
 
 
-def _dimension_rows(runs: list[RunResult]) -> list[list[str]]:
-    """The last estimated Σ per action dimension as a standard deviation in the action's unit
-    (from the mean variance over the runs of a method and variant); runs whose Σ provenance has
-    no per-dimension record (written before it was kept) are left out."""
+def _dimension_groups(runs: list[RunResult]) -> list[tuple[str, str, list[list[dict]]]]:
+    """(method, variant, each run's last estimated Σ per action dimension) in the paper's order;
+    runs whose Σ provenance has no per-dimension record (written before it was kept) are left out."""
     by_label = defaultdict(list)
     for r in runs:
         dims = r.final_sigma_per_dimension()
         if dims:
             by_label[(r.label, figures._variant_title(r.variant()))].append(dims)
+    return [(label, variant, per_run) for (label, variant), per_run in
+            sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]), kv[0][0]))]
+
+
+def _dimension_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
+    """The last estimated Σ per action dimension as a standard deviation in the action's unit:
+    the root of the mean variance over runs, with the 95 % interval over runs (the root of the
+    variance's interval; one run gives a point)."""
+    groups = _dimension_groups(runs)
+    if not groups:
+        return [], []
+    dims = groups[0][2][0]
+    header = ["method", "variant", "runs"] + [f"{d['name']} σ" + (f" [{d['unit']}]" if d["unit"] else "")
+                                              for d in dims]
     rows = []
-    for (label, variant), per_run in sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]),
-                                                                             kv[0][0])):
+    for label, variant, per_run in groups:
         cells = []
-        for i, dim in enumerate(per_run[0]):
-            std = np.sqrt(np.mean([dims[i]["variance"] for dims in per_run]))
-            cells.append(f"{dim['name']} {std:.3g}" + (f" {dim['unit']}" if dim["unit"] else ""))
-        rows.append([label, variant, str(len(per_run)), ", ".join(cells)])
-    return rows
-
-
-DIMENSION_HEADER = ["method", "variant", "runs", "σ per step, by action dimension"]
+        for i in range(len(dims)):
+            iv = intervals.interval([[max(run[i]["variance"], 0.0)] for run in per_run], replicates=2000)
+            root = [np.sqrt(max(v, 0.0)) for v in (iv.mean, iv.low, iv.high)]
+            cells.append(f"{root[0]:.3g}" if len(per_run) == 1 else f"{root[0]:.3g} [{root[1]:.3g}, {root[2]:.3g}]")
+        rows.append([label, variant, str(len(per_run))] + cells)
+    return header, rows
 
 
 def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, Path]:
@@ -163,13 +175,11 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         runs, fig_dir / "success_by_threshold.png", "threshold", "final-iteration success by threshold"))
     add("Disturbance level trace Σ_k and its mode-error share — cf. paper Fig. 3(f) / 4(c)",
         figures.sigma_vs_iteration(runs, fig_dir / "sigma_vs_iteration.png"))
-    for r in _trajectory_runs(runs):
-        last = max(r.success_by_iteration())
-        evaluation = [name for name, m in r.evaluations.items() if m in r.evaluations_with() and m["iteration"] == last][0]
-        add(f"A test trajectory of {r.label} ({figures._variant_title(r.variant())}, iteration {last}) with the "
-            f"modes it chose — cf. paper Fig. 3(d), 3(e)",
-            figures.trajectory_xy(r, load_rollouts(r, evaluation), fig_dir / f"trajectory_{r.name}.png",
-                                  f"{r.name}, iteration {last}"))
+    add(*episodes.trajectory_figure(runs, fig_dir / "trajectories.png") or (None, None))
+    add(*episodes.timeline_figure(runs, fig_dir / "mode_timeline.png") or (None, None))
+    add("Last estimated Σ per action dimension as σ per step: mean over runs (bar) and each run (dot); panels "
+        "of one unit share their y-scale",
+        figures.sigma_per_dimension(_dimension_groups(runs), fig_dir / "sigma_per_dimension.png"))
 
     rows = summary_rows(runs)
     max_iter = max((len(r.sigma_history) for r in runs), default=1)
@@ -183,7 +193,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         timing_text = (f"`dipa run`: {wall:.0f} s wall over {len(timing)} invocation(s) on "
                        f"{timing[-1]['workers']} workers; worker time by step: {steps}.")
     title = f"dipa report: {path.name}"
-    dimension_rows = _dimension_rows(runs)
+    dimension_header, dimension_rows = _dimension_table(runs)
     intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
              f"final iteration's policies: the mean over runs, with a 95 % bootstrap interval that resamples "
              f"runs and the test episodes within them. Σ cells give trace Σ_k and, in "
@@ -193,7 +203,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         intro += (" Some Σ were recorded under the old mask names 'union' and 'predicted'; they are shown as "
                   "union-recorded and predicted-recorded, which compare with the recorded action (the "
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
-    dimension_caption = "Last estimated Σ per action dimension"
+    dimension_caption = "Last estimated Σ per action dimension, σ per step [95 % interval over runs]"
 
     verdicts = [v for v in claims.decide(runs) if v.comparison is not None] if runs[0].task == "pick_place" else []
     verdict_rows = claims.verdict_rows(verdicts)
@@ -203,7 +213,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
               ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
               ("Disturbance level per iteration", sigma_header,
                [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]),
-              (dimension_caption, DIMENSION_HEADER, dimension_rows)]
+              (dimension_caption, dimension_header, dimension_rows)]
     tables = [(caption, header, body) for caption, header, body in tables if body]
     md = [f"# {title}", "", intro, ""]
     if timing_text:
@@ -272,21 +282,3 @@ def write_tables(out: Path, tables: list[tuple[str, list[str], list[list[str]]]]
         write_bytes_atomic(folder / f"{name}.csv", text.getvalue().encode())
         record[name] = {"caption": caption, "header": header, "rows": body}
     write_bytes_atomic(folder / "tables.json", dumps_json(record))
-
-
-def _trajectory_runs(runs: list[RunResult]) -> list[RunResult]:
-    """For the trajectory figure: the first run of DIPA and of one ablation with PA, at the
-    largest N present (where the paper shows them)."""
-    with_eval = [r for r in runs if r.success_by_iteration() and len(r.modes) > 1]
-    if not with_eval:
-        return []
-    largest = max((r.task_config.get("n_objects") or 0) for r in with_eval)
-    chosen = []
-    for method in ("dipa", "dipa-minus", "s-dipa-minus", "bcpa"):
-        for r in with_eval:
-            if r.label == method and (r.task_config.get("n_objects") or 0) == largest:
-                chosen.append(r)
-                break
-        if len(chosen) == 2:
-            break
-    return chosen or with_eval[:1]

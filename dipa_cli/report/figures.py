@@ -99,7 +99,10 @@ def success_vs_iteration(runs, path: Path) -> Path | None:
 
 def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | None:
     """Final-iteration success per method, grouped by one task option (N or threshold), among
-    the runs that share every other variant option (the comparison the grid was made for)."""
+    the runs that share every other variant option (the comparison the grid was made for): the
+    mean over runs with its 95 % interval as the error bar."""
+    from dipa_cli.report.intervals import interval
+
     others = defaultdict(set)
     for r in runs:
         if group_key in r.task_config:
@@ -112,10 +115,10 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
         return None
     table = defaultdict(lambda: defaultdict(list))
     for r in runs:
-        curve = r.success_by_iteration()
+        outcomes = r.outcomes_by_iteration()
         same = tuple((k, v) for k, v in zip(VARIANT_KEYS, r.variant()) if k != group_key) == rest
-        if curve and same and group_key in r.task_config:
-            table[r.label][r.task_config[group_key]].append(curve[max(curve)] * 100)
+        if outcomes and same and group_key in r.task_config:
+            table[r.label][r.task_config[group_key]].append(outcomes[max(outcomes)])
     fixed = dict(rest)
     title = f"{title} ({_variant_title((fixed.get('n_objects'), fixed.get('threshold')))})"
     groups = sorted({g for v in table.values() for g in v}, key=str)
@@ -126,9 +129,10 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(labels) * len(groups) / 2, 3.4))
     width = 0.8 / len(groups)
     for j, g in enumerate(groups):
-        means = [np.mean(table[l][g]) if table[l][g] else np.nan for l in labels]
-        stds = [np.std(table[l][g]) if table[l][g] else 0 for l in labels]
-        ax.bar(np.arange(len(labels)) + j * width, means, width, yerr=stds, capsize=3,
+        cells = [interval(table[l][g], replicates=2000) if table[l][g] else None for l in labels]
+        means = [100 * c.mean if c else np.nan for c in cells]
+        errors = np.array([[100 * (c.mean - c.low), 100 * (c.high - c.mean)] if c else [0, 0] for c in cells]).T
+        ax.bar(np.arange(len(labels)) + j * width, means, width, yerr=errors, capsize=3,
                label=f"{group_key.replace('n_objects', 'N')} = {str(g).upper() if isinstance(g, str) else g}")
     ax.set_xticks(np.arange(len(labels)) + width * (len(groups) - 1) / 2, labels, rotation=20, fontsize=8)
     ax.set_ylabel("final success [%]")
@@ -181,30 +185,115 @@ def sigma_vs_iteration(runs, path: Path) -> Path | None:
     return path
 
 
-def trajectory_xy(run, rollouts, path: Path, title: str) -> Path | None:
-    """One test episode in the XY plane, coloured by the mode the learned system chose."""
-    if rollouts is None or rollouts.num_rows == 0:
-        return None
-    names = run.state_names
-    if "gripper.x" not in names or "gripper.y" not in names:
+def _episode_arrays(rollouts, training_seed: int, episode: int) -> tuple[np.ndarray, np.ndarray]:
+    """(state, mode) of one stored test episode."""
+    seeds, episodes = rollouts.column("training_seed").to_numpy(), rollouts.column("episode").to_numpy()
+    rows = np.flatnonzero((seeds == training_seed) & (episodes == episode))
+    rows = rows[np.argsort(rollouts.column("step").to_numpy()[rows], kind="stable")]
+    state = np.asarray(rollouts.column("state").combine_chunks().flatten()).reshape(rollouts.num_rows, -1)[rows]
+    return state, rollouts.column("mode").to_numpy()[rows]
+
+
+def mode_timeline(panels, modes: list[dict], path: Path, title: str) -> Path | None:
+    """The mode the learned system chose against the step, one panel per (caption, rollouts,
+    training seed, episode) — the same test episode under several methods (paper Fig. 3(e))."""
+    if not panels:
         return None
     plt = _plt()
-    seed = rollouts.column("training_seed")[0].as_py()
-    episode = rollouts.column("episode").to_numpy()
-    rows = np.flatnonzero((episode == episode[0]) & (rollouts.column("training_seed").to_numpy() == seed))
-    state = np.asarray(rollouts.column("state").combine_chunks().flatten()).reshape(rollouts.num_rows, -1)[rows]
-    mode = rollouts.column("mode").to_numpy()[rows]
-    x, y = state[:, names.index("gripper.x")], state[:, names.index("gripper.y")]
-    fig, ax = plt.subplots(figsize=(4.6, 3.8))
-    ax.plot(x, y, color="0.7", lw=0.8, zorder=1)
-    for m in run.modes:
-        sel = mode == m["id"]
-        ax.scatter(x[sel], y[sel], s=9, label=f"{m['id']} {m['name']}", zorder=2)
-    ax.set_xlabel("gripper X")
-    ax.set_ylabel("gripper Y")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7.2, 1.3 + 1.25 * len(panels)), squeeze=False, sharex=True)
+    for ax, (caption, label, rollouts, seed, episode) in zip(axes[:, 0], panels):
+        _, mode = _episode_arrays(rollouts, seed, episode)
+        ax.step(np.arange(len(mode)), mode, where="post", color=_color(label), lw=1.5)
+        ax.set_yticks([m["id"] for m in modes], [f"{m['id']} {m['name']}" for m in modes], fontsize=7)
+        ax.set_ylim(-0.5, len(modes) - 0.5)
+        ax.set_title(caption, fontsize=8, loc="left")
+        ax.grid(alpha=0.3)
+    axes[-1][0].set_xlabel("step")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def trajectory_planes(run, episodes, path: Path, title: str, geometry: dict) -> Path | None:
+    """Test episodes of one run in the XY and the XZ plane, coloured by the mode the learned
+    system chose, over the task's areas and threshold line. ``episodes``: (caption, rollouts,
+    training seed, episode); ``geometry``: ``areas`` {name: ((x0, x1, y0, y1), colour)},
+    ``threshold_x``, ``unit`` of the positions."""
+    names = run.state_names
+    if not episodes or not all(f"gripper.{a}" in names for a in "xyz"):
+        return None
+    plt = _plt()
+    unit = f" [{geometry['unit']}]" if geometry.get("unit") else ""
+    fig, axes = plt.subplots(len(episodes), 2, figsize=(9.0, 3.4 * len(episodes)), squeeze=False)
+    for row, (caption, rollouts, seed, episode) in zip(axes, episodes):
+        state, mode = _episode_arrays(rollouts, seed, episode)
+        for ax, vertical in zip(row, "yz"):
+            x, v = state[:, names.index("gripper.x")], state[:, names.index(f"gripper.{vertical}")]
+            if vertical == "y":
+                for name, ((x0, x1, y0, y1), colour) in geometry["areas"].items():
+                    ax.add_patch(_rectangle((x0, y0), x1 - x0, y1 - y0, colour, name))
+            else:  # the areas lie on the floor, z = 0
+                for name, ((x0, x1, _, _), colour) in geometry["areas"].items():
+                    ax.plot([x0, x1], [0, 0], color="0.3" if colour == "white" else colour, lw=5,
+                            solid_capstyle="butt", label=name, zorder=0)
+            if geometry.get("threshold_x") is not None:
+                ax.axvline(geometry["threshold_x"], color="k", ls=":", lw=1, label="threshold")
+            ax.plot(x, v, color="0.6", lw=0.8, zorder=1)
+            for m in run.modes:
+                sel = mode == m["id"]
+                ax.scatter(x[sel], v[sel], s=9, label=f"{m['id']} {m['name']}", zorder=2)
+            ax.set_xlabel(f"gripper.x{unit}")
+            ax.set_ylabel(f"gripper.{vertical}{unit}")
+            ax.set_title(f"{caption}, {'XY' if vertical == 'y' else 'XZ'}", fontsize=8)
+            ax.grid(alpha=0.3)
+            if vertical == "y":
+                ax.set_aspect("equal", adjustable="datalim")
+    axes[0][1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _rectangle(corner, width, height, colour, name):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle(corner, width, height, facecolor=colour, edgecolor="0.3", alpha=0.35 if colour != "white" else 1,
+                     lw=1, label=name, zorder=0)
+
+
+def sigma_per_dimension(groups, path: Path) -> Path | None:
+    """The last estimated Σ of each action dimension as a standard deviation: per method and
+    variant the mean over runs (bar) and each run (dot). ``groups``: [(label, variant title,
+    [per-dimension records of each run])]. Panels of one unit share their y-scale."""
+    if not groups:
+        return None
+    plt = _plt()
+    dims = groups[0][2][0]
+    units = [d["unit"] or "" for d in dims]
+    fig, axes = plt.subplots(1, len(dims), figsize=(1.6 + 2.2 * len(dims) * max(1, len(groups) / 4), 3.6),
+                             squeeze=False)
+    one_variant = len({variant for _, variant, _ in groups}) == 1
+    top: dict[str, float] = {}
+    for i, (ax, dim) in enumerate(zip(axes[0], dims)):
+        for j, (label, _, per_run) in enumerate(groups):
+            stds = [np.sqrt(max(run[i]["variance"], 0.0)) for run in per_run]
+            ax.bar(j, np.sqrt(np.mean([run[i]["variance"] for run in per_run])), 0.7, color=_color(label, j),
+                   alpha=0.5)
+            ax.scatter(np.full(len(stds), j), stds, color="k", s=10, zorder=3)
+            top[units[i]] = max(top.get(units[i], 0.0), max(stds))
+        ax.set_xticks(range(len(groups)), [label if one_variant else f"{label}\n{variant}"
+                                           for label, variant, _ in groups], rotation=30, fontsize=7, ha="right")
+        ax.set_title(dim["name"], fontsize=9)
+        ax.set_ylabel(f"σ per step [{units[i]}]" if units[i] else "σ per step")
+        ax.grid(alpha=0.3, axis="y")
+    for ax, unit in zip(axes[0], units):
+        ax.set_ylim(0, 1.1 * top[unit] or 1)
+    if one_variant:
+        fig.suptitle(groups[0][1], fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
