@@ -95,6 +95,45 @@ def _html_table(header, rows) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+DEMONSTRATION_HEADER = ["method", "variant", "operator", "runs", "test success % [95 % interval]",
+                        "manual steps per demonstration [95 % interval]",
+                        "mode switches per demonstration [95 % interval]", "demonstration time s [95 % interval]"]
+
+
+def _demonstration_cell(per_run: list[list[float]], digits: int) -> str:
+    per_run = [values for values in per_run if values]
+    if not per_run:
+        return "-"
+    iv = intervals.interval(per_run, replicates=2000)
+    f = f"{{:.{digits}f}}"
+    return f"{f.format(iv.mean)} [{f.format(iv.low)}, {f.format(iv.high)}] ({iv.runs} runs, {iv.episodes} episodes)"
+
+
+def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
+    """After the paper's TABLE III: per method and variant the final test success and, per
+    demonstration episode, the manual steps, mode switches and wall time of the operator. With
+    human operators, also one row per operator id, over the episodes that operator demonstrated
+    (test success only where one operator demonstrated the whole run)."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r.label, figures._variant_title(r.variant()))].append(r)
+    rows = []
+    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
+        rs = groups[(label, variant)]
+        operators = sorted({e["operator"]["id"] for r in rs for e in r.episodes if e["operator"]["kind"] == "human"})
+        for operator in [None, *operators]:
+            def mine(e, operator=operator):
+                return operator is None or (e["operator"]["kind"] == "human" and e["operator"]["id"] == operator)
+            chosen = [r for r in rs if any(mine(e) for e in r.episodes)]
+            alone = [r for r in chosen if all(mine(e) for e in r.episodes)]
+            cells = [_demonstration_cell([[float(e[key]) for e in r.episodes if mine(e) and e.get(key) is not None]
+                                          for r in chosen], digits)
+                     for key, digits in (("manual_steps", 0), ("mode_switches", 1), ("duration_s", 2))]
+            rows.append([label, variant, "all" if operator is None else operator, str(len(chosen)),
+                         _success_interval(alone) if alone else "-", *cells])
+    return rows
+
+
 def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
     by_label = defaultdict(list)
@@ -209,6 +248,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     verdict_rows = claims.verdict_rows(verdicts)
     claims_caption = "Pre-registered comparisons (docs/results-pick-place.md)"
     tables = [("Summary", SUMMARY_HEADER, rows),
+              ("Demonstration burden and test success (cf. paper TABLE III)", DEMONSTRATION_HEADER,
+               demonstration_rows(runs)),
               (claims_caption, claims.VERDICT_HEADER, verdict_rows),
               ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
               ("Disturbance level per iteration", sigma_header,
