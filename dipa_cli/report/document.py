@@ -14,7 +14,7 @@ import numpy as np
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
-from dipa_cli.report import claims, episodes, figures, intervals
+from dipa_cli.report import claims, episodes, figures, intervals, provenance
 from dipa_cli.report.results import RunResult, load_results
 
 
@@ -254,9 +254,12 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
               ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
               ("Disturbance level per iteration", sigma_header,
                [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]),
-              (dimension_caption, dimension_header, dimension_rows)]
+              (dimension_caption, dimension_header, dimension_rows),
+              ("Settings of the study (experiment.json)", provenance.SETTINGS_HEADER,
+               provenance.settings_rows(info.get("experiment"), path))]
     tables = [(caption, header, body) for caption, header, body in tables if body]
-    md = [f"# {title}", "", intro, ""]
+    made_with = f"Made with dipa {provenance.dipa_version()}, git commit {provenance.git_commit()}."
+    md = [f"# {title}", "", intro, "", made_with, ""]
     if timing_text:
         md += [timing_text, ""]
     for caption, header, body in tables:
@@ -269,7 +272,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
             "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
             "th{background:#f3f3f3}img{max-width:100%}</style></head><body>",
-            f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p>",
+            f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p><p>{html.escape(made_with)}</p>",
             f"<p>{html.escape(timing_text)}</p>" if timing_text else ""]
     for caption, header, body in tables:
         page += [f"<h2>{html.escape(caption)}</h2>", _html_table(header, body)]
