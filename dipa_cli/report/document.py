@@ -92,7 +92,7 @@ def _md_table(header, rows) -> str:
 def _html_table(header, rows) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    return f"<div class='wide'><table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>"
 
 
 DEMONSTRATION_HEADER = ["method", "variant", "operator", "runs", "test success % [95 % interval]",
@@ -193,6 +193,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     (into ``out``; by default ``path/report``, or ``path/dipa/report`` when ``path`` is a dataset)."""
     path = Path(path)
     runs, info = load_results(path)
+    settings = provenance.settings_rows(info.get("experiment"), path)
     if out is None:  # inside a dataset, beside its evaluations, where the manifest expects notes
         out = path / "dipa" / "report" if (path / "meta" / "dipa.json").exists() else path / "report"
     out = Path(out)
@@ -255,8 +256,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
               ("Disturbance level per iteration", sigma_header,
                [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]),
               (dimension_caption, dimension_header, dimension_rows),
-              ("Settings of the study (experiment.json)", provenance.SETTINGS_HEADER,
-               provenance.settings_rows(info.get("experiment"), path))]
+              ("Settings of the study (experiment.json)", provenance.SETTINGS_HEADER, settings)]
     tables = [(caption, header, body) for caption, header, body in tables if body]
     made_with = f"Made with dipa {provenance.dipa_version()}, git commit {provenance.git_commit()}."
     md = [f"# {title}", "", intro, "", made_with, ""]
@@ -271,7 +271,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     page = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
             "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
-            "th{background:#f3f3f3}img{max-width:100%}</style></head><body>",
+            "th{background:#f3f3f3}img{max-width:100%}.wide{overflow-x:auto;max-width:100%}</style></head><body>",
             f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p><p>{html.escape(made_with)}</p>",
             f"<p>{html.escape(timing_text)}</p>" if timing_text else ""]
     for caption, header, body in tables:

@@ -65,7 +65,8 @@ def trajectory_figure(runs: list[RunResult], path):
         return None
     caption = (f"Test trajectories of {label} ({figures._variant_title(first.variant())}): the first successful "
                f"and the first failed episode of its final evaluations in XY and XZ, coloured by the mode chosen, "
-               f"over the white and blue areas and the threshold line — cf. paper Fig. 3(d)")
+               f"over the white and blue areas and the threshold line — {'; '.join(p[0] for p in panels)} — cf. "
+               f"paper Fig. 3(d)")
     missing = [word for wanted, word in ((True, "successful"), (False, "failed")) if wanted not in chosen]
     if missing:
         caption += f" (no {missing[0]} episode in them)"
@@ -117,8 +118,9 @@ def _timeline(dipa, other, episodes, a, b, path):
     title = (f"test episode {mine['episode']} of training seed {mine['training_seed']} (environment seed "
              f"{mine.get('env_seed', '-')}), final iterations {a[1]['iteration']} and {b[1]['iteration']}")
     fig = figures.mode_timeline(panels, dipa.modes, path, title)
-    caption = (f"Modes chosen along one test episode by {dipa.label} and {other.label} "
-               f"({figures._variant_title(dipa.variant())}), the same test seed — cf. paper Fig. 3(e)")
+    caption = (f"Modes chosen along test episode {mine['episode']} of training seed {mine['training_seed']} (the "
+               f"same test seed) by {dipa.label} ({word[mine['success']]}) and {other.label} "
+               f"({word[theirs['success']]}), {figures._variant_title(dipa.variant())} — cf. paper Fig. 3(e)")
     return caption, fig
 
 

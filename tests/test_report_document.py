@@ -1,0 +1,157 @@
+"""The report of a small pick-and-place study: which test episodes its figures draw, the
+demonstration table per operator, the study's settings and provenance, and the HTML as a
+browser lays it out."""
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from dipa_cli.errors import DipaError
+from dipa_cli.loop.run import RunConfig, run_experiment
+from dipa_cli.report.document import write_report
+
+DIPA = "pick_place_dipa_n_objects-1_pace-fast_seed-0"
+BCPA = "pick_place_bcpa_n_objects-1_pace-fast_seed-0"
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "study"
+    run_experiment(RunConfig(task="pick_place", methods=["dipa", "bcpa"], out=out, iterations=2, episodes=2,
+                             seeds=1, task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=3,
+                             train={"epochs": 5, "patience": 5}, workers=1))
+    return out
+
+
+@pytest.fixture
+def copy(study, tmp_path):
+    target = tmp_path / "study"
+    shutil.copytree(study, target)
+    return target
+
+
+def set_outcomes(root, run, outcomes):
+    """Rewrite the final evaluation's per-episode success flags of one run."""
+    path = root / run / "dipa" / "evaluations" / "iter-002" / "metrics.json"
+    metrics = json.loads(path.read_text())
+    for episode, success in zip(metrics["per_episode"], outcomes):
+        episode["success"] = success
+    path.write_text(json.dumps(metrics))
+
+
+def section(md, heading_start):
+    return [block for block in md.split("\n## ") if block.startswith(heading_start)]
+
+
+def test_the_figures_draw_the_episodes_their_captions_name(copy):
+    set_outcomes(copy, DIPA, [False, True, True])
+    set_outcomes(copy, BCPA, [False, True, False])
+    paths = write_report(copy)
+    md = paths["markdown"].read_text()
+    # DIPA solved episodes 1 and 2; BCPA failed only 2 of them: the timeline shows episode 2
+    [timeline] = section(md, "Modes chosen along test episode")
+    assert timeline.startswith("Modes chosen along test episode 2 of training seed 0 (the same test seed) by "
+                               "dipa (succeeded) and bcpa (failed)")
+    [trajectories] = section(md, "Test trajectories of dipa")
+    assert "first success: seed 0, episode 1" in trajectories and "first failure: seed 0, episode 0" in trajectories
+    for name in ("mode_timeline.png", "trajectories.png", "sigma_per_dimension.png"):
+        assert (paths["figures"] / name).stat().st_size > 5000
+    assert not (paths["figures"] / f"trajectory_{DIPA}.png").exists()
+
+    set_outcomes(copy, DIPA, [False, False, False])
+    md = write_report(copy)["markdown"].read_text()
+    [trajectories] = section(md, "Test trajectories of dipa")
+    assert "first failure: seed 0, episode 0" in trajectories and "(no successful episode in them)" in trajectories
+    assert "first success:" not in trajectories
+
+
+def test_no_cell_shows_a_spread_of_one_run_as_plus_minus_zero(study, tmp_path):
+    paths = write_report(study, tmp_path / "report")
+    assert "±" not in paths["markdown"].read_text()
+    tables = json.loads((paths["tables"] / "tables.json").read_text())
+    summary = tables["summary"]
+    wrong = summary["header"].index("episodes with a wrong switch % [95 % interval]")
+    assert all("(1 runs, 3 episodes)" in row[wrong] for row in summary["rows"])
+    dims = tables["last-estimated-per-action-dimension"]
+    assert dims["header"][3:] == ["delta.x σ [cm]", "delta.y σ [cm]", "delta.z σ [cm]", "delta.theta σ [rad]"]
+    assert [row[0] for row in dims["rows"]] == ["dipa"]
+    assert all("[" not in cell for cell in dims["rows"][0][3:])  # one run: a point, no interval
+
+
+def test_the_demonstration_table_has_a_row_per_human_operator(copy):
+    meta_path = copy / DIPA / "meta" / "dipa.json"
+    meta = json.loads(meta_path.read_text())
+    for i, episode in enumerate(meta["episodes"]):
+        episode["operator"] = {"kind": "human", "id": "alice" if i % 2 == 0 else "bob"}
+    meta_path.write_text(json.dumps(meta))
+    tables = json.loads((write_report(copy)["tables"] / "tables.json").read_text())
+    table = tables["demonstration-burden-and-test-success"]
+    rows = {(row[0], row[2]): row for row in table["rows"]}
+    assert set(rows) == {("dipa", "all"), ("dipa", "alice"), ("dipa", "bob"), ("bcpa", "all")}
+    steps = table["header"].index("manual steps per demonstration [95 % interval]")
+    for i, operator in enumerate(("alice", "bob")):
+        mine = [e["manual_steps"] for e in meta["episodes"][i::2]]
+        assert rows[("dipa", operator)][steps].startswith(f"{np.mean(mine):.0f} [")
+        assert f"(1 runs, {len(mine)} episodes)" in rows[("dipa", operator)][steps]
+        assert rows[("dipa", operator)][4] == "-"  # two operators demonstrated the run: no test success of one
+    assert rows[("dipa", "all")][4].endswith("(1 runs, 3 episodes)")
+
+
+def test_the_settings_version_and_commit_are_stated(study, tmp_path, monkeypatch):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = ["git", "-C", str(repo), "-c", "user.name=x", "-c", "user.email=x@x"]
+    subprocess.run(git[:3] + ["init", "-q"], check=True)
+    subprocess.run(git + ["commit", "-q", "--allow-empty", "-m", "x"], check=True)
+    head = subprocess.run(git[:3] + ["rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    monkeypatch.chdir(repo)
+    md = write_report(study, tmp_path / "in-repo")["markdown"].read_text()
+    assert f"git commit {head}." in md
+    [settings] = section(md, "Settings of the study")
+    assert "| 1 | methods | [\"dipa\", \"bcpa\"] |" in settings and "| 1 | runs | 2 runs |" in settings
+    assert "| 1 | test_episodes | 3 |" in settings
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PATH", str(tmp_path / "no-programs"))  # no git at all
+    md = write_report(study, tmp_path / "no-git")["markdown"].read_text()
+    assert "git commit unknown." in md and "Made with dipa " in md
+
+
+def test_a_broken_experiment_record_is_a_clear_error(copy, tmp_path):
+    (copy / "experiment.json").write_text(json.dumps({"invocations": "everything"}))
+    with pytest.raises(DipaError, match="experiment.json is not an experiment record"):
+        write_report(copy, tmp_path / "report")
+    assert not (tmp_path / "report").exists()
+
+
+CHECK = """<script>
+window.addEventListener('load', () => {
+  const images = [...document.images];
+  const wide = [...document.querySelectorAll('body *')].filter(e => e.getBoundingClientRect().right >
+                                                                   window.innerWidth + 1).map(e => e.tagName);
+  document.title = 'CHECK ' + JSON.stringify({images: images.length,
+    broken: images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.alt),
+    scrollWidth: document.documentElement.scrollWidth, innerWidth: window.innerWidth, wide: wide});
+});
+</script>"""
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
+@pytest.mark.parametrize("width", [1280, 800])
+def test_a_browser_shows_every_figure_and_nothing_wider_than_the_window(study, tmp_path, width):
+    page = write_report(study, tmp_path / "report")["html"]
+    checked = tmp_path / "checked.html"
+    checked.write_text(page.read_text().replace("</body>", CHECK + "</body>"))
+    common = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", f"--window-size={width},900",
+              "--virtual-time-budget=10000"]
+    dom = subprocess.run(common + ["--dump-dom", checked.as_uri()], capture_output=True, text=True,
+                         timeout=120).stdout
+    result = json.loads(dom.split("<title>CHECK ", 1)[1].split("</title>", 1)[0].replace("&quot;", '"'))
+    assert result["images"] >= 5 and result["broken"] == []
+    assert result["scrollWidth"] <= result["innerWidth"], result["wide"]
+    subprocess.run(common + [f"--screenshot={tmp_path / 'page.png'}", page.as_uri()], capture_output=True,
+                   timeout=120)
+    assert (tmp_path / "page.png").stat().st_size > 10_000
