@@ -5,6 +5,7 @@ browser lays it out."""
 import json
 import shutil
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -155,3 +156,12 @@ def test_a_browser_shows_every_figure_and_nothing_wider_than_the_window(study, t
     subprocess.run(common + [f"--screenshot={tmp_path / 'page.png'}", page.as_uri()], capture_output=True,
                    timeout=120)
     assert (tmp_path / "page.png").stat().st_size > 10_000
+
+
+def test_writing_the_report_imports_neither_torch_nor_mujoco(study, tmp_path):
+    code = ("import sys\nfrom dipa_cli.report.document import write_report\n"
+            f"write_report({str(study)!r}, {str(tmp_path / 'report')!r})\n"
+            "sys.exit(' '.join(m for m in ('torch', 'mujoco', 'lerobot') if m in sys.modules) or None)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "report" / "figures" / "mode_timeline.png").exists()
