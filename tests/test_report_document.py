@@ -165,3 +165,19 @@ def test_writing_the_report_imports_neither_torch_nor_mujoco(study, tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "report" / "figures" / "mode_timeline.png").exists()
+
+
+def test_a_threshold_grid_gets_its_bars_with_intervals(copy):
+    for run in (DIPA, BCPA):
+        twin = copy / run.replace("pace-fast", "pace-fast_threshold-xm")
+        shutil.copytree(copy / run, twin)
+        meta = json.loads((twin / "meta" / "dipa.json").read_text())
+        meta["task"]["config"]["threshold"] = "xm"
+        (twin / "meta" / "dipa.json").write_text(json.dumps(meta))
+        for path in (twin / "dipa" / "evaluations").glob("*/metrics.json"):
+            metrics = json.loads(path.read_text())
+            metrics["task_config"] = meta["task"]["config"]
+            path.write_text(json.dumps(metrics))
+    paths = write_report(copy)
+    assert (paths["figures"] / "success_by_threshold.png").stat().st_size > 5000
+    assert "## Threshold comparison X_L / X_M / X_S" in paths["markdown"].read_text()

@@ -120,7 +120,7 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
         if outcomes and same and group_key in r.task_config:
             table[r.label][r.task_config[group_key]].append(outcomes[max(outcomes)])
     fixed = dict(rest)
-    title = f"{title} ({_variant_title((fixed.get('n_objects'), fixed.get('threshold')))})"
+    title = f"{title} ({_variant_title(tuple(fixed.get(k) for k in VARIANT_KEYS))})"
     groups = sorted({g for v in table.values() for g in v}, key=str)
     if len(groups) < 2:
         return None
@@ -135,9 +135,9 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
         ax.bar(np.arange(len(labels)) + j * width, means, width, yerr=errors, capsize=3,
                label=f"{group_key.replace('n_objects', 'N')} = {str(g).upper() if isinstance(g, str) else g}")
     ax.set_xticks(np.arange(len(labels)) + width * (len(groups) - 1) / 2, labels, rotation=20, fontsize=8)
-    ax.set_ylabel("final success [%]")
+    ax.set_ylabel("final success [%] (95 % interval)")
     ax.set_ylim(0, 105)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
