@@ -394,10 +394,10 @@ def failing_second_seed(monkeypatch):
 
     real = train_module.train_system
 
-    def fail_on_seed_1(episodes, task, method, config, out_dir):
+    def fail_on_seed_1(episodes, task, method, config, out_dir, **options):
         if config.seed == 1:
             raise DipaError("stop")
-        return real(episodes, task, method, config, out_dir)
+        return real(episodes, task, method, config, out_dir, **options)
 
     monkeypatch.setattr(train_module, "train_system", fail_on_seed_1)
 
