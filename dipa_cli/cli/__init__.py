@@ -52,7 +52,16 @@ def cli():
       dipa update-disturbance --dataset datasets/pp --iter 1
       dipa collect --task pick_place --iter 2 --dataset datasets/pp
       dipa train --dataset datasets/pp --iter 2
-      dipa evaluate --dataset datasets/pp --iter 2
+      dipa evaluate --dataset datasets/pp --iter 2 --test-episodes 10
+      dipa report --dataset datasets/pp
+
+    \b
+    Vocabulary (every command):
+      --iter K          one DIPA iteration;  --iterations K  how many (dipa run)
+      --episodes N      episodes collected;  --test-episodes N  evaluation episodes per seed
+      --seeds N         training seeds;      --runs N  runs per method and variant (dipa run)
+      --dataset DIR     the dataset a command reads or writes; --out  what it writes anew
+      --decoding constrained|free   how the mode policy picks modes
     """
 
 

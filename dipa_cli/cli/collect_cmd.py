@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import click
 
@@ -12,7 +13,7 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.command()
 @click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
 @click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k to collect (uses Σ_k).")
-@click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to add.")
+@click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to collect and add.")
 @click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
 @click.option("--operator-option", "operator_options", multiple=True, metavar="KEY=VALUE",
               help="An option of the operator (repeatable), e.g. events=FILE or operator_id=alice for human.")
@@ -25,7 +26,7 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
               help="Seconds between commits of finished episodes (human operators commit each one).")
 def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
             dataset, seed, commit_every):
-    """Record demonstrations for iteration k, disturbing manual actions with Σ_k.
+    """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
     partial automation; never for bc/bcpa); the clean action and ε are stored separately and
@@ -55,9 +56,10 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
 
 class ProgressLine:
     """A progress bar on stderr with episodes, steps/s and the success rate so far. It appears
-    with the first finished episode, so a refused command prints only its error."""
+    with the first finished episode, so a refused command prints only its error; ``total`` may
+    be a function, asked then."""
 
-    def __init__(self, total: int | None, label: str):
+    def __init__(self, total: int | Callable[[], int], label: str):
         self.total, self.label = total, label
         self.steps = self.successes = 0
         self._bar = None
@@ -74,7 +76,7 @@ class ProgressLine:
         if self._bar is None:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=self.total, desc=self.label, unit="ep", dynamic_ncols=True)
+            self._bar = tqdm(total=self.total() if callable(self.total) else self.total, desc=self.label, unit="ep", dynamic_ncols=True)
         self.steps += steps
         self.successes += bool(success)
         self._bar.update(1)

@@ -11,17 +11,24 @@ DIR = click.Path(path_type=Path)
 
 @click.group()
 def dataset():
-    """Inspect, check, verify and merge dipa datasets."""
-
-
-@dataset.command(name="info")
-@click.argument("root", type=DIR)
-def info_cmd(root: Path):
-    """Episodes and frames per iteration, manual steps, operators and the Σ history.
+    """Inspect, check, verify and merge dipa datasets.
 
     \b
     Example:
-      dipa dataset info datasets/sample
+      dipa dataset info --dataset datasets/sample
+    """
+
+
+@dataset.command(name="info")
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
+def info_cmd(root: Path):
+    """Episodes, frames, operators and Σ history per iteration.
+
+    Also the manual steps and mode switches per iteration.
+
+    \b
+    Example:
+      dipa dataset info --dataset datasets/sample
     """
     from dipa_cli.dataset import DipaDataset
     from dipa_cli.report.tables import dataset_summary
@@ -30,12 +37,17 @@ def info_cmd(root: Path):
 
 
 @dataset.command(name="validate")
-@click.argument("root", type=DIR)
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
 @click.option("--all", "show_all", is_flag=True, help="List every problem, not only the first.")
 def validate_cmd(root: Path, show_all: bool):
-    """Check schema, parquet columns and dtypes, modes and index continuity.
+    """Check schema, columns, dtypes, modes and indices.
 
-    Exits 0 when the dataset is valid, 2 otherwise.
+    Checks the schema, parquet columns and dtypes, modes and index continuity. Exits 0 when
+    the dataset is valid, 2 otherwise.
+
+    \b
+    Example:
+      dipa dataset validate --dataset datasets/sample --all
     """
     from dipa_cli.dataset.validate import validate
     from dipa_cli.errors import DatasetError
@@ -53,14 +65,19 @@ def validate_cmd(root: Path, show_all: bool):
 
 @dataset.command(name="import-lerobot")
 @click.argument("source", type=DIR)
-@click.option("--out", type=DIR, required=True, help="New dipa dataset folder.")
+@click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
 @click.option("--mode-name", default="manual", show_default=True, help="Name of the single mode every step gets.")
 @click.option("--task-name", help="Task name to record [default: imported].")
 def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str | None):
-    """Copy a plain LeRobot v3.0 dataset into a new dipa dataset.
+    """Copy a plain LeRobot v3.0 dataset into a new dipa one.
 
     Every step is labelled with one manual mode, iteration 1 and zero disturbance: the
-    setting DART and BC learn from. The source is not modified.
+    setting DART and BC learn from. The source (SOURCE, a LeRobot dataset folder) is not
+    modified.
+
+    \b
+    Example:
+      dipa dataset import-lerobot ~/lerobot/pusht --out datasets/pusht --task-name pusht
     """
     from dipa_cli.dataset.importing import import_lerobot
 
@@ -69,9 +86,17 @@ def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str |
 
 
 @dataset.command(name="compact")
-@click.argument("root", type=DIR)
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
 def compact_cmd(root: Path):
-    """Merge a dataset's data and episode files into one of each (atomic)."""
+    """Merge a dataset's files into one of each kind.
+
+    The data files and the episode files each become one file, atomically; a dataset that
+    `dipa dataset validate` rejects is refused.
+
+    \b
+    Example:
+      dipa dataset compact --dataset datasets/sample
+    """
     from dipa_cli.dataset import DipaDataset
     from dipa_cli.dataset.validate import check_valid
 
@@ -82,18 +107,19 @@ def compact_cmd(root: Path):
 
 
 @dataset.command(name="verify")
-@click.argument("root", type=DIR)
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
 def verify_cmd(root: Path):
-    """Check every file against the content manifest (sha256 and size per file), e.g. after
-    copying the folder to another machine.
+    """Check every file against the content manifest.
 
-    Prints one line per missing, truncated, altered or unlisted file and exits 2 if there is
+    The manifest lists sha256 and size per file; check a copy, e.g. after copying the folder
+    to another machine. Prints one line per missing, truncated, altered or unlisted file and exits 2 if there is
     any. Files under dipa/ that the manifest does not cover (evaluations, reports) are listed
     as notes and do not fail the check.
 
     \b
     Example:
-      rsync -a robot-pc:datasets/pick_place-dipa-n1 datasets/ && dipa dataset verify datasets/pick_place-dipa-n1
+      rsync -a robot-pc:datasets/pick_place-dipa-n1 datasets/
+      dipa dataset verify --dataset datasets/pick_place-dipa-n1
     """
     from dipa_cli.dataset.verify import verify
     from dipa_cli.errors import DatasetError
@@ -113,9 +139,9 @@ def verify_cmd(root: Path):
 @click.argument("b", type=DIR)
 @click.option("--out", type=DIR, required=True, help="New dataset folder (must not exist).")
 def merge_cmd(a: Path, b: Path, out: Path):
-    """Merge the episodes of two datasets of the same task configuration into a new one.
+    """Merge two datasets' episodes into a new dataset.
 
-    A's episodes come first, then B's, renumbered; each keeps its provenance (operator, host,
+    Both must have the same task configuration. A's episodes come first, then B's, renumbered; each keeps its provenance (operator, host,
     time, seed) and notes where it came from. The Σ histories must agree on every iteration
     both have. Refused merges write nothing. Checkpoints and evaluations are not copied.
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from dipa_cli import limits
-from dipa_cli.cli.options import ITERATION, FiniteFloatRange, parse_task_options, task_options
+from dipa_cli.cli.options import ITERATION, FiniteFloatRange, decoding_option, parse_task_options, task_options
 from dipa_cli.methods import METHODS, SIGMA_MASKS
 
 DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
@@ -18,21 +18,25 @@ DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=Tr
 @click.option("--iter", "iteration", type=ITERATION, required=True, help="Train on iterations 1..k.")
 @click.option("--seeds", type=click.IntRange(1, limits.MAX_SEEDS), default=3, show_default=True,
               help="Number of training seeds.")
-@click.option("--first-seed", type=click.IntRange(0, limits.MAX_SEED - limits.MAX_SEEDS), default=0, show_default=True)
+@click.option("--first-seed", type=click.IntRange(0, limits.MAX_SEED - limits.MAX_SEEDS), default=0, show_default=True,
+              help="First training seed; the seeds are consecutive.")
 @click.option("--epochs", type=click.IntRange(1, limits.MAX_EPOCHS), default=300, show_default=True,
               help="At most this many epochs.")
 @click.option("--patience", type=click.IntRange(0, limits.MAX_EPOCHS), default=20, show_default=True,
               help="Early-stopping patience (epochs).")
-@click.option("--hidden", default="64,64", show_default=True, help="Hidden layer widths.")
-@click.option("--batch-size", type=click.IntRange(1, limits.MAX_BATCH_SIZE), default=256, show_default=True)
-@click.option("--lr", type=FiniteFloatRange(0, 1e3, min_open=True), default=1e-3, show_default=True)
+@click.option("--hidden", default="64,64", show_default=True, help="Hidden layer widths, comma-separated.")
+@click.option("--batch-size", type=click.IntRange(1, limits.MAX_BATCH_SIZE), default=256, show_default=True,
+              help="Steps per minibatch.")
+@click.option("--lr", type=FiniteFloatRange(0, 1e3, min_open=True), default=1e-3, show_default=True,
+              help="Adam learning rate.")
 @click.option("--val-fraction", type=FiniteFloatRange(0, 1, max_open=True), default=0.2, show_default=True,
               help="Share of episodes held out for early stopping.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option("--method", type=click.Choice(list(METHODS)), help="Default: the dataset's method.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+              help="Torch device; auto = cuda when available.")
+@click.option("--method", type=click.Choice(list(METHODS)), help="Method to train as [default: the dataset's].")
 def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch_size, lr, val_fraction, device,
           method):
-    """Train the action and mode-switching policies on iterations 1..k.
+    """Train the action and mode policies on iterations 1..k.
 
     Action policy: manual steps only, clean action as the label (one network for all manual
     modes, one per manual mode for s-dipa-minus). Mode policy: a classifier over modes on
@@ -61,10 +65,21 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                                                             val_fraction=val_fraction, device=device))
 
     def report(result):
-        nets = ", ".join(f"{name}: {fit.epochs_run} epochs (best {fit.best_epoch}, val "
-                         f"{'-' if fit.best_val_loss is None else f'{fit.best_val_loss:.4g}'})"
-                         for name, fit in result.networks.items())
-        click.echo(f"seed {result.seed}: {nets} [{result.seconds:.1f} s, {result.device}]")
+        import json
+
+        from dipa_cli.learning.system import LOSSES_FILE
+
+        losses = json.loads((result.out_dir / LOSSES_FILE).read_text())  # this training's own file, just written
+        click.echo(f"seed {result.seed} [{result.seconds:.1f} s, {result.device}]:")
+        for name, fit in result.networks.items():
+            val = "-" if fit.best_val_loss is None else f"{fit.best_val_loss:.4g}"
+            limit = fit.epochs_run == epochs and (fit.val_steps == 0 or fit.epochs_run - fit.best_epoch < patience)
+            ended = "the epoch limit ended training" if limit else "early stopping ended training"
+            click.echo(f"  {name} (loss: {losses[name]['loss']}): {fit.epochs_run} epochs, best epoch "
+                       f"{fit.best_epoch}, validation loss {val}, final train loss {fit.final_train_loss:.4g}; {ended}")
+            if limit:
+                click.echo(f"warning: seed {result.seed} {name}: stopped at the --epochs {epochs} limit, not by "
+                           f"early stopping; more epochs may fit better", err=True)
 
     results = train_iteration(config, progress=report)
     click.echo(f"trained {len(results)} seed(s) on iterations 1..{iteration}: {results[0].out_dir.parent}")
@@ -81,9 +96,9 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 @click.option("--held-out", is_flag=True, help="Cross-fit by episode instead of the paper's in-sample estimate.")
 @click.option("--folds", type=click.IntRange(2, limits.MAX_EPISODES), default=5, show_default=True,
               help="Folds for --held-out.")
-@click.option("--free-modes", is_flag=True, help="Predict modes by free arg-max instead of the cycle-bound rule.")
-def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, free_modes):
-    """Estimate Σ_{k+1} from the iteration-k policies' errors and record it.
+@decoding_option()
+def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, decoding):
+    """Estimate Σ_{k+1} from iteration k's policy errors.
 
     Σ = mean over the masked steps of (â − a*)², where â is what the learned system does there
     and a* the operator's action: for dipa (predicted-manual, the paper's) on the steps the
@@ -91,61 +106,96 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
     operator was in it, else asked of the operator (a scripted one answers from the state; a
     step nobody can answer is left out and counted). The split into action-error and
     mode-error parts, the timing slips and Σ per action dimension are recorded with it.
+
+    \b
+    Example:
+      dipa update-disturbance --dataset datasets/pick_place-dipa-n1 --iter 1
     """
+    import numpy as np
+
+    from dipa_cli.dataset import DipaDataset
     from dipa_cli.loop.steps import DisturbanceConfig, update_disturbance_iteration
-    from dipa_cli.report.tables import format_vector
+    from dipa_cli.report.tables import format_table
+    from dipa_cli.tasks.registry import task_from_config
 
     est = update_disturbance_iteration(DisturbanceConfig(dataset=dataset, iteration=iteration, mask=mask,
                                                          full_covariance=full_covariance, held_out=held_out,
-                                                         folds=folds, constrained=not free_modes))
-    click.echo(f"Σ_{iteration + 1} = {format_vector(est.sigma)}  ({est.mask} mask, {est.steps} steps, "
-               f"{est.mode_error_steps} with a wrong mode, {est.timing_slip_steps} of them timing slips)")
-    click.echo(f"  action-error part {format_vector(est.action_error_part)}")
-    click.echo(f"  mode-error part   {format_vector(est.mode_error_part)}")
+                                                         folds=folds, constrained=decoding == "constrained"))
+    ds = DipaDataset.open(dataset)
+    units = task_from_config(ds.task_name, ds.task_config).action_units
+    click.echo(f"Σ_{iteration + 1} ({est.mask} mask{', full covariance, its diagonal' if full_covariance else ''}): "
+               f"{est.steps} steps, {est.mode_error_steps} with a wrong mode, {est.timing_slip_steps} of them "
+               f"timing slips")
+    columns = [np.asarray(v, np.float64) for v in (est.sigma, est.action_error_part, est.mode_error_part)]
+    sigma, action_part, mode_part = (np.diag(v) if v.ndim == 2 else v for v in columns)
+    rows = [[name, f"{s:.3g} {unit}²", f"{np.sqrt(s):.3g} {unit}", f"{a:.3g}", f"{m:.3g}"]
+            for name, unit, s, a, m in zip(ds.action_names, (u or "" for u in units), sigma, action_part, mode_part)]
+    click.echo(format_table(["action", "Σ (variance)", "σ", "action-error part of Σ", "mode-error part of Σ"], rows))
     targets = est.targets
-    click.echo(f"  targets: {targets['recorded']} recorded, {targets['queried']} asked of the operator"
+    click.echo(f"targets: {targets['recorded']} recorded, {targets['queried']} asked of the operator"
                + (f", {targets['fallback']} left out (the operator could not say)" if targets["fallback"] else ""))
 
 
 @click.command()
 @DATASET
 @click.option("--iter", "iteration", type=ITERATION, required=True, help="Evaluate the iteration-k policies.")
-@click.option("--episodes", type=click.IntRange(1, limits.MAX_EPISODES), default=10, show_default=True,
+@click.option("--test-episodes", type=click.IntRange(1, limits.MAX_EPISODES), default=10, show_default=True,
               help="Test episodes per training seed.")
 @task_options
-@click.option("--free-modes", is_flag=True, help="Unconstrained mode decoding (arg-max over all modes).")
+@decoding_option()
 @click.option("--seed", type=click.IntRange(0, limits.MAX_SEED), default=0, show_default=True,
               help="Root seed of the test episodes.")
 @click.option("--workers", type=click.IntRange(1, limits.MAX_WORKERS), help="Worker processes [default: CPU count].")
 @click.option("--name", help="Name of the stored evaluation, a plain folder name [default: from the options].")
 @click.option("--stall-steps", type=click.IntRange(0, limits.MAX_EPISODE_FRAMES), default=10, show_default=True,
               help="End an episode as failed after this many steps without motion or mode change; 0: never.")
-def evaluate(dataset, iteration, episodes, objects, threshold, extra_options, free_modes, seed, workers, name,
+def evaluate(dataset, iteration, test_episodes, objects, threshold, extra_options, decoding, seed, workers, name,
              stall_steps):
-    """Run the learned system alone on held-out seeds and store metrics and rollouts.
+    """Test the learned system alone on held-out seeds.
 
-    The mode policy picks the mode (bound to the task's cycle unless --free-modes), the action
-    policy acts in manual modes, the automatic policy in automatic ones; no operator, no
-    disturbance. --objects/--threshold evaluate under another configuration than collected.
+    The mode policy picks the mode (bound to the task's cycle unless --decoding free), the
+    action policy acts in manual modes, the automatic policy in automatic ones; no operator, no
+    disturbance. Metrics and rollouts are stored under the dataset. --objects/--threshold
+    evaluate under another configuration than collected.
+
+    \b
+    Example:
+      dipa evaluate --dataset datasets/pick_place-dipa-n1 --iter 2 --test-episodes 10
     """
     from dipa_cli.cli.collect_cmd import ProgressLine
     from dipa_cli.rollout.evaluate import EvaluateConfig
     from dipa_cli.rollout.evaluate import evaluate as run_evaluate
+    from dipa_cli.tasks.registry import task_from_config
 
-    config = EvaluateConfig(dataset=dataset, iteration=iteration, episodes=episodes,
+    config = EvaluateConfig(dataset=dataset, iteration=iteration, episodes=test_episodes,
                             task_options=parse_task_options(objects, threshold, extra_options),
-                            constrained=not free_modes, seed=seed, workers=workers, name=name,
+                            constrained=decoding == "constrained", seed=seed, workers=workers, name=name,
                             stall_steps=stall_steps)
 
-    with ProgressLine(None, f"evaluate iter {iteration}") as bar:
+    def total() -> int:  # read once the evaluation has loaded the set, so a refused one prints only its error
+        from dipa_cli.learning.checkpoints import set_seeds
+
+        return test_episodes * len(set_seeds(dataset, iteration))
+
+    with ProgressLine(total, f"evaluate iter {iteration}") as bar:
         m = run_evaluate(config, progress=bar.result_done)
-    click.echo(f"success {m['success_rate']:.0%} ± {m['success_rate_std']:.0%} over seeds "
+    modes = {mode.id: mode.name for mode in task_from_config(m["task"], m["task_config"]).modes}
+
+    def switches(counts: dict) -> str:
+        named = []
+        for pair, count in counts.items():
+            a, b = (int(i) for i in pair.split("->"))
+            named.append(f"{modes.get(a, a)} → {modes.get(b, b)} ×{count}")
+        return f" ({', '.join(named)})" if named else ""
+
+    click.echo(f"success {m['success_rate']:.0%} ± {m['success_rate_std']:.0%} over training seeds "
                f"{m['training_seeds']} ({m['episodes']} episodes); steps to success "
                f"{'-' if m['steps_to_success'] is None else round(m['steps_to_success'])}; "
-               f"mode switches {m['mode_switches']:.1f}")
-    click.echo(f"first switch the scripted operator would not have made: {m['episodes_with_wrong_switch']} "
-               f"episodes {m['first_wrong_switches'] or ''}; in the {m['failed_episodes']} failed episodes: "
-               f"{m['failed_with_wrong_switch']} {m['first_wrong_switches_in_failures'] or ''}")
+               f"{m['mode_switches']:.1f} mode switches per episode")
+    click.echo(f"episodes whose first wrong switch (one the scripted operator would not make) came: "
+               f"{m['episodes_with_wrong_switch']}{switches(m['first_wrong_switches'])}; of the "
+               f"{m['failed_episodes']} failed episodes: {m['failed_with_wrong_switch']}"
+               f"{switches(m['first_wrong_switches_in_failures'])}")
     if m["stalled_episodes"]:
         click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
     click.echo(f"stored in {m['stored_in']}")

@@ -7,7 +7,12 @@ import click
 
 @click.command()
 def methods():
-    """The six methods and what each one does."""
+    """The six methods and what each one does.
+
+    \b
+    Example:
+      dipa methods
+    """
     from dipa_cli.methods import METHODS, SIGMA_MASK_MEANINGS
     from dipa_cli.report.tables import format_table
 
@@ -18,19 +23,61 @@ def methods():
     click.echo(format_table(["mask", "steps and what is compared"], [[k, v] for k, v in SIGMA_MASK_MEANINGS.items()]))
 
 
+def _summary(cls) -> str:
+    """The first sentence of ``cls``'s docstring."""
+    import re
+
+    paragraph = " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split()).replace("``", "")
+    return re.split(r"\.\s+(?=[A-Z])|; see ", paragraph)[0].rstrip(".")
+
+
+def _options(cls, skip: int = 0) -> str:
+    """``name=default`` for each keyword of ``cls``'s constructor after the first ``skip``."""
+    import inspect
+
+    params = list(inspect.signature(cls).parameters.values())[skip:]
+    return ", ".join(p.name if p.default is inspect.Parameter.empty else f"{p.name}={p.default!r}"
+                     for p in params) or "-"
+
+
 @click.command()
 def tasks():
-    """Installed tasks (entry points in the group ``dipa.tasks``)."""
-    from dipa_cli.tasks.registry import available_tasks
+    """Installed tasks: options, modes and mode cycle.
+
+    Tasks come from the entry-point group ``dipa.tasks``; options are set with
+    --objects, --threshold and --option KEY=VALUE. Manual modes are marked *.
+
+    \b
+    Example:
+      dipa tasks
+    """
+    from dipa_cli.tasks.registry import available_tasks, load_task
 
     for name in available_tasks():
-        click.echo(name)
+        task = load_task(name)
+        modes = {m.id: m.name + ("*" if m.manual else "") for m in task.modes}
+        click.echo(f"{name}: {_summary(type(task))}")
+        click.echo(f"  options  {_options(type(task))}")
+        click.echo(f"  modes    {', '.join(f'{i} {n}' for i, n in modes.items())}")
+        click.echo(f"  cycle    {' → '.join(modes[m] for m in task.cycle)} → (again)")
+        click.echo(f"  actions  {', '.join(f'{a} [{u}]' if u else a for a, u in zip(task.action_names, task.action_units))}"
+                   f" at {task.fps} fps, at most {task.max_steps} steps")
 
 
 @click.command()
 def operators():
-    """Installed operator backends (entry points in the group ``dipa.operators``)."""
-    from dipa_cli.operators.registry import available_operators
+    """Installed operator backends and their options.
+
+    Backends come from the entry-point group ``dipa.operators``; options are set with
+    `dipa collect --operator-option KEY=VALUE`.
+
+    \b
+    Example:
+      dipa operators
+    """
+    from dipa_cli.operators.registry import available_operators, operator_class
 
     for name in available_operators():
-        click.echo(name)
+        cls = operator_class(name)
+        click.echo(f"{name}: {_summary(cls)}")
+        click.echo(f"  options  {_options(cls, skip=1)}")

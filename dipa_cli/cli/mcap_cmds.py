@@ -12,7 +12,7 @@ from dipa_cli.errors import DipaError
 PATH = click.Path(path_type=Path)
 
 
-def parse_episodes(spec: str | None) -> list[int] | None:
+def parse_episode_ids(spec: str | None) -> list[int] | None:
     """``"0,3,5-9"`` → [0, 3, 5, 6, 7, 8, 9]; None → None (all)."""
     if spec is None:
         return None
@@ -23,34 +23,34 @@ def parse_episodes(spec: str | None) -> list[int] | None:
             first, last = int(lo), int(hi) if sep else int(lo)
         except ValueError:
             raise click.BadParameter(f"{item!r} is not an episode index or range (e.g. 0,3,5-9)",
-                                     param_hint="--episodes") from None
+                                     param_hint="--episode-ids") from None
         if last < first:
-            raise click.BadParameter(f"{item!r} is an empty range", param_hint="--episodes")
+            raise click.BadParameter(f"{item!r} is an empty range", param_hint="--episode-ids")
         if last >= limits.MAX_EPISODES:
             raise click.BadParameter(f"{item!r} goes beyond episode {limits.MAX_EPISODES - 1}, the most dipa exports",
-                                     param_hint="--episodes")
+                                     param_hint="--episode-ids")
         episodes += range(first, last + 1)
     return episodes
 
 
 @click.command(name="export-mcap")
-@click.argument("dataset", type=PATH)
-@click.argument("out", type=PATH)
-@click.option("--episodes", help="Episode indices and ranges, e.g. 0,3,5-9 [default: all].")
-def export_mcap_cmd(dataset: Path, out: Path, episodes: str | None):
-    """Write a dataset's episodes to an MCAP file that Foxglove and the mcap tools read.
+@click.option("--dataset", type=PATH, required=True, help="Dataset folder.")
+@click.option("--out", type=PATH, required=True, help="MCAP file to write.")
+@click.option("--episode-ids", help="Episode indices and ranges, e.g. 0,3,5-9 [default: all].")
+def export_mcap_cmd(dataset: Path, out: Path, episode_ids: str | None):
+    """Write a dataset's episodes to an MCAP file (Foxglove).
 
-    Channels /dipa/state, /dipa/action (clean), /dipa/disturbance, /dipa/mode,
+    Foxglove and the mcap tools read it. Channels /dipa/state, /dipa/action (clean), /dipa/disturbance, /dipa/mode,
     /dipa/iteration and /dipa/success carry JSON messages with JSON schemas, one per frame
     at the dataset's fps; metadata records hold the task configuration and the Σ history.
 
     \b
     Example:
-      dipa export-mcap datasets/reach-dipa reach.mcap --episodes 0-4
+      dipa export-mcap --dataset datasets/reach-dipa --out reach.mcap --episode-ids 0-4
     """
     from dipa_cli.dataset.mcap_io import export_mcap
 
-    count = export_mcap(dataset, out, parse_episodes(episodes))
+    count = export_mcap(dataset, out, parse_episode_ids(episode_ids))
     click.echo(f"{out}: {count} episodes of {dataset}")
 
 
@@ -63,9 +63,9 @@ def export_mcap_cmd(dataset: Path, out: Path, episodes: str | None):
               help="Mapping file (JSON: topics and fields of state, action, mode, ...; see docs/sharing.md) "
                    "[default: the layout of `dipa export-mcap`].")
 def import_mcap_cmd(recording: Path, dataset: Path, iteration: int, mapping: Path | None):
-    """Turn a teleoperation recording (e.g. from a real robot) into dataset episodes.
+    """Turn a teleoperation recording into dataset episodes.
 
-    The mapped state, commanded action and mode (a mode topic or a mode button) are
+    The recording may come from a real robot. The mapped state, commanded action and mode (a mode topic or a mode button) are
     resampled to the dataset's fps and appended as iteration k, all in one commit; a bad
     recording or mapping writes nothing.
 

@@ -43,6 +43,40 @@ def task_options(f):
     return f
 
 
+def task_grid_options(f):
+    """The same task options for ``dipa run``, each repeatable: the runs cover every value given."""
+    f = click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
+                     help="Any other task option (repeatable; repeat a KEY for several values); VALUE is parsed "
+                          "as JSON when it can be.")(f)
+    f = click.option("--threshold", type=click.Choice(["xl", "xm", "xs"]), multiple=True,
+                     help="Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm); "
+                          "repeat for several.")(f)
+    f = click.option("--objects", type=click.IntRange(1, 3), multiple=True,
+                     help="Pick-and-place: number of objects N; repeat for several (--objects 1 --objects 2).")(f)
+    return f
+
+
+def parse_task_grid(objects: tuple[int, ...], threshold: tuple[str, ...], extra: tuple[str, ...]) -> dict:
+    """Task option → the values given for it, in the order given, without repeats."""
+    grid: dict[str, list] = {}
+    pairs = [("n_objects", n) for n in objects] + [("threshold", t) for t in threshold]
+    for item in extra:
+        pairs += parse_key_values((item,), "--option").items()
+    for key, value in pairs:
+        values = grid.setdefault(key, [])
+        if value not in values:
+            values.append(value)
+    return grid
+
+
+def decoding_option(multiple: bool = False):
+    """``--decoding constrained|free``; ``dipa run`` takes it repeated to evaluate with both."""
+    return click.option("--decoding", type=click.Choice(["constrained", "free"]), multiple=multiple,
+                        default=("constrained",) if multiple else "constrained", show_default=True,
+                        help="Mode decoding: constrained = bound to the task's cycle (the paper's), free = arg-max "
+                             "over all modes" + ("; repeat to evaluate with both." if multiple else "."))
+
+
 def parse_task_options(objects: int | None, threshold: str | None, extra: tuple[str, ...]) -> dict:
     options = {}
     if objects is not None:
