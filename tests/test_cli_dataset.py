@@ -28,11 +28,11 @@ def run(*args):
 
 
 def test_info_and_validate_on_a_good_dataset(dataset_dir):
-    code, out, _ = run("dataset", "info", dataset_dir)
+    code, out, _ = run("dataset", "info", "--dataset", dataset_dir)
     assert code == 0
     assert "3 episodes, 120 frames at 10 fps" in out
     assert "scripted:test-op×3" in out
-    code, out, _ = run("dataset", "validate", dataset_dir)
+    code, out, _ = run("dataset", "validate", "--dataset", dataset_dir)
     assert code == 0 and "valid" in out
 
 
@@ -83,7 +83,7 @@ def test_broken_dataset_gives_one_line_and_exit_2(dataset_dir, breakage, message
 def test_not_a_dataset(tmp_path, make, message):
     target = tmp_path / "thing"
     make(target)
-    code, _, err = run("dataset", "validate", target)
+    code, _, err = run("dataset", "validate", "--dataset", target)
     assert code == 2 and message in err and err.count("\n") == 1
 
 

@@ -64,5 +64,5 @@ def test_one_vocabulary():
     assert {"--seeds", "--iter"}.isdisjoint(flags(COMMANDS[("run",)]))
     assert {"--iter", "--seeds"} <= flags(COMMANDS[("train",)])
     assert {"--iter", "--test-episodes", "--decoding"} <= flags(COMMANDS[("evaluate",)])
-    assert "--episodes" not in flags(COMMANDS[("evaluate",)])
+    assert "--test-episodes" not in flags(COMMANDS[("evaluate",)])
     assert {"--dataset", "--episode-ids"} <= flags(COMMANDS[("export-mcap",)])

@@ -174,12 +174,12 @@ def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
     md = write_report(tmp_path / "exp")["markdown"].read_text()
     assert "| dipa (union-recorded) |" in md and "old mask names" in md
     assert "## Last estimated Σ per action dimension" not in md  # nothing recorded per dimension then
-    info = CliRunner().invoke(cli, ["dataset", "info", str(meta_path.parent.parent)])
+    info = CliRunner().invoke(cli, ["dataset", "info", "--dataset", str(meta_path.parent.parent)])
     assert info.exit_code == 0 and "union-recorded" in info.stdout
 
 
 def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):
-    args = ["run", "--task", "reach", "--methods", "dipa", "--iters", "2", "--episodes", "2", "--seeds", "1",
+    args = ["run", "--task", "reach", "--methods", "dipa", "--iterations", "2", "--episodes", "2", "--runs", "1",
             "--test-episodes", "2", "--epochs", "5", "--patience", "5", "--workers", "1"]
     env = dict(os.environ, HF_HUB_OFFLINE="1")
     proc = subprocess.Popen([sys.executable, "-m", "dipa_cli", *args, "--out", str(tmp_path / "killed")],

@@ -282,7 +282,7 @@ probe("collect into a dataset with an odd Σ", *COLLECT, "--dataset", "ds",
 probe("collect into a dataset with garbage stats", *COLLECT, "--dataset", "ds", setup=write("ds/meta/stats.json", "{"))
 probe("collect into the default folder, iter 2", "collect", "--task", "reach", "--iter", 2, "--episodes", 1)
 
-RUN = ("run", "--task", "reach", "--methods", "bc", "--iters", 1, "--episodes", 1, "--seeds", 1,
+RUN = ("run", "--task", "reach", "--methods", "bc", "--iterations", 1, "--episodes", 1, "--runs", 1,
        "--test-episodes", 1, "--epochs", 1, "--workers", 1)
 for name, extra in [
     ("task nope", ["--task", "nope"]),
@@ -291,14 +291,14 @@ for name, extra in [
     ("methods commas", ["--methods", ",,"]),
     ("methods bad mask", ["--methods", "dipa:nope"]),
     ("methods mask for bc", ["--methods", "bc:union"]),
-    ("iters 0", ["--iters", 0]),
-    ("iters -1", ["--iters", -1]),
-    ("iters absurd", ["--iters", 10**9]),
+    ("iterations 0", ["--iterations", 0]),
+    ("iterations -1", ["--iterations", -1]),
+    ("iterations absurd", ["--iterations", 10**9]),
     ("episodes 0", ["--episodes", 0]),
     ("episodes absurd", ["--episodes", 10**12]),
-    ("seeds 0", ["--seeds", 0]),
-    ("seeds -3", ["--seeds", -3]),
-    ("seeds absurd", ["--seeds", 10**9]),
+    ("runs 0", ["--runs", 0]),
+    ("runs -3", ["--runs", -3]),
+    ("runs absurd", ["--runs", 10**9]),
     ("first-seed -1", ["--first-seed", -1]),
     ("test-episodes 0", ["--test-episodes", 0]),
     ("test-episodes absurd", ["--test-episodes", 10**12]),
@@ -361,10 +361,10 @@ for name, extra in [
 ]:
     probe(f"train {name}", *TRAIN, *extra)
 
-EVALUATE = ("evaluate", "--dataset", "ds", "--iter", 1, "--episodes", 1, "--workers", 1)
+EVALUATE = ("evaluate", "--dataset", "ds", "--iter", 1, "--test-episodes", 1, "--workers", 1)
 for name, extra in [
-    ("episodes 0", ["--episodes", 0]),
-    ("episodes absurd", ["--episodes", 10**12]),
+    ("test-episodes 0", ["--test-episodes", 0]),
+    ("test-episodes absurd", ["--test-episodes", 10**12]),
     ("workers 0", ["--workers", 0]),
     ("workers absurd", ["--workers", 10**6]),
     ("seed -1", ["--seed", -1]),
@@ -372,6 +372,7 @@ for name, extra in [
     ("iter 0", ["--iter", 0]),
     ("without policies", []),
     ("option unknown", ["--option", "nope=1"]),
+    ("decoding nope", ["--decoding", "nope"]),
     ("dataset not a dataset", ["--dataset", "sentinel"]),
 ]:
     probe(f"evaluate {name}", *EVALUATE, *extra)
@@ -384,11 +385,15 @@ for name, extra in [
     ("folds 0", ["--held-out", "--folds", 0]),
     ("folds absurd", ["--held-out", "--folds", 10**9]),
     ("mask nope", ["--mask", "nope"]),
+    ("decoding nope", ["--decoding", "nope"]),
 ]:
     probe(f"update-disturbance {name}", *UPDATE, *extra)
 
-probe("report of a missing folder", "report", "missing")
-probe("report of a folder that is not an experiment", "report", "sentinel")
+probe("report of a missing folder", "report", "--experiment", "missing")
+probe("report of a folder that is not an experiment", "report", "--experiment", "sentinel")
+probe("report of neither an experiment nor a dataset", "report", says="one of --experiment and --dataset")
+probe("report of an experiment and a dataset at once", "report", "--experiment", "sentinel", "--dataset", "ds",
+      says="one of --experiment and --dataset")
 probe("unknown command", "frobnicate")
 probe("dataset unknown subcommand", "dataset", "frobnicate")
 
@@ -604,7 +609,7 @@ probe("import-mcap mapping a pick_place task into a new dataset", "import-mcap",
 
 # validate --------------------------------------------------------------------------------
 
-VALIDATE = ("dataset", "validate", "ds")
+VALIDATE = ("dataset", "validate", "--dataset", "ds")
 
 
 def data_file(change) -> Callable[[Path], None]:
@@ -715,12 +720,12 @@ for name, setup in [
     ("info.json binary", write("ds/meta/info.json", b"\xff\xfe")),
     ("sidecar binary", write("ds/meta/dipa.json", b"\xff\xfe")),
 ]:
-    probe(f"info with {name}", "dataset", "info", "ds", setup=setup)
+    probe(f"info with {name}", "dataset", "info", "--dataset", "ds", setup=setup)
 for name, content in [
     ("garbage", "{garbage"), ("a list", "[]"), ("binary", b"\xff\xfe"),
     ("entries of the wrong type", '{"format": "dipa-manifest", "files": {"meta/info.json": 5}}'),
 ]:
-    probe(f"verify with a manifest that is {name}", "dataset", "verify", "ds",
+    probe(f"verify with a manifest that is {name}", "dataset", "verify", "--dataset", "ds",
           setup=write("ds/meta/manifest.json", content))
 probe("train on a dataset with truncated data", *TRAIN,
       setup=lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300]))
@@ -757,17 +762,17 @@ for name, setup in [
 ]:
     probe(f"merge a source with {name}", *MERGE, setup=setup)
 
-EXPORT = ("export-mcap", "ds", "out.mcap")
+EXPORT = ("export-mcap", "--dataset", "ds", "--out", "out.mcap")
 for name, spec in [("abc", "abc"), ("reversed range", "5-2"), ("out of range", "99"), ("negative", "-1"),
                    ("absurd range", "0-99999999999999"), ("empty", ""), ("double comma", "1,,2"), ("dash", "-"),
                    ("huge index", str(2**70))]:
-    probe(f"export-mcap episodes {name}", *EXPORT, "--episodes", spec)
-probe("export-mcap a missing dataset", "export-mcap", "missing", "out.mcap")
-probe("export-mcap a folder that is not a dataset", "export-mcap", "sentinel", "out.mcap")
-probe("export-mcap onto a folder", "export-mcap", "ds", "sentinel")
-probe("export-mcap below a file", "export-mcap", "ds", "sentinel/notes.txt/out.mcap")
-probe("export-mcap into the dataset", "export-mcap", "ds", "ds/meta/out.mcap")
-probe("export-mcap into a new folder from a missing dataset", "export-mcap", "missing", "new/dir/out.mcap")
+    probe(f"export-mcap episode-ids {name}", *EXPORT, "--episode-ids", spec)
+probe("export-mcap a missing dataset", "export-mcap", "--dataset", "missing", "--out", "out.mcap")
+probe("export-mcap a folder that is not a dataset", "export-mcap", "--dataset", "sentinel", "--out", "out.mcap")
+probe("export-mcap onto a folder", "export-mcap", "--dataset", "ds", "--out", "sentinel")
+probe("export-mcap below a file", "export-mcap", "--dataset", "ds", "--out", "sentinel/notes.txt/out.mcap")
+probe("export-mcap into the dataset", "export-mcap", "--dataset", "ds", "--out", "ds/meta/out.mcap")
+probe("export-mcap into a new folder from a missing dataset", "export-mcap", "--dataset", "missing", "--out", "new/dir/out.mcap")
 for name, setup in [
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
     ("modes outside the table", MODES_OUTSIDE),
@@ -776,7 +781,7 @@ for name, setup in [
     ("no rows in data", data_file(lambda t: t.slice(0, 0))),
     ("garbage tasks", write("ds/meta/tasks.parquet", b"PAR1garbagePAR1")),
 ]:
-    probe(f"export-mcap a dataset with {name}", "export-mcap", "ds", "new/out.mcap", setup=setup)
+    probe(f"export-mcap a dataset with {name}", "export-mcap", "--dataset", "ds", "--out", "new/out.mcap", setup=setup)
 
 for name, setup in [
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
@@ -784,7 +789,7 @@ for name, setup in [
     ("a second data file without episodes", SECOND_DATA_FILE),
     ("garbage stats", write("ds/meta/stats.json", "{garbage")),
 ]:
-    probe(f"compact a dataset with {name}", "dataset", "compact", "ds", setup=setup)
+    probe(f"compact a dataset with {name}", "dataset", "compact", "--dataset", "ds", setup=setup)
 
 LEROBOT = ("dataset", "import-lerobot", "plain", "--out", "new")
 PLAIN_INFO = "plain/meta/info.json"

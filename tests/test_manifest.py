@@ -57,7 +57,7 @@ def test_an_append_hashes_only_the_files_it_writes(root, monkeypatch):
 
 
 def test_verify_reports_each_difference_on_one_line(root):
-    code, out, _ = run("dataset", "verify", root)
+    code, out, _ = run("dataset", "verify", "--dataset", root)
     assert code == 0 and "files match the manifest" in out
 
     data = root / "data/chunk-000/file-001.parquet"
@@ -70,7 +70,7 @@ def test_verify_reports_each_difference_on_one_line(root):
     (root / "dipa/evaluations/iter-001").mkdir(parents=True)
     (root / "dipa/evaluations/iter-001/metrics.json").write_text("{}")
 
-    code, out, err = run("dataset", "verify", root)
+    code, out, err = run("dataset", "verify", "--dataset", root)
     assert code == 2
     assert out.splitlines() == [
         f"truncated: data/chunk-000/file-001.parquet (100 of {size} bytes)",
@@ -105,7 +105,7 @@ def test_uncovered_artifacts_are_notes_and_checkpoints_are_recorded(root):
 
 def test_a_dataset_without_a_manifest_gets_a_full_one_at_its_next_commit(root):
     (root / "meta/manifest.json").unlink()
-    code, _, err = run("dataset", "verify", root)
+    code, _, err = run("dataset", "verify", "--dataset", root)
     assert code == 2 and "has no meta/manifest.json" in err
     with DipaDataset.open(root, write=True) as ds:
         ds.set_sigma(2, [0.0] * 4, full_covariance=False, provenance={"source": "manual"})
@@ -114,7 +114,7 @@ def test_a_dataset_without_a_manifest_gets_a_full_one_at_its_next_commit(root):
 
 def test_a_damaged_manifest_is_one_line_and_blocks_commits(root):
     (root / "meta/manifest.json").write_text("{not json")
-    code, _, err = run("dataset", "verify", root)
+    code, _, err = run("dataset", "verify", "--dataset", root)
     assert code == 2 and "not a readable manifest" in err and err.count("\n") == 1
     before = sorted(p.name for p in root.rglob("*"))
     with DipaDataset.open(root, write=True) as ds, pytest.raises(DatasetError, match="not a readable manifest"):

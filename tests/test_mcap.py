@@ -43,7 +43,7 @@ def source(tmp_path):
 @pytest.fixture
 def exported(tmp_path, source):
     out = tmp_path / "rec.mcap"
-    code, _, err = run("export-mcap", source, out)
+    code, _, err = run("export-mcap", "--dataset", source, "--out", out)
     assert code == 0, err
     return out
 
@@ -116,7 +116,8 @@ def test_exported_file_is_plain_mcap_with_json_schemas(exported, source):
     assert json.loads(metadata["dipa.sigma_history"]["json"])[0]["iteration"] == 1
     assert len(json.loads(metadata["dipa.episodes"]["json"])) == 4
 
-    code, _, err = run("export-mcap", source, exported.with_name("some.mcap"), "--episodes", "1,3")
+    code, _, err = run("export-mcap", "--dataset", source, "--out", exported.with_name("some.mcap"),
+                       "--episode-ids", "1,3")
     assert code == 0, err
     with open(exported.with_name("some.mcap"), "rb") as f:
         indices = {json.loads(m.data)["episode_index"] for _, _, m in make_reader(f).iter_messages()}
@@ -240,5 +241,5 @@ def test_import_checks_iteration_and_task(tmp_path, source, exported):
     mapping = write_mapping(tmp_path, dict(EXPORT_MAPPING, task={"name": "reach", "config": {"max_steps": 30}}))
     code, _, err = run("import-mcap", exported, "--dataset", source, "--iter", 1, "--map", mapping)
     assert code == 2 and "the mapping names reach" in err
-    code, _, err = run("export-mcap", source, tmp_path / "x.mcap", "--episodes", "2,9")
+    code, _, err = run("export-mcap", "--dataset", source, "--out", tmp_path / "x.mcap", "--episode-ids", "2,9")
     assert code == 2 and "no episode 9" in err and not (tmp_path / "x.mcap").exists()

@@ -32,7 +32,7 @@ def test_two_iterations_by_hand(tmp_path, method):
         assert result.exit_code == 2 and "injects no disturbance" in result.stderr
     dipa("collect", "--task", "reach", "--iter", 2, "--episodes", 2, "--method", method, *common)
     dipa("train", "--iter", 2, "--seeds", 1, "--epochs", 5, "--patience", 5, *common)
-    out = dipa("evaluate", "--iter", 2, "--episodes", 2, "--workers", 1, *common)
+    out = dipa("evaluate", "--iter", 2, "--test-episodes", 2, "--workers", 1, *common)
     assert out.startswith("success ")
 
     ds = DipaDataset.open(ds_dir)

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from dipa_cli.cli import cli
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-SMALL = {"--episodes": "1", "--seeds": "1", "--iters": "2", "--test-episodes": "1"}
+SMALL = {"--episodes": "1", "--seeds": "1", "--runs": "1", "--iterations": "2", "--test-episodes": "1"}
 
 
 def shrink(args: list[str]) -> list[str]:

@@ -24,18 +24,18 @@ def test_collect_on_a_train_on_b_continue_on_a(tmp_path):
     run("collect", "--task", "reach", "--iter", 1, "--episodes", 6, "--dataset", robot)
 
     shutil.copytree(robot, trainer)
-    assert "files match the manifest" in run("dataset", "verify", trainer)
+    assert "files match the manifest" in run("dataset", "verify", "--dataset", trainer)
     run("train", "--dataset", trainer, "--iter", 1, "--seeds", 1, "--epochs", 3, "--device", "cpu")
     run("update-disturbance", "--dataset", trainer, "--iter", 1)
-    out = run("dataset", "verify", trainer)
+    out = run("dataset", "verify", "--dataset", trainer)
     assert "files match the manifest" in out and "unlisted" not in out  # checkpoints are covered
 
     shutil.copytree(trainer, robot, dirs_exist_ok=True)
-    run("dataset", "verify", robot)
+    run("dataset", "verify", "--dataset", robot)
     sigma = DipaDataset.open(robot).sigma(2)
     assert sigma is not None and np.all(sigma > 0)
     run("collect", "--task", "reach", "--iter", 2, "--episodes", 3, "--dataset", robot)
-    run("dataset", "verify", robot)
+    run("dataset", "verify", "--dataset", robot)
     assert validate(robot) == []
 
     ds = DipaDataset.open(robot)

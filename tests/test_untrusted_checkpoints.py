@@ -106,7 +106,7 @@ def refused(args, watched, match: str):
 
 
 def read_commands(ds: Path):
-    return [["evaluate", "--dataset", ds, "--iter", 1, "--episodes", 1, "--workers", 1],
+    return [["evaluate", "--dataset", ds, "--iter", 1, "--test-episodes", 1, "--workers", 1],
             ["update-disturbance", "--dataset", ds, "--iter", 1]]
 
 
@@ -410,7 +410,7 @@ def train_failing_on_seed_1(ds):
 
 
 def verified(ds) -> bool:
-    result = CliRunner().invoke(cli, ["dataset", "verify", str(ds)])
+    result = CliRunner().invoke(cli, ["dataset", "verify", "--dataset", str(ds)])
     return result.exit_code == 0 and "files match the manifest" in result.stdout
 
 
@@ -447,7 +447,7 @@ def test_a_set_being_read_is_kept_until_the_next_training(dataset_copy, failing_
 def test_the_layout_before_sets_is_read_then_replaced(tmp_path):
     ds = legacy_sample(tmp_path)
     legacy = ds / "dipa/policies/iter-001/seed-0"
-    result = CliRunner().invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--episodes", "1",
+    result = CliRunner().invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--test-episodes", "1",
                                       "--workers", "1"])
     assert result.exit_code == 0, result.stderr
     metrics = json.loads((ds / "dipa/evaluations/iter-001/metrics.json").read_text())
@@ -457,7 +457,7 @@ def test_the_layout_before_sets_is_read_then_replaced(tmp_path):
     result = CliRunner().invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", *TINY])
     assert result.exit_code == 0, result.stderr
     assert not legacy.exists() and (seed_dir(ds) / "system.json").exists()
-    result = CliRunner().invoke(cli, ["dataset", "verify", str(ds)])
+    result = CliRunner().invoke(cli, ["dataset", "verify", "--dataset", str(ds)])
     assert result.exit_code == 0 and "files match the manifest" in result.stdout
 
 
@@ -493,19 +493,19 @@ def test_after_a_killed_training_readers_see_the_old_complete_set(tmp_path):
     expected = [{"path": f"dipa/policies/iter-001/{old['set']}/seed-{s['seed']}", "sha256": s["sha256"],
                  "seed": s["seed"]} for s in old["seeds"]]
     assert provenance["policy_set"] == old["set"] and provenance["policies"] == expected
-    result = run.invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--episodes", "1", "--workers", "1"])
+    result = run.invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--test-episodes", "1", "--workers", "1"])
     assert result.exit_code == 0, result.stderr
     metrics = json.loads((ds / "dipa/evaluations/iter-001/metrics.json").read_text())
     assert metrics["policy_set"] == old["set"] and metrics["policies"] == expected
     assert metrics["training_seeds"] == [0, 1]
-    result = run.invoke(cli, ["dataset", "verify", str(ds)])
+    result = run.invoke(cli, ["dataset", "verify", "--dataset", str(ds)])
     assert result.exit_code == 0, result.stdout  # the staging folder is outside what the manifest covers
 
     result = run.invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", *TINY])
     assert result.exit_code == 0, result.stderr
     assert not list((ds / "dipa").glob(".staging-*"))
     assert sorted(p.name for p in pointer_path(ds).parent.iterdir()) == ["current.json", current(ds)["set"]]
-    assert run.invoke(cli, ["dataset", "verify", str(ds)]).exit_code == 0
+    assert run.invoke(cli, ["dataset", "verify", "--dataset", str(ds)]).exit_code == 0
 
 
 def test_after_a_killed_first_training_there_are_no_policies(tmp_path):

@@ -33,15 +33,15 @@ def run(*args):
 def commands(root):
     """Every command that opens a dataset, as a user would call it on ``root``."""
     return {
-        "info": ("dataset", "info", root),
-        "validate": ("dataset", "validate", root),
-        "verify": ("dataset", "verify", root),
+        "info": ("dataset", "info", "--dataset", root),
+        "validate": ("dataset", "validate", "--dataset", root),
+        "verify": ("dataset", "verify", "--dataset", root),
         "collect": ("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", root),
         "train": ("train", "--dataset", root, "--iter", 1, "--seeds", 1, "--epochs", 1, "--device", "cpu"),
         "update-disturbance": ("update-disturbance", "--dataset", root, "--iter", 1),
-        "evaluate": ("evaluate", "--dataset", root, "--iter", 1, "--episodes", 1, "--workers", 1),
-        "export-mcap": ("export-mcap", root, root.parent / "out.mcap"),
-        "compact": ("dataset", "compact", root),
+        "evaluate": ("evaluate", "--dataset", root, "--iter", 1, "--test-episodes", 1, "--workers", 1),
+        "export-mcap": ("export-mcap", "--dataset", root, "--out", root.parent / "out.mcap"),
+        "compact": ("dataset", "compact", "--dataset", root),
     }
 
 
@@ -172,7 +172,7 @@ def test_a_genuine_interrupted_commit_still_rolls_forward(world):
     tmp = tmp_name(root / "meta/info.json")
     tmp.write_text(json.dumps(before | {"robot_type": "rolled-forward"}))
     write_journal(root, {"renames": [[str(tmp.relative_to(root)), "meta/info.json"]], "deletes": []})
-    code, _, err = run("dataset", "info", root)
+    code, _, err = run("dataset", "info", "--dataset", root)
     assert code == 0, err
     assert not (root / JOURNAL).exists()
     assert json.loads((root / "meta/info.json").read_text())["robot_type"] == "rolled-forward"
@@ -212,7 +212,7 @@ def test_links_inside_a_dataset_are_refused(world, where, command):
 def test_the_dataset_folder_itself_may_be_a_link(world, tmp_path):
     root, _ = world
     os.symlink(root, tmp_path / "shortcut")
-    code, out, err = run("dataset", "validate", tmp_path / "shortcut")
+    code, out, err = run("dataset", "validate", "--dataset", tmp_path / "shortcut")
     assert code == 0, err
 
 
@@ -308,7 +308,7 @@ def test_nan_in_recorded_actions_is_refused_by_every_reader_of_steps(world, comm
 def test_validate_reports_what_writers_refuse(world):
     root, _ = world
     truncate(DATA_FILE)(root)
-    code, _, err = run("dataset", "validate", root)
+    code, _, err = run("dataset", "validate", "--dataset", root)
     assert code == 2 and "cannot be read" in err
 
 
@@ -347,7 +347,7 @@ def test_staging_folders_of_killed_merges_and_exports_are_swept(world, tmp_path)
     other = tmp_path / "b"
     shutil.copytree(root, other)
     assert run("dataset", "merge", root, other, "--out", out)[0] == 0
-    assert run("export-mcap", root, mcap)[0] == 0
+    assert run("export-mcap", "--dataset", root, "--out", mcap)[0] == 0
     assert not stale_folder.exists() and not stale_file.exists() and alive.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".merged.tmp-" + alive.name.split(".tmp-")[1],
                                                                  "all.mcap", "b", "home", "merged", "received"])
@@ -424,14 +424,14 @@ def test_a_hostile_evaluation_record_stops_the_report_with_one_line(world, tmp_p
     root, sentinel, metrics = evaluated(world)
     metrics.write_bytes(content)
     out = tmp_path / "report"
-    assert_refused(("report", root, "--out", out), root, sentinel)
+    assert_refused(("report", "--dataset", root, "--out", out), root, sentinel)
     assert not out.exists() or not any(out.rglob("*.md"))
 
 
 def test_the_report_reads_the_dataset_it_names_through_the_same_checks(world, tmp_path):
     root, sentinel, _ = evaluated(world)
     write_journal(root, journal_absolute(root, sentinel))
-    assert_refused(("report", root, "--out", tmp_path / "report"), root, sentinel)
+    assert_refused(("report", "--dataset", root, "--out", tmp_path / "report"), root, sentinel)
 
 
 KILLED_CHILD = """
@@ -469,7 +469,8 @@ def test_killed_merges_and_exports_leave_nothing_after_the_next_command(world, t
     child.wait()
     leftovers = [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
     assert leftovers and not out.exists()  # the kill left a staging folder or a partial file
-    args = ("dataset", "merge", root, other, "--out", out) if what == "merge" else ("export-mcap", root, out)
+    args = ((("dataset", "merge", root, other) if what == "merge" else ("export-mcap", "--dataset", root))
+            + ("--out", out))
     code, _, err = run(*args)
     assert code == 0, err
     assert [p for p in tmp_path.iterdir() if ".tmp-" in p.name] == []
@@ -478,7 +479,7 @@ def test_killed_merges_and_exports_leave_nothing_after_the_next_command(world, t
 
 def test_a_report_of_one_dataset_leaves_its_manifest_check_clean(world):
     root, _, _ = evaluated(world)
-    code, out, err = run("report", root)
+    code, out, err = run("report", "--dataset", root)
     assert code == 0, err
     assert (root / "dipa/report/report.md").exists()
     report = verify(root)

@@ -468,7 +468,7 @@ class DipaDataset:
             return stats.from_json(paths.read_json(path))
         except ValueError as err:
             raise DatasetError(f"{path} is not LeRobot feature statistics ({err}); "
-                               f"run `dipa dataset validate {self.root}`") from None
+                               f"run `dipa dataset validate --dataset {self.root}`") from None
 
     # -- reading ----------------------------------------------------------------------
 
@@ -602,7 +602,7 @@ def _load_metadata(root: Path) -> tuple[dict, dict]:
     meta = sidecar.load_sidecar(root)
     problems = info_problems(info, meta)
     if problems:
-        raise DatasetError(f"{root / layout.INFO}: {problems[0]}; run `dipa dataset validate {root}`")
+        raise DatasetError(f"{root / layout.INFO}: {problems[0]}; run `dipa dataset validate --dataset {root}`")
     return info, meta
 
 
@@ -653,11 +653,11 @@ def _check_files(root: Path, info: dict) -> None:
     if set(data) != set(episodes):
         odd = sorted(set(data) ^ set(episodes))[0]
         raise DatasetError(f"{root}: file number {odd} is in only one of data/ and meta/episodes/; "
-                           f"run `dipa dataset validate {root}`")
+                           f"run `dipa dataset validate --dataset {root}`")
     for folder, total, key in ((data, info["total_frames"], "frames"), (episodes, info["total_episodes"], "episodes")):
         if sum(folder.values()) != total:
             raise DatasetError(f"{root}: meta/info.json counts {total} {key}, the files hold {sum(folder.values())}; "
-                               f"run `dipa dataset validate {root}`")
+                               f"run `dipa dataset validate --dataset {root}`")
 
 
 def check_is_dipa_dataset(root: Path) -> None:
