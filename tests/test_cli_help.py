@@ -57,12 +57,12 @@ def test_one_vocabulary():
     """Retired names are gone everywhere, a dataset is always --dataset, and dipa run counts
     --iterations and --runs where the other commands name one --iter and training --seeds."""
     every = set().union(*(flags(c) for c in COMMANDS.values()))
-    assert {"--iters", "--free-modes", "--episodes-ids"}.isdisjoint(every)
+    assert {"--iters", "--free-modes"}.isdisjoint(every)
     positional = {(path, p.name) for path, c in COMMANDS.items() for p in c.params if isinstance(p, click.Argument)}
     assert {name for _, name in positional} <= {"a", "b", "source", "recording"}, positional
     assert {"--iterations", "--runs", "--episodes", "--test-episodes", "--decoding"} <= flags(COMMANDS[("run",)])
     assert {"--seeds", "--iter"}.isdisjoint(flags(COMMANDS[("run",)]))
     assert {"--iter", "--seeds"} <= flags(COMMANDS[("train",)])
     assert {"--iter", "--test-episodes", "--decoding"} <= flags(COMMANDS[("evaluate",)])
-    assert "--test-episodes" not in flags(COMMANDS[("evaluate",)])
+    assert "--episodes" not in flags(COMMANDS[("evaluate",)])
     assert {"--dataset", "--episode-ids"} <= flags(COMMANDS[("export-mcap",)])

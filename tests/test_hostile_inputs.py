@@ -772,7 +772,8 @@ probe("export-mcap a folder that is not a dataset", "export-mcap", "--dataset", 
 probe("export-mcap onto a folder", "export-mcap", "--dataset", "ds", "--out", "sentinel")
 probe("export-mcap below a file", "export-mcap", "--dataset", "ds", "--out", "sentinel/notes.txt/out.mcap")
 probe("export-mcap into the dataset", "export-mcap", "--dataset", "ds", "--out", "ds/meta/out.mcap")
-probe("export-mcap into a new folder from a missing dataset", "export-mcap", "--dataset", "missing", "--out", "new/dir/out.mcap")
+probe("export-mcap into a new folder from a missing dataset", "export-mcap", "--dataset", "missing",
+      "--out", "new/dir/out.mcap")
 for name, setup in [
     ("truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
     ("modes outside the table", MODES_OUTSIDE),

@@ -493,7 +493,8 @@ def test_after_a_killed_training_readers_see_the_old_complete_set(tmp_path):
     expected = [{"path": f"dipa/policies/iter-001/{old['set']}/seed-{s['seed']}", "sha256": s["sha256"],
                  "seed": s["seed"]} for s in old["seeds"]]
     assert provenance["policy_set"] == old["set"] and provenance["policies"] == expected
-    result = run.invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--test-episodes", "1", "--workers", "1"])
+    result = run.invoke(cli, ["evaluate", "--dataset", str(ds), "--iter", "1", "--test-episodes", "1",
+                              "--workers", "1"])
     assert result.exit_code == 0, result.stderr
     metrics = json.loads((ds / "dipa/evaluations/iter-001/metrics.json").read_text())
     assert metrics["policy_set"] == old["set"] and metrics["policies"] == expected

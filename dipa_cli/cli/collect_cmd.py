@@ -76,7 +76,8 @@ class ProgressLine:
         if self._bar is None:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=self.total() if callable(self.total) else self.total, desc=self.label, unit="ep", dynamic_ncols=True)
+            total = self.total() if callable(self.total) else self.total
+            self._bar = tqdm(total=total, desc=self.label, unit="ep", dynamic_ncols=True)
         self.steps += steps
         self.successes += bool(success)
         self._bar.update(1)

@@ -112,9 +112,9 @@ def verify_cmd(root: Path):
     """Check every file against the content manifest.
 
     The manifest lists sha256 and size per file; check a copy, e.g. after copying the folder
-    to another machine. Prints one line per missing, truncated, altered or unlisted file and exits 2 if there is
-    any. Files under dipa/ that the manifest does not cover (evaluations, reports) are listed
-    as notes and do not fail the check.
+    to another machine. Prints one line per missing, truncated, altered or unlisted file and
+    exits 2 if there is any. Files under dipa/ that the manifest does not cover (evaluations,
+    reports) are listed as notes and do not fail the check.
 
     \b
     Example:
@@ -141,9 +141,10 @@ def verify_cmd(root: Path):
 def merge_cmd(a: Path, b: Path, out: Path):
     """Merge two datasets' episodes into a new dataset.
 
-    Both must have the same task configuration. A's episodes come first, then B's, renumbered; each keeps its provenance (operator, host,
-    time, seed) and notes where it came from. The Σ histories must agree on every iteration
-    both have. Refused merges write nothing. Checkpoints and evaluations are not copied.
+    Both must have the same task configuration. A's episodes come first, then B's,
+    renumbered; each keeps its provenance (operator, host, time, seed) and notes where it
+    came from. The Σ histories must agree on every iteration both have. Refused merges write
+    nothing. Checkpoints and evaluations are not copied.
 
     \b
     Example:

@@ -130,7 +130,8 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
     sigma, action_part, mode_part = (np.diag(v) if v.ndim == 2 else v for v in columns)
     rows = [[name, f"{s:.3g} {unit}²", f"{np.sqrt(s):.3g} {unit}", f"{a:.3g}", f"{m:.3g}"]
             for name, unit, s, a, m in zip(ds.action_names, (u or "" for u in units), sigma, action_part, mode_part)]
-    click.echo(format_table(["action", "Σ (variance)", "σ", "action-error part of Σ", "mode-error part of Σ"], rows))
+    click.echo(format_table(["action", "Σ (variance)", "σ", "action-error part of Σ", "mode-error part of Σ"],
+                            rows))
     targets = est.targets
     click.echo(f"targets: {targets['recorded']} recorded, {targets['queried']} asked of the operator"
                + (f", {targets['fallback']} left out (the operator could not say)" if targets["fallback"] else ""))

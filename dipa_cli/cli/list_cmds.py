@@ -60,8 +60,8 @@ def tasks():
         click.echo(f"  options  {_options(type(task))}")
         click.echo(f"  modes    {', '.join(f'{i} {n}' for i, n in modes.items())}")
         click.echo(f"  cycle    {' → '.join(modes[m] for m in task.cycle)} → (again)")
-        click.echo(f"  actions  {', '.join(f'{a} [{u}]' if u else a for a, u in zip(task.action_names, task.action_units))}"
-                   f" at {task.fps} fps, at most {task.max_steps} steps")
+        actions = ", ".join(f"{a} [{u}]" if u else a for a, u in zip(task.action_names, task.action_units))
+        click.echo(f"  actions  {actions} at {task.fps} fps, at most {task.max_steps} steps")
 
 
 @click.command()

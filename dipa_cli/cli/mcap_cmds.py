@@ -40,9 +40,10 @@ def parse_episode_ids(spec: str | None) -> list[int] | None:
 def export_mcap_cmd(dataset: Path, out: Path, episode_ids: str | None):
     """Write a dataset's episodes to an MCAP file (Foxglove).
 
-    Foxglove and the mcap tools read it. Channels /dipa/state, /dipa/action (clean), /dipa/disturbance, /dipa/mode,
-    /dipa/iteration and /dipa/success carry JSON messages with JSON schemas, one per frame
-    at the dataset's fps; metadata records hold the task configuration and the Σ history.
+    Foxglove and the mcap tools read it. Channels /dipa/state, /dipa/action (clean),
+    /dipa/disturbance, /dipa/mode, /dipa/iteration and /dipa/success carry JSON messages with
+    JSON schemas, one per frame at the dataset's fps; metadata records hold the task
+    configuration and the Σ history.
 
     \b
     Example:
@@ -65,9 +66,9 @@ def export_mcap_cmd(dataset: Path, out: Path, episode_ids: str | None):
 def import_mcap_cmd(recording: Path, dataset: Path, iteration: int, mapping: Path | None):
     """Turn a teleoperation recording into dataset episodes.
 
-    The recording may come from a real robot. The mapped state, commanded action and mode (a mode topic or a mode button) are
-    resampled to the dataset's fps and appended as iteration k, all in one commit; a bad
-    recording or mapping writes nothing.
+    The recording may come from a real robot. The mapped state, commanded action and mode
+    (a mode topic or a mode button) are resampled to the dataset's fps and appended as
+    iteration k, all in one commit; a bad recording or mapping writes nothing.
 
     \b
     Examples:

@@ -1,6 +1,6 @@
 """``run_experiment``: Alg. 1 for every (method, task variant, seed), resumable and parallel.
 
-    dipa run --task pick_place --methods dipa,bc --iterations 5 --episodes 10 --runs 3 --objects 1 --objects 2 --objects 3
+    dipa run --task pick_place --methods dipa,bc --iterations 5 --episodes 10 --runs 3 --objects 1 --objects 2
 
 Each run is one normal dipa dataset under the experiment folder, so the single commands can
 inspect or continue it. Every step's output marks it done (a collected iteration's episode
