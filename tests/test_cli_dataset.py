@@ -66,7 +66,7 @@ def break_remove_sidecar(root):
 def test_broken_dataset_gives_one_line_and_exit_2(dataset_dir, breakage, message, command):
     breakage(dataset_dir)
     before = tree_digest(dataset_dir)
-    code, out, err = run("dataset", command, dataset_dir)
+    code, out, err = run("dataset", command, "--dataset", dataset_dir)
     if command == "info" and breakage is break_truncate:  # info reads no frames
         assert code == 0
         return

@@ -64,6 +64,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                                                             batch_size=batch_size, lr=lr,
                                                             val_fraction=val_fraction, device=device))
 
+    at_limit = []
+
     def report(result):
         import json
 
@@ -74,15 +76,17 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
         for name, fit in result.networks.items():
             val = "-" if fit.best_val_loss is None else f"{fit.best_val_loss:.4g}"
             limit = fit.epochs_run == epochs and (fit.val_steps == 0 or fit.epochs_run - fit.best_epoch < patience)
-            ended = "the epoch limit ended training" if limit else "early stopping ended training"
-            click.echo(f"  {name} (loss: {losses[name]['loss']}): {fit.epochs_run} epochs, best epoch "
-                       f"{fit.best_epoch}, validation loss {val}, final train loss {fit.final_train_loss:.4g}; {ended}")
             if limit:
-                click.echo(f"warning: seed {result.seed} {name}: stopped at the --epochs {epochs} limit, not by "
-                           f"early stopping; more epochs may fit better", err=True)
+                at_limit.append(f"seed {result.seed} {name}")
+            click.echo(f"  {name} [{losses[name]['loss']}]: validation loss {val} at best epoch {fit.best_epoch}, "
+                       f"final train loss {fit.final_train_loss:.4g}; "
+                       + (f"ran all {epochs} epochs" if limit else f"early stopping ended it after {fit.epochs_run}"))
 
     results = train_iteration(config, progress=report)
     click.echo(f"trained {len(results)} seed(s) on iterations 1..{iteration}: {results[0].out_dir.parent}")
+    if at_limit:
+        click.echo(f"warning: the --epochs {epochs} limit, not early stopping, ended training of "
+                   f"{', '.join(at_limit)}; more epochs may fit better", err=True)
 
 
 @click.command(name="update-disturbance")
@@ -128,7 +132,7 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
                f"timing slips")
     columns = [np.asarray(v, np.float64) for v in (est.sigma, est.action_error_part, est.mode_error_part)]
     sigma, action_part, mode_part = (np.diag(v) if v.ndim == 2 else v for v in columns)
-    rows = [[name, f"{s:.3g} {unit}²", f"{np.sqrt(s):.3g} {unit}", f"{a:.3g}", f"{m:.3g}"]
+    rows = [[name, f"{s:.3g} {unit}²", f"{np.sqrt(s):.3g} {unit}", f"{a:.3g} {unit}²", f"{m:.3g} {unit}²"]
             for name, unit, s, a, m in zip(ds.action_names, (u or "" for u in units), sigma, action_part, mode_part)]
     click.echo(format_table(["action", "Σ (variance)", "σ", "action-error part of Σ", "mode-error part of Σ"],
                             rows))
@@ -193,9 +197,9 @@ def evaluate(dataset, iteration, test_episodes, objects, threshold, extra_option
                f"{m['training_seeds']} ({m['episodes']} episodes); steps to success "
                f"{'-' if m['steps_to_success'] is None else round(m['steps_to_success'])}; "
                f"{m['mode_switches']:.1f} mode switches per episode")
-    click.echo(f"episodes whose first wrong switch (one the scripted operator would not make) came: "
-               f"{m['episodes_with_wrong_switch']}{switches(m['first_wrong_switches'])}; of the "
-               f"{m['failed_episodes']} failed episodes: {m['failed_with_wrong_switch']}"
+    click.echo(f"a first wrong switch (one the scripted operator would not make): in "
+               f"{m['episodes_with_wrong_switch']} episodes{switches(m['first_wrong_switches'])}; in "
+               f"{m['failed_with_wrong_switch']} of the {m['failed_episodes']} failed episodes"
                f"{switches(m['first_wrong_switches_in_failures'])}")
     if m["stalled_episodes"]:
         click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
