@@ -109,7 +109,8 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
     mode policy predicts manual, the operator's manual action in that mode — recorded where the
     operator was in it, else asked of the operator (a scripted one answers from the state; a
     step nobody can answer is left out and counted). The split into action-error and
-    mode-error parts, the timing slips and Σ per action dimension are recorded with it.
+    mode-error parts, the timing slips and Σ per action dimension are recorded with it, and
+    printed per named action dimension in the task's units, with σ = √Σ.
 
     \b
     Example:
@@ -132,8 +133,9 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
                f"timing slips")
     columns = [np.asarray(v, np.float64) for v in (est.sigma, est.action_error_part, est.mode_error_part)]
     sigma, action_part, mode_part = (np.diag(v) if v.ndim == 2 else v for v in columns)
-    rows = [[name, f"{s:.3g} {unit}²", f"{np.sqrt(s):.3g} {unit}", f"{a:.3g} {unit}²", f"{m:.3g} {unit}²"]
-            for name, unit, s, a, m in zip(ds.action_names, (u or "" for u in units), sigma, action_part, mode_part)]
+    squared = [f" {u}²" if u else "" for u in units]
+    rows = [[name, f"{s:.3g}{sq}", f"{np.sqrt(s):.3g}{f' {u}' if u else ''}", f"{a:.3g}{sq}", f"{m:.3g}{sq}"]
+            for name, u, sq, s, a, m in zip(ds.action_names, units, squared, sigma, action_part, mode_part)]
     click.echo(format_table(["action", "Σ (variance)", "σ", "action-error part of Σ", "mode-error part of Σ"],
                             rows))
     targets = est.targets
