@@ -236,7 +236,8 @@ def variant_plan(args: argparse.Namespace) -> tuple[object, set[int], dict[int, 
     _next_sigma(args.sigma, np.zeros(1))
     task = resolve_task("pick_place", {"n_objects": args.objects}, get_method("dart"))
     segments = {int(s) for s in args.disturb_segments.split(",")}
-    roots = {int(s): args.out / f"pick_place_dart_n_objects-{args.objects}_seed-{s}" for s in args.seeds.split(",")}
+    roots = {s: args.out / f"pick_place_dart_n_objects-{args.objects}_seed-{s}"
+             for s in range(args.first_seed, args.first_seed + args.runs)}
     for root in roots.values():
         if root.exists():
             raise ValueError(f"{root} exists; a variant starts from an empty folder")
@@ -246,7 +247,7 @@ def variant_plan(args: argparse.Namespace) -> tuple[object, set[int], dict[int, 
 def variant(args: argparse.Namespace, task, segments: set[int], roots: dict[int, Path]) -> None:
     method = get_method("dart")
     for seed, root in roots.items():
-        for k in range(1, args.iters + 1):
+        for k in range(1, args.iterations + 1):
             _collect(root, task, method, k, args.episodes, seed, segments)
             train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=seed))
             with DipaDataset.open(root, write=True) as ds:
@@ -271,11 +272,12 @@ def main() -> None:
     v.add_argument("--out", type=Path, required=True)
     v.add_argument("--sigma", default="estimate", help="estimate, fixed:V or cap:V (variance per dimension)")
     v.add_argument("--disturb-segments", default="0,1,2,3", help="operator segments that get ε")
-    v.add_argument("--seeds", default="0,1,2")
-    v.add_argument("--objects", type=int, default=1)
-    v.add_argument("--iters", type=int, default=5)
-    v.add_argument("--episodes", type=int, default=10)
-    v.add_argument("--test-episodes", type=int, default=10)
+    v.add_argument("--runs", type=int, default=3, help="runs, as in dipa run")
+    v.add_argument("--first-seed", type=int, default=0, help="seed of the first run; the runs' seeds are consecutive")
+    v.add_argument("--objects", type=int, default=1, help="number of objects N")
+    v.add_argument("--iterations", type=int, default=5, help="DIPA iterations K")
+    v.add_argument("--episodes", type=int, default=10, help="episodes collected per iteration")
+    v.add_argument("--test-episodes", type=int, default=10, help="evaluation episodes per iteration")
     args = parser.parse_args()
     if args.command == "analyse":
         analyse(args.folders)
