@@ -36,9 +36,9 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
         final_test_episodes, decoding, epochs, patience, stall_steps, out, workers):
     """Run Algorithm 1 for methods × variants × runs.
 
-    Every method, task variant and run seed gets one run.
-    For each run: collect iteration k with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate
-    iteration k's policies. Each run is a normal dipa dataset under the experiment folder.
+    Every method, task variant and run seed gets one run. For each run: collect iteration k
+    with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate iteration k's policies. Each run is a
+    normal dipa dataset under the experiment folder.
     Killed and started again, it continues where it stopped; runs go in parallel. Ends with
     the summary table of `dipa report`.
 
