@@ -1,6 +1,7 @@
 """Hand-driven Alg. 1 through the CLI for every method: collect, train, update Σ, collect, evaluate."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -26,7 +27,8 @@ def test_two_iterations_by_hand(tmp_path, method):
     m = METHODS[method]
     if m.disturbance:
         out = dipa("update-disturbance", "--iter", 1, *common)
-        assert out.startswith("Σ_2 = [")
+        assert out.startswith(f"Σ_2 ({m.sigma_mask} mask)")
+        assert all(re.search(rf"^{re.escape(name)}\s", out, re.M) for name in ("delta.x", "delta.y", "delta.z"))
     else:
         result = CliRunner().invoke(cli, ["update-disturbance", "--iter", "1", "--dataset", str(ds_dir)])
         assert result.exit_code == 2 and "injects no disturbance" in result.stderr
