@@ -321,6 +321,7 @@ for name, extra in [
     ("option partial_automation against bc", ["--option", "partial_automation=true"]),
 ]:
     probe(f"run {name}", *RUN, "--out", "study", *extra)
+probe("run names --runs, not the seeds it counts", *RUN, "--out", "study", "--runs", 0, says="'--runs'")
 probe("run into a folder that is not an experiment", *RUN, "--out", "sentinel")
 probe("run into a dataset", *RUN, "--out", "ds")
 probe("run into a file", *RUN, "--out", "sentinel/notes.txt")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from dipa_cli import limits
 from dipa_cli.cli.options import decoding_option, parse_task_grid, task_grid_options
 from dipa_cli.cli.report_cmd import show_summary
 
@@ -16,7 +17,7 @@ from dipa_cli.cli.report_cmd import show_summary
               help="Comma-separated methods; METHOD:MASK runs a method with another Σ mask (dipa:union-recorded).")
 @click.option("--iterations", type=int, default=5, show_default=True, help="DIPA iterations K of each run.")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes collected per iteration.")
-@click.option("--runs", type=int, default=3, show_default=True,
+@click.option("--runs", type=click.IntRange(1, limits.MAX_SEEDS), default=3, show_default=True,
               help="Runs (datasets) per method and task variant, each with its own seed.")
 @click.option("--first-seed", type=int, default=0, show_default=True,
               help="Seed of the first run (its collection and training seed); the runs' seeds are consecutive.")
