@@ -40,15 +40,15 @@ import numpy as np
 
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.checkpoints import load_set
 from dipa_cli.learning.disturbance import update_disturbance
-from dipa_cli.learning.system import LearnedSystem
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
 from dipa_cli.methods import get_method
 from dipa_cli.operators.registry import load_operator
 from dipa_cli.operators.scripted import PickPlaceController
 from dipa_cli.rollout.collect import open_for_collection, resolve_task, sigma_for_iteration
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
-from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate, evaluations_dir, policies_dir
+from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate, evaluations_dir
 from dipa_cli.rollout.seeding import episode_seed
 from dipa_cli.tasks import pick_place
 from dipa_cli.tasks.registry import load_task
@@ -112,7 +112,7 @@ def analyse_run(run: Path) -> dict:
         segment = walk.of_episode(ep.state)
         switch_states.append(ep.state[np.flatnonzero((segment[1:] == GRASP) & (segment[:-1] == REACH)) + 1])
     switch_states = np.concatenate(switch_states)
-    system = LearnedSystem.load(next(policies_dir(run, last).glob("seed-*")))
+    system = load_set(run, last).systems[0]
     delta_theta = system.manual_actions(switch_states, np.zeros(len(switch_states), np.int64))[:, 3]
 
     final, pooled, stalled_at = [], [], []
@@ -251,7 +251,7 @@ def variant(args: argparse.Namespace, task, segments: set[int], roots: dict[int,
             _collect(root, task, method, k, args.episodes, seed, segments)
             train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=seed))
             with DipaDataset.open(root, write=True) as ds:
-                systems = [LearnedSystem.load(d) for d in sorted(policies_dir(root, k).glob("seed-*"))]
+                systems = list(load_set(root, k).systems)
                 estimate = update_disturbance(systems, ds.episodes([k]), task, method)
                 ds.set_sigma(k + 1, _next_sigma(args.sigma, estimate.sigma), full_covariance=False,
                              provenance={"source": "manual", "method": method.name,
