@@ -288,19 +288,8 @@ class DipaDataset:
         new_stats = stats.aggregate(([self._stats] if self._stats else []) + ep_stats)
 
         data_table, episodes_table = pa.concat_tables(tables), _episodes_table(rows)
-        tx = Transaction(self.root)
-        try:
-            _write_data_file(data_table, tx.stage_path(layout.data_path(number)))
-            _write_episodes_file(episodes_table, tx.stage_path(layout.episodes_path(number)))
-            tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
-            tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
-            tx.stage_bytes(layout.INFO, dumps_json(info))
-        except BaseException:
-            tx.abort()
-            raise
-        tx.commit()
-        self.info, self.meta = info, meta
-        self._next_number, self._stats = number + 1, new_stats
+        self._commit_files(number, data_table, episodes_table, new_stats, meta, info)
+        self._next_number = number + 1
         self._written.append((number, data_table, episodes_table))
         return list(range(first_episode, first_episode + len(episodes)))
 
@@ -429,14 +418,21 @@ class DipaDataset:
         new_stats = stats.aggregate(ep_stats)
 
         episodes_table = _episodes_table(rows)
+        self._commit_files(number, data, episodes_table, new_stats, meta, info,
+                           replaced=[other for other in numbers if other != number])
+        self._written, self._next_number = [(number, data, episodes_table)], None
+
+    def _commit_files(self, number: int, data: pa.Table, episodes: pa.Table, new_stats: dict, meta: dict,
+                      info: dict, replaced: Sequence[int] = ()) -> None:
+        """One commit of data and episodes file ``number`` with the statistics, sidecar and
+        info.json that describe the dataset after it; files ``replaced`` are deleted in it."""
         tx = Transaction(self.root)
         try:
             _write_data_file(data, tx.stage_path(layout.data_path(number)))
-            _write_episodes_file(episodes_table, tx.stage_path(layout.episodes_path(number)))
-            for other in numbers:
-                if other != number:
-                    tx.stage_delete(layout.data_path(other))
-                    tx.stage_delete(layout.episodes_path(other))
+            _write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
+            for other in replaced:
+                tx.stage_delete(layout.data_path(other))
+                tx.stage_delete(layout.episodes_path(other))
             tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
             tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
             tx.stage_bytes(layout.INFO, dumps_json(info))
@@ -445,7 +441,6 @@ class DipaDataset:
             raise
         tx.commit()
         self.info, self.meta, self._stats = info, meta, new_stats
-        self._written, self._next_number = [(number, data, episodes_table)], None
 
     def _check_episode(self, ep: Episode) -> None:
         s, a = len(self.state_names), len(self.action_names)

@@ -40,13 +40,21 @@ def _success_interval(rs: list[RunResult], decoding: str = "constrained") -> str
     return _episode_interval(rs, lambda e: e["success"], decoding)
 
 
-def summary_rows(runs: list[RunResult]) -> list[list[str]]:
+def report_cells(runs: list[RunResult], record=lambda r: r) -> list[tuple[str, str, list]]:
+    """(method, variant, ``record`` of each of its runs) per cell of the report, in its order:
+    by variant, then in the paper's order of methods; runs whose record is None are left out."""
     groups = defaultdict(list)
     for r in runs:
-        groups[(r.label, figures._variant_title(r.variant()))].append(r)
+        value = record(r)
+        if value is not None:
+            groups[(r.label, figures._variant_title(r.variant()))].append(value)
+    return [(label, variant, groups[(label, variant)])
+            for label, variant in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0]))]
+
+
+def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
-    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
-        rs = groups[(label, variant)]
+    for label, variant, rs in report_cells(runs):
         finals, free, failed, failed_wrong = [], [], 0, 0
         stuck: dict[str, int] = {}
         for r in rs:
@@ -114,12 +122,8 @@ def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
     demonstration episode, the manual steps, mode switches and wall time of the operator. With
     human operators, also one row per operator id, over the episodes that operator demonstrated
     (test success only where one operator demonstrated the whole run)."""
-    groups = defaultdict(list)
-    for r in runs:
-        groups[(r.label, figures._variant_title(r.variant()))].append(r)
     rows = []
-    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
-        rs = groups[(label, variant)]
+    for label, variant, rs in report_cells(runs):
         operators = sorted({e["operator"]["id"] for r in rs for e in r.episodes if e["operator"]["kind"] == "human"})
         for operator in [None, *operators]:
             def mine(e, operator=operator):
@@ -136,11 +140,7 @@ def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
 
 def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
-    by_label = defaultdict(list)
-    for r in runs:
-        by_label[(r.label, figures._variant_title(r.variant()))].append(r.sigma_trace())
-    for (label, variant), traces in sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]),
-                                                                           kv[0][0])):
+    for label, variant, traces in report_cells(runs, RunResult.sigma_trace):
         iters = sorted(set().union(*traces))
         cells = []
         for k in iters:
@@ -158,13 +158,7 @@ def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
 def _dimension_groups(runs: list[RunResult]) -> list[tuple[str, str, list[list[dict]]]]:
     """(method, variant, each run's last estimated Σ per action dimension) in the paper's order;
     runs whose Σ provenance has no per-dimension record (written before it was kept) are left out."""
-    by_label = defaultdict(list)
-    for r in runs:
-        dims = r.final_sigma_per_dimension()
-        if dims:
-            by_label[(r.label, figures._variant_title(r.variant()))].append(dims)
-    return [(label, variant, per_run) for (label, variant), per_run in
-            sorted(by_label.items(), key=lambda kv: (kv[0][1], figures.method_rank(kv[0][0]), kv[0][0]))]
+    return report_cells(runs, lambda r: r.final_sigma_per_dimension() or None)
 
 
 def _dimension_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
@@ -289,15 +283,10 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
 
 def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
     """Per method and variant, each iteration's test success: mean over runs [95 % interval]."""
-    groups = defaultdict(list)
-    for r in runs:
-        outcomes = r.outcomes_by_iteration()
-        if outcomes:
-            groups[(r.label, figures._variant_title(r.variant()))].append(outcomes)
-    iterations = sorted({k for per_run in groups.values() for run in per_run for k in run})
+    groups = report_cells(runs, lambda r: r.outcomes_by_iteration() or None)
+    iterations = sorted({k for _, _, per_run in groups for run in per_run for k in run})
     rows = []
-    for (label, variant) in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0])):
-        per_run = groups[(label, variant)]
+    for label, variant, per_run in groups:
         cells = []
         for k in iterations:
             values = [run[k] for run in per_run if k in run]
