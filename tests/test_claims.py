@@ -4,7 +4,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.report.claims import PICK_PLACE_CLAIMS, SIGMA, SUCCESS, Cell, Claim, decide, verdict_rows
+from dipa_cli.report.claims import (PICK_PLACE_CLAIMS, SIGMA, SOIL_FLATTEN_CLAIMS, SUCCESS, Cell, Claim, decide,
+                                     verdict_rows)
 from dipa_cli.report.intervals import HELD, NOT_HELD, UNRESOLVED
 from dipa_cli.report.results import RunResult
 
@@ -61,3 +62,32 @@ def test_cells_of_fewer_runs_than_the_minimum_get_no_verdict():
     claim = Claim("x", "", SIGMA, Cell("dart", 1), Cell("dipa", 1))
     (v,) = decide(runs, [claim])
     assert v.comparison.verdict == HELD and v.verdict.startswith("too few runs")
+
+
+def soil_run(task, method, seed, early, final, sigma):
+    def metrics(iteration, successes):
+        return {"iteration": iteration, "success_rate": float(np.mean(successes)), "constrained_decoding": True,
+                "task_config": {},
+                "per_episode": [{"success": bool(s), "episode": i} for i, s in enumerate(successes)]}
+    history = [{"iteration": 1, "sigma": [0.0] * 4, "provenance": {"source": "initial"}},
+               {"iteration": 5, "sigma": list(sigma), "provenance": {"source": "estimate"}}]
+    return RunResult(name=f"{method}-{seed}", root=Path("."), task=task, task_config={}, method=method, mask=None,
+                     seed=seed, state_names=[], action_names=["velocity.x", "velocity.y", "velocity.z", "velocity.theta"],
+                     modes=[], sigma_history=history, episodes=[],
+                     evaluations={"iter-002": metrics(2, early), "iter-005": metrics(5, final)})
+
+
+def test_soil_claims_are_the_runs_tasks_and_read_the_second_iterations_success():
+    runs = [soil_run("soil_flatten", "dipa", s, [1] * 9 + [0], [1] * 30, (1, 1, 1, 0)) for s in range(6)]
+    # DIPA(-) ends as high but starts lower: only the claim about iteration 2 separates them
+    runs += [soil_run("soil_flatten", "dipa-minus", s, [1] * 2 + [0] * 8, [1] * 30, (1, 1, 1, 50)) for s in range(6)]
+    by_name = {v.claim.name: v for v in decide(runs)}
+    assert set(by_name) == {c.name for c in SOIL_FLATTEN_CLAIMS}
+    assert by_name["DIPA > DIPA(-) after iteration 2"].verdict == HELD
+    assert abs(by_name["DIPA > DIPA(-) after iteration 2"].comparison.difference.mean - 0.7) < 1e-9
+    # Σ on the bucket's position velocities: equal although DIPA(-)'s θ entry is large
+    assert by_name["Σ: DIPA > DIPA(-)"].verdict == UNRESOLVED
+    assert by_name["DIPA > BCPA"].verdict == "not measured"
+    # a pick-and-place cell never takes a soil run
+    assert not Cell("dipa", 3).holds(runs[0]) and not Cell("dipa", task="soil_fill").holds(runs[0])
+    assert decide([soil_run("reach", "dipa", 0, [1], [1], (0, 0, 0, 0))]) == []

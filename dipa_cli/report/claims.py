@@ -1,11 +1,11 @@
-"""The paper's pick-and-place claims as comparisons written down before a study runs, and
-their verdicts from the study's runs (``intervals``).
+"""The paper's claims as comparisons written down before a study runs, and their verdicts
+from the study's runs (``intervals``).
 
-Each comparison names its cells — method and task variant — and what is compared: the final
-iteration's test success (per episode, so runs and episodes are resampled) or the level of
-the last Σ a run estimated (one value per run). ``docs/results-pick-place.md`` lists the same
-comparisons; they are fixed before the study's results are seen, and never added to or
-dropped afterwards.
+Each comparison names its cells — method, task and task variant — and what is compared: the
+final iteration's test success (per episode, so runs and episodes are resampled), the test
+success after the second iteration, or the level of the last Σ a run estimated (one value per
+run). ``docs/results-pick-place.md`` and ``docs/results-soil.md`` list the same comparisons;
+they are fixed before the study's results are seen, and never added to or dropped afterwards.
 """
 
 from __future__ import annotations
@@ -17,29 +17,37 @@ import numpy as np
 from dipa_cli.report import intervals
 from dipa_cli.report.results import RunResult
 
-SUCCESS, SIGMA = "final success", "final Σ (position)"
+SUCCESS, EARLY_SUCCESS, SIGMA = "final success", "success after iteration 2", "final Σ (position)"
 MIN_RUNS = 5
 """A comparison with a cell of fewer runs gets no verdict: a bootstrap over two or three runs
 cannot see how much runs vary."""
 TOO_FEW = f"too few runs (< {MIN_RUNS} in a cell)"
-POSITION_ACTIONS = ("delta.x", "delta.y", "delta.z")
-"""Σ is compared on the position deltas (cm² per step²): θ's unit differs, and only PA methods leave it out."""
+POSITION_ACTIONS = ("delta.x", "delta.y", "delta.z", "velocity.x", "velocity.y", "velocity.z")
+"""Σ is compared on the position actions (pick-and-place's deltas, the soil tasks' bucket velocities):
+θ's unit differs, and only PA methods leave it out."""
 
 
 @dataclass(frozen=True)
 class Cell:
     method: str
     """A run label: the method, with its Σ mask when it is not the method's own."""
-    n_objects: int
+    n_objects: int | None = None
+    """Pick-and-place's variant (with ``threshold`` and ``pace``); None for the soil tasks."""
     threshold: str = "xl"
     pace: str = "paper"
+    task: str = "pick_place"
 
     def holds(self, run: RunResult) -> bool:
-        return (run.label == self.method and run.task_config.get("n_objects") == self.n_objects
-                and run.task_config.get("threshold", "xl") == self.threshold
-                and run.task_config.get("pace", "paper") == self.pace)
+        if run.label != self.method or run.task != self.task:
+            return False
+        return self.task != "pick_place" or (
+            run.task_config.get("n_objects") == self.n_objects
+            and run.task_config.get("threshold", "xl") == self.threshold
+            and run.task_config.get("pace", "paper") == self.pace)
 
     def __str__(self) -> str:
+        if self.task != "pick_place":
+            return self.method
         return f"{self.method} N={self.n_objects}" + (f" {self.threshold.upper()}" if self.threshold != "xl" else "")
 
 
@@ -83,6 +91,32 @@ PICK_PLACE_CLAIMS = (
     Claim("Σ: DIPA > DIPA(-) at N = 1", "as at N = 3", SIGMA, Cell("dipa", 1), Cell("dipa-minus", 1)),
 )
 
+SOIL_FLATTEN_CLAIMS = tuple(
+    Claim(name, paper, quantity, Cell(greater, task="soil_flatten"), Cell(lesser, task="soil_flatten"))
+    for name, paper, quantity, greater, lesser in (
+        ("DIPA > BCPA", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bcpa"),
+        ("DIPA > BC", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bc"),
+        ("DIPA > DART", "DART also fails the task", SUCCESS, "dipa", "dart"),
+        ("DIPA > DIPA(-) after iteration 2", "DIPA: faster performance convergence than DIPA(-); "
+         "rapid improvement at the second iteration", EARLY_SUCCESS, "dipa", "dipa-minus"),
+        ("Σ: DART > DIPA", "DART maintains a high disturbance level; DIPA's converges", SIGMA, "dart", "dipa"),
+        ("Σ: DIPA > DIPA(-)", "DIPA(-) immediately shows a low disturbance level", SIGMA, "dipa", "dipa-minus"),
+    ))
+
+SOIL_FILL_CLAIMS = tuple(
+    Claim(name, paper, quantity, Cell(greater, task="soil_fill"), Cell(lesser, task="soil_fill"))
+    for name, paper, quantity, greater, lesser in (
+        ("DIPA > DIPA(-)", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dipa-minus"),
+        ("DIPA > BCPA", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "bcpa"),
+        ("DIPA > DART", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dart"),
+        ("Σ: DART > DIPA", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dart", "dipa"),
+        ("Σ: DIPA > DIPA(-)", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dipa", "dipa-minus"),
+    ))
+
+CLAIMS_BY_TASK = {"pick_place": PICK_PLACE_CLAIMS, "soil_flatten": SOIL_FLATTEN_CLAIMS, "soil_fill": SOIL_FILL_CLAIMS}
+RESULTS_DOC = {"pick_place": "docs/results-pick-place.md", "soil_flatten": "docs/results-soil.md",
+               "soil_fill": "docs/results-soil.md"}
+
 
 def final_successes(run: RunResult) -> list[float] | None:
     """The final iteration's per-episode test outcomes (1 success, 0 failure), or None."""
@@ -90,6 +124,11 @@ def final_successes(run: RunResult) -> list[float] | None:
     if final is None:
         return None
     return [float(e["success"]) for e in final[1]["per_episode"]]
+
+
+def early_successes(run: RunResult) -> list[float] | None:
+    """The per-episode test outcomes of the policies trained after iteration 2, or None."""
+    return run.outcomes_by_iteration().get(2)
 
 
 def final_sigma_level(run: RunResult) -> list[float] | None:
@@ -105,7 +144,7 @@ def final_sigma_level(run: RunResult) -> list[float] | None:
 
 
 def _values(runs: list[RunResult], cell: Cell, quantity: str) -> list[list[float]]:
-    read = final_successes if quantity == SUCCESS else final_sigma_level
+    read = {SUCCESS: final_successes, EARLY_SUCCESS: early_successes, SIGMA: final_sigma_level}[quantity]
     return [v for r in runs if cell.holds(r) and (v := read(r)) is not None]
 
 
@@ -126,7 +165,11 @@ class Verdict:
         return self.comparison.verdict
 
 
-def decide(runs: list[RunResult], claims=PICK_PLACE_CLAIMS, *, seed: int = 0) -> list[Verdict]:
+def decide(runs: list[RunResult], claims=None, *, seed: int = 0) -> list[Verdict]:
+    """Every claim's verdict; without ``claims``, those of the runs' task (none for a task the
+    paper makes no claims about)."""
+    if claims is None:
+        claims = CLAIMS_BY_TASK.get(runs[0].task, ()) if runs else ()
     out = []
     for claim in claims:
         cells = [c for c in (claim.greater, claim.lesser, claim.greater_low, claim.lesser_low) if c is not None]
@@ -146,7 +189,7 @@ def verdict_rows(verdicts: list[Verdict]) -> list[list[str]]:
     """One row a claim: the claim, each cell's mean and interval, the difference, the verdict."""
     rows = []
     for v in verdicts:
-        scale, digits, unit = (100, 0, " %") if v.claim.quantity == SUCCESS else (1, 3, "")
+        scale, digits, unit = (1, 3, "") if v.claim.quantity == SIGMA else (100, 0, " %")
         cells = "; ".join(f"{name}: {iv.format(scale, digits, unit)}" for name, iv in v.cells.items()) or "-"
         diff = v.comparison.difference.format(scale, digits, unit) if v.comparison else "-"
         rows.append([v.claim.name, v.claim.statement(), cells, diff, v.verdict])

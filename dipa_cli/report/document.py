@@ -239,9 +239,9 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
     dimension_caption = "Last estimated Σ per action dimension, σ per step [95 % interval over runs]"
 
-    verdicts = [v for v in claims.decide(runs) if v.comparison is not None] if runs[0].task == "pick_place" else []
+    verdicts = [v for v in claims.decide(runs) if v.comparison is not None]
     verdict_rows = claims.verdict_rows(verdicts)
-    claims_caption = "Pre-registered comparisons (docs/results-pick-place.md)"
+    claims_caption = f"Pre-registered comparisons ({claims.RESULTS_DOC.get(runs[0].task, 'none')})"
     tables = [("Summary", SUMMARY_HEADER, rows),
               ("Demonstration burden and test success (cf. paper TABLE III)", DEMONSTRATION_HEADER,
                demonstration_rows(runs)),
