@@ -1,9 +1,9 @@
 """The resolving soil studies: the pre-registered comparisons of docs/results-soil.md decided by
 intervals over 10 runs per cell.
 
-    python benchmarks/study_soil.py [--out-root datasets] [--scale 1.0] [--only NAME]
+    python benchmarks/study_soil.py [--out-root datasets/soil-studies] [--scale 1.0] [--only NAME]
 
-Three experiments, one after the other (each resumable: run again after a kill and it continues):
+Three experiments under the out-root, one after the other (each resumable: run again after a kill and it continues):
   soil_flatten-study        DIPA, DIPA(-), BCPA, DART, BC; 10 demonstrations per iteration;
   soil_fill-study           DIPA, DIPA(-), BCPA, DART; 10 demonstrations per iteration (where the
                             learned systems first succeed at all);
@@ -39,7 +39,7 @@ def experiment(name: str, out_root: Path, scale: float, workers: int | None) -> 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out-root", type=Path, default=Path("datasets"))
+    parser.add_argument("--out-root", type=Path, default=Path("datasets/soil-studies"))
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--workers", type=int)
     parser.add_argument("--only", choices=sorted(EXPERIMENTS))
