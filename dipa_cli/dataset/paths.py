@@ -48,9 +48,9 @@ def inside(root: Path, relative: str | PurePosixPath, what: str) -> Path:
 
 def check_no_links(root: Path, relative: PurePosixPath | Path, what: str) -> None:
     """Refuse when any existing part of ``root / relative`` below ``root`` is a symbolic link."""
-    current = Path(root)
+    current = os.fspath(root)
     for part in Path(relative).parts:
-        current = current / part
+        current = os.path.join(current, part)
         try:
             mode = os.lstat(current).st_mode
         except (FileNotFoundError, NotADirectoryError):

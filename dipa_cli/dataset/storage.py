@@ -181,7 +181,7 @@ class Transaction:
         final = paths.inside(self.root, relative.as_posix(), "a commit")
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = tmp_name(final)
-        self._renames.append((str(tmp.relative_to(self.root)), str(relative)))
+        self._renames.append((f"{relative.as_posix()}{tmp.name[len(final.name):]}", str(relative)))
         return tmp
 
     def stage_bytes(self, relative: Path, data: bytes) -> None:
