@@ -37,6 +37,12 @@ MAX_RECORDING_BYTES = 8 << 30
 """Decompressed size of the chunks of one MCAP recording."""
 MAX_MAPPING_BYTES = 1 << 20
 """An MCAP mapping file names a few topics and fields."""
+MAX_KEY_MAP_BYTES = 64 << 10
+"""A human operator's key map names a few dozen keys."""
+MAX_EVENTS_BYTES = 16 << 20
+"""A file of scripted key presses."""
+MAX_SCRIPTED_PRESSES = 1_000_000
+"""Key presses one file of scripted presses may give, ``repeat`` counted."""
 
 MAX_JOURNAL_BYTES = 16 << 20
 """A commit journal names a few files per commit; anything larger is not one."""

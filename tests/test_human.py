@@ -4,6 +4,7 @@ can open; the replay operator. The real window is in test_viewer.py."""
 
 import contextlib
 import json
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,6 +15,9 @@ from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.operators import OperatorConfigError, load_operator
+from dipa_cli import limits
+from dipa_cli.errors import DipaError
+from dipa_cli.operators import human
 from dipa_cli.operators.human import default_key_map
 from dipa_cli.rollout.collect import CollectConfig, collect
 from dipa_cli.rollout.seeding import episode_seed
@@ -100,9 +104,9 @@ def test_disturbance_is_added_to_the_persons_command_on_manual_steps_only(tmp_pa
     assert np.allclose(moved, ep.executed_action[:enter, :2], atol=0.05)
 
 
-def test_end_key_ends_the_episode_and_auto_modes_ignore_motion(tmp_path):
+def test_escape_ends_the_episode_and_auto_modes_ignore_motion(tmp_path):
     events = [{"step": 0, "key": "RIGHT"}, {"step": 1, "key": "ENTER"}, {"step": 1, "key": "ENTER"},
-              {"step": 1, "key": "RIGHT"}, {"step": 2, "key": "END"}, {"episode": 1, "step": 0, "key": "END"}]
+              {"step": 1, "key": "RIGHT"}, {"step": 2, "key": "ESCAPE"}, {"episode": 1, "step": 0, "key": "ESCAPE"}]
     summary = collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=3,
                                     operator="human", operator_options={"events": events}))
     assert summary.episodes == 3
@@ -117,7 +121,6 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
     """MuJoCo's passive viewer replaced by a stand-in that presses keys as a person would."""
     import mujoco.viewer
 
-    from dipa_cli.operators import human
 
     shown = []
     # a person's keys during each sync of the window (the first when it opens, the second while
@@ -145,10 +148,10 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
 
 
 def test_bad_operator_options_are_one_line_and_create_nothing(tmp_path):
-    (tmp_path / "events.json").write_text(json.dumps([{"step": 0, "key": "F1"}]))
+    (tmp_path / "events.json").write_text(json.dumps([{"step": 0, "key": "PG_DOWN"}]))
     code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
                        "human", "--operator-option", f"events={tmp_path / 'events.json'}")
-    assert code == 2 and "unknown key 'F1'" in err and err.count("\n") == 1
+    assert code == 2 and "unknown key 'PG_DOWN'" in err and err.count("\n") == 1
     code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator",
                        "human", "--operator-option", "speed=3")
     assert code == 2 and "operator 'human'" in err and "speed" in err
@@ -174,24 +177,99 @@ def test_without_a_screen_the_viewer_is_refused_in_one_line_before_any_write(tmp
     assert tree_digest(tmp_path / "old") == before
 
 
+def test_every_default_key_is_on_every_laptop_and_free_of_the_viewers_own_shortcuts():
+    for task in (load_task("reach"), load_task("pick_place", n_objects=1)):
+        keys = default_key_map(task, step=1.0)
+        assert set(keys) <= human.LAPTOP_KEYS
+        assert set(keys) & human.VIEWER_KEYS == {"BACKSPACE"}  # its reset is undone by the redo
+        assert {"PAGE_UP", "PAGE_DOWN", "INSERT", "DELETE", "HOME", "END"}.isdisjoint(keys)
+        assert not any(key.startswith(("KP_", "F")) for key in keys)
+        assert {control: human.keys_of(keys, control) for control in human.CONTROLS} == {
+            "next_mode": ["ENTER"], "end_episode": ["ESCAPE"], "discard": ["BACKSPACE"], "start": ["SPACE"]}
+    # each default key is one GLFW code of MuJoCo's viewer, and the help names each
+    assert all(list(human.GLFW_KEYS.values()).count(key) == 1 for key in keys)
+    help_text = " ".join(key for key, _ in human.KEY_HELP)
+    assert all(f"({key}" in help_text or f"/ {key})" in help_text or key in ("9", "8") for key in keys)
+
+
 def test_key_maps():
     keys = default_key_map(load_task("pick_place", n_objects=1), step=0.5)
-    assert keys["INSERT"].tolist() == [0, 0, 0, 0.5] and keys["PAGE_DOWN"].tolist() == [0, 0, -0.5, 0]
+    assert keys["9"].tolist() == [0, 0, 0, 0.5] and keys["MINUS"].tolist() == [0, 0, -0.5, 0]
     odd = SimpleNamespace(name="odd", action_names=("torque.0",))
     with pytest.raises(OperatorConfigError, match="no default key for action 'torque.0'"):
         default_key_map(odd, step=1.0)
 
 
-def test_key_map_file(tmp_path):
+def pressed(operator, *keys):
+    """The command and the next mode after one control step with ``keys`` pressed."""
+    operator.source = human.ScriptedEvents([{"step": operator._step, "key": key} for key in keys])
+    mode = operator.next_mode(np.zeros(5), 0)
+    return operator.act(np.zeros(5), 0).tolist(), mode, operator.done()
+
+
+@pytest.mark.parametrize("suffix", [".json", ".toml"])
+def test_a_key_map_file_changes_the_default_keys_one_by_one(tmp_path, suffix):
     task = load_task("reach")
-    (tmp_path / "keys.json").write_text(json.dumps({"UP": {"delta.z": 0.5}}))
-    operator = load_operator("human", task, keys=str(tmp_path / "keys.json"), events=[{"step": 0, "key": "UP"}])
+    path = tmp_path / f"keys{suffix}"
+    if suffix == ".json":
+        path.write_text(json.dumps({"UP": {"delta.z": 0.5}, "END": "end_episode", "KP_1": {"delta.x": 1, "delta.y": -1}}))
+    else:
+        path.write_text('END = "end_episode"\n[UP]\n"delta.z" = 0.5\n[KP_1]\n"delta.x" = 1\n"delta.y" = -1\n')
+    operator = load_operator("human", task, keys=str(path), events=[])
     operator.reset(np.zeros(5), rng=np.random.default_rng())
-    assert operator.next_mode(np.zeros(5), 0) == 0
-    assert operator.act(np.zeros(5), 0).tolist() == [0.0, 0.0, 0.5]
-    (tmp_path / "keys.json").write_text(json.dumps({"UP": {"delta.w": 1}}))
-    with pytest.raises(OperatorConfigError, match="not actions of reach"):
-        load_operator("human", task, keys=str(tmp_path / "keys.json"), events=[])
+    assert pressed(operator, "UP") == ([0.0, 0.0, 0.5], 0, False)  # rebound
+    assert pressed(operator, "KP_1", "RIGHT") == ([2.0, -1.0, 0.0], 0, False)  # new, and a default kept
+    assert pressed(operator, "ENTER")[1] == 1
+    assert pressed(operator, "END")[2]  # the control on a second key; ESCAPE keeps it too
+    assert human.keys_of(operator.key_map, "end_episode") == ["ESCAPE", "END"]
+
+
+@pytest.mark.parametrize("content, message", [
+    ({"UP": {"delta.w": 1}}, "UP names 'delta.w', not actions of reach (delta.x, delta.y, delta.z)"),
+    ({"PG_UP": {"delta.z": 1}}, "unknown key 'PG_UP'; keys: "),
+    ({"END": "stop"}, "END names 'stop', not a control (next_mode, end_episode, discard, start)"),
+    ({"UP": 1.5}, "UP must name a control"),
+    ({"UP": {"delta.z": "fast"}}, "UP moves delta.z by 'fast', not a finite number"),
+    ({"ESCAPE": {"delta.z": 1}}, "leaves end_episode without a key"),
+    (["UP"], "expected an object of KEY: command"),
+    ("{not json", "is not valid JSON"),
+    ('{"UP": {"delta.z": 1e999}}', "is not valid JSON"),
+])
+def test_a_bad_key_map_is_one_line_naming_the_file_and_writes_nothing(tmp_path, content, message):
+    path = tmp_path / "keys.json"
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--dataset", tmp_path / "ds", "--operator", "human",
+                       "--operator-option", f"keys={path}", "--operator-option", "events=[]")
+    assert code == 2 and err.count("\n") == 1 and message in err and str(path) in err, err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_key_map_and_events_files_are_read_as_untrusted(tmp_path):
+    task = load_task("reach")
+    big = tmp_path / "big.json"
+    big.write_text(" " * (limits.MAX_KEY_MAP_BYTES + 1) + "{}")
+    with pytest.raises(DipaError, match="refused unread"):
+        load_operator("human", task, keys=str(big), events=[])
+    (tmp_path / "real.json").write_text("{}")
+    (tmp_path / "link.json").symlink_to(tmp_path / "real.json")
+    with pytest.raises(DipaError, match="symbolic link"):
+        load_operator("human", task, keys=str(tmp_path / "link.json"), events=[])
+    (tmp_path / "bad.toml").write_text("UP = [")
+    with pytest.raises(OperatorConfigError, match="bad.toml is not valid TOML"):
+        load_operator("human", task, keys=str(tmp_path / "bad.toml"), events=[])
+    soil_like = SimpleNamespace(name="odd", action_names=("torque.0",), fps=10)
+    (tmp_path / "controls.json").write_text(json.dumps({"END": "end_episode"}))
+    with pytest.raises(OperatorConfigError, match="no key moves"):
+        load_operator("human", soil_like, keys=str(tmp_path / "controls.json"), events=[])
+    # a repeat that would expand to billions of presses is refused before it is expanded
+    for event, message in (({"step": 0, "key": "UP", "repeat": 10**9}, "repeat must be an integer from 0"),
+                           ({"step": -1, "key": "UP"}, "step must be an integer from 0"),
+                           ({"step": 0, "key": ["UP"]}, "unknown key ['UP']")):
+        with pytest.raises(OperatorConfigError, match=re.escape(message)):
+            load_operator("human", task, events=[event])
+    many = [{"episode": e, "step": 0, "key": "UP", "repeat": limits.MAX_EPISODE_FRAMES} for e in range(2)]
+    with pytest.raises(OperatorConfigError, match="more than 1000000 presses"):
+        load_operator("human", task, events=many)
 
 
 def test_replay_reproduces_a_recorded_episode(tmp_path):
@@ -216,7 +294,7 @@ def test_replay_reproduces_a_recorded_episode(tmp_path):
 def test_backspace_throws_the_episode_away_and_redoes_the_same_scene(tmp_path):
     botched = [{"step": 0, "key": "LEFT", "repeat": 3}, {"step": 3, "key": "BACKSPACE"}]
     redo, enter = presses_to_button(initial_state(1, 0), episode=1)  # attempts count: the redo is episode 1
-    second = [{"episode": 2, "step": 0, "key": "END"}]
+    second = [{"episode": 2, "step": 0, "key": "ESCAPE"}]
     summary = collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=2,
                                     operator="human", operator_options={"events": botched + redo + second}))
     assert summary.episodes == 2
@@ -234,8 +312,6 @@ def viewer_stand_in(monkeypatch, keys, shown):
     keeps each overlay shown as a {label: value} dict in ``shown``."""
     import mujoco.viewer
 
-    from dipa_cli.operators import human
-
     def show(texts):
         shown.append(dict(zip(texts[2].split("\n"), texts[3].split("\n"))))
 
@@ -250,9 +326,9 @@ def viewer_stand_in(monkeypatch, keys, shown):
 
 def test_each_episode_waits_for_space_and_runs_at_the_persons_rate(tmp_path, monkeypatch):
     shown = []
-    # while waiting: RIGHT (dropped), then SPACE RIGHT (counts for step 0); RIGHT at step 1, END
+    # while waiting: RIGHT (dropped), then SPACE RIGHT (counts for step 0); RIGHT at step 1, ESCAPE
     # at step 2; then, while the second episode waits, the person closes the window
-    keys = [[], [262], [], [32, 262], [], [262], [269], []]
+    keys = [[], [262], [], [32, 262], [], [262], [256], []]
     viewer_stand_in(monkeypatch, keys, shown)
     root = tmp_path / "ds"
     summary = collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=3, operator="human",
@@ -271,7 +347,7 @@ def test_each_episode_waits_for_space_and_runs_at_the_persons_rate(tmp_path, mon
 
 
 def test_wait_false_starts_at_once(tmp_path, monkeypatch):
-    viewer_stand_in(monkeypatch, [[], [262], [], [269], []], shown := [])  # RIGHT before the first step counts
+    viewer_stand_in(monkeypatch, [[], [262], [], [256], []], shown := [])  # RIGHT before the first step counts
     collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=1, operator="human",
                           operator_options={"wait": False}))
     assert DipaDataset.open(tmp_path / "ds").episodes()[0].action[0].tolist() == [1.0, 0.0, 0.0]
@@ -283,7 +359,7 @@ def test_the_overlay_shows_the_disturbance_injected_on_the_last_manual_step(tmp_
     collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=1))
     with DipaDataset.open(root, write=True) as ds:
         ds.set_sigma(2, [0.04, 0.04, 0.04], full_covariance=False, provenance={"source": "manual"})
-    viewer_stand_in(monkeypatch, [[], [32], [262], [], [269], []], shown := [])
+    viewer_stand_in(monkeypatch, [[], [32], [262], [], [256], []], shown := [])
     collect(CollectConfig(task="reach", iteration=2, dataset=root, episodes=1, operator="human"))
     ep = DipaDataset.open(root).episodes([2])[0]
     assert len(ep) == 3 and ep.disturbance.any()

@@ -21,7 +21,7 @@ def human_dataset(root):
     """Three human episodes of reach: 0 and 2 reach the button, 1 is ended early (a failure)."""
     first, _ = presses_to_button(initial_state(1, 0), episode=0)
     last, _ = presses_to_button(initial_state(1, 2), episode=2)
-    events = first + [{"episode": 1, "step": 2, "key": "END"}] + last
+    events = first + [{"episode": 1, "step": 2, "key": "ESCAPE"}] + last
     collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=3, operator="human",
                           operator_options={"events": events}))
     assert [e["success"] for e in DipaDataset.open(root).episodes_meta] == [True, False, True]
@@ -51,8 +51,8 @@ def test_successful_only_leaves_out_failed_episodes_and_records_it(tmp_path):
 def test_successful_only_with_no_success_is_one_line(tmp_path):
     root = tmp_path / "ds"
     collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=2, operator="human",
-                          operator_options={"events": [{"step": 0, "key": "END"}, {"episode": 1, "step": 0,
-                                                                                  "key": "END"}]}))
+                          operator_options={"events": [{"step": 0, "key": "ESCAPE"}, {"episode": 1, "step": 0,
+                                                                                  "key": "ESCAPE"}]}))
     code, _, err = run("train", "--dataset", root, "--iter", 1, *TINY, "--successful-only")
     assert code == 2 and "no successful episodes" in err and err.count("\n") == 1
     assert not policies_dir(root, 1).exists()

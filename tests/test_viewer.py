@@ -85,7 +85,7 @@ def start_collection(display, root):
                             env=env, cwd=root.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.parametrize("ending", ["END", "close"])
+@pytest.mark.parametrize("ending", ["ESCAPE", "close"])
 def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path, ending):
     for repetition in range(REPETITIONS):
         root = tmp_path / f"ds{repetition}"
@@ -94,24 +94,24 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
             found = xdotool(display, "search", "--sync", "--onlyvisible", "--name", "^MuJoCo", timeout=60)
             assert found.returncode == 0, collection.communicate(timeout=60)
             assert xdotool(display, "windowfocus", "--sync", found.stdout.split()[0]).returncode == 0
-            # episode 0 starts on Space and ends on End once the control loop runs (the first
+            # episode 0 starts on Space and ends on Escape once the control loop runs (the first
             # frames can take seconds; keys pressed after Space count for the episode)
-            press(display, "space", "End", pause=0)
+            press(display, "space", "Escape", pause=0)
             wait_for_episodes(root, 1, collection)
             # episode 1: a botched start thrown away with Backspace (MuJoCo's own reset of the
-            # scene), then on Space again two steps right by hand, ENTER for the automatic press
-            # (a second apart: in one control step with ENTER a RIGHT would not count), keys the
-            # automation ignores, END
+            # scene), then on Space again two steps right and one up (=, then 9 and 8: +θ and −θ,
+            # which reach has not) by hand, ENTER for the automatic press (a second apart: in one
+            # control step with ENTER a RIGHT would not count), keys the automation ignores, Escape
             press(display, "space", "Left", "Up")
             press(display, "BackSpace", pause=1.0)
             press(display, "space", "Right")
-            press(display, "Right", pause=1.0)
+            press(display, "Right", "equal", "9", "8", pause=1.0)
             press(display, "Return")
-            press(display, "Right", "Right", "End", pause=0)
+            press(display, "Right", "Right", "Escape", pause=0)
             wait_for_episodes(root, 2, collection)
-            # episode 2: ended by END or by closing the window (the viewer's Ctrl-Q), keys still coming
+            # episode 2: ended by Escape or by closing the window (the viewer's Ctrl-Q), keys still coming
             press(display, "space", pause=1.0)
-            press(display, "End" if ending == "END" else "ctrl+q", "Right", "Left", "Right", pause=0)
+            press(display, "Escape" if ending == "ESCAPE" else "ctrl+q", "Right", "Left", "Right", pause=0)
             out, err = collection.communicate(timeout=60)
         finally:
             if collection.poll() is None:
@@ -131,7 +131,7 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
         assert ds.num_episodes == 3 and ds.episodes_meta[1]["operator"] == {"kind": "human", "id": "tester"}
         keyed = ds.episodes()[1]
         by_hand = keyed.mode == 0
-        assert len(keyed) < 200 and keyed.mode.tolist() == sorted(keyed.mode.tolist())  # END, after ENTER
+        assert len(keyed) < 200 and keyed.mode.tolist() == sorted(keyed.mode.tolist())  # Escape, after ENTER
         assert by_hand.sum() >= 2 and (~by_hand).any()
-        assert keyed.action[by_hand, 0].sum() == 2.0 and not keyed.action[by_hand, 1:].any()  # RIGHT twice
+        assert keyed.action[by_hand].sum(axis=0).tolist() == [2.0, 0.0, 1.0]  # RIGHT twice, EQUAL once
         assert np.array_equal(keyed.state[0], initial_state(1))  # the redo starts from the episode's scene

@@ -25,8 +25,11 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
 @click.option("--commit-every", type=float, default=2.0, show_default=True,
               help="Seconds between commits of finished episodes (human operators commit each one).")
+@click.option("--tlx", is_flag=True,
+              help="Once the collection has ended (not when interrupted), ask the person the six NASA-TLX workload "
+                   "scales (0-100 in steps of 5) and store them in meta/dipa.json; --operator human only.")
 def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every):
+            dataset, seed, commit_every, tlx):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -37,11 +40,16 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+      dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option keys=keys.json --tlx
     """
+    from dipa_cli.errors import DipaError
     from dipa_cli.methods import get_method
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
     from dipa_cli.rollout.collect import collect as run_collect
 
+    if tlx and operator != "human":
+        raise DipaError(f"--tlx asks the person who demonstrated for their workload; it needs --operator human, "
+                        f"not {operator}")
     options = parse_task_options(objects, threshold, extra_options)
     config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
                            episodes=episodes, operator=operator,
@@ -65,6 +73,56 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
                f"{summary.manual_steps} manual steps, Σ_{summary.iteration} = "
                f"{[round(v, 6) for v in summary.sigma] if not isinstance(summary.sigma[0], list) else 'full'}, "
                f"{summary.steps_per_s:.0f} steps/s")
+    if tlx and summary.episodes:
+        record_tlx(summary, ask_tlx(summary.episodes))
+
+
+class TlxRating(click.ParamType):
+    """A NASA-TLX rating: 0 to 100 in steps of 5 (a bad answer is asked again)."""
+
+    name = "rating"
+
+    def __init__(self, scale: str):
+        self.scale = scale
+
+    def convert(self, value, param, ctx):
+        from dipa_cli.errors import DipaError
+        from dipa_cli.operators.tlx import check_rating
+
+        try:
+            return check_rating(self.scale, value)
+        except DipaError as err:
+            self.fail(str(err), param, ctx)
+
+
+def ask_tlx(episodes: int) -> dict[str, int]:
+    """The six NASA-TLX ratings, asked on the terminal (stderr; answers from stdin)."""
+    from dipa_cli.errors import DipaError
+    from dipa_cli.operators.tlx import SCALES
+
+    click.echo(f"NASA-TLX for the {episodes} episode(s) just recorded: each scale 0 to 100 in steps of 5.", err=True)
+    ratings = {}
+    for scale, (title, question, low, high) in SCALES.items():
+        try:
+            ratings[scale] = click.prompt(f"{title}: {question} (0 = {low}, 100 = {high})", type=TlxRating(scale),
+                                          err=True)
+        except click.Abort:  # Ctrl-C or the end of the input
+            click.echo(err=True)  # the error on a line of its own, not after the question
+            raise DipaError(f"NASA-TLX not recorded: no answer for {title}; the {episodes} episode(s) are "
+                            f"kept") from None
+    return ratings
+
+
+def record_tlx(summary, ratings: dict[str, int]) -> None:
+    """Store the ratings in the dataset the collection wrote to, and say so."""
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.operators.tlx import workload_entry
+
+    entry = workload_entry(summary.operator, summary.iteration, summary.episodes, ratings)
+    with DipaDataset.open(summary.dataset, write=True) as ds:
+        ds.record_workload([entry])
+    click.echo(f"{summary.dataset}: NASA-TLX of {summary.operator['id']} for iteration {summary.iteration}: "
+               f"raw TLX {entry['raw_tlx']:.1f} (" + ", ".join(f"{k} {v}" for k, v in entry["ratings"].items()) + ")")
 
 
 class ProgressLine:

@@ -316,6 +316,21 @@ class DipaDataset:
         tx.commit()
         self.meta = meta
 
+    @property
+    def workload(self) -> list[dict]:
+        """The NASA-TLX ratings recorded after collections (``operators/tlx.py``), oldest first."""
+        return self.meta.get("workload", [])
+
+    def record_workload(self, entries: Sequence[dict]) -> None:
+        """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
+        self._require_writer("record workload ratings")
+        meta = dict(self.meta, workload=self.workload + [dict(e) for e in entries])
+        sidecar.validate_sidecar(meta)
+        tx = Transaction(self.root)
+        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+        tx.commit()
+        self.meta = meta
+
     def record_artifacts(self, folder: Path) -> None:
         """List the files now under ``folder`` (in ``dipa/``, written outside commits, e.g. by
         training) in the content manifest, in one commit."""

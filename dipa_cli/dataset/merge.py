@@ -3,7 +3,8 @@
 Typical use: two machines or two operators collected the same iteration(s). The new dataset
 holds A's episodes, then B's, renumbered; each keeps its ``meta/dipa.json`` entry (operator,
 seed, host, time, burden figures) plus ``origin`` (source folder and former index). Σ
-histories must agree on every iteration both have; the merged history is their union.
+histories must agree on every iteration both have; the merged history is their union. The
+NASA-TLX ratings (``workload``) of both are kept, A's first.
 Checkpoints and evaluations under ``dipa/`` are not carried over: they were trained on
 neither dataset's full data.
 
@@ -94,4 +95,6 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
     with new_folder(out) as staging:
         with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
             merged.append_episodes(episodes, provenance=provenance)
+            if a.workload or b.workload:
+                merged.record_workload(a.workload + b.workload)
     return DipaDataset.open(out)

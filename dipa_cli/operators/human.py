@@ -20,21 +20,34 @@ time. Key presses come from an input source:
   (``episode`` defaults to 0 and counts attempts, a discarded one included; ``repeat`` presses
   the key on that many consecutive steps). Scripted episodes start at once.
 
-Both go through the same key map. The default map suits tasks whose actions are position
-deltas (names ending in x, y, z, theta): each press moves ``step`` action units along an
-axis, presses between two control steps add up, and the sum is clipped to the action space.
-``keys=FILE`` replaces it: ``{"RIGHT": {"delta.x": 1.0}, ...}``.
+Both go through the same key map. Its default keys are on every laptop keyboard (no Page Up,
+Insert, End or keypad, which many reach only through Fn, if at all) and are none of the keys
+MuJoCo's viewer acts on itself (letters, 0-5, Tab, [ ] ...; Backspace aside, whose reset the
+redo undoes). The default motion keys suit tasks whose actions are position deltas (names
+ending in x, y, z, theta): each press moves ``step`` action units along an axis, presses between
+two control steps add up, and the sum is clipped to the action space.
 
-| key                   | command                      |
-|-----------------------|------------------------------|
-| RIGHT / LEFT          | +x / −x                      |
-| UP / DOWN             | +y / −y                      |
-| PAGE_UP / PAGE_DOWN   | +z / −z                      |
-| INSERT / DELETE       | +theta / −theta (open/close) |
-| ENTER                 | next mode of the cycle       |
-| END                   | end the episode (the next one starts) |
-| BACKSPACE             | throw this episode away and redo it (same scene; nothing of it is recorded) |
-| SPACE                 | start the episode (while the window says "press Space") |
+| key (name in key maps and events) | command                      |
+|-----------------------------------|------------------------------|
+| Right / Left (RIGHT / LEFT)       | +x / −x                      |
+| Up / Down (UP / DOWN)             | +y / −y                      |
+| = / - (EQUAL / MINUS)             | +z / −z                      |
+| 9 / 8                             | +theta / −theta (open/close) |
+| Enter (ENTER)                     | next mode of the cycle       |
+| Esc (ESCAPE)                      | end the episode (the next one waits for Space) |
+| Backspace (BACKSPACE)             | throw this episode away and redo it (same scene; nothing of it is recorded) |
+| Space (SPACE)                     | start the episode (while the window says "press Space") |
+
+``keys=FILE`` (JSON, or TOML for a ``.toml`` name) changes the map key by key; each key it names
+gets the command given, the others keep theirs::
+
+    {"END": "end_episode", "PAGE_UP": {"delta.z": 1.0}, "PAGE_DOWN": {"delta.z": -1.0},
+     "KP_9": {"delta.x": 0.5, "delta.y": 0.5}}
+
+A command is a control (``next_mode``, ``end_episode``, ``discard``, ``start``) or the action
+units one press adds per action name. Every control keeps at least one key. Keys are named as
+GLFW names them (``GLFW_KEYS``); a letter, 0-5 or another key the viewer uses (``VIEWER_KEYS``)
+still does its viewer thing as well.
 
 Closing the window ends the episode and the collection (as Ctrl-C in the terminal does);
 every finished episode is kept; closing it while waiting for Space records nothing more.
@@ -44,31 +57,76 @@ from __future__ import annotations
 
 import abc
 import getpass
-import json
+import math
 import queue
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from dipa_cli import limits
+from dipa_cli.dataset import paths
+from dipa_cli.errors import DipaError
 from dipa_cli.operators.base import Operator
 from dipa_cli.operators.registry import OperatorConfigError
 
-NEXT_MODE, END, DISCARD, START = "ENTER", "END", "BACKSPACE", "SPACE"
-CONTROL_KEYS = frozenset({NEXT_MODE, END, DISCARD, START})
-AXIS_KEYS = {"x": ("RIGHT", "LEFT"), "y": ("UP", "DOWN"), "z": ("PAGE_UP", "PAGE_DOWN"),
-             "theta": ("INSERT", "DELETE")}
-# GLFW key codes, as MuJoCo's viewer passes them to ``key_callback``.
-GLFW_KEYS = {32: "SPACE", 257: "ENTER", 259: "BACKSPACE", 260: "INSERT", 261: "DELETE", 262: "RIGHT",
-             263: "LEFT", 264: "DOWN", 265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 269: "END"}
+NEXT_MODE, END_EPISODE, DISCARD, START = "next_mode", "end_episode", "discard", "start"
+CONTROLS = {NEXT_MODE: "next mode of the cycle", END_EPISODE: "end the episode (the next one waits for Space)",
+            DISCARD: "throw the episode away and redo it", START: "start the episode"}
+DEFAULT_CONTROL_KEYS = {NEXT_MODE: "ENTER", END_EPISODE: "ESCAPE", DISCARD: "BACKSPACE", START: "SPACE"}
+AXIS_KEYS = {"x": ("RIGHT", "LEFT"), "y": ("UP", "DOWN"), "z": ("EQUAL", "MINUS"), "theta": ("9", "8")}
+
+# GLFW key codes, as MuJoCo's viewer passes them to ``key_callback``, by GLFW's names for them.
+GLFW_KEYS = {
+    32: "SPACE", 39: "APOSTROPHE", 44: "COMMA", 45: "MINUS", 46: "PERIOD", 47: "SLASH",
+    **{code: chr(code) for code in range(48, 58)}, 59: "SEMICOLON", 61: "EQUAL",
+    **{code: chr(code) for code in range(65, 91)}, 91: "LEFT_BRACKET", 92: "BACKSLASH", 93: "RIGHT_BRACKET",
+    96: "GRAVE_ACCENT", 256: "ESCAPE", 257: "ENTER", 258: "TAB", 259: "BACKSPACE", 260: "INSERT", 261: "DELETE",
+    262: "RIGHT", 263: "LEFT", 264: "DOWN", 265: "UP", 266: "PAGE_UP", 267: "PAGE_DOWN", 268: "HOME", 269: "END",
+    **{290 + i: f"F{i + 1}" for i in range(12)}, **{320 + i: f"KP_{i}" for i in range(10)},
+    330: "KP_DECIMAL", 331: "KP_DIVIDE", 332: "KP_MULTIPLY", 333: "KP_SUBTRACT", 334: "KP_ADD", 335: "KP_ENTER",
+    336: "KP_EQUAL"}
 KEY_NAMES = frozenset(GLFW_KEYS.values())
-# What ``dipa operators`` shows of the keys (the module docstring has the same table).
-KEY_HELP = (("arrows", "move ±x (RIGHT/LEFT), ±y (UP/DOWN)"), ("PAGE_UP / PAGE_DOWN", "move ±z"),
-            ("INSERT / DELETE", "move ±theta (open/close)"), ("ENTER", "next mode of the cycle"),
-            ("END", "end the episode"), ("BACKSPACE", "throw the episode away and redo it"),
-            ("SPACE", "start the episode"))
+# Keys every laptop keyboard has as a key of its own. Not among them: Insert, Delete, Home, End,
+# Page Up/Down (a MacBook and many small laptops reach them only as Fn + another key, if at all),
+# the keypad, and F1-F12 (Fn + the media keys, or a touch bar).
+LAPTOP_KEYS = frozenset(name for code, name in GLFW_KEYS.items() if code < 256) | {
+    "ESCAPE", "ENTER", "TAB", "BACKSPACE", "RIGHT", "LEFT", "DOWN", "UP"}
+# Keys MuJoCo's passive viewer acts on itself, whatever the key callback does: every letter and
+# ` , ; ' / \ toggle a rendering option, 0-5 a geom group, [ ] switch to a fixed camera, Tab hides
+# its panel, Page Up selects a parent body, F1-F7 open panels, Backspace resets its scene (the
+# redo of a discarded episode undoes that; see ViewerKeyboard.wait_for_start).
+VIEWER_KEYS = frozenset({chr(c) for c in range(65, 91)} | set("012345") | {
+    "GRAVE_ACCENT", "COMMA", "SEMICOLON", "APOSTROPHE", "SLASH", "BACKSLASH", "LEFT_BRACKET", "RIGHT_BRACKET",
+    "TAB", "PAGE_UP", "BACKSPACE"} | {f"F{i}" for i in range(1, 8)})
+SHOWN = {"RIGHT": "Right", "LEFT": "Left", "UP": "Up", "DOWN": "Down", "EQUAL": "=", "MINUS": "-",
+         "ESCAPE": "Esc", "ENTER": "Enter", "BACKSPACE": "Backspace", "SPACE": "Space"}
+
+
+def shown(key: str) -> str:
+    """How the overlay and the help name ``key``."""
+    return SHOWN.get(key, key)
+
+
+def keys_of(key_map: dict[str, np.ndarray | str], control: str) -> list[str]:
+    """The keys that give ``control``."""
+    return [key for key, command in key_map.items() if isinstance(command, str) and command == control]
+
+
+# What ``dipa operators`` shows of the default keys (the module docstring has the same table).
+def _help_keys(*keys: str) -> str:
+    text = " / ".join(map(shown, keys))
+    names = " / ".join(keys)
+    return text if text == names else f"{text} ({names})"
+
+
+KEY_HELP = tuple([(_help_keys(plus, minus), f"move ±{axis}" + (" (open/close)" if axis == "theta" else ""))
+                  for axis, (plus, minus) in AXIS_KEYS.items()]
+                 + [(_help_keys(DEFAULT_CONTROL_KEYS[control]), f"{text} [{control}]")
+                    for control, text in CONTROLS.items()])
 
 
 def _axis(action_name: str) -> str | None:
@@ -79,49 +137,77 @@ def _axis(action_name: str) -> str | None:
     return None
 
 
-def default_key_map(task, step: float) -> dict[str, np.ndarray]:
-    """Key name → action vector of one press, for position-delta actions."""
+def default_motion_keys(task, step: float) -> dict[str, np.ndarray] | None:
+    """Key name → action vector of one press, for position-delta actions; None when an action
+    has no default key."""
     keys = {}
     for i, name in enumerate(task.action_names):
         axis = _axis(name)
         if axis is None:
-            raise OperatorConfigError(f"human operator: no default key for action {name!r} of task "
-                                      f"{task.name}; give a key map with keys=FILE")
+            return None
         plus, minus = AXIS_KEYS[axis]
         for key, sign in ((plus, 1.0), (minus, -1.0)):
             keys.setdefault(key, np.zeros(len(task.action_names), np.float32))[i] = sign * step
     return keys
 
 
-def load_key_map(path: str | Path, task) -> dict[str, np.ndarray]:
-    """A key map file: ``{"KEY": {"action name": amount, ...}, ...}``."""
-    raw = _read_json(path, "key map")
-    names = list(task.action_names)
+def default_key_map(task, step: float) -> dict[str, np.ndarray | str]:
+    """Key name → its command: an action vector of one press, or a control's name."""
+    motion = default_motion_keys(task, step)
+    if motion is None:
+        unnamed = next(name for name in task.action_names if _axis(name) is None)
+        raise OperatorConfigError(f"human operator: no default key for action {unnamed!r} of task "
+                                  f"{task.name}; give a key map with keys=FILE")
+    return {**motion, **{key: control for control, key in DEFAULT_CONTROL_KEYS.items()}}
+
+
+def load_key_map(path: str | Path, task, step: float) -> dict[str, np.ndarray | str]:
+    """The default map changed by the key map file ``path`` (module docstring); every problem
+    is one line naming the file."""
+    path = Path(path)
+    data = paths.read_file(path, limits.MAX_KEY_MAP_BYTES)
+    if path.suffix.lower() == ".toml":
+        try:
+            raw = tomllib.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+            raise OperatorConfigError(f"key map {path} is not valid TOML: {err}") from None
+    else:
+        raw = paths.loads_json(data, path)
     if not isinstance(raw, dict):
-        raise OperatorConfigError(f"key map {path}: expected an object of KEY: {{action: amount}}")
-    keys = {}
+        raise OperatorConfigError(f"key map {path}: expected an object of KEY: command")
+    names = list(task.action_names)
+    keys = dict(default_motion_keys(task, step) or {})
+    keys.update({key: control for control, key in DEFAULT_CONTROL_KEYS.items()})
     for key, command in raw.items():
-        if key not in KEY_NAMES - CONTROL_KEYS:
-            raise OperatorConfigError(f"key map {path}: {key!r} is not a motion key; "
-                                      f"use {', '.join(sorted(KEY_NAMES - CONTROL_KEYS))}")
-        unknown = sorted(set(command) - set(names)) if isinstance(command, dict) else ["(not an object)"]
+        if key not in KEY_NAMES:
+            raise OperatorConfigError(f"key map {path}: unknown key {key!r}; keys: {', '.join(sorted(KEY_NAMES))}")
+        if isinstance(command, str):
+            if command not in CONTROLS:
+                raise OperatorConfigError(f"key map {path}: {key} names {command!r}, not a control "
+                                          f"({', '.join(CONTROLS)}) or an object of action amounts")
+            keys[key] = command
+            continue
+        if not isinstance(command, dict) or not command:
+            raise OperatorConfigError(f"key map {path}: {key} must name a control ({', '.join(CONTROLS)}) or "
+                                      f"give action amounts, e.g. {{{names[0]!r}: 1.0}}; got {command!r}")
+        unknown = sorted(set(command) - set(names))
         if unknown:
-            raise OperatorConfigError(f"key map {path}: {key} names {unknown}, not actions of "
+            raise OperatorConfigError(f"key map {path}: {key} names {', '.join(map(repr, unknown))}, not actions of "
                                       f"{task.name} ({', '.join(names)})")
         vector = np.zeros(len(names), np.float32)
         for action, amount in command.items():
-            vector[names.index(action)] = float(amount)
+            if isinstance(amount, bool) or not isinstance(amount, (int, float)) or not math.isfinite(amount):
+                raise OperatorConfigError(f"key map {path}: {key} moves {action} by {amount!r}, not a finite number")
+            vector[names.index(action)] = amount
         keys[key] = vector
+    unbound = [control for control in CONTROLS if not keys_of(keys, control)]
+    if unbound:
+        raise OperatorConfigError(f"key map {path} leaves {', '.join(unbound)} without a key; bind "
+                                  f"{'it' if len(unbound) == 1 else 'them'} to another key")
+    if not any(not isinstance(command, str) for command in keys.values()):
+        raise OperatorConfigError(f"key map {path}: no key moves; task {task.name} has no default motion keys, "
+                                  f"give action amounts for its actions ({', '.join(names)})")
     return keys
-
-
-def _read_json(path: str | Path, what: str):
-    try:
-        return json.loads(Path(path).read_text())
-    except OSError as err:
-        raise OperatorConfigError(f"{what} {path}: {err.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise OperatorConfigError(f"{what} {path} is not valid JSON: {err}") from None
 
 
 class InputSource(abc.ABC):
@@ -150,23 +236,42 @@ class InputSource(abc.ABC):
         pass
 
 
+def _event_number(event: dict, field: str, default: int | None, low: int, high: int) -> int:
+    value = event.get(field, default)
+    if type(value) is not int:
+        raise ValueError
+    limits.check_range(field, value, low, high)
+    return value
+
+
 class ScriptedEvents(InputSource):
     """Key presses read from a list of ``{"episode", "step", "key", "repeat"}`` events."""
 
     def __init__(self, events: str | Path | list):
-        raw = _read_json(events, "events file") if isinstance(events, (str, Path)) else events
+        if isinstance(events, (str, Path)):
+            raw = paths.loads_json(paths.read_file(Path(events), limits.MAX_EVENTS_BYTES), Path(events))
+        else:
+            raw = events
         if not isinstance(raw, list):
             raise OperatorConfigError("events: expected a JSON list of {episode, step, key} objects")
         self._presses: dict[tuple[int, int], list[str]] = {}
+        total = 0
         for n, event in enumerate(raw):
             try:
-                key, step = event["key"], int(event["step"])
-                episode, repeat = int(event.get("episode", 0)), int(event.get("repeat", 1))
-            except (TypeError, KeyError, ValueError):
+                key = event["key"]
+                step = _event_number(event, "step", None, 0, limits.MAX_EPISODE_FRAMES)
+                episode = _event_number(event, "episode", 0, 0, limits.MAX_EPISODES)
+                repeat = _event_number(event, "repeat", 1, 0, limits.MAX_EPISODE_FRAMES)
+            except (TypeError, KeyError, ValueError, AttributeError):
                 raise OperatorConfigError(f"events[{n}]: expected {{\"step\": int, \"key\": name}}, "
-                                          f"got {event!r}") from None
-            if key not in KEY_NAMES:
+                                          f"got {event!r}"[:300]) from None
+            except DipaError as err:
+                raise OperatorConfigError(f"events[{n}]: {err}") from None
+            if not isinstance(key, str) or key not in KEY_NAMES:
                 raise OperatorConfigError(f"events[{n}]: unknown key {key!r}; keys: {', '.join(sorted(KEY_NAMES))}")
+            total += repeat
+            if total > limits.MAX_SCRIPTED_PRESSES:
+                raise OperatorConfigError(f"events: more than {limits.MAX_SCRIPTED_PRESSES} presses in all")
             for t in range(step, step + repeat):
                 self._presses.setdefault((episode, t), []).append(key)
 
@@ -209,13 +314,14 @@ class ViewerKeyboard(InputSource):
     """Presses from MuJoCo's passive viewer; ``poll`` shows the latest state and waits for
     the next control tick, so the person sees and acts in real time."""
 
-    def __init__(self, rate_hz: float, *, wait: bool):
+    def __init__(self, rate_hz: float, *, wait: bool, start_keys: frozenset[str]):
         problem = screen_problem()
         if problem:
             raise OperatorConfigError(f"human operator: MuJoCo's viewer cannot open a window here ({problem}); "
                                       f"without a screen give scripted presses: --operator-option events=FILE")
         self.period = 1.0 / rate_hz
         self.wait = wait
+        self.start_keys = start_keys
         self._presses: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._viewer = None
         self._window_threads: list[threading.Thread] = []
@@ -257,8 +363,8 @@ class ViewerKeyboard(InputSource):
         return presses
 
     def wait_for_start(self, status: tuple[str, str]) -> None:
-        """Shows ``status`` until Space is pressed; keys pressed before it are dropped, keys
-        pressed after it count for the episode's first step.
+        """Shows ``status`` until a start key (Space) is pressed; keys pressed before it are
+        dropped, keys pressed after it count for the episode's first step.
 
         The episode's starting scene is kept as it is: MuJoCo's viewer answers Backspace (the
         discard key) with a reset of its own to the model's default pose, which it carries out
@@ -277,8 +383,9 @@ class ViewerKeyboard(InputSource):
                 mujoco.mj_setState(model, data, scene, spec)
                 mujoco.mj_forward(model, data)
             presses = self._take_presses()
-            if not self.wait or START in presses:
-                self._after_start = presses[presses.index(START) + 1:] if START in presses else presses
+            started = [i for i, key in enumerate(presses) if key in self.start_keys]
+            if not self.wait or started:
+                self._after_start = presses[started[0] + 1:] if started else presses
                 return
 
     def _take_presses(self) -> list[str]:
@@ -302,6 +409,14 @@ class ViewerKeyboard(InputSource):
             self._viewer, self._window_threads = None, []
 
 
+def describe_keys(key_map: dict[str, np.ndarray | str]) -> str:
+    """The overlay's line of keys: which move, then each control's keys."""
+    moving = " ".join(shown(key) for key, command in key_map.items() if not isinstance(command, str))
+    controls = "; ".join(f"{'/'.join(map(shown, keys_of(key_map, control)))}: {control.replace('_', ' ')}"
+                         for control in CONTROLS)
+    return f"{moving} move; {controls}"
+
+
 def _login_name() -> str:
     try:
         return getpass.getuser()
@@ -313,7 +428,8 @@ class HumanOperator(Operator):
     """A person at the keyboard; see the module docstring.
 
     ``events``: a JSON file (or list) of scripted presses instead of the viewer;
-    ``keys``: a key map file; ``step``: action units per press for the default key map;
+    ``keys``: a key map file (JSON or TOML) that changes the default keys; ``step``: action
+    units per press of the default motion keys;
     ``operator_id``: who demonstrates (default: the login name); ``rate_hz``: control steps
     per second in the viewer (default the task's fps); ``wait``: whether each episode in the
     viewer waits for Space (default true). ``attach``, which the collection calls before the
@@ -326,7 +442,10 @@ class HumanOperator(Operator):
                  step: float = 1.0, operator_id: str | None = None, rate_hz: float | None = None,
                  wait: bool = True):
         super().__init__(task, operator_id=operator_id or _login_name())
-        self.key_map = load_key_map(keys, task) if keys is not None else default_key_map(task, float(step))
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step < float("inf"):
+            raise OperatorConfigError(f"human operator: step must be a positive number of action units, got {step!r}")
+        step = float(step)
+        self.key_map = load_key_map(keys, task, step) if keys is not None else default_key_map(task, step)
         rate = task.fps if rate_hz is None else rate_hz
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.1 <= rate <= task.fps:
             raise OperatorConfigError(f"human operator: rate_hz must be a number of steps per second from 0.1 "
@@ -334,7 +453,8 @@ class HumanOperator(Operator):
         if not isinstance(wait, bool):
             raise OperatorConfigError(f"human operator: wait must be true or false, got {wait!r}")
         self.rate_hz = float(rate)
-        self.source = ScriptedEvents(events) if events is not None else ViewerKeyboard(self.rate_hz, wait=wait)
+        self.source = (ScriptedEvents(events) if events is not None
+                       else ViewerKeyboard(self.rate_hz, wait=wait, start_keys=frozenset(keys_of(self.key_map, START))))
         self._low = self._high = None
         self._iteration, self._sigma_std = None, None
         self._episode = -1
@@ -342,6 +462,7 @@ class HumanOperator(Operator):
         self._command = np.zeros(len(task.action_names), np.float32)
         self._end_episode = self._discard = False
         self._last_disturbance: np.ndarray | None = None
+        self._keys_line = describe_keys(self.key_map)
 
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         self._low, self._high = env.action_space.low, env.action_space.high
@@ -374,9 +495,7 @@ class HumanOperator(Operator):
         labels = ("mode\nrole\niteration\ndisturbance σ\nε, last manual step\nautomation\nstep rate\n"
                   "episode / step\nkeys")
         values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n{epsilon}\n"
-                  f"{self._automation(mode, state)}\n{rate}\n{self._episode} / {self._step}\n"
-                  f"arrows, PgUp/PgDn, Ins/Del move; Enter: next mode; End: end episode; "
-                  f"Backspace: discard and redo")
+                  f"{self._automation(mode, state)}\n{rate}\n{self._episode} / {self._step}\n{self._keys_line}")
         return labels, values
 
     def _automation(self, mode: int, state: np.ndarray | None) -> str:
@@ -398,13 +517,15 @@ class HumanOperator(Operator):
         presses = [] if self.source.closed else self.source.poll(self._episode, self._step,
                                                                  self._status(mode, state))
         self._step += 1
-        self._command = sum((self.key_map[k] for k in presses if k in self.key_map),
+        commands = [self.key_map[k] for k in presses if k in self.key_map]
+        controls = {c for c in commands if isinstance(c, str)}
+        self._command = sum((c for c in commands if not isinstance(c, str)),
                             np.zeros(len(self.task.action_names), np.float32))
         if self._low is not None:
             self._command = np.clip(self._command, self._low, self._high)
-        self._end_episode |= END in presses
-        self._discard |= DISCARD in presses
-        return self.task.next_mode(mode) if NEXT_MODE in presses else mode
+        self._end_episode |= END_EPISODE in controls
+        self._discard |= DISCARD in controls
+        return self.task.next_mode(mode) if NEXT_MODE in controls else mode
 
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
         return self._command.astype(np.float32)

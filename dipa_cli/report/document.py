@@ -14,6 +14,7 @@ import numpy as np
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
+from dipa_cli.operators import tlx
 from dipa_cli.report import claims, episodes, figures, intervals, provenance
 from dipa_cli.report.results import RunResult, load_results
 
@@ -108,20 +109,38 @@ DEMONSTRATION_HEADER = ["method", "variant", "operator", "runs", "test success %
                         "mode switches per demonstration [95 % interval]", "demonstration time s [95 % interval]"]
 
 
-def _demonstration_cell(per_run: list[list[float]], digits: int) -> str:
+TLX_HEADER = ["NASA-TLX ratings", "raw TLX 0-100 [95 % interval]", *(f"{title} [95 % interval]"
+                                                                     for title, *_ in tlx.SCALES.values())]
+
+
+def _demonstration_cell(per_run: list[list[float]], digits: int, counted: str = "episodes", n: bool = True) -> str:
     per_run = [values for values in per_run if values]
     if not per_run:
         return "-"
     iv = intervals.interval(per_run, replicates=2000)
     f = f"{{:.{digits}f}}"
-    return f"{f.format(iv.mean)} [{f.format(iv.low)}, {f.format(iv.high)}] ({iv.runs} runs, {iv.episodes} episodes)"
+    return f"{f.format(iv.mean)} [{f.format(iv.low)}, {f.format(iv.high)}]" + (
+        f" ({iv.runs} runs, {iv.episodes} {counted})" if n else "")
 
 
-def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
+def _tlx_cells(rs: list[RunResult], operator: str | None) -> list[str]:
+    """The TLX columns of a row: the number of ratings, the raw TLX with its interval and n, each
+    scale with its interval (mean over runs of each run's mean rating; runs and ratings resampled)."""
+    per_run = [[w["ratings"] for w in r.workload if operator is None or w["operator"]["id"] == operator] for r in rs]
+    raw = _demonstration_cell([[tlx.raw_tlx(ratings) for ratings in run] for run in per_run], 1, "ratings")
+    scales = [_demonstration_cell([[ratings[scale] for ratings in run] for run in per_run], 0, n=False)
+              for scale in tlx.SCALES]
+    return [str(sum(map(len, per_run))), raw, *scales]
+
+
+def demonstration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
     """After the paper's TABLE III: per method and variant the final test success and, per
     demonstration episode, the manual steps, mode switches and wall time of the operator. With
     human operators, also one row per operator id, over the episodes that operator demonstrated
-    (test success only where one operator demonstrated the whole run)."""
+    (test success only where one operator demonstrated the whole run); where people rated their
+    workload (``dipa collect --tlx``), the NASA-TLX columns of the user study: the raw TLX and
+    each of its six scales, 0-100."""
+    rated = any(r.workload for r in runs)
     rows = []
     for label, variant, rs in report_cells(runs):
         operators = sorted({e["operator"]["id"] for r in rs for e in r.episodes if e["operator"]["kind"] == "human"})
@@ -134,8 +153,9 @@ def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
                                           for r in chosen], digits)
                      for key, digits in (("manual_steps", 0), ("mode_switches", 1), ("duration_s", 2))]
             rows.append([label, variant, "all" if operator is None else operator, str(len(chosen)),
-                         _success_interval(alone) if alone else "-", *cells])
-    return rows
+                         _success_interval(alone) if alone else "-", *cells,
+                         *(_tlx_cells(chosen, operator) if rated else [])])
+    return DEMONSTRATION_HEADER + (TLX_HEADER if rated else []), rows
 
 
 def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
@@ -237,14 +257,17 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         intro += (" Some Σ were recorded under the old mask names 'union' and 'predicted'; they are shown as "
                   "union-recorded and predicted-recorded, which compare with the recorded action (the "
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
+    if any(r.workload for r in runs):
+        intro += (" NASA-TLX ratings are the workload people reported after collecting (`dipa collect --tlx`): "
+                  "each scale from 0 (very low; for performance: perfect) to 100 (very high; failure), the raw TLX "
+                  "their mean; the interval resamples runs and the ratings within them.")
     dimension_caption = "Last estimated Σ per action dimension, σ per step [95 % interval over runs]"
 
     verdicts = [v for v in claims.decide(runs) if v.comparison is not None] if runs[0].task == "pick_place" else []
     verdict_rows = claims.verdict_rows(verdicts)
     claims_caption = "Pre-registered comparisons (docs/results-pick-place.md)"
     tables = [("Summary", SUMMARY_HEADER, rows),
-              ("Demonstration burden and test success (cf. paper TABLE III)", DEMONSTRATION_HEADER,
-               demonstration_rows(runs)),
+              ("Demonstration burden and test success (cf. paper TABLE III)", *demonstration_table(runs)),
               (claims_caption, claims.VERDICT_HEADER, verdict_rows),
               ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
               ("Disturbance level per iteration", sigma_header,

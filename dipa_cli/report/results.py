@@ -36,6 +36,8 @@ class RunResult:
     evaluations: dict[str, dict] = field(default_factory=dict)
     """Evaluation name (``iter-001``, ``iter-001_free``, ...) → its metrics."""
     timing: dict[str, float] = field(default_factory=dict)
+    workload: list[dict] = field(default_factory=list)
+    """The NASA-TLX ratings of its human operators (``meta/dipa.json`` ``workload``)."""
 
     @property
     def label(self) -> str:
@@ -142,6 +144,7 @@ def load_run(root: Path) -> RunResult:
                      method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
                      state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
                      sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
+                     workload=meta.get("workload", []),
                      timing=_checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {})
 
 

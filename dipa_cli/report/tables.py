@@ -73,4 +73,20 @@ def dataset_summary(ds) -> str:
                            canonical_sigma_mask(p.get("mask")) or "-", p.get("steps", "-"), p.get("estimate", "-")])
     sigma = format_table(["Σ for iter", "Σ (variance per action dim)", "source", "method", "mask", "steps", "estimate"],
                          sigma_rows)
-    return "\n".join(head) + episodes + "\n\n" + sigma
+    return "\n".join(head) + episodes + "\n\n" + sigma + (f"\n\n{workload_summary(ds.workload)}" if ds.workload else "")
+
+
+def workload_summary(workload: list[dict]) -> str:
+    """The NASA-TLX ratings per iteration and operator: how many, over how many episodes, and
+    the mean raw TLX and scales (0-100)."""
+    from dipa_cli.operators.tlx import SCALES, raw_tlx
+
+    groups = defaultdict(list)
+    for entry in workload:
+        groups[(entry["iteration"], entry["operator"]["id"])].append(entry)
+    rows = [[iteration, operator, len(entries), sum(e["episodes"] for e in entries),
+             f"{np.mean([raw_tlx(e['ratings']) for e in entries]):.1f}",
+             *(f"{np.mean([e['ratings'][scale] for e in entries]):.0f}" for scale in SCALES)]
+            for (iteration, operator), entries in sorted(groups.items())]
+    return format_table(["NASA-TLX for iter", "operator", "ratings", "episodes", "raw TLX",
+                         *(title for title, *_ in SCALES.values())], rows)

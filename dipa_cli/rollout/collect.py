@@ -65,6 +65,8 @@ class CollectSummary:
     manual_steps: int
     sigma: list
     seconds: float
+    operator: dict[str, str]
+    """Who demonstrated: ``{"kind", "id"}`` as each episode's ``meta/dipa.json`` entry has it."""
 
     @property
     def steps_per_s(self) -> float:
@@ -220,4 +222,5 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         ds.compact()
         return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already,
                               frames=frames, successes=successes, manual_steps=manual,
-                              sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started)
+                              sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started,
+                              operator={"kind": operator.kind, "id": operator.id})
