@@ -12,6 +12,7 @@ import pytest
 
 from dipa_cli.errors import DipaError
 from dipa_cli.loop.run import RunConfig, run_experiment
+from dipa_cli.operators import tlx
 from dipa_cli.report.document import write_report
 
 DIPA = "pick_place_dipa_n_objects-1_pace-fast_seed-0"
@@ -140,10 +141,9 @@ window.addEventListener('load', () => {
 </script>"""
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
-@pytest.mark.parametrize("width", [1280, 800])
-def test_a_browser_shows_every_figure_and_nothing_wider_than_the_window(study, tmp_path, width):
-    page = write_report(study, tmp_path / "report")["html"]
+def browser_layout(page, tmp_path, width):
+    """What headless Chromium finds in ``page`` at ``width`` pixels: its images, broken ones,
+    elements wider than the window; and a screenshot, ``tmp_path / page.png``."""
     checked = tmp_path / "checked.html"
     checked.write_text(page.read_text().replace("</body>", CHECK + "</body>"))
     common = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", f"--window-size={width},900",
@@ -151,11 +151,74 @@ def test_a_browser_shows_every_figure_and_nothing_wider_than_the_window(study, t
     dom = subprocess.run(common + ["--dump-dom", checked.as_uri()], capture_output=True, text=True,
                          timeout=120).stdout
     result = json.loads(dom.split("<title>CHECK ", 1)[1].split("</title>", 1)[0].replace("&quot;", '"'))
-    assert result["images"] >= 5 and result["broken"] == []
-    assert result["scrollWidth"] <= result["innerWidth"], result["wide"]
     subprocess.run(common + [f"--screenshot={tmp_path / 'page.png'}", page.as_uri()], capture_output=True,
                    timeout=120)
+    return result
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
+@pytest.mark.parametrize("width", [1280, 800])
+def test_a_browser_shows_every_figure_and_nothing_wider_than_the_window(study, tmp_path, width):
+    result = browser_layout(write_report(study, tmp_path / "report")["html"], tmp_path, width)
+    assert result["images"] >= 5 and result["broken"] == []
+    assert result["scrollWidth"] <= result["innerWidth"], result["wide"]
     assert (tmp_path / "page.png").stat().st_size > 10_000
+
+
+RATINGS = {"alice": [{"mental": 30, "physical": 10, "temporal": 45, "performance": 20, "effort": 40,
+                      "frustration": 15},
+                     {"mental": 50, "physical": 20, "temporal": 35, "performance": 30, "effort": 60,
+                      "frustration": 25}],
+           "bob": [{"mental": 80, "physical": 35, "temporal": 70, "performance": 55, "effort": 75,
+                    "frustration": 90}]}
+
+
+def rate_workload(root):
+    """Make DIPA's demonstrations alice's and bob's, with the NASA-TLX ratings of RATINGS."""
+    meta_path = root / DIPA / "meta" / "dipa.json"
+    meta = json.loads(meta_path.read_text())
+    for i, episode in enumerate(meta["episodes"]):
+        episode["operator"] = {"kind": "human", "id": "alice" if i % 2 == 0 else "bob"}
+    meta["workload"] = [tlx.workload_entry({"kind": "human", "id": who}, 1 + n, 1, ratings)
+                        for who, rated in RATINGS.items() for n, ratings in enumerate(rated)]
+    meta_path.write_text(json.dumps(meta))
+
+
+def test_the_demonstration_table_gives_the_nasa_tlx_per_method_and_operator(copy):
+    plain = json.loads((write_report(copy)["tables"] / "tables.json").read_text())
+    assert plain["demonstration-burden-and-test-success"]["header"][-1] == "demonstration time s [95 % interval]"
+    rate_workload(copy)
+    paths = write_report(copy)
+    table = json.loads((paths["tables"] / "tables.json").read_text())["demonstration-burden-and-test-success"]
+    header = table["header"]
+    assert header[8:] == ["NASA-TLX ratings", "raw TLX 0-100 [95 % interval]", "mental demand [95 % interval]",
+                          "physical demand [95 % interval]", "temporal demand [95 % interval]",
+                          "performance [95 % interval]", "effort [95 % interval]", "frustration [95 % interval]"]
+    rows = {(row[0], row[2]): row for row in table["rows"]}
+    everyone = [ratings for rated in RATINGS.values() for ratings in rated]
+    for key, rated in ((("dipa", "alice"), RATINGS["alice"]), (("dipa", "bob"), RATINGS["bob"]),
+                       (("dipa", "all"), everyone)):
+        row = rows[key]
+        raw = np.mean([tlx.raw_tlx(r) for r in rated])
+        assert row[8] == str(len(rated))
+        if len(rated) == 1:  # one rating: a point, no interval
+            assert row[9] == f"{raw:.1f} (1 rating)" and row[10:] == [str(v) for v in rated[0].values()]
+            continue
+        assert row[9].startswith(f"{raw:.1f} [") and row[9].endswith(f"(1 runs, {len(rated)} ratings)")
+        for column, scale in enumerate(tlx.SCALES, start=10):
+            assert row[column].startswith(f"{np.mean([r[scale] for r in rated]):.0f} [")
+    low, high = rows[("dipa", "all")][9].split("[")[1].split("]")[0].split(", ")
+    assert float(low) < np.mean([tlx.raw_tlx(r) for r in everyone]) < float(high)
+    assert rows[("bcpa", "all")][8:] == ["0"] + ["-"] * 7  # nobody rated bcpa's (scripted) demonstrations
+    assert "NASA-TLX ratings are the workload people reported" in paths["markdown"].read_text()
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
+@pytest.mark.parametrize("width", [1280, 800])
+def test_a_browser_fits_the_table_with_nasa_tlx_columns_in_the_window(copy, tmp_path, width):
+    rate_workload(copy)
+    result = browser_layout(write_report(copy, tmp_path / "report")["html"], tmp_path, width)
+    assert result["broken"] == [] and result["scrollWidth"] <= result["innerWidth"], result["wide"]
 
 
 def test_writing_the_report_imports_neither_torch_nor_mujoco(study, tmp_path):

@@ -127,10 +127,14 @@ def _tlx_cells(rs: list[RunResult], operator: str | None) -> list[str]:
     """The TLX columns of a row: the number of ratings, the raw TLX with its interval and n, each
     scale with its interval (mean over runs of each run's mean rating; runs and ratings resampled)."""
     per_run = [[w["ratings"] for w in r.workload if operator is None or w["operator"]["id"] == operator] for r in rs]
+    count = sum(map(len, per_run))
+    if count == 1:  # one rating: its values, no interval
+        [ratings] = [ratings for run in per_run for ratings in run]
+        return ["1", f"{tlx.raw_tlx(ratings):.1f} (1 rating)", *(str(ratings[scale]) for scale in tlx.SCALES)]
     raw = _demonstration_cell([[tlx.raw_tlx(ratings) for ratings in run] for run in per_run], 1, "ratings")
     scales = [_demonstration_cell([[ratings[scale] for ratings in run] for run in per_run], 0, n=False)
               for scale in tlx.SCALES]
-    return [str(sum(map(len, per_run))), raw, *scales]
+    return [str(count), raw, *scales]
 
 
 def demonstration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
