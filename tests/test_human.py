@@ -186,10 +186,10 @@ def test_every_default_key_is_on_every_laptop_and_free_of_the_viewers_own_shortc
         assert not any(key.startswith(("KP_", "F")) for key in keys)
         assert {control: human.keys_of(keys, control) for control in human.CONTROLS} == {
             "next_mode": ["ENTER"], "end_episode": ["ESCAPE"], "discard": ["BACKSPACE"], "start": ["SPACE"]}
-    # each default key is one GLFW code of MuJoCo's viewer, and the help names each
+    # each default key is one GLFW code of MuJoCo's viewer, and `dipa operators` names each
     assert all(list(human.GLFW_KEYS.values()).count(key) == 1 for key in keys)
-    help_text = " ".join(key for key, _ in human.KEY_HELP)
-    assert all(f"({key}" in help_text or f"/ {key})" in help_text or key in ("9", "8") for key in keys)
+    help_keys = " ".join(key for key, _ in human.KEY_HELP).replace("(", " ").replace(")", " ").split()
+    assert set(keys) <= set(help_keys)
 
 
 def test_key_maps():
@@ -368,3 +368,15 @@ def test_the_overlay_shows_the_disturbance_injected_on_the_last_manual_step(tmp_
     for t in (1, 2):
         assert steps[t]["ε, last manual step"] == ", ".join(f"{v:+.3g}" for v in ep.disturbance[t - 1])
     assert steps[0]["disturbance σ"] == "0.2, 0.2, 0.2"
+
+
+def test_the_viewer_takes_the_keys_of_a_key_map_file_and_shows_them(tmp_path, monkeypatch):
+    (tmp_path / "keys.json").write_text(json.dumps({"KP_ENTER": "start", "END": "end_episode"}))
+    # while waiting: RIGHT (dropped), KP_ENTER starts; RIGHT at step 0, END at step 1; then the window closes
+    viewer_stand_in(monkeypatch, [[], [262], [335], [262], [269], []], shown := [])
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=2, operator="human",
+                          operator_options={"keys": str(tmp_path / "keys.json")}))
+    [ep] = DipaDataset.open(tmp_path / "ds").episodes()
+    assert ep.action.tolist() == [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    assert shown[0]["keys"] == ("Right Left Up Down = - move; Enter: next mode; Esc/END: end episode; "
+                                "Backspace: discard; Space/KP_ENTER: start")
