@@ -17,7 +17,8 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to collect and add.")
 @click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
 @click.option("--operator-option", "operator_options", multiple=True, metavar="KEY=VALUE",
-              help="An option of the operator (repeatable), e.g. events=FILE or operator_id=alice for human.")
+              help="An option of the operator (repeatable), e.g. operator_id=alice, keys=FILE (a key map) or "
+                   "events=FILE (scripted presses) for human.")
 @method_option()
 @task_options
 @click.option("--dataset", type=click.Path(path_type=Path),
