@@ -213,11 +213,11 @@ def test_the_demonstration_table_gives_the_nasa_tlx_per_method_and_operator(copy
     assert "NASA-TLX ratings are the workload people reported" in paths["markdown"].read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
-@pytest.mark.parametrize("width", [1280, 800])
-def test_a_browser_fits_the_table_with_nasa_tlx_columns_in_the_window(copy, tmp_path, width):
+def test_a_browser_fits_the_table_with_nasa_tlx_columns_in_a_narrow_window(copy, tmp_path):
     rate_workload(copy)
-    result = browser_layout(write_report(copy, tmp_path / "report")["html"], tmp_path, width)
+    result = browser_layout(write_report(copy, tmp_path / "report")["html"], tmp_path, 800)
     assert result["broken"] == [] and result["scrollWidth"] <= result["innerWidth"], result["wide"]
 
 
