@@ -212,7 +212,8 @@ def test_a_key_map_file_changes_the_default_keys_one_by_one(tmp_path, suffix):
     task = load_task("reach")
     path = tmp_path / f"keys{suffix}"
     if suffix == ".json":
-        path.write_text(json.dumps({"UP": {"delta.z": 0.5}, "END": "end_episode", "KP_1": {"delta.x": 1, "delta.y": -1}}))
+        path.write_text(json.dumps({"UP": {"delta.z": 0.5}, "END": "end_episode",
+                                    "KP_1": {"delta.x": 1, "delta.y": -1}}))
     else:
         path.write_text('END = "end_episode"\n[UP]\n"delta.z" = 0.5\n[KP_1]\n"delta.x" = 1\n"delta.y" = -1\n')
     operator = load_operator("human", task, keys=str(path), events=[])

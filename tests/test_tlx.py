@@ -12,7 +12,7 @@ from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate
-from dipa_cli.errors import DatasetError
+from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.operators import tlx
 from dipa_cli.rollout import collect as collect_module
 
@@ -138,7 +138,7 @@ def test_workload_entries_check_their_ratings():
     entry = tlx.workload_entry({"kind": "human", "id": "ann"}, 2, 3, {**ANSWERS, "effort": "45"})
     assert entry["ratings"]["effort"] == 45 and entry["raw_tlx"] == tlx.raw_tlx({**ANSWERS, "effort": 45})
     for bad in (True, 2.5, -5, "fifty"):
-        with pytest.raises(Exception, match="effort: give a whole number from 0 to 100 in steps of 5"):
+        with pytest.raises(DipaError, match="effort: give a whole number from 0 to 100 in steps of 5"):
             tlx.workload_entry({"kind": "human", "id": "ann"}, 2, 3, {**ANSWERS, "effort": bad})
-    with pytest.raises(Exception, match="needs a rating for each of"):
+    with pytest.raises(DipaError, match="needs a rating for each of"):
         tlx.workload_entry({"kind": "human", "id": "ann"}, 2, 3, {"mental": 5})
