@@ -12,6 +12,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dipa_cli import limits
@@ -165,6 +166,19 @@ class DipaDataset:
             info, meta = _load_metadata(root)
         return cls(root, info, meta, None)
 
+    @classmethod
+    def with_sidecar(cls, root: str | Path, meta: dict) -> "DipaDataset":
+        """The dataset at ``root`` read-only, with ``meta`` in place of its ``meta/dipa.json``
+        (which may be missing): to check a sidecar before it is written. The caller has checked
+        the folder (``check_is_dipa_dataset`` but for the sidecar)."""
+        root = Path(root)
+        info = paths.read_json(root / layout.INFO)
+        sidecar.validate_sidecar(meta)
+        problems = info_problems(info, meta)
+        if problems:
+            raise DatasetError(f"{root / layout.INFO}: {problems[0]}")
+        return cls(root, info, meta, None)
+
     def close(self) -> None:
         if self._lock is not None:
             self._lock.release()
@@ -277,7 +291,7 @@ class DipaDataset:
             table = self._frames_table(cols)
             ep_stats.append(stats.episode_stats(cols))
             rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1]))
-            entries.append(self._sidecar_entry(ep, index) if provenance is None
+            entries.append(self.sidecar_entry(ep, index) if provenance is None
                            else {**provenance[i], "episode_index": index})
             tables.append(table)
             frame += len(ep)
@@ -363,7 +377,7 @@ class DipaDataset:
             episodes = episodes.set_column(episodes.schema.get_field_index(col), col,
                                            pa.array(np.full(episodes.num_rows, value, np.int64)))
         tx = Transaction(self.root)
-        _write_data_file(data, tx.stage_path(layout.data_path(number)))
+        write_data_file(data, tx.stage_path(layout.data_path(number)))
         _write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
         for other, _, _ in files[1:]:
             tx.stage_delete(layout.data_path(other))
@@ -428,7 +442,7 @@ class DipaDataset:
         info.json that describe the dataset after it; files ``replaced`` are deleted in it."""
         tx = Transaction(self.root)
         try:
-            _write_data_file(data, tx.stage_path(layout.data_path(number)))
+            write_data_file(data, tx.stage_path(layout.data_path(number)))
             _write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
             for other in replaced:
                 tx.stage_delete(layout.data_path(other))
@@ -496,7 +510,8 @@ class DipaDataset:
         row["meta/episodes/file_index"] = file
         return row
 
-    def _sidecar_entry(self, ep: Episode, index: int) -> dict:
+    def sidecar_entry(self, ep: Episode, index: int) -> dict:
+        """The ``meta/dipa.json`` entry of ``ep`` as episode ``index``, recorded here and now."""
         return {
             "episode_index": index, "iteration": int(ep.iteration), "length": len(ep),
             "operator": {"kind": ep.operator_kind, "id": ep.operator_id},
@@ -598,14 +613,19 @@ def _decoded_bytes(metadata: pq.FileMetaData) -> int:
 
 
 def _checked_column(column: pa.ChunkedArray, width: int | None, where: str) -> np.ndarray:
-    """``column_to_numpy`` for a column that must be numeric scalars (``width`` None) or
-    fixed-width float vectors with finite values."""
+    """``column_to_numpy`` for a column that must be numeric scalars (``width`` None) or float
+    vectors of ``width`` with finite values: fixed-width lists as dipa writes them, or lists
+    with every row ``width`` long, as LeRobot's merge writes them."""
     typ = column.type
     if width is None:
         if not pa.types.is_integer(typ):
             raise DatasetError(f"{where} is {typ}, expected integers; run `dipa dataset validate`")
         return column_to_numpy(column, None)
-    if not (pa.types.is_fixed_size_list(typ) and typ.list_size == width and pa.types.is_floating(typ.value_type)):
+    fixed = pa.types.is_fixed_size_list(typ) and typ.list_size == width
+    rows_of_width = (pa.types.is_list(typ) and not column.null_count
+                     and (len(column) == 0 or pc.min_max(pc.list_value_length(column)).as_py() == {
+                         "min": width, "max": width}))
+    if not ((fixed or rows_of_width) and pa.types.is_floating(typ.value_type)):
         raise DatasetError(f"{where} is {typ}, expected {width} floats per step; run `dipa dataset validate`")
     values = column_to_numpy(column, width)
     if not np.all(np.isfinite(values)):
@@ -633,7 +653,7 @@ def _write_tasks(path: Path, task: str) -> None:
     pq.write_table(table.replace_schema_metadata({"pandas": _TASKS_PANDAS_METADATA}), path)
 
 
-def _write_data_file(table: pa.Table, path: Path) -> None:
+def write_data_file(table: pa.Table, path: Path) -> None:
     # column statistics only where LeRobot filters (episode_index): the others cost time
     pq.write_table(table, path, write_statistics=["episode_index", "index"], use_dictionary=False)
 

@@ -97,11 +97,17 @@ def _is_entry(rel, entry) -> bool:
             and isinstance(entry.get("sha256"), str) and len(entry["sha256"]) == 64)
 
 
-def scan(root: Path) -> dict[str, dict]:
-    """Entries for every covered file that exists now (once, for a dataset without a manifest)."""
+def scan(root: Path, *, artifacts: bool = True) -> dict[str, dict]:
+    """Entries for every covered file that exists now (once, for a dataset without a manifest);
+    without ``artifacts``, only those under ``data/`` and ``meta/``."""
     found = files_under(root, layout.DATA_DIR) + files_under(root, Path("meta"))
-    found += files_under(root, RECORDED_ARTIFACTS)
+    if artifacts:
+        found += files_under(root, RECORDED_ARTIFACTS)
     return {rel: file_entry(root / rel) for rel in found if is_covered(rel)}
+
+
+def is_recorded_artifact(rel: str) -> bool:
+    return PurePosixPath(rel).is_relative_to(RECORDED_ARTIFACTS.as_posix())
 
 
 def encode(files: dict[str, dict]) -> bytes:

@@ -50,17 +50,19 @@ def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:
     return conflicts
 
 
-def merged_sigma_history(a: DipaDataset, b: DipaDataset) -> list[dict]:
-    """The union of both Σ histories; refuses when a common iteration has different entries."""
-    ours = {e["iteration"]: e for e in a.sigma_history}
-    for theirs in b.sigma_history:
-        k = theirs["iteration"]
-        if k in ours and not _same_sigma(ours[k], theirs):
-            raise DatasetError(f"cannot merge {a.root} and {b.root}: their Σ_{k} entries differ "
-                               f"({_describe(ours[k]['sigma'])} vs {_describe(theirs['sigma'])}); the episodes "
-                               f"of iteration {k} were collected under different disturbances")
-    merged = {e["iteration"]: e for e in b.sigma_history} | ours
-    return [merged[k] for k in sorted(merged)]
+def merged_sigma_history(*datasets: DipaDataset) -> list[dict]:
+    """The union of the datasets' Σ histories (the first one's entry where they agree);
+    refuses when a common iteration has different entries."""
+    merged: dict[int, tuple[DipaDataset, dict]] = {}
+    for theirs in datasets:
+        for entry in theirs.sigma_history:
+            k = entry["iteration"]
+            first, ours = merged.setdefault(k, (theirs, entry))
+            if not _same_sigma(ours, entry):
+                raise DatasetError(f"cannot merge {first.root} and {theirs.root}: their Σ_{k} entries differ "
+                                   f"({_describe(ours['sigma'])} vs {_describe(entry['sigma'])}); the episodes "
+                                   f"of iteration {k} were collected under different disturbances")
+    return [merged[k][1] for k in sorted(merged)]
 
 
 def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> DipaDataset:

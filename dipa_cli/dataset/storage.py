@@ -167,10 +167,15 @@ def reading(root: str | Path) -> Iterator[None]:
 
 class Transaction:
     """Stage new file contents and deletions, then apply them all or none, together with the
-    manifest entries of exactly those files."""
+    manifest entries of exactly those files.
 
-    def __init__(self, root: Path):
+    With ``reseal`` the manifest's entries of ``data/`` and ``meta/`` are instead rebuilt from
+    the files as they are at the commit (the folder was edited by another tool and validated
+    since); entries of recorded artifacts are kept as they were."""
+
+    def __init__(self, root: Path, *, reseal: bool = False):
         self.root = root
+        self._reseal = reseal
         self._renames: list[tuple[str, str]] = []
         self._deletes: list[str] = []
         self._entries: dict[str, dict] = {}  # manifest entries of content staged as bytes
@@ -220,6 +225,9 @@ class Transaction:
         files = manifest.load(self.root)
         if files is None:
             files = manifest.scan(self.root)
+        elif self._reseal:
+            files = {rel: e for rel, e in files.items() if manifest.is_recorded_artifact(rel)}
+            files |= manifest.scan(self.root, artifacts=False)
         for tmp, final in self._renames:
             files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
         for rel in self._deletes:

@@ -280,24 +280,27 @@ def _episode_rows(root: Path, problems: list[str]) -> list[dict] | None:
 
 # The whole dataset ----------------------------------------------------------------------------
 
-def validate(root: str | Path, *, frames: bool = True) -> list[str]:
+def validate(root: str | Path, *, frames: bool = True, meta: dict | None = None) -> list[str]:
     """All problems found in the dataset at ``root`` (empty when it is valid); with
-    ``frames=False`` only its metadata is checked, not the data files (before an append).
+    ``frames=False`` only its metadata is checked, not the data files (before an append);
+    with ``meta``, the folder is checked as if ``meta`` were its ``meta/dipa.json`` (a sidecar
+    about to be written).
 
     Raises ``DatasetError`` only when ``root`` is not a dipa dataset at all.
     """
     root = Path(root)
     with reading(root):  # one commit's files, never a commit half-landed
-        return _problems(root, frames)
+        return _problems(root, frames, meta)
 
 
-def _problems(root: Path, frames: bool) -> list[str]:
+def _problems(root: Path, frames: bool, meta: dict | None) -> list[str]:
     from dipa_cli.dataset.dataset import DipaDataset
 
     problems = _info_problems(root)
     if problems:
         return problems
-    ds = DipaDataset.open(root)  # recovers an interrupted commit; checks what the folder is
+    # open recovers an interrupted commit and checks what the folder is
+    ds = DipaDataset.open(root) if meta is None else DipaDataset.with_sidecar(root, meta)
     problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]
     if problems:
         return problems
@@ -409,9 +412,10 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
     return problems
 
 
-def check_valid(root: str | Path, *, frames: bool = True) -> None:
-    """Raise a one-line ``DatasetError`` naming the first problem of the dataset at ``root``."""
-    problems = validate(root, frames=frames)
+def check_valid(root: str | Path, *, frames: bool = True, meta: dict | None = None) -> None:
+    """Raise a one-line ``DatasetError`` naming the first problem of the dataset at ``root``
+    (read with ``meta`` as its sidecar, when given)."""
+    problems = validate(root, frames=frames, meta=meta)
     if problems:
         more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
         raise DatasetError(f"{root} is not valid: {problems[0]}{more}")
