@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from dipa_cli.cli.options import IndexList
+from dipa_cli.cli.options import IndexList, ModeLabelType
 
 DIR = click.Path(path_type=Path)
 
@@ -68,22 +68,35 @@ def validate_cmd(root: Path, show_all: bool):
 @dataset.command(name="import-lerobot")
 @click.argument("source", type=DIR)
 @click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
-@click.option("--mode-name", default="manual", show_default=True, help="Name of the single mode every step gets.")
+@click.option("--mode", "mode_table", type=ModeLabelType(), multiple=True,
+              help="One mode of the table SOURCE's mode column is read with (repeatable, in mode order), "
+                   "e.g. 0=reach:manual.")
+@click.option("--mode-name", help="Without a mode column: the name of the one mode every step gets "
+                                  "[default: manual].")
 @click.option("--task-name", help="Task name to record [default: imported].")
-def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str | None):
+def import_lerobot_cmd(source: Path, out: Path, mode_table: tuple, mode_name: str | None, task_name: str | None):
     """Copy a plain LeRobot v3.0 dataset into a new dipa one.
 
-    Every step is labelled with one manual mode, iteration 1 and zero disturbance: the
-    setting DART and BC learn from. The source (SOURCE, a LeRobot dataset folder) is not
-    modified.
+    A mode column in SOURCE is kept, read with the mode table given by --mode (one per
+    value it holds; the k-th --mode becomes mode k, the cycle follows their order; a value
+    outside the table is refused). Without a mode column every step is labelled with one
+    manual mode: the setting DART and BC learn from. Either way each episode is iteration 1
+    with zero disturbance. SOURCE (a LeRobot dataset folder) is not modified.
 
     \b
-    Example:
+    Examples:
       dipa dataset import-lerobot ~/lerobot/pusht --out datasets/pusht --task-name pusht
+      dipa dataset import-lerobot ~/lerobot/reach --out datasets/reach \\
+          --mode 0=reach:manual --mode 1=press:auto
     """
-    from dipa_cli.dataset.importing import import_lerobot
+    from dipa_cli.dataset.importing import ModeLabel, import_lerobot
+    from dipa_cli.errors import DatasetError
 
-    ds = import_lerobot(source, out, mode_name=mode_name, task_name=task_name)
+    if mode_table and mode_name is not None:
+        raise DatasetError("--mode-name names the one mode of data without a mode column; with --mode, the "
+                           "names come from --mode")
+    ds = import_lerobot(source, out, mode_name="manual" if mode_name is None else mode_name, task_name=task_name,
+                        mode_table=[ModeLabel(*row) for row in mode_table])
     click.echo(f"{out}: imported {ds.num_episodes} episodes, {ds.num_frames} frames from {source}")
 
 
@@ -158,7 +171,8 @@ def verify_cmd(root: Path):
     if report.problems:
         count = len(report.problems)
         raise DatasetError(f"{root} does not match its manifest ({report.checked} files listed): "
-                           f"{count} problem{'s' if count > 1 else ''}")
+                           f"{count} problem{'s' if count > 1 else ''} (after a deliberate edit, e.g. by "
+                           f"lerobot-edit-dataset, `dipa dataset adopt {root}` reseals it once it validates)")
     click.echo(f"{root}: {report.checked} files match the manifest")
 
 
@@ -183,3 +197,43 @@ def merge_cmd(a: Path, b: Path, out: Path):
     merged = merge_datasets(a, b, out)
     click.echo(f"{out}: {merged.num_episodes} episodes, {merged.num_frames} frames, "
                f"iterations {merged.iterations}, Σ history 1..{len(merged.sigma_history)}")
+
+
+@dataset.command(name="adopt")
+@click.argument("root", type=DIR)
+@click.option("--from", "sources", type=DIR, multiple=True,
+              help="A dipa dataset ROOT was made from (repeatable); rebuilds meta/dipa.json from them.")
+def adopt_cmd(root: Path, sources: tuple[Path, ...]):
+    """Make a folder edited by LeRobot's tools a dipa dataset again.
+
+    For the output of lerobot-edit-dataset (merge, delete_episodes, split, remove_feature,
+    recompute_stats) in ROOT, changed in place. With --from, meta/dipa.json is rebuilt: task,
+    modes, names and the Σ history from the sources (which must agree), each episode's
+    provenance from the source episode with the same steps. Without --from, ROOT's own
+    meta/dipa.json is kept (recompute_stats keeps it). Only when ROOT then validates are the
+    sidecar and the manifest written; otherwise nothing changes. Episodes found in no source
+    keep their steps but not who recorded them, their seed or success; a removed dipa column
+    cannot be restored.
+
+    \b
+    Examples:
+      lerobot-edit-dataset --repo_id local/pp --root datasets/pp --new_root datasets/pp-short \\
+          --operation.type delete_episodes --operation.episode_indices "[3]"
+      dipa dataset adopt datasets/pp-short --from datasets/pp
+      dipa dataset adopt datasets/pp-restats
+    """
+    from dipa_cli.dataset.adopt import adopt
+
+    report = adopt(root, sources)
+    how = f"meta/dipa.json rebuilt from {len(sources)} source{'s' if len(sources) > 1 else ''}" if report.rebuilt \
+        else "its meta/dipa.json kept"
+    click.echo(f"{root}: adopted {report.episodes} episodes, {how}; valid, manifest resealed")
+    if report.unmatched:
+        click.echo(f"{root}: {len(report.unmatched)} episodes found in no source ({_first_ids(report.unmatched)}): "
+                   f"operator, seed, success and duration unknown (recorded as imported, seed null, not successful)",
+                   err=True)
+
+
+def _first_ids(ids: list[int]) -> str:
+    shown = ", ".join(map(str, ids[:10]))
+    return shown + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")

@@ -130,3 +130,22 @@ class IndexList(click.ParamType):
                 self.fail(f"{value!r} names more than {limits.MAX_COUNT_OF_IDS} ids", param, ctx)
             ids.update(range(lo, hi + 1))
         return sorted(ids)
+
+
+class ModeLabelType(click.ParamType):
+    """``VALUE=NAME:manual|auto`` → ``(VALUE, NAME, manual?)``: one row of an imported mode table."""
+
+    name = "VALUE=NAME:manual|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        number, sep, rest = str(value).partition("=")
+        name, colon, kind = rest.rpartition(":")
+        try:
+            number = int(number)
+        except ValueError:
+            number = None
+        if number is None or not sep or not colon or not name or kind not in ("manual", "auto"):
+            self.fail(f"{value!r} is not VALUE=NAME:manual or VALUE=NAME:auto, e.g. 0=reach:manual", param, ctx)
+        return number, name, kind == "manual"

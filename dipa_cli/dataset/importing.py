@@ -1,13 +1,18 @@
-"""Bring a plain LeRobot v3.0 dataset (no ``mode``/``iteration``) into dipa's format.
+"""Bring a plain LeRobot v3.0 dataset (no ``iteration``, no ``meta/dipa.json``) into dipa's format.
 
 Without mode labels the only honest labelling is one manual mode covering every step:
-the result is the no-partial-automation setting (what DART and BC learn from), iteration 1,
-zero disturbance.
+the result is the no-partial-automation setting (what DART and BC learn from). A dataset with
+a ``mode`` column keeps it, mapped through a mode table the caller gives (``ModeLabel``s: the
+column value, the mode's name, whether it is manual), in the order of the table: the k-th
+label becomes mode k and the cycle is the table's order. Either way every episode is iteration
+1 with zero disturbance.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -49,8 +54,64 @@ def _read_info(source: Path) -> dict:
     return info
 
 
+@dataclass(frozen=True)
+class ModeLabel:
+    """One row of the mode table an imported ``mode`` column is read with."""
+
+    value: int
+    """The value the mode column holds for this mode."""
+    name: str
+    manual: bool
+
+
+def _mode_feature(source: Path, features: dict, mode_table: Sequence[ModeLabel] | None) -> bool:
+    """Whether ``mode`` is read from the data: refuses a mode column without a table and a
+    table without a mode column."""
+    feature = features.get(layout.MODE)
+    if feature is None:
+        if mode_table:
+            raise DatasetError(f"{source} has no {layout.MODE} feature; a mode table (--mode) maps the values "
+                               f"of one (leave it out to label every step with one manual mode)")
+        return False
+    if not (isinstance(feature, dict) and feature.get("dtype") in ("int64", "int32", "int16", "int8")
+            and feature.get("shape") == [1]):
+        raise DatasetError(f"{source}: feature {layout.MODE} is not one whole number per step "
+                           f"({feature.get('dtype') if isinstance(feature, dict) else feature!r})")
+    if not mode_table:
+        raise DatasetError(f"{source} has a {layout.MODE} column; give its mode table, one --mode "
+                           f"VALUE=NAME:manual|auto per value it holds")
+    values = [label.value for label in mode_table]
+    if len(set(values)) != len(values):
+        raise DatasetError("the mode table (--mode) names a mode column value twice")
+    return True
+
+
+def _modes_of(column: pa.ChunkedArray, mode_ids: dict[int, int], path: Path) -> np.ndarray:
+    """The mode ids of a ``mode`` column (scalars or one-element lists, as LeRobot writes
+    shape [1]), through ``mode_ids`` (column value → id)."""
+    typ = column.type
+    width = 1 if pa.types.is_list(typ) or pa.types.is_fixed_size_list(typ) else None
+    value_type = typ.value_type if width else typ
+    if not pa.types.is_integer(value_type) or column.null_count:
+        raise DatasetError(f"{path}: column {layout.MODE} is {typ}, expected whole numbers")
+    try:
+        values = column_to_numpy(column, width).reshape(-1)
+    except (ValueError, pa.ArrowException):
+        raise DatasetError(f"{path}: column {layout.MODE} does not hold one value per step") from None
+    unknown = sorted(set(np.unique(values).tolist()) - set(mode_ids))
+    if unknown:
+        raise DatasetError(f"{path}: the {layout.MODE} column holds {unknown[:10]}, which the mode table "
+                           f"(--mode) does not map; it maps {sorted(mode_ids)}")
+    keys = np.array(sorted(mode_ids), np.int64)
+    ids = np.array([mode_ids[k] for k in keys], np.int64)
+    return ids[np.searchsorted(keys, values)]
+
+
 def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
-                   task_name: str | None = None) -> DipaDataset:
+                   task_name: str | None = None, mode_table: Sequence[ModeLabel] | None = None) -> DipaDataset:
+    """A new dipa dataset at ``out`` with the episodes of the LeRobot dataset ``source``; its
+    ``mode`` column, if it has one, read through ``mode_table`` (see the module docstring),
+    otherwise one manual mode named ``mode_name``."""
     source, out = Path(source), Path(out)
     info = _read_info(source)
     if out.resolve().is_relative_to(source.resolve()):
@@ -60,17 +121,25 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
     features = info["features"]
     state_dim, state_names = _vector_feature(source, features, layout.STATE)
     action_dim, action_names = _vector_feature(source, features, layout.ACTION)
+    with_modes = _mode_feature(source, features, mode_table)
+    if with_modes:
+        modes = [{"id": i, "name": label.name, "manual": label.manual} for i, label in enumerate(mode_table)]
+        labelling = {"mode column": {str(label.value): i for i, label in enumerate(mode_table)}}
+    else:
+        modes, labelling = [{"id": 0, "name": mode_name, "manual": True}], "single manual mode"
     spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
-                       task_config={"source": str(source.resolve()), "labelling": "single manual mode"},
-                       modes=[{"id": 0, "name": mode_name, "manual": True}], cycle=[0],
+                       task_config={"source": str(source.resolve()), "labelling": labelling},
+                       modes=modes, cycle=[m["id"] for m in modes],
                        state_names=state_names or [f"state_{i}" for i in range(state_dim)],
                        action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"))
     problems = spec_problems(spec)
     if problems:
         raise DatasetError(f"{source} cannot be imported: {problems[0]}")
+    mode_ids = {label.value: i for i, label in enumerate(mode_table)} if with_modes else {}
+    columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.MODE] if with_modes else [])
     episodes = []
     for path in layout.parquet_files(source, layout.DATA_DIR):
-        table = read_parquet(path, columns=[layout.STATE, layout.ACTION, "episode_index"])
+        table = read_parquet(path, columns=columns)
         try:
             ep_index = column_to_numpy(table.column("episode_index"), None)
             state = column_to_numpy(table.column(layout.STATE), state_dim)
@@ -78,10 +147,12 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
         except (ValueError, TypeError, pa.ArrowException):
             raise DatasetError(f"{path}: the columns do not hold {state_dim}-wide states and {action_dim}-wide "
                                f"actions, as meta/info.json says") from None
+        mode = (_modes_of(table.column(layout.MODE), mode_ids, path) if with_modes
+                else np.zeros(len(ep_index), np.int64))
         bounds = np.flatnonzero(np.diff(ep_index)) + 1
         for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
             episodes.append(Episode(state=state[lo:hi], action=action[lo:hi], disturbance=np.zeros((hi - lo, action_dim)),
-                                    mode=np.zeros(hi - lo, np.int64), iteration=1, operator_kind="imported",
+                                    mode=mode[lo:hi], iteration=1, operator_kind="imported",
                                     operator_id=f"lerobot:{source.name}", success=False))
     if not episodes:
         raise DatasetError(f"{source} holds no frames")
