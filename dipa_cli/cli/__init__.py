@@ -79,9 +79,10 @@ def _add_commands() -> None:
     from dipa_cli.cli.mcap_cmds import export_mcap_cmd, import_mcap_cmd
     from dipa_cli.cli.report_cmd import report
     from dipa_cli.cli.run_cmd import demo, run
+    from dipa_cli.cli.view_cmd import view
 
     for command in (collect, train, update_disturbance, evaluate, run, report, demo, dataset, export_mcap_cmd,
-                    import_mcap_cmd, methods, tasks, operators):
+                    import_mcap_cmd, view, methods, tasks, operators):
         cli.add_command(command)
 
 

@@ -1,0 +1,86 @@
+"""One episode of a dataset as a Rerun recording (``.rrd``), with what ``lerobot-dataset-viz``
+leaves out: LeRobot's viewer logs only the action, ``observation.state``, cameras and
+done/reward/success, with no way to add columns, so the mode, the disturbance ε and the
+iteration of a dipa dataset are not seen there.
+
+Entities (time series on the timelines ``frame_index`` and ``timestamp``): ``state`` and
+``action`` (the clean action) and ``disturbance``, one series per named dimension; ``mode``
+(the mode id) and ``iteration``; ``mode_changes``, a text log naming each mode as it starts.
+Needs the ``view`` extra (``pip install 'dipa[view]'``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
+from dipa_cli.dataset.validate import check_valid
+from dipa_cli.errors import DatasetError, DipaError
+
+VECTORS = ("state", "action", "disturbance")
+SCALARS = ("mode", "iteration")
+MODE_CHANGES = "mode_changes"
+
+
+def _rerun():
+    try:
+        import rerun
+    except ImportError:
+        raise DipaError("dipa view needs rerun-sdk: pip install 'dipa[view]'") from None
+    return rerun
+
+
+def save_episode_recording(root: str | Path, episode: int, out: str | Path) -> Path:
+    """Write episode ``episode`` of the dataset at ``root`` to the Rerun file ``out`` (replaced
+    atomically); returns ``out``."""
+    rr = _rerun()
+    import rerun.blueprint as rrb
+
+    check_valid(root)  # nothing is shown from what validate rejects
+    ds = DipaDataset.open(root)
+    out = Path(out)
+    if out.resolve().is_relative_to(ds.root.resolve()):
+        raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
+    if out.is_dir():
+        raise DatasetError(f"{out} is a folder; --save names the .rrd file to write")
+    if not 0 <= episode < ds.num_episodes:
+        raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {episode}")
+    ep = next(e for e in ds.iter_episodes() if e.index == episode)
+    modes = {m["id"]: m for m in ds.modes}
+
+    names = {"state": ds.state_names, "action": ds.action_names, "disturbance": ds.action_names}
+    values = {"state": ep.state, "action": ep.action, "disturbance": ep.disturbance, "mode": ep.mode,
+              "iteration": np.full(len(ep), ep.iteration)}
+    frames = np.arange(len(ep))
+    times = [rr.TimeColumn("frame_index", sequence=frames), rr.TimeColumn("timestamp", duration=frames / ds.fps)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_siblings(out)
+    tmp = tmp_name(out)
+    rec = rr.RecordingStream("dipa", recording_id=f"{ds.root.name}/episode_{episode}", send_properties=False)
+    try:
+        rec.save(tmp)
+        rec.send_blueprint(rrb.Blueprint(rrb.Grid(
+            *[rrb.TimeSeriesView(origin=key, name=key) for key in VECTORS + SCALARS],
+            rrb.TextLogView(origin=MODE_CHANGES, name="mode changes"))))
+        for key in VECTORS:
+            rec.log(key, rr.SeriesLines(names=names[key]), static=True)
+            rec.send_columns(key, indexes=times, columns=rr.Scalars.columns(scalars=values[key].astype(np.float64)))
+        for key in SCALARS:
+            rec.log(key, rr.SeriesLines(names=key), static=True)
+            rec.send_columns(key, indexes=times, columns=rr.Scalars.columns(scalars=values[key].astype(np.float64)))
+        starts = np.flatnonzero(np.r_[True, np.diff(ep.mode) != 0])
+        labels = [f"mode {m} {modes[m]['name']} ({'manual' if modes[m]['manual'] else 'automatic'})"
+                  for m in ep.mode[starts].tolist()]
+        rec.send_columns(MODE_CHANGES, indexes=[rr.TimeColumn("frame_index", sequence=starts),
+                                                rr.TimeColumn("timestamp", duration=starts / ds.fps)],
+                         columns=rr.TextLog.columns(text=labels))
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
