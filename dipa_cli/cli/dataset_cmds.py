@@ -172,7 +172,7 @@ def verify_cmd(root: Path):
         count = len(report.problems)
         raise DatasetError(f"{root} does not match its manifest ({report.checked} files listed): "
                            f"{count} problem{'s' if count > 1 else ''} (after a deliberate edit, e.g. by "
-                           f"lerobot-edit-dataset, `dipa dataset adopt {root}` reseals it once it validates)")
+                           f"lerobot-edit-dataset, `dipa dataset adopt --dataset {root}` reseals it once it validates)")
     click.echo(f"{root}: {report.checked} files match the manifest")
 
 
@@ -200,17 +200,17 @@ def merge_cmd(a: Path, b: Path, out: Path):
 
 
 @dataset.command(name="adopt")
-@click.argument("root", type=DIR)
+@click.option("--dataset", "root", type=DIR, required=True, help="The folder an edit by LeRobot's tools left.")
 @click.option("--from", "sources", type=DIR, multiple=True,
-              help="A dipa dataset ROOT was made from (repeatable); rebuilds meta/dipa.json from them.")
+              help="A dipa dataset the folder was made from (repeatable); rebuilds meta/dipa.json from them.")
 def adopt_cmd(root: Path, sources: tuple[Path, ...]):
-    """Make a folder edited by LeRobot's tools a dipa dataset again.
+    """Make a folder edited by LeRobot's tools a dataset again.
 
     For the output of lerobot-edit-dataset (merge, delete_episodes, split, remove_feature,
-    recompute_stats) in ROOT, changed in place. With --from, meta/dipa.json is rebuilt: task,
+    recompute_stats), changed in place. With --from, meta/dipa.json is rebuilt: task,
     modes, names and the Σ history from the sources (which must agree), each episode's
-    provenance from the source episode with the same steps. Without --from, ROOT's own
-    meta/dipa.json is kept (recompute_stats keeps it). Only when ROOT then validates are the
+    provenance from the source episode with the same steps. Without --from, the folder's own
+    meta/dipa.json is kept (recompute_stats keeps it). Only when the folder then validates are the
     sidecar and the manifest written; otherwise nothing changes. Episodes found in no source
     keep their steps but not who recorded them, their seed or success; a removed dipa column
     cannot be restored.
@@ -219,8 +219,8 @@ def adopt_cmd(root: Path, sources: tuple[Path, ...]):
     Examples:
       lerobot-edit-dataset --repo_id local/pp --root datasets/pp --new_root datasets/pp-short \\
           --operation.type delete_episodes --operation.episode_indices "[3]"
-      dipa dataset adopt datasets/pp-short --from datasets/pp
-      dipa dataset adopt datasets/pp-restats
+      dipa dataset adopt --dataset datasets/pp-short --from datasets/pp
+      dipa dataset adopt --dataset datasets/pp-restats
     """
     from dipa_cli.dataset.adopt import adopt
 

@@ -10,20 +10,20 @@ PATH = click.Path(path_type=Path)
 
 
 @click.command()
-@click.argument("root", type=PATH)
+@click.option("--dataset", "root", type=PATH, required=True, help="Dataset folder.")
 @click.option("--episode", type=click.IntRange(min=0), required=True, help="Episode index to show.")
 @click.option("--save", "out", type=PATH, required=True, help="Rerun recording (.rrd) to write.")
 def view(root: Path, episode: int, out: Path):
-    """Write one episode as a Rerun recording, mode and disturbance included.
+    """Save one episode as a Rerun recording (.rrd).
 
-    ROOT is a dataset folder. The recording holds the state, the clean action, the
+    The recording holds the state, the clean action, the
     disturbance, the mode (with a log of mode changes) and the iteration per frame, on the
     frame_index and timestamp timelines: what lerobot-dataset-viz, which shows only action
     and state, leaves out. Open it with `rerun FILE.rrd`. Needs `pip install 'dipa[view]'`.
 
     \b
     Example:
-      dipa view datasets/reach-dipa --episode 3 --save reach-3.rrd && rerun reach-3.rrd
+      dipa view --dataset datasets/reach-dipa --episode 3 --save reach-3.rrd && rerun reach-3.rrd
     """
     from dipa_cli.report.recording import save_episode_recording
 
