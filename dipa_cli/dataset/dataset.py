@@ -166,19 +166,6 @@ class DipaDataset:
             info, meta = _load_metadata(root)
         return cls(root, info, meta, None)
 
-    @classmethod
-    def with_sidecar(cls, root: str | Path, meta: dict) -> "DipaDataset":
-        """The dataset at ``root`` read-only, with ``meta`` in place of its ``meta/dipa.json``
-        (which may be missing): to check a sidecar before it is written. The caller has checked
-        the folder (``check_is_dipa_dataset`` but for the sidecar)."""
-        root = Path(root)
-        info = paths.read_json(root / layout.INFO)
-        sidecar.validate_sidecar(meta)
-        problems = info_problems(info, meta)
-        if problems:
-            raise DatasetError(f"{root / layout.INFO}: {problems[0]}")
-        return cls(root, info, meta, None)
-
     def close(self) -> None:
         if self._lock is not None:
             self._lock.release()

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, sidecar
-from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features, read_parquet
+from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features, info_problems, read_parquet
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 
@@ -299,8 +299,17 @@ def _problems(root: Path, frames: bool, meta: dict | None) -> list[str]:
     problems = _info_problems(root)
     if problems:
         return problems
-    # open recovers an interrupted commit and checks what the folder is
-    ds = DipaDataset.open(root) if meta is None else DipaDataset.with_sidecar(root, meta)
+    if meta is None:
+        ds = DipaDataset.open(root)  # recovers an interrupted commit; checks what the folder is
+    else:
+        info = paths.read_json(root / layout.INFO)
+        if not (isinstance(info, dict) and isinstance(info.get("features"), dict)):
+            raise DatasetError(f"{root} is not a LeRobot {layout.CODEBASE_VERSION} dataset")
+        problems = [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(meta)]
+        problems = problems or [f"meta/info.json: {p}" for p in info_problems(info, meta)]
+        if problems:
+            return problems
+        ds = DipaDataset(root, info, meta, None)
     problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]
     if problems:
         return problems
