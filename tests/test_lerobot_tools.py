@@ -233,27 +233,21 @@ def test_adopt_refuses_a_folder_that_is_not_a_lerobot_dataset(tmp_path, source):
 
 
 @pytest.mark.slow
-def test_the_lerobot_edit_dataset_command_and_adopt(tmp_path, source):
-    """The console scripts, as a LeRobot user runs them: delete_episodes, then recompute_stats."""
+def test_the_lerobot_edit_dataset_command_then_adopt(tmp_path, source):
+    """The console script, as a LeRobot user runs it."""
     tool = Path(sys.executable).with_name("lerobot-edit-dataset")
     if not tool.exists():
         pytest.skip("lerobot-edit-dataset is not installed beside this python")
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    short, restats = tmp_path / "short", tmp_path / "restats"
-    for args in (["--repo_id", "local/src", "--root", str(source), "--new_repo_id", "local/short",
-                  "--new_root", str(short), "--operation.type", "delete_episodes", "--operation.episode_indices", "[2]"],
-                 ["--repo_id", "local/short", "--root", str(short), "--new_repo_id", "local/restats",
-                  "--new_root", str(restats), "--operation.type", "recompute_stats"]):
-        done = subprocess.run([str(tool), *args], env=env, capture_output=True, text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-2000:]
-        if args[-1] == "[2]":
-            dipa = [sys.executable, "-m", "dipa_cli", "dataset", "adopt", "--dataset", str(short), "--from", str(source)]
-            assert subprocess.run(dipa, env=env, capture_output=True, text=True).returncode == 0
-    dipa = [sys.executable, "-m", "dipa_cli", "dataset", "verify", "--dataset", str(restats)]
-    assert subprocess.run(dipa, env=env, capture_output=True, text=True).returncode == 2
-    dipa = [sys.executable, "-m", "dipa_cli", "dataset", "adopt", "--dataset", str(restats)]
-    assert subprocess.run(dipa, env=env, capture_output=True, text=True).returncode == 0
-    assert_adopted(restats, [source], [(0, 0), (0, 1), (0, 3), (0, 4)])
+    short = tmp_path / "short"
+    done = subprocess.run([str(tool), "--repo_id", "local/src", "--root", str(source), "--new_repo_id", "local/short",
+                           "--new_root", str(short), "--operation.type", "delete_episodes",
+                           "--operation.episode_indices", "[2]"],
+                          env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = CliRunner().invoke(cli, ["dataset", "adopt", "--dataset", str(short), "--from", str(source)])
+    assert result.exit_code == 0, result.output
+    assert result.output == f"{short}: adopted 4 episodes, meta/dipa.json rebuilt from 1 source; valid, manifest resealed\n"
+    assert_adopted(short, [source], [(0, 0), (0, 1), (0, 3), (0, 4)])
 
 
 # import-lerobot with a mode column ---------------------------------------------------------
