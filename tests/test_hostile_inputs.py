@@ -793,7 +793,7 @@ for name, setup in [
 ]:
     probe(f"compact a dataset with {name}", "dataset", "compact", "--dataset", "ds", setup=setup)
 
-LEROBOT = ("dataset", "import-lerobot", "plain", "--out", "new")
+LEROBOT = ("dataset", "import-lerobot", "plain", "--out", "new", "--mode", "0=reach:manual", "--mode", "1=press:auto")
 PLAIN_INFO = "plain/meta/info.json"
 PLAIN_DATA = "plain/data/chunk-000/file-000.parquet"
 for name, setup in [
@@ -833,8 +833,59 @@ probe("import-lerobot into a folder that is not empty", "dataset", "import-lerob
 probe("import-lerobot into a dataset", "dataset", "import-lerobot", "plain", "--out", "ds")
 probe("import-lerobot into its source", "dataset", "import-lerobot", "plain", "--out", "plain/copy")
 probe("import-lerobot into a file", "dataset", "import-lerobot", "plain", "--out", "sentinel/notes.txt")
-probe("import-lerobot an empty mode name", *LEROBOT, "--mode-name", "")
+PLAIN_WITHOUT_MODE = edit_json(PLAIN_INFO, lambda i: i.update(
+    features={k: v for k, v in i["features"].items() if k != "mode"}))
+probe("import-lerobot an empty mode name", *LEROBOT[:5], "--mode-name", "", setup=PLAIN_WITHOUT_MODE,
+      says="mode table must be")
 probe("import-lerobot an empty task name", *LEROBOT, "--task-name", "")
+probe("import-lerobot a mode column without a mode table", *LEROBOT[:5], says="give its mode table")
+probe("import-lerobot a mode the table does not map", *LEROBOT[:7], says="holds [1], which the mode table")
+probe("import-lerobot a mode table without a mode column", *LEROBOT, setup=PLAIN_WITHOUT_MODE,
+      says="has no mode feature")
+probe("import-lerobot a mode table naming a value twice", *LEROBOT, "--mode", "1=lift:auto", says="twice")
+probe("import-lerobot a mode table with a mode of no kind", *LEROBOT[:5], "--mode", "0=reach")
+probe("import-lerobot a mode table and a mode name", *LEROBOT, "--mode-name", "x")
+probe("import-lerobot a mode column of floats", *LEROBOT, setup=both(
+    edit_json(PLAIN_INFO, lambda i: i["features"]["mode"].update(dtype="float32")),
+    edit_table(PLAIN_DATA, replace_column("mode", lambda t: pa.array(np.zeros(t.num_rows, np.float32))))))
+
+# adopt: "plain" is what LeRobot's editing tools leave, dipa's columns without meta/dipa.json
+ADOPT = ("dataset", "adopt", "--dataset", "plain", "--from", "ds")
+for name, setup in [
+    ("truncated data", lambda ws: (ws / PLAIN_DATA).write_bytes((ws / PLAIN_DATA).read_bytes()[:300])),
+    ("info.json garbage", write(PLAIN_INFO, "{garbage")),
+    ("info.json of v2.1", edit_json(PLAIN_INFO, lambda i: i.update(codebase_version="v2.1"))),
+    ("the mode feature removed", PLAIN_WITHOUT_MODE),
+    ("modes outside the table", edit_table(PLAIN_DATA, replace_column(
+        "mode", lambda t: pa.array(np.full(t.num_rows, 9, np.int64))))),
+    ("a NaN state", edit_table(PLAIN_DATA, replace_column("observation.state", lambda t: pa.array(
+        [[float("nan")] * 5] * t.num_rows, pa.list_(pa.float32(), 5))))),
+    ("a ragged state", edit_table(PLAIN_DATA, replace_column("observation.state", ragged_state))),
+    ("garbage stats", write("plain/meta/stats.json", "{garbage")),
+    ("a link inside", lambda ws: (ws / "plain/meta/notes.json").symlink_to(ws / "sentinel/notes.txt")),
+    ("a source with truncated data", lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300])),
+]:
+    probe(f"adopt a folder with {name}", *ADOPT, setup=setup)
+probe("adopt without sources or a sidecar", *ADOPT[:4], says="no meta/dipa.json")
+probe("adopt with another dataset's sidecar", *ADOPT[:4],
+      setup=lambda ws: shutil.copy(ws / "other/meta/dipa.json", ws / "plain/meta/dipa.json"), says="cannot be adopted")
+probe("adopt from sources of two configurations", *ADOPT, "--from", "odd", says="same task configuration")
+probe("adopt a dataset from itself", "dataset", "adopt", "--dataset", "ds", "--from", "ds")
+probe("adopt a missing folder", "dataset", "adopt", "--dataset", "missing", "--from", "ds")
+probe("adopt a folder that is not a dataset", "dataset", "adopt", "--dataset", "sentinel", "--from", "ds")
+probe("adopt from a missing source", *ADOPT[:4], "--from", "missing")
+probe("adopt from a folder that is not a dataset", *ADOPT[:4], "--from", "sentinel")
+
+VIEW = ("view", "--dataset", "ds", "--episode", "0", "--save")
+probe("view an episode that does not exist", *VIEW[:4], "3", "--save", "x.rrd", says="no episode 3")
+probe("view a negative episode", *VIEW[:4], "-1", "--save", "x.rrd")
+probe("view a missing dataset", "view", "--dataset", "missing", "--episode", "0", "--save", "x.rrd")
+probe("view a folder that is not a dataset", "view", "--dataset", "sentinel", "--episode", "0", "--save", "x.rrd")
+probe("view saved into the dataset", *VIEW, "ds/meta/x.rrd")
+probe("view saved onto a folder", *VIEW, "sentinel")
+probe("view saved below a file", *VIEW, "sentinel/notes.txt/x.rrd")
+probe("view a dataset with truncated data", *VIEW, "x.rrd",
+      setup=lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300]))
 
 
 # The check ---------------------------------------------------------------------------------

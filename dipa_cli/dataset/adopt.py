@@ -117,13 +117,16 @@ def _rebuilt_sidecar(root: Path, sources: list[DipaDataset]) -> tuple[dict, list
     # the data read with the sources' layout: columns of other widths or types are refused here
     reader = DipaDataset(root, paths.read_json(root / layout.INFO), meta, None)
     entries, unmatched = [], []
-    for ep in reader.iter_episodes():
-        matches = by_steps.get(fingerprint(ep))
-        if matches:
-            entries.append({**matches.popleft(), "episode_index": ep.index})
-        else:
-            entries.append(reader.sidecar_entry(ep, ep.index))
-            unmatched.append(ep.index)
+    try:
+        for ep in reader.iter_episodes():
+            matches = by_steps.get(fingerprint(ep))
+            if matches:
+                entries.append({**matches.popleft(), "episode_index": ep.index})
+            else:
+                entries.append(reader.sidecar_entry(ep, ep.index))
+                unmatched.append(ep.index)
+    except DatasetError as err:
+        raise DatasetError(f"{root} cannot be adopted: {err}; nothing was changed") from None
     meta["episodes"] = sorted(entries, key=lambda e: e["episode_index"])
     return meta, unmatched
 
