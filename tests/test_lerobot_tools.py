@@ -173,6 +173,17 @@ def test_adopt_accepts_recomputed_statistics_after_validation(tmp_path, source):
     assert DipaDataset.open(out).meta == DipaDataset.open(source).meta
 
 
+def test_adopt_accepts_tasks_modified_in_place(tmp_path, source):
+    edited = tmp_path / "edited"
+    shutil.copytree(source, edited)
+    edit.handle_modify_tasks(edit.EditDatasetConfig(operation=edit.ModifyTasksConfig(new_task="press it"),
+                                                    repo_id="local/edited", root=str(edited)))
+    assert verify(edited).problems
+    adopt(edited)
+    assert verify(edited).problems == [] and validate(edited) == []
+    assert DipaDataset.open(edited).task_string() == "press it"
+
+
 def test_adopt_without_a_valid_sidecar_or_sources_is_refused(tmp_path, source):
     out = tmp_path / "short"
     run_edit(edit.DeleteEpisodesConfig(episode_indices=[0]), repo_id="local/src", root=source,
