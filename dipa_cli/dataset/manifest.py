@@ -59,7 +59,7 @@ def is_covered(rel: str) -> bool:
     top = path.parts[0]
     if top in (layout.DATA_DIR.name, "meta"):
         return True
-    return path.is_relative_to(RECORDED_ARTIFACTS.as_posix())
+    return is_recorded_artifact(rel)
 
 
 def files_under(root: Path, folder: Path) -> list[str]:
