@@ -1,8 +1,9 @@
-"""The six methods of the paper, each a declarative row of the comparison table.
+"""The six methods of the paper and two takeover methods, each a declarative row of the
+comparison table.
 
-The collection loop reads ``partial_automation`` and ``disturbance``; training reads
-``action_policy_per_mode``; the Σ update reads ``sigma_mask`` and ``sigma_uses_mode_policy``.
-Nothing else in dipa branches on a method's name.
+The collection loop reads ``partial_automation``, ``disturbance`` and ``takeover``; training
+reads ``action_policy_per_mode``; the Σ update reads ``sigma_mask`` and
+``sigma_uses_mode_policy``. Nothing else in dipa branches on a method's name.
 """
 
 from __future__ import annotations
@@ -38,6 +39,35 @@ def check_sigma_mask(mask: str) -> None:
         raise DipaError(f"unknown Σ mask {mask!r}{renamed}; choose from {', '.join(SIGMA_MASKS)}")
 
 
+TAKEOVER_MARGIN = 0.25
+"""Default takeover margin: the largest difference, in any action dimension and in the action's
+own units (cm and rad per step on pick-and-place, cm per step on reach), between the learned
+system's manual action and the operator's that the operator lets pass."""
+HANDBACK_STEPS = 5
+"""Default hand-back: the operator returns control after this many steps in a row on which the
+learned system, asked at every step of the takeover, would have done what the operator did."""
+
+
+@dataclass(frozen=True)
+class Takeover:
+    """Gated collection after HG-DAgger: from iteration 2 the learned system of the previous
+    iteration drives and the operator takes over where it goes wrong (``rollout.takeover``)."""
+
+    margin: float = TAKEOVER_MARGIN
+    """Take over when the learned manual action differs from the operator's by more than this in
+    some action dimension (action units), or when the learned mode differs from the operator's."""
+    handback_steps: int = HANDBACK_STEPS
+    """Hand back after this many consecutive steps of agreement (same mode, action within the
+    margin) while the operator drives."""
+
+    def __post_init__(self):
+        if not (isinstance(self.margin, (int, float)) and not isinstance(self.margin, bool)
+                and 0 <= self.margin < float("inf")):
+            raise DipaError(f"the takeover margin must be a number ≥ 0 (action units), got {self.margin!r}")
+        if type(self.handback_steps) is not int or self.handback_steps < 1:
+            raise DipaError(f"the hand-back steps must be a whole number ≥ 1, got {self.handback_steps!r}")
+
+
 @dataclass(frozen=True)
 class Method:
     name: str
@@ -54,6 +84,10 @@ class Method:
     automatic mode."""
     action_policy_per_mode: bool
     """One action network per manual mode instead of one shared network."""
+    takeover: Takeover | None = None
+    """Collect iterations 2.. by takeover (the learned system drives, the operator corrects);
+    training then uses the steps the operator acted on (``intervention``). None: the operator
+    demonstrates every episode."""
 
     def with_mask(self, mask: str | None) -> "Method":
         if mask is None or mask == self.sigma_mask:
@@ -86,6 +120,14 @@ METHODS: dict[str, Method] = {
         Method("bc", "BC: no PA, one policy, no disturbance",
                partial_automation=False, disturbance=False, sigma_mask=None,
                sigma_uses_mode_policy=False, action_policy_per_mode=False),
+        Method("hg-dipa", "HG-DIPA: PA; from iteration 2 the learned system drives and the operator takes over "
+               "where its mode or manual action departs from the operator's, no disturbance",
+               partial_automation=True, disturbance=False, sigma_mask=None,
+               sigma_uses_mode_policy=False, action_policy_per_mode=False, takeover=Takeover()),
+        Method("hg-dipa-disturbed", "HG-DIPA with DIPA's disturbance: takeover as hg-dipa, ε ~ N(0, Σ_k) on the "
+               "operator's manual actions during takeovers, Σ by DIPA's estimator",
+               partial_automation=True, disturbance=True, sigma_mask="predicted-manual",
+               sigma_uses_mode_policy=True, action_policy_per_mode=False, takeover=Takeover()),
     )
 }
 

@@ -37,23 +37,31 @@ class DatasetSpec:
     action_names: list[str]
     fps: int
     method: str | None = None
+    takeover: bool = False
+    """The dataset records who acted and the operator's intent (``layout.TAKEOVER_FEATURES``)."""
 
     @classmethod
-    def from_task(cls, task, method: str | None = None) -> "DatasetSpec":
+    def from_task(cls, task, method: str | None = None, takeover: bool = False) -> "DatasetSpec":
         return cls(task_name=task.name, task_config=task.config, modes=[m.to_dict() for m in task.modes],
                    cycle=list(task.cycle), state_names=list(task.state_names),
-                   action_names=list(task.action_names), fps=int(task.fps), method=method)
+                   action_names=list(task.action_names), fps=int(task.fps), method=method, takeover=takeover)
 
 
-def dipa_features(state_names: Sequence[str], action_names: Sequence[str]) -> dict[str, dict]:
+def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
+                  takeover: bool = False) -> dict[str, dict]:
     vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
-    return {
+    features = {
         layout.STATE: vec(state_names),
         layout.ACTION: vec(action_names),
         layout.DISTURBANCE: vec(action_names),
         layout.MODE: scalar("int64"),
         layout.ITERATION: scalar("int64"),
+    }
+    if takeover:
+        features |= {layout.INTERVENTION: scalar("bool"), layout.OPERATOR_MODE: scalar("int64"),
+                     layout.OPERATOR_ACTION: vec(action_names)}
+    return features | {
         "timestamp": scalar("float32"),
         "frame_index": scalar("int64"),
         "episode_index": scalar("int64"),
@@ -123,7 +131,7 @@ class DipaDataset:
             "splits": {},
             "data_path": layout.DATA_PATH,
             "video_path": None,
-            "features": dipa_features(spec.state_names, spec.action_names),
+            "features": dipa_features(spec.state_names, spec.action_names, spec.takeover),
         }
         root.mkdir(parents=True, exist_ok=True)
         lock = WriterLock(root)
@@ -213,6 +221,11 @@ class DipaDataset:
     @property
     def action_names(self) -> list[str]:
         return self.meta["action_names"]
+
+    @property
+    def has_takeover(self) -> bool:
+        """Whether the dataset records who acted and the operator's intent on every step."""
+        return layout.INTERVENTION in self.info["features"]
 
     @property
     def num_episodes(self) -> int:
@@ -461,12 +474,44 @@ class DipaDataset:
             auto = ~np.isin(ep.mode, self.manual_modes)
             if np.any(ep.disturbance[auto] != 0):
                 problems.append("disturbance is non-zero on automatic steps")
+        problems += self._takeover_problems(ep, t, a, valid)
         if ep.iteration < 1:
             problems.append(f"iteration {ep.iteration} is not ≥ 1")
         if ep.images:
             problems.append("camera streams are not supported by this writer")
         if problems:
             raise DatasetError("episode refused, nothing written: " + "; ".join(problems))
+
+    def _takeover_problems(self, ep: Episode, t: int, a: int, modes: set[int]) -> list[str]:
+        """A takeover episode's arrays: their shapes, the operator's modes, and on intervention
+        steps the operator's intent equal to what ran; elsewhere no disturbance. A dataset
+        without the takeover features takes only episodes the operator acted on throughout."""
+        if ep.intervention is None:
+            return []
+        if not self.has_takeover and not ep.intervention.all():
+            return ["it has steps a learned system acted on, and this dataset has no intervention feature"]
+        problems = []
+        if ep.intervention.shape != (t,) or ep.operator_mode.shape != (t,):
+            return [f"intervention and operator mode must have {t} steps"]
+        if ep.operator_action.shape != (t, a) or not np.all(np.isfinite(ep.operator_action)):
+            return [f"the operator's action must be ({t}, {a}) finite values"]
+        if not set(np.unique(ep.operator_mode).tolist()) <= modes:
+            problems.append("operator modes are not in the mode table")
+        acted = ep.intervention
+        if np.any(ep.operator_mode[acted] != ep.mode[acted]) or np.any(ep.operator_action[acted] != ep.action[acted]):
+            problems.append("on intervention steps the operator's mode and action must be the recorded ones")
+        if np.any(ep.disturbance[~acted] != 0):
+            problems.append("disturbance is non-zero on steps the learned system acted on")
+        return problems
+
+    def _takeover_columns(self, ep: Episode) -> dict[str, np.ndarray]:
+        if not self.has_takeover:
+            return {}
+        if ep.intervention is None:  # demonstrated: the operator acted on every step
+            return {layout.INTERVENTION: np.ones(len(ep), bool), layout.OPERATOR_MODE: ep.mode,
+                    layout.OPERATOR_ACTION: ep.action}
+        return {layout.INTERVENTION: ep.intervention, layout.OPERATOR_MODE: ep.operator_mode,
+                layout.OPERATOR_ACTION: ep.operator_action}
 
     def _frame_columns(self, ep: Episode, episode_index: int, first_frame: int) -> dict[str, np.ndarray]:
         """Every per-frame column of one episode, in ``info.json``'s feature order."""
@@ -475,6 +520,7 @@ class DipaDataset:
         return {
             layout.STATE: ep.state, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
             layout.MODE: ep.mode, layout.ITERATION: np.full(t, ep.iteration, np.int64),
+            **self._takeover_columns(ep),
             "timestamp": (frame_index / self.fps).astype(np.float32), "frame_index": frame_index,
             "episode_index": np.full(t, episode_index, np.int64), "index": first_frame + frame_index,
             "task_index": np.zeros(t, np.int64),
@@ -504,7 +550,14 @@ class DipaDataset:
             "manual_steps": ep.manual_steps(self.manual_modes), "mode_switches": ep.mode_switches,
             "duration_s": None if ep.duration_s is None else round(float(ep.duration_s), 6),
             "host": socket.gethostname(), "created": utc_now(),
+            **({"takeover": self._takeover_entry(ep)} if ep.takeover is not None else {}),
         }
+
+    def _takeover_entry(self, ep: Episode) -> dict:
+        """The operator's burden in a takeover episode and how it was gated."""
+        acted = ep.operator_steps
+        return {"steps": int(acted.sum()), "manual_steps": int((acted & np.isin(ep.mode, self.manual_modes)).sum()),
+                **ep.takeover}
 
     def task_string(self) -> str:
         """LeRobot's task string (``meta/tasks.parquet``)."""
@@ -543,11 +596,18 @@ class DipaDataset:
         widths = {layout.STATE: len(self.state_names), layout.ACTION: len(self.action_names),
                   layout.DISTURBANCE: len(self.action_names), layout.MODE: None, layout.ITERATION: None,
                   "episode_index": None}
+        takeover = self.has_takeover
+        if takeover:
+            widths |= {layout.OPERATOR_MODE: None, layout.OPERATOR_ACTION: len(self.action_names)}
+        read = list(widths) + ([layout.INTERVENTION] if takeover else [])
         with contextlib.nullcontext() if self._lock else reading(self.root):
             for path in layout.parquet_files(self.root, layout.DATA_DIR):
-                table = read_parquet(path, columns=list(widths))
+                table = read_parquet(path, columns=read)
                 where = path.relative_to(self.root)
                 cols = {k: _checked_column(table.column(k), width, f"{where}: {k}") for k, width in widths.items()}
+                if takeover:
+                    cols[layout.INTERVENTION] = _checked_flags(table.column(layout.INTERVENTION),
+                                                               f"{where}: {layout.INTERVENTION}")
                 ep_index, iteration = cols["episode_index"], cols[layout.ITERATION]
                 bounds = np.flatnonzero(np.diff(ep_index)) + 1
                 for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
@@ -561,6 +621,9 @@ class DipaDataset:
                         iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
                         seed=meta.get("seed"), success=bool(meta.get("success", False)),
                         duration_s=meta.get("duration_s"), index=int(ep_index[lo]),
+                        **({"intervention": cols[layout.INTERVENTION][lo:hi],
+                            "operator_mode": cols[layout.OPERATOR_MODE][lo:hi],
+                            "operator_action": cols[layout.OPERATOR_ACTION][lo:hi]} if takeover else {}),
                     )
 
     def episodes(self, iterations: Sequence[int] | None = None) -> list[Episode]:
@@ -611,6 +674,15 @@ def _checked_column(column: pa.ChunkedArray, width: int | None, where: str) -> n
     if not np.all(np.isfinite(values)):
         raise DatasetError(f"{where} has NaN or infinite values; nothing is trained or exported from them")
     return values
+
+
+def _checked_flags(column: pa.ChunkedArray, where: str) -> np.ndarray:
+    """A column that must be booleans without missing values, as numpy."""
+    if not pa.types.is_boolean(column.type) or column.null_count:
+        raise DatasetError(f"{where} is {column.type}"
+                           f"{' with missing values' if column.null_count else ''}, expected booleans; "
+                           f"run `dipa dataset validate`")
+    return column_to_numpy(column, None).astype(bool)
 
 
 # pandas' own metadata, so that ``pd.read_parquet`` (LeRobot's ``load_tasks``) restores the

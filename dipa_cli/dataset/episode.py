@@ -12,8 +12,15 @@ import numpy as np
 class Episode:
     """Per-step arrays of one episode plus its provenance.
 
-    ``action`` is the operator's clean action (the training label); the executed action was
-    ``action + disturbance``; ``disturbance`` is zero on automatic steps.
+    ``action`` is the clean action that ran (the operator's, the training label, unless a
+    learned system drove); the executed action was ``action + disturbance``; ``disturbance`` is
+    zero on automatic steps.
+
+    A takeover episode (``rollout.takeover``) also has, per step, ``intervention`` (True where
+    the operator acted, False where the learned system did) and the operator's intended
+    ``operator_mode`` and ``operator_action`` (what it would have done there, whoever acted);
+    on intervention steps they equal ``mode`` and ``action``. Every other episode has None:
+    the operator acted on every step.
     """
 
     state: np.ndarray          # (T, S) float32
@@ -32,12 +39,21 @@ class Episode:
     index: int | None = None
     """Episode index in its dataset; set when read back."""
     extra: dict[str, Any] = field(default_factory=dict)
+    intervention: np.ndarray | None = None  # (T,) bool
+    operator_mode: np.ndarray | None = None  # (T,) int64
+    operator_action: np.ndarray | None = None  # (T, A) float32
+    takeover: dict[str, Any] | None = None
+    """How a takeover episode was gated (margin, hand-back steps, the learned system that drove)."""
 
     def __post_init__(self):
         self.state = np.asarray(self.state, np.float32)
         self.action = np.asarray(self.action, np.float32)
         self.disturbance = np.asarray(self.disturbance, np.float32)
         self.mode = np.asarray(self.mode, np.int64).reshape(-1)
+        if self.intervention is not None:
+            self.intervention = np.asarray(self.intervention, bool).reshape(-1)
+            self.operator_mode = np.asarray(self.operator_mode, np.int64).reshape(-1)
+            self.operator_action = np.asarray(self.operator_action, np.float32)
 
     def __len__(self) -> int:
         return len(self.mode)
@@ -48,6 +64,18 @@ class Episode:
 
     def manual_steps(self, manual_modes) -> int:
         return int(np.isin(self.mode, list(manual_modes)).sum())
+
+    @property
+    def operator_steps(self) -> np.ndarray:
+        """(T,) bool: the steps the operator acted on (all of them but in a takeover episode)."""
+        return np.ones(len(self), bool) if self.intervention is None else self.intervention
+
+    def operator_labels(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mode, action): what the operator chose at each step — its intended mode and action
+        in a takeover episode, the recorded ones otherwise."""
+        if self.intervention is None:
+            return self.mode, self.action
+        return self.operator_mode, self.operator_action
 
     @property
     def mode_switches(self) -> int:

@@ -26,6 +26,14 @@ DISTURBANCE = "disturbance"
 MODE = "mode"
 ITERATION = "iteration"
 DIPA_FEATURES = (STATE, ACTION, DISTURBANCE, MODE, ITERATION)
+INTERVENTION = "intervention"
+"""True where the operator acted, False where a learned system did (LeRobot's DAgger rollout
+strategy records its corrections under this name, bool of shape (1,))."""
+OPERATOR_MODE = "operator.mode"
+OPERATOR_ACTION = "operator.action"
+TAKEOVER_FEATURES = (INTERVENTION, OPERATOR_MODE, OPERATOR_ACTION)
+"""The features of a dataset collected by takeover: who acted, and the operator's intended mode
+and clean action on every step. Datasets without them were demonstrated by the operator alone."""
 LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 INFO = Path("meta/info.json")

@@ -90,7 +90,8 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
             provenance.append({**entry, "origin": origin})
 
     spec = DatasetSpec(task_name=a.task_name, task_config=a.task_config, modes=a.modes, cycle=a.cycle,
-                       state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method)
+                       state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method,
+                       takeover=a.has_takeover or b.has_takeover)
     with new_folder(out) as staging:
         with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
             merged.append_episodes(episodes, provenance=provenance)

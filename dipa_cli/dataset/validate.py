@@ -20,7 +20,7 @@ from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 
-_ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64()}
+_ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
 _STATISTICS = ("min", "max", "mean", "std", "count")
 _EPISODE_COLUMNS = ("episode_index", "dataset_from_index", "dataset_to_index")
 
@@ -306,7 +306,7 @@ def _problems(root: Path, frames: bool) -> list[str]:
     problems += [f"meta/dipa.json: {p}" for p in spec_problems(spec)]
     problems += sigma_problems(ds.sigma_history, len(ds.action_names))
     info = ds.info
-    expected = dipa_features(ds.state_names, ds.action_names)
+    expected = dipa_features(ds.state_names, ds.action_names, takeover=ds.has_takeover)
     problems += _feature_problems(info["features"], expected)
     if info["total_episodes"] > 0:  # a new dataset has no statistics yet
         problems += _stats_problems(root, expected)
@@ -332,6 +332,7 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
         problems.append("meta/episodes: episode indices are not 0..N-1 without gaps")
 
     frames = {}  # episode_index -> (first index, length, iteration)
+    operator_steps = {}  # episode_index -> intervention steps (a takeover dataset)
     total = 0
     for path in layout.parquet_files(root, layout.DATA_DIR):
         where = str(path.relative_to(root))
@@ -359,6 +360,8 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
             auto = ~np.isin(cols[layout.MODE], ds.manual_modes)
             if np.any(cols[layout.DISTURBANCE][auto] != 0):
                 problems.append(f"{where}: disturbance is non-zero on automatic steps")
+        if ds.has_takeover:
+            problems += _takeover_frame_problems(cols, ds, mode_ids, where)
         bad_tasks = sorted(set(np.unique(cols["task_index"]).tolist()) - task_indices)
         if bad_tasks:
             problems.append(f"{where}: task indices {bad_tasks} are not in {layout.TASKS}")
@@ -378,6 +381,8 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
             if not np.allclose(cols["timestamp"][lo:hi], np.arange(hi - lo) / ds.fps, atol=1e-4):
                 problems.append(f"{where}: episode {e} timestamps are not frame_index / fps")
             frames[e] = (int(cols["index"][lo]), hi - lo, int(cols[layout.ITERATION][lo]))
+            if ds.has_takeover:
+                operator_steps[e] = int(cols[layout.INTERVENTION][lo:hi].sum())
         total += len(ep)
 
     starts = sorted(frames.values())
@@ -403,10 +408,40 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
         if entry and (entry["length"], entry["iteration"]) != (length, iteration):
             problems.append(f"episode {e}: meta/dipa.json length/iteration {entry['length']}/{entry['iteration']} "
                             f"differ from data/ {length}/{iteration}")
+    if ds.has_takeover:
+        problems += _takeover_entry_problems(side, operator_steps)
     for it in {i for _, _, i in frames.values()}:
         if it not in sigma_iters:
             problems.append(f"iteration {it} has episodes but no Σ_{it} in the history")
     return problems
+
+
+def _takeover_frame_problems(cols: dict, ds, mode_ids: set[int], where: str) -> list[str]:
+    """Who acted and the operator's intent: finite intended actions, intended modes of the mode
+    table, and on intervention steps the intent equal to what ran; no disturbance where the
+    learned system acted."""
+    problems = []
+    acted = cols[layout.INTERVENTION].astype(bool)
+    if not np.all(np.isfinite(cols[layout.OPERATOR_ACTION])):
+        problems.append(f"{where}: {layout.OPERATOR_ACTION} has NaN or infinite values")
+    elif np.any(cols[layout.OPERATOR_ACTION][acted] != cols[layout.ACTION][acted]):
+        problems.append(f"{where}: on intervention steps {layout.OPERATOR_ACTION} differs from {layout.ACTION}")
+    bad = sorted(set(np.unique(cols[layout.OPERATOR_MODE]).tolist()) - mode_ids)
+    if bad:
+        problems.append(f"{where}: operator modes {bad} are not in the mode table {sorted(mode_ids)}")
+    elif np.any(cols[layout.OPERATOR_MODE][acted] != cols[layout.MODE][acted]):
+        problems.append(f"{where}: on intervention steps {layout.OPERATOR_MODE} differs from {layout.MODE}")
+    if np.any(cols[layout.DISTURBANCE][~acted] != 0):
+        problems.append(f"{where}: disturbance is non-zero on steps a learned system acted on")
+    return problems
+
+
+def _takeover_entry_problems(side: dict, operator_steps: dict[int, int]) -> list[str]:
+    """A takeover episode's burden in meta/dipa.json must count its intervention steps."""
+    return [f"episode {e}: meta/dipa.json counts {side[e]['takeover']['steps']} takeover steps, "
+            f"data/ has {n} intervention steps"
+            for e, n in sorted(operator_steps.items())
+            if e in side and "takeover" in side[e] and side[e]["takeover"]["steps"] != n]
 
 
 def check_valid(root: str | Path, *, frames: bool = True) -> None:

@@ -119,15 +119,16 @@ def _trace(a: np.ndarray) -> float:
     return float(np.trace(a) if a.ndim == 2 else a.sum())
 
 
-def predicted_modes_on_data(mode_probs: np.ndarray, demo_mode: np.ndarray,
+def predicted_modes_on_data(mode_probs: np.ndarray, ran_mode: np.ndarray,
                             cycle: Sequence[int], constrained: bool = True) -> np.ndarray:
     """The learned system's mode at each step of one recorded episode.
 
-    "Current" is the demonstrated mode of the previous step (``cycle[0]`` at the first), so a
-    constrained prediction is either that mode or the next one of the cycle.
+    "Current" is the mode that ran at the previous step (``cycle[0]`` at the first) — the
+    demonstrated one, or in a takeover episode whoever's mode ran — so a constrained prediction
+    is either that mode or the next one of the cycle, as the operator's own choice there was.
     """
-    demo_mode = np.asarray(demo_mode, np.int64)
-    current = np.concatenate([[cycle[0]], demo_mode[:-1]]).astype(np.int64)
+    ran_mode = np.asarray(ran_mode, np.int64)
+    current = np.concatenate([[cycle[0]], ran_mode[:-1]]).astype(np.int64)
     return choose_modes(mode_probs, current, tuple(cycle), constrained)
 
 
@@ -267,9 +268,10 @@ class ManualActionQueries:
 
     def ask(self, episode: Episode, predicted_mode: np.ndarray) -> np.ndarray:
         """(T, A): the operator's manual action in the predicted mode where that mode is manual
-        and not the demonstrated one; NaN elsewhere and where the operator cannot answer."""
+        and not the operator's; NaN elsewhere and where the operator cannot answer."""
         out = np.full(episode.action.shape, np.nan)
-        asked = np.flatnonzero(np.isin(predicted_mode, self.task.manual_modes) & (predicted_mode != episode.mode))
+        operator_mode, _ = episode.operator_labels()
+        asked = np.flatnonzero(np.isin(predicted_mode, self.task.manual_modes) & (predicted_mode != operator_mode))
         if len(asked) == 0:
             return out
         operator = self._operator(episode.operator_kind, episode.operator_id)
@@ -317,22 +319,25 @@ def check_system_fits(system: LearnedSystem, task: Task, method: Method) -> None
 def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task, method: Method,
                  *, constrained: bool, queries: ManualActionQueries | None = None) -> dict[str, np.ndarray]:
     """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes;
-    without ``queries`` no operator is asked (``queried_action`` all NaN)."""
+    without ``queries`` no operator is asked (``queried_action`` all NaN). The demonstrated mode
+    and clean action are the operator's (``Episode.operator_labels``): in a takeover episode its
+    intended ones on every step, also where the learned system acted."""
     uses_mode_policy = method.sigma_uses_mode_policy
     parts = []
     for ep in episodes:
+        demo_mode, clean_action = ep.operator_labels()
         if system.partial_automation:
             predicted = predicted_modes_on_data(system.mode_probs(ep.state), ep.mode,
                                                 system.cycle, constrained)
         else:
-            predicted = ep.mode
-        distance, slip = switch_diagnostics(ep.mode, predicted)
+            predicted = demo_mode
+        distance, slip = switch_diagnostics(demo_mode, predicted)
         parts.append({
-            "demo_mode": ep.mode,
-            "clean_action": ep.action,
+            "demo_mode": demo_mode,
+            "clean_action": clean_action,
             "predicted_mode": predicted,
             "policy_action": system.manual_actions(
-                ep.state, _network_modes(predicted, ep.mode, task.manual_modes, uses_mode_policy)),
+                ep.state, _network_modes(predicted, demo_mode, task.manual_modes, uses_mode_policy)),
             "queried_action": (np.full(ep.action.shape, np.nan) if queries is None
                                else queries.ask(ep, predicted)),
             "switch_distance": distance,

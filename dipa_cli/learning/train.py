@@ -10,7 +10,9 @@ What trains on which steps (``network_specs``):
   ``task.action_policy_inputs`` (one network per manual mode for S-DIPA(-)); the mode policy,
   a classifier over ``task.modes``, on every step, inputs ``task.mode_policy_inputs``;
 - without: one action policy on every step, inputs all state dimensions.
-Labels are always the operator's clean action.
+Labels are always the operator's clean action. Of a takeover episode (``rollout.takeover``)
+only the steps the operator acted on train (``Episode.operator_steps``, the HG-DAgger rule):
+there the recorded mode and action are the operator's; elsewhere a learned system acted.
 """
 
 from __future__ import annotations
@@ -244,10 +246,11 @@ class _Steps:
     def stack(cls, episodes: Sequence[Episode], train_pos: list[int],
               val_pos: list[int]) -> "_Steps":
         owner = np.repeat(np.arange(len(episodes)), [len(ep) for ep in episodes])
+        labelled = np.concatenate([ep.operator_steps for ep in episodes])
         return cls(state=np.concatenate([ep.state for ep in episodes]),
                    action=np.concatenate([ep.action for ep in episodes]),
                    mode=np.concatenate([ep.mode for ep in episodes]),
-                   in_train=np.isin(owner, train_pos), in_val=np.isin(owner, val_pos))
+                   in_train=np.isin(owner, train_pos) & labelled, in_val=np.isin(owner, val_pos) & labelled)
 
 
 def check_training(episodes: Sequence[Episode], task: Task, method: Method,

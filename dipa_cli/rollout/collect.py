@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -19,8 +19,9 @@ from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
-from dipa_cli.methods import Method, get_method
+from dipa_cli.methods import Method, Takeover, get_method
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
+from dipa_cli.rollout.takeover import check_gate_operator, run_takeover_episode
 from dipa_cli.rollout.seeding import episode_seed
 
 
@@ -46,6 +47,10 @@ class CollectConfig:
     """Root seed; the same seed gives the same dataset."""
     commit_every_s: float = 2.0
     """Commit finished episodes at least this often (seconds); human operators commit every episode."""
+    takeover_margin: float | None = None
+    """A takeover method's margin (action units) [default: the method's, ``methods.TAKEOVER_MARGIN``]."""
+    handback_steps: int | None = None
+    """A takeover method's hand-back steps [default: the method's, ``methods.HANDBACK_STEPS``]."""
 
     def __post_init__(self):
         check_range("--iter", self.iteration, 1, limits.MAX_ITERATIONS)
@@ -53,6 +58,22 @@ class CollectConfig:
         check_range("--seed", self.seed, 0, limits.MAX_SEED)
         if not (isinstance(self.commit_every_s, (int, float)) and 0 <= self.commit_every_s < float("inf")):
             raise DipaError(f"--commit-every must be a number of seconds ≥ 0, got {self.commit_every_s!r}")
+        if self.takeover_margin is not None or self.handback_steps is not None:
+            method = get_method(self.method)
+            if method.takeover is None:
+                raise DipaError(f"method {method.name} collects without takeover; a takeover margin or "
+                                f"hand-back steps do not apply")
+            self.takeover_config()
+
+    def takeover_config(self) -> Takeover | None:
+        """How iteration k is gated: None for the operator alone (iteration 1, or a method
+        without takeover)."""
+        method = get_method(self.method)
+        if method.takeover is None or self.iteration < 2:
+            return None
+        return replace(method.takeover, **{k: v for k, v in (("margin", self.takeover_margin),
+                                                               ("handback_steps", self.handback_steps))
+                                            if v is not None})
 
 
 @dataclass
@@ -65,6 +86,8 @@ class CollectSummary:
     manual_steps: int
     sigma: list
     seconds: float
+    takeover_steps: int | None = None
+    """Steps the operator acted on in takeover episodes; None when the operator demonstrated."""
 
     @property
     def steps_per_s(self) -> float:
@@ -92,7 +115,8 @@ def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     """Open ``root`` for writing, creating it for ``task`` and ``method`` when it does not exist;
     refuses a dataset recorded for another task configuration or method."""
     if not (root / layout.INFO).exists():
-        return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name))
+        return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name,
+                                                              takeover=method.takeover is not None))
     check_valid(root, frames=False)  # appending must not extend what validate rejects
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
@@ -134,6 +158,8 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
     method = get_method(config.method)
     task = resolve_task(config.task, config.task_options, method)
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
+    if config.takeover_config() is not None:
+        check_gate_operator(operator)
     root = Path(config.dataset)
     undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
     try:
@@ -177,22 +203,31 @@ def _holds_episodes(root: Path) -> bool:
 
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
              progress: Callable[[Episode, int], None] | None) -> CollectSummary:
+    takeover = config.takeover_config()
     with open_for_collection(root, task, method) as ds:
+        drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.kind == "human"
         already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
         env = task.make_env()
         pending: list[Episode] = []
-        frames = successes = manual = committed = 0
+        frames = successes = manual = committed = operator_steps = 0
         started = last_commit = time.perf_counter()
         try:
             operator.attach(env, iteration=config.iteration, sigma=np.asarray(sigma))
             j = already
             while j < already + config.episodes:
                 env_seed, rng = episode_seed(config.seed, "collect", config.iteration, j)
-                ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
-                                          rng=rng, iteration=config.iteration)
+                if takeover:
+                    system = drivers[j % len(drivers)]
+                    ep = run_takeover_episode(task, env, system, operator, takeover, seed=env_seed,
+                                              disturbance=disturbance, rng=rng, iteration=config.iteration,
+                                              system_label=system.directory.relative_to(ds.root).as_posix())
+                    operator_steps += int(ep.intervention.sum())
+                else:
+                    ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
+                                              rng=rng, iteration=config.iteration)
                 if operator.discarded():  # redone from the same seed, so the same scene
                     if operator.stopped():
                         break
@@ -220,4 +255,16 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         ds.compact()
         return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already,
                               frames=frames, successes=successes, manual_steps=manual,
-                              sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started)
+                              sigma=np.asarray(sigma).tolist(), seconds=time.perf_counter() - started,
+                              takeover_steps=operator_steps if takeover else None)
+
+
+def _driving_systems(ds: DipaDataset, iteration: int, task) -> tuple:
+    """The learned systems of iteration k - 1's checkpoint set, which drive iteration k's
+    takeover episodes in turn (episode j: seed j mod the set's size, in seed order)."""
+    from dipa_cli.learning.checkpoints import load_set, set_seeds
+
+    if not set_seeds(ds.root, iteration - 1):
+        raise DipaError(f"iteration {iteration} is collected by takeover, driven by the policies of iteration "
+                        f"{iteration - 1}; run `dipa train --dataset {ds.root} --iter {iteration - 1}` first")
+    return load_set(ds.root, iteration - 1, task).systems
