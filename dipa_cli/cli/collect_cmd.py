@@ -25,18 +25,29 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
 @click.option("--commit-every", type=float, default=2.0, show_default=True,
               help="Seconds between commits of finished episodes (human operators commit each one).")
+@click.option("--takeover-margin", type=float, default=None,
+              help="Takeover methods: the largest difference per action dimension, in the action's units, "
+                   "between the learned and the operator's manual action let pass [default: 0.25].")
+@click.option("--handback-steps", type=int, default=None,
+              help="Takeover methods: consecutive agreeing steps after which the operator hands back "
+                   "[default: 5].")
 def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every):
+            dataset, seed, commit_every, takeover_margin, handback_steps):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
     partial automation; never for bc/bcpa); the clean action and ε are stored separately and
     every frame is tagged with the iteration. The dataset is created on first use.
 
+    For a takeover method (hg-dipa, hg-dipa-disturbed) iterations 2.. are driven by the
+    learned system of iteration k - 1, and the operator takes over where its mode or manual
+    action departs from the operator's; every frame records who acted (intervention).
+
     \b
     Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+      dipa collect --task reach --iter 2 --episodes 5 --method hg-dipa --takeover-margin 0.5
     """
     from dipa_cli.methods import get_method
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
@@ -46,7 +57,8 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
                            episodes=episodes, operator=operator,
                            operator_options=parse_key_values(operator_options, "--operator-option"),
-                           method=method, task_options=options, seed=seed, commit_every_s=commit_every)
+                           method=method, task_options=options, seed=seed, commit_every_s=commit_every,
+                           takeover_margin=takeover_margin, handback_steps=handback_steps)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
         if operator == "human":
@@ -62,7 +74,9 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
         summary = run_collect(config, progress=progress)
     click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "
                f"{summary.frames} frames, success {summary.successes}/{summary.episodes}, "
-               f"{summary.manual_steps} manual steps, Σ_{summary.iteration} = "
+               f"{summary.manual_steps} manual steps, "
+               + (f"{summary.takeover_steps} takeover steps, " if summary.takeover_steps is not None else "")
+               + f"Σ_{summary.iteration} = "
                f"{[round(v, 6) for v in summary.sigma] if not isinstance(summary.sigma[0], list) else 'full'}, "
                f"{summary.steps_per_s:.0f} steps/s")
 

@@ -7,7 +7,7 @@ import click
 
 @click.command()
 def methods():
-    """The six methods and what each one does.
+    """The methods and what each one does.
 
     \b
     Example:
@@ -17,8 +17,10 @@ def methods():
     from dipa_cli.report.tables import format_table
 
     rows = [[m.name, "yes" if m.partial_automation else "-", "yes" if m.disturbance else "-", m.sigma_mask or "-",
-             "per manual mode" if m.action_policy_per_mode else "one", m.summary] for m in METHODS.values()]
-    click.echo(format_table(["method", "PA", "disturbance", "Σ mask", "action policy", "summary"], rows))
+             "per manual mode" if m.action_policy_per_mode else "one",
+             f"margin {m.takeover.margin:g}, hand back after {m.takeover.handback_steps}" if m.takeover else "-",
+             m.summary] for m in METHODS.values()]
+    click.echo(format_table(["method", "PA", "disturbance", "Σ mask", "action policy", "takeover", "summary"], rows))
     click.echo("\nΣ masks (update-disturbance --mask, run --methods METHOD:MASK):")
     click.echo(format_table(["mask", "steps and what is compared"], [[k, v] for k, v in SIGMA_MASK_MEANINGS.items()]))
 

@@ -31,10 +31,15 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.option("--patience", type=int, default=20, show_default=True, help="Early-stopping patience (epochs).")
 @click.option("--stall-steps", type=int, default=10, show_default=True,
               help="Evaluation ends an episode as failed after this many steps without motion; 0: never.")
+@click.option("--takeover-margin", type=float,
+              help="Takeover methods: the largest difference per action dimension, in the action's units, between "
+                   "the learned and the operator's manual action let pass [default: 0.25].")
+@click.option("--handback-steps", type=int,
+              help="Takeover methods: consecutive agreeing steps after which the operator hands back [default: 5].")
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
-        final_test_episodes, decoding, epochs, patience, stall_steps, out, workers):
+        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
@@ -54,7 +59,10 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        iterations=iterations, episodes=episodes, seeds=runs, first_seed=first_seed,
                        task_grid=parse_task_grid(objects, threshold, extra_options), test_episodes=test_episodes,
                        final_test_episodes=final_test_episodes, decodings=list(decoding),
-                       train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps, workers=workers)
+                       train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps,
+                       takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
+                                 if v is not None},
+                       workers=workers)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")

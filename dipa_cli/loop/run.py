@@ -25,7 +25,7 @@ from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.limits import check_range
-from dipa_cli.methods import get_method
+from dipa_cli.methods import Takeover, get_method
 from dipa_cli.rollout.evaluate import STALL_STEPS
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
@@ -76,6 +76,9 @@ class RunConfig:
     """``TrainConfig`` fields for every run."""
     stall_steps: int = STALL_STEPS
     """Evaluation: end an episode as failed after this many steps standing still; 0 never."""
+    takeover: dict = field(default_factory=dict)
+    """The takeover methods' gate for every run: ``margin`` and/or ``handback_steps`` (``methods.Takeover``)
+    [default: each method's own]."""
     workers: int | None = None
 
     def __post_init__(self):
@@ -107,6 +110,14 @@ class RunConfig:
             check_range("epochs", self.train["epochs"], 1, limits.MAX_EPOCHS)
         if "patience" in self.train:
             check_range("patience", self.train["patience"], 0, limits.MAX_EPOCHS)
+        if self.takeover:
+            unknown = sorted(set(self.takeover) - {"margin", "handback_steps"})
+            if unknown:
+                raise DipaError(f"unknown takeover setting {unknown[0]!r}; there are margin and handback_steps")
+            if not any(m.takeover for m in methods):
+                raise DipaError("a takeover margin or hand-back steps apply to takeover methods only "
+                                "(hg-dipa, hg-dipa-disturbed)")
+            Takeover(**self.takeover)
         empty = [k for k, values in self.task_grid.items() if not values]
         if empty:
             raise DipaError(f"the task option {empty[0]} has no values")
@@ -171,7 +182,10 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
     from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 
     done = set(run_steps_done(root, run, config))
-    disturbance = get_method(run.method).disturbance
+    method = get_method(run.method)
+    disturbance = method.disturbance
+    gate = dict(takeover_margin=config.takeover.get("margin"), handback_steps=config.takeover.get("handback_steps")
+                ) if method.takeover else {}
     seconds = {step: 0.0 for step in STEPS}
     for k in range(1, config.iterations + 1):
         for step in STEPS:
@@ -184,7 +198,7 @@ def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[s
             if step == "collect":
                 collect(CollectConfig(task=run.task, iteration=k, dataset=root, episodes=config.episodes
                                       - _episodes_in(root, k), method=run.method, task_options=run.task_options,
-                                      seed=run.seed))
+                                      seed=run.seed, **gate))
             elif step == "train":
                 train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed,
                                                      train=dict(config.train)))
@@ -247,7 +261,7 @@ def record_experiment(config: RunConfig) -> None:
     """Add this invocation's configuration to ``experiment.json`` (an experiment folder can
     gather several grids, e.g. the N sweep and the threshold sweep)."""
     existing = read_experiment(Path(config.out))
-    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "workers"}
+    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in _recorded(config).items() if k != "workers"}
     entry["runs"] = [r.name for r in config.runs()]
     if entry not in existing["invocations"]:
         existing["invocations"].append(entry)
@@ -255,7 +269,7 @@ def record_experiment(config: RunConfig) -> None:
     write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))
 
 
-SETTINGS = ("episodes", "test_episodes", "final_test_episodes", "train", "stall_steps")
+SETTINGS = ("episodes", "test_episodes", "final_test_episodes", "train", "stall_steps", "takeover")
 """What a run's stored results depend on, besides its own (method, task variant, seed) and the
 number of iterations (more iterations extend a run; they do not change what it holds)."""
 
@@ -269,13 +283,22 @@ def check_settings_unchanged(experiment: dict, plan: list[tuple[RunSpec, RunConf
         before = recorded.get(run.name)
         if before is None:
             continue
-        now = json.loads(json.dumps(asdict(config), default=str))
+        now = json.loads(json.dumps(_recorded(config), default=str))
         changed = [key for key in SETTINGS if before.get(key) != now.get(key)]
         if changed:
             key = changed[0]
             raise DipaError(f"{run.name} was run with {key} = {before.get(key)!r}, this call asks for "
                             f"{now.get(key)!r}: a run keeps its settings (more iterations, seeds, methods or "
                             f"task variants only add work); choose another --out to change them")
+
+
+def _recorded(config: RunConfig) -> dict:
+    """The configuration as ``experiment.json`` records it; the takeover gate only where it was
+    set, so that experiments recorded before it existed resume unchanged."""
+    entry = asdict(config)
+    if not entry["takeover"]:
+        del entry["takeover"]
+    return entry
 
 
 def _run_settings(config: RunConfig) -> tuple:

@@ -15,7 +15,7 @@ import numpy as np
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
 from dipa_cli.report import claims, episodes, figures, intervals, provenance
-from dipa_cli.report.results import RunResult, load_results
+from dipa_cli.report.results import RunResult, load_results, operator_manual_steps
 
 
 def _episode_interval(rs: list[RunResult], value, decoding: str = "constrained", scale: float = 100,
@@ -105,7 +105,8 @@ def _html_table(header, rows) -> str:
 
 DEMONSTRATION_HEADER = ["method", "variant", "operator", "runs", "test success % [95 % interval]",
                         "manual steps per demonstration [95 % interval]",
-                        "mode switches per demonstration [95 % interval]", "demonstration time s [95 % interval]"]
+                        "mode switches per demonstration [95 % interval]", "demonstration time s [95 % interval]",
+                        "takeover steps per takeover episode [95 % interval]"]
 
 
 def _demonstration_cell(per_run: list[list[float]], digits: int) -> str:
@@ -119,9 +120,11 @@ def _demonstration_cell(per_run: list[list[float]], digits: int) -> str:
 
 def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
     """After the paper's TABLE III: per method and variant the final test success and, per
-    demonstration episode, the manual steps, mode switches and wall time of the operator. With
-    human operators, also one row per operator id, over the episodes that operator demonstrated
-    (test success only where one operator demonstrated the whole run)."""
+    collected episode, the operator's manual steps (in a takeover episode those it gave during
+    its takeovers), mode switches and wall time, and for takeover methods the steps the operator
+    acted on per takeover episode. With human operators, also one row per operator id, over the
+    episodes that operator demonstrated (test success only where one operator demonstrated the
+    whole run)."""
     rows = []
     for label, variant, rs in report_cells(runs):
         operators = sorted({e["operator"]["id"] for r in rs for e in r.episodes if e["operator"]["kind"] == "human"})
@@ -130,9 +133,13 @@ def demonstration_rows(runs: list[RunResult]) -> list[list[str]]:
                 return operator is None or (e["operator"]["kind"] == "human" and e["operator"]["id"] == operator)
             chosen = [r for r in rs if any(mine(e) for e in r.episodes)]
             alone = [r for r in chosen if all(mine(e) for e in r.episodes)]
-            cells = [_demonstration_cell([[float(e[key]) for e in r.episodes if mine(e) and e.get(key) is not None]
-                                          for r in chosen], digits)
-                     for key, digits in (("manual_steps", 0), ("mode_switches", 1), ("duration_s", 2))]
+            figures_of = (("manual steps", operator_manual_steps, 0),
+                          ("mode switches", lambda e: e["mode_switches"], 1),
+                          ("time", lambda e: e.get("duration_s"), 2),
+                          ("takeover steps", lambda e: e["takeover"]["steps"] if "takeover" in e else None, 0))
+            cells = [_demonstration_cell([[float(value(e)) for e in r.episodes
+                                           if mine(e) and value(e) is not None] for r in chosen], digits)
+                     for _, value, digits in figures_of]
             rows.append([label, variant, "all" if operator is None else operator, str(len(chosen)),
                          _success_interval(alone) if alone else "-", *cells])
     return rows
@@ -247,6 +254,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
                demonstration_rows(runs)),
               (claims_caption, claims.VERDICT_HEADER, verdict_rows),
               ("Test success per iteration, mean [95 % interval]", *iteration_table(runs)),
+              *burden_tables(runs),
               ("Disturbance level per iteration", sigma_header,
                [r + ["-"] * (len(sigma_header) - len(r)) for r in sigma_rows]),
               (dimension_caption, dimension_header, dimension_rows),
@@ -295,6 +303,36 @@ def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
                 continue
             iv = intervals.interval(values, replicates=2000)
             cells.append(f"{iv.mean * 100:.0f} [{iv.low * 100:.0f}, {iv.high * 100:.0f}]")
+        rows.append([label, variant, str(len(per_run))] + cells)
+    return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
+
+
+def burden_tables(runs: list[RunResult]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """With takeover runs among ``runs``, the operator's burden by iteration: its manual steps
+    per episode for every method, and the takeover steps of the takeover methods."""
+    if not any("takeover" in e for r in runs for e in r.episodes):
+        return []
+    return [("Operator's manual steps per episode by iteration, mean [95 % interval]",
+             *burden_table(runs, RunResult.operator_manual_steps_by_iteration)),
+            ("Takeover steps per takeover episode by iteration, mean [95 % interval]",
+             *burden_table(runs, RunResult.takeover_steps_by_iteration))]
+
+
+def burden_table(runs: list[RunResult], by_iteration) -> tuple[list[str], list[list[str]]]:
+    """Per method and variant, each iteration's ``by_iteration(run)`` figures per episode: mean
+    over runs [95 % interval, runs and episodes resampled]; no rows when no run has any."""
+    groups = report_cells(runs, lambda r: by_iteration(r) or None)
+    iterations = sorted({k for _, _, per_run in groups for run in per_run for k in run})
+    rows = []
+    for label, variant, per_run in groups:
+        cells = []
+        for k in iterations:
+            values = [run[k] for run in per_run if k in run]
+            if not values:
+                cells.append("-")
+                continue
+            iv = intervals.interval(values, replicates=2000)
+            cells.append(f"{iv.mean:.0f} [{iv.low:.0f}, {iv.high:.0f}]")
         rows.append([label, variant, str(len(per_run))] + cells)
     return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
 

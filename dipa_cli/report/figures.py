@@ -9,9 +9,9 @@ import numpy as np
 
 from dipa_cli.report.results import VARIANT_KEYS
 
-METHOD_ORDER = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc"]
+METHOD_ORDER = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc", "hg-dipa", "hg-dipa-disturbed"]
 COLORS = {"dipa": "#d62728", "dipa-minus": "#1f77b4", "s-dipa-minus": "#17becf", "bcpa": "#2ca02c",
-          "dart": "#ff7f0e", "bc": "#7f7f7f"}
+          "dart": "#ff7f0e", "bc": "#7f7f7f", "hg-dipa": "#9467bd", "hg-dipa-disturbed": "#8c564b"}
 
 
 def _plt():

@@ -107,7 +107,32 @@ class RunResult:
         return estimates[-1]["provenance"].get("estimator", {}).get("per_dimension")
 
     def manual_steps_per_episode(self) -> float:
-        return float(np.mean([e["manual_steps"] for e in self.episodes])) if self.episodes else float("nan")
+        """The operator's manual actions per collected episode (``operator_manual_steps``)."""
+        if not self.episodes:
+            return float("nan")
+        return float(np.mean([operator_manual_steps(e) for e in self.episodes]))
+
+    def takeover_steps_by_iteration(self) -> dict[int, list[float]]:
+        """Iteration k → the steps the operator acted on in each of its takeover episodes."""
+        out: dict[int, list[float]] = {}
+        for e in self.episodes:
+            if "takeover" in e:
+                out.setdefault(int(e["iteration"]), []).append(float(e["takeover"]["steps"]))
+        return dict(sorted(out.items()))
+
+    def operator_manual_steps_by_iteration(self) -> dict[int, list[float]]:
+        """Iteration k → the operator's manual actions in each of its episodes."""
+        out: dict[int, list[float]] = {}
+        for e in self.episodes:
+            out.setdefault(int(e["iteration"]), []).append(float(operator_manual_steps(e)))
+        return dict(sorted(out.items()))
+
+
+def operator_manual_steps(episode: dict) -> int:
+    """The manual actions the operator gave in a collected episode (its ``meta/dipa.json``
+    entry): every manual step of a demonstration, the manual steps of its takeovers in a
+    takeover episode."""
+    return episode["takeover"]["manual_steps"] if "takeover" in episode else episode["manual_steps"]
 
 
 def _trace(a) -> float:
