@@ -131,25 +131,29 @@ def test_an_operator_that_cannot_be_asked_cannot_gate():
 # The dataset -------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def takeover_dataset(tmp_path_factory):
-    """A reach dataset of hg-dipa: iteration 1 demonstrated, iteration 2 by takeover; and a copy
-    taken before iteration 2 to collect it again."""
-    root = tmp_path_factory.mktemp("takeover") / "ds"
-    dipa("collect", "--task", "reach", "--iter", 1, "--episodes", 3, "--method", "hg-dipa", "--dataset", root)
-    dipa("train", "--iter", 1, "--seeds", 1, "--epochs", 5, "--patience", 5, "--dataset", root)
-    before = root.parent / "before"
-    shutil.copytree(root, before)
-    out = dipa("collect", "--task", "reach", "--iter", 2, "--episodes", 3, "--method", "hg-dipa", "--dataset", root)
-    assert "takeover steps" in out
-    return root, before
+def study(tmp_path_factory):
+    """A tiny `dipa run` of hg-dipa and dipa on reach, with its report: hg-dipa's iteration 1
+    demonstrated, iteration 2 by takeover."""
+    out = tmp_path_factory.mktemp("takeover") / "study"
+    dipa("run", "--task", "reach", "--methods", "hg-dipa,dipa", "--iterations", 2, "--episodes", 2, "--runs", 1,
+         "--test-episodes", 2, "--epochs", 5, "--patience", 5, "--workers", 2, "--out", out)
+    dipa("report", "--experiment", out)
+    return out
 
 
-def test_the_intervention_feature_is_lerobot_s_and_consistent(takeover_dataset):
-    root, _ = takeover_dataset
+def hg_dataset(study):
+    return next(study.glob("reach_hg-dipa_*"))
+
+
+@pytest.mark.slow
+def test_the_intervention_feature_is_lerobot_s_and_consistent(study):
+    root = hg_dataset(study)
     assert validate(root) == []
     features = json.loads((root / layout.INFO).read_text())["features"]
     assert features[layout.INTERVENTION] == {"dtype": "bool", "shape": [1], "names": None}
     assert features[layout.OPERATOR_ACTION]["names"] == ["delta.x", "delta.y", "delta.z"]
+    assert layout.INTERVENTION not in json.loads((next(study.glob("reach_dipa_*")) / layout.INFO).read_text())[
+        "features"]
     ds = DipaDataset.open(root)
     for ep, entry in zip(ds.episodes(), ds.episodes_meta):
         acted = ep.intervention
@@ -163,32 +167,40 @@ def test_the_intervention_feature_is_lerobot_s_and_consistent(takeover_dataset):
             assert entry["takeover"]["system"].startswith("dipa/policies/iter-001/")
 
 
-def test_the_same_seed_collects_the_same_takeover_episodes(takeover_dataset, tmp_path):
-    root, before = takeover_dataset
+@pytest.mark.slow
+def test_the_same_seed_collects_the_same_takeover_episodes(study, tmp_path):
+    root = hg_dataset(study)
     again = tmp_path / "again"
-    shutil.copytree(before, again)
-    dipa("collect", "--task", "reach", "--iter", 2, "--episodes", 3, "--method", "hg-dipa", "--dataset", again)
-    for a, b in zip(DipaDataset.open(root).episodes([2]), DipaDataset.open(again).episodes([2])):
+    shutil.copytree(root, again)
+    first = DipaDataset.open(again)
+    second = [e["episode_index"] for e in first.episodes_meta if e["iteration"] == 2]
+    dipa("dataset", "drop-episodes", "--dataset", again, "--episode-ids", ",".join(map(str, second)))
+    dipa("collect", "--task", "reach", "--iter", 2, "--episodes", 2, "--method", "hg-dipa", "--dataset", again)
+    for a, b in zip(DipaDataset.open(root).episodes([2]), DipaDataset.open(again).episodes([2]), strict=True):
         for field in ("state", "action", "mode", "intervention", "operator_mode", "operator_action"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
 
 
-def test_training_uses_the_operator_s_steps_only(takeover_dataset, tmp_path):
-    root, _ = takeover_dataset
-    copy = tmp_path / "ds"
-    shutil.copytree(root, copy)
-    dipa("train", "--iter", 2, "--seeds", 1, "--epochs", 2, "--patience", 2, "--val-fraction", 0, "--dataset", copy)
-    system = json.loads(next((copy / "dipa/policies/iter-002").glob("set-*/seed-0/system.json")).read_text())
-    episodes = DipaDataset.open(copy).episodes()
-    acted = np.concatenate([e.intervention for e in episodes])
-    manual = np.isin(np.concatenate([e.mode for e in episodes]), [0])
-    assert (~acted).any()  # the learned system drove some steps, which must not train
-    assert system["networks"]["mode"]["train_steps"] == int(acted.sum())
-    assert system["networks"]["action"]["train_steps"] == int((acted & manual).sum())
+@pytest.mark.slow
+def test_training_uses_the_operator_s_steps_only(tmp_path):
+    from dipa_cli.learning.train import TrainConfig, train_system
+
+    task, taken_over = takeover_episode(lambda op: OperatorAsSystem(op, frozen=True), handback=100)
+    _, untouched = takeover_episode(lambda op: OperatorAsSystem(op), seed=4)
+    assert (~taken_over.intervention).any() and taken_over.intervention.any() and not untouched.intervention.any()
+    demonstrated = Episode(state=taken_over.state, action=taken_over.operator_action,
+                           disturbance=np.zeros_like(taken_over.action), mode=taken_over.operator_mode, iteration=1)
+    episodes = [demonstrated, taken_over, untouched]
+    result = train_system(episodes, task, METHODS["hg-dipa"], TrainConfig(epochs=2, val_fraction=0), tmp_path / "s")
+    acted = np.concatenate([e.operator_steps for e in episodes])
+    manual = np.concatenate([e.mode for e in episodes]) == 0
+    assert result.networks["mode"].train_steps == int(acted.sum()) < sum(len(e) for e in episodes)
+    assert result.networks["action"].train_steps == int((acted & manual).sum())
 
 
-def test_validate_finds_an_operator_action_that_is_not_what_ran(takeover_dataset, tmp_path):
-    root, _ = takeover_dataset
+@pytest.mark.slow
+def test_validate_finds_an_operator_action_that_is_not_what_ran(study, tmp_path):
+    root = hg_dataset(study)
     copy = tmp_path / "ds"
     shutil.copytree(root, copy)
     path = layout.parquet_files(copy, layout.DATA_DIR)[0]  # iteration 1's: demonstrated
@@ -243,20 +255,16 @@ def test_a_demonstration_spec_has_no_takeover_features():
 # Through `dipa run` and the report ---------------------------------------------------------
 
 @pytest.mark.slow
-def test_a_tiny_run_of_hg_dipa_and_dipa_reports_the_takeover_burden(tmp_path):
-    out = tmp_path / "study"
-    dipa("run", "--task", "reach", "--methods", "hg-dipa,dipa", "--iterations", 2, "--episodes", 2, "--runs", 1,
-         "--test-episodes", 2, "--epochs", 5, "--patience", 5, "--workers", 2, "--out", out)
-    dipa("report", "--experiment", out)
-    tables = json.loads((out / "report" / "tables" / "tables.json").read_text())
+def test_a_tiny_run_of_hg_dipa_and_dipa_reports_the_takeover_burden(study):
+    tables = json.loads((study / "report" / "tables" / "tables.json").read_text())
     burden = tables["demonstration-burden-and-test-success"]
     column = burden["header"].index("takeover steps per takeover episode [95 % interval]")
     rows = {row[0]: row for row in burden["rows"]}
     assert rows["dipa"][column] == "-"
-    meta = json.loads(next(out.glob("reach_hg-dipa_*/meta/dipa.json")).read_text())
+    meta = json.loads((hg_dataset(study) / "meta" / "dipa.json").read_text())
     steps = [e["takeover"]["steps"] for e in meta["episodes"] if e["iteration"] == 2]
     assert len(steps) == 2 and rows["hg-dipa"][column].startswith(f"{np.mean(steps):.0f} [")
     per_iteration = tables["takeover-steps-per-takeover-episode-by-iteration"]
     assert per_iteration["header"] == ["method", "variant", "runs", "k = 2"]
     assert [row[0] for row in per_iteration["rows"]] == ["hg-dipa"]
-    assert validate(next(out.glob("reach_hg-dipa_*"))) == []
+    assert "Takeover steps per takeover episode by iteration" in (study / "report" / "report.md").read_text()
