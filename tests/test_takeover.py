@@ -2,6 +2,7 @@
 operator's steps, and the takeover methods through ``dipa run`` and the report."""
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -165,6 +166,9 @@ def test_the_intervention_feature_is_lerobot_s_and_consistent(study):
             assert entry["takeover"]["steps"] == int(acted.sum())
             assert entry["takeover"]["manual_steps"] == int((acted & np.isin(ep.mode, ds.manual_modes)).sum())
             assert entry["takeover"]["system"].startswith("dipa/policies/iter-001/")
+    info = dipa("dataset", "info", "--dataset", root)
+    taken = sum(e["takeover"]["steps"] for e in ds.episodes_meta if e["iteration"] == 2)
+    assert "takeover steps" in info and re.search(rf"^\s+2\s+2\s+\d+\s+\d+\s+{taken}\s", info, re.M)
 
 
 @pytest.mark.slow

@@ -44,13 +44,16 @@ def dataset_summary(ds) -> str:
     per_iter = defaultdict(list)
     for e in ds.episodes_meta:
         per_iter[e["iteration"]].append(e)
+    takeover = any("takeover" in e for e in ds.episodes_meta)
     rows = []
     for it in sorted(per_iter):
         eps = per_iter[it]
         frames = sum(e["length"] for e in eps)
         manual = sum(e["manual_steps"] for e in eps)
         ops = Counter(f"{e['operator']['kind']}:{e['operator']['id']}" for e in eps)
-        rows.append([it, len(eps), frames, manual, f"{sum(e['success'] for e in eps) / len(eps):.0%}",
+        taken = [e["takeover"]["steps"] for e in eps if "takeover" in e]
+        rows.append([it, len(eps), frames, manual, *([sum(taken) if taken else "-"] if takeover else []),
+                     f"{sum(e['success'] for e in eps) / len(eps):.0%}",
                      f"{np.mean([e['mode_switches'] for e in eps]):.1f}",
                      ", ".join(f"{k}×{v}" for k, v in sorted(ops.items()))])
     modes = ", ".join(f"{m['id']} {m['name']} ({'manual' if m['manual'] else 'auto'})" for m in ds.modes)
@@ -64,7 +67,8 @@ def dataset_summary(ds) -> str:
         f"totals    {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps",
         "",
     ]
-    episodes = format_table(["iteration", "episodes", "frames", "manual steps", "success", "switches/ep", "operators"],
+    episodes = format_table(["iteration", "episodes", "frames", "manual steps",
+                             *(["takeover steps"] if takeover else []), "success", "switches/ep", "operators"],
                             rows) if rows else "(no episodes yet)"
     sigma_rows = []
     for s in ds.sigma_history:
