@@ -241,6 +241,16 @@ def test_takeover_options_are_refused_where_they_do_not_apply(tmp_path):
         CollectConfig(task="reach", iteration=2, dataset=tmp_path / "x", method="hg-dipa", takeover_margin=-1)
 
 
+def test_dipa_run_refuses_a_takeover_margin_without_a_takeover_method(tmp_path):
+    result = CliRunner().invoke(cli, ["run", "--task", "reach", "--methods", "dipa", "--takeover-margin", "1",
+                                      "--out", str(tmp_path / "study")])
+    assert result.exit_code == 2 and "takeover methods only" in result.stderr
+    result = CliRunner().invoke(cli, ["run", "--task", "reach", "--methods", "hg-dipa", "--handback-steps", "0",
+                                      "--out", str(tmp_path / "study")])
+    assert result.exit_code == 2 and "hand-back steps" in result.stderr
+    assert not (tmp_path / "study").exists()
+
+
 def test_takeover_needs_the_previous_iteration_trained(tmp_path):
     root = tmp_path / "ds"
     collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=2, method="hg-dipa"))

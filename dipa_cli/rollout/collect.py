@@ -21,8 +21,8 @@ from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, Takeover, get_method
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
-from dipa_cli.rollout.takeover import check_gate_operator, run_takeover_episode
 from dipa_cli.rollout.seeding import episode_seed
+from dipa_cli.rollout.takeover import check_gate_operator, run_takeover_episode
 
 
 @dataclass

@@ -75,8 +75,6 @@ def check_gate_operator(operator) -> None:
     if type(operator).manual_action is Operator.manual_action:
         raise DipaError(f"operator {operator.kind!r} cannot say what it would do by hand at a state it is shown; "
                         f"takeover collection needs one that can (the scripted operator)")
-    if not operator.task.partial_automation:
-        raise DipaError("takeover collection needs the task with partial automation")
 
 
 def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, seed: int, disturbance,
