@@ -282,3 +282,27 @@ def test_a_tiny_run_of_hg_dipa_and_dipa_reports_the_takeover_burden(study):
     assert per_iteration["header"] == ["method", "variant", "runs", "k = 2"]
     assert [row[0] for row in per_iteration["rows"]] == ["hg-dipa"]
     assert "Takeover steps per takeover episode by iteration" in (study / "report" / "report.md").read_text()
+
+
+def test_sigma_compares_with_the_operator_s_intent_where_the_learned_system_drove():
+    from dipa_cli.learning.disturbance import sigma_inputs
+
+    class StaysInReach:
+        """A mode policy that always prefers reach (mode 0) and an action policy giving zeros."""
+
+        partial_automation, cycle = True, (0, 1)
+
+        def mode_probs(self, states):
+            return np.tile([0.9, 0.1], (len(states), 1))
+
+        def manual_actions(self, states, modes):
+            return np.zeros((len(states), 3), np.float32)
+
+    task, ep = takeover_episode(lambda op: OperatorAsSystem(op, shift=0.2, frozen=True), handback=100)
+    learned = ~ep.intervention
+    assert learned.any() and ep.intervention.any()
+    inputs = sigma_inputs(StaysInReach(), [ep], task, METHODS["hg-dipa-disturbed"], constrained=True)
+    np.testing.assert_array_equal(inputs["demo_mode"], ep.operator_mode)
+    np.testing.assert_array_equal(inputs["clean_action"], ep.operator_action)
+    # where the learned system drove, what ran (its action, 0.2 off) is not the label
+    np.testing.assert_allclose(ep.action[learned] - inputs["clean_action"][learned], 0.2, atol=1e-6)
