@@ -183,3 +183,32 @@ def merge_cmd(a: Path, b: Path, out: Path):
     merged = merge_datasets(a, b, out)
     click.echo(f"{out}: {merged.num_episodes} episodes, {merged.num_frames} frames, "
                f"iterations {merged.iterations}, Σ history 1..{len(merged.sigma_history)}")
+
+
+@dataset.command(name="upgrade")
+@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder, rewritten in place.")
+def upgrade_cmd(root: Path):
+    """Rewrite a dataset of an older dipa format as the current one.
+
+    Format 2 keeps the robot's own state in observation.state and the scene's (object
+    positions, soil heights, the task's progress) in observation.environment_state, both
+    named, as LeRobot's policies expect; format 1 had the whole state in observation.state.
+    Task options added since the dataset was recorded are written into its configuration
+    with the value it was recorded with. One atomic commit: the manifest is resealed and
+    the dataset validates afterwards. Checkpoints and evaluations stay as they are.
+
+    \b
+    Example:
+      dipa dataset upgrade --dataset datasets/pick_place-dipa-n2
+    """
+    from dipa_cli.dataset.sidecar import FORMAT_VERSION
+    from dipa_cli.dataset.upgrade import upgrade
+
+    report = upgrade(root)
+    if report.from_version == FORMAT_VERSION:
+        click.echo(f"{root}: already format {FORMAT_VERSION}; nothing to do")
+        return
+    filled = "".join(f"; {k} = {v} (as recorded before the option existed)" for k, v in report.filled_options.items())
+    environment = ", ".join(report.environment_state_names) or "none"
+    click.echo(f"{root}: format {report.from_version} -> {FORMAT_VERSION}, {report.files} files rewritten; "
+               f"environment state: {environment}{filled}")

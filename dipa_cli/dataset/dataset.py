@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -37,19 +37,34 @@ class DatasetSpec:
     action_names: list[str]
     fps: int
     method: str | None = None
+    environment_state_names: list[str] = field(default_factory=list)
+    """The state names (in ``state_names`` order) stored as ``observation.environment_state``."""
 
     @classmethod
     def from_task(cls, task, method: str | None = None) -> "DatasetSpec":
         return cls(task_name=task.name, task_config=task.config, modes=[m.to_dict() for m in task.modes],
                    cycle=list(task.cycle), state_names=list(task.state_names),
-                   action_names=list(task.action_names), fps=int(task.fps), method=method)
+                   action_names=list(task.action_names), fps=int(task.fps), method=method,
+                   environment_state_names=list(task.environment_state_names))
 
 
-def dipa_features(state_names: Sequence[str], action_names: Sequence[str]) -> dict[str, dict]:
+def state_split(state_names: Sequence[str], environment_state_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The positions in the state vector of the robot's dimensions and of the environment's."""
+    environment = set(environment_state_names)
+    robot = np.array([i for i, n in enumerate(state_names) if n not in environment], np.int64)
+    return robot, np.array([i for i, n in enumerate(state_names) if n in environment], np.int64)
+
+
+def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
+                  environment_state_names: Sequence[str] = ()) -> dict[str, dict]:
     vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    robot, environment = state_split(state_names, environment_state_names)
+    states = {layout.STATE: vec([state_names[i] for i in robot])}
+    if len(environment):
+        states[layout.ENVIRONMENT_STATE] = vec([state_names[i] for i in environment])
     return {
-        layout.STATE: vec(state_names),
+        **states,
         layout.ACTION: vec(action_names),
         layout.DISTURBANCE: vec(action_names),
         layout.MODE: scalar("int64"),
@@ -123,7 +138,7 @@ class DipaDataset:
             "splits": {},
             "data_path": layout.DATA_PATH,
             "video_path": None,
-            "features": dipa_features(spec.state_names, spec.action_names),
+            "features": dipa_features(spec.state_names, spec.action_names, spec.environment_state_names),
         }
         root.mkdir(parents=True, exist_ok=True)
         lock = WriterLock(root)
@@ -211,8 +226,17 @@ class DipaDataset:
         return self.meta["state_names"]
 
     @property
+    def environment_state_names(self) -> list[str]:
+        return self.meta["environment_state_names"]
+
+    @property
     def action_names(self) -> list[str]:
         return self.meta["action_names"]
+
+    @property
+    def spec(self) -> DatasetSpec:
+        return DatasetSpec(self.task_name, self.task_config, self.modes, self.cycle, self.state_names,
+                           self.action_names, self.fps, self.method, self.environment_state_names)
 
     @property
     def num_episodes(self) -> int:
@@ -472,8 +496,12 @@ class DipaDataset:
         """Every per-frame column of one episode, in ``info.json``'s feature order."""
         t = len(ep)
         frame_index = np.arange(t, dtype=np.int64)
+        robot, environment = state_split(self.state_names, self.environment_state_names)
+        states = {layout.STATE: ep.state[:, robot]}
+        if len(environment):
+            states[layout.ENVIRONMENT_STATE] = ep.state[:, environment]
         return {
-            layout.STATE: ep.state, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
+            **states, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
             layout.MODE: ep.mode, layout.ITERATION: np.full(t, ep.iteration, np.int64),
             "timestamp": (frame_index / self.fps).astype(np.float32), "frame_index": frame_index,
             "episode_index": np.full(t, episode_index, np.int64), "index": first_frame + frame_index,
@@ -540,14 +568,21 @@ class DipaDataset:
         read as of one commit (``storage.reading``)."""
         by_index = {e["episode_index"]: e for e in self.episodes_meta}
         wanted = None if iterations is None else set(int(k) for k in iterations)
-        widths = {layout.STATE: len(self.state_names), layout.ACTION: len(self.action_names),
+        robot, environment = state_split(self.state_names, self.environment_state_names)
+        widths = {layout.STATE: len(robot), layout.ACTION: len(self.action_names),
                   layout.DISTURBANCE: len(self.action_names), layout.MODE: None, layout.ITERATION: None,
                   "episode_index": None}
+        if len(environment):
+            widths[layout.ENVIRONMENT_STATE] = len(environment)
         with contextlib.nullcontext() if self._lock else reading(self.root):
             for path in layout.parquet_files(self.root, layout.DATA_DIR):
                 table = read_parquet(path, columns=list(widths))
                 where = path.relative_to(self.root)
                 cols = {k: _checked_column(table.column(k), width, f"{where}: {k}") for k, width in widths.items()}
+                state = np.empty((len(cols[layout.STATE]), len(self.state_names)), np.float32)
+                state[:, robot] = cols[layout.STATE]
+                if len(environment):
+                    state[:, environment] = cols[layout.ENVIRONMENT_STATE]
                 ep_index, iteration = cols["episode_index"], cols[layout.ITERATION]
                 bounds = np.flatnonzero(np.diff(ep_index)) + 1
                 for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
@@ -556,7 +591,7 @@ class DipaDataset:
                     meta = by_index.get(int(ep_index[lo]), {})
                     operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
                     yield Episode(
-                        state=cols[layout.STATE][lo:hi], action=cols[layout.ACTION][lo:hi],
+                        state=state[lo:hi], action=cols[layout.ACTION][lo:hi],
                         disturbance=cols[layout.DISTURBANCE][lo:hi], mode=cols[layout.MODE][lo:hi],
                         iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
                         seed=meta.get("seed"), success=bool(meta.get("success", False)),
@@ -680,8 +715,11 @@ def info_problems(info: dict, meta: dict) -> list[str]:
     problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {limits.MAX_COUNT}"
                  for key in ("total_episodes", "total_frames") if not count(key)]
     features = info["features"]
-    widths = {layout.STATE: len(meta["state_names"]), layout.ACTION: len(meta["action_names"]),
+    robot, environment = state_split(meta["state_names"], meta["environment_state_names"])
+    widths = {layout.STATE: len(robot), layout.ACTION: len(meta["action_names"]),
               layout.DISTURBANCE: len(meta["action_names"]), layout.MODE: 1, layout.ITERATION: 1}
+    if len(environment):
+        widths[layout.ENVIRONMENT_STATE] = len(environment)
     for key, width in widths.items():
         feature = features.get(key)
         if not isinstance(feature, dict) or feature.get("shape") != [width]:

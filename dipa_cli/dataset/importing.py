@@ -60,20 +60,30 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
     features = info["features"]
     state_dim, state_names = _vector_feature(source, features, layout.STATE)
     action_dim, action_names = _vector_feature(source, features, layout.ACTION)
+    state_names = state_names or [f"state_{i}" for i in range(state_dim)]
+    environment_dim, environment_names = 0, []
+    if layout.ENVIRONMENT_STATE in features:
+        environment_dim, environment_names = _vector_feature(source, features, layout.ENVIRONMENT_STATE)
+        environment_names = environment_names or [f"environment_state_{i}" for i in range(environment_dim)]
     spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
                        task_config={"source": str(source.resolve()), "labelling": "single manual mode"},
                        modes=[{"id": 0, "name": mode_name, "manual": True}], cycle=[0],
-                       state_names=state_names or [f"state_{i}" for i in range(state_dim)],
-                       action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"))
+                       state_names=state_names + environment_names,
+                       action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"),
+                       environment_state_names=environment_names)
     problems = spec_problems(spec)
     if problems:
         raise DatasetError(f"{source} cannot be imported: {problems[0]}")
     episodes = []
     for path in layout.parquet_files(source, layout.DATA_DIR):
-        table = read_parquet(path, columns=[layout.STATE, layout.ACTION, "episode_index"])
+        columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.ENVIRONMENT_STATE] if environment_dim else [])
+        table = read_parquet(path, columns=columns)
         try:
             ep_index = column_to_numpy(table.column("episode_index"), None)
             state = column_to_numpy(table.column(layout.STATE), state_dim)
+            if environment_dim:
+                state = np.concatenate([state, column_to_numpy(table.column(layout.ENVIRONMENT_STATE),
+                                                               environment_dim)], axis=1)
             action = column_to_numpy(table.column(layout.ACTION), action_dim)
         except (ValueError, TypeError, pa.ArrowException):
             raise DatasetError(f"{path}: the columns do not hold {state_dim}-wide states and {action_dim}-wide "

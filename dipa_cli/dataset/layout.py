@@ -21,11 +21,15 @@ CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 
 STATE = "observation.state"
+"""The robot's own state (the task's ``robot_state_names``)."""
+ENVIRONMENT_STATE = "observation.environment_state"
+"""The scene and the task's progress (the task's ``environment_state_names``); absent when the
+task declares none."""
 ACTION = "action"
 DISTURBANCE = "disturbance"
 MODE = "mode"
 ITERATION = "iteration"
-DIPA_FEATURES = (STATE, ACTION, DISTURBANCE, MODE, ITERATION)
+DIPA_FEATURES = (STATE, ENVIRONMENT_STATE, ACTION, DISTURBANCE, MODE, ITERATION)
 LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 INFO = Path("meta/info.json")

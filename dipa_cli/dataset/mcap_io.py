@@ -98,6 +98,7 @@ def _write_metadata(writer, ds: DipaDataset, exported: list[dict]) -> None:
     writer.add_metadata("dipa.task", {
         "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
         "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
+        "environment_state_names": as_json(ds.environment_state_names),
         "action_names": as_json(ds.action_names), "fps": str(ds.fps)})
     writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})
     writer.add_metadata("dipa.episodes", {"json": as_json(exported)})
@@ -365,6 +366,20 @@ def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]
     return messages, metadata
 
 
+def _declared_environment(task: dict) -> list[str]:
+    """For a recording exported before datasets split the state: the installed task's
+    environment state names for its configuration (none for a task not installed here)."""
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import available_tasks, task_from_config
+
+    if task["name"] not in available_tasks():
+        return []
+    try:
+        return list(task_from_config(task["name"], json.loads(task["config"])).environment_state_names)
+    except TaskConfigError:
+        return []  # spec_problems reports the configuration
+
+
 def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
     """The dataset layout a dipa export records in its ``dipa.task`` metadata."""
     task = metadata.get("dipa.task")
@@ -376,7 +391,9 @@ def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
                            modes=json.loads(task["modes"]), cycle=json.loads(task["cycle"]),
                            state_names=json.loads(task["state_names"]),
                            action_names=json.loads(task["action_names"]), fps=int(task["fps"]),
-                           method=json.loads(task["method"]))
+                           method=json.loads(task["method"]),
+                           environment_state_names=json.loads(task["environment_state_names"])
+                           if "environment_state_names" in task else _declared_environment(task))
     except (KeyError, ValueError, TypeError, RecursionError) as err:
         raise RecordingError(f"{path}: its dipa.task metadata is incomplete ({str(err)[:160]})") from None
     problems = spec_problems(spec)
@@ -536,8 +553,7 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
         if ds.sigma(iteration) is None:
             raise RecordingError(f"Σ_{iteration} is not in {root}'s history; run `dipa update-disturbance "
                                  f"--iter {iteration - 1}` first, so the iteration has its disturbance level")
-        target = DatasetSpec(ds.task_name, ds.task_config, ds.modes, ds.cycle, ds.state_names,
-                             ds.action_names, ds.fps, ds.method)
+        target = ds.spec
     else:
         if spec is None and mapping is not None:
             raise RecordingError(f"{root} does not exist and the mapping names no task to create it with "

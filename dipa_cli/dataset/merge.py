@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
+from dipa_cli.dataset.dataset import DipaDataset
 from dipa_cli.dataset.storage import new_folder
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError
@@ -43,6 +43,7 @@ def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:
     for what, get in (("task", lambda d: d.task_name), ("task configuration", lambda d: d.task_config),
                       ("method", lambda d: d.method), ("mode table", lambda d: d.modes),
                       ("mode cycle", lambda d: d.cycle), ("state names", lambda d: d.state_names),
+                      ("environment state names", lambda d: d.environment_state_names),
                       ("action names", lambda d: d.action_names), ("fps", lambda d: d.fps),
                       ("task string", lambda d: d.task_string())):
         if get(a) != get(b):
@@ -89,9 +90,7 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
             episodes.append(ep)
             provenance.append({**entry, "origin": origin})
 
-    spec = DatasetSpec(task_name=a.task_name, task_config=a.task_config, modes=a.modes, cycle=a.cycle,
-                       state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method)
     with new_folder(out) as staging:
-        with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
+        with DipaDataset.create(staging, a.spec, task_string=a.task_string(), sigma_history=history) as merged:
             merged.append_episodes(episodes, provenance=provenance)
     return DipaDataset.open(out)

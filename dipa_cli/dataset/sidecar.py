@@ -15,6 +15,9 @@ from dipa_cli.dataset import layout, paths
 from dipa_cli.errors import DatasetError
 
 SCHEMA_FILE = "dipa-dataset.schema.json"
+FORMAT_VERSION = 2
+"""2: the robot's state in ``observation.state``, the scene's in ``observation.environment_state``
+(``environment_state_names``). 1: the whole state in ``observation.state``."""
 
 
 @lru_cache(maxsize=1)
@@ -38,8 +41,22 @@ def validate_sidecar(meta) -> None:
         raise DatasetError(f"meta/dipa.json does not match its schema: {errors[0]}{more}")
 
 
+def check_format_version(root: Path, meta) -> None:
+    """Refuse, in one line that says what to do, a sidecar of another format version."""
+    version = meta.get("format_version") if isinstance(meta, dict) else None
+    if version == FORMAT_VERSION or type(version) is not int:
+        return  # a missing or odd version is the schema's to report
+    if version < FORMAT_VERSION:
+        raise DatasetError(f"{root} is a dipa format {version} dataset; this dipa reads format {FORMAT_VERSION} "
+                           f"(robot and scene state apart, as LeRobot has them): run "
+                           f"`dipa dataset upgrade --dataset {root}`")
+    raise DatasetError(f"{root} is a dipa format {version} dataset, written by a newer dipa; this one reads "
+                       f"format {FORMAT_VERSION}")
+
+
 def load_sidecar(root: Path) -> dict:
     meta = paths.read_json(root / layout.SIDECAR)
+    check_format_version(root, meta)
     validate_sidecar(meta)
     return meta
 
@@ -47,12 +64,13 @@ def load_sidecar(root: Path) -> dict:
 def new_sidecar(spec) -> dict:
     return {
         "format": "dipa",
-        "format_version": 1,
+        "format_version": FORMAT_VERSION,
         "task": {"name": spec.task_name, "config": spec.task_config},
         "method": spec.method,
         "modes": spec.modes,
         "cycle": spec.cycle,
         "state_names": spec.state_names,
+        "environment_state_names": spec.environment_state_names,
         "action_names": spec.action_names,
         "sigma_history": [{
             "iteration": 1,

@@ -70,6 +70,18 @@ def _names_problems(what: str, names) -> list[str]:
     return []
 
 
+def _environment_names_problems(state_names, environment_names) -> list[str]:
+    """The environment state names must be some of the state names, in their order, and leave
+    at least one for the robot's own state."""
+    if not (isinstance(environment_names, list) and all(isinstance(n, str) for n in environment_names)):
+        return ["the environment state names must be a list of strings"]
+    if [n for n in state_names if n in set(environment_names)] != environment_names:
+        return ["the environment state names must be state names, each once, in the state's order"]
+    if len(environment_names) == len(state_names):
+        return ["every state name is an environment state name; observation.state needs at least one"]
+    return []
+
+
 def spec_problems(spec: DatasetSpec) -> list[str]:
     """What is wrong with a dataset layout, whether read from a dataset, a recording's metadata
     or another dataset: types, the mode table, bounds, the method, and, for an installed task,
@@ -86,6 +98,8 @@ def spec_problems(spec: DatasetSpec) -> list[str]:
     if spec.method is not None and (not isinstance(spec.method, str) or spec.method not in METHODS):
         problems.append(f"unknown method {spec.method!r}; dipa knows {', '.join(METHODS)}")
     problems += _names_problems("state", spec.state_names) + _names_problems("action", spec.action_names)
+    if not problems:
+        problems += _environment_names_problems(spec.state_names, spec.environment_state_names)
     problems += mode_table_problems(spec.modes, spec.cycle)
     return problems or _task_problems(spec)
 
@@ -105,6 +119,7 @@ def _task_problems(spec: DatasetSpec) -> list[str]:
     declared = DatasetSpec.from_task(task, method=spec.method)
     problems = [f"the {what} differs from what task {spec.task_name} declares with this configuration"
                 for what, field in (("mode table", "modes"), ("mode cycle", "cycle"), ("state names", "state_names"),
+                                    ("environment state names", "environment_state_names"),
                                     ("action names", "action_names"), ("fps", "fps"))
                 if getattr(declared, field) != getattr(spec, field)]
     method = METHODS.get(spec.method)
@@ -301,12 +316,11 @@ def _problems(root: Path, frames: bool) -> list[str]:
     problems += [f"meta/dipa.json: {e}" for e in sidecar.schema_errors(ds.meta)]
     if problems:
         return problems
-    spec = DatasetSpec(ds.task_name, ds.task_config, ds.modes, ds.cycle, ds.state_names, ds.action_names,
-                       ds.fps, ds.method)
+    spec = ds.spec
     problems += [f"meta/dipa.json: {p}" for p in spec_problems(spec)]
     problems += sigma_problems(ds.sigma_history, len(ds.action_names))
     info = ds.info
-    expected = dipa_features(ds.state_names, ds.action_names)
+    expected = dipa_features(spec.state_names, spec.action_names, spec.environment_state_names)
     problems += _feature_problems(info["features"], expected)
     if info["total_episodes"] > 0:  # a new dataset has no statistics yet
         problems += _stats_problems(root, expected)
@@ -349,8 +363,8 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
             continue
         cols = {k: column_to_numpy(table.column(k), expected[k]["shape"][0] if expected[k]["names"] else None)
                 for k in expected}
-        for key in (layout.STATE, layout.ACTION, layout.DISTURBANCE):
-            if not np.all(np.isfinite(cols[key])):
+        for key in (layout.STATE, layout.ENVIRONMENT_STATE, layout.ACTION, layout.DISTURBANCE):
+            if key in cols and not np.all(np.isfinite(cols[key])):
                 problems.append(f"{where}: {key} has NaN or infinite values")
         bad_modes = sorted(set(np.unique(cols[layout.MODE]).tolist()) - mode_ids)
         if bad_modes:

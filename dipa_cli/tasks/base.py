@@ -36,6 +36,10 @@ class Task(abc.ABC):
     """
 
     name: ClassVar[str]
+    options_added_later: ClassVar[dict[str, Any]] = {}
+    """Options the task gained after datasets were first recorded, each with the value those
+    older datasets were recorded with (a config that lacks the option meant this value);
+    ``dipa dataset upgrade`` writes them into such datasets' configuration."""
 
     @property
     @abc.abstractmethod
@@ -55,7 +59,22 @@ class Task(abc.ABC):
     @property
     @abc.abstractmethod
     def state_names(self) -> tuple[str, ...]:
-        """Names of the state vector's dimensions (``observation.state``)."""
+        """Names of the state vector's dimensions, in the order the env returns them and the
+        learned policies see them."""
+
+    @property
+    def environment_state_names(self) -> tuple[str, ...]:
+        """The state dimensions that describe the scene and the task's progress rather than the
+        robot (object positions, soil heights, counters), in ``state_names`` order. Datasets
+        store them as LeRobot's ``observation.environment_state`` and the rest, the robot's own
+        state, as ``observation.state``. Default: none (the whole state is the robot's)."""
+        return ()
+
+    @property
+    def robot_state_names(self) -> tuple[str, ...]:
+        """The state dimensions that are not ``environment_state_names``, in ``state_names`` order."""
+        environment = set(self.environment_state_names)
+        return tuple(n for n in self.state_names if n not in environment)
 
     @property
     @abc.abstractmethod

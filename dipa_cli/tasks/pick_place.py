@@ -111,6 +111,8 @@ class PickPlaceTask(ConstantAutomation, Task):
     """
 
     name = "pick_place"
+    options_added_later = {"pace": "fast"}
+    """Before ``pace`` existed the scripted operator moved up to 3 cm per step by hand."""
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  pace: str = "paper", max_steps: int | None = None):
@@ -167,6 +169,10 @@ class PickPlaceTask(ConstantAutomation, Task):
     @property
     def state_names(self) -> tuple[str, ...]:
         return self._state_names
+
+    @property
+    def environment_state_names(self) -> tuple[str, ...]:
+        return self._state_names[4:]
 
     @property
     def action_names(self) -> tuple[str, ...]:

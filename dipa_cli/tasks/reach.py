@@ -85,6 +85,10 @@ class ReachTask(ConstantAutomation, Task):
         return ("finger.x", "finger.y", "finger.z", "button.x", "button.y")
 
     @property
+    def environment_state_names(self) -> tuple[str, ...]:
+        return ("button.x", "button.y")
+
+    @property
     def action_names(self) -> tuple[str, ...]:
         return ("delta.x", "delta.y", "delta.z")
 

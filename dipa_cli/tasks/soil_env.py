@@ -36,9 +36,10 @@ SERVO_OMEGA = 60.0
 """Natural frequency of the critically damped joint servos (rad/s): a commanded velocity is
 reached within about 0.1 s, and a joint then follows 2v/ω behind its target."""
 
-COMMON_STATE = ("bucket.x", "bucket.y", "bucket.z", "bucket.theta",
-                "bucket.vx", "bucket.vy", "bucket.vz", "bucket.vtheta",
-                "bucket.load", "pile.x", "pile.y", "pile.height", "excavations", "ahead.height")
+BUCKET_STATE = ("bucket.x", "bucket.y", "bucket.z", "bucket.theta",
+                "bucket.vx", "bucket.vy", "bucket.vz", "bucket.vtheta", "bucket.load")
+"""The machine's own state (``observation.state``); every later dimension describes the soil."""
+COMMON_STATE = (*BUCKET_STATE, "pile.x", "pile.y", "pile.height", "excavations", "ahead.height")
 """The state's first dimensions in both tasks; ``bucket.load`` is a fraction of the capacity,
 ``ahead.height`` the highest surface in the strip a stroke cuts next (``SoilModel.ahead``)."""
 ACTION_NAMES = ("velocity.x", "velocity.y", "velocity.z", "velocity.theta")
@@ -144,6 +145,10 @@ class SoilTask(ConstantAutomation, Task):
     @property
     def state_names(self) -> tuple[str, ...]:
         return self._state_names
+
+    @property
+    def environment_state_names(self) -> tuple[str, ...]:
+        return self._state_names[len(BUCKET_STATE):]
 
     @property
     def action_names(self) -> tuple[str, ...]:
