@@ -1,0 +1,181 @@
+"""Format 2: the robot's state in observation.state, the scene's in observation.environment_state;
+``dipa dataset upgrade`` for format 1 datasets."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+from conftest import tree_digest
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
+from dipa_cli.dataset import upgrade as upgrade_module
+from dipa_cli.dataset.importing import import_lerobot
+from dipa_cli.dataset.validate import validate
+from dipa_cli.dataset.verify import verify
+from dipa_cli.errors import DatasetError
+from dipa_cli.tasks.registry import load_task
+
+FORMAT_1 = Path(__file__).parent / "data" / "format-1-before-pace"
+"""``datasets/sample`` as committed before the pick-and-place ``pace`` option existed: format 1,
+no ``pace`` in its configuration (recorded at the fast pace, the only one there was)."""
+SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "sample"
+
+
+def run(*args):
+    result = CliRunner().invoke(cli, list(map(str, args)))
+    return result.exit_code, result.stdout, result.stderr
+
+
+def old_columns(root: Path) -> dict[str, np.ndarray]:
+    """The format 1 data files' columns as written, read with pyarrow alone."""
+    tables = [pq.read_table(p) for p in sorted((root / "data").glob("*/*.parquet"))]
+    return {name: np.concatenate([np.asarray(t.column(name).to_pylist(), np.float32) for t in tables])
+            for name in ("observation.state", "action", "disturbance", "mode")}
+
+
+@pytest.fixture
+def format_1(tmp_path) -> Path:
+    root = tmp_path / "old"
+    shutil.copytree(FORMAT_1, root)
+    return root
+
+
+@pytest.mark.parametrize("name", ["pick_place", "reach", "soil_flatten", "soil_fill"])
+def test_every_task_declares_robot_and_environment_state(name):
+    task = load_task(name)
+    environment = set(task.environment_state_names)
+    assert task.robot_state_names and task.environment_state_names
+    assert environment <= set(task.state_names)
+    assert [n for n in task.state_names if n in environment] == list(task.environment_state_names)
+    assert set(task.robot_state_names) | environment == set(task.state_names)
+
+
+def test_a_written_dataset_has_both_states_named_and_reads_back_the_full_state(tmp_path):
+    task = load_task("pick_place", n_objects=2)
+    rng = np.random.default_rng(3)
+    states = rng.normal(size=(12, len(task.state_names))).astype(np.float32)
+    mode = np.repeat([0, 1, 2, 3], 3)
+    episode = Episode(state=states, action=rng.normal(size=(12, 4)), disturbance=np.zeros((12, 4)), mode=mode,
+                      iteration=1)
+    root = tmp_path / "ds"
+    with DipaDataset.create(root, DatasetSpec.from_task(task, method="dipa")) as ds:
+        ds.append_episode(episode)
+    features = json.loads((root / "meta/info.json").read_text())["features"]
+    assert features["observation.state"]["names"] == ["gripper.x", "gripper.y", "gripper.z", "gripper.theta"]
+    assert features["observation.environment_state"]["names"] == list(task.environment_state_names)
+    table = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    np.testing.assert_array_equal(np.asarray(table.column("observation.state").to_pylist()), states[:, :4])
+    np.testing.assert_array_equal(np.asarray(table.column("observation.environment_state").to_pylist()),
+                                  states[:, 4:])
+    (read,) = DipaDataset.open(root).episodes()
+    np.testing.assert_array_equal(read.state, states)
+    assert validate(root) == []
+
+
+def test_a_format_1_dataset_is_refused_with_the_upgrade_command(format_1):
+    before = tree_digest(format_1)
+    with pytest.raises(DatasetError, match=r"dipa format 1 dataset.*dipa dataset upgrade --dataset"):
+        DipaDataset.open(format_1)
+    for command in (["dataset", "info", "--dataset", format_1], ["dataset", "validate", "--dataset", format_1],
+                    ["train", "--dataset", format_1, "--iter", 1]):
+        code, _, err = run(*command)
+        assert code == 2 and err.count("\n") == 1 and f"dipa dataset upgrade --dataset {format_1}" in err
+    assert tree_digest(format_1) == before
+
+
+def test_upgrade_splits_the_state_fills_the_pace_and_changes_no_number(format_1):
+    old = old_columns(format_1)
+    old_meta = json.loads((format_1 / "meta/dipa.json").read_text())
+    old_stats = json.loads((format_1 / "meta/stats.json").read_text())
+    assert "pace" not in old_meta["task"]["config"]
+
+    code, out, err = run("dataset", "upgrade", "--dataset", format_1)
+    assert code == 0, err
+    assert "format 1 -> 2" in out and "pace = fast" in out
+    assert validate(format_1) == [] and verify(format_1).problems == []
+
+    ds = DipaDataset.open(format_1)
+    assert ds.task_config == {**old_meta["task"]["config"], "pace": "fast"}
+    assert ds.environment_state_names == ["object0.x", "object0.y", "object0.z", "n_moved"]
+    episodes = ds.episodes()
+    # what training, Σ and export read: the same arrays as before, to the bit
+    np.testing.assert_array_equal(np.concatenate([e.state for e in episodes]), old["observation.state"])
+    np.testing.assert_array_equal(np.concatenate([e.action for e in episodes]), old["action"])
+    np.testing.assert_array_equal(np.concatenate([e.disturbance for e in episodes]), old["disturbance"])
+    np.testing.assert_array_equal(np.concatenate([e.mode for e in episodes]), old["mode"].reshape(-1))
+    assert {k: v for k, v in ds.meta.items() if k not in ("format_version", "task", "environment_state_names")} \
+        == {k: v for k, v in old_meta.items() if k not in ("format_version", "task")}
+
+    new_stats = json.loads((format_1 / "meta/stats.json").read_text())
+    for stat, values in old_stats["observation.state"].items():
+        if stat == "count":
+            assert new_stats["observation.environment_state"][stat] == values
+        else:
+            assert new_stats["observation.state"][stat] + new_stats["observation.environment_state"][stat] == values
+    episode_stats = pq.read_table(format_1 / "meta/episodes/chunk-000/file-000.parquet").to_pylist()[0]
+    assert len(episode_stats["stats/observation.state/mean"]) == 4
+    assert len(episode_stats["stats/observation.environment_state/mean"]) == 4
+
+    # the checkpoint trained before the upgrade still fits and still acts on the same states
+    from dipa_cli.learning.checkpoints import load_set
+
+    task = load_task("pick_place", **ds.task_config)
+    (system,) = load_set(format_1, 1, task).systems
+    assert system.manual_action(episodes[0].state[3], 1).shape == (4,)
+
+    code, out, _ = run("dataset", "upgrade", "--dataset", format_1)
+    assert code == 0 and "nothing to do" in out
+
+
+def test_an_interrupted_upgrade_leaves_the_format_1_dataset_as_it_was(format_1, monkeypatch):
+    before = tree_digest(format_1)
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(upgrade_module, "_write_episodes_file", fail)
+    with pytest.raises(OSError, match="disk full"):
+        upgrade_module.upgrade(format_1)
+    assert tree_digest(format_1) == before
+
+
+def test_an_altered_copy_is_not_upgraded(format_1):
+    path = format_1 / "data/chunk-000/file-000.parquet"
+    data = bytearray(path.read_bytes())
+    data[100] ^= 1
+    path.write_bytes(bytes(data))
+    before = tree_digest(format_1)
+    code, _, err = run("dataset", "upgrade", "--dataset", format_1)
+    assert code == 2 and "does not match its manifest" in err and err.count("\n") == 1
+    assert tree_digest(format_1) == before
+
+
+def test_a_dataset_of_a_newer_format_is_refused(tmp_path):
+    root = tmp_path / "newer"
+    shutil.copytree(SAMPLE, root)
+    meta = json.loads((root / "meta/dipa.json").read_text())
+    (root / "meta/dipa.json").write_text(json.dumps({**meta, "format_version": 3}))
+    for command in ("info", "upgrade"):
+        code, _, err = run("dataset", command, "--dataset", root)
+        assert code == 2 and "written by a newer dipa" in err
+
+
+def test_the_sample_is_format_2():
+    ds = DipaDataset.open(SAMPLE)
+    assert ds.meta["format_version"] == 2 and ds.environment_state_names
+    assert validate(SAMPLE) == [] and verify(SAMPLE).problems == []
+
+
+def test_import_lerobot_joins_the_robot_and_environment_state(tmp_path):
+    out = tmp_path / "imported"
+    imported = import_lerobot(SAMPLE, out)
+    sample = DipaDataset.open(SAMPLE)
+    assert imported.state_names == sample.state_names  # the robot's names first, as in the sample
+    assert imported.environment_state_names == sample.environment_state_names
+    np.testing.assert_array_equal(np.concatenate([e.state for e in imported.episodes()]),
+                                  np.concatenate([e.state for e in sample.episodes()]))
