@@ -148,7 +148,11 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 
 @click.command()
 @DATASET
-@click.option("--iter", "iteration", type=ITERATION, required=True, help="Evaluate the iteration-k policies.")
+@click.option("--iter", "iteration", type=ITERATION, help="Evaluate the iteration-k policies.  [required unless "
+              "--lerobot-policy]")
+@click.option("--lerobot-policy", type=click.Path(path_type=Path),
+              help="Evaluate this policy trained by lerobot-train instead (its checkpoints/<step>/pretrained_model "
+                   "folder), on the task without partial automation, as BC and DART.")
 @click.option("--test-episodes", type=click.IntRange(1, limits.MAX_EPISODES), default=10, show_default=True,
               help="Test episodes per training seed.")
 @task_options
@@ -159,8 +163,8 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 @click.option("--name", help="Name of the stored evaluation, a plain folder name [default: from the options].")
 @click.option("--stall-steps", type=click.IntRange(0, limits.MAX_EPISODE_FRAMES), default=10, show_default=True,
               help="End an episode as failed after this many steps without motion or mode change; 0: never.")
-def evaluate(dataset, iteration, test_episodes, objects, threshold, extra_options, decoding, seed, workers, name,
-             stall_steps):
+def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, threshold, extra_options, decoding, seed,
+             workers, name, stall_steps):
     """Test the learned system alone on held-out seeds.
 
     The mode policy picks the mode (bound to the task's cycle unless --decoding free), the
@@ -168,26 +172,33 @@ def evaluate(dataset, iteration, test_episodes, objects, threshold, extra_option
     disturbance. Metrics and rollouts are stored under the dataset. --objects/--threshold
     evaluate under another configuration than collected.
 
+    A policy trained by lerobot-train on the dataset (ACT, Diffusion) is evaluated with
+    --lerobot-policy on the same test episodes and stored beside the others, so that
+    `dipa report` shows it next to BC and DART.
+
     \b
-    Example:
+    Examples:
       dipa evaluate --dataset datasets/pick_place-dipa-n1 --iter 2 --test-episodes 10
+      dipa evaluate --dataset datasets/pick_place-bc-n1 --lerobot-policy outputs/act/checkpoints/last/pretrained_model
     """
     from dipa_cli.cli.collect_cmd import ProgressLine
     from dipa_cli.rollout.evaluate import EvaluateConfig
     from dipa_cli.rollout.evaluate import evaluate as run_evaluate
     from dipa_cli.tasks.registry import task_from_config
 
-    config = EvaluateConfig(dataset=dataset, iteration=iteration, episodes=test_episodes,
+    if (iteration is None) == (lerobot_policy is None):
+        raise click.UsageError("give --iter K (dipa's policies) or --lerobot-policy PATH, one of them")
+    config = EvaluateConfig(dataset=dataset, iteration=iteration or 1, episodes=test_episodes,
                             task_options=parse_task_options(objects, threshold, extra_options),
                             constrained=decoding == "constrained", seed=seed, workers=workers, name=name,
-                            stall_steps=stall_steps)
+                            stall_steps=stall_steps, lerobot_policy=lerobot_policy)
 
     def total() -> int:  # read once the evaluation has loaded the set, so a refused one prints only its error
         from dipa_cli.learning.checkpoints import set_seeds
 
-        return test_episodes * len(set_seeds(dataset, iteration))
+        return test_episodes * (1 if lerobot_policy else len(set_seeds(dataset, iteration)))
 
-    with ProgressLine(total, f"evaluate iter {iteration}") as bar:
+    with ProgressLine(total, "evaluate " + ("lerobot policy" if lerobot_policy else f"iter {iteration}")) as bar:
         m = run_evaluate(config, progress=bar.result_done)
     modes = {mode.id: mode.name for mode in task_from_config(m["task"], m["task_config"]).modes}
 

@@ -56,6 +56,9 @@ class EvaluateConfig:
     """Name of the stored evaluation (a plain folder name) [default: derived from the options]."""
     stall_steps: int = STALL_STEPS
     """End an episode as failed after this many control steps standing still; 0 never does."""
+    lerobot_policy: Path | None = None
+    """Evaluate this policy trained by lerobot-train (its ``pretrained_model`` folder) instead of
+    iteration k's checkpoint set, on the task without partial automation (``iteration`` unused)."""
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -67,15 +70,19 @@ class EvaluateConfig:
 
     @property
     def label(self) -> str:
-        if self.name:
-            return self.name
-        parts = [f"iter-{self.iteration:03d}"]
-        parts += [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
+        return self.name or "_".join([f"iter-{self.iteration:03d}", *self._option_parts()])
+
+    def lerobot_label(self, policy_type: str) -> str:
+        """The folder name of the evaluation of a LeRobot policy of ``policy_type``."""
+        return self.name or "_".join([f"lerobot-{policy_type}", *self._option_parts()])
+
+    def _option_parts(self) -> list[str]:
+        parts = [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
         if not self.constrained:
             parts.append("free")
         if self.stall_steps != STALL_STEPS:  # another rule is another evaluation: never overwrite
             parts.append(f"stall-{self.stall_steps}")
-        return "_".join(parts)
+        return parts
 
 
 @dataclass
@@ -160,6 +167,8 @@ def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     results, rollouts = [], []
     for e in job["episodes"]:
         env_seed, rng = episode_seed(job["seed"], "evaluate", e)
+        if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
+            system.reset(env_seed)
         result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
                                        constrained=job["constrained"], stall_steps=job["stall_steps"])
         results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
@@ -208,15 +217,23 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
 
     root = Path(config.dataset)
     ds = DipaDataset.open(root)
-    out = evaluations_dir(root) / check_name(config.label, "evaluation name")
-    check_no_links(root, out.relative_to(root), "evaluation")
     task_config = {**ds.task_config, **config.task_options}
+    if config.lerobot_policy is not None:
+        task_config = _without_partial_automation(task_config)
     try:
         task = load_task(ds.task_name, **task_config)
     except TaskConfigError as err:
         raise DipaError(str(err)) from None
-    policy_set = load_set(root, config.iteration, task)
-    workers = config.workers or os.cpu_count() or 1
+    if config.lerobot_policy is not None:
+        policy_set = LeRobotSet.load(config.lerobot_policy, task, ds)
+        label, iteration, method = config.lerobot_label(policy_set.policy_type), policy_set.iteration, policy_set.method
+        workers = 1  # one policy, held in this process (torch runs its own threads)
+    else:
+        policy_set = load_set(root, config.iteration, task)
+        label, iteration, method = config.label, config.iteration, ds.method
+        workers = config.workers or os.cpu_count() or 1
+    out = evaluations_dir(root) / check_name(label, "evaluation name")
+    check_no_links(root, out.relative_to(root), "evaluation")
     # Several workers: a few episodes per job, so both cores stay busy even with one seed. One:
     # one job per seed, as every job builds its own env and judge.
     per_job = max(1, config.episodes // (2 * workers)) if workers > 1 else config.episodes
@@ -233,7 +250,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
             if progress:
                 for r in res:
                     progress(r)
-    metrics = {"dataset": str(config.dataset), "iteration": config.iteration, "method": ds.method,
+    metrics = {"dataset": str(config.dataset), "iteration": iteration, "method": method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
                "test_seed": config.seed, "stall_steps": config.stall_steps,
                "training_seeds": sorted({r["training_seed"] for r in results}), **policy_set.provenance(root),
@@ -241,6 +258,53 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     _store(out, metrics, results, rollouts)
     metrics["stored_in"] = str(out)
     return metrics
+
+
+def _without_partial_automation(task_config: dict) -> dict:
+    """A LeRobot policy gives every action itself: it is evaluated on the task without partial
+    automation, as BC and DART are."""
+    if task_config.get("partial_automation") is True:
+        return {**task_config, "partial_automation": False}
+    return task_config
+
+
+@dataclass
+class LeRobotSet:
+    """One LeRobot policy in the place of a checkpoint set (``systems``, ``provenance``)."""
+
+    policy: Any
+    iteration: int
+    """The dataset's last iteration: lerobot-train reads every episode of the dataset."""
+
+    @classmethod
+    def load(cls, directory: Path, task, ds) -> "LeRobotSet":
+        from dipa_cli.learning.lerobot_policy import LeRobotPolicy
+
+        if task.partial_automation:
+            raise DipaError(f"task {task.name} has automatic modes with this configuration; a LeRobot policy "
+                            f"gives every action and is evaluated without partial automation")
+        return cls(LeRobotPolicy.load(directory, task), max(ds.iterations, default=1))
+
+    @property
+    def systems(self) -> list:
+        return [self.policy]
+
+    @property
+    def policy_type(self) -> str:
+        return self.policy.policy_type
+
+    @property
+    def method(self) -> str:
+        """What the metrics and the report call it: ``lerobot-act``, ``lerobot-diffusion``."""
+        return f"lerobot-{self.policy_type}"
+
+    def provenance(self, root: Path) -> dict:
+        from dipa_cli.dataset.manifest import file_entry
+
+        directory = Path(self.policy.directory)
+        return {"lerobot_policy": {"path": str(directory.resolve()), "type": self.policy.policy_type,
+                                   "training_seed": self.policy.seed,
+                                   "model_sha256": file_entry(directory / "model.safetensors")["sha256"]}}
 
 
 class _InProcess:
