@@ -188,7 +188,7 @@ def merge_cmd(a: Path, b: Path, out: Path):
 @dataset.command(name="upgrade")
 @click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder, rewritten in place.")
 def upgrade_cmd(root: Path):
-    """Rewrite a dataset of an older dipa format as the current one.
+    """Rewrite an older dipa format as the current one.
 
     Format 2 keeps the robot's own state in observation.state and the scene's (object
     positions, soil heights, the task's progress) in observation.environment_state, both

@@ -119,9 +119,11 @@ def default_mask(method: str) -> str | None:
     return METHODS[method].sigma_mask if method in METHODS else None
 
 
-def load_run(root: Path) -> RunResult:
+def load_runs(root: Path) -> list[RunResult]:
     """One dataset's records, every file checked as untrusted input (``DipaDataset.open``
-    for the metadata; each evaluation's metrics for the fields the report reads)."""
+    for the metadata; each evaluation's metrics for the fields the report reads): the run of
+    its method, then one run per type of LeRobot policy evaluated on it (``lerobot-act``,
+    trained on the same episodes, its evaluations made without partial automation)."""
     from dipa_cli.dataset import DipaDataset, paths
 
     ds = DipaDataset.open(root)
@@ -138,11 +140,27 @@ def load_run(root: Path) -> RunResult:
     for metrics in sorted((root / "dipa" / "evaluations").glob("*/metrics.json")):
         evaluations[metrics.parent.name] = _checked_metrics(paths.read_json(metrics), metrics)
     timing_path = root / "dipa" / "timing.json"
-    return RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
-                     method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
-                     state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
-                     sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
-                     timing=_checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {})
+    lerobot: dict[str, dict[str, dict]] = {}
+    for name in [n for n, m in evaluations.items() if "lerobot_policy" in m]:
+        metrics = evaluations.pop(name)
+        lerobot.setdefault(str(metrics.get("method")), {})[name] = metrics
+    runs = [RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
+                      method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
+                      state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
+                      sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
+                      timing=_checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {})]
+    for method, found in sorted(lerobot.items()):
+        first = next(iter(found.values()))
+        config, modes = first.get("task_config"), first.get("modes")
+        if not (isinstance(config, dict) and isinstance(modes, list)
+                and all(isinstance(m, dict) and isinstance(m.get("name"), str) for m in modes)):
+            raise DipaError(f"{root}/dipa/evaluations/{next(iter(found))}/metrics.json lacks the task configuration "
+                            f"or the mode table of a LeRobot policy's evaluation; run `dipa evaluate` again")
+        runs.append(RunResult(name=f"{root.name} ({method})", root=root, task=meta["task"]["name"], task_config=config,
+                              method=method, mask=None, seed=seed, state_names=meta["state_names"],
+                              action_names=meta["action_names"], modes=modes, sigma_history=[],
+                              episodes=meta["episodes"], evaluations=found))
+    return runs
 
 
 _METRIC_FIELDS = {"iteration": int, "success_rate": (int, float), "episodes": int, "per_episode": list}
@@ -179,8 +197,8 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
     if not path.exists():
         raise DipaError(f"{path} does not exist")
     if (path / "meta" / "dipa.json").exists():
-        return [load_run(path)], {}
-    runs = [load_run(p.parent.parent) for p in sorted(path.glob("*/meta/dipa.json"))]
+        return load_runs(path), {}
+    runs = [run for p in sorted(path.glob("*/meta/dipa.json")) for run in load_runs(p.parent.parent)]
     if not runs:
         raise DipaError(f"{path} holds no dipa datasets")
     info = {}

@@ -275,6 +275,8 @@ class LeRobotSet:
     policy: Any
     iteration: int
     """The dataset's last iteration: lerobot-train reads every episode of the dataset."""
+    modes: list[dict]
+    """The mode table of the task it is evaluated on (one manual mode)."""
 
     @classmethod
     def load(cls, directory: Path, task, ds) -> "LeRobotSet":
@@ -283,7 +285,7 @@ class LeRobotSet:
         if task.partial_automation:
             raise DipaError(f"task {task.name} has automatic modes with this configuration; a LeRobot policy "
                             f"gives every action and is evaluated without partial automation")
-        return cls(LeRobotPolicy.load(directory, task), max(ds.iterations, default=1))
+        return cls(LeRobotPolicy.load(directory, task), max(ds.iterations, default=1), task.mode_table()["modes"])
 
     @property
     def systems(self) -> list:
@@ -304,7 +306,8 @@ class LeRobotSet:
         directory = Path(self.policy.directory)
         return {"lerobot_policy": {"path": str(directory.resolve()), "type": self.policy.policy_type,
                                    "training_seed": self.policy.seed,
-                                   "model_sha256": file_entry(directory / "model.safetensors")["sha256"]}}
+                                   "model_sha256": file_entry(directory / "model.safetensors")["sha256"]},
+                "modes": self.modes}
 
 
 class _InProcess:
