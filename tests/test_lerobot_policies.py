@@ -1,0 +1,163 @@
+"""LeRobot's own policies on dipa data: ``lerobot-train`` on a dataset as dipa writes it, then
+``dipa evaluate --lerobot-policy`` on the dipa task, next to BC in the report."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.learning.lerobot_policy import check_folder
+from dipa_cli.rollout.seeding import episode_seed
+from dipa_cli.tasks.registry import load_task
+from dipa_cli.errors import DipaError
+
+TINY_ACT = ["--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
+            "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.n_vae_encoder_layers=1",
+            "--policy.latent_dim=4", "--policy.chunk_size=10", "--policy.n_action_steps=10"]
+
+
+def run(*args):
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def lerobot_train(dataset: Path, out: Path, policy: list[str], steps: int = 2) -> Path:
+    """``lerobot-train`` as a user runs it (offline, on the CPU); its last checkpoint's model folder."""
+    command = [sys.executable, "-m", "lerobot.scripts.lerobot_train", "--dataset.repo_id=local/dipa",
+               f"--dataset.root={dataset}", *policy, "--policy.device=cpu", "--policy.push_to_hub=false",
+               f"--steps={steps}", "--batch_size=2", "--num_workers=0", f"--output_dir={out}",
+               f"--save_freq={steps}", "--wandb.enable=false"]
+    done = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+                          timeout=1200)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return out / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+
+
+@pytest.mark.slow
+def test_act_trained_by_lerobot_train_is_evaluated_next_to_bc(tmp_path):
+    pytest.importorskip("accelerate")  # lerobot-train's one extra need (dipa[lerobot-train])
+    dataset = tmp_path / "bc"
+    code, _, err = run("collect", "--task", "pick_place", "--objects", 1, "--option", "pace=fast", "--method", "bc",
+                       "--iter", 1, "--episodes", 3, "--dataset", dataset)
+    assert code == 0, err
+    model = lerobot_train(dataset, tmp_path / "act", TINY_ACT)
+
+    code, out, err = run("evaluate", "--dataset", dataset, "--lerobot-policy", model, "--test-episodes", 2,
+                         "--seed", 5)
+    assert code == 0, err
+    metrics = json.loads((dataset / "dipa/evaluations/lerobot-act/metrics.json").read_text())
+    assert metrics["method"] == "lerobot-act" and metrics["episodes"] == 2
+    assert metrics["lerobot_policy"]["type"] == "act" and metrics["lerobot_policy"]["path"] == str(model.resolve())
+    assert metrics["task_config"]["partial_automation"] is False and metrics["test_seed"] == 5
+    # the test episodes a dipa policy of this dataset would get
+    assert [e["env_seed"] for e in metrics["per_episode"]] == [episode_seed(5, "evaluate", e)[0] for e in range(2)]
+    assert all(e["steps"] >= 1 and e["mode_switches"] == 0 for e in metrics["per_episode"])
+
+    code, _, err = run("train", "--dataset", dataset, "--iter", 1, "--seeds", 1, "--epochs", 3)
+    assert code == 0, err
+    code, _, err = run("evaluate", "--dataset", dataset, "--iter", 1, "--test-episodes", 2, "--seed", 5)
+    assert code == 0, err
+    bc = json.loads((dataset / "dipa/evaluations/iter-001/metrics.json").read_text())
+    assert [e["env_seed"] for e in bc["per_episode"]] == [e["env_seed"] for e in metrics["per_episode"]]
+
+    code, out, err = run("report", "--experiment", dataset, "--out", tmp_path / "report")
+    assert code == 0, err
+    rows = {line.split()[0] for line in out.splitlines() if line.strip()}
+    assert {"bc", "lerobot-act"} <= rows
+
+
+def policy_folder(root: Path, task, **config) -> Path:
+    """The files lerobot-train writes for a policy of ``task``, with dummy weights (what is
+    checked before anything is loaded)."""
+    root.mkdir()
+    features = {"observation.state": {"type": "STATE", "shape": [len(task.robot_state_names)]},
+                "observation.environment_state": {"type": "ENV", "shape": [len(task.environment_state_names)]}}
+    (root / "config.json").write_text(json.dumps({
+        "type": "act", "input_features": features,
+        "output_features": {"action": {"type": "ACTION", "shape": [len(task.action_names)]}}, **config}))
+    steps = [{"registry_name": "to_batch_processor", "config": {}},
+             {"registry_name": "normalizer_processor", "config": {}, "state_file": "normalizer.safetensors"}]
+    (root / "policy_preprocessor.json").write_text(json.dumps({"name": "policy_preprocessor", "steps": steps}))
+    (root / "policy_postprocessor.json").write_text(json.dumps({"name": "policy_postprocessor", "steps": []}))
+    (root / "normalizer.safetensors").write_bytes(b"x")
+    (root / "model.safetensors").write_bytes(b"x")
+    return root
+
+
+def edit_json(path: Path, change) -> None:
+    value = json.loads(path.read_text())
+    change(value)
+    path.write_text(json.dumps(value))
+
+
+HOSTILE = {
+    "a step naming a class to import": (lambda d: edit_json(d / "policy_preprocessor.json", lambda p: p["steps"].append(
+        {"class": "os.system"})), "dipa loads only"),
+    "an unregistered step": (lambda d: edit_json(d / "policy_postprocessor.json", lambda p: p["steps"].append(
+        {"registry_name": "tokenizer_processor"})), "tokenizer_processor"),
+    "a statistics file outside the folder": (lambda d: edit_json(d / "policy_preprocessor.json", lambda p: p[
+        "steps"][1].update(state_file="../normalizer.safetensors")), "not a plain name"),
+    "a pickled model": (lambda d: (d / "model.safetensors").unlink() or (d / "model.bin").write_bytes(b"x"),
+                        "model.safetensors is missing"),
+    "a linked model": (lambda d: (d / "model.safetensors").unlink() or (d / "model.safetensors").symlink_to(
+        d.parent / "elsewhere"), "symbolic link"),
+    "another policy type": (lambda d: edit_json(d / "config.json", lambda c: c.update(type="pi0")), "'pi0'"),
+    "state of another task": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"][
+        "observation.state"].update(shape=[7])), "its inputs are"),
+    "images among the inputs": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"].update(
+        {"observation.images.top": {"type": "VISUAL", "shape": [3, 64, 64]}})), "its inputs are"),
+    "another action width": (lambda d: edit_json(d / "config.json", lambda c: c["output_features"][
+        "action"].update(shape=[3])), "one action of 4"),
+    "a config that is not JSON": (lambda d: (d / "config.json").write_text("{"), "config.json"),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_a_policy_folder_is_checked_before_lerobot_reads_it(tmp_path, case):
+    task = load_task("pick_place", pace="fast", partial_automation=False)
+    folder = policy_folder(tmp_path / "model", task)
+    check_folder(folder, task)  # the untouched folder passes
+    change, message = HOSTILE[case]
+    (tmp_path / "elsewhere").write_bytes(b"x")
+    change(folder)
+    with pytest.raises(DipaError, match=message):
+        check_folder(folder, task)
+
+
+def test_evaluate_refuses_a_bad_policy_folder_in_one_line_and_writes_nothing(tmp_path):
+    sample = tmp_path / "sample"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "datasets" / "sample", sample)
+    task = load_task("pick_place", pace="fast", partial_automation=False)
+    folder = policy_folder(tmp_path / "model", task)
+    edit_json(folder / "config.json", lambda c: c.update(type="pi0"))
+    code, _, err = run("evaluate", "--dataset", sample, "--lerobot-policy", folder, "--test-episodes", 1)
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1 and "'pi0'" in err
+    assert not (sample / "dipa/evaluations").exists()
+    code, _, err = run("evaluate", "--dataset", sample, "--lerobot-policy", folder, "--iter", 1)
+    assert code == 2 and "one of them" in err
+    code, _, err = run("evaluate", "--dataset", sample)
+    assert code == 2 and "one of them" in err
+
+
+def test_lerobot_policy_inputs_are_the_dataset_features(tmp_path):
+    """What the policy is fed at a step is what lerobot-train read for that state."""
+    from dipa_cli.dataset import DipaDataset
+
+    ds = DipaDataset.open(Path(__file__).resolve().parents[1] / "datasets" / "sample")
+    task = load_task(ds.task_name, **ds.task_config)
+    features = ds.info["features"]
+    state = np.arange(len(task.state_names), dtype=np.float32)
+    robot = [task.state_names.index(n) for n in features["observation.state"]["names"]]
+    environment = [task.state_names.index(n) for n in features["observation.environment_state"]["names"]]
+    from dipa_cli.learning.lerobot_policy import LeRobotPolicy
+
+    policy = LeRobotPolicy(tmp_path, task, None, None, None, "act", 0)
+    np.testing.assert_array_equal(state[policy._robot], state[robot])
+    np.testing.assert_array_equal(state[policy._environment], state[environment])
