@@ -60,6 +60,8 @@ def dataset_summary(ds) -> str:
         f"method    {ds.method or '-'}",
         f"modes     {modes}; cycle {' → '.join(map(str, ds.cycle))}",
         f"state     {len(ds.state_names)} dims: {', '.join(ds.state_names)}",
+        f"          scene: {', '.join(ds.environment_state_names) or 'none'} (observation.environment_state; "
+        f"the robot's, the rest, in observation.state)",
         f"action    {len(ds.action_names)} dims: {', '.join(ds.action_names)}",
         f"totals    {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps",
         "",
