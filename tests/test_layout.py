@@ -179,3 +179,47 @@ def test_import_lerobot_joins_the_robot_and_environment_state(tmp_path):
     assert imported.environment_state_names == sample.environment_state_names
     np.testing.assert_array_equal(np.concatenate([e.state for e in imported.episodes()]),
                                   np.concatenate([e.state for e in sample.episodes()]))
+
+
+def test_lerobot_reads_the_two_states_of_an_upgraded_dataset(format_1):
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    old = old_columns(format_1)["observation.state"]
+    upgrade_module.upgrade(format_1)
+    lr = lerobot_dataset.LeRobotDataset("local/upgraded", root=format_1)
+    for frame in (0, len(old) - 1):
+        item = lr[frame]
+        np.testing.assert_array_equal(item["observation.state"].numpy(), old[frame, :4])
+        np.testing.assert_array_equal(item["observation.environment_state"].numpy(), old[frame, 4:])
+    assert lr.meta.features["observation.environment_state"]["names"][-1] == "n_moved"
+    assert lr.meta.stats["observation.environment_state"]["mean"].shape == (4,)
+
+
+def edit_sidecar(root: Path, change) -> None:
+    path = root / "meta/dipa.json"
+    meta = json.loads(path.read_text())
+    change(meta)
+    path.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("change, problem", [
+    (lambda m: m.update(environment_state_names=["n_moved", "object0.x", "object0.y", "object0.z"]),
+     "in the state's order"),
+    (lambda m: m.update(environment_state_names=["object0.x", "elsewhere.x"]), "must be state names"),
+    (lambda m: m.update(environment_state_names=list(m["state_names"])), "needs at least one"),
+])
+def test_environment_state_names_that_do_not_fit_the_state_are_problems(tmp_path, change, problem):
+    root = tmp_path / "sample"
+    shutil.copytree(SAMPLE, root)
+    edit_sidecar(root, change)
+    code, _, err = run("dataset", "validate", "--dataset", root)
+    assert code == 2 and problem in err
+
+
+def test_a_missing_environment_state_feature_is_refused_on_open(tmp_path):
+    root = tmp_path / "sample"
+    shutil.copytree(SAMPLE, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    del info["features"]["observation.environment_state"]
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="observation.environment_state has shape None"):
+        DipaDataset.open(root)

@@ -55,6 +55,19 @@ def state_split(state_names: Sequence[str], environment_state_names: Sequence[st
     return robot, np.array([i for i, n in enumerate(state_names) if n in environment], np.int64)
 
 
+def environment_names_problems(state_names, environment_names) -> list[str]:
+    """The environment state names must be some of the state names, in their order, and leave
+    at least one for the robot's own state."""
+    if not (isinstance(environment_names, list) and all(isinstance(n, str) for n in environment_names)):
+        return ["the environment state names must be a list of strings"]
+    wanted = set(environment_names)
+    if [n for n in state_names if n in wanted] != environment_names:
+        return ["the environment state names must be state names, each once, in the state's order"]
+    if len(environment_names) == len(state_names):
+        return ["every state name is an environment state name; observation.state needs at least one"]
+    return []
+
+
 def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
                   environment_state_names: Sequence[str] = ()) -> dict[str, dict]:
     vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
@@ -695,6 +708,9 @@ def _load_metadata(root: Path) -> tuple[dict, dict]:
     """``meta/info.json`` and ``meta/dipa.json``, checked to be what every accessor assumes."""
     info = paths.read_json(root / layout.INFO)
     meta = sidecar.load_sidecar(root)
+    naming = environment_names_problems(meta["state_names"], meta["environment_state_names"])
+    if naming:
+        raise DatasetError(f"{root / layout.SIDECAR}: {naming[0]}; run `dipa dataset validate --dataset {root}`")
     problems = info_problems(info, meta)
     if problems:
         raise DatasetError(f"{root / layout.INFO}: {problems[0]}; run `dipa dataset validate --dataset {root}`")

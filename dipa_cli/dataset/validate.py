@@ -16,7 +16,8 @@ import pyarrow.parquet as pq
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, sidecar
-from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features, read_parquet
+from dipa_cli.dataset.dataset import (DatasetSpec, column_to_numpy, dipa_features, environment_names_problems,
+                                      read_parquet)
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 
@@ -70,18 +71,6 @@ def _names_problems(what: str, names) -> list[str]:
     return []
 
 
-def _environment_names_problems(state_names, environment_names) -> list[str]:
-    """The environment state names must be some of the state names, in their order, and leave
-    at least one for the robot's own state."""
-    if not (isinstance(environment_names, list) and all(isinstance(n, str) for n in environment_names)):
-        return ["the environment state names must be a list of strings"]
-    if [n for n in state_names if n in set(environment_names)] != environment_names:
-        return ["the environment state names must be state names, each once, in the state's order"]
-    if len(environment_names) == len(state_names):
-        return ["every state name is an environment state name; observation.state needs at least one"]
-    return []
-
-
 def spec_problems(spec: DatasetSpec) -> list[str]:
     """What is wrong with a dataset layout, whether read from a dataset, a recording's metadata
     or another dataset: types, the mode table, bounds, the method, and, for an installed task,
@@ -99,7 +88,7 @@ def spec_problems(spec: DatasetSpec) -> list[str]:
         problems.append(f"unknown method {spec.method!r}; dipa knows {', '.join(METHODS)}")
     problems += _names_problems("state", spec.state_names) + _names_problems("action", spec.action_names)
     if not problems:
-        problems += _environment_names_problems(spec.state_names, spec.environment_state_names)
+        problems += environment_names_problems(spec.state_names, spec.environment_state_names)
     problems += mode_table_problems(spec.modes, spec.cycle)
     return problems or _task_problems(spec)
 
