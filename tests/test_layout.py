@@ -17,7 +17,7 @@ from dipa_cli.dataset import upgrade as upgrade_module
 from dipa_cli.dataset.importing import import_lerobot
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
-from dipa_cli.errors import DatasetError
+from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.tasks.registry import load_task
 
 FORMAT_1 = Path(__file__).parent / "data" / "format-1-before-pace"
@@ -223,3 +223,18 @@ def test_a_missing_environment_state_feature_is_refused_on_open(tmp_path):
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match="observation.environment_state has shape None"):
         DipaDataset.open(root)
+
+
+def test_a_recording_exported_before_the_split_gets_the_tasks_environment_state():
+    from dipa_cli.dataset.mcap_io import recording_spec
+
+    task = load_task("reach")
+    spec = DatasetSpec.from_task(task, method="dipa")
+    metadata = {"dipa.task": {"name": spec.task_name, "config": json.dumps(spec.task_config),
+                              "method": json.dumps(spec.method), "modes": json.dumps(spec.modes),
+                              "cycle": json.dumps(spec.cycle), "state_names": json.dumps(spec.state_names),
+                              "action_names": json.dumps(spec.action_names), "fps": str(spec.fps)}}
+    assert recording_spec(metadata, Path("old.mcap")).environment_state_names == ["button.x", "button.y"]
+    metadata["dipa.task"]["environment_state_names"] = json.dumps(["button.y"])
+    with pytest.raises(DipaError, match="environment state names differ"):
+        recording_spec(metadata, Path("new.mcap"))
