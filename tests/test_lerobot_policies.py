@@ -73,6 +73,29 @@ def test_act_trained_by_lerobot_train_is_evaluated_next_to_bc(tmp_path):
     assert {"bc", "lerobot-act"} <= rows
 
 
+TINY_DIFFUSION = ["--policy.type=diffusion", "--policy.horizon=8", "--policy.n_action_steps=4",
+                  "--policy.down_dims=[32,64]", "--policy.diffusion_step_embed_dim=32",
+                  "--policy.num_inference_steps=5"]
+
+
+@pytest.mark.slow
+def test_diffusion_trained_by_lerobot_train_is_evaluated(tmp_path):
+    pytest.importorskip("accelerate")
+    pytest.importorskip("diffusers")  # dipa[lerobot-train], not in the dev install
+    dataset = tmp_path / "dipa"
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--episodes", 3, "--dataset", dataset)
+    assert code == 0, err
+    model = lerobot_train(dataset, tmp_path / "diffusion", TINY_DIFFUSION)
+    # a dataset of DIPA (with partial automation): the policy is evaluated without it
+    code, _, err = run("evaluate", "--dataset", dataset, "--lerobot-policy", model, "--test-episodes", 1,
+                       "--option", "max_steps=12")
+    assert code == 0, err
+    (stored,) = (dataset / "dipa/evaluations").iterdir()
+    metrics = json.loads((stored / "metrics.json").read_text())
+    assert stored.name == "lerobot-diffusion_max_steps-12" and metrics["method"] == "lerobot-diffusion"
+    assert metrics["task_config"]["partial_automation"] is False and metrics["per_episode"][0]["steps"] >= 1
+
+
 def policy_folder(root: Path, task, **config) -> Path:
     """The files lerobot-train writes for a policy of ``task``, with dummy weights (what is
     checked before anything is loaded)."""
