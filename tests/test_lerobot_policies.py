@@ -13,10 +13,10 @@ import pytest
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
+from dipa_cli.errors import DipaError
 from dipa_cli.learning.lerobot_policy import check_folder
 from dipa_cli.rollout.seeding import episode_seed
 from dipa_cli.tasks.registry import load_task
-from dipa_cli.errors import DipaError
 
 TINY_ACT = ["--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
             "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.n_vae_encoder_layers=1",

@@ -76,7 +76,8 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
         raise DatasetError(f"{source} cannot be imported: {problems[0]}")
     episodes = []
     for path in layout.parquet_files(source, layout.DATA_DIR):
-        columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.ENVIRONMENT_STATE] if environment_dim else [])
+        columns = [layout.STATE, layout.ACTION, "episode_index"]
+        columns += [layout.ENVIRONMENT_STATE] if environment_dim else []
         table = read_parquet(path, columns=columns)
         try:
             ep_index = column_to_numpy(table.column("episode_index"), None)

@@ -140,6 +140,7 @@ def load_runs(root: Path) -> list[RunResult]:
     for metrics in sorted((root / "dipa" / "evaluations").glob("*/metrics.json")):
         evaluations[metrics.parent.name] = _checked_metrics(paths.read_json(metrics), metrics)
     timing_path = root / "dipa" / "timing.json"
+    timing = _checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {}
     lerobot: dict[str, dict[str, dict]] = {}
     for name in [n for n, m in evaluations.items() if "lerobot_policy" in m]:
         metrics = evaluations.pop(name)
@@ -148,7 +149,7 @@ def load_runs(root: Path) -> list[RunResult]:
                       method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
                       state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
                       sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
-                      timing=_checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {})]
+                      timing=timing)]
     for method, found in sorted(lerobot.items()):
         first = next(iter(found.values()))
         config, modes = first.get("task_config"), first.get("modes")
