@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -40,20 +40,47 @@ class DatasetSpec:
     method: str | None = None
     takeover: bool = False
     """The dataset records who acted and the operator's intent (``layout.TAKEOVER_FEATURES``)."""
+    environment_state_names: list[str] = field(default_factory=list)
+    """The state names (in ``state_names`` order) stored as ``observation.environment_state``."""
 
     @classmethod
     def from_task(cls, task, method: str | None = None, takeover: bool = False) -> "DatasetSpec":
         return cls(task_name=task.name, task_config=task.config, modes=[m.to_dict() for m in task.modes],
                    cycle=list(task.cycle), state_names=list(task.state_names),
-                   action_names=list(task.action_names), fps=int(task.fps), method=method, takeover=takeover)
+                   action_names=list(task.action_names), fps=int(task.fps), method=method,
+                   environment_state_names=list(task.environment_state_names), takeover=takeover)
+
+
+def state_split(state_names: Sequence[str], environment_state_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The positions in the state vector of the robot's dimensions and of the environment's."""
+    environment = set(environment_state_names)
+    robot = np.array([i for i, n in enumerate(state_names) if n not in environment], np.int64)
+    return robot, np.array([i for i, n in enumerate(state_names) if n in environment], np.int64)
+
+
+def environment_names_problems(state_names, environment_names) -> list[str]:
+    """The environment state names must be some of the state names, in their order, and leave
+    at least one for the robot's own state."""
+    if not (isinstance(environment_names, list) and all(isinstance(n, str) for n in environment_names)):
+        return ["the environment state names must be a list of strings"]
+    wanted = set(environment_names)
+    if [n for n in state_names if n in wanted] != environment_names:
+        return ["the environment state names must be state names, each once, in the state's order"]
+    if len(environment_names) == len(state_names):
+        return ["every state name is an environment state name; observation.state needs at least one"]
+    return []
 
 
 def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
-                  takeover: bool = False) -> dict[str, dict]:
+                  environment_state_names: Sequence[str] = (), takeover: bool = False) -> dict[str, dict]:
     vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    robot, environment = state_split(state_names, environment_state_names)
+    states = {layout.STATE: vec([state_names[i] for i in robot])}
+    if len(environment):
+        states[layout.ENVIRONMENT_STATE] = vec([state_names[i] for i in environment])
     features = {
-        layout.STATE: vec(state_names),
+        **states,
         layout.ACTION: vec(action_names),
         layout.DISTURBANCE: vec(action_names),
         layout.MODE: scalar("int64"),
@@ -132,7 +159,8 @@ class DipaDataset:
             "splits": {},
             "data_path": layout.DATA_PATH,
             "video_path": None,
-            "features": dipa_features(spec.state_names, spec.action_names, spec.takeover),
+            "features": dipa_features(spec.state_names, spec.action_names, spec.environment_state_names,
+                                      spec.takeover),
         }
         root.mkdir(parents=True, exist_ok=True)
         lock = WriterLock(root)
@@ -220,6 +248,10 @@ class DipaDataset:
         return self.meta["state_names"]
 
     @property
+    def environment_state_names(self) -> list[str]:
+        return self.meta["environment_state_names"]
+
+    @property
     def action_names(self) -> list[str]:
         return self.meta["action_names"]
 
@@ -227,6 +259,12 @@ class DipaDataset:
     def has_takeover(self) -> bool:
         """Whether the dataset records who acted and the operator's intent on every step."""
         return layout.INTERVENTION in self.info["features"]
+
+    @property
+    def spec(self) -> DatasetSpec:
+        return DatasetSpec(self.task_name, self.task_config, self.modes, self.cycle, self.state_names,
+                           self.action_names, self.fps, self.method, takeover=self.has_takeover,
+                           environment_state_names=self.environment_state_names)
 
     @property
     def num_episodes(self) -> int:
@@ -533,8 +571,12 @@ class DipaDataset:
         """Every per-frame column of one episode, in ``info.json``'s feature order."""
         t = len(ep)
         frame_index = np.arange(t, dtype=np.int64)
+        robot, environment = state_split(self.state_names, self.environment_state_names)
+        states = {layout.STATE: ep.state[:, robot]}
+        if len(environment):
+            states[layout.ENVIRONMENT_STATE] = ep.state[:, environment]
         return {
-            layout.STATE: ep.state, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
+            **states, layout.ACTION: ep.action, layout.DISTURBANCE: ep.disturbance,
             layout.MODE: ep.mode, layout.ITERATION: np.full(t, ep.iteration, np.int64),
             **self._takeover_columns(ep),
             "timestamp": (frame_index / self.fps).astype(np.float32), "frame_index": frame_index,
@@ -610,9 +652,12 @@ class DipaDataset:
         read as of one commit (``storage.reading``)."""
         by_index = {e["episode_index"]: e for e in self.episodes_meta}
         wanted = None if iterations is None else set(int(k) for k in iterations)
-        widths = {layout.STATE: len(self.state_names), layout.ACTION: len(self.action_names),
+        robot, environment = state_split(self.state_names, self.environment_state_names)
+        widths = {layout.STATE: len(robot), layout.ACTION: len(self.action_names),
                   layout.DISTURBANCE: len(self.action_names), layout.MODE: None, layout.ITERATION: None,
                   "episode_index": None}
+        if len(environment):
+            widths[layout.ENVIRONMENT_STATE] = len(environment)
         takeover = self.has_takeover
         if takeover:
             widths |= {layout.OPERATOR_MODE: None, layout.OPERATOR_ACTION: len(self.action_names)}
@@ -622,6 +667,10 @@ class DipaDataset:
                 table = read_parquet(path, columns=read)
                 where = path.relative_to(self.root)
                 cols = {k: _checked_column(table.column(k), width, f"{where}: {k}") for k, width in widths.items()}
+                state = np.empty((len(cols[layout.STATE]), len(self.state_names)), np.float32)
+                state[:, robot] = cols[layout.STATE]
+                if len(environment):
+                    state[:, environment] = cols[layout.ENVIRONMENT_STATE]
                 if takeover:
                     cols[layout.INTERVENTION] = _checked_flags(table.column(layout.INTERVENTION),
                                                                f"{where}: {layout.INTERVENTION}")
@@ -633,7 +682,7 @@ class DipaDataset:
                     meta = by_index.get(int(ep_index[lo]), {})
                     operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
                     yield Episode(
-                        state=cols[layout.STATE][lo:hi], action=cols[layout.ACTION][lo:hi],
+                        state=state[lo:hi], action=cols[layout.ACTION][lo:hi],
                         disturbance=cols[layout.DISTURBANCE][lo:hi], mode=cols[layout.MODE][lo:hi],
                         iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
                         seed=meta.get("seed"), success=bool(meta.get("success", False)),
@@ -754,6 +803,9 @@ def _load_metadata(root: Path) -> tuple[dict, dict]:
     """``meta/info.json`` and ``meta/dipa.json``, checked to be what every accessor assumes."""
     info = paths.read_json(root / layout.INFO)
     meta = sidecar.load_sidecar(root)
+    naming = environment_names_problems(meta["state_names"], meta["environment_state_names"])
+    if naming:
+        raise DatasetError(f"{root / layout.SIDECAR}: {naming[0]}; run `dipa dataset validate --dataset {root}`")
     problems = info_problems(info, meta)
     if problems:
         raise DatasetError(f"{root / layout.INFO}: {problems[0]}; run `dipa dataset validate --dataset {root}`")
@@ -774,8 +826,11 @@ def info_problems(info: dict, meta: dict) -> list[str]:
     problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {limits.MAX_COUNT}"
                  for key in ("total_episodes", "total_frames") if not count(key)]
     features = info["features"]
-    widths = {layout.STATE: len(meta["state_names"]), layout.ACTION: len(meta["action_names"]),
+    robot, environment = state_split(meta["state_names"], meta["environment_state_names"])
+    widths = {layout.STATE: len(robot), layout.ACTION: len(meta["action_names"]),
               layout.DISTURBANCE: len(meta["action_names"]), layout.MODE: 1, layout.ITERATION: 1}
+    if len(environment):
+        widths[layout.ENVIRONMENT_STATE] = len(environment)
     for key, width in widths.items():
         feature = features.get(key)
         if not isinstance(feature, dict) or feature.get("shape") != [width]:
