@@ -14,7 +14,7 @@ from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.dataset import upgrade as upgrade_module
-from dipa_cli.dataset.importing import import_lerobot
+from dipa_cli.dataset.importing import ModeLabel, import_lerobot
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError, DipaError
@@ -173,12 +173,14 @@ def test_the_sample_is_format_2():
 
 def test_import_lerobot_joins_the_robot_and_environment_state(tmp_path):
     out = tmp_path / "imported"
-    imported = import_lerobot(SAMPLE, out)
     sample = DipaDataset.open(SAMPLE)
+    imported = import_lerobot(SAMPLE, out, mode_table=[ModeLabel(m["id"], m["name"], m["manual"]) for m in sample.modes])
     assert imported.state_names == sample.state_names  # the robot's names first, as in the sample
     assert imported.environment_state_names == sample.environment_state_names
     np.testing.assert_array_equal(np.concatenate([e.state for e in imported.episodes()]),
                                   np.concatenate([e.state for e in sample.episodes()]))
+    np.testing.assert_array_equal(np.concatenate([e.mode for e in imported.episodes()]),
+                                  np.concatenate([e.mode for e in sample.episodes()]))
 
 
 def test_lerobot_reads_the_two_states_of_an_upgraded_dataset(format_1):

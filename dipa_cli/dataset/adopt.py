@@ -37,7 +37,7 @@ import numpy as np
 import pyarrow as pa
 
 from dipa_cli.dataset import layout, paths, sidecar
-from dipa_cli.dataset.dataset import DipaDataset, read_parquet, write_data_file
+from dipa_cli.dataset.dataset import DipaDataset, read_parquet, state_split, write_data_file
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.merge import configuration_conflicts, merged_sigma_history
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
@@ -81,7 +81,8 @@ def _check_edited_folder(root: Path) -> None:
     features = info.get("features")
     if not isinstance(features, dict):
         raise DatasetError(f"{root / layout.INFO} has no features table")
-    missing = [key for key in layout.DIPA_FEATURES if key not in features]
+    # the environment state is a dipa column only for tasks that name one: validate checks it against the sidecar
+    missing = [key for key in layout.DIPA_FEATURES if key not in features and key != layout.ENVIRONMENT_STATE]
     if missing:
         raise DatasetError(f"{root} has no {', '.join(missing)} feature (removed by an edit?); adopt cannot restore "
                            f"a dipa column: edit the dataset again keeping it, or bring the rest in as a new "
@@ -145,8 +146,11 @@ def _with_fixed_widths(table: pa.Table, widths: dict[str, int]) -> pa.Table | No
 
 
 def _stage_fixed_widths(tx: Transaction, root: Path, meta: dict) -> None:
-    widths = {layout.STATE: len(meta["state_names"]), layout.ACTION: len(meta["action_names"]),
+    robot, environment = state_split(meta["state_names"], meta.get("environment_state_names", []))
+    widths = {layout.STATE: len(robot), layout.ACTION: len(meta["action_names"]),
               layout.DISTURBANCE: len(meta["action_names"])}
+    if len(environment):
+        widths[layout.ENVIRONMENT_STATE] = len(environment)
     for path in layout.parquet_files(root, layout.DATA_DIR):
         fixed = _with_fixed_widths(read_parquet(path), widths)
         if fixed is not None:

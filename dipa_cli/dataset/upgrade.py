@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from dipa_cli.dataset import layout, paths, sidecar, stats
-from dipa_cli.dataset.dataset import (_checked_column, _write_data_file, _write_episodes_file, check_is_dipa_dataset,
+from dipa_cli.dataset.dataset import (_checked_column, write_data_file, _write_episodes_file, check_is_dipa_dataset,
                                       dipa_features, info_problems, read_parquet, state_split)
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.dataset.validate import check_valid
@@ -118,7 +118,7 @@ def _upgrade_format_1(root: Path, meta: dict) -> UpgradeReport:
                 where = path.relative_to(root)
                 table = read_parquet(path)
                 state = _checked_column(table.column(layout.STATE), len(state_names), f"{where}: {layout.STATE}")
-                _write_data_file(_split_data(table, state, robot, environment), tx.stage_path(where))
+                write_data_file(_split_data(table, state, robot, environment), tx.stage_path(where))
                 files += 1
             for path in layout.parquet_files(root, layout.EPISODES_DIR):
                 table = _split_episode_stats(read_parquet(path), robot, environment)
