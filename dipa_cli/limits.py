@@ -38,6 +38,11 @@ MAX_RECORDING_BYTES = 8 << 30
 MAX_MAPPING_BYTES = 1 << 20
 """An MCAP mapping file names a few topics and fields."""
 
+MAX_STEP_BYTES = 4 << 30
+"""Bytes of the files one step on a cluster node is sent or sends back (``loop.cluster``)."""
+MAX_STEP_FILES = 100_000
+"""Files one step on a cluster node sends back."""
+
 MAX_JOURNAL_BYTES = 16 << 20
 """A commit journal names a few files per commit; anything larger is not one."""
 MAX_COUNT = 10**9

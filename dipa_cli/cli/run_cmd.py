@@ -33,8 +33,14 @@ from dipa_cli.cli.report_cmd import show_summary
               help="Evaluation ends an episode as failed after this many steps without motion; 0: never.")
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
+@click.option("--cluster", metavar="ray|ray://HOST:PORT",
+              help="Run the steps on a Ray cluster: ray (the one RAY_ADDRESS names, else this machine's) or "
+                   "ray://HOST:PORT; needs pip install 'dipa[ray]' (see docs/cluster.md).")
+@click.option("--shared-fs", is_flag=True,
+              help="With --cluster: every node sees --out at the same path, so steps write in place "
+                   "instead of sending files.")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
-        final_test_episodes, decoding, epochs, patience, stall_steps, out, workers):
+        final_test_episodes, decoding, epochs, patience, stall_steps, out, workers, cluster, shared_fs):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
@@ -54,10 +60,13 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        iterations=iterations, episodes=episodes, seeds=runs, first_seed=first_seed,
                        task_grid=parse_task_grid(objects, threshold, extra_options), test_episodes=test_episodes,
                        final_test_episodes=final_test_episodes, decodings=list(decoding),
-                       train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps, workers=workers)
+                       train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps, workers=workers,
+                       cluster=cluster, shared_filesystem=shared_fs)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")
+    if summary.get("nodes"):
+        click.echo("steps per node: " + ", ".join(f"{node} {n}" for node, n in summary["nodes"].items()))
     show_summary(config.out)
 
 

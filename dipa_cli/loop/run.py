@@ -29,6 +29,8 @@ from dipa_cli.methods import get_method
 from dipa_cli.rollout.evaluate import STALL_STEPS
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
+EXECUTION = ("workers", "cluster", "shared_filesystem")
+"""Where a study's steps run: not part of what it computes, so not recorded with it."""
 EXPERIMENT_FILE = "experiment.json"
 
 
@@ -77,6 +79,12 @@ class RunConfig:
     stall_steps: int = STALL_STEPS
     """Evaluation: end an episode as failed after this many steps standing still; 0 never."""
     workers: int | None = None
+    cluster: str | None = None
+    """Run the steps on a Ray cluster (``loop.cluster``): ``ray`` (the cluster RAY_ADDRESS names,
+    else the one this machine belongs to) or ``ray://HOST:PORT``; None: local processes."""
+    shared_filesystem: bool = False
+    """On a cluster: every node sees the experiment folder at the same path, and steps write
+    in place; otherwise each step's files travel to its node and back."""
 
     def __post_init__(self):
         if not self.methods:
@@ -103,6 +111,10 @@ class RunConfig:
         check_range("stall steps", self.stall_steps, 0, limits.MAX_EPISODE_FRAMES)
         if self.workers is not None:
             check_range("workers", self.workers, 1, limits.MAX_WORKERS)
+        if self.cluster is not None and self.cluster != "ray" and not self.cluster.startswith("ray://"):
+            raise DipaError(f"--cluster takes ray or ray://HOST:PORT, got {self.cluster!r}")
+        if self.shared_filesystem and self.cluster is None:
+            raise DipaError("a shared filesystem is a cluster's; name the cluster with --cluster")
         if "epochs" in self.train:
             check_range("epochs", self.train["epochs"], 1, limits.MAX_EPOCHS)
         if "patience" in self.train:
@@ -137,7 +149,7 @@ class RunConfig:
         return out
 
 
-def _evaluation_name(iteration: int, decoding: str) -> str:
+def evaluation_name(iteration: int, decoding: str) -> str:
     return f"iter-{iteration:03d}" + ("_free" if decoding == "free" else "")
 
 
@@ -159,49 +171,60 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
             done.append((k, "train"))
         if not method.disturbance or ds.sigma(k + 1) is not None:
             done.append((k, "disturbance"))
-        if all((evaluations_dir(root) / _evaluation_name(k, d) / "metrics.json").exists() for d in config.decodings):
+        if all((evaluations_dir(root) / evaluation_name(k, d) / "metrics.json").exists() for d in config.decodings):
             done.append((k, "evaluate"))
     return done
 
 
 def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[str], None]) -> dict:
     """Every missing step of one run, in Alg. 1's order; returns the run's timing per step."""
+    seconds = {step: 0.0 for step in STEPS}
+    for k, step in missing_steps(run, config, root):
+        if not computes(run, step):
+            report(f"{run.name} iter {k} {step} (none for {run.method})")
+            continue
+        start = time.perf_counter()
+        run_step(run, config, root, k, step)
+        seconds[step] += time.perf_counter() - start
+        add_run_time(root, step, time.perf_counter() - start)
+        report(f"{run.name} iter {k} {step}")
+    return seconds
+
+
+def computes(run: RunSpec, step: str) -> bool:
+    """False for the Σ step of a method without a disturbance: it is only counted."""
+    return step != "disturbance" or get_method(run.method).disturbance
+
+
+def missing_steps(run: RunSpec, config: RunConfig, root: Path) -> list[tuple[int, str]]:
+    """The (iteration, step) pairs of ``run`` still to do, in Alg. 1's order."""
+    done = set(run_steps_done(root, run, config))
+    return [(k, step) for k in range(1, config.iterations + 1) for step in STEPS if (k, step) not in done]
+
+
+def run_step(run: RunSpec, config: RunConfig, root: Path, k: int, step: str) -> None:
+    """One step of ``run``: its outputs land in the dataset at ``root``."""
     from dipa_cli.loop.steps import DisturbanceConfig, TrainIterationConfig, train_iteration, update_disturbance_iteration
     from dipa_cli.rollout.collect import CollectConfig, collect
     from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 
-    done = set(run_steps_done(root, run, config))
-    disturbance = get_method(run.method).disturbance
-    seconds = {step: 0.0 for step in STEPS}
-    for k in range(1, config.iterations + 1):
-        for step in STEPS:
-            if (k, step) in done:
-                continue
-            if step == "disturbance" and not disturbance:
-                report(f"{run.name} iter {k} {step} (none for {run.method})")
-                continue
-            start = time.perf_counter()
-            if step == "collect":
-                collect(CollectConfig(task=run.task, iteration=k, dataset=root, episodes=config.episodes
-                                      - _episodes_in(root, k), method=run.method, task_options=run.task_options,
-                                      seed=run.seed))
-            elif step == "train":
-                train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed,
-                                                     train=dict(config.train)))
-            elif step == "disturbance":
-                update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
-            else:
-                for decoding in config.decodings:
-                    evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.episodes_tested(k),
-                                            constrained=decoding == "constrained", seed=run.seed, workers=1,
-                                            name=_evaluation_name(k, decoding), stall_steps=config.stall_steps))
-            seconds[step] += time.perf_counter() - start
-            _add_run_time(root, step, time.perf_counter() - start)
-            report(f"{run.name} iter {k} {step}")
-    return seconds
+    if step == "collect":
+        collect(CollectConfig(task=run.task, iteration=k, dataset=root, episodes=config.episodes
+                              - _episodes_in(root, k), method=run.method, task_options=run.task_options,
+                              seed=run.seed))
+    elif step == "train":
+        train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed,
+                                             train=dict(config.train)))
+    elif step == "disturbance":
+        update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
+    else:
+        for decoding in config.decodings:
+            evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.episodes_tested(k),
+                                    constrained=decoding == "constrained", seed=run.seed, workers=1,
+                                    name=evaluation_name(k, decoding), stall_steps=config.stall_steps))
 
 
-def _add_run_time(root: Path, step: str, seconds: float) -> None:
+def add_run_time(root: Path, step: str, seconds: float) -> None:
     """Accumulate wall time per step in ``<run>/dipa/timing.json`` (read by the report)."""
     path = root / "dipa" / "timing.json"
     timing = paths.read_json(path) if path.exists() else {s: 0.0 for s in STEPS}
@@ -247,7 +270,7 @@ def record_experiment(config: RunConfig) -> None:
     """Add this invocation's configuration to ``experiment.json`` (an experiment folder can
     gather several grids, e.g. the N sweep and the threshold sweep)."""
     existing = read_experiment(Path(config.out))
-    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "workers"}
+    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k not in EXECUTION}
     entry["runs"] = [r.name for r in config.runs()]
     if entry not in existing["invocations"]:
         existing["invocations"].append(entry)
@@ -331,20 +354,45 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     if progress:
         progress("resumed" if already else "started", count, total)
     started = time.perf_counter()
+
+    def report(message: str) -> None:
+        nonlocal count
+        count += 1
+        if progress:
+            progress(message, count, total)
+
+    if configs[0].cluster:
+        from dipa_cli.loop.cluster import run_on_cluster
+
+        seconds, failures, execution = run_on_cluster(plan, out, configs[0], report)
+    else:
+        seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, report)
+    summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
+               "steps_done_before": already, "steps_total": total, **execution}
+    timing = out / "timing.json"
+    history = paths.read_json(timing) if timing.exists() else []
+    if not isinstance(history, list):
+        raise DipaError(f"{timing} is not a list of invocations' timings; move it aside")
+    write_bytes_atomic(timing, dumps_json(history + [summary]))
+    if failures:
+        raise DipaError(f"{len(failures)} of {len(plan)} runs failed (run again to resume): {failures[0]}")
+    return summary
+
+
+def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers: int | None,
+                      report: Callable[[str], None]) -> tuple[dict, list[str], dict]:
+    """Every run in a pool of local processes, each run in one; returns the seconds per step,
+    the failed runs' messages and the pool's size."""
     seconds = {step: 0.0 for step in STEPS}
     failures = []
-    workers = max(1, min(len(plan), configs[0].workers or os.cpu_count() or 1))
+    workers = max(1, min(len(plan), workers or os.cpu_count() or 1))
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
     with ctx.Manager() as manager:
         queue = manager.Queue()
 
         def drain() -> None:
-            nonlocal count
             while not queue.empty():
-                count += 1
-                message = queue.get()
-                if progress:
-                    progress(message, count, total)
+                report(queue.get())
 
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             pending = {pool.submit(_worker, r, c, out / r.name, queue): r.name for r, c in plan}
@@ -361,16 +409,7 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
                         seconds[step] += s
                 time.sleep(0.1)
             drain()
-    summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
-               "steps_done_before": already, "steps_total": total, "workers": workers}
-    timing = out / "timing.json"
-    history = paths.read_json(timing) if timing.exists() else []
-    if not isinstance(history, list):
-        raise DipaError(f"{timing} is not a list of invocations' timings; move it aside")
-    write_bytes_atomic(timing, dumps_json(history + [summary]))
-    if failures:
-        raise DipaError(f"{len(failures)} of {len(plan)} runs failed (run again to resume): {failures[0]}")
-    return summary
+    return seconds, failures, {"workers": workers}
 
 
 def parse_methods(spec: str) -> list[str]:

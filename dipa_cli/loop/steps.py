@@ -93,7 +93,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
             selection = {"successful_only": True, "left_out_episodes": failed}
         check_training(episodes, task, method, train_configs[0])
         check_writable(ds.root, config.iteration)
-        _sweep_leftovers(ds)
+        sweep_leftovers(ds)
         results = []
         with new_set(ds.root, config.iteration) as staged:
             for train_config in train_configs:
@@ -106,7 +106,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
         return [replace(r, out_dir=staged.published / r.out_dir.name) for r in results]
 
 
-def _sweep_leftovers(ds: DipaDataset) -> None:
+def sweep_leftovers(ds: DipaDataset) -> None:
     """Remove what killed trainings left and replaced sets no reader holds (the caller holds
     the writer lock), and record the folders changed in the manifest at once: a training that
     then fails leaves a consistent dataset."""
@@ -163,7 +163,7 @@ def update_disturbance_iteration(config: DisturbanceConfig):
         held_out = {}
         if config.held_out:
             train_config = _training_config_of(policy_set.systems[0])
-            _sweep_leftovers(ds)
+            sweep_leftovers(ds)
             with new_crossfit(ds.root, config.iteration) as staging:
                 estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
                                           staging, seeds=policy_set.seeds, folds=config.folds,
