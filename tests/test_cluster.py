@@ -177,7 +177,7 @@ def test_a_study_on_two_nodes_equals_the_local_runner(tmp_path, cluster, local_r
     assert_same_as_local(tmp_path / "exp", local_results)
     assert summary["steps_run"] == {"collect": 4, "train": 4, "disturbance": 4, "evaluate": 4}
     assert len(summary["nodes"]) == 2 and sum(summary["nodes"].values()) == 16  # both nodes worked
-    assert any(label.endswith(second.unique_id[:6]) for label in summary["nodes"])
+    assert any(label.endswith(second.node_id[:6]) for label in summary["nodes"])
     assert summary["bytes_sent"]["train"] > 0 and summary["bytes_returned"]["collect"] > 0
     assert all(" · " in m for m in messages[1:])  # per-node counts on every step's line
     again = run_experiment(RunConfig(out=tmp_path / "exp", cluster="ray", **STUDY))
@@ -191,7 +191,7 @@ def test_a_study_on_two_nodes_equals_the_local_runner(tmp_path, cluster, local_r
 @pytest.mark.slow
 def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster, local_results):
     second = two_nodes(cluster)
-    label_end = second.unique_id[:6]
+    label_end = second.node_id[:6]
     second_worked = threading.Event()
 
     def progress(message, done, total):

@@ -42,9 +42,11 @@ from dipa_cli.loop.run import (STEPS, RunConfig, RunSpec, add_run_time, computes
 STEP_CPUS = 1
 """CPUs a step uses: training and evaluation in the runner are single-threaded, and the same
 thread count keeps the numbers equal to the local runner's."""
-THREAD_ENV = {name: str(STEP_CPUS) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+STEP_ENV = {**{name: str(STEP_CPUS) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+            "CUDA_VISIBLE_DEVICES": ""}
 """Set in every task's worker process before numpy and torch load (Ray sets OMP_NUM_THREADS
-from a task's CPUs only when it is unset)."""
+from a task's CPUs only when it is unset). No GPU: a run's numbers must not depend on whether
+the node that trained it had one (``TrainConfig.device`` is auto)."""
 NODE_RETRIES = 3
 """Times Ray runs a step again when its node or worker process dies."""
 EVALUATIONS_DIR = layout.ARTIFACTS_DIR / "evaluations"
@@ -100,7 +102,7 @@ def _listening(address: str) -> bool:
 def _drive(ray, plan, out: Path, config: RunConfig, report) -> tuple[dict, list[str], dict]:
     shared = config.shared_filesystem
     task = ray.remote(num_cpus=STEP_CPUS, max_retries=NODE_RETRIES, retry_exceptions=False)(
-        execute_step_in_place if shared else execute_step).options(runtime_env={"env_vars": THREAD_ENV})
+        execute_step_in_place if shared else execute_step).options(runtime_env={"env_vars": STEP_ENV})
     remaining = {run.name: collections.deque(missing_steps(run, run_config, out / run.name))
                  for run, run_config in plan}
     waiting = collections.deque(plan)
