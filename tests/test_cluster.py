@@ -223,3 +223,24 @@ def test_a_step_failing_for_its_own_reason_fails_its_run_once(tmp_path, cluster)
     for run in config.runs():  # collected, then stopped at its training: nothing more was tried
         assert not (tmp_path / "exp" / run.name / "dipa" / "policies").exists()
         assert verify(tmp_path / "exp" / run.name).problems == []
+
+
+@pytest.mark.slow
+def test_a_killed_driver_resumes_with_the_same_results(tmp_path, cluster, local_results):
+    import signal
+
+    two_nodes(cluster)
+    out = tmp_path / "exp"
+    args = ["run", "--task", "reach", "--methods", "dipa", "--iterations", "2", "--episodes", "2", "--runs", "2",
+            "--test-episodes", "2", "--epochs", "5", "--patience", "5", "--cluster", "ray", "--out", str(out)]
+    driver = subprocess.Popen([sys.executable, "-m", "dipa_cli", *args], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)  # RAY_ADDRESS: the cluster's
+    deadline = time.time() + 180
+    while not list(out.glob("*/dipa/policies/iter-001/current.json")) and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    assert list(out.glob("*/dipa/policies/iter-001/current.json")), "the driver landed no training"
+    summary = run_experiment(RunConfig(out=out, cluster="ray", **STUDY))
+    assert 0 < summary["steps_done_before"] < summary["steps_total"]
+    assert_same_as_local(out, local_results)

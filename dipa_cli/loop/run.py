@@ -340,6 +340,8 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
                    progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Run (or resume) every run of one grid or several (in one pool, so no grid waits for
     another's last run); returns wall time and per-step time totals."""
+    from dipa_cli.loop.steps import record_unlisted_checkpoints
+
     configs = [configs] if isinstance(configs, RunConfig) else list(configs)
     if not configs or len({Path(c.out) for c in configs}) != 1:
         raise DipaError("the grids of one experiment must share one output folder")
@@ -348,6 +350,8 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     check_settings_unchanged(read_experiment(out), plan)
     for config in configs:
         record_experiment(config)
+    for run, _ in plan:
+        record_unlisted_checkpoints(out / run.name)
     total = sum(c.iterations for _, c in plan) * len(STEPS)
     already = sum(len(run_steps_done(out / r.name, r, c)) for r, c in plan)
     count = already

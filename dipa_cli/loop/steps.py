@@ -116,6 +116,24 @@ def sweep_leftovers(ds: DipaDataset) -> None:
         ds.record_artifacts(folder)
 
 
+def record_unlisted_checkpoints(root: Path) -> None:
+    """List in the manifest the checkpoints a training published but was killed before
+    recording (between its set's switch and its manifest commit), so a resumed study's datasets
+    verify; nothing is opened for writing when the manifest already names every file."""
+    from dipa_cli.dataset import manifest
+    from dipa_cli.learning.checkpoints import POLICIES_DIR
+
+    if not (Path(root) / "meta" / "info.json").exists():
+        return
+    listed = {rel for rel in manifest.load(root) or {} if rel.startswith(f"{POLICIES_DIR.as_posix()}/")}
+    present = {rel for rel in manifest.files_under(root, POLICIES_DIR) if manifest.is_covered(rel)}
+    if listed == present:
+        return
+    with DipaDataset.open(root, write=True) as ds:
+        sweep_leftovers(ds)
+        ds.record_artifacts(ds.root / POLICIES_DIR)
+
+
 def _training_config_of(system):
     """The ``TrainConfig`` a loaded system was trained with (its system.json may come from
     elsewhere: refused in one line when it does not make one)."""
