@@ -81,8 +81,9 @@ def main() -> None:
         cluster.shutdown()
     print(f"pick_place, {args.methods} × {args.seeds} seeds, {args.iterations} iterations of {args.episodes} "
           f"episodes, {args.test_episodes} test episodes, pace {args.pace}, {args.epochs} epochs")
-    print(f"1 node : {one['measured_wall']:7.1f} s wall ({one['nodes']})")
-    print(f"2 nodes: {two['measured_wall']:7.1f} s wall ({two['nodes']})")
+    for name, summary in (("1 node ", one), ("2 nodes", two)):
+        print(f"{name}: {summary['measured_wall']:7.1f} s wall, {sum(summary['step_seconds'].values()):7.1f} s "
+              f"in the steps on the nodes (steps per node: {summary['nodes']})")
     print(f"ratio (1 node / 2 nodes): {one['measured_wall'] / two['measured_wall']:.2f}")
     print("bytes per step (mean over the two-node study):")
     for step, count in two["steps_run"].items():

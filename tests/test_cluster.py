@@ -2,10 +2,13 @@
 with the local runner; a node removed mid-study; what a node sends back, checked."""
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -78,6 +81,16 @@ def test_a_file_the_step_does_not_write_is_refused_and_nothing_lands(tmp_path, r
     assert not root.exists() and list(tmp_path.iterdir()) == []
 
 
+def test_a_first_collection_that_makes_no_dataset_leaves_no_folder(tmp_path, run_and_config):
+    from dipa_cli.loop.cluster import land_step
+
+    run, config = run_and_config
+    files = [("meta/info.json", b'{"codebase_version": "v2.1"}'), ("meta/dipa.json", b"{}")]
+    with pytest.raises(DipaError, match="LeRobot v2.1 dataset"):
+        land_step(tmp_path / "run", run, config, 1, "collect", result(files), sent_files=set())
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_deletion_the_step_does_not_make_is_refused(tmp_path, run_and_config):
     from dipa_cli.loop.cluster import land_step
 
@@ -120,9 +133,11 @@ def test_a_result_over_the_size_bound_is_refused(monkeypatch):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A head and a second node of 1 CPU each, small object stores, no dashboard; the driver
-    finds it through RAY_ADDRESS, as `--cluster ray` does."""
-    pytest.importorskip("ray")
+    """A head and a second node of 1 CPU each, small object stores, no dashboard, named by
+    RAY_ADDRESS as `--cluster ray` reads it. This process connects once, so the studies of the
+    tests share one Ray job and its worker processes (each job starts its own, importing
+    torch and MuJoCo anew); the killed-driver test's CLI connects on its own."""
+    ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
     nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": 80 << 20,
@@ -131,7 +146,9 @@ def cluster():
     nodes.wait_for_nodes()
     before = os.environ.get("RAY_ADDRESS")
     os.environ["RAY_ADDRESS"] = nodes.address
+    ray.init(address=nodes.address, log_to_driver=False, logging_level="warning")
     yield nodes
+    ray.shutdown()
     if before is None:
         os.environ.pop("RAY_ADDRESS")
     else:
@@ -190,8 +207,23 @@ def test_a_study_on_two_nodes_equals_the_local_runner(tmp_path, cluster, local_r
 
 @pytest.mark.slow
 def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster, local_results):
+    """The head's CPU is held by another task, so every step runs on the second node; that node
+    is killed while it runs one (the step's temporary folder stays behind, unfinished), the head
+    is freed, and the lost steps run again there."""
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    def hold_cpu(seconds):  # defined here: sent by value, importable by no worker
+        time.sleep(seconds)
+
     second = two_nodes(cluster)
     label_end = second.node_id[:6]
+    head = ray.get_runtime_context().get_node_id()
+    hold = ray.remote(num_cpus=1)(hold_cpu).options(
+        scheduling_strategy=NodeAffinitySchedulingStrategy(head, soft=False)).remote(600)
+    while ray.available_resources().get("CPU", 0) > 1:
+        time.sleep(0.05)
+    step_folders = set(Path(tempfile.gettempdir()).glob("dipa-step-*"))
     second_worked = threading.Event()
 
     def progress(message, done, total):
@@ -203,12 +235,18 @@ def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster
         RunConfig(out=tmp_path / "exp", cluster="ray", **STUDY), progress=progress)), daemon=True)
     driver.start()
     assert second_worked.wait(180), "the second node ran no step"
-    time.sleep(0.3)  # its next step is under way
+    time.sleep(0.2)  # two steps in flight, one node to run them: it is running one
     cluster.remove_node(second, allow_graceful=False)
+    ray.cancel(hold, force=True)
     driver.join(300)
+    unfinished = set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders
+    for folder in unfinished:
+        shutil.rmtree(folder, ignore_errors=True)
     assert "summary" in outcome, "the study did not complete"
+    assert unfinished, "no step was running on the removed node"
     summary = outcome["summary"]
     assert sum(summary["steps_run"].values()) == 16  # every step landed once
+    assert len(summary["nodes"]) == 2  # the head ran the rest
     assert_same_as_local(tmp_path / "exp", local_results)
 
 

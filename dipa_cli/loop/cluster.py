@@ -338,7 +338,7 @@ def _land_dataset_files(root: Path, files: dict[str, bytes], deleted: list[str])
         raise DipaError(f"{root} holds files but no dataset; move it aside to run again")
     with new_folder(root) as staging:
         _commit(staging, files, deleted)
-    DipaDataset.open(root)  # the landed folder is a dataset
+        DipaDataset.open(staging)  # refused unless it is a dataset: then nothing is renamed into place
 
 
 def _land_checkpoint_set(root: Path, run: RunSpec, k: int, files: dict[str, bytes], node: str) -> None:
