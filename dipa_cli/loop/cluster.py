@@ -82,7 +82,7 @@ def _connect(cluster: str):
     try:
         ray.init(address=address, log_to_driver=False, logging_level="warning")
     except (ConnectionError, RuntimeError, ValueError) as err:
-        raise DipaError(f"no Ray cluster reached ({where}): {str(err).splitlines()[0]}; {advice}") from None
+        raise DipaError(f"no Ray cluster reached ({where}): {' '.join(str(err).split())[:300]}; {advice}") from None
     return ray, True
 
 
@@ -124,10 +124,15 @@ def _drive(ray, plan, out: Path, config: RunConfig, report) -> tuple[dict, list[
             return
         k, step = steps[0]
         root = out / run.name
-        files = [] if shared else step_inputs(root, k, step)
         if shared:
+            files = []
             ref = task.remote(run, run_config, str(root.resolve()), k, step)
         else:
+            try:
+                files = step_inputs(root, k, step)
+            except DipaError as err:
+                failures.append(f"{run.name}: {err}")
+                return
             ref = task.remote(run, run_config, k, step, files)
         in_flight[ref] = (run, run_config, k, step, {rel for rel, _ in files})
         sent[step] += sum(len(data) for _, data in files)
@@ -150,8 +155,8 @@ def _drive(ray, plan, out: Path, config: RunConfig, report) -> tuple[dict, list[
             except ray.exceptions.RayTaskError as err:  # the step's own failure: not retried
                 failures.append(f"{run.name}: {err.cause}")
                 continue
-            except ray.exceptions.RayError as err:  # its node died more often than Ray retries
-                failures.append(f"{run.name}: iter {k} {step} was lost: {str(err).splitlines()[0]}")
+            except ray.exceptions.RayError as err:  # e.g. its node died more often than Ray retries
+                failures.append(f"{run.name}: iter {k} {step} failed in the cluster: {str(err).splitlines()[0]}")
                 continue
             except DipaError as err:
                 failures.append(f"{run.name}: {err}")
