@@ -254,7 +254,8 @@ def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster
 def test_a_step_failing_for_its_own_reason_fails_its_run_once(tmp_path, cluster):
     two_nodes(cluster)
     started = time.perf_counter()
-    config = RunConfig(out=tmp_path / "exp", cluster="ray", **{**STUDY, "train": {**TINY_TRAIN, "lr": -1.0}})
+    config = RunConfig(out=tmp_path / "exp", cluster="ray",
+                       **{**STUDY, "iterations": 1, "train": {**TINY_TRAIN, "lr": -1.0}})
     with pytest.raises(DipaError, match=r"2 of 2 runs failed .*invalid training configuration: lr must be > 0"):
         run_experiment(config)
     assert time.perf_counter() - started < 120

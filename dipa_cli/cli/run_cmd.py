@@ -46,7 +46,8 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
     Every method, task variant and run seed gets one run. For each run: collect iteration k
     with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate iteration k's policies. Each run is a
     normal dipa dataset under the experiment folder.
-    Killed and started again, it continues where it stopped; runs go in parallel. Ends with
+    Killed and started again, it continues where it stopped; runs go in parallel, on local
+    processes or, with --cluster, as Ray tasks on a cluster (docs/cluster.md). Ends with
     the summary table of `dipa report`.
 
     \b
