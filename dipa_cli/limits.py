@@ -44,6 +44,11 @@ MAX_EVENTS_BYTES = 16 << 20
 MAX_SCRIPTED_PRESSES = 1_000_000
 """Key presses one file of scripted presses may give, ``repeat`` counted."""
 
+MAX_STEP_BYTES = 4 << 30
+"""Bytes of the files one step on a cluster node is sent or sends back (``loop.cluster``)."""
+MAX_STEP_FILES = 100_000
+"""Files one step on a cluster node sends back."""
+
 MAX_JOURNAL_BYTES = 16 << 20
 """A commit journal names a few files per commit; anything larger is not one."""
 MAX_COUNT = 10**9

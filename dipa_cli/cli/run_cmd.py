@@ -38,14 +38,22 @@ from dipa_cli.cli.report_cmd import show_summary
               help="Takeover methods: consecutive agreeing steps after which the operator hands back [default: 5].")
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
+@click.option("--cluster", metavar="ray|ray://HOST:PORT",
+              help="Run the steps on a Ray cluster: ray (the one RAY_ADDRESS names, else this machine's) or "
+                   "ray://HOST:PORT; needs pip install 'dipa[ray]' (see docs/cluster.md).")
+@click.option("--shared-fs", is_flag=True,
+              help="With --cluster: every node sees --out at the same path, so steps write in place "
+                   "instead of sending files.")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
-        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers):
+        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers,
+        cluster, shared_fs):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
     with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate iteration k's policies. Each run is a
     normal dipa dataset under the experiment folder.
-    Killed and started again, it continues where it stopped; runs go in parallel. Ends with
+    Killed and started again, it continues where it stopped; runs go in parallel, on local
+    processes or, with --cluster, as Ray tasks on a cluster (docs/cluster.md). Ends with
     the summary table of `dipa report`.
 
     \b
@@ -62,10 +70,12 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps,
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
                                  if v is not None},
-                       workers=workers)
+                       workers=workers, cluster=cluster, shared_filesystem=shared_fs)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")
+    if summary.get("nodes"):
+        click.echo("steps per node: " + ", ".join(f"{node} {n}" for node, n in summary["nodes"].items()))
     show_summary(config.out)
 
 

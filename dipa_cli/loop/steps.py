@@ -93,7 +93,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
             selection = {"successful_only": True, "left_out_episodes": failed}
         check_training(episodes, task, method, train_configs[0])
         check_writable(ds.root, config.iteration)
-        _sweep_leftovers(ds)
+        sweep_leftovers(ds)
         results = []
         with new_set(ds.root, config.iteration) as staged:
             for train_config in train_configs:
@@ -106,7 +106,7 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
         return [replace(r, out_dir=staged.published / r.out_dir.name) for r in results]
 
 
-def _sweep_leftovers(ds: DipaDataset) -> None:
+def sweep_leftovers(ds: DipaDataset) -> None:
     """Remove what killed trainings left and replaced sets no reader holds (the caller holds
     the writer lock), and record the folders changed in the manifest at once: a training that
     then fails leaves a consistent dataset."""
@@ -114,6 +114,24 @@ def _sweep_leftovers(ds: DipaDataset) -> None:
 
     for folder in sweep(ds.root):
         ds.record_artifacts(folder)
+
+
+def record_unlisted_checkpoints(root: Path) -> None:
+    """List in the manifest the checkpoints a training published but was killed before
+    recording (between its set's switch and its manifest commit), so a resumed study's datasets
+    verify; nothing is opened for writing when the manifest already names every file."""
+    from dipa_cli.dataset import manifest
+    from dipa_cli.learning.checkpoints import POLICIES_DIR
+
+    if not (Path(root) / "meta" / "info.json").exists():
+        return
+    listed = {rel for rel in manifest.load(root) or {} if rel.startswith(f"{POLICIES_DIR.as_posix()}/")}
+    present = {rel for rel in manifest.files_under(root, POLICIES_DIR) if manifest.is_covered(rel)}
+    if listed == present:
+        return
+    with DipaDataset.open(root, write=True) as ds:
+        sweep_leftovers(ds)
+        ds.record_artifacts(ds.root / POLICIES_DIR)
 
 
 def _training_config_of(system):
@@ -163,7 +181,7 @@ def update_disturbance_iteration(config: DisturbanceConfig):
         held_out = {}
         if config.held_out:
             train_config = _training_config_of(policy_set.systems[0])
-            _sweep_leftovers(ds)
+            sweep_leftovers(ds)
             with new_crossfit(ds.root, config.iteration) as staging:
                 estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
                                           staging, seeds=policy_set.seeds, folds=config.folds,
