@@ -112,7 +112,7 @@ def demos(args) -> None:
 def rollouts(args) -> None:
     import pyarrow.parquet as pq
 
-    from dipa_cli.operators.scripted import CONTROLLERS
+    from dipa_cli.operators.registry import controller_class
     from dipa_cli.tasks import load_task
 
     rows = defaultdict(list)
@@ -122,7 +122,7 @@ def rollouts(args) -> None:
     for path in found:
         metrics = json.loads(path.read_text())
         task = load_task(metrics["task"], **metrics["task_config"])
-        rule = CONTROLLERS[task.name](task)
+        rule = controller_class(task.name)(task)
         table = pq.read_table(path.parent / "rollouts.parquet",
                               columns=["training_seed", "episode", "mode", "state"]).to_pydict()
         episode = np.asarray(table["training_seed"]) * 1_000_000 + np.asarray(table["episode"])
@@ -161,11 +161,11 @@ def rollouts(args) -> None:
 
 
 def action_error(args) -> None:
-    from dipa_cli.operators.scripted import CONTROLLERS
+    from dipa_cli.operators.registry import controller_class
     from dipa_cli.tasks import load_task
 
     task = load_task(args.task)
-    rule = CONTROLLERS[task.name](task)
+    rule = controller_class(task.name)(task)
     episodes = record(task, args.train + args.test, args.level)
     manual = [np.isin(ep.mode, task.manual_modes) for ep in episodes]
     scale = np.concatenate([ep.action[k] for ep, k in zip(episodes[:args.train], manual)]).std(0)

@@ -40,3 +40,34 @@ def tree_digest(root: Path) -> dict[str, str]:
     """sha256 of every file under ``root`` (the lock file aside), to prove nothing changed."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".dipa.lock"}
+
+
+DOUBLES = Path(__file__).parent / "doubles"
+
+
+@pytest.fixture
+def install_plugin(tmp_path, monkeypatch):
+    """``install_plugin(distribution, {group: {name: "module:attr"}})`` makes a package of
+    ``tests/doubles`` an installed distribution with those entry points, as ``pip install``
+    would: a dist-info in a folder on ``sys.path``. Undone after the test."""
+    import importlib
+
+    from dipa_cli.tasks import registry
+
+    site = tmp_path / "site-packages"
+    site.mkdir()
+    monkeypatch.syspath_prepend(str(DOUBLES))
+    monkeypatch.syspath_prepend(str(site))
+
+    def install(distribution: str, entry_points: dict[str, dict[str, str]] | None = None) -> None:
+        info = site / f"{distribution}-0.1.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {distribution}\nVersion: 0.1\n")
+        (info / "entry_points.txt").write_text("".join(
+            f"[{group}]\n" + "".join(f"{name} = {target}\n" for name, target in names.items())
+            for group, names in (entry_points or {}).items()))
+        importlib.invalidate_caches()
+        registry._entry_points.cache_clear()
+
+    yield install
+    registry._entry_points.cache_clear()

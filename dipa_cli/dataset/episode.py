@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+OPERATOR_KIND = re.compile(r"[a-z][a-z0-9_-]{0,63}")
+"""What an operator kind looks like (the dataset schema's ``operator.kind`` pattern): any plain
+name, so that a plugin's operators are recorded as themselves."""
 
 
 @dataclass

@@ -42,7 +42,7 @@ import numpy as np
 from dipa_cli import limits
 from dipa_cli.dataset import paths
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
-from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.episode import OPERATOR_KIND, Episode
 from dipa_cli.dataset.storage import new_folder, sweep_stale_siblings, tmp_name
 from dipa_cli.dataset.validate import check_valid, spec_problems
 from dipa_cli.errors import DatasetError, DipaError
@@ -54,7 +54,6 @@ EPISODE_GAP_NS = 1_000_000_000
 ENCODINGS = {"json": "json", "ros2": "cdr"}
 """Mapping encoding → MCAP message encoding."""
 INTERPOLATIONS = ("hold", "linear")
-OPERATOR_KINDS = ("human", "scripted", "replay", "imported")
 
 
 class RecordingError(DipaError):
@@ -263,9 +262,9 @@ def load_mapping(path: str | Path) -> Mapping:
                              or set(task) - {"name", "config", "method"}):
         raise RecordingError(f"{where}: task must be {{\"name\": str, \"config\": {{...}}, \"method\": str}}")
     operator = raw.get("operator", {})
-    if not isinstance(operator, dict) or operator.get("kind", "human") not in OPERATOR_KINDS \
-            or not isinstance(operator.get("id", ""), str):
-        raise RecordingError(f"{where}: operator must be {{\"kind\": one of {list(OPERATOR_KINDS)}, \"id\": str}}")
+    kind = operator.get("kind", "human") if isinstance(operator, dict) else None
+    if not (isinstance(kind, str) and OPERATOR_KIND.fullmatch(kind)) or not isinstance(operator.get("id", ""), str):
+        raise RecordingError(f"{where}: operator must be {{\"kind\": a plain name such as human, \"id\": str}}")
     streams = {name: _stream(where, name, raw[name]) for name in ("state", "action", "mode") + tuple(
         n for n in ("disturbance", "success", "episode") if n in raw)}
     return Mapping(encoding=raw["encoding"], task=task, operator_kind=operator.get("kind", "human"),

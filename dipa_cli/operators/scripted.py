@@ -1,6 +1,7 @@
 """Scripted "algorithmic operators" (the paper's heuristic PID-based operator), one per task.
 
-Each task's controller splits an episode into the segments that are the modes of the task's
+A task's controller is found by the task's name in the ``dipa.controllers`` entry-point group
+(``registry.controller_class``), so a plugin task brings its own. Each task's controller splits an episode into the segments that are the modes of the task's
 partially automated variant, and provides two things for them:
 
 - ``finished(segment, state)``: whether the segment is over — a pure function of the state,
@@ -21,19 +22,44 @@ in the segments that are automatic under PA exactly the automatic action.
 
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from dipa_cli.operators.base import Operator
-from dipa_cli.operators.registry import OperatorConfigError
-from dipa_cli.operators.scripted_soil import SoilFillController, SoilFlattenController
+from dipa_cli.operators.registry import controller_class
 from dipa_cli.tasks import pick_place, reach
+
+
+class Controller(abc.ABC):
+    """What ``ScriptedOperator`` drives: one task's segments (the modes of its partially
+    automated variant), built from that variant with ``Controller(task)``."""
+
+    segment: int | None
+    """The segment ``start`` last began."""
+
+    @abc.abstractmethod
+    def start(self, segment: int) -> None:
+        """Begin ``segment``: reset whatever memory the controller keeps."""
+
+    @abc.abstractmethod
+    def finished(self, segment: int, state: np.ndarray) -> bool:
+        """Whether ``segment`` is over at ``state``: a pure function of the state."""
+
+    @abc.abstractmethod
+    def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
+        """The clean action in manual ``segment`` at ``state`` (float32, shape (A,))."""
+
+    @abc.abstractmethod
+    def derive_memory(self, segment: int, state: np.ndarray) -> bool:
+        """Start ``segment`` with the memory the state alone implies; False where it does not."""
 
 
 def _saturated(gain: float, error: np.ndarray, limit: float) -> np.ndarray:
     return np.clip(gain * error, -limit, limit)
 
 
-class PickPlaceController:
+class PickPlaceController(Controller):
     """Segments 0 move left & open, 1 reach, 2 move up-right & close, 3 place. Lengths in cm.
 
     The object to move is always the lowest-numbered one not yet resting in the blue area, and
@@ -140,7 +166,7 @@ class PickPlaceController:
             self._lowering = False
 
 
-class ReachController:
+class ReachController(Controller):
     """Segments 0 reach (hover over the button), 1 press. Lengths in cm."""
 
     GAIN, MAX_STEP = 0.6, 2.0
@@ -172,12 +198,8 @@ class ReachController:
         return _saturated(self.GAIN, error, self.MAX_STEP).astype(np.float32)
 
 
-CONTROLLERS = {"pick_place": PickPlaceController, "reach": ReachController,
-               "soil_flatten": SoilFlattenController, "soil_fill": SoilFillController}
-
-
 class ScriptedOperator(Operator):
-    """The algorithmic operator of ``task`` (one of ``CONTROLLERS``); see the module docstring.
+    """The algorithmic operator of ``task`` (its registered ``Controller``); see the module docstring.
 
     ``next_mode`` depends only on (state, mode), and so does ``manual_action`` (a fresh
     controller per query, its memory derived from the state). Without partial automation ``act``
@@ -187,13 +209,11 @@ class ScriptedOperator(Operator):
     kind = "scripted"
 
     def __init__(self, task, *, operator_id: str | None = None):
-        if task.name not in CONTROLLERS:
-            raise OperatorConfigError(f"no scripted operator for task {task.name!r}; "
-                                      f"it knows {', '.join(CONTROLLERS)}")
+        self._controller_class = controller_class(task.name)
         super().__init__(task, operator_id=operator_id)
         self._segments = (task if task.partial_automation
                           else type(task)(**{**task.config, "partial_automation": True}))
-        self._controller = CONTROLLERS[task.name](self._segments)
+        self._controller = self._controller_class(self._segments)
         self._segment = self._segments.cycle[0]
 
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
@@ -227,7 +247,7 @@ class ScriptedOperator(Operator):
             return None
         if not self.task.is_manual(mode):
             raise ValueError(f"mode {mode} ({self.task.modes[mode].name}) is automatic")
-        controller = CONTROLLERS[self.task.name](self._segments)
+        controller = self._controller_class(self._segments)
         if not controller.derive_memory(mode, state):
             return None
         return controller.manual_action(mode, state)

@@ -1,4 +1,4 @@
-"""Scripted operators of the soil tasks, dispatched to by ``scripted.ScriptedOperator``.
+"""Scripted operators of the soil tasks, driven by ``scripted.ScriptedOperator``.
 
 Both tasks dig the same way (``Excavation``); each task's controller adds its other segments.
 The controllers follow ``scripted.py``'s interface: ``finished(segment, state)`` is a pure
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dipa_cli.operators.scripted import Controller
 from dipa_cli.tasks import soil_fill, soil_flatten
 from dipa_cli.tasks.soil_env import COMMON_STATE, SoilSite
 
@@ -123,7 +124,7 @@ class Excavation:
         return action
 
 
-class SoilFlattenController:
+class SoilFlattenController(Controller):
     """Segments 0 excavate (``Excavation``), 1 dump (automatic; over once the bucket is empty)."""
 
     CLEARANCE = 0.10     # travel height above the pile's top
@@ -161,7 +162,7 @@ class SoilFlattenController:
         return self._excavation.action(state, self._travel_z(state))
 
 
-class SoilFillController:
+class SoilFillController(Controller):
     """Segments 0 excavate (``Excavation``), 1 move left (automatic; over above the dump area's
     near edge), 2 drop, 3 move right (automatic; over back at the pile's side).
 

@@ -1,9 +1,10 @@
 """``evaluate``: run the learned system alone on the task from held-out seeds.
 
 The mode policy picks the mode, the action policy acts in manual modes and the task's
-automatic policy in automatic ones: no operator, no disturbance. A scripted operator, where
-the task has one, only watches: in every visited state it says which mode it would choose, so
-each episode's first wrong switch (from, to, step) is recorded.
+automatic policy in automatic ones: no operator, no disturbance. The task's judge (``Task.judge``,
+an operator such as the scripted one), where the task names one, only watches: in every visited
+state it says which mode it would choose, so each episode's first wrong switch (from, to, step)
+is recorded.
 
 An episode also ends, as a failure, once the system has stalled: ``stall_steps`` control steps
 in a row in which no state component moved by more than ``STALL_TOLERANCE`` and the mode did not
@@ -88,7 +89,7 @@ class EpisodeResult:
     mode_switches: int
     steps_per_mode: list[int]
     first_wrong_switch: dict | None
-    """{from, to, step} of the first switch the scripted operator would not have made."""
+    """{from, to, step} of the first switch the task's judge would not have made."""
     disagreement_steps: int | None
     """Steps whose learned mode differs from the operator's choice in the same state."""
     stalled: bool
@@ -147,15 +148,12 @@ def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     """One training seed's test episodes (runs in a worker process)."""
-    from dipa_cli.operators.registry import OperatorConfigError, load_operator
+    from dipa_cli.operators.registry import load_operator
     from dipa_cli.tasks.registry import load_task
 
     system = job["system"]
     task = load_task(job["task"], **job["task_config"])
-    try:
-        judge = load_operator("scripted", task)
-    except OperatorConfigError:  # a task without a scripted operator: switches are not judged
-        judge = None
+    judge = load_operator(task.judge, task) if task.judge else None
     env = task.make_env()
     results, rollouts = [], []
     for e in job["episodes"]:

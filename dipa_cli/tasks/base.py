@@ -36,6 +36,10 @@ class Task(abc.ABC):
     """
 
     name: ClassVar[str]
+    judge: ClassVar[str | None] = None
+    """The operator (a name in the ``dipa.operators`` group) whose mode choice in every visited
+    state judges the learned system's switches in evaluation; its ``next_mode`` must depend on
+    ``(state, mode)`` alone. None: switches are not judged."""
 
     @property
     @abc.abstractmethod

@@ -80,6 +80,7 @@ class SoilFillTask(SoilTask):
     ``dump.occupancy.r.c`` blocks (= the share of occupied cells) exceeds 0.85."""
 
     name = "soil_fill"
+    judge = "scripted"
     env_id = "dipa/SoilFill-v0"
     pa_modes = (Mode(0, "excavate", True), Mode(1, "move_left", False), Mode(2, "drop", True),
                 Mode(3, "move_right", False))

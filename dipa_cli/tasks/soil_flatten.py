@@ -57,6 +57,7 @@ class SoilFlattenTask(SoilTask):
     docstring. Success: ``pile.height`` ≤ ``TARGET_HEIGHT`` (the highest cell of the work area)."""
 
     name = "soil_flatten"
+    judge = "scripted"
     env_id = "dipa/SoilFlatten-v0"
     pa_modes = (Mode(0, "excavate", True), Mode(1, "dump", False))
     automatic = {1: DUMP}
