@@ -37,6 +37,8 @@ MAX_RECORDING_BYTES = 8 << 30
 """Decompressed size of the chunks of one MCAP recording."""
 MAX_MAPPING_BYTES = 1 << 20
 """An MCAP mapping file names a few topics and fields."""
+MAX_TASK_FILE_BYTES = 1 << 20
+"""A task file or a mode-labelling rules file declares a few modes, names and limits."""
 
 MAX_JOURNAL_BYTES = 16 << 20
 """A commit journal names a few files per commit; anything larger is not one."""

@@ -8,11 +8,14 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import default_dataset, method_option, parse_key_values, parse_task_options, task_options
+from dipa_cli.cli.options import (default_dataset, method_option, parse_device_options, parse_key_values,
+                                  parse_task_options, task_options)
 
 
-@click.command()
-@click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
+@click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@click.option("--task", help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
+@click.option("--task-file", type=click.Path(path_type=Path),
+              help="A TOML file naming the task (task = \"lerobot_robot\") and its options (docs/robots.md).")
 @click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k to collect (uses Σ_k).")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to collect and add.")
 @click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
@@ -25,8 +28,9 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
 @click.option("--commit-every", type=float, default=2.0, show_default=True,
               help="Seconds between commits of finished episodes (human operators commit each one).")
-def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every):
+@click.pass_context
+def collect(ctx, task, task_file, iteration, episodes, operator, operator_options, method, objects, threshold,
+            extra_options, dataset, seed, commit_every):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -34,18 +38,33 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     every frame is tagged with the iteration. The dataset is created on first use.
 
     \b
+    A LeRobot teleoperator's and a second input device's configuration follow LeRobot's own
+    syntax, --teleop.KEY=VALUE and --events.KEY=VALUE.
+
+    \b
     Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+      dipa collect --task-file my_arm.toml --iter 1 --episodes 10 --operator lerobot-teleop \\
+          --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --operator-option switch=button_a \\
+          --operator-option stop=button_b
     """
     from dipa_cli.methods import get_method
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
     from dipa_cli.rollout.collect import collect as run_collect
+    from dipa_cli.rollout.task_file import read_task_file
 
+    if (task is None) == (task_file is None):
+        raise click.UsageError("give one of --task and --task-file")
+    devices = parse_device_options(ctx.args, ("teleop", "events"))
     options = parse_task_options(objects, threshold, extra_options)
-    config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
+    if task_file is not None:
+        task, from_file = read_task_file(task_file)
+        options = from_file | options
+    config = CollectConfig(task=task, iteration=iteration,
+                           dataset=dataset or default_dataset(task_file.stem if task_file else task, method, options),
                            episodes=episodes, operator=operator,
-                           operator_options=parse_key_values(operator_options, "--operator-option"),
+                           operator_options=parse_key_values(operator_options, "--operator-option") | devices,
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done

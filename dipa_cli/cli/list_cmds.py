@@ -51,10 +51,16 @@ def tasks():
     Example:
       dipa tasks
     """
-    from dipa_cli.tasks.registry import available_tasks, load_task
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import available_tasks, load_task, task_class
 
     for name in available_tasks():
-        task = load_task(name)
+        try:
+            task = load_task(name)
+        except TaskConfigError:  # declared by a file: nothing to show without one
+            click.echo(f"{name}: {_summary(task_class(name))}")
+            click.echo("  options  from a task file: dipa collect --task-file FILE (docs/robots.md)")
+            continue
         modes = {m.id: m.name + ("*" if m.manual else "") for m in task.modes}
         click.echo(f"{name}: {_summary(type(task))}")
         click.echo(f"  options  {_options(type(task))}")

@@ -100,6 +100,27 @@ def parse_key_values(items: tuple[str, ...], param_hint: str) -> dict:
     return options
 
 
+def parse_device_options(args: list[str], devices: tuple[str, ...]) -> dict:
+    """LeRobot's ``--DEVICE.KEY=VALUE`` arguments (``--teleop.type=so101_leader``) as
+    ``{DEVICE: {KEY: VALUE}}``, a dotted KEY nesting (``--teleop.a.b=1``), each VALUE parsed as
+    JSON when it can be; any other argument is refused."""
+    found: dict = {}
+    for arg in args:
+        name, sep, value = arg.partition("=")
+        device, _, key = name.removeprefix("--").partition(".")
+        if not (name.startswith("--") and sep and device in devices and key and "" not in key.split(".")):
+            raise click.UsageError(f"no such option or argument: {arg} (LeRobot devices take "
+                                   f"{', '.join(f'--{d}.KEY=VALUE' for d in devices)})")
+        table = found.setdefault(device, {})
+        *path, last = key.split(".")
+        for part in path:
+            table = table.setdefault(part, {})
+            if not isinstance(table, dict):
+                raise click.UsageError(f"{arg}: --{device}.{part} is set already")
+        table[last] = parse_key_values((f"v={value}",), arg)["v"]
+    return found
+
+
 def default_dataset(task: str, method: str, options: dict) -> Path:
     """``datasets/<task>-<method>[-n<N>][-<threshold>]`` under the current folder."""
     name = f"{task}-{method}"

@@ -15,11 +15,15 @@ import numpy as np
 class Operator(abc.ABC):
     """Gives the clean manual action and decides the mode, one control step at a time.
 
-    ``kind`` is ``"scripted"``, ``"human"`` or ``"replay"``; ``id`` names the individual
+    ``kind`` is ``"scripted"``, ``"human"``, ``"replay"`` or a plugin's own plain name (see
+    ``registry``); ``id`` names the individual
     operator (a controller version, a person, a recording).
     """
 
     kind: ClassVar[str]
+    commits_each_episode: ClassVar[bool] = False
+    """True for an operator whose episodes cost a person's time (a person, a real robot):
+    collection commits each episode as it ends instead of every few seconds."""
 
     def __init__(self, task, *, operator_id: str | None = None):
         self.task = task

@@ -321,6 +321,7 @@ class HumanOperator(Operator):
     """
 
     kind = "human"
+    commits_each_episode = True
 
     def __init__(self, task, *, events: str | Path | list | None = None, keys: str | Path | None = None,
                  step: float = 1.0, operator_id: str | None = None, rate_hz: float | None = None,

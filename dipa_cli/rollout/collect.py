@@ -22,6 +22,7 @@ from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, get_method
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
 from dipa_cli.rollout.seeding import episode_seed
+from dipa_cli.tasks.base import TaskConfigError
 
 
 @dataclass
@@ -73,7 +74,6 @@ class CollectSummary:
 
 def resolve_task(name: str, options: dict[str, Any], method: Method):
     """The configured task for ``method`` (partial automation on or off)."""
-    from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
     wanted = options.get("partial_automation", method.partial_automation)
@@ -138,6 +138,10 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
     undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
     try:
         return _collect(config, method, task, operator, root, progress)
+    except TaskConfigError as err:  # a robot that does not match its task file
+        if undo and not _holds_episodes(root):
+            undo()
+        raise DipaError(str(err)) from None
     except BaseException:
         if undo and not _holds_episodes(root):
             undo()
@@ -180,7 +184,7 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
     with open_for_collection(root, task, method) as ds:
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
-        commit_each = operator.kind == "human"
+        commit_each = operator.commits_each_episode
         already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
         env = task.make_env()
         pending: list[Episode] = []

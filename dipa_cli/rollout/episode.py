@@ -44,8 +44,8 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
 
     ``seed`` seeds the env's reset; ``rng`` drives the operator's and the disturbance's
     randomness. Runs until the env reports success (``terminated``), ``truncated``, the
-    operator quits, or ``task.max_steps``. A disturbed action beyond the env's action bounds
-    is clipped, and ε is recorded as what was executed minus the clean action, so that
+    operator quits, or ``task.max_steps``. ε is clipped to the task's ``disturbance_bound``
+    where it states one, a disturbed action beyond the env's action bounds is clipped, and ε is recorded as what was executed minus the clean action, so that
     ``action + disturbance`` is exactly what ran.
     """
     n, a_dim = task.max_steps, len(task.action_names)
@@ -55,6 +55,7 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
     modes = np.empty(n, np.int64)
     manual = [m.manual for m in task.modes]
     low, high = env.action_space.low, env.action_space.high
+    bound = task.disturbance_bound
 
     state, _ = env.reset(seed=seed)
     operator.reset(state, rng=rng)
@@ -67,7 +68,8 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
         if manual[mode]:
             clean = operator.act(state, mode)
             if not disturbance.is_zero:
-                eps[t] = np.clip(clean + disturbance.sample(rng), low, high) - clean
+                sample = disturbance.sample(rng) if bound is None else np.clip(disturbance.sample(rng), -bound, bound)
+                eps[t] = np.clip(clean + sample, low, high) - clean
             operator.executed(eps[t])
         else:
             clean = task.auto_action(mode, state)

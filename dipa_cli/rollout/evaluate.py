@@ -148,6 +148,15 @@ def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     """One training seed's test episodes (runs in a worker process)."""
+    from dipa_cli.tasks.base import TaskConfigError
+
+    try:
+        return _evaluate_episodes(job)
+    except TaskConfigError as err:  # a robot that does not match its task file
+        raise DipaError(str(err)) from None
+
+
+def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
     from dipa_cli.operators.registry import load_operator
     from dipa_cli.tasks.registry import load_task
 
@@ -214,7 +223,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     except TaskConfigError as err:
         raise DipaError(str(err)) from None
     policy_set = load_set(root, config.iteration, task)
-    workers = config.workers or os.cpu_count() or 1
+    workers = 1 if task.single_env else config.workers or os.cpu_count() or 1
     # Several workers: a few episodes per job, so both cores stay busy even with one seed. One:
     # one job per seed, as every job builds its own env and judge.
     per_job = max(1, config.episodes // (2 * workers)) if workers > 1 else config.episodes

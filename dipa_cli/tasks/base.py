@@ -40,6 +40,9 @@ class Task(abc.ABC):
     """The operator (a name in the ``dipa.operators`` group) whose mode choice in every visited
     state judges the learned system's switches in evaluation; its ``next_mode`` must depend on
     ``(state, mode)`` alone. None: switches are not judged."""
+    single_env: ClassVar[bool] = False
+    """True when at most one env may exist at a time (it drives a physical machine): evaluation
+    then runs in one process."""
 
     @property
     @abc.abstractmethod
@@ -80,6 +83,12 @@ class Task(abc.ABC):
     def mode_policy_inputs(self) -> tuple[str, ...]:
         """State dimensions the learned mode-switching policy sees."""
         return self.state_names
+
+    @property
+    def disturbance_bound(self) -> np.ndarray | None:
+        """The largest |ε| per action dimension and step (float32, (A,)), or None for no bound
+        beyond the env's action space. A robot's task file states it as a share of the workspace."""
+        return None
 
     @property
     @abc.abstractmethod

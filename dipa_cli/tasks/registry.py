@@ -26,19 +26,24 @@ def available_tasks() -> list[str]:
     return sorted(_entry_points())
 
 
-def load_task(name: str, **options: Any) -> Task:
-    """The task ``name`` configured with ``options``; ``TaskConfigError`` if either is wrong."""
+def task_class(name: str) -> type[Task]:
+    """The class of the task ``name``, not constructed."""
     found = _entry_points()
     if name not in found:
         raise TaskConfigError(f"unknown task {name!r}; available: {', '.join(sorted(found)) or 'none'}")
-    task_class = found[name].load()
+    return found[name].load()
+
+
+def load_task(name: str, **options: Any) -> Task:
+    """The task ``name`` configured with ``options``; ``TaskConfigError`` if either is wrong."""
+    task_class_ = task_class(name)
     try:
-        inspect.signature(task_class).bind(**options)
+        inspect.signature(task_class_).bind(**options)
     except TypeError as err:
-        accepted = ", ".join(inspect.signature(task_class).parameters)
+        accepted = ", ".join(inspect.signature(task_class_).parameters)
         raise TaskConfigError(f"task {name!r}: {err}; its options are {accepted}") from None
     try:
-        task = task_class(**options)
+        task = task_class_(**options)
     except TaskConfigError as err:
         raise TaskConfigError(f"task {name!r}: {err}") from None
     if not 1 <= task.max_steps <= MAX_EPISODE_FRAMES:
