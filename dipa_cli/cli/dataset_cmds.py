@@ -87,6 +87,37 @@ def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str |
     click.echo(f"{out}: imported {ds.num_episodes} episodes, {ds.num_frames} frames from {source}")
 
 
+@dataset.command(name="label-modes")
+@click.argument("source", type=DIR)
+@click.option("--rules", type=click.Path(path_type=Path), required=True,
+              help="TOML file: the modes, their motions and cycle, and the conditions that label each mode.")
+@click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
+def label_modes_cmd(source: Path, rules: Path, out: Path):
+    """Label the modes of a plain LeRobot v3.0 dataset by rules over its features.
+
+    Each frame gets the first mode whose conditions hold (a value's region, its rate of
+    change such as a gripper closing, a speed threshold), else the mode without conditions.
+    Episodes whose labels break the mode cycle are listed (episode, frame) and left out; the
+    rest become a dipa dataset of the declared task, iteration 1, which `dipa train --method
+    bcpa` trains on. The rules file's format is in docs/robots.md. SOURCE is not modified.
+
+    \b
+    Example:
+      dipa dataset label-modes ~/lerobot/my_arm --rules modes.toml --out datasets/my_arm-modes
+      dipa train --dataset datasets/my_arm-modes --iter 1 --method bcpa
+    """
+    from dipa_cli.dataset.labelling import label_modes
+    from dipa_cli.dataset.paths import read_toml
+
+    result = label_modes(source, read_toml(rules, "rules file"), out, rules_name=str(rules))
+    for cycle_break in result.breaks:
+        click.echo(f"left out: {cycle_break}", err=True)
+    ds = result.dataset
+    per_mode = ", ".join(f"{name} {n}" for name, n in result.frames_per_mode.items())
+    click.echo(f"{out}: {ds.num_episodes} episodes, {ds.num_frames} frames labelled ({per_mode}); "
+               f"{len(result.breaks)} episodes broke the cycle and were left out")
+
+
 @dataset.command(name="compact")
 @click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder.")
 def compact_cmd(root: Path):

@@ -7,6 +7,7 @@ zero disturbance.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,21 @@ def _read_info(source: Path) -> dict:
     return info
 
 
-def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
-                   task_name: str | None = None) -> DipaDataset:
+@dataclass
+class LeRobotSource:
+    """A plain LeRobot v3.0 dataset read for import: its layout and every episode's arrays."""
+
+    root: Path
+    fps: int | None
+    state_names: list[str]
+    action_names: list[str]
+    episodes: list[tuple[np.ndarray, np.ndarray]]
+    """(state (T, S), action (T, A)) per episode, in order."""
+
+
+def read_lerobot(source: str | Path, out: str | Path) -> LeRobotSource:
+    """Read the LeRobot dataset ``source`` for import into the new dataset ``out`` (refused
+    when ``out`` is inside it or exists)."""
     source, out = Path(source), Path(out)
     info = _read_info(source)
     if out.resolve().is_relative_to(source.resolve()):
@@ -60,14 +74,6 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
     features = info["features"]
     state_dim, state_names = _vector_feature(source, features, layout.STATE)
     action_dim, action_names = _vector_feature(source, features, layout.ACTION)
-    spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
-                       task_config={"source": str(source.resolve()), "labelling": "single manual mode"},
-                       modes=[{"id": 0, "name": mode_name, "manual": True}], cycle=[0],
-                       state_names=state_names or [f"state_{i}" for i in range(state_dim)],
-                       action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"))
-    problems = spec_problems(spec)
-    if problems:
-        raise DatasetError(f"{source} cannot be imported: {problems[0]}")
     episodes = []
     for path in layout.parquet_files(source, layout.DATA_DIR):
         table = read_parquet(path, columns=[layout.STATE, layout.ACTION, "episode_index"])
@@ -79,13 +85,34 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
             raise DatasetError(f"{path}: the columns do not hold {state_dim}-wide states and {action_dim}-wide "
                                f"actions, as meta/info.json says") from None
         bounds = np.flatnonzero(np.diff(ep_index)) + 1
-        for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
-            episodes.append(Episode(state=state[lo:hi], action=action[lo:hi], disturbance=np.zeros((hi - lo, action_dim)),
-                                    mode=np.zeros(hi - lo, np.int64), iteration=1, operator_kind="imported",
-                                    operator_id=f"lerobot:{source.name}", success=False))
+        episodes += [(state[lo:hi], action[lo:hi]) for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)])]
     if not episodes:
         raise DatasetError(f"{source} holds no frames")
-    with new_folder(out) as staging:
+    return LeRobotSource(root=source, fps=info.get("fps"),
+                         state_names=state_names or [f"state_{i}" for i in range(state_dim)],
+                         action_names=action_names or [f"action_{i}" for i in range(action_dim)], episodes=episodes)
+
+
+def write_imported(source: LeRobotSource, out: str | Path, spec: DatasetSpec, modes: list[np.ndarray]) -> DipaDataset:
+    """A new dipa dataset at ``out`` holding ``source``'s episodes with these per-step ``modes``
+    (iteration 1, zero disturbance), written whole or not at all."""
+    problems = spec_problems(spec)
+    if problems:
+        raise DatasetError(f"{source.root} cannot be imported: {problems[0]}")
+    episodes = [Episode(state=state, action=action, disturbance=np.zeros_like(action), mode=mode, iteration=1,
+                        operator_kind="imported", operator_id=f"lerobot:{source.root.name}", success=False)
+                for (state, action), mode in zip(source.episodes, modes)]
+    with new_folder(Path(out)) as staging:
         with DipaDataset.create(staging, spec) as ds:
             ds.append_episodes(episodes)
     return DipaDataset.open(out)
+
+
+def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
+                   task_name: str | None = None) -> DipaDataset:
+    read = read_lerobot(source, out)
+    spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
+                       task_config={"source": str(read.root.resolve()), "labelling": "single manual mode"},
+                       modes=[{"id": 0, "name": mode_name, "manual": True}], cycle=[0],
+                       state_names=read.state_names, action_names=read.action_names, fps=read.fps)
+    return write_imported(read, out, spec, [np.zeros(len(state), np.int64) for state, _ in read.episodes])

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import stat
+import tomllib
 from pathlib import Path, PurePosixPath
 
 from dipa_cli import limits
@@ -120,3 +121,13 @@ def read_json(path: Path, max_bytes: int | None = None):
     """The strict JSON value in the regular file ``path`` of at most ``max_bytes``
     (``limits.MAX_METADATA_BYTES``), each failure as one line."""
     return loads_json(read_file(path, limits.MAX_METADATA_BYTES if max_bytes is None else max_bytes), path)
+
+
+def read_toml(path: Path, what: str) -> dict:
+    """The TOML table in the regular file ``path`` of at most ``limits.MAX_TASK_FILE_BYTES``
+    (a task file, a rules file), each failure as one line naming it ``what``."""
+    data = read_file(Path(path), limits.MAX_TASK_FILE_BYTES, missing=f"{what} {path} does not exist")
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:
+        raise DatasetError(f"{what} {path} is not valid TOML: {str(err).splitlines()[0][:160]}") from None

@@ -49,15 +49,12 @@ import numpy as np
 from dipa_cli.limits import MAX_MODES, MAX_VECTOR_WIDTH
 from dipa_cli.tasks.base import Mode, Task, TaskConfigError
 
-NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
-
-
 def _names(value, what: str, *, allow_empty: bool = False) -> tuple[str, ...]:
     if not isinstance(value, list) or not (allow_empty or value) or len(value) > MAX_VECTOR_WIDTH:
         raise TaskConfigError(f"{what} must be a list of 1 to {MAX_VECTOR_WIDTH} names, got {value!r}")
     for name in value:
-        if not (isinstance(name, str) and 0 < len(name) <= 128 and set(name) <= NAME_CHARS):
-            raise TaskConfigError(f"{what}: {name!r} is not a name (letters, digits, '_', '.', '-')")
+        if not (isinstance(name, str) and 0 < len(name) <= 128 and name.isprintable() and "/" not in name):
+            raise TaskConfigError(f"{what}: {name!r} is not a name (1 to 128 printable characters, no '/')")
     if len(set(value)) != len(value):
         raise TaskConfigError(f"{what} names a dimension twice: {value}")
     return tuple(value)
@@ -100,15 +97,17 @@ class DeclaredTask(Task):
 
     def __init__(self, *, fps: int, max_steps: int, state: dict, action: dict, modes: list, cycle: list | None = None,
                  policy: dict | None = None, limits: dict | None = None, success: list | None = None,
-                 title: str | None = None, partial_automation: bool = True):
+                 title: str | None = None, source: dict | None = None, partial_automation: bool = True):
         self._config = {"fps": fps, "max_steps": max_steps, "state": state, "action": action, "modes": modes,
                         "cycle": cycle, "policy": policy, "limits": limits, "success": success, "title": title,
-                        "partial_automation": partial_automation}
+                        "source": source, "partial_automation": partial_automation}
         for key in ("fps", "max_steps"):
             if type(self._config[key]) is not int:
                 raise TaskConfigError(f"{key} must be a whole number, got {self._config[key]!r}")
         if title is not None and not isinstance(title, str):
             raise TaskConfigError(f"title must be text, got {title!r}")
+        if source is not None and not isinstance(source, dict):
+            raise TaskConfigError(f"source (where the declaration came from) must be a table, got {source!r}")
         if not isinstance(partial_automation, bool):
             raise TaskConfigError(f"partial_automation must be true or false, got {partial_automation!r}")
         state = _table(state, "state", {"robot", "environment"})

@@ -1,0 +1,124 @@
+"""``dipa dataset label-modes`` on datasets written by LeRobot's own writer."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.dataset.validate import validate
+
+LeRobotDataset = pytest.importorskip("lerobot.datasets.lerobot_dataset").LeRobotDataset
+
+STATE = ["x", "y", "z", "gripper"]
+ACTION = ["dx", "dy", "dz", "dgripper"]
+FPS = 10
+
+RULES = """\
+min_run = 2
+cycle = ["move", "grasp", "carry"]
+
+[policy]
+action_inputs = ["x", "y", "z"]
+
+[[modes]]
+name = "move"
+manual = true
+
+[[modes]]
+name = "grasp"
+manual = false
+delta = { "dgripper" = -0.1 }
+[[modes.when]]
+rate = "gripper"
+max = -0.5
+
+[[modes]]
+name = "carry"
+manual = true
+[[modes.when]]
+name = "gripper"
+max = 0.5
+[[modes.when]]
+speed = ["x", "y", "z"]
+min = 0.1
+"""
+
+
+def pick(rng, closed_from_start=False):
+    """An arm that moves to an object with its gripper open, closes it over five frames (one
+    flickering frame of noise in the middle of the move), then carries; (states, actions, true
+    modes)."""
+    move, grasp, carry = 8, 5, 7
+    gripper = np.r_[np.ones(move), np.linspace(0.9, 0.1, grasp), np.full(carry, 0.1)]
+    if closed_from_start:
+        gripper[:] = 0.1
+    xyz = np.cumsum(np.where(np.arange(move + grasp + carry)[:, None] < move + grasp, [0.3, 0.1, 0.0],
+                             [0.0, 0.2, 0.3]), axis=0)
+    xyz[move:move + grasp] = xyz[move - 1]  # still while grasping
+    state = np.column_stack([xyz + rng.normal(0, 0.001, xyz.shape), gripper]).astype(np.float32)
+    state[4, 3] = 0.9  # a blip: frame 3 reads as "closing" for one frame, which min_run joins to the move
+    action = np.vstack([np.diff(state, axis=0), np.zeros((1, 4))]).astype(np.float32)
+    return state, action, np.r_[np.zeros(move), np.ones(grasp), np.full(carry, 2)].astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def lerobot_dataset(tmp_path_factory):
+    """Written once for the module: label-modes never modifies its source."""
+    rng = np.random.default_rng(0)
+    episodes = [pick(rng), pick(rng), pick(rng, closed_from_start=True), pick(rng)]
+    root = tmp_path_factory.mktemp("lerobot") / "recorded"
+    features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": STATE},
+                "action": {"dtype": "float32", "shape": (4,), "names": ACTION}}
+    ds = LeRobotDataset.create("local/arm", fps=FPS, root=root, use_videos=False, features=features)
+    for state, action, _ in episodes:
+        for t in range(len(state)):
+            ds.add_frame({"observation.state": state[t], "action": action[t], "task": "pick"})
+        ds.save_episode()
+    ds.finalize()
+    return root, episodes
+
+
+def test_modes_are_labelled_checked_against_the_cycle_and_trained_on(lerobot_dataset, tmp_path):
+    source, episodes = lerobot_dataset
+    rules = tmp_path / "rules.toml"
+    rules.write_text(RULES)
+    out = tmp_path / "labelled"
+    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(rules),
+                                                      "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "left out: episode 2, frame 0: begins in carry" in result.stderr
+    assert validate(out) == []
+    ds = DipaDataset.open(out)
+    assert ds.task_name == "declared" and [m["name"] for m in ds.modes] == ["move", "grasp", "carry"]
+    labelled = list(ds.iter_episodes())
+    assert len(labelled) == 3
+    for ep, (_, _, truth) in zip(labelled, [episodes[0], episodes[1], episodes[3]]):
+        # the rate reads ahead to the next frame: the grasp is labelled one frame early
+        np.testing.assert_array_equal(ep.mode, np.r_[truth[1:], truth[-1]])
+        assert ep.mode[3] == 0  # the blip joined the move
+        assert list(np.unique(ep.mode)) == [0, 1, 2]
+    runner = CliRunner()
+    trained = runner.invoke(cli, ["train", "--dataset", str(out), "--iter", "1", "--method", "bcpa", "--seeds", "1",
+                                  "--epochs", "5", "--patience", "5"])
+    assert trained.exit_code == 0, trained.output
+    assert (out / "dipa/policies/iter-001/current.json").exists()
+
+
+@pytest.mark.parametrize("rules, message", [
+    (RULES.replace('rate = "gripper"', 'rate = "wrist"'), "rate must name state dimensions"),
+    (RULES.replace("[[modes.when]]\nrate", "[[modes.when]]\nrates"), "a condition is a table of"),
+    (RULES.replace('[[modes.when]]\nrate = "gripper"\nmax = -0.5\n', ""), "exactly one mode must have no conditions"),
+    (RULES.replace('cycle = ["move", "grasp", "carry"]', 'cycle = ["move", "lift"]'), "cycle must name"),
+    ("fps = 3\n" + RULES, "may not declare fps"),
+    (RULES.replace("max = -0.5", "max = nan"), "must be a finite number"),
+    ("modes = [", "is not valid TOML"),
+])
+def test_bad_rules_are_one_line_and_write_nothing(lerobot_dataset, tmp_path, rules, message):
+    source, _ = lerobot_dataset
+    path = tmp_path / "rules.toml"
+    path.write_text(rules)
+    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(path),
+                                      "--out", str(tmp_path / "labelled")])
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert result.output.count("\n") == 1 and not (tmp_path / "labelled").exists()
