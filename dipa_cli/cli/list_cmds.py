@@ -59,7 +59,7 @@ def tasks():
             task = load_task(name)
         except TaskConfigError:  # declared by a file: nothing to show without one
             click.echo(f"{name}: {_summary(task_class(name))}")
-            click.echo("  options  from a task file: dipa collect --task-file FILE (docs/robots.md)")
+            click.echo("  options  declared in a file: a task file or a rules file (docs/robots.md)")
             continue
         modes = {m.id: m.name + ("*" if m.manual else "") for m in task.modes}
         click.echo(f"{name}: {_summary(type(task))}")

@@ -30,6 +30,8 @@ def _pressed(action: dict, key: str | None) -> bool:
 
 
 class LeRobotTeleopOperator(Operator):
+    """A person at a LeRobot teleoperator, with a switch key and a stop key; see the module docstring."""
+
     kind = "lerobot-teleop"
     commits_each_episode = True
 

@@ -165,13 +165,15 @@ def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
     judge = load_operator(task.judge, task) if task.judge else None
     env = task.make_env()
     results, rollouts = [], []
-    for e in job["episodes"]:
-        env_seed, rng = episode_seed(job["seed"], "evaluate", e)
-        result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
-                                       constrained=job["constrained"], stall_steps=job["stall_steps"])
-        results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
-        rollouts.append(rollout)
-    env.close()
+    try:
+        for e in job["episodes"]:
+            env_seed, rng = episode_seed(job["seed"], "evaluate", e)
+            result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
+                                           constrained=job["constrained"], stall_steps=job["stall_steps"])
+            results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
+            rollouts.append(rollout)
+    finally:  # however it ends (a robot's env disconnects it)
+        env.close()
     return results, rollouts
 
 

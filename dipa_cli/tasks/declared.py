@@ -88,8 +88,8 @@ def _table(value, what: str, keys: set[str]) -> dict:
 
 
 class DeclaredTask(Task):
-    """A task whose every declaration comes from its options (see the module docstring); it
-    has no env: evaluation and collection need a subclass that drives something."""
+    """A task declared as data, without an env of its own (a labelled dataset's); see the module
+    docstring. Collection and evaluation need a subclass that drives something."""
 
     name = "declared"
     requires_limits: ClassVar[bool] = False

@@ -67,7 +67,7 @@ def lerobot_config(device: str, options: dict):
 
 
 class LeRobotRobotTask(DeclaredTask):
-    """A declared task driving the LeRobot robot of its ``robot`` table (see the module docstring)."""
+    """A LeRobot robot driven by a task file's declaration; see the module docstring."""
 
     name = "lerobot_robot"
     requires_limits = True
