@@ -179,3 +179,76 @@ def test_unknown_device_arguments_are_refused(arm, tmp_path):
     out = dipa("collect", "--task-file", arm, "--iter", 1, "--dataset", tmp_path / "arm", *teleop(), "--robot.x=1",
                code=2)
     assert "no such option or argument: --robot.x=1" in out
+
+
+def test_the_examples_of_docs_robots_md_are_valid(tmp_path):
+    import re
+    import tomllib
+    from pathlib import Path
+
+    from dipa_cli.tasks import load_task
+
+    text = (Path(__file__).parent.parent / "docs/robots.md").read_text()
+    task_file, rules = re.findall(r"```toml\n(.*?)```", text, re.S)[:2]
+    options = tomllib.loads(task_file)
+    task = load_task(options.pop("task"), **options)
+    assert [m.name for m in task.modes] == ["reach", "grasp", "lift", "place", "release"]
+    assert task.disturbance_bound is not None and task.single_env
+    state = np.array([0, -95, 95, 65, 0, 10], np.float32)
+    np.testing.assert_allclose(task.auto_action(2, state), [0, 3, -3, 0, 0, 0])  # lift, at most max_step
+    np.testing.assert_allclose(task.auto_action(4, state), [0, 0, 0, 0, 0, 5])  # release, toward 40 %
+    assert not task.succeeded(state) and task.succeeded(np.array([45, -60, 60, 65, 0, 40], np.float32))
+    assert tomllib.loads(rules)["cycle"] == ["move", "grasp", "carry"]
+
+
+def test_a_held_switch_advances_once_and_the_events_device_stops(arm):
+    from lerobot_robot_dipa_point import ROBOTS
+
+    from dipa_cli.operators import load_operator
+    from dipa_cli.rollout.task_file import read_task_file
+    from dipa_cli.tasks import load_task
+
+    name, options = read_task_file(arm)
+    task = load_task(name, **options)
+    env = task.make_env()
+    leader = {"type": "dipa_leader", "follow": "p1", "calibration_dir": "/tmp/dipa-test-calibration"}
+    operator = load_operator("lerobot-teleop", task, teleop=leader, switch="button", stop="stop",
+                             events={**leader, "stop_after": 3})
+    operator.attach(env, iteration=1, sigma=np.zeros(3))
+    try:
+        state, _ = env.reset(seed=0)
+        ROBOTS["p1"].target = ROBOTS["p1"].position[:2].copy()  # over the target: the button is held
+        assert operator.next_mode(state, 0) == 1
+        assert operator.next_mode(state, 1) == 1  # still held: no second advance
+        assert not operator.done()
+        operator.next_mode(state, 1)  # the events device's third read presses stop
+        assert operator.done() and operator.discarded() and operator.stopped()
+    finally:
+        operator.close()
+        env.close()
+    assert not ROBOTS["p1"].is_connected
+
+
+def test_a_delta_device_gives_scaled_changes(arm):
+    from lerobot_robot_dipa_point import ROBOTS
+
+    from dipa_cli.operators import load_operator
+    from dipa_cli.rollout.task_file import read_task_file
+    from dipa_cli.tasks import load_task
+
+    name, options = read_task_file(arm)
+    task = load_task(name, **options)
+    env = task.make_env()
+    operator = load_operator("lerobot-teleop", task, switch="button", stop="stop", absolute=False, scale=0.5,
+                             keys={"z.pos": "x.pos"},
+                             teleop={"type": "dipa_leader", "follow": "p1", "calibration_dir": "/tmp/dipa-test-calibration"})
+    operator.attach(env, iteration=1, sigma=np.zeros(3))
+    try:
+        state, _ = env.reset(seed=0)
+        operator.next_mode(state, 0)
+        robot = ROBOTS["p1"]
+        x, y = robot.position[:2] + np.clip(robot.target - robot.position[:2], -1, 1)  # where the leader is
+        np.testing.assert_allclose(operator.act(state, 0), 0.5 * np.array([x, y, x]), rtol=1e-6)
+    finally:
+        operator.close()
+        env.close()

@@ -46,8 +46,8 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
       dipa collect --task-file my_arm.toml --iter 1 --episodes 10 --operator lerobot-teleop \\
-          --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --operator-option switch=button_a \\
-          --operator-option stop=button_b
+          --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --events.type=keyboard \\
+          --operator-option switch=n --operator-option stop=q
     """
     from dipa_cli.methods import get_method
     from dipa_cli.rollout.collect import CollectConfig, resolve_task

@@ -3,7 +3,7 @@ manual actions; a key or button advances the mode and another stops everything.
 
     dipa collect --task-file my_arm.toml --iter 1 --episodes 10 --operator lerobot-teleop \\
         --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --teleop.id=my_leader \\
-        --operator-option switch=button_a --operator-option stop=button_b
+        --events.type=keyboard --operator-option switch=n --operator-option stop=q
 
 Each step the teleoperator is read once (``get_action``). With ``absolute`` (a leader arm) its
 action names the positions the operator wants, and the manual action is the change from where
@@ -82,8 +82,11 @@ class LeRobotTeleopOperator(Operator):
                 raise OperatorConfigError(f"lerobot-teleop {role}: {err}") from None
             except (ValueError, ImportError) as err:
                 raise OperatorConfigError(f"lerobot-teleop {role}: {str(err).splitlines()[0]}") from None
-            device.connect()
             self._devices[role] = device
+            device.connect()
+            if not device.is_connected:  # LeRobot's keyboard without a desktop session to listen to
+                raise OperatorConfigError(f"lerobot-teleop {role}: the {options['type']} teleoperator did not "
+                                          f"connect (see LeRobot's log above)")
         missing = [k for k in self._keys if k not in self._devices["teleop"].action_features]
         if missing:
             raise OperatorConfigError(f"lerobot-teleop: the teleoperator gives no {missing[0]!r}; it gives "

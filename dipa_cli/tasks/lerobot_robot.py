@@ -127,7 +127,11 @@ class RobotEnv(gymnasium.Env):
     def _observe(self) -> np.ndarray:
         observation = self.robot.get_observation()
         self._last = observation
-        return np.array([observation[n] for n in self.task.state_names], np.float32)
+        state = np.array([observation[n] for n in self.task.state_names], np.float32)
+        if not np.all(np.isfinite(state)):
+            raise TaskConfigError(f"robot {self.robot.name} observed a value that is not a finite number: "
+                                  f"{dict(zip(self.task.state_names, state.tolist()))}")
+        return state
 
     def _send(self, targets: dict[str, float]) -> None:
         sent = self.robot.send_action(targets)  # what the robot's own safety let through
@@ -167,8 +171,6 @@ class RobotEnv(gymnasium.Env):
             targets[name] = float(np.clip(start + change[i], task.low[i], task.high[i]))
         self._send(targets)
         state = self._observe()
-        if not np.all(np.isfinite(state)):
-            raise TaskConfigError(f"robot {self.robot.name} observed a value that is not a finite number")
         return state, 0.0, task.succeeded(state), False, {}
 
     def close(self):
