@@ -93,7 +93,7 @@ def import_lerobot_cmd(source: Path, out: Path, mode_name: str, task_name: str |
               help="TOML file: the modes, their motions and cycle, and the conditions that label each mode.")
 @click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
 def label_modes_cmd(source: Path, rules: Path, out: Path):
-    """Label the modes of a plain LeRobot v3.0 dataset by rules over its features.
+    """Label the modes of a plain LeRobot dataset by rules.
 
     Each frame gets the first mode whose conditions hold (a value's region, its rate of
     change such as a gripper closing, a speed threshold), else the mode without conditions.
