@@ -82,20 +82,25 @@ def dipa(*args, code=0):
     return result.output
 
 
+CALIBRATION = "calibration"
+"""The doubles' calibration folder (LeRobot makes one for every device), relative: in the test's folder."""
+
+
 @pytest.fixture
-def arm(install_plugin, tmp_path):
-    """The task file of the point robot and the teleop options following it."""
+def arm(install_plugin, tmp_path, monkeypatch):
+    """The task file of the point robot, in the test's folder, which is the working folder."""
     install_plugin("lerobot_robot_dipa_point")
     install_plugin("lerobot_teleoperator_dipa_leader")
+    monkeypatch.chdir(tmp_path)
     path = tmp_path / "point.toml"
-    path.write_text(TASK_FILE.format(robot_id="p1", calibration=tmp_path / "calibration"))
+    path.write_text(TASK_FILE.format(robot_id="p1", calibration=CALIBRATION))
     return path
 
 
 def teleop(*extra):
     return ["--operator", "lerobot-teleop", "--teleop.type=dipa_leader", "--teleop.follow=p1",
-            f"--teleop.calibration_dir={'/tmp/dipa-test-calibration'}",
-            "--operator-option", "switch=button", "--operator-option", "stop=stop", *extra]
+            f"--teleop.calibration_dir={CALIBRATION}", "--operator-option", "switch=button",
+            "--operator-option", "stop=stop", *extra]
 
 
 @pytest.mark.slow
@@ -166,6 +171,7 @@ def test_every_target_sent_stays_within_the_limits(arm, tmp_path):
     (("disturbance_fraction = 0.02", "disturbance_fraction = 2"), "disturbance_fraction must be from 0 to 1"),
     (('task = "lerobot_robot"', ""), "must name its task backend"),
     (('fps = 10', 'fps = [10'), "is not valid TOML"),
+    (("seed = 3", "seed = nan"), "robot.seed must be a finite number"),
 ])
 def test_a_bad_task_file_is_one_line_and_writes_nothing(arm, tmp_path, change, message):
     arm.write_text(arm.read_text().replace(*change))
@@ -211,7 +217,7 @@ def test_a_held_switch_advances_once_and_the_events_device_stops(arm):
     name, options = read_task_file(arm)
     task = load_task(name, **options)
     env = task.make_env()
-    leader = {"type": "dipa_leader", "follow": "p1", "calibration_dir": "/tmp/dipa-test-calibration"}
+    leader = {"type": "dipa_leader", "follow": "p1", "calibration_dir": CALIBRATION}
     operator = load_operator("lerobot-teleop", task, teleop=leader, switch="button", stop="stop",
                              events={**leader, "stop_after": 3})
     operator.attach(env, iteration=1, sigma=np.zeros(3))
@@ -241,7 +247,7 @@ def test_a_delta_device_gives_scaled_changes(arm):
     env = task.make_env()
     operator = load_operator("lerobot-teleop", task, switch="button", stop="stop", absolute=False, scale=0.5,
                              keys={"z.pos": "x.pos"},
-                             teleop={"type": "dipa_leader", "follow": "p1", "calibration_dir": "/tmp/dipa-test-calibration"})
+                             teleop={"type": "dipa_leader", "follow": "p1", "calibration_dir": CALIBRATION})
     operator.attach(env, iteration=1, sigma=np.zeros(3))
     try:
         state, _ = env.reset(seed=0)

@@ -50,6 +50,7 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
           --operator-option switch=n --operator-option stop=q
     """
     from dipa_cli.methods import get_method
+    from dipa_cli.operators.registry import operator_class
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
     from dipa_cli.rollout.collect import collect as run_collect
     from dipa_cli.rollout.task_file import read_task_file
@@ -68,7 +69,7 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
-        if operator == "human":
+        if operator_class(operator).commits_each_episode:  # a person's time: each episode's burden
             manual_modes = resolve_task(task, options, get_method(method)).manual_modes
 
             def progress(ep, committed):

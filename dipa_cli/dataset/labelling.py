@@ -133,7 +133,7 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
     """Label ``source``'s frames by ``rules`` (a parsed rules file, see the module docstring),
     check them against the cycle and write the episodes that keep it to the new dataset ``out``."""
     from dipa_cli.tasks.base import TaskConfigError
-    from dipa_cli.tasks.declared import DeclaredTask
+    from dipa_cli.tasks.registry import load_task
 
     read = read_lerobot(source, out)
     rules = dict(rules)
@@ -155,9 +155,7 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
         if key in rules:
             raise DatasetError(f"the rules may not declare {key}: it is the source dataset's")
     try:
-        task = DeclaredTask(**declaration)
-    except TypeError as err:
-        raise DatasetError(f"the rules: {err}") from None
+        task = load_task("declared", **declaration)
     except TaskConfigError as err:
         raise DatasetError(f"the rules: {err}") from None
     conditions, fallback = [], []

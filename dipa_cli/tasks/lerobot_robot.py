@@ -22,6 +22,7 @@ lerobot is imported only when an env is made.
 from __future__ import annotations
 
 import importlib
+import math
 import pkgutil
 import time
 from typing import Any, ClassVar
@@ -66,6 +67,20 @@ def lerobot_config(device: str, options: dict):
         raise TaskConfigError(f"{device} {kind}: {str(err).splitlines()[0]}") from None
 
 
+def _check_plain(value, where: str) -> None:
+    """Refuse what a dataset's JSON metadata cannot hold: dates, and numbers that are not finite."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _check_plain(item, f"{where}.{key}")
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise TaskConfigError(f"{where} must be a finite number, got {value}")
+    elif not isinstance(value, (str, int, float, bool)):
+        raise TaskConfigError(f"{where} must be text, a number, true/false, a list or a table, got {value!r}")
+
+
 class LeRobotRobotTask(DeclaredTask):
     """A LeRobot robot driven by a task file's declaration; see the module docstring."""
 
@@ -77,6 +92,7 @@ class LeRobotRobotTask(DeclaredTask):
         super().__init__(**declaration)
         if not isinstance(robot, dict) or not isinstance(robot.get("type"), str):
             raise TaskConfigError("robot must be a table with the LeRobot robot's type, e.g. type = \"so101_follower\"")
+        _check_plain(robot, "robot")
         if not isinstance(realtime, bool):
             raise TaskConfigError(f"realtime must be true or false, got {realtime!r}")
         home = _table(home, "home", set(self.action_names))
