@@ -597,7 +597,7 @@ for name, changes in [
     ("task method nope", {"task": {"name": "reach", "method": "nope"}}),
     ("task method a number", {"task": {"name": "reach", "method": 5}}),
     ("task unknown key", {"task": {"name": "reach", "robot": "ur5e"}}),
-    ("operator kind robot", {"operator": {"kind": "robot"}}),
+    ("operator kind not a plain name", {"operator": {"kind": "Robot arm!"}}),
     ("operator id a number", {"operator": {"id": 5}}),
     ("operator a string", {"operator": "alice"}),
 ]:

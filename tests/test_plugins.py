@@ -70,3 +70,26 @@ def test_a_plugin_task_runs_the_loop_with_its_controller_operators_and_judge(lin
     assert switched
     assert all(r["first_wrong_switch"]["from"] == 0 for r in switched)
     assert metrics["episodes_with_wrong_switch"] == len(switched)
+
+
+def test_the_schema_takes_every_plain_operator_kind_and_only_those():
+    from pathlib import Path
+
+    import jsonschema
+
+    from dipa_cli.dataset.episode import OPERATOR_KIND
+
+    schema = json.loads((Path(__file__).parents[1] / "dipa_cli/dataset/dipa-dataset.schema.json").read_text())
+    kind = schema["properties"]["episodes"]["items"]["properties"]["operator"]["properties"]["kind"]
+    assert kind["pattern"] == f"^{OPERATOR_KIND.pattern}$"  # the schema and the code say the same
+    for name in ("scripted", "lerobot-teleop", "zz_line2"):
+        jsonschema.validate(name, kind)
+    for name in ("", "Scripted", "a b", "-x", "x" * 65, "../x"):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(name, kind)
+
+
+def test_an_operator_whose_kind_is_not_a_plain_name_is_refused(install_plugin):
+    install_plugin("zz_line_plugin", {**ENTRY_POINTS, "dipa.operators": {"shouting": "zz_line_plugin:ShoutingOperator"}})
+    with pytest.raises(OperatorConfigError, match="has kind 'STEADY!'; a kind is a plain name"):
+        load_operator("shouting", load_task("zz_line"))

@@ -118,3 +118,9 @@ class SteadyOperator(Operator):
 
     def manual_action(self, state, mode):
         return np.array([1.0 if state[0] < state[1] else -1.0], np.float32)
+
+
+class ShoutingOperator(SteadyOperator):
+    """A kind that is not a plain name: dipa refuses to load it."""
+
+    kind = "STEADY!"
