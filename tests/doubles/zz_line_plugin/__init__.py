@@ -1,5 +1,5 @@
 """A third-party dipa plugin, as a package outside dipa would be: a task, the scripted
-controller of that task, and two operators, registered only through entry points (the tests
+controller of that task, and operators, registered only through entry points (the tests
 write its dist-info). Nothing in dipa names any of them.
 
 The task: a point on a line walks by hand to a goal drawn at reset (mode ``walk``), then an
