@@ -202,10 +202,13 @@ def evaluate(dataset, iteration, test_episodes, objects, threshold, extra_option
                f"{m['training_seeds']} ({m['episodes']} episodes); steps to success "
                f"{'-' if m['steps_to_success'] is None else round(m['steps_to_success'])}; "
                f"{m['mode_switches']:.1f} mode switches per episode")
-    click.echo(f"a first wrong switch (one the scripted operator would not make): in "
-               f"{m['episodes_with_wrong_switch']} episodes{switches(m['first_wrong_switches'])}; in "
-               f"{m['failed_with_wrong_switch']} of the {m['failed_episodes']} failed episodes"
-               f"{switches(m['first_wrong_switches_in_failures'])}")
+    if m["judge"] is None:
+        click.echo("switches not judged: the task names no operator to judge them")
+    else:
+        click.echo(f"a first wrong switch (one the {m['judge']} operator would not make): in "
+                   f"{m['episodes_with_wrong_switch']} episodes{switches(m['first_wrong_switches'])}; in "
+                   f"{m['failed_with_wrong_switch']} of the {m['failed_episodes']} failed episodes"
+                   f"{switches(m['first_wrong_switches_in_failures'])}")
     if m["stalled_episodes"]:
         click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
     click.echo(f"stored in {m['stored_in']}")

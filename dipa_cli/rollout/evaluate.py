@@ -244,7 +244,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
                     progress(r)
     metrics = {"dataset": str(config.dataset), "iteration": config.iteration, "method": ds.method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
-               "test_seed": config.seed, "stall_steps": config.stall_steps,
+               "test_seed": config.seed, "stall_steps": config.stall_steps, "judge": task.judge,
                "training_seeds": sorted({r["training_seed"] for r in results}), **policy_set.provenance(root),
                "seconds": time.perf_counter() - started, **summarize(results), "per_episode": results}
     _store(out, metrics, results, rollouts)
