@@ -155,8 +155,9 @@ class RobotEnv(gymnasium.Env):
         if self._period:
             from lerobot.utils.robot_utils import precise_sleep
 
-            self._tick += self._period
-            precise_sleep(max(0.0, self._tick - time.perf_counter()))
+            now = time.perf_counter()
+            self._tick = max(self._tick + self._period, now)  # a late step does not make the next ones hurry
+            precise_sleep(self._tick - now)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
