@@ -156,10 +156,14 @@ def test_the_stop_key_keeps_the_completed_episodes_and_disconnects(arm, tmp_path
 def test_every_target_sent_stays_within_the_limits(arm, tmp_path):
     from lerobot_robot_dipa_point import ROBOTS
 
-    dipa("collect", "--task-file", arm, "--iter", 1, "--episodes", 2, "--dataset", tmp_path / "arm", *teleop())
+    # a leader five times faster than the task's max_step
+    dipa("collect", "--task-file", arm, "--iter", 1, "--episodes", 2, "--dataset", tmp_path / "arm",
+         *teleop("--teleop.speed=5"))
     sent = np.array([[a["x.pos"], a["y.pos"], a["z.pos"]] for a in ROBOTS["p1"].sent])
     assert np.all(sent >= [-10, -10, 0]) and np.all(sent <= [10, 10, 6])
     assert np.all(np.abs(np.diff(sent, axis=0)) <= 1.0 + 1e-9)  # at most max_step per step, homing included
+    recorded = np.concatenate([ep.action for ep in DipaDataset.open(tmp_path / "arm").iter_episodes()])
+    assert np.abs(recorded).max() == pytest.approx(1.0)  # the clean action recorded is the one that ran
 
 
 @pytest.mark.parametrize("change, message", [

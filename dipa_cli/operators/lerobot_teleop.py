@@ -8,7 +8,8 @@ manual actions; a key or button advances the mode and another stops everything.
 Each step the teleoperator is read once (``get_action``). With ``absolute`` (a leader arm) its
 action names the positions the operator wants, and the manual action is the change from where
 the robot is: ``teleop[name] - state[name]``; otherwise (a gamepad's or keyboard's deltas)
-it is ``scale * teleop[name]`` (0 where the device leaves the name out). ``keys`` maps an action name to the teleoperator's key for it
+it is ``scale * teleop[name]`` (0 where the device leaves the name out); either is clipped to
+the env's action space (the task's ``max_step``), so that the recorded action is what ran. ``keys`` maps an action name to the teleoperator's key for it
 where they differ. The switch, end and stop inputs are keys of the teleoperator's action, or of
 a second teleoperator's (``events``, e.g. ``{"type": "keyboard"}``: LeRobot's keyboard reports
 the keys held as action keys); a key counts when it is present and not false. A press of
@@ -70,6 +71,9 @@ class LeRobotTeleopOperator(Operator):
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         from lerobot.teleoperators import make_teleoperator_from_config
 
+        # what the env will execute at most: the recorded clean action is what ran (ε aside)
+        self._low, self._high = env.action_space.low, env.action_space.high
+
         from dipa_cli.tasks.base import TaskConfigError
         from dipa_cli.tasks.lerobot_robot import lerobot_config
 
@@ -113,10 +117,10 @@ class LeRobotTeleopOperator(Operator):
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
         if self._state_index is not None:
             values = np.array([float(self._action[k]) for k in self._keys], np.float64)
-            return (values - state[self._state_index]).astype(np.float32)
-        # a delta device may leave out what is not moving
-        values = np.array([float(self._action.get(k) or 0.0) for k in self._keys], np.float64)
-        return (self._scale * values).astype(np.float32)
+            action = values - state[self._state_index]
+        else:  # a delta device may leave out what is not moving
+            action = self._scale * np.array([float(self._action.get(k) or 0.0) for k in self._keys], np.float64)
+        return np.clip(action, self._low, self._high).astype(np.float32)
 
     def done(self) -> bool:
         return self._stopping or self._ending

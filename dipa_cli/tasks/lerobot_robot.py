@@ -4,6 +4,7 @@ motions, policy inputs, success rule and safety limits of a task file (``declare
 The task file adds to a declaration::
 
     realtime = true          # pace the steps at fps (false: as fast as the robot answers)
+    reset_s = 10.0           # after homing, wait this long before each episode (resetting the scene)
     [robot]                  # a LeRobot robot configuration: its registered type and fields
     type = "so101_follower"
     port = "/dev/ttyACM0"
@@ -88,8 +89,12 @@ class LeRobotRobotTask(DeclaredTask):
     requires_limits = True
     single_env = True
 
-    def __init__(self, *, robot: dict, home: dict | None = None, realtime: bool = True, **declaration: Any):
+    def __init__(self, *, robot: dict, home: dict | None = None, realtime: bool = True, reset_s: float = 0.0,
+                 **declaration: Any):
         super().__init__(**declaration)
+        self.reset_s = _number(reset_s, "reset_s")
+        if not 0 <= self.reset_s <= 3600:
+            raise TaskConfigError(f"reset_s must be from 0 to 3600 seconds, got {reset_s!r}")
         if not isinstance(robot, dict) or not isinstance(robot.get("type"), str):
             raise TaskConfigError("robot must be a table with the LeRobot robot's type, e.g. type = \"so101_follower\"")
         _check_plain(robot, "robot")
@@ -101,7 +106,7 @@ class LeRobotRobotTask(DeclaredTask):
             i = self.action_names.index(name)
             if not self.low[i] <= value <= self.high[i]:
                 raise TaskConfigError(f"home.{name} = {value} is outside the limits")
-        self._config.update(robot=robot, home=home or None, realtime=realtime)
+        self._config.update(robot=robot, home=home or None, realtime=realtime, reset_s=reset_s or None)
 
     def make_env(self, render_mode: str | None = None):
         return RobotEnv(self)
@@ -177,6 +182,9 @@ class RobotEnv(gymnasium.Env):
                 step = np.clip(goal - here, -self.task.max_step, self.task.max_step)
                 self._send({**self._targets, **{n: float(here[i] + step[i]) for i, n in enumerate(names)}})
                 self._observe()
+        if self.task.reset_s:  # a person resets the scene, as lerobot-record's reset period
+            time.sleep(self.task.reset_s)
+            self._tick = time.perf_counter()
         return self._observe(), {}
 
     def step(self, action):
