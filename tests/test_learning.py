@@ -282,8 +282,8 @@ def test_update_disturbance_pools_seeds(dipa_run, tmp_path):
     assert paper.mask == "predicted-manual" and paper.targets["queried"] == 0
     assert paper.steps == paper.targets["recorded"] == sum(p["targets"]["recorded"] for p in paper.provenance["per_seed"])
     assert paper.provenance["operators"] == [
-        {"kind": "scripted", "id": "scripted", "status": "no scripted operator for task 'fake-point'; it knows "
-                                                         "pick_place, reach, soil_flatten, soil_fill"}]
+        {"kind": "scripted", "id": "scripted", "status": "no scripted operator for task 'fake-point'; controllers "
+                                                         "are installed for pick_place, reach, soil_fill, soil_flatten"}]
     assert paper.provenance["variants"]["union-recorded"]["sigma"] == est.sigma.tolist()
     with pytest.raises(DipaError, match="no disturbance"):
         update_disturbance(systems, episodes, PointTask(), get_method("bcpa"))
