@@ -49,6 +49,9 @@ MAX_STEP_BYTES = 4 << 30
 MAX_STEP_FILES = 100_000
 """Files one step on a cluster node sends back."""
 
+MAX_TASK_FILE_BYTES = 1 << 20
+"""A task file or a mode-labelling rules file declares a few modes, names and limits."""
+
 MAX_JOURNAL_BYTES = 16 << 20
 """A commit journal names a few files per commit; anything larger is not one."""
 MAX_COUNT = 10**9

@@ -8,11 +8,14 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import default_dataset, method_option, parse_key_values, parse_task_options, task_options
+from dipa_cli.cli.options import (default_dataset, method_option, parse_device_options, parse_key_values,
+                                  parse_task_options, task_options)
 
 
-@click.command()
-@click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
+@click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@click.option("--task", help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
+@click.option("--task-file", type=click.Path(path_type=Path),
+              help="A TOML file naming the task (task = \"lerobot_robot\") and its options (docs/robots.md).")
 @click.option("--iter", "iteration", type=int, required=True, help="DIPA iteration k to collect (uses Σ_k).")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes to collect and add.")
 @click.option("--operator", default="scripted", show_default=True, help="Operator backend (see `dipa operators`).")
@@ -35,8 +38,9 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--handback-steps", type=int, default=None,
               help="Takeover methods: consecutive agreeing steps after which the operator hands back "
                    "[default: 5].")
-def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every, tlx, takeover_margin, handback_steps):
+@click.pass_context
+def collect(ctx, task, task_file, iteration, episodes, operator, operator_options, method, objects, threshold,
+            extra_options, dataset, seed, commit_every, tlx, takeover_margin, handback_steps):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -48,29 +52,45 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     action departs from the operator's; every frame records who acted (intervention).
 
     \b
+    A LeRobot teleoperator's and a second input device's configuration follow LeRobot's own
+    syntax, --teleop.KEY=VALUE and --events.KEY=VALUE.
+
+    \b
     Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option keys=keys.json --tlx
       dipa collect --task reach --iter 2 --episodes 5 --method hg-dipa --takeover-margin 0.5
+      dipa collect --task-file my_arm.toml --iter 1 --episodes 10 --operator lerobot-teleop \\
+          --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --events.type=keyboard \\
+          --operator-option switch=n --operator-option stop=q
     """
     from dipa_cli.errors import DipaError
     from dipa_cli.methods import get_method
+    from dipa_cli.operators.registry import operator_class
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
     from dipa_cli.rollout.collect import collect as run_collect
+    from dipa_cli.rollout.task_file import read_task_file
 
+    if (task is None) == (task_file is None):
+        raise click.UsageError("give one of --task and --task-file")
+    devices = parse_device_options(ctx.args, ("teleop", "events"))
     if tlx and operator != "human":
         raise DipaError(f"--tlx asks the person who demonstrated for their workload; it needs --operator human, "
                         f"not {operator}")
     options = parse_task_options(objects, threshold, extra_options)
-    config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
+    if task_file is not None:
+        task, from_file = read_task_file(task_file)
+        options = from_file | options
+    config = CollectConfig(task=task, iteration=iteration,
+                           dataset=dataset or default_dataset(task_file.stem if task_file else task, method, options),
                            episodes=episodes, operator=operator,
-                           operator_options=parse_key_values(operator_options, "--operator-option"),
+                           operator_options=parse_key_values(operator_options, "--operator-option") | devices,
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every,
                            takeover_margin=takeover_margin, handback_steps=handback_steps)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
-        if operator == "human":
+        if operator_class(operator).commits_each_episode:  # a person's time: each episode's burden
             manual_modes = resolve_task(task, options, get_method(method)).manual_modes
 
             def progress(ep, committed):

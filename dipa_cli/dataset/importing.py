@@ -10,7 +10,7 @@ label becomes mode k and the cycle is the table's order. Either way every episod
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -107,11 +107,27 @@ def _modes_of(column: pa.ChunkedArray, mode_ids: dict[int, int], path: Path) -> 
     return ids[np.searchsorted(keys, values)]
 
 
-def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
-                   task_name: str | None = None, mode_table: Sequence[ModeLabel] | None = None) -> DipaDataset:
-    """A new dipa dataset at ``out`` with the episodes of the LeRobot dataset ``source``; its
-    ``mode`` column, if it has one, read through ``mode_table`` (see the module docstring),
-    otherwise one manual mode named ``mode_name``."""
+@dataclass
+class LeRobotSource:
+    """A plain LeRobot v3.0 dataset read for import: its layout and every episode's arrays."""
+
+    root: Path
+    fps: int | None
+    state_names: list[str]
+    """The robot's state names, then the environment state's (``observation.environment_state``)."""
+    action_names: list[str]
+    episodes: list[tuple[np.ndarray, np.ndarray]]
+    """(state (T, S), action (T, A)) per episode, in order."""
+    environment_state_names: list[str] = field(default_factory=list)
+    modes: list[np.ndarray] | None = None
+    """Per episode, the mode ids its ``mode`` column holds through the mode table; None without one."""
+
+
+def read_lerobot(source: str | Path, out: str | Path, mode_table: Sequence[ModeLabel] | None = None, *,
+                 relabel: bool = False) -> LeRobotSource:
+    """Read the LeRobot dataset ``source`` for import into the new dataset ``out`` (refused
+    when ``out`` is inside it or exists); its ``mode`` column through ``mode_table`` when it has
+    one, or not at all with ``relabel`` (the caller labels the modes)."""
     source, out = Path(source), Path(out)
     info = _read_info(source)
     if out.resolve().is_relative_to(source.resolve()):
@@ -121,30 +137,15 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
     features = info["features"]
     state_dim, state_names = _vector_feature(source, features, layout.STATE)
     action_dim, action_names = _vector_feature(source, features, layout.ACTION)
-    with_modes = _mode_feature(source, features, mode_table)
-    if with_modes:
-        modes = [{"id": i, "name": label.name, "manual": label.manual} for i, label in enumerate(mode_table)]
-        labelling = {"mode column": {str(label.value): i for i, label in enumerate(mode_table)}}
-    else:
-        modes, labelling = [{"id": 0, "name": mode_name, "manual": True}], "single manual mode"
-    state_names = state_names or [f"state_{i}" for i in range(state_dim)]
+    with_modes = not relabel and _mode_feature(source, features, mode_table)
     environment_dim, environment_names = 0, []
     if layout.ENVIRONMENT_STATE in features:
         environment_dim, environment_names = _vector_feature(source, features, layout.ENVIRONMENT_STATE)
         environment_names = environment_names or [f"environment_state_{i}" for i in range(environment_dim)]
-    spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
-                       task_config={"source": str(source.resolve()), "labelling": labelling},
-                       modes=modes, cycle=[m["id"] for m in modes],
-                       state_names=state_names + environment_names,
-                       action_names=action_names or [f"action_{i}" for i in range(action_dim)], fps=info.get("fps"),
-                       environment_state_names=environment_names)
-    problems = spec_problems(spec)
-    if problems:
-        raise DatasetError(f"{source} cannot be imported: {problems[0]}")
     mode_ids = {label.value: i for i, label in enumerate(mode_table)} if with_modes else {}
     columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.MODE] if with_modes else [])
     columns += [layout.ENVIRONMENT_STATE] if environment_dim else []
-    episodes = []
+    episodes, modes = [], []
     for path in layout.parquet_files(source, layout.DATA_DIR):
         table = read_parquet(path, columns=columns)
         try:
@@ -157,16 +158,51 @@ def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "man
         except (ValueError, TypeError, pa.ArrowException):
             raise DatasetError(f"{path}: the columns do not hold {state_dim}-wide states and {action_dim}-wide "
                                f"actions, as meta/info.json says") from None
-        mode = (_modes_of(table.column(layout.MODE), mode_ids, path) if with_modes
-                else np.zeros(len(ep_index), np.int64))
+        mode = _modes_of(table.column(layout.MODE), mode_ids, path) if with_modes else None
         bounds = np.flatnonzero(np.diff(ep_index)) + 1
         for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep_index)]):
-            episodes.append(Episode(state=state[lo:hi], action=action[lo:hi], disturbance=np.zeros((hi - lo, action_dim)),
-                                    mode=mode[lo:hi], iteration=1, operator_kind="imported",
-                                    operator_id=f"lerobot:{source.name}", success=False))
+            episodes.append((state[lo:hi], action[lo:hi]))
+            if with_modes:
+                modes.append(mode[lo:hi])
     if not episodes:
         raise DatasetError(f"{source} holds no frames")
-    with new_folder(out) as staging:
+    return LeRobotSource(root=source, fps=info.get("fps"),
+                         state_names=(state_names or [f"state_{i}" for i in range(state_dim)]) + environment_names,
+                         action_names=action_names or [f"action_{i}" for i in range(action_dim)], episodes=episodes,
+                         environment_state_names=environment_names, modes=modes if with_modes else None)
+
+
+def write_imported(source: LeRobotSource, out: str | Path, spec: DatasetSpec, modes: list[np.ndarray]) -> DipaDataset:
+    """A new dipa dataset at ``out`` holding ``source``'s episodes with these per-step ``modes``
+    (iteration 1, zero disturbance), written whole or not at all."""
+    problems = spec_problems(spec)
+    if problems:
+        raise DatasetError(f"{source.root} cannot be imported: {problems[0]}")
+    episodes = [Episode(state=state, action=action, disturbance=np.zeros_like(action), mode=mode, iteration=1,
+                        operator_kind="imported", operator_id=f"lerobot:{source.root.name}", success=False)
+                for (state, action), mode in zip(source.episodes, modes)]
+    with new_folder(Path(out)) as staging:
         with DipaDataset.create(staging, spec) as ds:
             ds.append_episodes(episodes)
     return DipaDataset.open(out)
+
+
+def import_lerobot(source: str | Path, out: str | Path, *, mode_name: str = "manual",
+                   task_name: str | None = None, mode_table: Sequence[ModeLabel] | None = None) -> DipaDataset:
+    """A new dipa dataset at ``out`` with the episodes of the LeRobot dataset ``source``; its
+    ``mode`` column, if it has one, read through ``mode_table`` (see the module docstring),
+    otherwise one manual mode named ``mode_name``."""
+    read = read_lerobot(source, out, mode_table)
+    if read.modes is not None:
+        modes = [{"id": i, "name": label.name, "manual": label.manual} for i, label in enumerate(mode_table)]
+        labelling = {"mode column": {str(label.value): i for i, label in enumerate(mode_table)}}
+    else:
+        modes, labelling = [{"id": 0, "name": mode_name, "manual": True}], "single manual mode"
+    spec = DatasetSpec(task_name="imported" if task_name is None else task_name,
+                       task_config={"source": str(read.root.resolve()), "labelling": labelling},
+                       modes=modes, cycle=[m["id"] for m in modes], state_names=read.state_names,
+                       action_names=read.action_names, fps=read.fps,
+                       environment_state_names=read.environment_state_names)
+    return write_imported(read, out, spec, read.modes if read.modes is not None
+                          else [np.zeros(len(state), np.int64) for state, _ in read.episodes])
+

@@ -23,6 +23,7 @@ from dipa_cli.methods import Method, Takeover, get_method
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
 from dipa_cli.rollout.seeding import episode_seed
 from dipa_cli.rollout.takeover import check_gate_operator, run_takeover_episode
+from dipa_cli.tasks.base import TaskConfigError
 
 
 @dataclass
@@ -98,7 +99,6 @@ class CollectSummary:
 
 def resolve_task(name: str, options: dict[str, Any], method: Method):
     """The configured task for ``method`` (partial automation on or off)."""
-    from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
     wanted = options.get("partial_automation", method.partial_automation)
@@ -166,6 +166,10 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
     undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
     try:
         return _collect(config, method, task, operator, root, progress)
+    except TaskConfigError as err:  # a robot that does not match its task file
+        if undo and not _holds_episodes(root):
+            undo()
+        raise DipaError(str(err)) from None
     except BaseException:
         if undo and not _holds_episodes(root):
             undo()
@@ -210,7 +214,7 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
-        commit_each = operator.kind == "human"
+        commit_each = operator.commits_each_episode
         already = sum(1 for e in ds.episodes_meta if e["iteration"] == config.iteration)
         env = task.make_env()
         pending: list[Episode] = []

@@ -1,9 +1,10 @@
 """``evaluate``: run the learned system alone on the task from held-out seeds.
 
 The mode policy picks the mode, the action policy acts in manual modes and the task's
-automatic policy in automatic ones: no operator, no disturbance. A scripted operator, where
-the task has one, only watches: in every visited state it says which mode it would choose, so
-each episode's first wrong switch (from, to, step) is recorded.
+automatic policy in automatic ones: no operator, no disturbance. The task's judge (``Task.judge``,
+an operator such as the scripted one), where the task names one, only watches: in every visited
+state it says which mode it would choose, so each episode's first wrong switch (from, to, step)
+is recorded.
 
 An episode also ends, as a failure, once the system has stalled: ``stall_steps`` control steps
 in a row in which no state component moved by more than ``STALL_TOLERANCE`` and the mode did not
@@ -95,7 +96,7 @@ class EpisodeResult:
     mode_switches: int
     steps_per_mode: list[int]
     first_wrong_switch: dict | None
-    """{from, to, step} of the first switch the scripted operator would not have made."""
+    """{from, to, step} of the first switch the task's judge would not have made."""
     disagreement_steps: int | None
     """Steps whose learned mode differs from the operator's choice in the same state."""
     stalled: bool
@@ -154,26 +155,34 @@ def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
     """One training seed's test episodes (runs in a worker process)."""
-    from dipa_cli.operators.registry import OperatorConfigError, load_operator
+    from dipa_cli.tasks.base import TaskConfigError
+
+    try:
+        return _evaluate_episodes(job)
+    except TaskConfigError as err:  # a robot that does not match its task file
+        raise DipaError(str(err)) from None
+
+
+def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
+    from dipa_cli.operators.registry import load_operator
     from dipa_cli.tasks.registry import load_task
 
     system = job["system"]
     task = load_task(job["task"], **job["task_config"])
-    try:
-        judge = load_operator("scripted", task)
-    except OperatorConfigError:  # a task without a scripted operator: switches are not judged
-        judge = None
+    judge = load_operator(task.judge, task) if task.judge else None
     env = task.make_env()
     results, rollouts = [], []
-    for e in job["episodes"]:
-        env_seed, rng = episode_seed(job["seed"], "evaluate", e)
-        if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
-            system.reset(env_seed)
-        result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
-                                       constrained=job["constrained"], stall_steps=job["stall_steps"])
-        results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
-        rollouts.append(rollout)
-    env.close()
+    try:
+        for e in job["episodes"]:
+            env_seed, rng = episode_seed(job["seed"], "evaluate", e)
+            if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
+                system.reset(env_seed)
+            result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
+                                           constrained=job["constrained"], stall_steps=job["stall_steps"])
+            results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
+            rollouts.append(rollout)
+    finally:  # however it ends (a robot's env disconnects it)
+        env.close()
     return results, rollouts
 
 
@@ -231,7 +240,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     else:
         policy_set = load_set(root, config.iteration, task)
         label, iteration, method = config.label, config.iteration, ds.method
-        workers = config.workers or os.cpu_count() or 1
+        workers = 1 if task.single_env else config.workers or os.cpu_count() or 1
     out = evaluations_dir(root) / check_name(label, "evaluation name")
     check_no_links(root, out.relative_to(root), "evaluation")
     # Several workers: a few episodes per job, so both cores stay busy even with one seed. One:
@@ -252,7 +261,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
                     progress(r)
     metrics = {"dataset": str(config.dataset), "iteration": iteration, "method": method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
-               "test_seed": config.seed, "stall_steps": config.stall_steps,
+               "test_seed": config.seed, "stall_steps": config.stall_steps, "judge": task.judge,
                "training_seeds": sorted({r["training_seed"] for r in results}), **policy_set.provenance(root),
                "seconds": time.perf_counter() - started, **summarize(results), "per_episode": results}
     _store(out, metrics, results, rollouts)

@@ -36,14 +36,14 @@ def task_class(name: str) -> type[Task]:
 
 def load_task(name: str, **options: Any) -> Task:
     """The task ``name`` configured with ``options``; ``TaskConfigError`` if either is wrong."""
-    cls = task_class(name)
+    task_class_ = task_class(name)
     try:
-        inspect.signature(cls).bind(**options)
+        inspect.signature(task_class_).bind(**options)
     except TypeError as err:
-        accepted = ", ".join(inspect.signature(cls).parameters)
+        accepted = ", ".join(inspect.signature(task_class_).parameters)
         raise TaskConfigError(f"task {name!r}: {err}; its options are {accepted}") from None
     try:
-        task = cls(**options)
+        task = task_class_(**options)
     except TaskConfigError as err:
         raise TaskConfigError(f"task {name!r}: {err}") from None
     if not 1 <= task.max_steps <= MAX_EPISODE_FRAMES:
