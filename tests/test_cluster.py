@@ -235,7 +235,10 @@ def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster
         RunConfig(out=tmp_path / "exp", cluster="ray", **STUDY), progress=progress)), daemon=True)
     driver.start()
     assert second_worked.wait(180), "the second node ran no step"
-    time.sleep(0.2)  # two steps in flight, one node to run them: it is running one
+    deadline = time.monotonic() + 120
+    # killed while a step's temporary folder exists: it is running one (polled, not a fixed wait, on a loaded machine)
+    while not set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders and time.monotonic() < deadline:
+        time.sleep(0.01)
     cluster.remove_node(second, allow_graceful=False)
     ray.cancel(hold, force=True)
     driver.join(300)
