@@ -33,9 +33,10 @@ def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, d
     out = {}
     for key in keys:
         parts = [s[key] for s in stats_list if key in s]
-        counts = np.array([p["count"][0] for p in parts], np.float64)[:, None]
-        total = counts.sum()
         means = np.stack([p["mean"] for p in parts])
+        # one weight per part, broadcast over vectors (D,) and images' per-channel (C, 1, 1)
+        counts = np.array([p["count"][0] for p in parts], np.float64).reshape(-1, *[1] * (means.ndim - 1))
+        total = counts.sum()
         mean = (means * counts).sum(axis=0) / total
         var = ((np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2) * counts).sum(axis=0) / total
         agg = {
@@ -48,6 +49,24 @@ def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, d
                 agg[name] = (np.stack([p[name] for p in parts]) * counts).sum(axis=0) / total
         out[key] = agg
     return out
+
+
+def _is_per_channel(a: np.ndarray) -> bool:
+    """An image feature's statistic: one number per channel, shaped (C, 1, 1) as LeRobot keeps it."""
+    return a.ndim == 3 and a.shape[1:] == (1, 1)
+
+
+def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of one episode's (T, H, W, C) uint8 frames as LeRobot's
+    ``compute_episode_stats`` makes them for a video feature: sampled and downsampled frames,
+    scaled to [0, 1], shaped (C, 1, 1)."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, get_feature_stats, sample_indices
+
+    sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1))
+                        for i in sample_indices(len(frames))])
+    summary = get_feature_stats(sampled, axis=(0, 2, 3), keepdims=True,
+                                quantile_list=list(QUANTILES.values()))
+    return {name: v if name == "count" else np.squeeze(v / 255.0, axis=0) for name, v in summary.items()}
 
 
 def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
@@ -66,7 +85,7 @@ def from_json(raw) -> dict[str, dict[str, np.ndarray]]:
         arrays = {}
         for name, v in d.items():
             a = np.atleast_1d(np.asarray(v))
-            if a.dtype.kind not in "iuf" or a.ndim != 1 or not np.all(np.isfinite(a)):
+            if a.dtype.kind not in "iuf" or not (a.ndim == 1 or _is_per_channel(a)) or not np.all(np.isfinite(a)):
                 raise ValueError(f"{key}/{name} is not a list of finite numbers")
             arrays[name] = a
         if arrays["count"].shape != (1,) or arrays["count"][0] < 1:

@@ -36,6 +36,8 @@ class Task(abc.ABC):
     """
 
     name: ClassVar[str]
+    cameras: ClassVar[tuple[str, ...]] = ()
+    """Views its env can record as camera streams (``env.unwrapped.render_cameras``)."""
 
     @property
     @abc.abstractmethod

@@ -111,6 +111,7 @@ class PickPlaceTask(ConstantAutomation, Task):
     """
 
     name = "pick_place"
+    cameras = ("overview",)
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  pace: str = "paper", max_steps: int | None = None):

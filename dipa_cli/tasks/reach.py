@@ -47,6 +47,7 @@ class ReachTask(ConstantAutomation, Task):
     its lowest point) and the button's X, Y, all in cm. Action: ΔX, ΔY, ΔZ in cm."""
 
     name = "reach"
+    cameras = ("overview",)
 
     def __init__(self, partial_automation: bool = True, max_steps: int | None = None):
         if not isinstance(partial_automation, bool):

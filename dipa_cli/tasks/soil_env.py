@@ -22,6 +22,7 @@ import gymnasium
 import numpy as np
 
 from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
+from dipa_cli.tasks.rendering import OverviewRendering
 from dipa_cli.tasks.soil import Bucket, SoilGrid, SoilModel, block_means
 
 TIMESTEP = 0.01
@@ -94,6 +95,7 @@ class SoilTask(ConstantAutomation, Task):
     block means of the surface height to the state, 0: none).
     """
 
+    cameras = ("overview", "top", "height")
     env_id: ClassVar[str]
     pa_modes: ClassVar[tuple[Mode, ...]]
     automatic: ClassVar[dict[int, tuple[float, float, float, float]]]
@@ -239,12 +241,13 @@ def site_xml(site: SoilSite) -> str:
 </mujoco>"""
 
 
-class SoilEnv(gymnasium.Env):
+class SoilEnv(OverviewRendering, gymnasium.Env):
     """The env of a soil task; subclasses set ``site``, define ``_success`` and, when they add
     state dimensions, ``_task_observation`` and ``task_state_bounds``. The Gymnasium docstring
     is on each subclass."""
 
     metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 10}
+    height_views = {"height": "top"}
     site: ClassVar[SoilSite]
     task_state_bounds: ClassVar[tuple[tuple[float, float], ...]] = ()
     """(low, high) of each of the subclass's state dimensions."""
@@ -348,22 +351,24 @@ class SoilEnv(gymnasium.Env):
     def render(self):
         if self.render_mode is None:
             return None
-        mujoco = self._mujoco
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, *self._render_size)
+            self._renderer = self._mujoco.Renderer(self.model, *self._render_size)
             if self.render_mode == "depth_array":
                 self._renderer.enable_depth_rendering()
-        # The renderer keeps the heightfield it was created with until told to upload it again
-        # (mujoco.Renderer exposes no call for that, hence its private context).
-        self._renderer._gl_context.make_current()
-        mujoco.mjr_uploadHField(self.model, self._renderer._mjr_context, self.model.hfield("soil").id)
+        self._prepare(self._renderer)
         self._renderer.update_scene(self.data, camera="overview" if self.render_mode == "rgb_array" else "top")
         return self._renderer.render()
 
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+    def _prepare(self, renderer) -> None:
+        # A renderer keeps the heightfield it was created with until told to upload it again
+        # (mujoco.Renderer exposes no call for that, hence its private context).
+        renderer._gl_context.make_current()
+        self._mujoco.mjr_uploadHField(self.model, renderer._mjr_context, self.model.hfield("soil").id)
+
+    def _height_range(self, camera: str) -> tuple[float, float]:
+        """The top camera looks straight down: the heightfield's top and bottom, as depths."""
+        above = float(self.model.camera(camera).pos[2])
+        return above - (self._hfield_low + 1.0 / self._hfield_scale), above - self._hfield_low
 
 
 def cone(grid: SoilGrid, centre: tuple[float, float], height: float, radius: float) -> np.ndarray:
