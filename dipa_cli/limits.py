@@ -50,6 +50,13 @@ kilobytes of run-length-encoded zeros can declare billions of rows)."""
 MAX_METADATA_BYTES = 256 << 20
 """``info.json``, ``stats.json``, ``dipa.json`` and the manifest are read whole: larger ones are refused."""
 
+MIN_CAMERA_SIDE = 32
+MAX_CAMERA_WIDTH, MAX_CAMERA_HEIGHT = 640, 480
+"""Camera frames (``--camera-size``): the offscreen buffer the scenes declare bounds them; the AV1
+encoder fails on sides below 32."""
+MAX_VIDEO_BYTES = 4 << 30
+"""One video file of a camera stream."""
+
 
 def check_range(what: str, value, low, high) -> None:
     """Refuse ``value`` unless it is an integer with ``low <= value <= high``."""

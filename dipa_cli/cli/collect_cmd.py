@@ -8,7 +8,8 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import default_dataset, method_option, parse_key_values, parse_task_options, task_options
+from dipa_cli.cli.options import (default_dataset, method_option, parse_key_values, parse_size, parse_task_options,
+                                  task_options)
 
 
 @click.command()
@@ -25,8 +26,13 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--seed", type=int, default=0, show_default=True, help="Root seed; same seed, same dataset.")
 @click.option("--commit-every", type=float, default=2.0, show_default=True,
               help="Seconds between commits of finished episodes (human operators commit each one).")
+@click.option("--camera", "cameras", multiple=True, metavar="NAME[,NAME]",
+              help="Record these views of the task as LeRobot video features observation.images.NAME "
+                   "(see `dipa tasks`); repeatable.")
+@click.option("--camera-size", default="128x128", show_default=True, metavar="WxH",
+              help="Width and height of the camera frames (even, 32x32 to 640x480).")
 def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every):
+            dataset, seed, commit_every, cameras, camera_size):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -37,6 +43,7 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     Examples:
       dipa collect --task pick_place --iter 1 --episodes 10 --objects 2
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
+      dipa collect --task pick_place --iter 1 --episodes 10 --camera overview --camera-size 128x128
     """
     from dipa_cli.methods import get_method
     from dipa_cli.rollout.collect import CollectConfig, resolve_task
@@ -46,7 +53,9 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
     config = CollectConfig(task=task, iteration=iteration, dataset=dataset or default_dataset(task, method, options),
                            episodes=episodes, operator=operator,
                            operator_options=parse_key_values(operator_options, "--operator-option"),
-                           method=method, task_options=options, seed=seed, commit_every_s=commit_every)
+                           method=method, task_options=options, seed=seed, commit_every_s=commit_every,
+                           cameras=tuple(name for names in cameras for name in names.split(",")),
+                           camera_size=parse_size(camera_size, "--camera-size"))
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
         if operator == "human":

@@ -130,3 +130,13 @@ class IndexList(click.ParamType):
                 self.fail(f"{value!r} names more than {limits.MAX_COUNT_OF_IDS} ids", param, ctx)
             ids.update(range(lo, hi + 1))
         return sorted(ids)
+
+
+def parse_size(text: str, option: str) -> tuple[int, int]:
+    """``WxH`` as (width, height)."""
+    from dipa_cli.errors import DipaError
+
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() and len(p) <= 5 for p in parts):
+        raise DipaError(f"{option} must be WIDTHxHEIGHT, e.g. 128x128; got {text!r}")
+    return int(parts[0]), int(parts[1])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import socket
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -15,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dipa_cli import limits
-from dipa_cli.dataset import layout, paths, sidecar, stats
+from dipa_cli.dataset import layout, paths, sidecar, stats, video
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, reading, roll_forward
 from dipa_cli.errors import DatasetError
@@ -93,15 +94,23 @@ class DipaDataset:
         self._written: list[tuple[int, pa.Table, pa.Table]] = []  # (file number, data, episodes) this session
         # the writer holds the lock, so nobody else changes these between its appends
         self._next_number: int | None = None
+        self._next_video_number: dict[str, int] = {}
         self._stats: dict | None = None
 
     # -- construction -----------------------------------------------------------------
 
     @classmethod
     def create(cls, root: str | Path, spec: DatasetSpec, *, task_string: str | None = None,
-               sigma_history: list[dict] | None = None) -> "DipaDataset":
-        """A new, empty dataset; ``sigma_history`` replaces the initial Σ_1 = 0 (a merge keeps its sources')."""
+               sigma_history: list[dict] | None = None,
+               cameras: dict[str, tuple[int, int]] | None = None) -> "DipaDataset":
+        """A new, empty dataset; ``sigma_history`` replaces the initial Σ_1 = 0 (a merge keeps its sources');
+        ``cameras`` (name → (height, width)) adds a video feature ``observation.images.<name>`` each."""
         root = Path(root)
+        cameras = cameras or {}
+        for name, (height, width) in cameras.items():
+            if layout.camera_of(layout.video_key(name)) is None:
+                raise DatasetError(f"camera name {name!r} is not letters, digits, '_' and '-'")
+            video.check_frame_size(width, height)
         if (root / layout.INFO).exists() or (root.exists() and any(root.iterdir())):
             raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
         if spec.fps <= 0:
@@ -122,8 +131,9 @@ class DipaDataset:
             "fps": spec.fps,
             "splits": {},
             "data_path": layout.DATA_PATH,
-            "video_path": None,
-            "features": dipa_features(spec.state_names, spec.action_names),
+            "video_path": layout.VIDEO_PATH if cameras else None,
+            "features": dipa_features(spec.state_names, spec.action_names)
+            | {layout.video_key(name): video.feature(h, w) for name, (h, w) in cameras.items()},
         }
         root.mkdir(parents=True, exist_ok=True)
         lock = WriterLock(root)
@@ -215,6 +225,14 @@ class DipaDataset:
         return self.meta["action_names"]
 
     @property
+    def video_keys(self) -> list[str]:
+        """Feature keys of the camera streams (``observation.images.<camera>``), in info.json's order."""
+        return [k for k, f in self.info["features"].items() if isinstance(f, dict) and f.get("dtype") == "video"]
+
+    def camera_shape(self, key: str) -> tuple[int, int, int]:
+        return tuple(self.info["features"][key]["shape"])
+
+    @property
     def num_episodes(self) -> int:
         return int(self.info["total_episodes"])
 
@@ -264,34 +282,128 @@ class DipaDataset:
             raise DatasetError(f"{len(provenance)} provenance entries for {len(episodes)} episodes")
         for ep in episodes:
             self._check_episode(ep)
-        first_episode, first_frame = self.num_episodes, self.num_frames
         if self._next_number is None:
             self._next_number = self._scan_next_file_number()
-        number = self._next_number
+        if not self.video_keys:
+            return self._append(episodes, provenance, self._next_number, None)
+        with video.scratch_folder() as scratch:
+            return self._append(episodes, provenance, self._next_number, Path(scratch))
+
+    def _append(self, episodes: Sequence[Episode], provenance: Sequence[dict] | None, number: int,
+                scratch: Path | None) -> list[int]:
+        first_episode, first_frame = self.num_episodes, self.num_frames
         chunk, file = layout.chunk_and_file(number)
+        spans, video_files, features = self._stage_videos(episodes, scratch)
         tables, rows, entries, ep_stats = [], [], [], []
         frame = first_frame
         for i, ep in enumerate(episodes):
             index = first_episode + i
             cols = self._frame_columns(ep, index, frame)
             table = self._frames_table(cols)
-            ep_stats.append(stats.episode_stats(cols))
-            rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1]))
+            ep_stats.append(stats.episode_stats(cols) | {key: span[3] for key, span in spans[i].items()})
+            rows.append(self._episode_row(index, len(ep), chunk, file, frame, ep_stats[-1], spans[i]))
             entries.append(self._sidecar_entry(ep, index) if provenance is None
                            else {**provenance[i], "episode_index": index})
             tables.append(table)
             frame += len(ep)
 
         info = dict(self.info, total_episodes=first_episode + len(episodes), total_frames=frame,
-                    splits={"train": f"0:{first_episode + len(episodes)}"})
+                    splits={"train": f"0:{first_episode + len(episodes)}"}, features=features)
         meta = dict(self.meta, episodes=self.meta["episodes"] + entries)
         new_stats = stats.aggregate(([self._stats] if self._stats else []) + ep_stats)
 
         data_table, episodes_table = pa.concat_tables(tables), _episodes_table(rows)
-        self._commit_files(number, data_table, episodes_table, new_stats, meta, info)
+        self._commit_files(number, data_table, episodes_table, new_stats, meta, info, videos=video_files)
         self._next_number = number + 1
         self._written.append((number, data_table, episodes_table))
         return list(range(first_episode, first_episode + len(episodes)))
+
+    def _stage_videos(self, episodes: Sequence[Episode], scratch: Path | None):
+        """The camera streams of ``episodes`` as files to commit: frames (``Episode.images``) are
+        encoded into one new file per camera, streams already encoded (``Episode.videos``, a
+        merge) are copied file by file. Returns each episode's spans (key → (file number, from,
+        to, stats)), the files ((final path, source, whether to move it)) and the features with
+        every video feature's ``info``."""
+        spans: list[dict] = [{} for _ in episodes]
+        files: list[tuple[Path, Path, bool]] = []
+        features = self.info["features"]
+        for key in self.video_keys:
+            if key not in self._next_video_number:
+                self._next_video_number[key] = max(layout.video_numbers(self.root, key), default=-1) + 1
+            if all(key in ep.images for ep in episodes):
+                number = self._next_video_number[key]
+                self._next_video_number[key] += 1
+                path = video.encode([ep.images[key] for ep in episodes], self.fps, scratch)
+                offset = 0
+                for i, ep in enumerate(episodes):
+                    spans[i][key] = (number, offset / self.fps, (offset + len(ep)) / self.fps,
+                                     stats.image_episode_stats(ep.images[key]))
+                    offset += len(ep)
+                files.append((layout.video_path(key, number), path, True))
+            else:
+                numbers: dict[Path, int] = {}
+                if not all(key in ep.videos for ep in episodes):
+                    raise DatasetError(f"episode refused, nothing written: of the episodes of one commit, some carry "
+                                       f"{key} frames and some an encoded stream")
+                for i, ep in enumerate(episodes):
+                    segment = ep.videos[key]
+                    if segment.path not in numbers:
+                        numbers[segment.path] = self._next_video_number[key]
+                        self._next_video_number[key] += 1
+                        files.append((layout.video_path(key, numbers[segment.path]), segment.path, False))
+                    spans[i][key] = (numbers[segment.path], segment.from_timestamp, segment.to_timestamp,
+                                     segment.stats)
+            if "info" not in features[key]:
+                features = {**features, key: {**features[key], "info": video.info(files[-1][1])}}
+        return spans, files, features
+
+    def _video_spans(self) -> dict[int, dict[str, tuple[int, float, float, dict]]]:
+        """Each episode's span in the video files, per camera: (file number, from, to, stats),
+        read from ``meta/episodes`` and checked to name a file that LeRobot's layout allows."""
+        keys = self.video_keys
+        if not keys:
+            return {}
+        names = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+        spans: dict[int, dict] = {}
+        for path in layout.parquet_files(self.root, layout.EPISODES_DIR):
+            where = path.relative_to(self.root)
+            table = read_parquet(path)
+            wanted = [f"videos/{key}/{n}" for key in keys for n in names]
+            missing = [c for c in wanted if c not in table.column_names]
+            if missing:
+                raise DatasetError(f"{where}: column {missing[0]} is missing; run `dipa dataset validate`")
+            for row in table.to_pylist():
+                index = row.get("episode_index")
+                per_key = {}
+                for key in keys:
+                    chunk, file, lo, hi = (row[f"videos/{key}/{n}"] for n in names)
+                    if not (type(chunk) is int and type(file) is int and 0 <= chunk and 0 <= file < layout.CHUNKS_SIZE
+                            and isinstance(lo, float) and isinstance(hi, float) and 0 <= lo < hi < 1e9):
+                        raise DatasetError(f"{where}: episode {index}: videos/{key} names no file and span "
+                                           f"(chunk {chunk!r}, file {file!r}, {lo!r} to {hi!r} s); "
+                                           f"run `dipa dataset validate`")
+                    try:
+                        ep_stats = {n: np.asarray(row[f"stats/{key}/{n}"], np.float64 if n != "count" else np.int64)
+                                    for n in ("min", "max", "mean", "std", "count", *stats.QUANTILES)
+                                    if f"stats/{key}/{n}" in row}
+                    except (ValueError, TypeError):
+                        raise DatasetError(f"{where}: episode {index}: stats/{key} are not numbers") from None
+                    per_key[key] = (layout.file_number(chunk, file), lo, hi, ep_stats)
+                spans[index] = per_key
+        return spans
+
+    def video_segments(self) -> dict[int, dict[str, video.VideoSegment]]:
+        """Each episode's camera streams: episode index → feature key → where its frames are."""
+        return {index: {key: video.VideoSegment(
+                    paths.inside(self.root, layout.video_path(key, number).as_posix(), "meta/episodes"),
+                    lo, hi, ep_stats)
+                    for key, (number, lo, hi, ep_stats) in per_key.items()}
+                for index, per_key in self._video_spans().items()}
+
+    def episode_frames(self, episode: Episode, key: str) -> np.ndarray:
+        """The (T, H, W, 3) uint8 frames of camera ``key`` of an episode read from this dataset."""
+        return video.decode(episode.videos[key], len(episode), self.fps, self.camera_shape(key),
+                            f"episode {episode.index}")
 
     def set_sigma(self, iteration: int, sigma, *, full_covariance: bool, provenance: dict) -> None:
         """Record Σ_k (replacing an earlier estimate for the same k)."""
@@ -405,10 +517,18 @@ class DipaDataset:
                   for name, feature in self.info["features"].items()}
         columns = {name: column_to_numpy(data.column(name), widths[name]) for name in data.column_names}
         bounds = np.r_[0, np.flatnonzero(np.diff(renumbered)) + 1, len(renumbered)]
-        rows, ep_stats = [], []
+        old_spans = self._video_spans()
+        rows, ep_stats, kept_spans = [], [], []
         for index, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
-            ep_stats.append(stats.episode_stats({name: values[lo:hi] for name, values in columns.items()}))
-            rows.append(self._episode_row(index, int(hi - lo), chunk, file, int(lo), ep_stats[-1]))
+            spans = old_spans.get(int(old_index[lo]), {})
+            kept_spans.append(spans)
+            ep_stats.append(stats.episode_stats({name: values[lo:hi] for name, values in columns.items()})
+                            | {key: span[3] for key, span in spans.items()})
+            rows.append(self._episode_row(index, int(hi - lo), chunk, file, int(lo), ep_stats[-1], spans))
+        # video files no kept episode plays from go with the dropped episodes
+        unused = [layout.video_path(key, number) for key in self.video_keys
+                  for number in layout.video_numbers(self.root, key)
+                  if all(spans[key][0] != number for spans in kept_spans)]
         dropped = set(drop)
         entries = [entry for entry in self.episodes_meta if entry["episode_index"] not in dropped]
         meta = dict(self.meta, episodes=[{**entry, "episode_index": i} for i, entry in enumerate(entries)])
@@ -419,13 +539,15 @@ class DipaDataset:
 
         episodes_table = _episodes_table(rows)
         self._commit_files(number, data, episodes_table, new_stats, meta, info,
-                           replaced=[other for other in numbers if other != number])
+                           replaced=[other for other in numbers if other != number], dropped_videos=unused)
         self._written, self._next_number = [(number, data, episodes_table)], None
 
     def _commit_files(self, number: int, data: pa.Table, episodes: pa.Table, new_stats: dict, meta: dict,
-                      info: dict, replaced: Sequence[int] = ()) -> None:
+                      info: dict, replaced: Sequence[int] = (), videos: Sequence[tuple[Path, Path, bool]] = (),
+                      dropped_videos: Sequence[Path] = ()) -> None:
         """One commit of data and episodes file ``number`` with the statistics, sidecar and
-        info.json that describe the dataset after it; files ``replaced`` are deleted in it."""
+        info.json that describe the dataset after it; files ``replaced`` are deleted in it,
+        ``videos`` ((final path, source, move or copy)) added, ``dropped_videos`` deleted."""
         tx = Transaction(self.root)
         try:
             _write_data_file(data, tx.stage_path(layout.data_path(number)))
@@ -433,6 +555,10 @@ class DipaDataset:
             for other in replaced:
                 tx.stage_delete(layout.data_path(other))
                 tx.stage_delete(layout.episodes_path(other))
+            for final, source, move in videos:
+                (shutil.move if move else shutil.copyfile)(source, tx.stage_path(final))
+            for final in dropped_videos:
+                tx.stage_delete(final)
             tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
             tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
             tx.stage_bytes(layout.INFO, dumps_json(info))
@@ -463,8 +589,16 @@ class DipaDataset:
                 problems.append("disturbance is non-zero on automatic steps")
         if ep.iteration < 1:
             problems.append(f"iteration {ep.iteration} is not ≥ 1")
-        if ep.images:
-            problems.append("camera streams are not supported by this writer")
+        keys = set(self.video_keys)
+        for what, given in (("frames", ep.images), ("streams", ep.videos)):
+            if given and set(given) != keys:
+                problems.append(f"camera {what} {sorted(given)} are not the dataset's cameras {sorted(keys)}")
+        if keys and not (set(ep.images) == keys or set(ep.videos) == keys):
+            problems.append(f"it has no frames of the dataset's cameras {sorted(keys)}")
+        for key, frames in ep.images.items():
+            if key in keys and (frames.dtype != np.uint8 or frames.shape != (t, *self.camera_shape(key))):
+                problems.append(f"{key} frames are {frames.dtype} {frames.shape}, expected uint8 "
+                                f"{(t, *self.camera_shape(key))}")
         if problems:
             raise DatasetError("episode refused, nothing written: " + "; ".join(problems))
 
@@ -485,10 +619,14 @@ class DipaDataset:
         return pa.table({name: _vector_column(values, pa.float32()) if values.ndim == 2 else pa.array(values)
                          for name, values in columns.items()})
 
-    def _episode_row(self, index, length, chunk, file, first_frame, ep_stats) -> dict:
+    def _episode_row(self, index, length, chunk, file, first_frame, ep_stats, spans=None) -> dict:
         row = {"episode_index": index, "tasks": [self.task_string()], "length": length,
                "data/chunk_index": chunk, "data/file_index": file,
                "dataset_from_index": first_frame, "dataset_to_index": first_frame + length}
+        for key, (number, lo, hi, _) in (spans or {}).items():
+            video_chunk, video_file = layout.chunk_and_file(number)
+            row |= {f"videos/{key}/chunk_index": video_chunk, f"videos/{key}/file_index": video_file,
+                    f"videos/{key}/from_timestamp": float(lo), f"videos/{key}/to_timestamp": float(hi)}
         for feature, values in ep_stats.items():
             for name, v in values.items():
                 row[f"stats/{feature}/{name}"] = v.tolist()
@@ -544,6 +682,7 @@ class DipaDataset:
                   layout.DISTURBANCE: len(self.action_names), layout.MODE: None, layout.ITERATION: None,
                   "episode_index": None}
         with contextlib.nullcontext() if self._lock else reading(self.root):
+            segments = self.video_segments()
             for path in layout.parquet_files(self.root, layout.DATA_DIR):
                 table = read_parquet(path, columns=list(widths))
                 where = path.relative_to(self.root)
@@ -561,6 +700,7 @@ class DipaDataset:
                         iteration=int(iteration[lo]), operator_kind=operator["kind"], operator_id=operator["id"],
                         seed=meta.get("seed"), success=bool(meta.get("success", False)),
                         duration_s=meta.get("duration_s"), index=int(ep_index[lo]),
+                        videos=segments.get(int(ep_index[lo]), {}),
                     )
 
     def episodes(self, iterations: Sequence[int] | None = None) -> list[Episode]:
@@ -649,7 +789,11 @@ def _episodes_table(rows: list[dict]) -> pa.Table:
         if name == "tasks":
             typ = pa.list_(pa.string())
         elif name.startswith("stats/"):
-            typ = pa.list_(pa.int64() if name.endswith("/count") else pa.float64())
+            typ = pa.int64() if name.endswith("/count") else pa.float64()
+            for _ in range(np.ndim(rows[0][name])):  # images' statistics are (C, 1, 1)
+                typ = pa.list_(typ)
+        elif name.endswith("_timestamp"):
+            typ = pa.float64()
         else:
             typ = pa.int64()
         fields.append(pa.field(name, typ))
@@ -687,9 +831,28 @@ def info_problems(info: dict, meta: dict) -> list[str]:
         if not isinstance(feature, dict) or feature.get("shape") != [width]:
             shape = feature.get("shape") if isinstance(feature, dict) else feature
             problems.append(f"feature {key} has shape {shape!r}, expected [{width}] (from meta/dipa.json)")
+    problems += _video_feature_problems(features)
     if not problems and info["total_episodes"] != len(meta["episodes"]):
         problems.append(f"total_episodes is {info['total_episodes']} but meta/dipa.json lists "
                         f"{len(meta['episodes'])} episodes")
+    return problems
+
+
+def _video_feature_problems(features: dict) -> list[str]:
+    """A video feature must be ``observation.images.<camera>`` of RGB frames of a size dipa writes."""
+    problems = []
+    for key, feature in features.items():
+        if not (isinstance(feature, dict) and feature.get("dtype") == "video"):
+            continue
+        shape = feature.get("shape")
+        if layout.camera_of(key) is None:
+            problems.append(f"video feature {key!r} is not observation.images.<camera> (a camera name of letters, "
+                            f"digits, '_' and '-')")
+        elif not (isinstance(shape, list) and len(shape) == 3 and all(type(v) is int for v in shape)
+                  and shape[2] == 3 and limits.MIN_CAMERA_SIDE <= shape[0] <= limits.MAX_CAMERA_HEIGHT
+                  and limits.MIN_CAMERA_SIDE <= shape[1] <= limits.MAX_CAMERA_WIDTH):
+            problems.append(f"video feature {key} has shape {shape!r}, expected [height, width, 3] within "
+                            f"{limits.MAX_CAMERA_WIDTH}×{limits.MAX_CAMERA_HEIGHT}")
     return problems
 
 

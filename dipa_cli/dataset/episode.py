@@ -28,7 +28,9 @@ class Episode:
     duration_s: float | None = None
     """Wall time the operator spent on the episode (the demonstration burden), if measured."""
     images: dict[str, np.ndarray] = field(default_factory=dict)
-    """Optional camera streams, key → (T, H, W, 3) uint8."""
+    """Camera frames to record, feature key (``observation.images.<camera>``) → (T, H, W, 3) uint8."""
+    videos: dict[str, Any] = field(default_factory=dict)
+    """Camera streams already encoded, feature key → ``video.VideoSegment`` (set when read back)."""
     index: int | None = None
     """Episode index in its dataset; set when read back."""
     extra: dict[str, Any] = field(default_factory=dict)

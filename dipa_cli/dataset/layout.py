@@ -9,12 +9,14 @@ root/
 ├── meta/episodes/chunk-000/file-000.parquet  episode index and per-episode stats (LeRobot)
 ├── meta/dipa.json                         DIPA metadata: task config, modes, Σ history, provenance
 ├── meta/manifest.json                     size and sha256 of every file (see ``manifest``)
+├── videos/observation.images.<camera>/chunk-000/file-000.mp4   camera streams, if recorded (LeRobot)
 └── dipa/                                  checkpoints, evaluations (ignored by LeRobot)
 ```
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 CODEBASE_VERSION = "v3.0"
@@ -26,6 +28,8 @@ DISTURBANCE = "disturbance"
 MODE = "mode"
 ITERATION = "iteration"
 DIPA_FEATURES = (STATE, ACTION, DISTURBANCE, MODE, ITERATION)
+IMAGES = "observation.images."
+"""Prefix of the camera streams' feature keys: ``observation.images.<camera>``."""
 LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 INFO = Path("meta/info.json")
@@ -40,6 +44,8 @@ EPISODES_DIR = Path("meta/episodes")
 ARTIFACTS_DIR = Path("dipa")
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_DIR = Path("videos")
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 TMP_MARK = ".tmp-"
 
 
@@ -60,6 +66,35 @@ def data_path(number: int) -> Path:
 def episodes_path(number: int) -> Path:
     c, f = chunk_and_file(number)
     return Path(EPISODES_PATH.format(chunk_index=c, file_index=f))
+
+
+def video_path(key: str, number: int) -> Path:
+    c, f = chunk_and_file(number)
+    return Path(VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f))
+
+
+def video_key(camera: str) -> str:
+    return f"{IMAGES}{camera}"
+
+
+CAMERA_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+"""A camera's name: it names a folder under ``videos/``."""
+
+
+def camera_of(key: str) -> str | None:
+    """The camera of feature key ``observation.images.<camera>``; None for any other key."""
+    camera = key[len(IMAGES):] if key.startswith(IMAGES) else ""
+    return camera if CAMERA_NAME.match(camera) else None
+
+
+def video_numbers(root: Path, key: str) -> list[int]:
+    """File numbers of the video files of feature ``key`` (links are not followed)."""
+    found = []
+    for path in (root / VIDEO_DIR / key).glob("chunk-*/file-*.mp4"):
+        chunk, file = path.parent.name[6:], path.name[5:-4]
+        if chunk.isdigit() and file.isdigit() and not path.parent.is_symlink():
+            found.append(file_number(int(chunk), int(file)))
+    return sorted(found)
 
 
 def parquet_files(root: Path, folder: Path) -> list[Path]:

@@ -2,7 +2,7 @@
 
 Covered, and required to be listed:
 
-- every file under ``data/`` and ``meta/``, except the writer lock, the commit journal,
+- every file under ``data/``, ``meta/`` and ``videos/``, except the writer lock, the commit journal,
   uncommitted temporary files and the manifest itself;
 - every file under ``dipa/policies/`` (checkpoints and cross-fitting models), recorded by
   ``DipaDataset.record_artifacts`` when training or the Σ update finishes under the lock.
@@ -57,7 +57,7 @@ def is_covered(rel: str) -> bool:
     if rel in NOT_CONTENT or is_temporary(path):
         return False
     top = path.parts[0]
-    if top in (layout.DATA_DIR.name, "meta"):
+    if top in (layout.DATA_DIR.name, "meta", layout.VIDEO_DIR.name):
         return True
     return path.is_relative_to(RECORDED_ARTIFACTS.as_posix())
 
@@ -99,7 +99,7 @@ def _is_entry(rel, entry) -> bool:
 
 def scan(root: Path) -> dict[str, dict]:
     """Entries for every covered file that exists now (once, for a dataset without a manifest)."""
-    found = files_under(root, layout.DATA_DIR) + files_under(root, Path("meta"))
+    found = files_under(root, layout.DATA_DIR) + files_under(root, Path("meta")) + files_under(root, layout.VIDEO_DIR)
     found += files_under(root, RECORDED_ARTIFACTS)
     return {rel: file_entry(root / rel) for rel in found if is_covered(rel)}
 

@@ -39,8 +39,10 @@ from dipa_cli.errors import DatasetError, DatasetLockedError
 _TMP_SUFFIX = re.compile(rf"{re.escape(layout.TMP_MARK)}(\d+)-[0-9a-f]{{8}}$")
 _COMMITTED_FILES = re.compile(
     r"^(meta/(info\.json|stats\.json|dipa\.json|manifest\.json|tasks\.parquet)"
-    r"|(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet)$")
-_DELETABLE_FILES = re.compile(r"^(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet$")
+    r"|(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
+    r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
+_DELETABLE_FILES = re.compile(r"^((data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
+                              r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
 
 
 def tmp_name(final: Path) -> Path:
@@ -293,9 +295,9 @@ def _apply(root: Path, journal: dict) -> None:
 
 
 def _temporaries(root: Path) -> Iterator[Path]:
-    """dipa's temporary files under ``data/`` and ``meta/`` (links are neither followed nor
-    returned: a folder holding links is refused on open)."""
-    for top in (layout.DATA_DIR, Path("meta")):
+    """dipa's temporary files under ``data/``, ``meta/`` and ``videos/`` (links are neither
+    followed nor returned: a folder holding links is refused on open)."""
+    for top in (layout.DATA_DIR, Path("meta"), layout.VIDEO_DIR):
         for dirpath, _, filenames in os.walk(root / top, followlinks=False):
             for name in filenames:
                 if layout.TMP_MARK in name:

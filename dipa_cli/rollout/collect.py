@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, video
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
@@ -46,6 +46,10 @@ class CollectConfig:
     """Root seed; the same seed gives the same dataset."""
     commit_every_s: float = 2.0
     """Commit finished episodes at least this often (seconds); human operators commit every episode."""
+    cameras: tuple[str, ...] = ()
+    """Views of the task to record as video features ``observation.images.<name>`` (see ``Task.cameras``)."""
+    camera_size: tuple[int, int] = (128, 128)
+    """Width and height of the camera frames."""
 
     def __post_init__(self):
         check_range("--iter", self.iteration, 1, limits.MAX_ITERATIONS)
@@ -53,6 +57,11 @@ class CollectConfig:
         check_range("--seed", self.seed, 0, limits.MAX_SEED)
         if not (isinstance(self.commit_every_s, (int, float)) and 0 <= self.commit_every_s < float("inf")):
             raise DipaError(f"--commit-every must be a number of seconds ≥ 0, got {self.commit_every_s!r}")
+        self.cameras = tuple(self.cameras)
+        if len(set(self.cameras)) != len(self.cameras):
+            raise DipaError(f"--camera names a camera twice: {','.join(self.cameras)}")
+        if self.cameras:
+            video.check_frame_size(*self.camera_size)
 
 
 @dataclass
@@ -88,11 +97,13 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
         raise DipaError(str(err)) from None
 
 
-def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
-    """Open ``root`` for writing, creating it for ``task`` and ``method`` when it does not exist;
-    refuses a dataset recorded for another task configuration or method."""
+def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tuple[int, int]] | None = None) -> DipaDataset:
+    """Open ``root`` for writing, creating it for ``task`` and ``method`` (and ``cameras``, name →
+    (height, width)) when it does not exist; refuses a dataset recorded for another task
+    configuration, method or set of cameras."""
+    cameras = cameras or {}
     if not (root / layout.INFO).exists():
-        return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name))
+        return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name), cameras=cameras)
     check_valid(root, frames=False)  # appending must not extend what validate rejects
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
@@ -102,10 +113,19 @@ def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     elif ds.task_name != task.name or ds.task_config != wanted:
         problem = (f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)}, "
                    f"not {task.name} {json.dumps(wanted, sort_keys=True)}")
+    elif (have := {key[len(layout.IMAGES):]: ds.camera_shape(key)[:2] for key in ds.video_keys}) != cameras:
+        problem = (f"{root} records {_describe_cameras(have)}, not {_describe_cameras(cameras)}; "
+                   f"collect with the same --camera and --camera-size, or use another --dataset")
     if problem:
         ds.close()
         raise DipaError(problem)
     return ds
+
+
+def _describe_cameras(cameras: dict[str, tuple[int, int]]) -> str:
+    if not cameras:
+        return "no cameras"
+    return "cameras " + ", ".join(f"{name} at {w}×{h}" for name, (h, w) in cameras.items())
 
 
 def sigma_for_iteration(ds: DipaDataset, k: int, method: Method) -> np.ndarray:
@@ -133,6 +153,9 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
 
     method = get_method(config.method)
     task = resolve_task(config.task, config.task_options, method)
+    unknown = [name for name in config.cameras if name not in task.cameras]
+    if unknown:
+        raise DipaError(f"task {task.name} has no camera {unknown[0]!r}; its cameras: {', '.join(task.cameras) or 'none'}")
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
     root = Path(config.dataset)
     undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
@@ -177,7 +200,8 @@ def _holds_episodes(root: Path) -> bool:
 
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
              progress: Callable[[Episode, int], None] | None) -> CollectSummary:
-    with open_for_collection(root, task, method) as ds:
+    width, height = config.camera_size
+    with open_for_collection(root, task, method, {name: (height, width) for name in config.cameras}) as ds:
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.kind == "human"
@@ -192,7 +216,8 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
             while j < already + config.episodes:
                 env_seed, rng = episode_seed(config.seed, "collect", config.iteration, j)
                 ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
-                                          rng=rng, iteration=config.iteration)
+                                          rng=rng, iteration=config.iteration, cameras=config.cameras,
+                                          camera_size=config.camera_size)
                 if operator.discarded():  # redone from the same seed, so the same scene
                     if operator.stopped():
                         break

@@ -12,6 +12,7 @@ import time
 import numpy as np
 
 from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.layout import video_key
 
 
 class Disturbance:
@@ -39,14 +40,16 @@ class Disturbance:
 
 
 def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturbance,
-                         rng: np.random.Generator, iteration: int) -> Episode:
+                         rng: np.random.Generator, iteration: int, cameras: tuple[str, ...] = (),
+                         camera_size: tuple[int, int] = (128, 128)) -> Episode:
     """Run one episode of ``operator`` on ``env`` (made by ``task.make_env()``).
 
     ``seed`` seeds the env's reset; ``rng`` drives the operator's and the disturbance's
     randomness. Runs until the env reports success (``terminated``), ``truncated``, the
     operator quits, or ``task.max_steps``. A disturbed action beyond the env's action bounds
     is clipped, and ε is recorded as what was executed minus the clean action, so that
-    ``action + disturbance`` is exactly what ran.
+    ``action + disturbance`` is exactly what ran. ``cameras`` (of ``task.cameras``) are
+    rendered at ``camera_size`` (width, height) as each step begins: frame t shows state t.
     """
     n, a_dim = task.max_steps, len(task.action_names)
     states = np.empty((n, len(task.state_names)), np.float32)
@@ -61,8 +64,12 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
     mode = task.cycle[0]
     success = False
     started = time.perf_counter()
+    frames: dict[str, list[np.ndarray]] = {name: [] for name in cameras}
     t = 0
     while t < n:
+        if cameras:
+            for name, frame in env.unwrapped.render_cameras(cameras, *camera_size).items():
+                frames[name].append(frame)
         mode = operator.next_mode(state, mode)
         if manual[mode]:
             clean = operator.act(state, mode)
@@ -81,4 +88,5 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
             break
     return Episode(state=states[:t], action=actions[:t], disturbance=eps[:t], mode=modes[:t],
                    iteration=iteration, operator_kind=operator.kind, operator_id=operator.id,
-                   seed=seed, success=success, duration_s=time.perf_counter() - started)
+                   seed=seed, success=success, duration_s=time.perf_counter() - started,
+                   images={video_key(name): np.stack(shots) for name, shots in frames.items()})

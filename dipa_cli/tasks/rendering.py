@@ -54,7 +54,7 @@ class OverviewRendering:
             camera = self.height_views.get(name)
             if camera is None:
                 renderer.update_scene(self.data, camera=name)
-                frames[name] = renderer.render().copy()
+                frames[name] = renderer.render()
                 continue
             renderer.enable_depth_rendering()
             try:
