@@ -4,7 +4,9 @@ Typical use: two machines or two operators collected the same iteration(s). The 
 holds A's episodes, then B's, renumbered; each keeps its ``meta/dipa.json`` entry (operator,
 seed, host, time, burden figures) plus ``origin`` (source folder and former index). Σ
 histories must agree on every iteration both have; the merged history is their union.
-Checkpoints and evaluations under ``dipa/`` are not carried over: they were trained on
+Camera streams are carried as they are: each source video file is copied once, and each
+episode plays from its copy over the same span (no re-encoding, no loss). Checkpoints and
+evaluations under ``dipa/`` are not carried over: they were trained on
 neither dataset's full data.
 
 The new folder is built under a temporary name beside ``out`` and renamed into place at the
@@ -16,6 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from dipa_cli.dataset import layout
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.storage import new_folder
 from dipa_cli.dataset.validate import check_valid
@@ -44,10 +47,15 @@ def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:
                       ("method", lambda d: d.method), ("mode table", lambda d: d.modes),
                       ("mode cycle", lambda d: d.cycle), ("state names", lambda d: d.state_names),
                       ("action names", lambda d: d.action_names), ("fps", lambda d: d.fps),
-                      ("task string", lambda d: d.task_string())):
+                      ("task string", lambda d: d.task_string()), ("cameras", _cameras)):
         if get(a) != get(b):
             conflicts.append(f"the {what} differs ({_describe(get(a))} vs {_describe(get(b))})")
     return conflicts
+
+
+def _cameras(ds: DipaDataset) -> dict[str, tuple[int, int]]:
+    """Camera name → (height, width) of the dataset's video features."""
+    return {key[len(layout.IMAGES):]: ds.camera_shape(key)[:2] for key in ds.video_keys}
 
 
 def merged_sigma_history(a: DipaDataset, b: DipaDataset) -> list[dict]:
@@ -92,6 +100,7 @@ def merge_datasets(a_root: str | Path, b_root: str | Path, out: str | Path) -> D
     spec = DatasetSpec(task_name=a.task_name, task_config=a.task_config, modes=a.modes, cycle=a.cycle,
                        state_names=a.state_names, action_names=a.action_names, fps=a.fps, method=a.method)
     with new_folder(out) as staging:
-        with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history) as merged:
+        with DipaDataset.create(staging, spec, task_string=a.task_string(), sigma_history=history,
+                                cameras=_cameras(a)) as merged:
             merged.append_episodes(episodes, provenance=provenance)
     return DipaDataset.open(out)

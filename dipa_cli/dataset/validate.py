@@ -15,7 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dipa_cli import limits
-from dipa_cli.dataset import layout, paths, sidecar
+from dipa_cli.dataset import layout, paths, sidecar, video
 from dipa_cli.dataset.dataset import DatasetSpec, column_to_numpy, dipa_features, read_parquet
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
@@ -406,7 +406,65 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
     for it in {i for _, _, i in frames.values()}:
         if it not in sigma_iters:
             problems.append(f"iteration {it} has episodes but no Σ_{it} in the history")
+    lengths = {e: length for e, (_, length, _) in frames.items()}
+    return problems + _video_problems(ds, lengths)
+
+
+def _video_problems(ds, lengths: dict[int, int]) -> list[str]:
+    """Every episode's camera streams: a span as long as the episode, in a video file of the
+    feature's frame size that lasts that long, and statistics per channel; no file under
+    ``videos/`` that no episode plays from."""
+    if not ds.video_keys:
+        return []
+    try:
+        spans = ds._video_spans()
+    except DatasetError as err:
+        return [str(err)]
+    problems = []
+    raw_stats = _read_stats(ds.root)
+    for key in ds.video_keys:
+        height, width, _ = ds.camera_shape(key)
+        used: dict[int, float] = {}  # file number -> the latest end of a span in it
+        for e, length in sorted(lengths.items()):
+            span = spans.get(e, {}).get(key)
+            if span is None:
+                problems.append(f"episode {e} has no {key} stream in meta/episodes")
+                continue
+            number, lo, hi, _ = span
+            if abs((hi - lo) - length / ds.fps) > video.TIMESTAMP_TOLERANCE_S:
+                problems.append(f"episode {e}: its {key} span {lo:g} to {hi:g} s is not its {length} frames "
+                                f"at {ds.fps} fps")
+            used[number] = max(used.get(number, 0.0), hi)
+        for number, end in sorted(used.items()):
+            rel = layout.video_path(key, number)
+            try:
+                got_w, got_h, duration = video.probe(paths.inside(ds.root, rel.as_posix(), "meta/episodes"), str(rel))
+            except DatasetError as err:
+                problems.append(str(err))
+                continue
+            if (got_w, got_h) != (width, height):
+                problems.append(f"{rel} has {got_w}×{got_h} frames, feature {key} is {width}×{height}")
+            elif duration + video.TIMESTAMP_TOLERANCE_S < end:
+                problems.append(f"{rel} lasts {duration:g} s, but an episode plays from it until {end:g} s")
+        problems += [f"{layout.video_path(key, n)} is played by no episode"
+                     for n in layout.video_numbers(ds.root, key) if n not in used]
+        entry = raw_stats.get(key) if isinstance(raw_stats, dict) else None
+        if lengths and not (isinstance(entry, dict) and all(_per_channel(entry.get(n)) for n in ("min", "max", "mean", "std"))):
+            problems.append(f"{layout.STATS}: {key} has no per-channel statistics (min, max, mean, std as [[[v]]] × 3)")
     return problems
+
+
+def _read_stats(root: Path):
+    try:
+        return paths.read_json(root / layout.STATS)
+    except DatasetError:
+        return None
+
+
+def _per_channel(value) -> bool:
+    return (isinstance(value, list) and len(value) == 3
+            and all(isinstance(c, list) and len(c) == 1 and isinstance(c[0], list) and len(c[0]) == 1
+                    and _finite_numbers(c[0], 1) for c in value))
 
 
 def check_valid(root: str | Path, *, frames: bool = True) -> None:

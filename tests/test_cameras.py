@@ -1,0 +1,266 @@
+"""Camera streams: offscreen renders recorded as LeRobot video features, and every command
+that carries a dataset (validate, verify, merge, drop-episodes) carrying them too."""
+
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DatasetSpec, DipaDataset, layout
+from dipa_cli.dataset.merge import merge_datasets
+from dipa_cli.dataset.validate import validate
+from dipa_cli.dataset.verify import verify
+from conftest import make_episode, tree_digest
+
+KEY = "observation.images.overview"
+MAX_MEAN_ABS_ERROR = 3.0
+"""The codec's tolerance: AV1 at LeRobot's defaults (crf 30, yuv420p) keeps the mean absolute
+error per pixel and channel of each decoded frame below 3 of 255 (measured: about 1.5 on the
+reach and pick-and-place renders)."""
+
+
+def frame_errors(decoded: np.ndarray, rendered: np.ndarray) -> np.ndarray:
+    """Mean absolute error per pixel and channel of each frame, on the 0-255 scale."""
+    diff = np.abs(decoded.astype(np.float64) - rendered.astype(np.float64))
+    return diff.reshape(len(diff), -1).mean(axis=1)
+
+
+def rendered_episodes(n: int, size=(64, 48)):
+    """``n`` scripted reach episodes with the overview camera rendered at ``size`` (W, H)."""
+    from dipa_cli.methods import get_method
+    from dipa_cli.operators.registry import load_operator
+    from dipa_cli.rollout.collect import resolve_task
+    from dipa_cli.rollout.episode import Disturbance, run_operator_episode
+
+    task = resolve_task("reach", {}, get_method("bc"))
+    env = task.make_env()
+    operator = load_operator("scripted", task)
+    operator.attach(env, iteration=1, sigma=np.zeros(3))
+    episodes = [run_operator_episode(task, env, operator, seed=s, disturbance=Disturbance(None, 3),
+                                     rng=np.random.default_rng(s), iteration=1, cameras=("overview",),
+                                     camera_size=size) for s in range(n)]
+    env.close()
+    return task, episodes
+
+
+def synthetic_frames(length: int, seed: int, shape=(48, 64)) -> np.ndarray:
+    """A smooth image with a square moving across it: what a codec keeps well, different per seed."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w]
+    frames = np.empty((length, h, w, 3), np.uint8)
+    for t in range(length):
+        frame = np.stack([x * 255 // w, y * 255 // h, np.full_like(x, 40 * seed % 255)], axis=-1)
+        left = (3 * t + 7 * seed) % (w - 12)
+        frame[10:22, left:left + 12] = (250, 250, 250)
+        frames[t] = frame
+    return frames
+
+
+def camera_dataset(root, spec, seeds, commits=1):
+    """A toy dataset with one camera: an episode per seed, in ``commits`` commits."""
+    rng = np.random.default_rng(sum(seeds))
+    episodes = []
+    for s in seeds:
+        ep = make_episode(rng, length=20 + 3 * s, seed=s)
+        ep.images = {KEY: synthetic_frames(len(ep), s)}
+        episodes.append(ep)
+    with DipaDataset.create(root, spec, cameras={"overview": (48, 64)}) as ds:
+        ds.set_sigma(1, np.zeros(4), full_covariance=False, provenance={"source": "initial"})
+        for batch in np.array_split(np.arange(len(episodes)), commits):
+            ds.append_episodes([episodes[i] for i in batch])
+    return episodes
+
+
+def decoded(root) -> dict[int, np.ndarray]:
+    ds = DipaDataset.open(root)
+    return {ep.index: ds.episode_frames(ep, KEY) for ep in ds.iter_episodes()}
+
+
+@pytest.mark.slow
+def test_rendered_frames_decode_through_lerobot_within_the_codec_tolerance(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    task, episodes = rendered_episodes(3, size=(128, 96))
+    root = tmp_path / "ds"
+    with DipaDataset.create(root, DatasetSpec.from_task(task, method="bc"), cameras={"overview": (96, 128)}) as ds:
+        ds.set_sigma(1, np.zeros(3), full_covariance=False, provenance={"source": "initial"})
+        ds.append_episodes(episodes[:2])  # two episodes in one file, the third in another
+        ds.append_episodes(episodes[2:])
+    assert validate(root) == []
+    assert verify(root).problems == []
+    info = json.loads((root / "meta/info.json").read_text())
+    feature = info["features"][KEY]
+    assert (feature["dtype"], feature["shape"], feature["names"]) == ("video", [96, 128, 3],
+                                                                      ["height", "width", "channels"])
+    assert feature["info"]["video.codec"] == "av1" and feature["info"]["is_depth_map"] is False
+    assert info["video_path"] == layout.VIDEO_PATH
+
+    lerobot = LeRobotDataset("local/cameras", root=root)
+    rendered = np.concatenate([ep.images[KEY] for ep in episodes])
+    assert len(lerobot) == len(rendered)
+    frames = np.stack([np.rint(lerobot[i][KEY].numpy().transpose(1, 2, 0) * 255) for i in range(len(lerobot))])
+    errors = frame_errors(frames, rendered)
+    assert errors.max() < MAX_MEAN_ABS_ERROR
+    # the frames are the episode's own, in order: a neighbouring frame is farther off
+    # each frame is its step's, not a neighbour's: on the pixels that changed from one step to
+    # the next, the decoded frames are nearer their own renders than the ones before
+    changed = np.abs(np.diff(rendered.astype(int), axis=0)).max(axis=-1) > 40
+    assert changed.sum() > 100
+    own = np.abs(frames[1:] - rendered[1:])[changed].mean()
+    before = np.abs(frames[1:] - rendered[:-1])[changed].mean()
+    assert own < 0.5 * before
+    # meta/episodes spans: the third episode starts its own file at 0 s
+    rows = pq.read_table(sorted((root / "meta/episodes").rglob("*.parquet"))[-1]).to_pylist()
+    assert rows[-1][f"videos/{KEY}/from_timestamp"] == 0.0
+    assert rows[-1][f"videos/{KEY}/to_timestamp"] == pytest.approx(len(episodes[2]) / task.fps)
+    stats = json.loads((root / "meta/stats.json").read_text())[KEY]
+    assert np.asarray(stats["mean"]).shape == (3, 1, 1) and 0 < np.asarray(stats["mean"]).min() < 1
+
+
+def test_dipa_reads_back_what_lerobot_reads(tmp_path, spec):
+    from lerobot.datasets import LeRobotDataset
+
+    episodes = camera_dataset(tmp_path / "ds", spec, seeds=[0, 1, 2], commits=2)
+    lerobot = LeRobotDataset("local/cameras", root=tmp_path / "ds")
+    ours = np.concatenate(list(decoded(tmp_path / "ds").values()))
+    theirs = np.stack([np.rint(lerobot[i][KEY].numpy().transpose(1, 2, 0) * 255) for i in range(len(lerobot))])
+    np.testing.assert_array_equal(ours, theirs)
+    assert frame_errors(ours, np.concatenate([ep.images[KEY] for ep in episodes])).mean() < MAX_MEAN_ABS_ERROR
+
+
+def test_merge_copies_the_video_files_and_keeps_every_frame(tmp_path, spec):
+    camera_dataset(tmp_path / "a", spec, seeds=[0, 1], commits=2)
+    camera_dataset(tmp_path / "b", spec, seeds=[2])
+    merge_datasets(tmp_path / "a", tmp_path / "b", tmp_path / "m")
+    assert validate(tmp_path / "m") == []
+    assert verify(tmp_path / "m").problems == []
+    source = list(decoded(tmp_path / "a").values()) + list(decoded(tmp_path / "b").values())
+    merged = decoded(tmp_path / "m")
+    assert len(merged) == 3
+    for want, got in zip(source, merged.values()):
+        np.testing.assert_array_equal(got, want)  # copied, not re-encoded
+
+    def digests(root):
+        return sorted(hashlib.sha256(p.read_bytes()).hexdigest() for p in (root / "videos").rglob("*.mp4"))
+
+    assert digests(tmp_path / "m") == sorted(digests(tmp_path / "a") + digests(tmp_path / "b"))
+
+
+def test_merge_refuses_different_cameras(tmp_path, spec):
+    camera_dataset(tmp_path / "a", spec, seeds=[0])
+    with DipaDataset.create(tmp_path / "b", spec) as ds:
+        ds.set_sigma(1, np.zeros(4), full_covariance=False, provenance={"source": "initial"})
+        ds.append_episodes([make_episode(np.random.default_rng(0))])
+    result = CliRunner().invoke(cli, ["dataset", "merge", str(tmp_path / "a"), str(tmp_path / "b"),
+                                      "--out", str(tmp_path / "m")])
+    assert result.exit_code == 2 and "cameras differs" in result.output
+    assert not (tmp_path / "m").exists()
+
+
+def test_drop_episodes_keeps_the_other_streams_and_deletes_unplayed_files(tmp_path, spec):
+    root = tmp_path / "ds"
+    camera_dataset(root, spec, seeds=[0, 1, 2], commits=3)
+    before = decoded(root)
+    with DipaDataset.open(root, write=True) as ds:
+        ds.drop_episodes([1])
+    after = decoded(root)
+    assert validate(root) == [] and verify(root).problems == []
+    np.testing.assert_array_equal(after[0], before[0])
+    np.testing.assert_array_equal(after[1], before[2])
+    assert layout.video_numbers(root, KEY) == [0, 2]
+
+
+def test_episodes_without_the_cameras_frames_are_refused(tmp_path, spec):
+    root = tmp_path / "ds"
+    camera_dataset(root, spec, seeds=[0])
+    digest = tree_digest(root)
+    ep = make_episode(np.random.default_rng(3))
+    with DipaDataset.open(root, write=True) as ds:
+        with pytest.raises(Exception, match="no frames of the dataset's cameras"):
+            ds.append_episodes([ep])
+        ep.images = {KEY: np.zeros((len(ep), 48, 62, 3), np.uint8)}
+        with pytest.raises(Exception, match="expected uint8"):
+            ds.append_episodes([ep])
+    assert tree_digest(root) == digest
+
+
+def test_validate_and_verify_catch_damaged_video_files(tmp_path, spec):
+    root = tmp_path / "ds"
+    camera_dataset(root, spec, seeds=[0, 1], commits=2)
+    path = root / layout.video_path(KEY, 1)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    assert any("truncated" in p and "file-001.mp4" in p for p in verify(root).problems)
+    assert any("file-001.mp4" in p for p in validate(root))
+
+    shutil.copy(root / layout.video_path(KEY, 0), path)  # another episode's file: too short
+    assert any("lasts" in p for p in validate(root))
+    path.unlink()
+    path.symlink_to(root / layout.video_path(KEY, 0))
+    result = CliRunner().invoke(cli, ["dataset", "validate", "--dataset", str(root)])
+    assert result.exit_code == 2 and "symbolic link" in result.output
+
+
+def test_a_span_pointing_elsewhere_is_reported(tmp_path, spec):
+    root = tmp_path / "ds"
+    camera_dataset(root, spec, seeds=[0])
+    path = sorted((root / "meta/episodes").rglob("*.parquet"))[0]
+    table = pq.read_table(path)
+    column = f"videos/{KEY}/file_index"
+    import pyarrow as pa
+
+    table = table.set_column(table.schema.get_field_index(column), column, pa.array([-5], pa.int64()))
+    pq.write_table(table, path)
+    problems = validate(root)
+    assert any("names no file" in p for p in problems)
+
+
+def test_collect_records_cameras_and_refuses_changes(tmp_path):
+    root = tmp_path / "ds"
+    run = lambda *args: CliRunner().invoke(cli, ["collect", "--task", "reach", "--iter", "1", "--episodes", "2",  # noqa: E731
+                                                 "--method", "bc", "--dataset", str(root), *args])
+    for args, message in ((["--camera", "nosuch"], "no camera 'nosuch'; its cameras: overview"),
+                          (["--camera", "overview", "--camera-size", "63x48"], "even sides"),
+                          (["--camera", "overview", "--camera-size", "big"], "WIDTHxHEIGHT"),
+                          (["--camera", "overview,overview"], "twice")):
+        result = run(*args)
+        assert result.exit_code == 2 and message in result.output, result.output
+        assert not root.exists()
+    result = run("--camera", "overview", "--camera-size", "64x48")
+    assert result.exit_code == 0, result.output
+    assert validate(root) == []
+    digest = tree_digest(root)
+    for args in ([], ["--camera", "overview", "--camera-size", "64x64"]):
+        result = run(*args)
+        assert result.exit_code == 2 and "records cameras overview at 64×48" in result.output
+        assert tree_digest(root) == digest
+    assert run("--camera", "overview", "--camera-size", "64x48", "--seed", "1").exit_code == 0
+    assert validate(root) == []
+    assert len(decoded(root)) == 4
+
+
+def test_without_cameras_nothing_of_video_is_written(tmp_path):
+    root = tmp_path / "ds"
+    result = CliRunner().invoke(cli, ["collect", "--task", "reach", "--iter", "1", "--episodes", "1",
+                                      "--method", "bc", "--dataset", str(root)])
+    assert result.exit_code == 0, result.output
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["video_path"] is None and not any(f["dtype"] == "video" for f in info["features"].values())
+    assert not (root / "videos").exists()
+
+
+def test_the_soil_height_view_is_brighter_where_the_soil_is_higher():
+    from dipa_cli.tasks.registry import load_task
+
+    env = load_task("soil_flatten").make_env()
+    env.reset(seed=0)
+    frames = env.unwrapped.render_cameras(("height", "top"), 64, 64)
+    env.close()
+    grey = frames["height"][..., 0].astype(float)
+    assert frames["height"].shape == (64, 64, 3) and np.array_equal(frames["height"][..., 0], frames["height"][..., 2])
+    assert grey.max() - grey.min() > 50  # the pile stands out of the flat ground
+    assert not np.array_equal(frames["top"], frames["height"])
