@@ -29,7 +29,7 @@ def episode_stats(columns: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndar
 
 def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
     """Combine per-episode (or per-dataset) stats into one, feature by feature."""
-    keys = {k for s in stats_list for k in s}
+    keys = dict.fromkeys(k for s in stats_list for k in s)  # first-seen order: the same file every run
     out = {}
     for key in keys:
         parts = [s[key] for s in stats_list if key in s]
