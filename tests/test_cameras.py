@@ -264,3 +264,59 @@ def test_the_soil_height_view_is_brighter_where_the_soil_is_higher():
     assert frames["height"].shape == (64, 64, 3) and np.array_equal(frames["height"][..., 0], frames["height"][..., 2])
     assert grey.max() - grey.min() > 50  # the pile stands out of the flat ground
     assert not np.array_equal(frames["top"], frames["height"])
+
+
+def test_export_and_import_mcap_carry_the_camera_streams(tmp_path, spec):
+    from mcap.reader import make_reader
+
+    camera_dataset(tmp_path / "ds", spec, seeds=[0, 1])
+    source = decoded(tmp_path / "ds")
+    out = tmp_path / "rec.mcap"
+    result = CliRunner().invoke(cli, ["export-mcap", "--dataset", str(tmp_path / "ds"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        images = [c for c in summary.channels.values() if c.topic == "/dipa/camera/overview"]
+        assert len(images) == 1 and summary.schemas[images[0].schema_id].name == "foxglove.CompressedImage"
+        messages = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/dipa/camera/overview"])]
+    assert len(messages) == sum(len(f) for f in source.values())
+    assert messages[0]["format"] == "png" and messages[0]["frame_id"] == "overview"
+
+    result = CliRunner().invoke(cli, ["import-mcap", str(out), "--dataset", str(tmp_path / "back"), "--iter", "1"])
+    assert result.exit_code == 0, result.output
+    assert validate(tmp_path / "back") == []
+    back = decoded(tmp_path / "back")
+    for want, got in zip(source.values(), back.values()):
+        assert frame_errors(got, want).max() < MAX_MEAN_ABS_ERROR  # one more encoding of the same frames
+
+    # a recording read through a mapping: its image topic fills the camera of the dataset
+    target = tmp_path / "target"
+    with DipaDataset.create(target, spec, cameras={"overview": (48, 64)}) as ds:
+        ds.set_sigma(1, np.zeros(4), full_covariance=False, provenance={"source": "initial"})
+    mapping = {"encoding": "json", "state": {"topic": "/dipa/state", "field": "values"},
+               "action": {"topic": "/dipa/action", "field": "values"}, "mode": {"topic": "/dipa/mode", "field": "mode"},
+               "episode": {"topic": "/dipa/state", "field": "episode_index"}}
+    for camera, code, message in (("front", 2, "records cameras overview, the recording's mapped image topics "
+                                                "give cameras front"), ("overview", 0, "")):
+        mapping["images"] = {camera: {"topic": "/dipa/camera/overview"}}
+        (tmp_path / "map.json").write_text(json.dumps(mapping))
+        result = CliRunner().invoke(cli, ["import-mcap", str(out), "--dataset", str(target), "--iter", "1",
+                                          "--map", str(tmp_path / "map.json")])
+        assert result.exit_code == code and message in result.output, result.output
+    assert validate(target) == []
+    for want, got in zip(source.values(), decoded(target).values()):
+        assert frame_errors(got, want).max() < MAX_MEAN_ABS_ERROR
+
+
+def test_import_mcap_refuses_images_of_another_size(tmp_path, spec):
+    camera_dataset(tmp_path / "ds", spec, seeds=[0])
+    out = tmp_path / "rec.mcap"
+    assert CliRunner().invoke(cli, ["export-mcap", "--dataset", str(tmp_path / "ds"), "--out", str(out)]).exit_code == 0
+    other = tmp_path / "other"
+    with DipaDataset.create(other, spec, cameras={"overview": (32, 32)}) as ds:
+        ds.set_sigma(1, np.zeros(4), full_covariance=False, provenance={"source": "initial"})
+    digest = tree_digest(other)
+    result = CliRunner().invoke(cli, ["import-mcap", str(out), "--dataset", str(other), "--iter", "1"])
+    assert result.exit_code == 2 and "is 64×48, the dataset's camera is 32×32" in result.output
+    assert tree_digest(other) == digest

@@ -12,6 +12,7 @@ frame on each of
 | /dipa/mode         | {episode_index, frame_index, mode, name, manual}                |
 | /dipa/iteration    | {episode_index, frame_index, iteration}                         |
 | /dipa/success      | {episode_index, frame_index, success: true}, at the last frame of a successful episode |
+| /dipa/camera/NAME  | foxglove.CompressedImage {timestamp, frame_id, data (base64), format: "png"} + episode_index, frame_index: each camera stream's decoded frames |
 
 Frame t of an episode is logged ``t / fps`` after the episode's start; the first episode
 starts at time 0 and each next one a second after the previous one ends. Metadata records
@@ -26,21 +27,27 @@ mode have all been received and ends at the last of them to end: the mode, the e
 the action are held (zero-order hold: a command holds until the next one), the state is
 interpolated linearly by default; ``"interpolation": "hold" | "linear"`` per vector stream
 overrides. The disturbance is zero on automatic steps (the automation drives there). A
-recording of dipa's own export comes back with the same values.
+recording of dipa's own export comes back with the same values. ``"images": {"NAME": {"topic":
+...}}`` maps compressed-image topics (foxglove.CompressedImage or sensor_msgs/CompressedImage
+style: ``data`` and ``format``, PNG or JPEG) to the dataset's cameras, held at each frame like
+the mode; they are encoded into video features again (within the codec's tolerance of the
+exported frames, which are lossless PNG).
 """
 
 from __future__ import annotations
 
+import base64
+import io
 import json
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.dataset import paths
+from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import new_folder, sweep_stale_siblings, tmp_name
@@ -50,6 +57,9 @@ from dipa_cli.limits import check_range
 
 STATE_TOPIC, ACTION_TOPIC, DISTURBANCE_TOPIC = "/dipa/state", "/dipa/action", "/dipa/disturbance"
 MODE_TOPIC, ITERATION_TOPIC, SUCCESS_TOPIC = "/dipa/mode", "/dipa/iteration", "/dipa/success"
+CAMERA_TOPIC = "/dipa/camera/{camera}"
+IMAGE_FORMATS = {"png": "PNG", "jpeg": "JPEG", "jpg": "JPEG"}
+"""A compressed image's ``format`` → the decoder (Pillow's name) dipa reads it with."""
 EPISODE_GAP_NS = 1_000_000_000
 ENCODINGS = {"json": "json", "ros2": "cdr"}
 """Mapping encoding → MCAP message encoding."""
@@ -90,7 +100,30 @@ def _register_channels(writer, ds: DipaDataset) -> dict[str, int]:
             (SUCCESS_TOPIC, "dipa.Success", {"success": {"type": "boolean"}})):
         schema = writer.register_schema(name=title, encoding="jsonschema", data=_schema(title, value))
         channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
+    if ds.video_keys:
+        schema = writer.register_schema(name="foxglove.CompressedImage", encoding="jsonschema",
+                                        data=_schema("foxglove.CompressedImage", _COMPRESSED_IMAGE))
+        for key in ds.video_keys:
+            channels[key] = writer.register_channel(topic=CAMERA_TOPIC.format(camera=layout.camera_of(key)),
+                                                    message_encoding="json", schema_id=schema)
     return channels
+
+
+_COMPRESSED_IMAGE = {
+    "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+    "frame_id": {"type": "string"},
+    "data": {"type": "string", "contentEncoding": "base64"},
+    "format": {"type": "string"},
+}
+"""Foxglove's CompressedImage in its JSON encoding (bytes as base64)."""
+
+
+def _png(frame: np.ndarray) -> str:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(frame).save(buffer, format="PNG")
+    return base64.b64encode(buffer.getvalue()).decode()
 
 
 def _write_metadata(writer, ds: DipaDataset, exported: list[dict]) -> None:
@@ -98,7 +131,9 @@ def _write_metadata(writer, ds: DipaDataset, exported: list[dict]) -> None:
     writer.add_metadata("dipa.task", {
         "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
         "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
-        "action_names": as_json(ds.action_names), "fps": str(ds.fps)})
+        "action_names": as_json(ds.action_names), "fps": str(ds.fps),
+        **({"cameras": as_json({layout.camera_of(k): ds.camera_shape(k)[:2] for k in ds.video_keys})}
+           if ds.video_keys else {})})
     writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})
     writer.add_metadata("dipa.episodes", {"json": as_json(exported)})
 
@@ -150,6 +185,12 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
                     put(MODE_TOPIC, time_ns, {**head, "mode": mode["id"], "name": mode["name"],
                                               "manual": mode["manual"]})
                     put(ITERATION_TOPIC, time_ns, {**head, "iteration": ep.iteration})
+                for key in ds.video_keys:
+                    camera = layout.camera_of(key)
+                    for t, frame in enumerate(ds.episode_frames(ep, key)):
+                        put(key, times[t], {"episode_index": ep.index, "frame_index": t, "frame_id": camera,
+                                            "timestamp": {"sec": times[t] // 10**9, "nsec": times[t] % 10**9},
+                                            "data": _png(frame), "format": "png"})
                 if ep.success:
                     put(SUCCESS_TOPIC, times[-1], {"episode_index": ep.index, "frame_index": len(ep) - 1,
                                                    "success": True})
@@ -192,11 +233,17 @@ class Mapping:
     """``{"name", "config", "method"}``: the dataset to create when it does not exist."""
     operator_kind: str = "human"
     operator_id: str | None = None
+    images: dict[str, Stream] | None = None
+    """Camera name → its compressed-image topic (``fields``: the data and the format fields)."""
 
     @property
     def streams(self) -> dict[str, Stream]:
         return {name: s for name in ("state", "action", "mode", "disturbance", "success", "episode")
                 if (s := getattr(self, name)) is not None}
+
+    @property
+    def topics(self) -> list[str]:
+        return sorted({s.topic for s in [*self.streams.values(), *(self.images or {}).values()]})
 
 
 _STREAM_DEFAULTS = {"state": "linear", "action": "hold", "disturbance": "hold"}
@@ -238,6 +285,7 @@ def load_mapping(path: str | Path) -> Mapping:
          "disturbance": {"topic": ..., "field": ...},      optional
          "success": {"topic": ..., "field": ...},          optional: a true value ends in success
          "episode": {"topic": ..., "field": ...},          optional: a new value starts an episode
+         "images": {"front": {"topic": "/camera/front/compressed"}},   optional: camera → CompressedImage topic
          "task": {"name": "reach", "config": {}, "method": "dipa"},   to create the dataset
          "operator": {"kind": "human", "id": "alice"}}
     """
@@ -248,7 +296,7 @@ def load_mapping(path: str | Path) -> Mapping:
     where = f"mapping {path}"
     if not isinstance(raw, dict):
         raise RecordingError(f"{where}: expected a JSON object")
-    known = {"encoding", "state", "action", "mode", "disturbance", "success", "episode", "task", "operator"}
+    known = {"encoding", "state", "action", "mode", "disturbance", "success", "episode", "task", "operator", "images"}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise RecordingError(f"{where}: unknown keys {unknown}; it takes {sorted(known)}")
@@ -268,17 +316,43 @@ def load_mapping(path: str | Path) -> Mapping:
         raise RecordingError(f"{where}: operator must be {{\"kind\": one of {list(OPERATOR_KINDS)}, \"id\": str}}")
     streams = {name: _stream(where, name, raw[name]) for name in ("state", "action", "mode") + tuple(
         n for n in ("disturbance", "success", "episode") if n in raw)}
+    images = raw.get("images")
+    if images is not None:
+        if not (isinstance(images, dict) and all(isinstance(c, str) and layout.CAMERA_NAME.match(c)
+                                                 and isinstance(v, dict) and set(v) == {"topic"}
+                                                 and isinstance(v["topic"], str) for c, v in images.items())):
+            raise RecordingError(f"{where}: images must be {{\"<camera>\": {{\"topic\": ...}}}} with camera names "
+                                 f"of letters, digits, '_' and '-'")
+        images = {c: Stream(topic=v["topic"], fields=("data", "format")) for c, v in images.items()}
     return Mapping(encoding=raw["encoding"], task=task, operator_kind=operator.get("kind", "human"),
-                   operator_id=operator.get("id"), **streams)
+                   operator_id=operator.get("id"), images=images, **streams)
 
 
-def dipa_export_mapping() -> Mapping:
-    """The mapping that reads back a file written by ``export_mcap``."""
+def dipa_export_mapping(cameras: Sequence[str] = ()) -> Mapping:
+    """The mapping that reads back a file written by ``export_mcap`` (with these cameras)."""
     field = lambda topic, name: Stream(topic=topic, fields=(name,))  # noqa: E731
     return Mapping(encoding="json", state=replace(field(STATE_TOPIC, "values"), interpolation="linear"),
                    action=field(ACTION_TOPIC, "values"), mode=field(MODE_TOPIC, "mode"),
                    disturbance=field(DISTURBANCE_TOPIC, "values"), success=field(SUCCESS_TOPIC, "success"),
-                   episode=field(STATE_TOPIC, "episode_index"), operator_kind="imported")
+                   episode=field(STATE_TOPIC, "episode_index"), operator_kind="imported",
+                   images={c: Stream(topic=CAMERA_TOPIC.format(camera=c), fields=("data", "format"))
+                           for c in cameras} or None)
+
+
+def _exported_cameras(metadata: dict[str, dict], path: Path) -> dict[str, tuple[int, int]]:
+    """Camera name → (height, width) that a dipa export's ``dipa.task`` metadata records."""
+    raw = metadata.get("dipa.task", {}).get("cameras")
+    if raw is None:
+        return {}
+    try:
+        cameras = json.loads(raw)
+    except ValueError:
+        cameras = None
+    if not (isinstance(cameras, dict) and all(
+            isinstance(c, str) and layout.CAMERA_NAME.match(c) and isinstance(hw, list) and len(hw) == 2
+            and all(type(v) is int for v in hw) for c, hw in cameras.items())):
+        raise RecordingError(f"{path}: its dipa.task metadata names cameras that are not name → [height, width]")
+    return {c: (hw[0], hw[1]) for c, hw in cameras.items()}
 
 
 # Reading ---------------------------------------------------------------------------------
@@ -312,12 +386,26 @@ class _Samples:
     values: np.ndarray  # (n,) or (n, width)
 
 
-def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]], dict[str, dict]]:
-    """Decoded messages per mapped topic as (log time, message) in log-time order, and the
-    metadata records."""
+def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
+          ) -> tuple[dict[str, list[tuple[int, Any]]], dict[str, dict], Mapping]:
+    """The metadata records, the mapping ``choose`` picks for them, and the decoded messages
+    per mapped topic as (log time, message) in log-time order."""
     from mcap.reader import make_reader
 
-    topics = sorted({s.topic for s in mapping.streams.values()})
+    messages: dict[str, list[tuple[int, Any]]] = {}
+    metadata: dict[str, dict] = {}
+    damaged = f"{path} is not a complete MCAP file (truncated or damaged"
+    try:
+        with open(path, "rb") as f:
+            metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except OSError:
+        raise
+    except Exception as err:
+        detail = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise RecordingError(f"{damaged}: {detail}); `mcap recover` from the mcap CLI can salvage "
+                             f"the complete part of a recording cut short") from None
+    mapping = choose(metadata)
+    topics = mapping.topics
     factories: list = [_JsonDecoderFactory()]
     if mapping.encoding == "ros2":
         try:
@@ -325,8 +413,7 @@ def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]
         except ImportError:
             raise RecordingError("ROS 2 recordings need mcap-ros2-support: pip install mcap-ros2-support") from None
         factories.append(DecoderFactory())
-    damaged = f"{path} is not a complete MCAP file (truncated or damaged"
-    messages: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
+    messages = {t: [] for t in topics}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=factories)
@@ -351,7 +438,6 @@ def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]
                                          + ", ".join(f"{k} ({v})" for k, v in ENCODINGS.items()))
             for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
                 messages[channel.topic].append((message.log_time, decoded))
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     except (RecordingError, OSError):
         raise
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -362,7 +448,7 @@ def _read(path: Path, mapping: Mapping) -> tuple[dict[str, list[tuple[int, Any]]
         detail = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise RecordingError(f"{damaged}: {detail}); `mcap recover` from the mcap CLI can salvage "
                              f"the complete part of a recording cut short") from None
-    return messages, metadata
+    return messages, metadata, mapping
 
 
 def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
@@ -437,8 +523,16 @@ def _steps(duration_ns: int, fps: int) -> int:
 
 
 def episodes_from(path: Path, messages: dict[str, list[tuple[int, Any]]], mapping: Mapping,
-                  target: DatasetSpec, iteration: int) -> list[Episode]:
-    """The recording's episodes, resampled to the target dataset's fps and checked against its layout."""
+                  target: DatasetSpec, iteration: int, cameras: dict[str, tuple[int, int]] | None = None
+                  ) -> list[Episode]:
+    """The recording's episodes, resampled to the target dataset's fps and checked against its
+    layout, with frames of ``cameras`` (name → (height, width), those of ``mapping.images``)."""
+    cameras = cameras or {}
+    images = mapping.images or {}
+    if set(images) != set(cameras):
+        raise RecordingError(f"the dataset records {_names(cameras)}, the recording's mapped image topics "
+                             f"give {_names(images)}")
+    image_times = {c: np.array([t for t, _ in messages[s.topic]], np.int64) for c, s in images.items()}
     samples = {name: _extract(name, s, messages[s.topic]) for name, s in mapping.streams.items()}
     widths = {"state": len(target.state_names), "action": len(target.action_names),
               "disturbance": len(target.action_names)}
@@ -496,13 +590,82 @@ def episodes_from(path: Path, messages: dict[str, list[tuple[int, Any]]], mappin
                if "disturbance" in part and len(part["disturbance"].times)
                else np.zeros((len(grid), len(target.action_names))))
         eps[~np.isin(mode, manual)] = 0.0
-        episodes.append(Episode(
+        frames = {layout.video_key(c): _held_images(messages[images[c].topic], image_times[c], grid, cameras[c],
+                                                    f"{path}: episode {number}: {images[c].topic}")
+                  for c in images}
+        episodes.append(Episode(images=frames,
             state=_sample(part["state"], grid, mapping.state.interpolation),
             action=_sample(part["action"], grid, mapping.action.interpolation),
             disturbance=eps, mode=mode, iteration=iteration, operator_kind=mapping.operator_kind,
             operator_id=operator_id, duration_s=(end - start) / 1e9,
             success="success" in part and bool(np.any(part["success"].values.astype(bool)))))
     return episodes
+
+
+def _names(cameras) -> str:
+    return f"cameras {', '.join(sorted(cameras))}" if cameras else "no cameras"
+
+
+def _held_images(messages: list[tuple[int, Any]], times: np.ndarray, grid: np.ndarray,
+                 shape: tuple[int, int], where: str) -> np.ndarray:
+    """The latest image at or before each grid time, (T, H, W, 3) uint8; black before the first."""
+    index = np.searchsorted(times, grid, side="right") - 1
+    frames = np.zeros((len(grid), *shape, 3), np.uint8)
+    decoded: dict[int, np.ndarray] = {}
+    for t, i in enumerate(index.tolist()):
+        if i >= 0:
+            if i not in decoded:
+                decoded = {i: _decode_image(messages[i][1], shape, where)}  # images arrive in order
+            frames[t] = decoded[i]
+    return frames
+
+
+def _decode_image(message, shape: tuple[int, int], where: str) -> np.ndarray:
+    """A CompressedImage message's picture, checked to be PNG or JPEG of ``shape`` (H, W)
+    before its pixels are decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        data, fmt = _get(message, "data"), _get(message, "format")
+    except (KeyError, IndexError, AttributeError, TypeError, ValueError):
+        raise RecordingError(f"{where}: a message has no data and format fields (a CompressedImage has both)") from None
+    if isinstance(data, str):
+        try:
+            data = base64.b64decode(data, validate=True)
+        except ValueError:
+            raise RecordingError(f"{where}: an image's data is not base64") from None
+    elif isinstance(data, (bytes, bytearray, memoryview)) or (isinstance(data, list) and len(data) < 1 << 26):
+        data = bytes(data)
+    else:
+        raise RecordingError(f"{where}: an image's data is neither bytes nor base64 text")
+    names = [IMAGE_FORMATS[f] for f in IMAGE_FORMATS if isinstance(fmt, str) and f in fmt.lower()]
+    if not names:
+        raise RecordingError(f"{where}: image format {fmt!r} is not PNG or JPEG")
+    height, width = shape
+    try:
+        with Image.open(io.BytesIO(data), formats=names[:1]) as image:
+            if image.size != (width, height):
+                raise RecordingError(f"{where}: an image is {image.size[0]}×{image.size[1]}, the dataset's camera "
+                                     f"is {width}×{height}")
+            return np.asarray(image.convert("RGB"))
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as err:
+        raise RecordingError(f"{where}: an image cannot be decoded ({str(err).splitlines()[0][:120]})") from None
+
+
+def _first_image_shape(messages: list[tuple[int, Any]], where: str) -> tuple[int, int]:
+    """(height, width) of a topic's first image: the size of the camera of a new dataset."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not messages:
+        raise RecordingError(f"{where}: no image messages")
+    try:
+        data = _get(messages[0][1], "data")
+        data = base64.b64decode(data, validate=True) if isinstance(data, str) else bytes(data)
+        with Image.open(io.BytesIO(data), formats=["PNG", "JPEG"]) as image:
+            width, height = image.size
+    except (KeyError, IndexError, AttributeError, TypeError, ValueError, UnidentifiedImageError, OSError):
+        raise RecordingError(f"{where}: the first message is not a PNG or JPEG CompressedImage") from None
+    return height, width
 
 
 def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapping: Mapping | None = None,
@@ -517,7 +680,8 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
     check_range("--iter", iteration, 1, limits.MAX_ITERATIONS)
     if root.exists() and not root.is_dir():
         raise RecordingError(f"{root} is not a folder")
-    messages, metadata = _read(recording, mapping or dipa_export_mapping())
+    messages, metadata, used = _read(recording, lambda metadata: mapping or dipa_export_mapping(
+        tuple(_exported_cameras(metadata, recording))))
     exists = root.is_dir() and any(root.iterdir())
     if exists:
         check_valid(root, frames=False)  # refuses a folder that is not a dataset, and damaged metadata
@@ -538,6 +702,7 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
                                  f"--iter {iteration - 1}` first, so the iteration has its disturbance level")
         target = DatasetSpec(ds.task_name, ds.task_config, ds.modes, ds.cycle, ds.state_names,
                              ds.action_names, ds.fps, ds.method)
+        cameras = {layout.camera_of(k): ds.camera_shape(k)[:2] for k in ds.video_keys}
     else:
         if spec is None and mapping is not None:
             raise RecordingError(f"{root} does not exist and the mapping names no task to create it with "
@@ -548,11 +713,13 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
         problems = spec_problems(target)
         if problems:
             raise RecordingError(f"the dataset to create is not valid: {problems[0]}")
-    episodes = episodes_from(recording, messages, mapping or dipa_export_mapping(), target, iteration)
+        cameras = _exported_cameras(metadata, recording) if mapping is None else {
+            c: _first_image_shape(messages[s.topic], f"{recording}: {s.topic}") for c, s in (mapping.images or {}).items()}
+    episodes = episodes_from(recording, messages, used, target, iteration, cameras)
     if exists:
         with DipaDataset.open(root, write=True) as ds:
             return ds.append_episodes(episodes)
     with new_folder(root) as staging:
-        with DipaDataset.create(staging, target) as ds:
+        with DipaDataset.create(staging, target, cameras=cameras) as ds:
             indices = ds.append_episodes(episodes)
     return indices
