@@ -57,16 +57,31 @@ def _is_per_channel(a: np.ndarray) -> bool:
 
 
 def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel stats of one episode's (T, H, W, C) uint8 frames as LeRobot's
-    ``compute_episode_stats`` makes them for a video feature: sampled and downsampled frames,
-    scaled to [0, 1], shaped (C, 1, 1)."""
-    from lerobot.datasets.compute_stats import auto_downsample_height_width, get_feature_stats, sample_indices
+    """Per-channel stats of one episode's (T, H, W, C) uint8 frames, in the layout LeRobot's
+    ``compute_episode_stats`` gives a video feature: over LeRobot's sample of frames
+    (``sample_indices``, ``auto_downsample_height_width``), scaled to [0, 1], shaped (C, 1, 1),
+    ``count`` the frames sampled. Every statistic, quantiles too, is exact, from each
+    channel's histogram of its 256 values."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
 
     sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1))
                         for i in sample_indices(len(frames))])
-    summary = get_feature_stats(sampled, axis=(0, 2, 3), keepdims=True,
-                                quantile_list=list(QUANTILES.values()))
-    return {name: v if name == "count" else np.squeeze(v / 255.0, axis=0) for name, v in summary.items()}
+    channels = sampled.shape[1]
+    values = np.arange(256, dtype=np.float64)
+    out = {name: np.empty((channels, 1, 1)) for name in ("min", "max", "mean", "std", *QUANTILES)}
+    for c in range(channels):
+        counts = np.bincount(sampled[:, c].ravel(), minlength=256)
+        n = counts.sum()
+        present = np.flatnonzero(counts)
+        mean = counts @ values / n
+        out["min"][c], out["max"][c] = present[0], present[-1]
+        out["mean"][c], out["std"][c] = mean, np.sqrt(counts @ (values - mean) ** 2 / n)
+        ranks = np.cumsum(counts)  # values[k] holds the ranks ranks[k-1] .. ranks[k]-1
+        for name, q in QUANTILES.items():  # numpy's linear interpolation between order statistics
+            h = (n - 1) * q
+            low, high = np.searchsorted(ranks, [np.floor(h), np.ceil(h)], side="right")
+            out[name][c] = low + (h - np.floor(h)) * (high - low)
+    return {**{name: v / 255.0 for name, v in out.items()}, "count": np.array([len(sampled)], np.int64)}
 
 
 def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:

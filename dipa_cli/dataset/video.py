@@ -71,22 +71,34 @@ def _quiet_encoder() -> Iterator[None]:
 
 def encode(frames: list[np.ndarray], fps: int, folder: Path) -> Path:
     """One video file in ``folder`` of the (T, H, W, 3) uint8 ``frames`` arrays one after the
-    other, with LeRobot's default RGB encoder (AV1, yuv420p); returns its path."""
-    from lerobot.datasets.video_utils import StreamingVideoEncoder
+    other, with LeRobot's default RGB encoder settings (``rgb_encoder_defaults``: AV1, yuv420p,
+    its GOP and quality) and frame timing (pts = frame number, time base 1/fps), as LeRobot's
+    streaming encoder writes them; returns its path. (That encoder also computes statistics of
+    every frame in its thread, which costs more than the encoding; dipa computes them from
+    LeRobot's sample of frames, ``stats.image_episode_stats``.)"""
+    from fractions import Fraction
 
-    total = sum(len(f) for f in frames)
-    # a queue that holds every frame: the encoder drops frames only when its queue is full
-    encoder = StreamingVideoEncoder(fps, queue_maxsize=total + 1)
-    key = "camera"
+    import av
+    from lerobot.configs.video import rgb_encoder_defaults
+
+    config = rgb_encoder_defaults()
+    path = folder / "camera.mp4"
+    height, width = frames[0].shape[1:3]
     with _quiet_encoder():
-        encoder.start_episode([key], folder)
         try:
-            for block in frames:
-                for frame in block:
-                    encoder.feed_frame(key, frame)
-            path, _ = encoder.finish_episode()[key]
-        except RuntimeError as err:
-            encoder.cancel_episode()
+            with av.open(str(path), "w") as container:
+                stream = container.add_stream(config.vcodec, fps, options=config.get_codec_options(as_strings=True))
+                stream.pix_fmt, stream.width, stream.height = config.pix_fmt, width, height
+                stream.time_base = Fraction(1, fps)
+                pts = 0
+                for block in frames:
+                    for frame in block:
+                        picture = av.VideoFrame.from_ndarray(frame, format="rgb24")
+                        picture.pts, picture.time_base = pts, Fraction(1, fps)
+                        container.mux(stream.encode(picture))
+                        pts += 1
+                container.mux(stream.encode())
+        except av.FFmpegError as err:
             raise DatasetError(f"video encoding failed: {err}") from None
     return path
 
