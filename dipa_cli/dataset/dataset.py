@@ -333,11 +333,10 @@ class DipaDataset:
             if all(key in ep.images for ep in episodes):
                 number = self._next_video_number[key]
                 self._next_video_number[key] += 1
-                path = video.encode([ep.images[key] for ep in episodes], self.fps, scratch)
+                path, block_stats = video.encode([ep.images[key] for ep in episodes], self.fps, scratch)
                 offset = 0
                 for i, ep in enumerate(episodes):
-                    spans[i][key] = (number, offset / self.fps, (offset + len(ep)) / self.fps,
-                                     stats.image_episode_stats(ep.images[key]))
+                    spans[i][key] = (number, offset / self.fps, (offset + len(ep)) / self.fps, block_stats[i])
                     offset += len(ep)
                 files.append((layout.video_path(key, number), path, True))
             else:

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -69,38 +71,80 @@ def _quiet_encoder() -> Iterator[None]:
             os.environ["SVT_LOG"] = before
 
 
-def encode(frames: list[np.ndarray], fps: int, folder: Path) -> Path:
-    """One video file in ``folder`` of the (T, H, W, 3) uint8 ``frames`` arrays one after the
-    other, with LeRobot's default RGB encoder settings (``rgb_encoder_defaults``: AV1, yuv420p,
-    its GOP and quality) and frame timing (pts = frame number, time base 1/fps), as LeRobot's
-    streaming encoder writes them; returns its path. (That encoder also computes statistics of
-    every frame in its thread, which costs more than the encoding; dipa computes them from
-    LeRobot's sample of frames, ``stats.image_episode_stats``.)"""
-    from fractions import Fraction
+class BackgroundEncoder:
+    """Encodes blocks of (T, H, W, 3) uint8 frames, one after the other, into one video file in
+    a thread of its own, so that encoding overlaps what the caller does meanwhile (PyAV releases
+    the GIL while it encodes); also computes each block's statistics
+    (``stats.image_episode_stats``). ``finish`` closes the file; the next ``add`` starts a new one.
 
-    import av
-    from lerobot.configs.video import rgb_encoder_defaults
+    The settings are LeRobot's default RGB encoder's (``rgb_encoder_defaults``: AV1, yuv420p,
+    its GOP and quality) and the frame timing its streaming encoder uses (pts = frame number,
+    time base 1/fps). That encoder itself also computes statistics of every frame in its thread,
+    which costs more than the encoding; these come from LeRobot's sample of frames instead."""
 
-    config = rgb_encoder_defaults()
-    path = folder / "camera.mp4"
-    height, width = frames[0].shape[1:3]
-    with _quiet_encoder():
+    def __init__(self, fps: int, folder: Path):
+        self.fps, self.folder = fps, folder
+        self._files = 0
+        self._thread: threading.Thread | None = None
+
+    def add(self, frames: np.ndarray) -> None:
+        if self._thread is None:
+            self._queue: queue.Queue = queue.Queue()
+            self._result: list = []
+            self._path = self.folder / f"video-{id(self)}-{self._files}.mp4"
+            self._files += 1
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+        self._queue.put(frames)
+
+    def finish(self) -> tuple[Path, list[dict[str, np.ndarray]]]:
+        """The file of the blocks added since the last ``finish``, and each block's statistics."""
+        self._queue.put(None)
+        self._thread.join()
+        self._thread = None
+        outcome = self._result
+        if outcome and isinstance(outcome[-1], BaseException):
+            raise DatasetError(f"video encoding failed: {outcome[-1]}")
+        return self._path, outcome
+
+    def _run(self) -> None:
+        from fractions import Fraction
+
+        import av
+        from lerobot.configs.video import rgb_encoder_defaults
+
+        from dipa_cli.dataset.stats import image_episode_stats
+
+        config, time_base = rgb_encoder_defaults(), Fraction(1, self.fps)
         try:
-            with av.open(str(path), "w") as container:
-                stream = container.add_stream(config.vcodec, fps, options=config.get_codec_options(as_strings=True))
-                stream.pix_fmt, stream.width, stream.height = config.pix_fmt, width, height
-                stream.time_base = Fraction(1, fps)
-                pts = 0
-                for block in frames:
+            with _quiet_encoder(), av.open(str(self._path), "w") as container:
+                stream, pts = None, 0
+                while (block := self._queue.get()) is not None:
+                    if stream is None:
+                        stream = container.add_stream(config.vcodec, self.fps,
+                                                      options=config.get_codec_options(as_strings=True))
+                        stream.pix_fmt, stream.height, stream.width = config.pix_fmt, *block.shape[1:3]
+                        stream.time_base = time_base
                     for frame in block:
                         picture = av.VideoFrame.from_ndarray(frame, format="rgb24")
-                        picture.pts, picture.time_base = pts, Fraction(1, fps)
+                        picture.pts, picture.time_base = pts, time_base
                         container.mux(stream.encode(picture))
                         pts += 1
+                    self._result.append(image_episode_stats(block))
                 container.mux(stream.encode())
-        except av.FFmpegError as err:
-            raise DatasetError(f"video encoding failed: {err}") from None
-    return path
+        except Exception as err:  # reported by finish, in the caller's thread
+            self._result.append(err)
+            while self._queue.get() is not None:
+                pass
+
+
+def encode(frames: list[np.ndarray], fps: int, folder: Path) -> tuple[Path, list[dict[str, np.ndarray]]]:
+    """One video file in ``folder`` of the ``frames`` blocks one after the other, and each
+    block's statistics (``BackgroundEncoder``, waited for)."""
+    encoder = BackgroundEncoder(fps, folder)
+    for block in frames:
+        encoder.add(block)
+    return encoder.finish()
 
 
 def info(path: Path) -> dict:

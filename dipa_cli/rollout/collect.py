@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -191,6 +192,29 @@ def undo_new_folder(root: Path) -> Callable[[], None] | None:
     return lambda: shutil.rmtree(top, ignore_errors=True)
 
 
+class CameraStreams:
+    """Each recorded episode's camera frames go to an encoder thread per camera as soon as the
+    episode ends, so encoding overlaps the next episodes; at a commit, the episodes carry
+    their streams encoded (``Episode.videos``: one file per camera holding the batch)."""
+
+    def __init__(self, keys: list[str], fps: int, folder: Path):
+        self.fps = fps
+        self.encoders = {key: video.BackgroundEncoder(fps, folder) for key in keys}
+
+    def add(self, ep: Episode) -> None:
+        for key, encoder in self.encoders.items():
+            encoder.add(ep.images.pop(key))
+
+    def encoded(self, batch: list[Episode]) -> list[Episode]:
+        for key, encoder in self.encoders.items():
+            path, block_stats = encoder.finish()
+            offset = 0
+            for ep, ep_stats in zip(batch, block_stats):
+                ep.videos[key] = video.VideoSegment(path, offset / self.fps, (offset + len(ep)) / self.fps, ep_stats)
+                offset += len(ep)
+        return batch
+
+
 def _holds_episodes(root: Path) -> bool:
     try:
         return paths.read_json(root / layout.INFO)["total_episodes"] > 0
@@ -201,7 +225,9 @@ def _holds_episodes(root: Path) -> bool:
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
              progress: Callable[[Episode, int], None] | None) -> CollectSummary:
     width, height = config.camera_size
-    with open_for_collection(root, task, method, {name: (height, width) for name in config.cameras}) as ds:
+    with (open_for_collection(root, task, method, {name: (height, width) for name in config.cameras}) as ds,
+          video.scratch_folder() if config.cameras else contextlib.nullcontext() as scratch):
+        streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch)) if config.cameras else None
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.kind == "human"
@@ -223,13 +249,15 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
                         break
                     continue
                 j += 1
+                if streams:
+                    streams.add(ep)
                 pending.append(ep)
                 frames += len(ep)
                 successes += ep.success
                 manual += ep.manual_steps(task.manual_modes)
                 if commit_each or time.perf_counter() - last_commit >= config.commit_every_s:
                     batch, pending = pending, []
-                    ds.append_episodes(batch)
+                    ds.append_episodes(streams.encoded(batch) if streams else batch)
                     committed += len(batch)
                     last_commit = time.perf_counter()
                 if progress:
@@ -239,7 +267,7 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         finally:
             if pending:
                 batch, pending = pending, []
-                ds.append_episodes(batch)
+                ds.append_episodes(streams.encoded(batch) if streams else batch)
             operator.close()
             env.close()
         ds.compact()
