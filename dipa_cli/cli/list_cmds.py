@@ -62,6 +62,8 @@ def tasks():
         click.echo(f"  cycle    {' → '.join(modes[m] for m in task.cycle)} → (again)")
         actions = ", ".join(f"{a} [{u}]" if u else a for a, u in zip(task.action_names, task.action_units))
         click.echo(f"  actions  {actions} at {task.fps} fps, at most {task.max_steps} steps")
+        if task.cameras:
+            click.echo(f"  cameras  {', '.join(task.cameras)} (dipa collect --camera)")
 
 
 @click.command()
