@@ -320,3 +320,55 @@ def test_import_mcap_refuses_images_of_another_size(tmp_path, spec):
     result = CliRunner().invoke(cli, ["import-mcap", str(out), "--dataset", str(other), "--iter", "1"])
     assert result.exit_code == 2 and "is 64×48, the dataset's camera is 32×32" in result.output
     assert tree_digest(other) == digest
+
+
+CHILD = """
+import os, signal, sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from conftest import MODES, make_episode
+from test_cameras import KEY, synthetic_frames
+from dipa_cli.dataset import DatasetSpec, DipaDataset
+
+root, kill_at_replace = sys.argv[1], int(sys.argv[2])
+spec = DatasetSpec("toy", {{}}, MODES, [0, 1, 2, 3], [f"s{{i}}" for i in range(7)], ["dx", "dy", "dz", "dtheta"], fps=10)
+ds = DipaDataset.create(root, spec, cameras={{"overview": (48, 64)}})
+rng = np.random.default_rng(0)
+def episode(i):
+    ep = make_episode(rng, length=12, seed=i)
+    ep.images = {{KEY: synthetic_frames(12, i)}}
+    return ep
+ds.append_episodes([episode(0), episode(1)])
+print(ds.num_episodes, flush=True)
+real_replace, calls = os.replace, [0]
+def replace(src, dst):
+    calls[0] += 1
+    if calls[0] == kill_at_replace:
+        os.kill(os.getpid(), signal.SIGKILL)
+    real_replace(src, dst)
+os.replace = replace
+ds.append_episodes([episode(2), episode(3)])
+print(ds.num_episodes, flush=True)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kill_at_replace", [1, 4])
+def test_a_writer_killed_inside_a_commit_with_video_leaves_a_valid_dataset(tmp_path, kill_at_replace):
+    """Killed at the n-th ``os.replace`` of a commit holding a video file: the first lands its
+    journal (killed there, the commit has not begun), the later ones apply it (killed there, the
+    next reader finishes it) — files and manifest alike."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = tmp_path / "ds"
+    script = CHILD.format(tests=str(Path(__file__).parent))
+    proc = subprocess.run([sys.executable, "-c", script, str(root), str(kill_at_replace)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    assert proc.stdout.split()[0] == "2"
+    assert validate(root) == [] and verify(root).problems == []
+    frames = decoded(root)
+    assert len(frames) == (2 if kill_at_replace == 1 else 4) and all(len(f) == 12 for f in frames.values())

@@ -274,7 +274,10 @@ class DipaDataset:
         """Append episodes in one atomic commit (one data file); returns their indices.
 
         ``provenance``: the episodes' ``meta/dipa.json`` entries from another dataset (a merge),
-        kept but for the new ``episode_index``; by default they are made here and now."""
+        kept but for the new ``episode_index``; by default they are made here and now. In a
+        dataset with cameras every episode brings each camera's frames (``Episode.images``,
+        encoded here) or its encoded stream (``Episode.videos``, copied), and the video files
+        land in the same commit."""
         self._require_writer("append episodes")
         if not episodes:
             return []
