@@ -205,6 +205,19 @@ def test_validate_and_verify_catch_damaged_video_files(tmp_path, spec):
     assert result.exit_code == 2 and "symbolic link" in result.output
 
 
+@pytest.mark.parametrize("key, shape", [("observation.images.../../meta", [48, 64, 3]),
+                                        ("observation.images.overview", [48, 64, 4]),
+                                        ("observation.images.overview", [480000, 64, 3])])
+def test_a_hostile_video_feature_is_refused_on_open(tmp_path, spec, key, shape):
+    root = tmp_path / "ds"
+    camera_dataset(root, spec, seeds=[0])
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"][key] = {**info["features"].pop("observation.images.overview"), "shape": shape}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    result = CliRunner().invoke(cli, ["dataset", "validate", "--dataset", str(root)])
+    assert result.exit_code == 2 and "video feature" in result.output, result.output
+
+
 def test_a_span_pointing_elsewhere_is_reported(tmp_path, spec):
     root = tmp_path / "ds"
     camera_dataset(root, spec, seeds=[0])
@@ -238,9 +251,11 @@ def test_collect_records_cameras_and_refuses_changes(tmp_path):
         result = run(*args)
         assert result.exit_code == 2 and "records cameras overview at 64×48" in result.output
         assert tree_digest(root) == digest
-    assert run("--camera", "overview", "--camera-size", "64x48", "--seed", "1").exit_code == 0
-    assert validate(root) == []
-    assert len(decoded(root)) == 4
+    # a commit per episode, then the compaction of the data files: each video file stays
+    assert run("--camera", "overview", "--camera-size", "64x48", "--seed", "1", "--commit-every", "0").exit_code == 0
+    assert validate(root) == [] and verify(root).problems == []
+    assert len(decoded(root)) == 4 and layout.video_numbers(root, KEY) == [0, 1, 2]
+    assert len(list((root / "data").rglob("*.parquet"))) == 2
 
 
 def test_without_cameras_nothing_of_video_is_written(tmp_path):
