@@ -387,3 +387,25 @@ def test_a_writer_killed_inside_a_commit_with_video_leaves_a_valid_dataset(tmp_p
     assert validate(root) == [] and verify(root).problems == []
     frames = decoded(root)
     assert len(frames) == (2 if kill_at_replace == 1 else 4) and all(len(f) == 12 for f in frames.values())
+
+
+@pytest.mark.parametrize("shape", [(120, 48, 64, 3), (12, 310, 320, 3)])
+def test_image_statistics_are_lerobots_exactly_computed(shape):
+    """Over LeRobot's sample of frames (downsampled above 300 px), per channel in [0, 1],
+    (C, 1, 1): exact where LeRobot's quantiles are histogram approximations."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, get_feature_stats, sample_indices
+
+    from dipa_cli.dataset.stats import image_episode_stats
+
+    frames = np.random.default_rng(1).integers(0, 200, shape, dtype=np.uint8)
+    ours = image_episode_stats(frames)
+    sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in sample_indices(len(frames))])
+    pixels = sampled.transpose(1, 0, 2, 3).reshape(3, -1).astype(np.float64) / 255
+    exact = {"min": pixels.min(1), "max": pixels.max(1), "mean": pixels.mean(1), "std": pixels.std(1),
+             **{name: np.quantile(pixels, q, axis=1) for name, q in (("q01", 0.01), ("q50", 0.5), ("q99", 0.99))}}
+    theirs = get_feature_stats(sampled, axis=(0, 2, 3), keepdims=True)
+    for name, want in exact.items():
+        assert ours[name].shape == (3, 1, 1)
+        np.testing.assert_allclose(ours[name].ravel(), want, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours[name].ravel(), np.squeeze(theirs[name], 0).ravel() / 255, atol=2e-3)
+    assert ours["count"].tolist() == [len(sampled)]

@@ -64,13 +64,15 @@ def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
     channel's histogram of its 256 values."""
     from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
 
-    sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1))
-                        for i in sample_indices(len(frames))])
-    channels = sampled.shape[1]
+    indices = sample_indices(len(frames))
+    height, width = auto_downsample_height_width(frames[0].transpose(2, 0, 1)).shape[1:]
+    step = frames.shape[1] // height  # LeRobot's downsampling keeps every step-th row and column
+    sampled = frames[indices][:, ::step, ::step] if step > 1 else frames[indices]
+    channels = sampled.shape[-1]
     values = np.arange(256, dtype=np.float64)
     out = {name: np.empty((channels, 1, 1)) for name in ("min", "max", "mean", "std", *QUANTILES)}
     for c in range(channels):
-        counts = np.bincount(sampled[:, c].ravel(), minlength=256)
+        counts = np.bincount(sampled[..., c].ravel(), minlength=256)
         n = counts.sum()
         present = np.flatnonzero(counts)
         mean = counts @ values / n
@@ -81,7 +83,7 @@ def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
             h = (n - 1) * q
             low, high = np.searchsorted(ranks, [np.floor(h), np.ceil(h)], side="right")
             out[name][c] = low + (h - np.floor(h)) * (high - low)
-    return {**{name: v / 255.0 for name, v in out.items()}, "count": np.array([len(sampled)], np.int64)}
+    return {**{name: v / 255.0 for name, v in out.items()}, "count": np.array([len(indices)], np.int64)}
 
 
 def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
