@@ -1,5 +1,6 @@
-"""Camera streams as LeRobot video features, encoded and decoded with LeRobot's own video
-utilities (``lerobot.datasets.video_utils``, PyAV underneath).
+"""Camera streams as LeRobot video features: encoded with LeRobot's default encoder settings
+(``lerobot.configs.video``) through PyAV, as its streaming encoder does; described and decoded
+with LeRobot's own video utilities (``lerobot.datasets.video_utils``).
 
 A commit that appends episodes with camera frames writes one video file per camera holding
 those episodes one after the other, as LeRobot's writer concatenates them; each episode's
@@ -10,14 +11,13 @@ its size is checked, and what it decodes to is checked against the feature's sha
 
 from __future__ import annotations
 
-import contextlib
 import os
 import queue
+import stat
 import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -57,20 +57,6 @@ def _is_even_in(value, low: int, high: int) -> bool:
     return type(value) is int and low <= value <= high and value % 2 == 0
 
 
-@contextlib.contextmanager
-def _quiet_encoder() -> Iterator[None]:
-    """SVT-AV1 prints its configuration on stderr unless told its log level."""
-    before = os.environ.get("SVT_LOG")
-    os.environ["SVT_LOG"] = "1"  # errors only
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop("SVT_LOG", None)
-        else:
-            os.environ["SVT_LOG"] = before
-
-
 class BackgroundEncoder:
     """Encodes blocks of (T, H, W, 3) uint8 frames, one after the other, into one video file in
     a thread of its own, so that encoding overlaps what the caller does meanwhile (PyAV releases
@@ -83,6 +69,9 @@ class BackgroundEncoder:
     which costs more than the encoding; these come from LeRobot's sample of frames instead."""
 
     def __init__(self, fps: int, folder: Path):
+        # SVT-AV1 prints its configuration on stderr unless given a log level (set here, in
+        # the caller's thread: changing the environment while other threads read it is unsafe)
+        os.environ.setdefault("SVT_LOG", "1")
         self.fps, self.folder = fps, folder
         self._files = 0
         self._thread: threading.Thread | None = None
@@ -117,7 +106,7 @@ class BackgroundEncoder:
 
         config, time_base = rgb_encoder_defaults(), Fraction(1, self.fps)
         try:
-            with _quiet_encoder(), av.open(str(self._path), "w") as container:
+            with av.open(str(self._path), "w") as container:
                 stream, pts = None, 0
                 while (block := self._queue.get()) is not None:
                     if stream is None:
@@ -162,8 +151,6 @@ def check_file(path: Path, where: str) -> None:
         st = os.lstat(path)
     except FileNotFoundError:
         raise DatasetError(f"{where}: {path} is missing") from None
-    import stat
-
     if not stat.S_ISREG(st.st_mode):
         raise DatasetError(f"{where}: {path} is not a regular file")
     if st.st_size > limits.MAX_VIDEO_BYTES:
