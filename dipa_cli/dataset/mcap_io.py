@@ -392,8 +392,6 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
     per mapped topic as (log time, message) in log-time order."""
     from mcap.reader import make_reader
 
-    messages: dict[str, list[tuple[int, Any]]] = {}
-    metadata: dict[str, dict] = {}
     damaged = f"{path} is not a complete MCAP file (truncated or damaged"
     try:
         with open(path, "rb") as f:
@@ -413,7 +411,7 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
         except ImportError:
             raise RecordingError("ROS 2 recordings need mcap-ros2-support: pip install mcap-ros2-support") from None
         factories.append(DecoderFactory())
-    messages = {t: [] for t in topics}
+    messages: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=factories)
