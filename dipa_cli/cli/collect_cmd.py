@@ -8,7 +8,8 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import default_dataset, method_option, parse_key_values, parse_task_options, task_options
+from dipa_cli.cli.options import (default_dataset, method_option, parse_key_values, parse_size, parse_task_options,
+                                  task_options)
 
 
 @click.command()
@@ -35,8 +36,13 @@ from dipa_cli.cli.options import default_dataset, method_option, parse_key_value
 @click.option("--handback-steps", type=int, default=None,
               help="Takeover methods: consecutive agreeing steps after which the operator hands back "
                    "[default: 5].")
+@click.option("--camera", "cameras", multiple=True, metavar="NAME[,NAME]",
+              help="Record these views of the task as LeRobot video features observation.images.NAME "
+                   "(see `dipa tasks`); repeatable.")
+@click.option("--camera-size", default="128x128", show_default=True, metavar="WxH",
+              help="Width and height of the camera frames (even, 32x32 to 640x480).")
 def collect(task, iteration, episodes, operator, operator_options, method, objects, threshold, extra_options,
-            dataset, seed, commit_every, tlx, takeover_margin, handback_steps):
+            dataset, seed, commit_every, tlx, takeover_margin, handback_steps, cameras, camera_size):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -53,6 +59,7 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option operator_id=alice
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option keys=keys.json --tlx
       dipa collect --task reach --iter 2 --episodes 5 --method hg-dipa --takeover-margin 0.5
+      dipa collect --task pick_place --iter 1 --episodes 10 --camera overview --camera-size 128x128
     """
     from dipa_cli.errors import DipaError
     from dipa_cli.methods import get_method
@@ -67,7 +74,9 @@ def collect(task, iteration, episodes, operator, operator_options, method, objec
                            episodes=episodes, operator=operator,
                            operator_options=parse_key_values(operator_options, "--operator-option"),
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every,
-                           takeover_margin=takeover_margin, handback_steps=handback_steps)
+                           takeover_margin=takeover_margin, handback_steps=handback_steps,
+                           cameras=tuple(name for names in cameras for name in names.split(",")),
+                           camera_size=parse_size(camera_size, "--camera-size"))
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
         if operator == "human":

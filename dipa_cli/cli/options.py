@@ -149,3 +149,13 @@ class ModeLabelType(click.ParamType):
         if number is None or not sep or not colon or not name or kind not in ("manual", "auto"):
             self.fail(f"{value!r} is not VALUE=NAME:manual or VALUE=NAME:auto, e.g. 0=reach:manual", param, ctx)
         return number, name, kind == "manual"
+
+
+def parse_size(text: str, option: str) -> tuple[int, int]:
+    """``WxH`` as (width, height)."""
+    from dipa_cli.errors import DipaError
+
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() and len(p) <= 5 for p in parts):
+        raise DipaError(f"{option} must be WIDTHxHEIGHT, e.g. 128x128; got {text!r}")
+    return int(parts[0]), int(parts[1])

@@ -15,8 +15,10 @@ the manifest then no longer matches what the tool rewrote. Two ways back:
   rewrote statistics or tasks).
 
 Either way the folder must then pass ``validate`` with that sidecar, and only then are the
-sidecar and the manifest of ``data/`` and ``meta/`` written, in one commit; a refused adopt
-changes nothing. Data files whose vector columns LeRobot wrote as variable-length lists (its
+sidecar and the manifest of ``data/``, ``meta/`` and ``videos/`` written, in one commit; a
+refused adopt changes nothing. Camera streams are the tools' own work: they copy, cut or
+drop the video files along with the episodes, and validate checks what they left (spans,
+frame sizes, durations, statistics). Data files whose vector columns LeRobot wrote as variable-length lists (its
 merge does) are rewritten in the same commit with dipa's fixed-width lists, the same values:
 dipa's reader and writer take only those. What cannot be recovered: for an episode found in no source, who recorded it,
 its seed, its success, its duration and when it was recorded (it gets operator ``imported`` /

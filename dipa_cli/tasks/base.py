@@ -40,6 +40,8 @@ class Task(abc.ABC):
     """Options the task gained after datasets were first recorded, each with the value those
     older datasets were recorded with (a config that lacks the option meant this value);
     ``dipa dataset upgrade`` writes them into such datasets' configuration."""
+    cameras: ClassVar[tuple[str, ...]] = ()
+    """Views its env can record as camera streams (``env.unwrapped.render_cameras``)."""
 
     @property
     @abc.abstractmethod

@@ -113,6 +113,7 @@ class PickPlaceTask(ConstantAutomation, Task):
     name = "pick_place"
     options_added_later = {"pace": "fast"}
     """Before ``pace`` existed the scripted operator moved up to 3 cm per step by hand."""
+    cameras = ("overview",)
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  pace: str = "paper", max_steps: int | None = None):
