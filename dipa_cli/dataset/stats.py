@@ -29,13 +29,14 @@ def episode_stats(columns: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndar
 
 def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
     """Combine per-episode (or per-dataset) stats into one, feature by feature."""
-    keys = {k for s in stats_list for k in s}
+    keys = dict.fromkeys(k for s in stats_list for k in s)  # first-seen order: the same file every run
     out = {}
     for key in keys:
         parts = [s[key] for s in stats_list if key in s]
-        counts = np.array([p["count"][0] for p in parts], np.float64)[:, None]
-        total = counts.sum()
         means = np.stack([p["mean"] for p in parts])
+        # one weight per part, broadcast over vectors (D,) and images' per-channel (C, 1, 1)
+        counts = np.array([p["count"][0] for p in parts], np.float64).reshape(-1, *[1] * (means.ndim - 1))
+        total = counts.sum()
         mean = (means * counts).sum(axis=0) / total
         var = ((np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2) * counts).sum(axis=0) / total
         agg = {
@@ -48,6 +49,41 @@ def aggregate(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, d
                 agg[name] = (np.stack([p[name] for p in parts]) * counts).sum(axis=0) / total
         out[key] = agg
     return out
+
+
+def _is_per_channel(a: np.ndarray) -> bool:
+    """An image feature's statistic: one number per channel, shaped (C, 1, 1) as LeRobot keeps it."""
+    return a.ndim == 3 and a.shape[1:] == (1, 1)
+
+
+def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of one episode's (T, H, W, C) uint8 frames, in the layout LeRobot's
+    ``compute_episode_stats`` gives a video feature: over LeRobot's sample of frames
+    (``sample_indices``, ``auto_downsample_height_width``), scaled to [0, 1], shaped (C, 1, 1),
+    ``count`` the frames sampled. Every statistic, quantiles too, is exact, from each
+    channel's histogram of its 256 values."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
+
+    indices = sample_indices(len(frames))
+    height, width = auto_downsample_height_width(frames[0].transpose(2, 0, 1)).shape[1:]
+    step = frames.shape[1] // height  # LeRobot's downsampling keeps every step-th row and column
+    sampled = frames[indices][:, ::step, ::step] if step > 1 else frames[indices]
+    channels = sampled.shape[-1]
+    values = np.arange(256, dtype=np.float64)
+    out = {name: np.empty((channels, 1, 1)) for name in ("min", "max", "mean", "std", *QUANTILES)}
+    for c in range(channels):
+        counts = np.bincount(sampled[..., c].ravel(), minlength=256)
+        n = counts.sum()
+        present = np.flatnonzero(counts)
+        mean = counts @ values / n
+        out["min"][c], out["max"][c] = present[0], present[-1]
+        out["mean"][c], out["std"][c] = mean, np.sqrt(counts @ (values - mean) ** 2 / n)
+        ranks = np.cumsum(counts)  # values[k] holds the ranks ranks[k-1] .. ranks[k]-1
+        for name, q in QUANTILES.items():  # numpy's linear interpolation between order statistics
+            h = (n - 1) * q
+            low, high = np.searchsorted(ranks, [np.floor(h), np.ceil(h)], side="right")
+            out[name][c] = low + (h - np.floor(h)) * (high - low)
+    return {**{name: v / 255.0 for name, v in out.items()}, "count": np.array([len(indices)], np.int64)}
 
 
 def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
@@ -66,7 +102,7 @@ def from_json(raw) -> dict[str, dict[str, np.ndarray]]:
         arrays = {}
         for name, v in d.items():
             a = np.atleast_1d(np.asarray(v))
-            if a.dtype.kind not in "iuf" or a.ndim != 1 or not np.all(np.isfinite(a)):
+            if a.dtype.kind not in "iuf" or not (a.ndim == 1 or _is_per_channel(a)) or not np.all(np.isfinite(a)):
                 raise ValueError(f"{key}/{name} is not a list of finite numbers")
             arrays[name] = a
         if arrays["count"].shape != (1,) or arrays["count"][0] < 1:

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -15,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, video
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
@@ -52,6 +53,10 @@ class CollectConfig:
     """A takeover method's margin (action units) [default: the method's, ``methods.TAKEOVER_MARGIN``]."""
     handback_steps: int | None = None
     """A takeover method's hand-back steps [default: the method's, ``methods.HANDBACK_STEPS``]."""
+    cameras: tuple[str, ...] = ()
+    """Views of the task to record as video features ``observation.images.<name>`` (see ``Task.cameras``)."""
+    camera_size: tuple[int, int] = (128, 128)
+    """Width and height of the camera frames."""
 
     def __post_init__(self):
         check_range("--iter", self.iteration, 1, limits.MAX_ITERATIONS)
@@ -65,6 +70,11 @@ class CollectConfig:
                 raise DipaError(f"method {method.name} collects without takeover; a takeover margin or "
                                 f"hand-back steps do not apply")
             self.takeover_config()
+        self.cameras = tuple(self.cameras)
+        if len(set(self.cameras)) != len(self.cameras):
+            raise DipaError(f"--camera names a camera twice: {','.join(self.cameras)}")
+        if self.cameras:
+            video.check_frame_size(*self.camera_size)
 
     def takeover_config(self) -> Takeover | None:
         """How iteration k is gated: None for the operator alone (iteration 1, or a method
@@ -113,12 +123,15 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
         raise DipaError(str(err)) from None
 
 
-def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
-    """Open ``root`` for writing, creating it for ``task`` and ``method`` when it does not exist;
-    refuses a dataset recorded for another task configuration or method."""
+def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tuple[int, int]] | None = None) -> DipaDataset:
+    """Open ``root`` for writing, creating it for ``task`` and ``method`` (and ``cameras``, name →
+    (height, width)) when it does not exist; refuses a dataset recorded for another task
+    configuration, method or set of cameras."""
+    cameras = cameras or {}
     if not (root / layout.INFO).exists():
         return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name,
-                                                              takeover=method.takeover is not None))
+                                                              takeover=method.takeover is not None),
+                                  cameras=cameras)
     check_valid(root, frames=False)  # appending must not extend what validate rejects
     ds = DipaDataset.open(root, write=True)
     wanted = json.loads(json.dumps(task.config))
@@ -128,10 +141,19 @@ def open_for_collection(root: Path, task, method: Method) -> DipaDataset:
     elif ds.task_name != task.name or ds.task_config != wanted:
         problem = (f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)}, "
                    f"not {task.name} {json.dumps(wanted, sort_keys=True)}")
+    elif (have := {key[len(layout.IMAGES):]: ds.camera_shape(key)[:2] for key in ds.video_keys}) != cameras:
+        problem = (f"{root} records {_describe_cameras(have)}, not {_describe_cameras(cameras)}; "
+                   f"collect with the same --camera and --camera-size, or use another --dataset")
     if problem:
         ds.close()
         raise DipaError(problem)
     return ds
+
+
+def _describe_cameras(cameras: dict[str, tuple[int, int]]) -> str:
+    if not cameras:
+        return "no cameras"
+    return "cameras " + ", ".join(f"{name} at {w}×{h}" for name, (h, w) in cameras.items())
 
 
 def sigma_for_iteration(ds: DipaDataset, k: int, method: Method) -> np.ndarray:
@@ -159,6 +181,9 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
 
     method = get_method(config.method)
     task = resolve_task(config.task, config.task_options, method)
+    unknown = [name for name in config.cameras if name not in task.cameras]
+    if unknown:
+        raise DipaError(f"task {task.name} has no camera {unknown[0]!r}; its cameras: {', '.join(task.cameras) or 'none'}")
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
     if config.takeover_config() is not None:
         check_gate_operator(operator)
@@ -200,6 +225,29 @@ def undo_new_folder(root: Path) -> Callable[[], None] | None:
     return lambda: shutil.rmtree(top, ignore_errors=True)
 
 
+class CameraStreams:
+    """Each recorded episode's camera frames go to an encoder thread per camera as soon as the
+    episode ends, so encoding overlaps the next episodes; at a commit, the episodes carry
+    their streams encoded (``Episode.videos``: one file per camera holding the batch)."""
+
+    def __init__(self, keys: list[str], fps: int, folder: Path):
+        self.fps = fps
+        self.encoders = {key: video.BackgroundEncoder(fps, folder) for key in keys}
+
+    def add(self, ep: Episode) -> None:
+        for key, encoder in self.encoders.items():
+            encoder.add(ep.images.pop(key))
+
+    def encoded(self, batch: list[Episode]) -> list[Episode]:
+        for key, encoder in self.encoders.items():
+            path, block_stats = encoder.finish()
+            offset = 0
+            for ep, ep_stats in zip(batch, block_stats):
+                ep.videos[key] = video.VideoSegment(path, offset / self.fps, (offset + len(ep)) / self.fps, ep_stats)
+                offset += len(ep)
+        return batch
+
+
 def _holds_episodes(root: Path) -> bool:
     try:
         return paths.read_json(root / layout.INFO)["total_episodes"] > 0
@@ -210,8 +258,11 @@ def _holds_episodes(root: Path) -> bool:
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
              progress: Callable[[Episode, int], None] | None) -> CollectSummary:
     takeover = config.takeover_config()
-    with open_for_collection(root, task, method) as ds:
+    width, height = config.camera_size
+    with (open_for_collection(root, task, method, {name: (height, width) for name in config.cameras}) as ds,
+          video.scratch_folder() if config.cameras else contextlib.nullcontext() as scratch):
         drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
+        streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch)) if config.cameras else None
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.commits_each_episode
@@ -229,23 +280,27 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
                     system = drivers[j % len(drivers)]
                     ep = run_takeover_episode(task, env, system, operator, takeover, seed=env_seed,
                                               disturbance=disturbance, rng=rng, iteration=config.iteration,
-                                              system_label=system.directory.relative_to(ds.root).as_posix())
+                                              system_label=system.directory.relative_to(ds.root).as_posix(),
+                                              cameras=config.cameras, camera_size=config.camera_size)
                     operator_steps += int(ep.intervention.sum())
                 else:
                     ep = run_operator_episode(task, env, operator, seed=env_seed, disturbance=disturbance,
-                                              rng=rng, iteration=config.iteration)
+                                              rng=rng, iteration=config.iteration, cameras=config.cameras,
+                                              camera_size=config.camera_size)
                 if operator.discarded():  # redone from the same seed, so the same scene
                     if operator.stopped():
                         break
                     continue
                 j += 1
+                if streams:
+                    streams.add(ep)
                 pending.append(ep)
                 frames += len(ep)
                 successes += ep.success
                 manual += ep.manual_steps(task.manual_modes)
                 if commit_each or time.perf_counter() - last_commit >= config.commit_every_s:
                     batch, pending = pending, []
-                    ds.append_episodes(batch)
+                    ds.append_episodes(streams.encoded(batch) if streams else batch)
                     committed += len(batch)
                     last_commit = time.perf_counter()
                 if progress:
@@ -255,7 +310,7 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         finally:
             if pending:
                 batch, pending = pending, []
-                ds.append_episodes(batch)
+                ds.append_episodes(streams.encoded(batch) if streams else batch)
             operator.close()
             env.close()
         ds.compact()

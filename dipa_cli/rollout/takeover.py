@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.layout import video_key
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import Takeover
 
@@ -79,11 +80,12 @@ def check_gate_operator(operator) -> None:
 
 def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, seed: int, disturbance,
                          rng: np.random.Generator, iteration: int, constrained: bool = True,
-                         system_label: str | None = None) -> Episode:
+                         system_label: str | None = None, cameras: tuple[str, ...] = (),
+                         camera_size: tuple[int, int] = (128, 128)) -> Episode:
     """One episode of ``system`` (a ``LearnedSystem``) driving ``env`` with ``operator`` as the
     gate (see the module docstring); ε from ``disturbance`` only on the operator's manual steps.
-    Ends as ``run_operator_episode`` does. ``system_label`` names the system in the episode's
-    takeover record."""
+    Ends, and renders ``cameras``, as ``run_operator_episode`` does. ``system_label`` names the
+    system in the episode's takeover record."""
     n, a_dim = task.max_steps, len(task.action_names)
     states = np.empty((n, len(task.state_names)), np.float32)
     actions = np.empty((n, a_dim), np.float32)
@@ -101,8 +103,12 @@ def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, see
     mode = task.cycle[0]
     success = False
     started = time.perf_counter()
+    frames: dict[str, list[np.ndarray]] = {name: [] for name in cameras}
     t = 0
     while t < n:
+        if cameras:
+            for name, frame in env.unwrapped.render_cameras(cameras, *camera_size).items():
+                frames[name].append(frame)
         operator_mode = operator.next_mode(state, mode)
         operator_action = _operator_action(task, operator, state, operator_mode)
         learned_mode = system.decide_mode(state, mode, constrained)
@@ -133,7 +139,8 @@ def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, see
                    iteration=iteration, operator_kind=operator.kind, operator_id=operator.id,
                    seed=seed, success=success, duration_s=time.perf_counter() - started,
                    intervention=intervention[:t], operator_mode=operator_modes[:t],
-                   operator_action=operator_actions[:t], takeover=record)
+                   operator_action=operator_actions[:t], takeover=record,
+                   images={video_key(name): np.stack(shots) for name, shots in frames.items()})
 
 
 def _operator_action(task, operator, state: np.ndarray, mode: int) -> np.ndarray:

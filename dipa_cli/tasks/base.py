@@ -47,6 +47,8 @@ class Task(abc.ABC):
     single_env: ClassVar[bool] = False
     """True when at most one env may exist at a time (it drives a physical machine): evaluation
     then runs in one process."""
+    cameras: ClassVar[tuple[str, ...]] = ()
+    """Views its env can record as camera streams (``env.unwrapped.render_cameras``)."""
 
     @property
     @abc.abstractmethod

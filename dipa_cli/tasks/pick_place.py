@@ -114,6 +114,7 @@ class PickPlaceTask(ConstantAutomation, Task):
     options_added_later = {"pace": "fast"}
     """Before ``pace`` existed the scripted operator moved up to 3 cm per step by hand."""
     judge = "scripted"
+    cameras = ("overview",)
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  pace: str = "paper", max_steps: int | None = None):

@@ -48,6 +48,7 @@ class ReachTask(ConstantAutomation, Task):
 
     name = "reach"
     judge = "scripted"
+    cameras = ("overview",)
 
     def __init__(self, partial_automation: bool = True, max_steps: int | None = None):
         if not isinstance(partial_automation, bool):
