@@ -208,7 +208,7 @@ def test_a_study_on_two_nodes_equals_the_local_runner(tmp_path, cluster, local_r
 @pytest.mark.slow
 def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster, local_results):
     """The head's CPU is held by another task, so every step runs on the second node; that node
-    is killed while it runs one (the step's temporary folder stays behind, unfinished), the head
+    is killed while it runs one (the step's temporary folder seen just before), the head
     is freed, and the lost steps run again there."""
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
@@ -236,17 +236,19 @@ def test_a_node_removed_mid_study_costs_only_its_running_steps(tmp_path, cluster
     driver.start()
     assert second_worked.wait(180), "the second node ran no step"
     deadline = time.monotonic() + 120
-    # killed while a step's temporary folder exists: it is running one (polled, not a fixed wait, on a loaded machine)
-    while not set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders and time.monotonic() < deadline:
-        time.sleep(0.01)
+    # killed while a step's temporary folder exists, so it is running one (polled: the machine may be loaded);
+    # the folder may or may not outlive the kill (a worker ended by SIGTERM cleans it up)
+    running = set()
+    while not running and time.monotonic() < deadline:
+        running = set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders
+        time.sleep(0.005)
     cluster.remove_node(second, allow_graceful=False)
     ray.cancel(hold, force=True)
     driver.join(300)
-    unfinished = set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders
-    for folder in unfinished:
+    for folder in set(Path(tempfile.gettempdir()).glob("dipa-step-*")) - step_folders:
         shutil.rmtree(folder, ignore_errors=True)
     assert "summary" in outcome, "the study did not complete"
-    assert unfinished, "no step was running on the removed node"
+    assert running, "no step was running on the removed node"
     summary = outcome["summary"]
     assert sum(summary["steps_run"].values()) == 16  # every step landed once
     assert len(summary["nodes"]) == 2  # the head ran the rest

@@ -13,7 +13,7 @@ import pytest
 from dipa_cli.errors import DipaError
 from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.operators import tlx
-from dipa_cli.report.document import write_report
+from dipa_cli.report.document import DEMONSTRATION_HEADER, write_report
 
 DIPA = "pick_place_dipa_n_objects-1_pace-fast_seed-0"
 BCPA = "pick_place_bcpa_n_objects-1_pace-fast_seed-0"
@@ -186,12 +186,13 @@ def rate_workload(root):
 
 def test_the_demonstration_table_gives_the_nasa_tlx_per_method_and_operator(copy):
     plain = json.loads((write_report(copy)["tables"] / "tables.json").read_text())
-    assert plain["demonstration-burden-and-test-success"]["header"][-1] == "demonstration time s [95 % interval]"
+    assert plain["demonstration-burden-and-test-success"]["header"] == DEMONSTRATION_HEADER  # no ratings, no TLX
+    t = len(DEMONSTRATION_HEADER)
     rate_workload(copy)
     paths = write_report(copy)
     table = json.loads((paths["tables"] / "tables.json").read_text())["demonstration-burden-and-test-success"]
     header = table["header"]
-    assert header[8:] == ["NASA-TLX ratings", "raw TLX 0-100 [95 % interval]", "mental demand [95 % interval]",
+    assert header[t:] == ["NASA-TLX ratings", "raw TLX 0-100 [95 % interval]", "mental demand [95 % interval]",
                           "physical demand [95 % interval]", "temporal demand [95 % interval]",
                           "performance [95 % interval]", "effort [95 % interval]", "frustration [95 % interval]"]
     rows = {(row[0], row[2]): row for row in table["rows"]}
@@ -200,16 +201,16 @@ def test_the_demonstration_table_gives_the_nasa_tlx_per_method_and_operator(copy
                        (("dipa", "all"), everyone)):
         row = rows[key]
         raw = np.mean([tlx.raw_tlx(r) for r in rated])
-        assert row[8] == str(len(rated))
+        assert row[t] == str(len(rated))
         if len(rated) == 1:  # one rating: a point, no interval
-            assert row[9] == f"{raw:.1f} (1 rating)" and row[10:] == [str(v) for v in rated[0].values()]
+            assert row[t + 1] == f"{raw:.1f} (1 rating)" and row[t + 2:] == [str(v) for v in rated[0].values()]
             continue
-        assert row[9].startswith(f"{raw:.1f} [") and row[9].endswith(f"(1 runs, {len(rated)} ratings)")
-        for column, scale in enumerate(tlx.SCALES, start=10):
+        assert row[t + 1].startswith(f"{raw:.1f} [") and row[t + 1].endswith(f"(1 runs, {len(rated)} ratings)")
+        for column, scale in enumerate(tlx.SCALES, start=t + 2):
             assert row[column].startswith(f"{np.mean([r[scale] for r in rated]):.0f} [")
-    low, high = rows[("dipa", "all")][9].split("[")[1].split("]")[0].split(", ")
+    low, high = rows[("dipa", "all")][t + 1].split("[")[1].split("]")[0].split(", ")
     assert float(low) < np.mean([tlx.raw_tlx(r) for r in everyone]) < float(high)
-    assert rows[("bcpa", "all")][8:] == ["0"] + ["-"] * 7  # nobody rated bcpa's (scripted) demonstrations
+    assert rows[("bcpa", "all")][t:] == ["0"] + ["-"] * 7  # nobody rated bcpa's (scripted) demonstrations
     assert "NASA-TLX ratings are the workload people reported" in paths["markdown"].read_text()
 
 
@@ -222,7 +223,7 @@ def test_a_browser_fits_the_table_with_nasa_tlx_columns_in_a_narrow_window(copy,
 
 
 def test_writing_the_report_imports_neither_torch_nor_mujoco(study, tmp_path):
-    code = ("import sys\nfrom dipa_cli.report.document import write_report\n"
+    code = ("import sys\nfrom dipa_cli.report.document import DEMONSTRATION_HEADER, write_report\n"
             f"write_report({str(study)!r}, {str(tmp_path / 'report')!r})\n"
             "sys.exit(' '.join(m for m in ('torch', 'mujoco', 'lerobot') if m in sys.modules) or None)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
