@@ -306,3 +306,21 @@ def test_sigma_compares_with_the_operator_s_intent_where_the_learned_system_drov
     np.testing.assert_array_equal(inputs["clean_action"], ep.operator_action)
     # where the learned system drove, what ran (its action, 0.2 off) is not the label
     np.testing.assert_allclose(ep.action[learned] - inputs["clean_action"][learned], 0.2, atol=1e-6)
+
+
+def test_the_operators_disturbed_takeover_actions_keep_to_the_tasks_disturbance_bound(monkeypatch):
+    """A task that bounds ε per step (a real robot's task file) bounds it in takeover episodes too."""
+    bound = np.float32(0.01)
+    monkeypatch.setattr(type(load_task("reach")), "disturbance_bound", property(lambda self: np.full(3, bound)))
+    task = load_task("reach")
+    operator = load_operator("scripted", task)
+    env = task.make_env()
+    try:
+        ep = run_takeover_episode(task, env, OperatorAsSystem(operator, shift=1.0), operator, Takeover(0.25, 3),
+                                  seed=3, disturbance=Disturbance([1.0] * 3, 3), rng=np.random.default_rng(0),
+                                  iteration=2)
+    finally:
+        env.close()
+    disturbed = ep.disturbance[ep.intervention]
+    assert ep.intervention.any() and np.abs(disturbed).max() > bound / 2  # σ = 1 per step: the bound is what binds
+    assert np.abs(ep.disturbance).max() <= bound + 1e-6

@@ -317,7 +317,12 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
 
 def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
     """Per method and variant, each iteration's test success: mean over runs [95 % interval]."""
-    groups = report_cells(runs, lambda r: r.outcomes_by_iteration() or None)
+    return _per_iteration(report_cells(runs, lambda r: r.outcomes_by_iteration() or None), scale=100)
+
+
+def _per_iteration(groups, scale: float) -> tuple[list[str], list[list[str]]]:
+    """Rows of ``report_cells`` groups whose runs give iteration → per-episode values: each
+    iteration's mean over runs [95 % interval, runs and episodes resampled], times ``scale``."""
     iterations = sorted({k for _, _, per_run in groups for run in per_run for k in run})
     rows = []
     for label, variant, per_run in groups:
@@ -328,7 +333,7 @@ def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
                 cells.append("-")
                 continue
             iv = intervals.interval(values, replicates=2000)
-            cells.append(f"{iv.mean * 100:.0f} [{iv.low * 100:.0f}, {iv.high * 100:.0f}]")
+            cells.append(f"{iv.mean * scale:.0f} [{iv.low * scale:.0f}, {iv.high * scale:.0f}]")
         rows.append([label, variant, str(len(per_run))] + cells)
     return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
 
@@ -347,20 +352,7 @@ def burden_tables(runs: list[RunResult]) -> list[tuple[str, list[str], list[list
 def burden_table(runs: list[RunResult], by_iteration) -> tuple[list[str], list[list[str]]]:
     """Per method and variant, each iteration's ``by_iteration(run)`` figures per episode: mean
     over runs [95 % interval, runs and episodes resampled]; no rows when no run has any."""
-    groups = report_cells(runs, lambda r: by_iteration(r) or None)
-    iterations = sorted({k for _, _, per_run in groups for run in per_run for k in run})
-    rows = []
-    for label, variant, per_run in groups:
-        cells = []
-        for k in iterations:
-            values = [run[k] for run in per_run if k in run]
-            if not values:
-                cells.append("-")
-                continue
-            iv = intervals.interval(values, replicates=2000)
-            cells.append(f"{iv.mean:.0f} [{iv.low:.0f}, {iv.high:.0f}]")
-        rows.append([label, variant, str(len(per_run))] + cells)
-    return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
+    return _per_iteration(report_cells(runs, lambda r: by_iteration(r) or None), scale=1)
 
 
 def write_tables(out: Path, tables: list[tuple[str, list[str], list[list[str]]]]) -> None:

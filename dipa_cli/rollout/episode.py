@@ -38,6 +38,13 @@ class Disturbance:
         z = rng.standard_normal(self.action_dim)
         return (self._factor @ z).astype(np.float32)
 
+    def executed_on(self, clean: np.ndarray, rng: np.random.Generator, bound, low, high) -> np.ndarray:
+        """The disturbance that runs on ``clean``: a sample clipped to the task's per-dimension
+        ``bound`` (None: none), the action then clipped to the env's ``low``..``high``; returned
+        as executed minus clean, so that ``clean + ε`` is exactly what ran."""
+        sample = self.sample(rng) if bound is None else np.clip(self.sample(rng), -bound, bound)
+        return np.clip(clean + sample, low, high) - clean
+
 
 def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturbance,
                          rng: np.random.Generator, iteration: int, cameras: tuple[str, ...] = (),
@@ -76,8 +83,7 @@ def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturb
         if manual[mode]:
             clean = operator.act(state, mode)
             if not disturbance.is_zero:
-                sample = disturbance.sample(rng) if bound is None else np.clip(disturbance.sample(rng), -bound, bound)
-                eps[t] = np.clip(clean + sample, low, high) - clean
+                eps[t] = disturbance.executed_on(clean, rng, bound, low, high)
             operator.executed(eps[t])
         else:
             clean = task.auto_action(mode, state)

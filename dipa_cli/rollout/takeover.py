@@ -119,7 +119,7 @@ def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, see
             mode, clean = operator_mode, operator_action
             if manual[mode]:
                 if not disturbance.is_zero:
-                    eps[t] = np.clip(clean + disturbance.sample(rng), low, high) - clean
+                    eps[t] = disturbance.executed_on(clean, rng, task.disturbance_bound, low, high)
                 operator.executed(eps[t])
             intervention[t] = True
         else:
