@@ -74,6 +74,19 @@ def wait_for_episodes(root, count, collection):
         time.sleep(0.1)
 
 
+def find_window(display, collection, seconds=180):
+    """The id of the collection's MuJoCo window. xdotool's search fails outright (BadWindow) when
+    a window it inspects vanishes meanwhile, as the previous repetition's may: search again."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        assert collection.poll() is None, f"the collection ended before its window appeared: {collection.communicate()}"
+        found = xdotool(display, "search", "--onlyvisible", "--name", "^MuJoCo", timeout=30)
+        if found.returncode == 0 and found.stdout.split():
+            return found.stdout.split()[0]
+        time.sleep(0.2)
+    pytest.fail(f"no MuJoCo window within {seconds} s")
+
+
 def start_collection(display, root):
     env = {key: value for key, value in os.environ.items() if key != "WAYLAND_DISPLAY"}
     env.update(DISPLAY=display, PYGLFW_LIBRARY_VARIANT="x11", HF_HUB_OFFLINE="1",
@@ -91,9 +104,8 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
         root = tmp_path / f"ds{repetition}"
         collection = start_collection(display, root)
         try:
-            found = xdotool(display, "search", "--sync", "--onlyvisible", "--name", "^MuJoCo", timeout=60)
-            assert found.returncode == 0, collection.communicate(timeout=60)
-            assert xdotool(display, "windowfocus", "--sync", found.stdout.split()[0]).returncode == 0
+            window = find_window(display, collection)
+            assert xdotool(display, "windowfocus", "--sync", window).returncode == 0
             # episode 0 starts on Space and ends on Escape once the control loop runs (the first
             # frames can take seconds; keys pressed after Space count for the episode)
             press(display, "space", "Escape", pause=0)
