@@ -240,3 +240,33 @@ def test_a_recording_exported_before_the_split_gets_the_tasks_environment_state(
     metadata["dipa.task"]["environment_state_names"] = json.dumps(["button.y"])
     with pytest.raises(DipaError, match="environment state names differ"):
         recording_spec(metadata, Path("new.mcap"))
+
+
+def test_upgrade_of_an_experiment_folder_upgrades_every_dataset_in_it(tmp_path):
+    experiment = tmp_path / "study"
+    for name in ("run-a", "run-b"):
+        shutil.copytree(FORMAT_1, experiment / name)
+    (experiment / "experiment.json").write_text("{}")
+    runner = CliRunner()
+    result = runner.invoke(cli, ["dataset", "upgrade", "--experiment", str(experiment)])
+    assert result.exit_code == 0, result.output
+    assert [line.split(":")[0] for line in result.output.splitlines()] == [str(experiment / "run-a"),
+                                                                         str(experiment / "run-b")]
+    assert all("format 1 -> 2" in line for line in result.output.splitlines())
+    assert all(validate(experiment / name) == [] for name in ("run-a", "run-b"))
+    again = runner.invoke(cli, ["dataset", "upgrade", "--experiment", str(experiment)])
+    assert again.exit_code == 0 and again.output.count("nothing to do") == 2
+    for args in ([], ["--dataset", str(experiment / "run-a"), "--experiment", str(experiment)]):
+        refused = runner.invoke(cli, ["dataset", "upgrade", *args])
+        assert refused.exit_code == 2 and "one of --dataset and --experiment" in refused.output
+
+
+def test_upgrade_of_an_experiment_folder_refuses_a_linked_dataset_and_changes_nothing(tmp_path):
+    experiment, elsewhere = tmp_path / "study", tmp_path / "elsewhere"
+    shutil.copytree(FORMAT_1, experiment / "run-a")
+    shutil.copytree(FORMAT_1, elsewhere)
+    (experiment / "run-b").symlink_to(elsewhere, target_is_directory=True)
+    before = tree_digest(experiment), tree_digest(elsewhere)
+    result = CliRunner().invoke(cli, ["dataset", "upgrade", "--experiment", str(experiment)])
+    assert result.exit_code == 2 and "symbolic link" in result.output and "Traceback" not in result.output
+    assert (tree_digest(experiment), tree_digest(elsewhere)) == before

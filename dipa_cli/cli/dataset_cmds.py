@@ -271,29 +271,35 @@ def _first_ids(ids: list[int]) -> str:
 
 
 @dataset.command(name="upgrade")
-@click.option("--dataset", "root", type=DIR, required=True, help="Dataset folder, rewritten in place.")
-def upgrade_cmd(root: Path):
+@click.option("--dataset", "root", type=DIR, help="Dataset folder, rewritten in place.")
+@click.option("--experiment", type=DIR, help="An experiment folder (`dipa run --out`): every dataset in it.")
+def upgrade_cmd(root: Path | None, experiment: Path | None):
     """Rewrite an older dipa format as the current one.
 
     Format 2 keeps the robot's own state in observation.state and the scene's (object
     positions, soil heights, the task's progress) in observation.environment_state, both
     named, as LeRobot's policies expect; format 1 had the whole state in observation.state.
     Task options added since the dataset was recorded are written into its configuration
-    with the value it was recorded with. One atomic commit: the manifest is resealed and
-    the dataset validates afterwards. Checkpoints and evaluations stay as they are.
+    with the value it was recorded with. One atomic commit per dataset: the manifest is
+    resealed and the dataset validates afterwards. Checkpoints and evaluations stay as they are.
 
     \b
-    Example:
+    Examples:
       dipa dataset upgrade --dataset datasets/pick_place-dipa-n2
+      dipa dataset upgrade --experiment datasets/pick_place-study
     """
     from dipa_cli.dataset.sidecar import FORMAT_VERSION
-    from dipa_cli.dataset.upgrade import upgrade
+    from dipa_cli.dataset.upgrade import datasets_in, upgrade
 
-    report = upgrade(root)
-    if report.from_version == FORMAT_VERSION:
-        click.echo(f"{root}: already format {FORMAT_VERSION}; nothing to do")
-        return
-    filled = "".join(f"; {k} = {v} (as recorded before the option existed)" for k, v in report.filled_options.items())
-    environment = ", ".join(report.environment_state_names) or "none"
-    click.echo(f"{root}: format {report.from_version} -> {FORMAT_VERSION}, {report.files} files rewritten; "
-               f"environment state: {environment}{filled}")
+    if (root is None) == (experiment is None):
+        raise click.UsageError("give one of --dataset and --experiment")
+    for path in [root] if root is not None else datasets_in(experiment):
+        report = upgrade(path)
+        if report.from_version == FORMAT_VERSION:
+            click.echo(f"{path}: already format {FORMAT_VERSION}; nothing to do")
+            continue
+        filled = "".join(f"; {k} = {v} (as recorded before the option existed)"
+                         for k, v in report.filled_options.items())
+        environment = ", ".join(report.environment_state_names) or "none"
+        click.echo(f"{path}: format {report.from_version} -> {FORMAT_VERSION}, {report.files} files rewritten; "
+                   f"environment state: {environment}{filled}")

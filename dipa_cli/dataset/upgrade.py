@@ -72,6 +72,22 @@ def upgrade(root: str | Path) -> UpgradeReport:
     return report
 
 
+def datasets_in(folder: str | Path) -> list[Path]:
+    """The datasets directly below ``folder`` (an experiment's runs), in name order; a link
+    among them is refused, as inside a dataset."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DatasetError(f"{folder} is not a folder")
+    found = []
+    for child in sorted(folder.iterdir()):
+        if (child / layout.INFO).exists() or (child.is_symlink() and child.is_dir()):
+            paths.check_no_links(folder, child.name, "an experiment folder")
+            found.append(child)
+    if not found:
+        raise DatasetError(f"{folder} holds no dataset (no folder below it has meta/info.json)")
+    return found
+
+
 def _upgraded_sidecar(root: Path, meta: dict) -> tuple[dict, dict]:
     """The format 2 sidecar of a format 1 one, and the task options it fills in."""
     from dipa_cli.tasks.base import TaskConfigError
