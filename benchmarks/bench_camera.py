@@ -15,30 +15,18 @@ from __future__ import annotations
 import argparse
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 from dipa_cli.methods import get_method
-from dipa_cli.operators.registry import load_operator
 from dipa_cli.rollout.collect import CollectConfig, collect, resolve_task
-from dipa_cli.rollout.episode import Disturbance, run_operator_episode
-from dipa_cli.rollout.seeding import episode_seed
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_collect import env_only  # noqa: E402
 
 CAMERA = "overview"
-
-
-def env_and_render(task, episodes: int, size: tuple[int, int]) -> tuple[int, float]:
-    operator = load_operator("scripted", task)
-    env = task.make_env()
-    disturbance = Disturbance(None, len(task.action_names))
-    steps, start = 0, time.perf_counter()
-    for j in range(episodes):
-        seed, rng = episode_seed(0, "collect", 1, j)
-        steps += len(run_operator_episode(task, env, operator, seed=seed, disturbance=disturbance, rng=rng,
-                                          iteration=1, cameras=(CAMERA,), camera_size=size))
-    env.close()
-    return steps, time.perf_counter() - start
 
 
 def with_dataset(root: Path, options: dict, episodes: int, size: tuple[int, int]) -> tuple[int, float]:
@@ -63,7 +51,7 @@ def main() -> None:
         with_dataset(Path(tmp) / "warm", options, 1, size)
         floor_rates, collect_rates = [], []
         for _ in range(args.repeats):
-            steps, seconds = env_and_render(task, args.episodes, size)
+            steps, seconds = env_only(task, args.episodes, (CAMERA,), size)
             floor_rates.append(steps / seconds)
             frames, seconds = with_dataset(Path(tmp) / "ds", options, args.episodes, size)
             collect_rates.append(frames / seconds)

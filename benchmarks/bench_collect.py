@@ -24,7 +24,10 @@ from dipa_cli.rollout.episode import Disturbance, run_operator_episode
 from dipa_cli.rollout.seeding import episode_seed
 
 
-def env_only(task, episodes: int) -> tuple[int, float]:
+def env_only(task, episodes: int, cameras: tuple[str, ...] = (),
+             camera_size: tuple[int, int] = (128, 128)) -> tuple[int, float]:
+    """(steps, seconds) of ``collect``'s first episodes on the env alone, nothing stored;
+    ``cameras`` rendered at each step as ``collect --camera`` does."""
     operator = load_operator("scripted", task)
     env = task.make_env()
     disturbance = Disturbance(None, len(task.action_names))
@@ -32,7 +35,8 @@ def env_only(task, episodes: int) -> tuple[int, float]:
     for j in range(episodes):
         seed, rng = episode_seed(0, "collect", 1, j)
         steps += len(run_operator_episode(task, env, operator, seed=seed, disturbance=disturbance, rng=rng,
-                                          iteration=1))
+                                          iteration=1, cameras=cameras, camera_size=camera_size))
+    env.close()
     return steps, time.perf_counter() - start
 
 

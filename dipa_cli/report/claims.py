@@ -91,27 +91,30 @@ PICK_PLACE_CLAIMS = (
     Claim("Σ: DIPA > DIPA(-) at N = 1", "as at N = 3", SIGMA, Cell("dipa", 1), Cell("dipa-minus", 1)),
 )
 
-SOIL_FLATTEN_CLAIMS = tuple(
-    Claim(name, paper, quantity, Cell(greater, task="soil_flatten"), Cell(lesser, task="soil_flatten"))
-    for name, paper, quantity, greater, lesser in (
-        ("DIPA > BCPA", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bcpa"),
-        ("DIPA > BC", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bc"),
-        ("DIPA > DART", "DART also fails the task", SUCCESS, "dipa", "dart"),
-        ("DIPA > DIPA(-) after iteration 2", "DIPA: faster performance convergence than DIPA(-); "
-         "rapid improvement at the second iteration", EARLY_SUCCESS, "dipa", "dipa-minus"),
-        ("Σ: DART > DIPA", "DART maintains a high disturbance level; DIPA's converges", SIGMA, "dart", "dipa"),
-        ("Σ: DIPA > DIPA(-)", "DIPA(-) immediately shows a low disturbance level", SIGMA, "dipa", "dipa-minus"),
-    ))
 
-SOIL_FILL_CLAIMS = tuple(
-    Claim(name, paper, quantity, Cell(greater, task="soil_fill"), Cell(lesser, task="soil_fill"))
-    for name, paper, quantity, greater, lesser in (
-        ("DIPA > DIPA(-)", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dipa-minus"),
-        ("DIPA > BCPA", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "bcpa"),
-        ("DIPA > DART", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dart"),
-        ("Σ: DART > DIPA", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dart", "dipa"),
-        ("Σ: DIPA > DIPA(-)", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dipa", "dipa-minus"),
-    ))
+def _task_claims(task: str, rows) -> tuple[Claim, ...]:
+    """Claims of a task without variants: (name, paper, quantity, greater method, lesser method) rows."""
+    return tuple(Claim(name, paper, quantity, Cell(greater, task=task), Cell(lesser, task=task))
+                 for name, paper, quantity, greater, lesser in rows)
+
+
+SOIL_FLATTEN_CLAIMS = _task_claims("soil_flatten", (
+    ("DIPA > BCPA", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bcpa"),
+    ("DIPA > BC", "BC and BCPA showed a significant performance degradation", SUCCESS, "dipa", "bc"),
+    ("DIPA > DART", "DART also fails the task", SUCCESS, "dipa", "dart"),
+    ("DIPA > DIPA(-) after iteration 2", "DIPA: faster performance convergence than DIPA(-); "
+     "rapid improvement at the second iteration", EARLY_SUCCESS, "dipa", "dipa-minus"),
+    ("Σ: DART > DIPA", "DART maintains a high disturbance level; DIPA's converges", SIGMA, "dart", "dipa"),
+    ("Σ: DIPA > DIPA(-)", "DIPA(-) immediately shows a low disturbance level", SIGMA, "dipa", "dipa-minus"),
+))
+
+SOIL_FILL_CLAIMS = _task_claims("soil_fill", (
+    ("DIPA > DIPA(-)", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dipa-minus"),
+    ("DIPA > BCPA", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "bcpa"),
+    ("DIPA > DART", "our proposed method achieved the best performance (TABLE III)", SUCCESS, "dipa", "dart"),
+    ("Σ: DART > DIPA", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dart", "dipa"),
+    ("Σ: DIPA > DIPA(-)", "as in soil-pile flattening (Fig. 5(b))", SIGMA, "dipa", "dipa-minus"),
+))
 
 CLAIMS_BY_TASK = {"pick_place": PICK_PLACE_CLAIMS, "soil_flatten": SOIL_FLATTEN_CLAIMS, "soil_fill": SOIL_FILL_CLAIMS}
 RESULTS_DOC = {"pick_place": "docs/results-pick-place.md", "soil_flatten": "docs/results-soil.md",

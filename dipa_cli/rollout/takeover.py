@@ -96,6 +96,7 @@ def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, see
     intervention = np.zeros(n, bool)
     manual = [m.manual for m in task.modes]
     low, high = env.action_space.low, env.action_space.high
+    bound = task.disturbance_bound
 
     state, _ = env.reset(seed=seed)
     operator.reset(state, rng=rng)
@@ -119,7 +120,7 @@ def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, see
             mode, clean = operator_mode, operator_action
             if manual[mode]:
                 if not disturbance.is_zero:
-                    eps[t] = disturbance.executed_on(clean, rng, task.disturbance_bound, low, high)
+                    eps[t] = disturbance.executed_on(clean, rng, bound, low, high)
                 operator.executed(eps[t])
             intervention[t] = True
         else:
