@@ -258,6 +258,88 @@ def test_collect_records_cameras_and_refuses_changes(tmp_path):
     assert len(list((root / "data").rglob("*.parquet"))) == 2
 
 
+def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    from dipa_cli.cli.collect_cmd import collect
+    from dipa_cli.dataset import video
+
+    assert tuple(next(p for p in collect.params if p.name == "camera_codec").type.choices) == video.CODECS
+    root = tmp_path / "ds"
+    run = lambda *args: CliRunner().invoke(cli, ["collect", "--task", "reach", "--iter", "1", "--episodes", "2",  # noqa: E731
+                                                 "--method", "bc", "--dataset", str(root), *args])
+    result = run("--camera-codec", "h264")
+    assert result.exit_code == 2 and "give --camera too" in result.output and not root.exists()
+    result = run("--camera", "overview", "--camera-size", "64x48", "--camera-codec", "h264")
+    assert result.exit_code == 0, result.output
+    assert result.output.count("\n") < 5 and "x264" not in result.output  # the encoder's own log stays out
+    assert DipaDataset.open(root).camera_codec == "h264"
+    digest = tree_digest(root)
+    result = run("--camera", "overview", "--camera-size", "64x48", "--camera-codec", "libsvtav1", "--seed", "1")
+    assert result.exit_code == 2 and "encodes its cameras with h264" in result.output
+    assert tree_digest(root) == digest
+    assert run("--camera", "overview", "--camera-size", "64x48", "--seed", "1").exit_code == 0  # the dataset's codec
+    assert validate(root) == [] and verify(root).problems == []
+    feature = json.loads((root / "meta/info.json").read_text())["features"][KEY]
+    assert feature["info"]["video.codec"] == "h264" and feature["info"]["video.g"] == 2
+    import av
+
+    for path in sorted((root / "videos").rglob("*.mp4")):
+        with av.open(str(path)) as container:
+            assert container.streams.video[0].codec_context.name == "h264"
+    ours = np.concatenate(list(decoded(root).values()))
+    lerobot = LeRobotDataset("local/cameras", root=root)
+    theirs = np.stack([np.rint(lerobot[i][KEY].numpy().transpose(1, 2, 0) * 255) for i in range(len(lerobot))])
+    np.testing.assert_array_equal(ours, theirs)
+    # within the codec's tolerance of the renders
+    _, episodes = rendered_episodes(2, size=(64, 48))
+    rendered = [ep.images[KEY] for ep in episodes]
+    path, _ = video.encode(rendered, 10, tmp_path, "h264")
+    segment = video.VideoSegment(path, len(rendered[0]) / 10, (len(rendered[0]) + len(rendered[1])) / 10)
+    assert frame_errors(video.decode(segment, len(rendered[1]), 10, (48, 64, 3), "test"), rendered[1]).max() < MAX_MEAN_ABS_ERROR
+
+
+def test_merge_refuses_datasets_of_different_camera_codecs(tmp_path, spec):
+    from dipa_cli.rollout.collect import CameraStreams
+
+    camera_dataset(tmp_path / "a", spec, seeds=[0])
+    rng = np.random.default_rng(0)
+    ep = make_episode(rng, length=20, seed=1)
+    ep.images = {KEY: synthetic_frames(len(ep), 1)}
+    with DipaDataset.create(tmp_path / "b", spec, cameras={"overview": (48, 64)}) as ds:
+        ds.set_sigma(1, np.zeros(4), full_covariance=False, provenance={"source": "initial"})
+        streams = CameraStreams(ds.video_keys, ds.fps, tmp_path, "h264")
+        streams.add(ep)
+        ds.append_episodes(streams.encoded([ep]))
+        streams.close()
+    result = CliRunner().invoke(cli, ["dataset", "merge", str(tmp_path / "a"), str(tmp_path / "b"),
+                                      "--out", str(tmp_path / "m")])
+    assert result.exit_code == 2 and "camera codec differs" in result.output, result.output
+    assert not (tmp_path / "m").exists()
+
+
+def test_the_encoding_process_reports_its_failures_in_one_line(tmp_path):
+    from dipa_cli.dataset import video
+    from dipa_cli.errors import DatasetError
+
+    frames = synthetic_frames(6, 0)
+    with video.BackgroundEncoder(10, tmp_path) as encoder:
+        encoder.add(frames)
+        path, stats = encoder.finish()  # a file, then the same process goes on with the next
+        assert stats[0]["count"].tolist() == [6] and not list(tmp_path.glob("*.raw"))
+        encoder.add(np.concatenate([frames, frames[..., :1]], axis=-1))  # four channels: not RGB
+        with pytest.raises(DatasetError, match="video encoding failed: ") as failure:
+            encoder.finish()
+        assert "\n" not in str(failure.value)
+        encoder.add(frames)
+        again, _ = encoder.finish()
+        assert again != path and video.probe(again, "test")[:2] == (64, 48)
+        encoder.add(frames)
+        encoder._process.kill()
+        with pytest.raises(DatasetError, match="the encoding process ended"):
+            encoder.finish()
+
+
 def test_without_cameras_nothing_of_video_is_written(tmp_path):
     root = tmp_path / "ds"
     result = CliRunner().invoke(cli, ["collect", "--task", "reach", "--iter", "1", "--episodes", "1",
@@ -390,7 +472,7 @@ def test_a_writer_killed_inside_a_commit_with_video_leaves_a_valid_dataset(tmp_p
     assert len(frames) == (2 if kill_at_replace == 1 else 4) and all(len(f) == 12 for f in frames.values())
 
 
-@pytest.mark.parametrize("shape", [(120, 48, 64, 3), (12, 310, 320, 3)])
+@pytest.mark.parametrize("shape", [(120, 48, 64, 3), (12, 310, 320, 3), (6, 470, 64, 3)])
 def test_image_statistics_are_lerobots_exactly_computed(shape):
     """Over LeRobot's sample of frames (downsampled above 300 px), per channel in [0, 1],
     (C, 1, 1): exact where LeRobot's quantiles are histogram approximations."""

@@ -43,9 +43,14 @@ from dipa_cli.cli.options import (default_dataset, method_option, parse_device_o
                    "(see `dipa tasks`); repeatable.")
 @click.option("--camera-size", default="128x128", show_default=True, metavar="WxH",
               help="Width and height of the camera frames (even, 32x32 to 640x480).")
+@click.option("--camera-codec", type=click.Choice(["libsvtav1", "h264", "hevc"]), default=None,
+              help="Encoder of the camera streams, as LeRobot's --dataset.vcodec: libsvtav1 (AV1, LeRobot's "
+                   "default) keeps the renders closest; h264 costs less than half its CPU time. "
+                   "[default: the dataset's; libsvtav1 for a new one]")
 @click.pass_context
 def collect(ctx, task, task_file, iteration, episodes, operator, operator_options, method, objects, threshold,
-            extra_options, dataset, seed, commit_every, tlx, takeover_margin, handback_steps, cameras, camera_size):
+            extra_options, dataset, seed, commit_every, tlx, takeover_margin, handback_steps, cameras, camera_size,
+            camera_codec):
     """Record demonstrations for iteration k.
 
     ε ~ N(0, Σ_k) is added to the operator's action on manual steps only (every step without
@@ -95,7 +100,7 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
                            method=method, task_options=options, seed=seed, commit_every_s=commit_every,
                            takeover_margin=takeover_margin, handback_steps=handback_steps,
                            cameras=tuple(name for names in cameras for name in names.split(",")),
-                           camera_size=parse_size(camera_size, "--camera-size"))
+                           camera_size=parse_size(camera_size, "--camera-size"), camera_codec=camera_codec)
     with ProgressLine(episodes, f"collect iter {iteration}") as bar:
         progress = bar.episode_done
         if operator_class(operator).commits_each_episode:  # a person's time: each episode's burden

@@ -293,6 +293,12 @@ class DipaDataset:
         return tuple(self.info["features"][key]["shape"])
 
     @property
+    def camera_codec(self) -> str | None:
+        """The encoder of the camera streams (``video.CODECS``), None before the first is written."""
+        features = self.info["features"]
+        return next((codec for key in self.video_keys if (codec := video.codec_of(features[key]))), None)
+
+    @property
     def num_episodes(self) -> int:
         return int(self.info["total_episodes"])
 
@@ -396,7 +402,8 @@ class DipaDataset:
             if all(key in ep.images for ep in episodes):
                 number = self._next_video_number[key]
                 self._next_video_number[key] += 1
-                path, block_stats = video.encode([ep.images[key] for ep in episodes], self.fps, scratch)
+                path, block_stats = video.encode([ep.images[key] for ep in episodes], self.fps, scratch,
+                                                 self.camera_codec or video.DEFAULT_CODEC)
                 offset = 0
                 for i, ep in enumerate(episodes):
                     spans[i][key] = (number, offset / self.fps, (offset + len(ep)) / self.fps, block_stats[i])

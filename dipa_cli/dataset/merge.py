@@ -51,7 +51,8 @@ def configuration_conflicts(a: DipaDataset, b: DipaDataset) -> list[str]:
                       ("mode cycle", lambda d: d.cycle), ("state names", lambda d: d.state_names),
                       ("environment state names", lambda d: d.environment_state_names),
                       ("action names", lambda d: d.action_names), ("fps", lambda d: d.fps),
-                      ("task string", lambda d: d.task_string()), ("cameras", _cameras)):
+                      ("task string", lambda d: d.task_string()), ("cameras", _cameras),
+                      ("camera codec", lambda d: d.camera_codec)):
         if get(a) != get(b):
             conflicts.append(f"the {what} differs ({_describe(get(a))} vs {_describe(get(b))})")
     return conflicts

@@ -59,14 +59,24 @@ def _is_per_channel(a: np.ndarray) -> bool:
 def image_episode_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel stats of one episode's (T, H, W, C) uint8 frames, in the layout LeRobot's
     ``compute_episode_stats`` gives a video feature: over LeRobot's sample of frames
-    (``sample_indices``, ``auto_downsample_height_width``), scaled to [0, 1], shaped (C, 1, 1),
-    ``count`` the frames sampled. Every statistic, quantiles too, is exact, from each
-    channel's histogram of its 256 values."""
+    (``image_sampling``), scaled to [0, 1], shaped (C, 1, 1), ``count`` the frames sampled."""
+    return sampled_image_stats(frames, *image_sampling(*frames.shape[:3]))
+
+
+def image_sampling(length: int, height: int, width: int) -> tuple[list[int], int]:
+    """LeRobot's sample of an episode's frames for their statistics: the frames
+    (``sample_indices``) and the step of the rows and columns kept
+    (``auto_downsample_height_width`` keeps every step-th)."""
     from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
 
-    indices = sample_indices(len(frames))
-    height, width = auto_downsample_height_width(frames[0].transpose(2, 0, 1)).shape[1:]
-    step = frames.shape[1] // height  # LeRobot's downsampling keeps every step-th row and column
+    rows = auto_downsample_height_width(np.broadcast_to(np.arange(height)[None, :, None], (1, height, width)))
+    step = int(rows[0, 1, 0]) if rows.shape[1] > 1 else 1
+    return [int(i) for i in sample_indices(length)], step
+
+
+def sampled_image_stats(frames: np.ndarray, indices: list[int], step: int) -> dict[str, np.ndarray]:
+    """``image_episode_stats`` over the sample ``image_sampling`` gives. Every statistic,
+    quantiles too, is exact, from each channel's histogram of its 256 values."""
     sampled = frames[indices][:, ::step, ::step] if step > 1 else frames[indices]
     channels = sampled.shape[-1]
     values = np.arange(256, dtype=np.float64)

@@ -1,6 +1,7 @@
-"""Camera streams as LeRobot video features: encoded with LeRobot's default encoder settings
-(``lerobot.configs.video``) through PyAV, as its streaming encoder does; described and decoded
-with LeRobot's own video utilities (``lerobot.datasets.video_utils``).
+"""Camera streams as LeRobot video features: encoded with LeRobot's encoder settings
+(``lerobot.configs.video``: its default AV1 or the h264 or hevc it offers) through PyAV, as its
+streaming encoder does; described and decoded with LeRobot's own video utilities
+(``lerobot.datasets.video_utils``).
 
 A commit that appends episodes with camera frames writes one video file per camera holding
 those episodes one after the other, as LeRobot's writer concatenates them; each episode's
@@ -11,11 +12,12 @@ its size is checked, and what it decodes to is checked against the feature's sha
 
 from __future__ import annotations
 
+import json
 import os
-import queue
 import stat
+import subprocess
+import sys
 import tempfile
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,92 +59,138 @@ def _is_even_in(value, low: int, high: int) -> bool:
     return type(value) is int and low <= value <= high and value % 2 == 0
 
 
+CODECS = ("libsvtav1", "h264", "hevc")
+"""The software encoders LeRobot's writer offers (``VideoEncoderConfig.vcodec``)."""
+DEFAULT_CODEC = "libsvtav1"
+"""LeRobot's default: AV1. Of the three it keeps renders closest and costs the most to encode
+(at 128×128, about 2.1 ms of CPU a frame against 0.8 for h264, measured here)."""
+
+
+def encoder_config(codec: str):
+    """LeRobot's RGB encoder configuration for ``codec``, at its defaults for that codec
+    (yuv420p, its GOP and quality)."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    if codec not in CODECS:
+        raise DatasetError(f"unknown camera codec {codec!r}; one of {', '.join(CODECS)}")
+    return RGBEncoderConfig(vcodec=codec)
+
+
+def encoder_settings(codec: str) -> dict:
+    """``encoder_config(codec)`` as the codec, pixel format and codec options PyAV takes."""
+    config = encoder_config(codec)
+    return {"vcodec": config.vcodec, "pix_fmt": config.pix_fmt, "options": config.get_codec_options(as_strings=True)}
+
+
+def codec_of(feature: dict) -> str | None:
+    """The encoder of a video feature's files (from its ``info``; None before its first file)."""
+    from lerobot.configs.video import VIDEO_CODECS_ALIASES
+
+    info = feature.get("info")
+    name = info.get("video.codec") if isinstance(info, dict) else None
+    return VIDEO_CODECS_ALIASES.get(name, name) if isinstance(name, str) else None
+
+
 class BackgroundEncoder:
     """Encodes blocks of (T, H, W, 3) uint8 frames, one after the other, into one video file in
-    a thread of its own, so that encoding overlaps what the caller does meanwhile (PyAV releases
-    the GIL while it encodes); also computes each block's statistics
-    (``stats.image_episode_stats``). ``finish`` closes the file; the next ``add`` starts a new one.
+    a process of its own (``dipa_cli.dataset.encoder_process``), so that encoding runs beside
+    the caller; ``finish`` closes the file and gives each block's statistics; the next ``add``
+    starts a new file. A thread would not do: the encoder's and the statistics' hold of the
+    interpreter's lock slowed a collecting loop beside it by a quarter or more. Each block goes
+    to the process as a raw file in ``folder`` (one write, so ``add`` never waits for the
+    process), its description as a line on the process's standard input.
 
-    The settings are LeRobot's default RGB encoder's (``rgb_encoder_defaults``: AV1, yuv420p,
-    its GOP and quality) and the frame timing its streaming encoder uses (pts = frame number,
-    time base 1/fps). That encoder itself also computes statistics of every frame in its thread,
-    which costs more than the encoding; these come from LeRobot's sample of frames instead."""
+    LeRobot's streaming encoder also computes statistics of every frame, which costs more than
+    the encoding; these come from LeRobot's sample of frames instead."""
 
-    def __init__(self, fps: int, folder: Path):
-        # SVT-AV1 prints its configuration on stderr unless given a log level (set here, in
-        # the caller's thread: changing the environment while other threads read it is unsafe)
-        os.environ.setdefault("SVT_LOG", "1")
+    def __init__(self, fps: int, folder: Path, codec: str = DEFAULT_CODEC):
         self.fps, self.folder = fps, folder
-        self._files = 0
-        self._thread: threading.Thread | None = None
+        self._settings = encoder_settings(codec)
+        self._process: subprocess.Popen | None = None
+        self._path: Path | None = None
+        self._blocks = 0
 
     def add(self, frames: np.ndarray) -> None:
-        if self._thread is None:
-            self._queue: queue.Queue = queue.Queue()
-            self._result: list = []
-            self._path = self.folder / f"video-{id(self)}-{self._files}.mp4"
-            self._files += 1
-            self._thread = threading.Thread(target=self._run, daemon=True)
-            self._thread.start()
-        self._queue.put(frames)
+        if self._process is None:
+            self._start()
+        if self._path is None:
+            self._path = self.folder / f"video-{id(self)}-{self._blocks}.mp4"
+            self._send({"open": str(self._path), "fps": self.fps, "settings": self._settings})
+        frames = np.ascontiguousarray(frames, np.uint8)
+        raw = self.folder / f"block-{id(self)}-{self._blocks}.raw"
+        self._blocks += 1
+        frames.tofile(raw)
+        from dipa_cli.dataset.stats import image_sampling
+
+        self._send({"block": str(raw), "shape": list(frames.shape), "sampling": image_sampling(*frames.shape[:3])})
 
     def finish(self) -> tuple[Path, list[dict[str, np.ndarray]]]:
         """The file of the blocks added since the last ``finish``, and each block's statistics."""
-        self._queue.put(None)
-        self._thread.join()
-        self._thread = None
-        outcome = self._result
-        if outcome and isinstance(outcome[-1], BaseException):
-            raise DatasetError(f"video encoding failed: {outcome[-1]}")
-        return self._path, outcome
+        from dipa_cli.dataset.stats import from_json
 
-    def _run(self) -> None:
-        from fractions import Fraction
+        self._send({"close": True})
+        reply = self._process.stdout.readline()
+        path, self._path = self._path, None
+        if not reply:
+            code = self._process.wait()
+            self._process = None
+            raise DatasetError(f"video encoding failed: the encoding process ended (exit code {code})")
+        outcome = json.loads(reply)
+        if "error" in outcome:
+            raise DatasetError(f"video encoding failed: {outcome['error']}")
+        return path, [from_json({"image": block})["image"] for block in outcome["stats"]]
 
-        import av
-        from lerobot.configs.video import rgb_encoder_defaults
+    def close(self) -> None:
+        """Ends the process (a file not finished is left unfinished)."""
+        if self._process is not None:
+            process, self._process = self._process, None
+            process.stdin.close()
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            process.stdout.close()
 
-        from dipa_cli.dataset.stats import image_episode_stats
+    def __enter__(self) -> BackgroundEncoder:
+        return self
 
-        config, time_base = rgb_encoder_defaults(), Fraction(1, self.fps)
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _start(self) -> None:
+        # SVT-AV1 prints its configuration on stderr unless given a log level
+        environment = dict(os.environ, SVT_LOG="1")
+        self._process = subprocess.Popen([sys.executable, "-m", "dipa_cli.dataset.encoder_process"],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                         env=environment, text=True)
+
+    def _send(self, message: dict) -> None:
         try:
-            with av.open(str(self._path), "w") as container:
-                stream, pts = None, 0
-                while (block := self._queue.get()) is not None:
-                    if stream is None:
-                        stream = container.add_stream(config.vcodec, self.fps,
-                                                      options=config.get_codec_options(as_strings=True))
-                        stream.pix_fmt, stream.height, stream.width = config.pix_fmt, *block.shape[1:3]
-                        stream.time_base = time_base
-                    for frame in block:
-                        picture = av.VideoFrame.from_ndarray(frame, format="rgb24")
-                        picture.pts, picture.time_base = pts, time_base
-                        container.mux(stream.encode(picture))
-                        pts += 1
-                    self._result.append(image_episode_stats(block))
-                container.mux(stream.encode())
-        except Exception as err:  # reported by finish, in the caller's thread
-            self._result.append(err)
-            while self._queue.get() is not None:
-                pass
+            self._process.stdin.write(json.dumps(message) + "\n")
+            self._process.stdin.flush()
+        except BrokenPipeError:
+            code = self._process.wait()
+            raise DatasetError(f"video encoding failed: the encoding process ended (exit code {code})") from None
 
 
-def encode(frames: list[np.ndarray], fps: int, folder: Path) -> tuple[Path, list[dict[str, np.ndarray]]]:
+def encode(frames: list[np.ndarray], fps: int, folder: Path,
+           codec: str = DEFAULT_CODEC) -> tuple[Path, list[dict[str, np.ndarray]]]:
     """One video file in ``folder`` of the ``frames`` blocks one after the other, and each
     block's statistics (``BackgroundEncoder``, waited for)."""
-    encoder = BackgroundEncoder(fps, folder)
-    for block in frames:
-        encoder.add(block)
-    return encoder.finish()
+    with BackgroundEncoder(fps, folder, codec) as encoder:
+        for block in frames:
+            encoder.add(block)
+        return encoder.finish()
 
 
 def info(path: Path) -> dict:
     """The ``info`` entry of a video feature as LeRobot records it: the stream's properties
-    and the encoder's settings."""
-    from lerobot.configs.video import rgb_encoder_defaults
+    and the settings of the encoder of its codec (``encoder_config``)."""
     from lerobot.datasets.video_utils import get_video_info
 
-    return get_video_info(path, video_encoder=rgb_encoder_defaults())
+    codec = codec_of({"info": get_video_info(path)})
+    return get_video_info(path, video_encoder=encoder_config(codec))
 
 
 def check_file(path: Path, where: str) -> None:

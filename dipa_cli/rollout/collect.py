@@ -57,6 +57,9 @@ class CollectConfig:
     """Views of the task to record as video features ``observation.images.<name>`` (see ``Task.cameras``)."""
     camera_size: tuple[int, int] = (128, 128)
     """Width and height of the camera frames."""
+    camera_codec: str | None = None
+    """The encoder of the camera streams (``video.CODECS``); None: the dataset's, or LeRobot's
+    default for a new one."""
 
     def __post_init__(self):
         check_range("--iter", self.iteration, 1, limits.MAX_ITERATIONS)
@@ -75,6 +78,11 @@ class CollectConfig:
             raise DipaError(f"--camera names a camera twice: {','.join(self.cameras)}")
         if self.cameras:
             video.check_frame_size(*self.camera_size)
+        if self.camera_codec is not None:
+            if not self.cameras:
+                raise DipaError("--camera-codec encodes the --camera streams; give --camera too")
+            if self.camera_codec not in video.CODECS:
+                raise DipaError(f"--camera-codec must be one of {', '.join(video.CODECS)}; got {self.camera_codec!r}")
 
     def takeover_config(self) -> Takeover | None:
         """How iteration k is gated: None for the operator alone (iteration 1, or a method
@@ -123,10 +131,11 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
         raise DipaError(str(err)) from None
 
 
-def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tuple[int, int]] | None = None) -> DipaDataset:
+def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tuple[int, int]] | None = None,
+                        camera_codec: str | None = None) -> DipaDataset:
     """Open ``root`` for writing, creating it for ``task`` and ``method`` (and ``cameras``, name →
     (height, width)) when it does not exist; refuses a dataset recorded for another task
-    configuration, method or set of cameras."""
+    configuration, method, set of cameras or camera codec."""
     cameras = cameras or {}
     if not (root / layout.INFO).exists():
         return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name,
@@ -144,6 +153,9 @@ def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tup
     elif (have := {key[len(layout.IMAGES):]: ds.camera_shape(key)[:2] for key in ds.video_keys}) != cameras:
         problem = (f"{root} records {_describe_cameras(have)}, not {_describe_cameras(cameras)}; "
                    f"collect with the same --camera and --camera-size, or use another --dataset")
+    elif camera_codec is not None and ds.camera_codec not in (None, camera_codec):
+        problem = (f"{root} encodes its cameras with {ds.camera_codec}, not {camera_codec}; collect with "
+                   f"--camera-codec {ds.camera_codec} (or without it), or use another --dataset")
     if problem:
         ds.close()
         raise DipaError(problem)
@@ -226,13 +238,17 @@ def undo_new_folder(root: Path) -> Callable[[], None] | None:
 
 
 class CameraStreams:
-    """Each recorded episode's camera frames go to an encoder thread per camera as soon as the
+    """Each recorded episode's camera frames go to an encoding process per camera as soon as the
     episode ends, so encoding overlaps the next episodes; at a commit, the episodes carry
     their streams encoded (``Episode.videos``: one file per camera holding the batch)."""
 
-    def __init__(self, keys: list[str], fps: int, folder: Path):
+    def __init__(self, keys: list[str], fps: int, folder: Path, codec: str):
         self.fps = fps
-        self.encoders = {key: video.BackgroundEncoder(fps, folder) for key in keys}
+        self.encoders = {key: video.BackgroundEncoder(fps, folder, codec) for key in keys}
+
+    def close(self) -> None:
+        for encoder in self.encoders.values():
+            encoder.close()
 
     def add(self, ep: Episode) -> None:
         for key, encoder in self.encoders.items():
@@ -259,10 +275,12 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
              progress: Callable[[Episode, int], None] | None) -> CollectSummary:
     takeover = config.takeover_config()
     width, height = config.camera_size
-    with (open_for_collection(root, task, method, {name: (height, width) for name in config.cameras}) as ds,
+    with (open_for_collection(root, task, method, {name: (height, width) for name in config.cameras},
+                              config.camera_codec) as ds,
           video.scratch_folder() if config.cameras else contextlib.nullcontext() as scratch):
         drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
-        streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch)) if config.cameras else None
+        codec = config.camera_codec or ds.camera_codec or video.DEFAULT_CODEC
+        streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch), codec) if config.cameras else None
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.commits_each_episode
@@ -313,6 +331,8 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
                 ds.append_episodes(streams.encoded(batch) if streams else batch)
             operator.close()
             env.close()
+            if streams:
+                streams.close()
         ds.compact()
         return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already,
                               frames=frames, successes=successes, manual_steps=manual,
