@@ -2,6 +2,9 @@
 
 Both write the same episodes (pick-and-place-sized: 11-D state, 4-D action, mode,
 iteration, disturbance) into fresh folders, side by side in one run; medians of repeats.
+Beside them, the floor of dipa's commit per episode: its file operations alone — pyarrow
+writing the same data and ``meta/episodes`` tables, the same JSON files and the commit
+journal written, the renames — with none of the work that makes them.
 
     python benchmarks/bench_dataset_write.py [--episodes 20] [--length 250] [--repeats 3]
 """
@@ -19,6 +22,8 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 
@@ -65,6 +70,36 @@ def write_lerobot(root: Path, episodes: list[Episode]) -> None:
     ds.finalize()
 
 
+def commit_files(root: Path, episodes: list[Episode]) -> list[tuple[pa.Table, pa.Table, dict[str, bytes]]]:
+    """What each of dipa's commits of one episode writes: its data and ``meta/episodes``
+    tables and the dataset's JSON files (as they are after the last commit)."""
+    spec = DatasetSpec("bench", {}, MODES, [0, 1, 2, 3], STATE, ACTION, fps=10, method="dipa")
+    with DipaDataset.create(root, spec) as ds:
+        for ep in episodes:
+            ds.append_episodes([ep])
+    data = [pq.read_table(p) for p in sorted((root / "data").rglob("*.parquet"))]
+    meta = [pq.read_table(p) for p in sorted((root / "meta" / "episodes").rglob("*.parquet"))]
+    texts = {name: (root / "meta" / name).read_bytes() for name in ("info.json", "stats.json", "dipa.json",
+                                                                     "manifest.json")}
+    return [(d, m, texts) for d, m in zip(data, meta)]
+
+
+def file_operations_floor(files):
+    def write(root: Path, _episodes) -> None:
+        root.mkdir(parents=True)
+        for data, episodes, texts in files:
+            pq.write_table(data, root / "data.tmp", write_statistics=["episode_index", "index"], use_dictionary=False)
+            pq.write_table(episodes, root / "episodes.tmp", write_statistics=False, use_dictionary=False)
+            for name, text in texts.items():
+                (root / f"{name}.tmp").write_bytes(text)
+            (root / "journal.tmp").write_bytes(b'{"renames": [], "deletes": []}')
+            os.replace(root / "journal.tmp", root / "journal")
+            for name in ("data", "episodes", *texts):
+                os.replace(root / f"{name}.tmp", root / name)
+            os.unlink(root / "journal")
+    return write
+
+
 def timed(writer, episodes, scratch: Path, name: str) -> float:
     root = scratch / name
     shutil.rmtree(root, ignore_errors=True)
@@ -88,7 +123,9 @@ def main() -> None:
         scratch = Path(tmp)
         writers = {"lerobot add_frame + save_episode + finalize": write_lerobot,
                    "dipa, one atomic commit per episode + compact": dipa_writer(1),
-                   f"dipa, one atomic commit per {args.batch} episodes + compact": dipa_writer(args.batch)}
+                   f"dipa, one atomic commit per {args.batch} episodes + compact": dipa_writer(args.batch),
+                   "floor: the file operations of a commit per episode": file_operations_floor(
+                       commit_files(scratch / "files", episodes))}
         for writer in writers.values():
             timed(writer, episodes[:2], scratch, "warm")
         times = {name: [] for name in writers}
@@ -100,7 +137,7 @@ def main() -> None:
     print(f"{args.episodes} episodes x {args.length} frames, median of {args.repeats} interleaved repeats")
     for name, rate in rates.items():
         print(f"{name:50s} {rate:9.0f} frames/s  {rate / baseline:6.1f}x lerobot")
-    print("target: >= 20x lerobot")
+    print("target: >= 20x lerobot (one commit per episode)")
 
 
 if __name__ == "__main__":

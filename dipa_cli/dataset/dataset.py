@@ -950,8 +950,9 @@ def _episodes_table(rows: list[dict]) -> pa.Table:
             typ = pa.list_(pa.string())
         elif name.startswith("stats/"):
             typ = pa.int64() if name.endswith("/count") else pa.float64()
-            for _ in range(np.ndim(rows[0][name])):  # images' statistics are (C, 1, 1)
-                typ = pa.list_(typ)
+            value = rows[0][name]
+            while isinstance(value, list):  # vectors' statistics are lists, images' (C, 1, 1) nested ones
+                typ, value = pa.list_(typ), value[0]
         elif name.endswith("_timestamp"):
             typ = pa.float64()
         else:
