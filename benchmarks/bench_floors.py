@@ -140,16 +140,16 @@ def recorded(env, run_episode, seeds) -> list[tuple[int, list, np.ndarray]]:
 def evaluation_calls(run: Path, iteration: int, episodes: int):
     """The env, the mj_step calls and the step count of ``evaluate``'s test episodes (test seed
     0) for the run's trained system."""
-    from dipa_cli.learning.system import LearnedSystem
+    from dipa_cli.learning.checkpoints import load_set
     from dipa_cli.operators.registry import load_operator
-    from dipa_cli.rollout.evaluate import STALL_STEPS, _run_episode, trained_systems
+    from dipa_cli.rollout.evaluate import STALL_STEPS, _run_episode
     from dipa_cli.rollout.seeding import episode_seed
     from dipa_cli.tasks.registry import load_task
     from dipa_cli.dataset import DipaDataset
 
     ds = DipaDataset.open(run)
-    system = LearnedSystem.load(trained_systems(run, iteration)[0])
     task = load_task(ds.task_name, **ds.task_config)
+    system = load_set(run, iteration, task).systems[0]
     judge, env = load_operator("scripted", task), task.make_env()
     steps, seeds = [0], {}
 

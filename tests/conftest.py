@@ -52,6 +52,7 @@ def install_plugin(tmp_path, monkeypatch):
     would: a dist-info in a folder on ``sys.path``. Undone after the test."""
     import importlib
 
+    from dipa_cli.operators import registry as operators
     from dipa_cli.tasks import registry
 
     site = tmp_path / "site-packages"
@@ -68,6 +69,8 @@ def install_plugin(tmp_path, monkeypatch):
             for group, names in (entry_points or {}).items()))
         importlib.invalidate_caches()
         registry._entry_points.cache_clear()
+        operators._group.cache_clear()
 
     yield install
     registry._entry_points.cache_clear()
+    operators._group.cache_clear()

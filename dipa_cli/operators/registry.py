@@ -10,6 +10,7 @@ A plugin package is a full citizen by registering in the same groups as dipa's o
 
 from __future__ import annotations
 
+import functools
 import inspect
 from importlib.metadata import entry_points
 from typing import Any
@@ -25,8 +26,14 @@ class OperatorConfigError(DipaError, ValueError):
     """No operator of that name, an option it does not take, or a task it cannot operate."""
 
 
+@functools.cache
+def _group(group: str) -> dict:
+    """Read once per process, as the tasks' (``tasks.registry._entry_points``)."""
+    return {ep.name: ep for ep in entry_points(group=group)}
+
+
 def _entry_points() -> dict:
-    return {ep.name: ep for ep in entry_points(group=GROUP)}
+    return _group(GROUP)
 
 
 def available_operators() -> list[str]:
@@ -59,7 +66,7 @@ def load_operator(name: str, task, **options: Any):
 
 def controller_class(task_name: str) -> type:
     """The scripted controller registered for the task ``task_name`` (``dipa.controllers``)."""
-    found = {ep.name: ep for ep in entry_points(group=CONTROLLER_GROUP)}
+    found = _group(CONTROLLER_GROUP)
     if task_name not in found:
         raise OperatorConfigError(f"no scripted operator for task {task_name!r}; "
                                   f"controllers are installed for {', '.join(sorted(found)) or 'no task'}")
