@@ -274,6 +274,8 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path):
     assert result.exit_code == 0, result.output
     assert result.output.count("\n") < 5 and "x264" not in result.output  # the encoder's own log stays out
     assert DipaDataset.open(root).camera_codec == "h264"
+    info = CliRunner().invoke(cli, ["dataset", "info", "--dataset", str(root)]).output
+    assert "observation.images.overview 64×48 (h264)" in info
     digest = tree_digest(root)
     result = run("--camera", "overview", "--camera-size", "64x48", "--camera-codec", "libsvtav1", "--seed", "1")
     assert result.exit_code == 2 and "encodes its cameras with h264" in result.output

@@ -72,6 +72,7 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
       dipa collect --task reach --iter 1 --episodes 5 --operator human --operator-option keys=keys.json --tlx
       dipa collect --task reach --iter 2 --episodes 5 --method hg-dipa --takeover-margin 0.5
       dipa collect --task pick_place --iter 1 --episodes 10 --camera overview --camera-size 128x128
+      dipa collect --task pick_place --iter 1 --episodes 10 --camera overview --camera-codec h264
       dipa collect --task-file my_arm.toml --iter 1 --episodes 10 --operator lerobot-teleop \\
           --teleop.type=so101_leader --teleop.port=/dev/ttyACM1 --events.type=keyboard \\
           --operator-option switch=n --operator-option stop=q

@@ -68,7 +68,8 @@ def dataset_summary(ds) -> str:
         f"action    {len(ds.action_names)} dims: {', '.join(ds.action_names)}",
         f"totals    {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps",
         *(["cameras   " + ", ".join(f"{key} {ds.camera_shape(key)[1]}×{ds.camera_shape(key)[0]}"
-                                     for key in ds.video_keys)] if ds.video_keys else []),
+                                     for key in ds.video_keys) + f" ({ds.camera_codec or 'no file yet'})"]
+          if ds.video_keys else []),
         "",
     ]
     episodes = format_table(["iteration", "episodes", "frames", "manual steps",
