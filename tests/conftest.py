@@ -36,6 +36,24 @@ def episodes() -> list[Episode]:
     return [make_episode(rng, length=30 + 5 * i, seed=i) for i in range(4)]
 
 
+def kill_at_replace(n: int) -> None:
+    """Make this process kill itself with SIGKILL at its n-th ``os.replace`` (0: never), as a
+    power cut at that point of a commit would stop it: for the children of the crash tests."""
+    import signal
+
+    if not n:
+        return
+    real_replace, calls = os.replace, [0]
+
+    def replace(src, dst):
+        calls[0] += 1
+        if calls[0] == n:
+            os.kill(os.getpid(), signal.SIGKILL)
+        real_replace(src, dst)
+
+    os.replace = replace
+
+
 def tree_digest(root: Path) -> dict[str, str]:
     """sha256 of every file under ``root`` (the lock file aside), to prove nothing changed."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()

@@ -422,14 +422,14 @@ def test_import_mcap_refuses_images_of_another_size(tmp_path, spec):
 
 
 CHILD = """
-import os, signal, sys
+import sys
 import numpy as np
 sys.path.insert(0, {tests!r})
-from conftest import MODES, make_episode
+from conftest import MODES, kill_at_replace, make_episode
 from test_cameras import KEY, synthetic_frames
 from dipa_cli.dataset import DatasetSpec, DipaDataset
 
-root, kill_at_replace = sys.argv[1], int(sys.argv[2])
+root, kill_at = sys.argv[1], int(sys.argv[2])
 spec = DatasetSpec(task_name="toy", task_config={{}}, modes=MODES, cycle=[0, 1, 2, 3],
                    state_names=[f"s{{i}}" for i in range(7)], action_names=["dx", "dy", "dz", "dtheta"], fps=10)
 ds = DipaDataset.create(root, spec, cameras={{"overview": (48, 64)}})
@@ -440,13 +440,7 @@ def episode(i):
     return ep
 ds.append_episodes([episode(0), episode(1)])
 print(ds.num_episodes, flush=True)
-real_replace, calls = os.replace, [0]
-def replace(src, dst):
-    calls[0] += 1
-    if calls[0] == kill_at_replace:
-        os.kill(os.getpid(), signal.SIGKILL)
-    real_replace(src, dst)
-os.replace = replace
+kill_at_replace(kill_at)
 ds.append_episodes([episode(2), episode(3)])
 print(ds.num_episodes, flush=True)
 """

@@ -16,25 +16,18 @@ from dipa_cli.dataset.verify import verify
 from dipa_cli.dataset.validate import validate
 
 CHILD = textwrap.dedent("""
-    import os, signal, sys
+    import os, sys
     import numpy as np
     sys.path.insert(0, {tests!r})
-    from conftest import MODES, make_episode
+    from conftest import MODES, kill_at_replace, make_episode
     from dipa_cli.dataset import DatasetSpec, DipaDataset
 
-    root, start, kill_at_replace = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    root, start, kill_at = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     spec = DatasetSpec("toy", {{}}, MODES, [0, 1, 2, 3], [f"s{{i}}" for i in range(7)],
                        ["dx", "dy", "dz", "dtheta"], fps=10)
     ds = DipaDataset.open(root, write=True) if os.path.exists(os.path.join(root, "meta")) \\
         else DipaDataset.create(root, spec)
-    if kill_at_replace:
-        real_replace, calls = os.replace, [0]
-        def replace(src, dst):
-            calls[0] += 1
-            if calls[0] == kill_at_replace:
-                os.kill(os.getpid(), signal.SIGKILL)
-            real_replace(src, dst)
-        os.replace = replace
+    kill_at_replace(kill_at)
     rng = np.random.default_rng(start)
     for i in range(start, start + 10_000):
         ds.append_episode(make_episode(rng, length=int(rng.integers(5, 60)), seed=i))

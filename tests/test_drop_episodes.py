@@ -112,18 +112,13 @@ def test_malformed_id_lists_are_refused(tmp_path, spec, ids):
 
 
 CHILD = textwrap.dedent("""
-    import os, signal, sys
+    import sys
+    from conftest import kill_at_replace
     from dipa_cli.dataset import DipaDataset
 
-    root, kill_at_replace = sys.argv[1], int(sys.argv[2])
+    root, kill_at = sys.argv[1], int(sys.argv[2])
     ds = DipaDataset.open(root, write=True)
-    real_replace, calls = os.replace, [0]
-    def replace(src, dst):
-        calls[0] += 1
-        if calls[0] == kill_at_replace:
-            os.kill(os.getpid(), signal.SIGKILL)
-        real_replace(src, dst)
-    os.replace = replace
+    kill_at_replace(kill_at)
     ds.drop_episodes([1, 3, 4])
 """)
 
@@ -135,7 +130,8 @@ def test_a_kill_during_the_commit_leaves_the_old_or_the_new_dataset(tmp_path, sp
     episodes = six_episodes(spec, root)
     proc = subprocess.run([sys.executable, "-c", CHILD, str(root), str(kill_at_replace)],
                           env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
-                              os.path.dirname(os.path.dirname(__file__)), os.environ.get("PYTHONPATH")]))})
+                              os.path.dirname(os.path.dirname(__file__)), os.path.dirname(__file__),
+                              os.environ.get("PYTHONPATH")]))})
     assert proc.returncode == -signal.SIGKILL
     DipaDataset.open(root, write=True).close()  # the next writer finishes or sweeps the commit
     assert verify(root).problems == [] and validate(root) == []
