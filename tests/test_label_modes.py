@@ -122,3 +122,79 @@ def test_bad_rules_are_one_line_and_write_nothing(lerobot_dataset, tmp_path, rul
                                       "--out", str(tmp_path / "labelled")])
     assert result.exit_code == 2 and message in result.output, result.output
     assert result.output.count("\n") == 1 and not (tmp_path / "labelled").exists()
+
+
+COLUMN_RULES = """\
+cycle = ["move", "grasp", "carry"]
+
+[[modes]]
+name = "move"
+manual = true
+column = 10
+
+[[modes]]
+name = "grasp"
+manual = false
+column = 20
+delta = { "dgripper" = -0.1 }
+
+[[modes]]
+name = "carry"
+manual = true
+column = 30
+"""
+
+
+@pytest.fixture(scope="module")
+def lerobot_dataset_with_modes(tmp_path_factory):
+    """A LeRobot dataset whose ``mode`` column holds 10, 20, 30 for move, grasp, carry; the third
+    episode begins in the carry."""
+    rng = np.random.default_rng(1)
+    episodes = [pick(rng), pick(rng), pick(rng)]
+    episodes[2] = (*episodes[2][:2], np.full_like(episodes[2][2], 2))
+    root = tmp_path_factory.mktemp("lerobot") / "with-modes"
+    features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": STATE},
+                "action": {"dtype": "float32", "shape": (4,), "names": ACTION},
+                "mode": {"dtype": "int64", "shape": (1,), "names": None}}
+    ds = LeRobotDataset.create("local/arm", fps=FPS, root=root, use_videos=False, features=features)
+    for state, action, modes in episodes:
+        for t in range(len(state)):
+            ds.add_frame({"observation.state": state[t], "action": action[t],
+                          "mode": np.array([10 * (modes[t] + 1)], np.int64), "task": "pick"})
+        ds.save_episode()
+    ds.finalize()
+    return root, episodes
+
+
+def test_a_mode_column_labels_the_modes_of_a_trainable_task(lerobot_dataset_with_modes, tmp_path):
+    source, episodes = lerobot_dataset_with_modes
+    rules = tmp_path / "rules.toml"
+    rules.write_text(COLUMN_RULES)
+    out = tmp_path / "labelled"
+    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(rules), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "left out: episode 2, frame 0: begins in carry" in result.stderr
+    assert validate(out) == []
+    ds = DipaDataset.open(out)
+    assert ds.task_name == "declared" and ds.task_config["source"]["column"] == [10, 20, 30]
+    for ep, (_, _, truth) in zip(ds.iter_episodes(), episodes[:2]):
+        np.testing.assert_array_equal(ep.mode, truth)
+    trained = CliRunner().invoke(cli, ["train", "--dataset", str(out), "--iter", "1", "--method", "bcpa",
+                                       "--seeds", "1", "--epochs", "5", "--patience", "5"])
+    assert trained.exit_code == 0, trained.output
+
+
+@pytest.mark.parametrize("rules, message", [
+    (COLUMN_RULES.replace("column = 30\n", ""), "with column, every mode gives one"),
+    (COLUMN_RULES.replace("column = 30", "column = 20"), "must be a different whole number"),
+    (COLUMN_RULES.replace("column = 30", "column = 40"), "holds [30], which the mode table does not map; it maps [10, 20, 40]"),
+    (COLUMN_RULES + '[[modes.when]]\nname = "gripper"\nmax = 0.5\n', "with column, every mode gives one"),
+])
+def test_bad_column_rules_are_one_line_and_write_nothing(lerobot_dataset_with_modes, tmp_path, rules, message):
+    source, _ = lerobot_dataset_with_modes
+    path = tmp_path / "rules.toml"
+    path.write_text(rules)
+    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(path),
+                                      "--out", str(tmp_path / "labelled")])
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert result.output.count("\n") == 1 and not (tmp_path / "labelled").exists()

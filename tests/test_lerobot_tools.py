@@ -300,7 +300,7 @@ def test_import_lerobot_refuses_mode_values_outside_the_table(tmp_path, spec, ep
     out = tmp_path / "dipa"
     for table, message in (
             (["--mode", "0=approach:auto", "--mode", "1=reach:manual"],
-             "the mode column holds [2, 3], which the mode table (--mode) does not map; it maps [0, 1]"),
+             "the mode column holds [2, 3], which the mode table does not map; it maps [0, 1]"),
             ([], "has a mode column; give its mode table, one --mode VALUE=NAME:manual|auto per value it holds"),
             (["--mode", "0=a:auto", "--mode", "0=b:manual"], "names a mode column value twice"),
             (["--mode", "0=a:auto", "--mode", "1=b:auto", "--mode", "2=c:auto", "--mode", "3=d:auto"],

@@ -81,7 +81,9 @@ def import_lerobot_cmd(source: Path, out: Path, mode_table: tuple, mode_name: st
     value it holds; the k-th --mode becomes mode k, the cycle follows their order; a value
     outside the table is refused). Without a mode column every step is labelled with one
     manual mode: the setting DART and BC learn from. Either way each episode is iteration 1
-    with zero disturbance. SOURCE (a LeRobot dataset folder) is not modified.
+    with zero disturbance. SOURCE (a LeRobot dataset folder) is not modified. To train on a
+    mode column, give the automatic modes' motions too: `dipa dataset label-modes` with a
+    rules file whose modes each name their `column` value (docs/robots.md).
 
     \b
     Examples:
@@ -109,7 +111,8 @@ def label_modes_cmd(source: Path, rules: Path, out: Path):
     """Label the modes of a plain LeRobot dataset by rules.
 
     Each frame gets the first mode whose conditions hold (a value's region, its rate of
-    change such as a gripper closing, a speed threshold), else the mode without conditions.
+    change such as a gripper closing, a speed threshold), else the mode without conditions;
+    or, where every mode names its `column` value, the mode SOURCE's mode column gives.
     Episodes whose labels break the mode cycle are listed (episode, frame) and left out; the
     rest become a dipa dataset of the declared task, iteration 1, which `dipa train --method
     bcpa` trains on. The rules file's format is in docs/robots.md. SOURCE is not modified.

@@ -101,7 +101,7 @@ def _modes_of(column: pa.ChunkedArray, mode_ids: dict[int, int], path: Path) -> 
     unknown = sorted(set(np.unique(values).tolist()) - set(mode_ids))
     if unknown:
         raise DatasetError(f"{path}: the {layout.MODE} column holds {unknown[:10]}, which the mode table "
-                           f"(--mode) does not map; it maps {sorted(mode_ids)}")
+                           f"does not map; it maps {sorted(mode_ids)}")
     keys = np.array(sorted(mode_ids), np.int64)
     ids = np.array([mode_ids[k] for k in keys], np.int64)
     return ids[np.searchsorted(keys, values)]

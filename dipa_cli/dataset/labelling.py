@@ -26,6 +26,20 @@ per mode, ``when`` conditions that label a frame with that mode::
     speed = ["x", "y", "z"]     # the norm of these values' change per second
     min = 0.1
 
+A dataset that already has a ``mode`` column (``import-lerobot --mode`` reads one, but cannot
+say how the automatic modes move) is labelled by it instead: every mode gives the ``column``
+value that stands for it, and no ``when``::
+
+    [[modes]]
+    name = "move"
+    manual = true
+    column = 0
+    [[modes]]
+    name = "grasp"
+    manual = false
+    column = 1
+    delta = { "gripper" = -0.5 }
+
 A condition reads ``name`` (its value), ``rate`` (its change per second to the next frame) or
 ``speed`` (the norm of several rates) of a state dimension, or of an action dimension with
 ``of = "action"``, and holds when that is within ``min`` and ``max``. A frame gets the first mode,
@@ -47,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
-from dipa_cli.dataset.importing import LeRobotSource, read_lerobot, write_imported
+from dipa_cli.dataset.importing import LeRobotSource, ModeLabel, read_lerobot, write_imported
 from dipa_cli.errors import DatasetError
 
 CONDITION_KEYS = {"name", "rate", "speed", "of", "min", "max"}
@@ -135,7 +149,6 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
-    read = read_lerobot(source, out, relabel=True)
     rules = dict(rules)
     min_run = rules.pop("min_run", 1)
     if type(min_run) is not int or min_run < 1:
@@ -143,16 +156,21 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
     raw_modes = rules.get("modes")
     if not isinstance(raw_modes, list) or not all(isinstance(m, dict) for m in raw_modes):
         raise DatasetError("the rules must declare the modes: [[modes]] tables with name and manual")
+    column_values = _column_values(raw_modes)
+    read = (read_lerobot(source, out, relabel=True) if column_values is None else
+            read_lerobot(source, out, [ModeLabel(v, str(m.get("name")), bool(m.get("manual")))
+                                       for v, m in zip(column_values, raw_modes)]))
     fps = read.fps if isinstance(read.fps, int) and read.fps > 0 else None
     if fps is None:
         raise DatasetError(f"{read.root}: meta/info.json gives no fps; rates need one")
     declaration = {"fps": fps, "max_steps": max(len(s) for s, _ in read.episodes), **rules,
-                   "modes": [{k: v for k, v in m.items() if k != "when"} for m in raw_modes],
+                   "modes": [{k: v for k, v in m.items() if k not in ("when", "column")} for m in raw_modes],
                    "state": {"robot": [n for n in read.state_names if n not in read.environment_state_names],
                              "environment": read.environment_state_names},
                    "action": {"names": read.action_names},
                    "source": {"dataset": str(read.root.resolve()), "rules": rules_name,
-                              "when": [m.get("when") for m in raw_modes], "min_run": min_run}}
+                              **({"when": [m.get("when") for m in raw_modes]} if column_values is None
+                                 else {"column": column_values}), "min_run": min_run}}
     for key in ("state", "action", "fps", "source"):
         if key in rules:
             raise DatasetError(f"the rules may not declare {key}: it is the source dataset's")
@@ -161,7 +179,7 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
     except TaskConfigError as err:
         raise DatasetError(f"the rules: {err}") from None
     conditions, fallback = [], []
-    for mode, raw in zip(task.modes, raw_modes):
+    for mode, raw in zip(task.modes, raw_modes if column_values is None else ()):
         when = raw.get("when")
         if when is None:
             fallback.append(mode.id)
@@ -169,18 +187,21 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
         if not isinstance(when, list) or not when:
             raise DatasetError(f"mode {mode.name}: when must be a list of conditions ([[modes.when]] tables)")
         conditions.append((mode.id, [_condition(read, fps, c, f"mode {mode.name}") for c in when]))
-    if len(fallback) != 1:
+    if column_values is None and len(fallback) != 1:
         raise DatasetError(f"exactly one mode must have no conditions (the frames no other mode claims), "
                            f"got {len(fallback)}")
     names = [m.name for m in task.modes]
     kept, modes, breaks = [], [], []
     counts = dict.fromkeys(names, 0)
     for e, (state, action) in enumerate(read.episodes):
-        labels = np.full(len(state), fallback[0], np.int64)
-        claimed = np.zeros(len(state), bool)
-        for mode_id, tests in conditions:
-            holds = np.logical_and.reduce([test(state, action) for test in tests]) & ~claimed
-            labels[holds], claimed = mode_id, claimed | holds
+        if column_values is None:
+            labels = np.full(len(state), fallback[0], np.int64)
+            claimed = np.zeros(len(state), bool)
+            for mode_id, tests in conditions:
+                holds = np.logical_and.reduce([test(state, action) for test in tests]) & ~claimed
+                labels[holds], claimed = mode_id, claimed | holds
+        else:
+            labels = read.modes[e]
         labels = _runs_joined(labels, min_run)
         found = _first_break(task, labels)
         if found is not None:
@@ -199,6 +220,20 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
                                 environment_state_names=read.environment_state_names)
     ds = write_imported(kept_source, out, spec, modes)
     return Labelling(dataset=ds, breaks=breaks, frames_per_mode=counts)
+
+
+def _column_values(raw_modes: list[dict]) -> list[int] | None:
+    """The ``mode`` column value of each mode when the rules label by that column, else None."""
+    given = ["column" in m for m in raw_modes]
+    if not any(given):
+        return None
+    if not all(given) or any("when" in m for m in raw_modes):
+        raise DatasetError("label by the mode column or by conditions: with column, every mode gives one "
+                           "and none has when")
+    values = [m["column"] for m in raw_modes]
+    if not all(type(v) is int for v in values) or len(set(values)) != len(values):
+        raise DatasetError(f"each mode's column must be a different whole number, got {values}")
+    return values
 
 
 def _first_break(task, labels: np.ndarray) -> int | None:
