@@ -195,3 +195,19 @@ def test_compact_all_merges_files_of_earlier_sessions(tmp_path, spec, episodes):
     assert validate(root) == []
     for a, b in zip(episodes, DipaDataset.open(root).episodes()):
         assert_same_episode(a, b)
+
+
+def test_the_episodes_table_is_what_pyarrow_makes_of_the_same_rows():
+    """meta/episodes columns are built from the statistics' arrays directly; pyarrow's own
+    conversion of the same rows as Python lists is the oracle (types and values)."""
+    import pyarrow as pa
+
+    from dipa_cli.dataset.dataset import _episodes_table
+
+    rng = np.random.default_rng(0)
+    rows = [{"episode_index": i, "tasks": ["pick"], "length": 10 + i, "videos/cam/from_timestamp": 0.5 * i,
+             "stats/action/mean": rng.normal(size=4), "stats/action/count": np.array([10 + i]),
+             "stats/cam/q50": rng.random((3, 1, 1)), "stats/cam/count": np.array([5])} for i in range(3)]
+    as_lists = [{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in row.items()} for row in rows]
+    ours, theirs = _episodes_table(rows), pa.Table.from_pylist(as_lists)
+    assert ours.schema.equals(theirs.schema) and ours.equals(theirs)

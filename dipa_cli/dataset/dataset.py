@@ -750,7 +750,7 @@ class DipaDataset:
                     f"videos/{key}/from_timestamp": float(lo), f"videos/{key}/to_timestamp": float(hi)}
         for feature, values in ep_stats.items():
             for name, v in values.items():
-                row[f"stats/{feature}/{name}"] = v.tolist()
+                row[f"stats/{feature}/{name}"] = np.asarray(v)
         row["meta/episodes/chunk_index"] = chunk
         row["meta/episodes/file_index"] = file
         return row
@@ -944,21 +944,28 @@ def _write_episodes_file(table: pa.Table, path: Path) -> None:
 
 def _episodes_table(rows: list[dict]) -> pa.Table:
     """Rows of ``meta/episodes`` with LeRobot's column types (stats as lists of float64)."""
-    fields = []
+    columns = {}
     for name in rows[0]:
+        values = [r[name] for r in rows]
         if name == "tasks":
-            typ = pa.list_(pa.string())
+            columns[name] = pa.array(values, pa.list_(pa.string()))
         elif name.startswith("stats/"):
-            typ = pa.int64() if name.endswith("/count") else pa.float64()
-            value = rows[0][name]
-            while isinstance(value, list):  # vectors' statistics are lists, images' (C, 1, 1) nested ones
-                typ, value = pa.list_(typ), value[0]
+            columns[name] = _nested_lists(np.stack(values), pa.int64() if name.endswith("/count") else pa.float64())
         elif name.endswith("_timestamp"):
-            typ = pa.float64()
+            columns[name] = pa.array(values, pa.float64())
         else:
-            typ = pa.int64()
-        fields.append(pa.field(name, typ))
-    return pa.Table.from_pydict({f.name: [r[f.name] for r in rows] for f in fields}, schema=pa.schema(fields))
+            columns[name] = pa.array(values, pa.int64())
+    return pa.table(columns)
+
+
+def _nested_lists(stacked: np.ndarray, leaf: pa.DataType) -> pa.Array:
+    """(R, d1, ..., dk) → R rows of k-deep nested lists (a vector's statistics are one list,
+    an image's (C, 1, 1) three), built from the numbers without a Python list of each."""
+    array = pa.array(stacked.reshape(-1), leaf)
+    for width in reversed(stacked.shape[1:]):
+        offsets = np.arange(0, len(array) + 1, width, dtype=np.int32)
+        array = pa.ListArray.from_arrays(offsets, array)
+    return array
 
 
 def _load_metadata(root: Path) -> tuple[dict, dict]:

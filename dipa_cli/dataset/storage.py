@@ -207,7 +207,7 @@ class Transaction:
         try:
             self._stage_manifest()
             journal = {"renames": self._renames, "deletes": self._deletes}
-            check_journal(self.root, journal)
+            check_journal(self.root, journal, staged=True)
         except BaseException:
             self.abort()
             raise
@@ -251,9 +251,12 @@ class Transaction:
         self._recorded.clear()
 
 
-def check_journal(root: Path, journal) -> None:
+def check_journal(root: Path, journal, *, staged: bool = False) -> None:
     """Raise ``DatasetError`` unless ``journal`` only renames temporaries onto known dataset
-    files beside them and deletes known data files, all below ``root`` and through no link."""
+    files beside them and deletes known data files, all below ``root`` and through no link
+    (``staged``: a journal of this process's staging, whose renames' paths were checked for
+    links when they were staged)."""
+    inside = (lambda _root, rel, what: paths.check_relative(rel, what)) if staged else paths.inside
     where = f"{root / layout.JOURNAL}"
     if (not isinstance(journal, dict) or set(journal) != {"renames", "deletes"}
             or not isinstance(journal["renames"], list) or not isinstance(journal["deletes"], list)):
@@ -263,8 +266,8 @@ def check_journal(root: Path, journal) -> None:
         if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(isinstance(p, str) for p in pair)):
             raise DatasetError(f"{where}: a rename is not a pair of paths; nothing of it was applied")
         tmp, final = pair
-        paths.inside(root, tmp, where)
-        paths.inside(root, final, where)
+        inside(root, tmp, where)
+        inside(root, final, where)
         match = _TMP_SUFFIX.search(tmp)
         if not _COMMITTED_FILES.match(final) or not match or tmp[:match.start()] != final:
             raise DatasetError(f"{where} renames {tmp!r} onto {final!r}, which is not a dataset file's "
