@@ -12,6 +12,7 @@ its size is checked, and what it decodes to is checked against the feature's sha
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import stat
@@ -24,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli import limits
+from dipa_cli.dataset import stats
 from dipa_cli.errors import DatasetError
 
 TIMESTAMP_TOLERANCE_S = 1e-4
@@ -95,10 +97,13 @@ class BackgroundEncoder:
     """Encodes blocks of (T, H, W, 3) uint8 frames, one after the other, into one video file in
     a process of its own (``dipa_cli.dataset.encoder_process``), so that encoding runs beside
     the caller; ``finish`` closes the file and gives each block's statistics; the next ``add``
-    starts a new file. A thread would not do: the encoder's and the statistics' hold of the
-    interpreter's lock slowed a collecting loop beside it by a quarter or more. Each block goes
-    to the process as a raw file in ``folder`` (one write, so ``add`` never waits for the
-    process), its description as a line on the process's standard input.
+    starts a new file. A process, not a thread: the codec libraries print to standard error
+    (x264 its statistics, x265 its settings), which the process sends nowhere; a crash in them
+    ends the encoding, reported in one line, not the collecting process; and the encoder's and
+    the statistics' hold of the interpreter's lock does not slow the loop (a rendering loop
+    beside a thread encoding without pause ran at 25-65 % of its speed alone, beside a process
+    at its full speed). Each block goes to the process as a raw file in ``folder`` (one write,
+    so ``add`` never waits for the process), its description as a line on its standard input.
 
     LeRobot's streaming encoder also computes statistics of every frame, which costs more than
     the encoding; these come from LeRobot's sample of frames instead."""
@@ -120,14 +125,10 @@ class BackgroundEncoder:
         raw = self.folder / f"block-{id(self)}-{self._blocks}.raw"
         self._blocks += 1
         frames.tofile(raw)
-        from dipa_cli.dataset.stats import image_sampling
-
-        self._send({"block": str(raw), "shape": list(frames.shape), "sampling": image_sampling(*frames.shape[:3])})
+        self._send({"block": str(raw), "shape": list(frames.shape), "sampling": stats.image_sampling(*frames.shape[:3])})
 
     def finish(self) -> tuple[Path, list[dict[str, np.ndarray]]]:
         """The file of the blocks added since the last ``finish``, and each block's statistics."""
-        from dipa_cli.dataset.stats import from_json
-
         self._send({"close": True})
         reply = self._process.stdout.readline()
         path, self._path = self._path, None
@@ -138,13 +139,14 @@ class BackgroundEncoder:
         outcome = json.loads(reply)
         if "error" in outcome:
             raise DatasetError(f"video encoding failed: {outcome['error']}")
-        return path, [from_json({"image": block})["image"] for block in outcome["stats"]]
+        return path, [stats.from_json({"image": block})["image"] for block in outcome["stats"]]
 
     def close(self) -> None:
         """Ends the process (a file not finished is left unfinished)."""
         if self._process is not None:
             process, self._process = self._process, None
-            process.stdin.close()
+            with contextlib.suppress(BrokenPipeError):  # it ended already
+                process.stdin.close()
             try:
                 process.wait(timeout=10)
             except subprocess.TimeoutExpired:

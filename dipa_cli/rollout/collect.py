@@ -326,13 +326,15 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
                 if operator.stopped():
                     break
         finally:
-            if pending:
-                batch, pending = pending, []
-                ds.append_episodes(streams.encoded(batch) if streams else batch)
-            operator.close()
-            env.close()
-            if streams:
-                streams.close()
+            try:
+                if pending:
+                    batch, pending = pending, []
+                    ds.append_episodes(streams.encoded(batch) if streams else batch)
+            finally:  # however the last commit ends
+                operator.close()
+                env.close()
+                if streams:
+                    streams.close()
         ds.compact()
         return CollectSummary(dataset=ds.root, iteration=config.iteration, episodes=j - already,
                               frames=frames, successes=successes, manual_steps=manual,
