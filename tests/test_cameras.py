@@ -258,7 +258,7 @@ def test_collect_records_cameras_and_refuses_changes(tmp_path):
     assert len(list((root / "data").rglob("*.parquet"))) == 2
 
 
-def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path):
+def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path, capfd):
     from lerobot.datasets import LeRobotDataset
 
     from dipa_cli.cli.collect_cmd import collect
@@ -272,7 +272,6 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path):
     assert result.exit_code == 2 and "give --camera too" in result.output and not root.exists()
     result = run("--camera", "overview", "--camera-size", "64x48", "--camera-codec", "h264")
     assert result.exit_code == 0, result.output
-    assert result.output.count("\n") < 5 and "x264" not in result.output  # the encoder's own log stays out
     assert DipaDataset.open(root).camera_codec == "h264"
     info = CliRunner().invoke(cli, ["dataset", "info", "--dataset", str(root)]).output
     assert "observation.images.overview 64×48 (h264)" in info
@@ -296,7 +295,12 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path):
     # within the codec's tolerance of the renders
     _, episodes = rendered_episodes(2, size=(64, 48))
     rendered = [ep.images[KEY] for ep in episodes]
+    # LeRobot's get_video_info (every first commit calls it) hands FFmpeg's log back to FFmpeg,
+    # which then prints libx264's statistics on standard error; the encoding process keeps them out
+    video.info(next((root / "videos").rglob("*.mp4")))
+    capfd.readouterr()
     path, _ = video.encode(rendered, 10, tmp_path, "h264")
+    assert "x264" not in capfd.readouterr().err
     segment = video.VideoSegment(path, len(rendered[0]) / 10, (len(rendered[0]) + len(rendered[1])) / 10)
     assert frame_errors(video.decode(segment, len(rendered[1]), 10, (48, 64, 3), "test"), rendered[1]).max() < MAX_MEAN_ABS_ERROR
 

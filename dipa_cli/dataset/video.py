@@ -98,7 +98,8 @@ class BackgroundEncoder:
     a process of its own (``dipa_cli.dataset.encoder_process``), so that encoding runs beside
     the caller; ``finish`` closes the file and gives each block's statistics; the next ``add``
     starts a new file. A process, not a thread: the codec libraries print to standard error
-    (x264 its statistics, x265 its settings), which the process sends nowhere; a crash in them
+    (x264 its statistics once LeRobot's ``get_video_info`` has handed FFmpeg's log back to
+    FFmpeg, x265 its settings), which the process sends nowhere; a crash in them
     ends the encoding, reported in one line, not the collecting process; and the encoder's and
     the statistics' hold of the interpreter's lock does not slow the loop (a rendering loop
     beside a thread encoding without pause ran at 25-65 % of its speed alone, beside a process
