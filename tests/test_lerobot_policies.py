@@ -134,8 +134,12 @@ HOSTILE = {
     "another policy type": (lambda d: edit_json(d / "config.json", lambda c: c.update(type="pi0")), "'pi0'"),
     "state of another task": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"][
         "observation.state"].update(shape=[7])), "its inputs are"),
-    "images among the inputs": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"].update(
-        {"observation.images.top": {"type": "VISUAL", "shape": [3, 64, 64]}})), "its inputs are"),
+    "a camera the task has not": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"].update(
+        {"observation.images.top": {"type": "VISUAL", "shape": [3, 64, 64]}})), "sees camera 'top'; task pick_place"),
+    "a camera frame of another layout": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"].update(
+        {"observation.images.overview": {"type": "VISUAL", "shape": [64, 64, 3]}})), "not \\[3, height, width\\]"),
+    "a camera frame larger than a render": (lambda d: edit_json(d / "config.json", lambda c: c["input_features"].update(
+        {"observation.images.overview": {"type": "VISUAL", "shape": [3, 4800, 64]}})), "even sides"),
     "another action width": (lambda d: edit_json(d / "config.json", lambda c: c["output_features"][
         "action"].update(shape=[3])), "one action of 4"),
     "a config that is not JSON": (lambda d: (d / "config.json").write_text("{"), "config.json"),
@@ -184,3 +188,57 @@ def test_lerobot_policy_inputs_are_the_dataset_features(tmp_path):
     policy = LeRobotPolicy(tmp_path, task, None, None, None, "act", 0)
     np.testing.assert_array_equal(state[policy._robot], state[robot])
     np.testing.assert_array_equal(state[policy._environment], state[environment])
+
+
+def test_a_policy_with_camera_inputs_sees_the_envs_render_of_each_step(tmp_path):
+    """Each step's frame is the env's render of the state the action is asked for, at the policy's
+    frame size, as LeRobotDataset gives frames (C, H, W in [0, 1])."""
+    import torch
+
+    from dipa_cli.learning.lerobot_policy import LeRobotPolicy, check_folder
+
+    task = load_task("pick_place", pace="fast", partial_automation=False)
+    folder = policy_folder(tmp_path / "model", task)
+    edit_json(folder / "config.json", lambda c: c["input_features"].update(
+        {"observation.images.overview": {"type": "VISUAL", "shape": [3, 48, 64]}}))
+    check_folder(folder, task)
+
+    seen = []
+
+    class Recording:
+        def select_action(self, batch):
+            seen.append(batch)
+            return torch.zeros(len(task.action_names))
+
+    policy = LeRobotPolicy(folder, task, Recording(), lambda b: b, lambda a: a, "act", 0, {"overview": (48, 64)})
+    with pytest.raises(DipaError, match="sees camera overview"):
+        policy.manual_action(np.zeros(len(task.state_names), np.float32), 0)
+    env = task.make_env()
+    policy.watch(env)
+    state, _ = env.reset(seed=3)
+    for _ in range(2):
+        policy.manual_action(state, 0)
+        want = env.unwrapped.render_cameras(("overview",), 64, 48)["overview"]
+        got = seen[-1]["observation.images.overview"]
+        assert got.shape == (3, 48, 64) and got.dtype == torch.float32 and 0 <= got.min() and got.max() <= 1
+        np.testing.assert_array_equal(np.rint(got.permute(1, 2, 0).numpy() * 255).astype(np.uint8), want)
+        state, *_ = env.step(np.array([2.0, 0.0, 0.0, 0.0], np.float32))
+    assert not np.array_equal(seen[0]["observation.images.overview"], seen[1]["observation.images.overview"])
+    env.close()
+
+
+@pytest.mark.slow
+def test_act_trained_on_a_camera_dataset_is_evaluated_with_the_camera(tmp_path):
+    """Record with a camera, lerobot-train ACT on it (images among its inputs), evaluate it."""
+    pytest.importorskip("accelerate")
+    dataset = tmp_path / "bc"
+    code, _, err = run("collect", "--task", "reach", "--method", "bc", "--iter", 1, "--episodes", 2,
+                       "--camera", "overview", "--camera-size", "64x48", "--dataset", dataset)
+    assert code == 0, err
+    model = lerobot_train(dataset, tmp_path / "act", [*TINY_ACT, "--policy.pretrained_backbone_weights=null"])
+    config = json.loads((model / "config.json").read_text())
+    assert config["input_features"]["observation.images.overview"]["shape"] == [3, 48, 64]
+    code, _, err = run("evaluate", "--dataset", dataset, "--lerobot-policy", model, "--test-episodes", 1)
+    assert code == 0, err
+    metrics = json.loads((dataset / "dipa/evaluations/lerobot-act/metrics.json").read_text())
+    assert metrics["episodes"] == 1 and metrics["per_episode"][0]["steps"] >= 1

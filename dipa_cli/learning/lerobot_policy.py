@@ -2,7 +2,9 @@
 system of dipa's rollouts.
 
 Such a policy gives the full action at every step from what it was trained on, the robot's
-state (``observation.state``) and the scene's (``observation.environment_state``): it has no
+state (``observation.state``), the scene's (``observation.environment_state``) and the camera
+views it was trained with (``observation.images.<camera>``, rendered from the task's env at each
+step at the policy's frame size, as ``dipa collect --camera`` recorded them): it has no
 mode-switching policy, so it is evaluated as BC and DART are, on the task without partial
 automation. Loading reads only the folder named, a ``pretrained_model`` folder that
 lerobot-train writes: ``config.json``, ``model.safetensors`` and the two processor pipelines
@@ -35,6 +37,7 @@ MAX_JSON_BYTES = 1 << 20
 MAX_MODEL_BYTES = 8 << 30
 STATE_KEY = "observation.state"
 ENVIRONMENT_KEY = "observation.environment_state"
+IMAGES_PREFIX = "observation.images."
 ACTION_KEY = "action"
 
 
@@ -73,11 +76,13 @@ def check_folder(directory: Path, task) -> dict:
     robot, environment = len(task.robot_state_names), len(task.environment_state_names)
     inputs = config.get("input_features")
     want = {STATE_KEY: [robot], **({ENVIRONMENT_KEY: [environment]} if environment else {})}
-    if not isinstance(inputs, dict) or set(inputs) != set(want) or any(
-            _feature_shape(inputs, k) != shape for k, shape in want.items()):
-        have = {k: _feature_shape(inputs, k) for k in inputs} if isinstance(inputs, dict) else inputs
+    vectors = {k: v for k, v in inputs.items() if not k.startswith(IMAGES_PREFIX)} if isinstance(inputs, dict) else None
+    if vectors is None or set(vectors) != set(want) or any(_feature_shape(inputs, k) != shape
+                                                          for k, shape in want.items()):
+        have = {k: _feature_shape(inputs, k) for k in vectors} if vectors is not None else inputs
         raise _refuse(directory, f"its inputs are {have}; task {task.name} has {want} (robot state, "
                                  f"environment state)")
+    camera_inputs(directory, inputs, task)
     outputs = config.get("output_features")
     if not isinstance(outputs, dict) or set(outputs) != {ACTION_KEY} or _feature_shape(outputs, ACTION_KEY) != [
             len(task.action_names)]:
@@ -103,6 +108,30 @@ def check_folder(directory: Path, task) -> dict:
     return config
 
 
+def camera_inputs(directory: Path, inputs: dict, task) -> dict[str, tuple[int, int]]:
+    """Camera name → (height, width) of the policy's image inputs, each a view of ``task``
+    at a frame size its env renders."""
+    from dipa_cli.dataset import video
+    from dipa_cli.errors import DatasetError
+
+    cameras = {}
+    for key in inputs:
+        if not key.startswith(IMAGES_PREFIX):
+            continue
+        name, shape = key[len(IMAGES_PREFIX):], _feature_shape(inputs, key)
+        if name not in task.cameras:
+            raise _refuse(directory, f"it sees camera {name[:80]!r}; task {task.name} renders "
+                                     f"{', '.join(task.cameras) or 'no camera'}")
+        if not (isinstance(shape, list) and len(shape) == 3 and shape[0] == 3):
+            raise _refuse(directory, f"its camera {name} has shape {shape!r}, not [3, height, width]")
+        try:
+            video.check_frame_size(shape[2], shape[1])
+        except DatasetError as err:
+            raise _refuse(directory, str(err)) from None
+        cameras[name] = (shape[1], shape[2])
+    return cameras
+
+
 def _training_seed(directory: Path) -> int:
     """The seed lerobot-train recorded (``train_config.json``), 0 when it recorded none."""
     path = directory / TRAIN_CONFIG_FILE
@@ -119,10 +148,14 @@ class LeRobotPolicy:
 
     partial_automation = False
 
-    def __init__(self, directory: Path, task, policy, preprocessor, postprocessor, policy_type: str, seed: int):
+    def __init__(self, directory: Path, task, policy, preprocessor, postprocessor, policy_type: str, seed: int,
+                 cameras: dict[str, tuple[int, int]] | None = None):
         self.directory = directory
         self.policy_type = policy_type
         self.seed = seed
+        self.cameras = dict(cameras or {})
+        """Camera name → (height, width) of the views the policy sees."""
+        self._env = None
         self._policy, self._pre, self._post = policy, preprocessor, postprocessor
         self._robot = np.array([task.state_names.index(n) for n in task.robot_state_names], np.int64)
         self._environment = np.array([task.state_names.index(n) for n in task.environment_state_names], np.int64)
@@ -148,7 +181,12 @@ class LeRobotPolicy:
         except Exception as err:  # noqa: BLE001 - LeRobot's parsers raise many kinds; each means "cannot load"
             detail = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
             raise _refuse(directory, detail) from None
-        return cls(directory, task, policy, pre, post, config["type"], _training_seed(directory))
+        return cls(directory, task, policy, pre, post, config["type"], _training_seed(directory),
+                   camera_inputs(directory, config["input_features"], task))
+
+    def watch(self, env) -> None:
+        """The env whose camera views the policy sees at each step (``cameras``)."""
+        self._env = env.unwrapped
 
     def reset(self, seed: int) -> None:
         """Forget the previous episode (ACT's action queue, Diffusion's observation queue) and
@@ -165,6 +203,11 @@ class LeRobotPolicy:
         observation = {STATE_KEY: torch.from_numpy(state[self._robot])}
         if len(self._environment):
             observation[ENVIRONMENT_KEY] = torch.from_numpy(state[self._environment])
+        for name, (height, width) in self.cameras.items():  # as LeRobotDataset gives frames: CHW in [0, 1]
+            if self._env is None:
+                raise DipaError(f"{self.directory}: the policy sees camera {name}; give it the env (watch)")
+            frame = self._env.render_cameras((name,), width, height)[name]
+            observation[IMAGES_PREFIX + name] = torch.from_numpy(frame).permute(2, 0, 1).float() / 255.0
         with torch.inference_mode():
             batch = self._pre({**observation, "task": self._task_string})
             action = self._post(self._policy.select_action(batch))

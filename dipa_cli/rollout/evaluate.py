@@ -171,6 +171,8 @@ def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
     task = load_task(job["task"], **job["task_config"])
     judge = load_operator(task.judge, task) if task.judge else None
     env = task.make_env()
+    if hasattr(system, "watch"):  # a policy that sees camera views of the env
+        system.watch(env)
     results, rollouts = [], []
     try:
         for e in job["episodes"]:
