@@ -174,7 +174,8 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, thresho
 
     A policy trained by lerobot-train on the dataset (ACT, Diffusion) is evaluated with
     --lerobot-policy on the same test episodes and stored beside the others, so that
-    `dipa report` shows it next to BC and DART.
+    `dipa report` shows it next to BC and DART; the camera views among its inputs are
+    rendered from the env at every step.
 
     \b
     Examples:
