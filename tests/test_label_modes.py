@@ -68,15 +68,26 @@ def lerobot_dataset(tmp_path_factory):
     rng = np.random.default_rng(0)
     episodes = [pick(rng), pick(rng), pick(rng, closed_from_start=True), pick(rng)]
     root = tmp_path_factory.mktemp("lerobot") / "recorded"
+    write_lerobot(root, episodes)
+    return root, episodes
+
+
+def write_lerobot(root, episodes, mode_values=None):
+    """``episodes`` (state, action, mode) written by LeRobot's own writer; with ``mode_values``
+    (mode → column value), a ``mode`` column too."""
     features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": STATE},
                 "action": {"dtype": "float32", "shape": (4,), "names": ACTION}}
+    if mode_values is not None:
+        features["mode"] = {"dtype": "int64", "shape": (1,), "names": None}
     ds = LeRobotDataset.create("local/arm", fps=FPS, root=root, use_videos=False, features=features)
-    for state, action, _ in episodes:
+    for state, action, modes in episodes:
         for t in range(len(state)):
-            ds.add_frame({"observation.state": state[t], "action": action[t], "task": "pick"})
+            frame = {"observation.state": state[t], "action": action[t], "task": "pick"}
+            if mode_values is not None:
+                frame["mode"] = np.array([mode_values[modes[t]]], np.int64)
+            ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
-    return root, episodes
 
 
 def test_modes_are_labelled_checked_against_the_cycle_and_trained_on(lerobot_dataset, tmp_path):
@@ -115,7 +126,11 @@ def test_modes_are_labelled_checked_against_the_cycle_and_trained_on(lerobot_dat
     ("modes = [", "is not valid TOML"),
 ])
 def test_bad_rules_are_one_line_and_write_nothing(lerobot_dataset, tmp_path, rules, message):
-    source, _ = lerobot_dataset
+    assert_refused(lerobot_dataset[0], tmp_path, rules, message)
+
+
+def assert_refused(source, tmp_path, rules, message):
+    """label-modes with ``rules`` ends in one line holding ``message`` and writes nothing."""
     path = tmp_path / "rules.toml"
     path.write_text(rules)
     result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(path),
@@ -153,16 +168,7 @@ def lerobot_dataset_with_modes(tmp_path_factory):
     episodes = [pick(rng), pick(rng), pick(rng)]
     episodes[2] = (*episodes[2][:2], np.full_like(episodes[2][2], 2))
     root = tmp_path_factory.mktemp("lerobot") / "with-modes"
-    features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": STATE},
-                "action": {"dtype": "float32", "shape": (4,), "names": ACTION},
-                "mode": {"dtype": "int64", "shape": (1,), "names": None}}
-    ds = LeRobotDataset.create("local/arm", fps=FPS, root=root, use_videos=False, features=features)
-    for state, action, modes in episodes:
-        for t in range(len(state)):
-            ds.add_frame({"observation.state": state[t], "action": action[t],
-                          "mode": np.array([10 * (modes[t] + 1)], np.int64), "task": "pick"})
-        ds.save_episode()
-    ds.finalize()
+    write_lerobot(root, episodes, mode_values=[10, 20, 30])
     return root, episodes
 
 
@@ -191,10 +197,4 @@ def test_a_mode_column_labels_the_modes_of_a_trainable_task(lerobot_dataset_with
     (COLUMN_RULES + '[[modes.when]]\nname = "gripper"\nmax = 0.5\n', "with column, every mode gives one"),
 ])
 def test_bad_column_rules_are_one_line_and_write_nothing(lerobot_dataset_with_modes, tmp_path, rules, message):
-    source, _ = lerobot_dataset_with_modes
-    path = tmp_path / "rules.toml"
-    path.write_text(rules)
-    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(source), "--rules", str(path),
-                                      "--out", str(tmp_path / "labelled")])
-    assert result.exit_code == 2 and message in result.output, result.output
-    assert result.output.count("\n") == 1 and not (tmp_path / "labelled").exists()
+    assert_refused(lerobot_dataset_with_modes[0], tmp_path, rules, message)
