@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dipa_cli.learning.fit import MLPFit
+from dipa_cli.learning.fit import MLPFit, StackedMLPFit
 from dipa_cli.learning.networks import MLP
 
 
@@ -91,3 +91,57 @@ def test_the_network_reads_the_trained_weights():
     after = net.state_dict()
     assert all(not torch.equal(before[k], after[k]) for k in before)
     assert fit.loss(x, y) == pytest.approx(F.mse_loss(net(x), y).item())
+
+
+@pytest.mark.parametrize("classifier", [False, True])
+def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier):
+    """Five networks with different data sizes (short last minibatches, one a whole number of
+    minibatches, one smaller than a minibatch, so the stack's steps mix batched and single
+    products and have different networks), two frozen on the way: every epoch's loss and the
+    final weights equal MLPFit's, bit for bit."""
+    sizes = [600, 700, 512, 300, 120]
+    nets, data = [], []
+    for p, rows in enumerate(sizes):
+        torch.manual_seed(p)
+        nets.append(MLP(7, 4, (64, 64)))
+        x, _, target = _data(classifier, rows, seed=10 + p)
+        data.append((x, target))
+    alone = [MLPFit(copy.deepcopy(net), classifier=classifier, lr=1e-3, batch_size=min(256, len(x)))
+             for net, (x, _) in zip(nets, data)]
+    stack = StackedMLPFit(nets, [x for x, _ in data], [y for _, y in data], classifier=classifier,
+                          lr=1e-3, batch_size=256)
+    frozen_at = {6: 1, 11: 3}
+    for epoch in range(16):
+        orders = {p: torch.randperm(sizes[p], generator=torch.Generator().manual_seed(100 * epoch + p))
+                  for p in stack.active}
+        losses = stack.epoch(orders)
+        assert set(losses) == set(orders)
+        for p, order in orders.items():
+            assert losses[p] == alone[p].epoch(*data[p], order)
+        if epoch in frozen_at:
+            stack.freeze(frozen_at[epoch])
+    assert stack.active == [0, 2, 4]
+    for p, fit in enumerate(alone):
+        assert torch.equal(stack.flat_params(p), fit.params)
+        for mine, theirs in zip(nets[p].parameters(), fit.net.parameters()):
+            assert torch.equal(mine, theirs)
+
+
+def test_a_frozen_network_stays_as_it_is():
+    nets = [MLP(5, 2, (16,)) for _ in range(3)]
+    x, y = torch.randn(100, 5), torch.randn(100, 2)
+    stack = StackedMLPFit(nets, [x] * 3, [y] * 3, classifier=False, lr=1e-2, batch_size=32)
+    stack.epoch({p: torch.arange(100) for p in range(3)})
+    stack.freeze(1)
+    before = stack.flat_params(1).clone()
+    others = [stack.flat_params(p).clone() for p in (0, 2)]
+    stack.epoch({p: torch.arange(100) for p in (0, 2)})
+    assert torch.equal(stack.flat_params(1), before)
+    assert all(not torch.equal(stack.flat_params(p), o) for p, o in zip((0, 2), others))
+    assert torch.equal(torch.cat([t.reshape(-1) for t in nets[1].parameters()]), before)
+
+
+def test_a_stack_needs_one_shape():
+    with pytest.raises(ValueError, match="one shape"):
+        StackedMLPFit([MLP(5, 2, (16,)), MLP(5, 2, (8,))], [torch.randn(10, 5)] * 2,
+                      [torch.randn(10, 2)] * 2, classifier=False, lr=1e-3, batch_size=4)

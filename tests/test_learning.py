@@ -10,7 +10,7 @@ from safetensors.torch import load_file
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning import (LearnedSystem, TrainConfig, crossfit_sigma, train_system,
+from dipa_cli.learning import (LearnedSystem, TrainConfig, TrainJob, crossfit_sigma, train_system, train_systems,
                                update_disturbance)
 from dipa_cli.learning.disturbance import sigma_inputs
 from dipa_cli.learning.networks import MLP
@@ -333,3 +333,39 @@ def test_crossfit_uses_the_methods_estimator(tmp_path):
     assert est.steps == est.targets["recorded"] + est.targets["queried"]
     assert est.provenance["operators"][0]["kind"] == "scripted"  # asked (it cannot answer this fake task)
     assert set(est.provenance["variants"]) == {"predicted-manual", "predicted-recorded", "union-recorded"}
+
+
+def test_systems_trained_together_give_the_files_of_systems_trained_alone(tmp_path):
+    """train_systems stacks the jobs' networks; each job's checkpoint is byte for byte the one
+    train_system writes, early stopping included (the seeds stop at different epochs): seeds on
+    shared episodes, a seed with episodes of its own (another size), and a configuration
+    differing in more than the seed, which goes into a stack of its own."""
+    shared = make_episodes(8, seed=6)
+    base = TrainConfig(epochs=60, batch_size=32, lr=3e-3, patience=4)
+    jobs = [TrainJob(shared, replace(base, seed=s), tmp_path / "together" / str(s)) for s in range(3)]
+    jobs.append(TrainJob(make_episodes(11, seed=7, length=45), replace(base, seed=3), tmp_path / "together" / "3",
+                         selection={"successful_only": True, "left_out_episodes": [4]}))
+    jobs.append(TrainJob(shared, replace(base, seed=0, lr=1e-3), tmp_path / "together" / "4"))
+    together = train_systems(jobs, PointTask(), get_method("s-dipa-minus"))
+    alone = [train_system(job.episodes, PointTask(), get_method("s-dipa-minus"), job.config,
+                          tmp_path / "alone" / str(i), selection=job.selection) for i, job in enumerate(jobs)]
+    epochs = {(r.seed, name): fit.epochs_run for r in together for name, fit in r.networks.items()}
+    assert len(set(epochs.values())) > 1 and min(epochs.values()) < base.epochs
+    for mine, theirs in zip(together, alone):
+        assert mine.out_dir != theirs.out_dir and mine.seed == theirs.seed
+        assert mine.networks == theirs.networks and mine.val_episodes == theirs.val_episodes
+        files = sorted(p.name for p in theirs.out_dir.iterdir())
+        assert sorted(p.name for p in mine.out_dir.iterdir()) == files
+        for name in files:
+            assert (mine.out_dir / name).read_bytes() == (theirs.out_dir / name).read_bytes(), name
+
+
+def test_a_stack_is_checked_whole_before_anything_is_written(tmp_path):
+    good = make_episodes(4, seed=1)
+    bad = make_episodes(4, seed=2)
+    bad[1].state[3, 0] = np.nan
+    jobs = [TrainJob(good, TrainConfig(epochs=2, seed=0), tmp_path / "0"),
+            TrainJob(bad, TrainConfig(epochs=2, seed=1), tmp_path / "1")]
+    with pytest.raises(DipaError, match="NaN"):
+        train_systems(jobs, PointTask(), get_method("dipa"))
+    assert not (tmp_path / "0").exists() and not (tmp_path / "1").exists()

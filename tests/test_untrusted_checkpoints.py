@@ -388,18 +388,19 @@ def test_train_refuses_episodes_with_nan(dataset_copy):
 
 @pytest.fixture
 def failing_second_seed(monkeypatch):
-    """train_system fails on seed 1 (as a diverging training would)."""
+    """Training fails on seed 1 where a diverging training would: once its first network is
+    trained (seeds train as one stack, so seed 0's first network is trained too)."""
     import dipa_cli.learning.train as train_module
     from dipa_cli.errors import DipaError
 
-    real = train_module.train_system
+    real = train_module._network_result
 
-    def fail_on_seed_1(episodes, task, method, config, out_dir, **options):
+    def fail_on_seed_1(spec, net, data, curves, config):
         if config.seed == 1:
             raise DipaError("stop")
-        return real(episodes, task, method, config, out_dir, **options)
+        return real(spec, net, data, curves, config)
 
-    monkeypatch.setattr(train_module, "train_system", fail_on_seed_1)
+    monkeypatch.setattr(train_module, "_network_result", fail_on_seed_1)
 
 
 def train_failing_on_seed_1(ds):

@@ -11,6 +11,8 @@ _EXPORTS = {
     "TrainResult": "train",
     "NetworkFit": "train",
     "train_system": "train",
+    "train_systems": "train",
+    "TrainJob": "train",
     "LearnedSystem": "system",
     "SigmaEstimate": "disturbance",
     "estimate_sigma": "disturbance",

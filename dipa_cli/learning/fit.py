@@ -7,12 +7,16 @@ matrix products. ``MLPFit`` computes the same forward pass, loss gradient and Ad
 and ``torch.optim.Adam`` as the oracle), with a few in-place kernels into buffers allocated once,
 and the parameters, gradients and Adam moments each in one flat tensor so the update is seven
 elementwise kernels for all layers together. ``benchmarks/bench_train.py`` measures the gain.
+
+``StackedMLPFit`` trains several networks of one shape at once (the seeds of a study's cell, or
+``dipa train --seeds``), each exactly as ``MLPFit`` would train it alone.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from dipa_cli.learning.networks import MLP
@@ -20,6 +24,15 @@ from dipa_cli.learning.networks import MLP
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 """torch.optim.Adam's defaults."""
+
+
+@torch.no_grad()
+def mean_loss(net: MLP, x: torch.Tensor, y: torch.Tensor, *, classifier: bool) -> float:
+    """The loss of ``net``'s current weights on (x, y), as a mean per row."""
+    out = net(x)
+    if classifier:
+        return torch.nn.functional.cross_entropy(out, y).item()
+    return torch.nn.functional.mse_loss(out, y).item()
 
 
 class MLPFit:
@@ -125,13 +138,9 @@ class MLPFit:
         self._adam()
         return loss_sum
 
-    @torch.no_grad()
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> float:
         """The mean loss of the current weights on (x, y) (the validation loss)."""
-        out = self.net(x)
-        if self.classifier:
-            return torch.nn.functional.cross_entropy(out, y).item()
-        return torch.nn.functional.mse_loss(out, y).item()
+        return mean_loss(self.net, x, y, classifier=self.classifier)
 
     def _adam(self) -> None:
         """torch.optim.Adam's update (no weight decay, no amsgrad) on the flat buffers."""
@@ -142,3 +151,226 @@ class MLPFit:
         self._exp_avg_sq.mul_(self._beta2).addcmul_(self.grads, self.grads, value=1 - beta2)
         torch.sqrt(self._exp_avg_sq, out=self._denom).div_(self._bias_correction2_sqrt).add_(self._eps)
         self.params.addcdiv_(self._exp_avg, self._denom, value=-self.lr / (1 - beta1 ** self._steps))
+
+
+class StackedMLPFit:
+    """Several ``MLP``s of one shape trained at once, each on its own data with its own
+    minibatch order, computing for each exactly what ``MLPFit`` computes for it alone (the same
+    losses and weights bit for bit: ``tests/test_fit.py``).
+
+    The networks' parameters are the rows of one (networks × parameters) buffer. A step of
+    networks that all take full minibatches is one batched product (``bmm``/``baddbmm``) per
+    product of ``MLPFit.step``; on the CPU those run each matrix through the same kernel ``mm``
+    does, so the values do not change, and launching one product instead of one per network is
+    where the time goes (``benchmarks/bench_stacked.py``). The elementwise kernels and the Adam
+    update run once for the whole stack.
+
+    Data sizes may differ. A network's minibatches hold ``batch_size`` rows (all of its rows
+    when it has fewer), and a network whose epoch has fewer minibatches sits the remaining steps
+    of the epoch out (the stack is ordered by minibatch count, so the networks of a step are a
+    prefix of it, those taking a full minibatch a prefix of those). A network's short last
+    minibatch takes its own products, on its own rows, as alone. Each network keeps its own Adam
+    step count. ``freeze`` takes a network out of the stack (early stopping); the others go on.
+    """
+
+    def __init__(self, nets: list[MLP], xs: list[torch.Tensor], ys: list[torch.Tensor], *,
+                 classifier: bool, lr: float, batch_size: int):
+        self.nets, self.classifier, self.lr = nets, classifier, lr
+        shapes = [[tuple(lin.weight.shape) for lin in net.linears] for net in nets]
+        if any(shape != shapes[0] for shape in shapes):
+            raise ValueError("stacked networks must share one shape")
+        if not (len(nets) == len(xs) == len(ys)):
+            raise ValueError("one x and one y per network")
+        linears = list(nets[0].linears)
+        self._dims = [linears[0].in_features] + [lin.out_features for lin in linears]
+        self._device = linears[0].weight.device
+        self._x, self._y = xs, ys
+        self._rows = [len(x) for x in xs]
+        self._batch_sizes = [min(batch_size, n) for n in self._rows]
+        self._minibatches = [-(-n // b) for n, b in zip(self._rows, self._batch_sizes)]
+        self._flat: dict[int, torch.Tensor] = {}
+        """A network taken out of the stack: its parameters in their own flat tensor."""
+        order = sorted(range(len(nets)), key=lambda p: -self._minibatches[p])
+        params = torch.stack([torch.cat([t.detach().reshape(-1) for lin in nets[p].linears
+                                         for t in (lin.weight, lin.bias)]) for p in order])
+        self._build(order, params, torch.zeros_like(params), torch.zeros_like(params),
+                    np.zeros(len(order), np.int64))
+
+    @property
+    def active(self) -> list[int]:
+        """The networks still in the stack (indices into ``nets``)."""
+        return list(self._stack)
+
+    def flat_params(self, p: int) -> torch.Tensor:
+        """Network ``p``'s parameters as one flat tensor (a view: writing it sets the net)."""
+        if p in self._flat:
+            return self._flat[p]
+        return self.params[self._stack.index(p)]
+
+    def freeze(self, p: int) -> None:
+        """Take network ``p`` out of the stack; its parameters stay as they are."""
+        q = self._stack.index(p)
+        self._flat[p] = self.params[q].clone()
+        _point(self.nets[p], self._flat[p])
+        keep = [i for i in range(len(self._stack)) if i != q]
+        if keep:
+            index = torch.tensor(keep, device=self._device)
+            self._build([self._stack[i] for i in keep], self.params.index_select(0, index),
+                        self._exp_avg.index_select(0, index), self._exp_avg_sq.index_select(0, index),
+                        self._steps[keep])
+        else:
+            self._stack = []
+
+    def _build(self, stack: list[int], params, exp_avg, exp_avg_sq, steps) -> None:
+        """Buffers, views and the step plan for the networks ``stack``, in stack order."""
+        self._stack, m, dev = stack, len(stack), self._device
+        self.params, self._exp_avg, self._exp_avg_sq, self._steps = params, exp_avg, exp_avg_sq, steps
+        self.grads = torch.zeros_like(params)
+        self._denom = torch.empty_like(params)
+        for q, p in enumerate(stack):
+            _point(self.nets[p], params[q])
+        dims, b = self._dims, max(self._batch_sizes[p] for p in stack)
+        length = max(self._minibatches[p] * self._batch_sizes[p] for p in stack)
+        # zeros: rows past a network's data are never read by a product, but stay finite
+        self._xs = torch.zeros(m, length, dims[0], device=dev)
+        self._ys = torch.zeros(m, length, dims[-1], device=dev)
+        self._acts = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
+        self._deltas = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
+        self._batch_loss = torch.zeros(m, device=dev)
+        self._epoch_loss = torch.zeros(m, device=dev)
+        self._per_output = torch.full((), 1.0 / dims[-1], device=dev)
+        self._plan = []
+        for j in range(self._minibatches[stack[0]]):
+            taking = [p for p in stack if self._minibatches[p] > j]
+            counts = [min(self._rows[p] - j * self._batch_sizes[p], self._batch_sizes[p]) for p in taking]
+            full = sum(1 for r in counts if r == b)
+            self._plan.append(self._step_views(len(taking), full, counts, j * b))
+
+    def _layer_views(self, tensor: torch.Tensor, lo: int, hi: int) -> list[tuple]:
+        """Rows lo..hi of a (networks × parameters) buffer as each layer's (weights, bias)
+        stacks: (n, out, in) and (n, 1, out)."""
+        views, offset = [], 0
+        for a, d in zip(self._dims[:-1], self._dims[1:]):
+            weight = tensor[lo:hi, offset:offset + a * d].view(hi - lo, d, a)
+            offset += a * d
+            views.append((weight, tensor[lo:hi, offset:offset + d].view(hi - lo, 1, d)))
+            offset += d
+        return views
+
+    def _step_views(self, m: int, full: int, counts: list[int], start: int) -> tuple:
+        """Everything one step touches: the first ``m`` networks of the stack, network q taking
+        ``counts[q]`` rows from ``start`` of its shuffled data, the first ``full`` of them a whole
+        minibatch (a network with fewer rows than a minibatch has one minibatch, so all start
+        together). Views are made once (a view costs as much as a small kernel)."""
+        b = self._acts[0].shape[1]
+        layers = len(self._dims) - 1
+        params, grads = self._layer_views(self.params, 0, m), self._layer_views(self.grads, 0, m)
+        stacked = None
+        if full:
+            x = self._xs[:full, start:start + b]
+            below = [x, *(a[:full] for a in self._acts[:-1])]
+            stacked = (
+                [(params[i][1][:full], below[i], params[i][0][:full].transpose(1, 2), self._acts[i][:full])
+                 for i in range(layers)],
+                [(self._deltas[i][:full].transpose(1, 2), below[i], grads[i][0][:full]) for i in range(layers)],
+                [(self._deltas[i][:full], grads[i][1][:full]) for i in range(layers)],
+                [(self._deltas[i][:full], params[i][0][:full], self._deltas[i - 1][:full])
+                 for i in range(1, layers)])
+        alone = []
+        for q in range(full, m):  # a short last minibatch: this network's own products
+            r = counts[q]
+            x = self._xs[q, start:start + r]
+            acts, deltas = [a[q, :r] for a in self._acts], [d[q, :r] for d in self._deltas]
+            below = [x, *acts[:-1]]
+            alone.append((
+                [(params[i][1][q, 0], below[i], params[i][0][q].t(), acts[i]) for i in range(layers)],
+                [(deltas[i].t(), below[i], grads[i][0][q]) for i in range(layers)],
+                [(deltas[i], grads[i][1][q, 0]) for i in range(layers)],
+                [(deltas[i], params[i][0][q], deltas[i - 1]) for i in range(1, layers)]))
+        loss_terms = list(zip([d[:r].reshape(-1) for d, r in zip(self._deltas[-1][:m].unbind(0), counts)],
+                              [t[start:start + r].reshape(-1) for t, r in zip(self._ys[:m].unbind(0), counts)],
+                              self._batch_loss[:m].unbind(0)))
+        per_row = [1.0 / r if self.classifier else 2.0 / (r * self._dims[-1]) for r in counts]
+        scale = torch.tensor(per_row, dtype=torch.float32, device=self._device).view(m, 1, 1)
+        return (stacked, alone, loss_terms, scale, self._ys[:m, start:start + b], [a[:m] for a in self._acts],
+                [d[:m] for d in self._deltas], self._batch_loss[:m], self._epoch_loss[:m], m)
+
+    @torch.no_grad()
+    def epoch(self, orders: dict[int, torch.Tensor]) -> dict[int, float]:
+        """One pass of every network in the stack over its data, network ``p`` taking its rows
+        in ``orders[p]``; returns each one's mean loss per row during the pass."""
+        for q, p in enumerate(self._stack):
+            n = self._rows[p]
+            torch.index_select(self._x[p], 0, orders[p], out=self._xs[q, :n])
+            torch.index_select(self._y[p], 0, orders[p], out=self._ys[q, :n])
+        self._epoch_loss.zero_()
+        for views in self._plan:
+            self._step(*views)
+        return {p: total / self._rows[p] for p, total in zip(self._stack, self._epoch_loss.tolist())}
+
+    def _step(self, stacked, alone, loss_terms, scale, y, acts, deltas, batch_loss, epoch_loss, m) -> None:
+        """``MLPFit.step`` for the networks of one step."""
+        layers = len(acts)
+        for i in range(layers):
+            if stacked:
+                torch.baddbmm(*stacked[0][i][:3], out=stacked[0][i][3])
+            for forward, *_ in alone:
+                torch.addmm(*forward[i][:3], out=forward[i][3])
+            if i < layers - 1:
+                acts[i].relu_()
+
+        delta = deltas[-1]
+        if self.classifier:
+            torch.log_softmax(acts[-1], dim=2, out=delta)
+            for delta_flat, target, loss in loss_terms:
+                torch.dot(delta_flat, target, out=loss)
+            epoch_loss.sub_(batch_loss)
+            delta.exp_().sub_(y)
+        else:
+            torch.sub(acts[-1], y, out=delta)
+            for delta_flat, _, loss in loss_terms:
+                torch.dot(delta_flat, delta_flat, out=loss)
+            epoch_loss.add_(batch_loss.mul_(self._per_output))
+        delta.mul_(scale)
+
+        for i in range(layers - 1, -1, -1):
+            if stacked:
+                torch.bmm(*stacked[1][i][:2], out=stacked[1][i][2])
+                torch.sum(stacked[2][i][0], dim=1, keepdim=True, out=stacked[2][i][1])
+                if i:
+                    torch.bmm(*stacked[3][i - 1][:2], out=stacked[3][i - 1][2])
+            for _, weight_grads, bias_grads, back in alone:
+                torch.mm(*weight_grads[i][:2], out=weight_grads[i][2])
+                torch.sum(bias_grads[i][0], dim=0, out=bias_grads[i][1])
+                if i:
+                    torch.mm(*back[i - 1][:2], out=back[i - 1][2])
+            if i:  # ReLU' from its output: the values of MLPFit's multiplication by the sign, in one kernel
+                torch.ops.aten.threshold_backward.grad_input(deltas[i - 1], acts[i - 1], 0, grad_input=deltas[i - 1])
+        self._adam(m)
+
+    def _adam(self, m: int) -> None:
+        """``MLPFit._adam`` for the first ``m`` networks, each with its own step count; networks
+        with the same count are neighbours in the stack, and each such group takes its step
+        sizes as ``MLPFit`` does."""
+        beta1, beta2 = ADAM_BETAS
+        params, grads, exp_avg, exp_avg_sq, denom = (
+            t[:m] for t in (self.params, self.grads, self._exp_avg, self._exp_avg_sq, self._denom))
+        self._steps[:m] += 1
+        exp_avg.lerp_(grads, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grads, grads, value=1 - beta2)
+        torch.sqrt(exp_avg_sq, out=denom)
+        steps = self._steps[:m]
+        bounds = [0, *(np.flatnonzero(steps[1:] != steps[:-1]) + 1).tolist(), m]
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            t = int(steps[lo])
+            denom[lo:hi].div_(math.sqrt(1 - beta2 ** t)).add_(ADAM_EPS)
+            params[lo:hi].addcdiv_(exp_avg[lo:hi], denom[lo:hi], value=-self.lr / (1 - beta1 ** t))
+
+
+def _point(net: MLP, flat: torch.Tensor) -> None:
+    """Make ``net``'s parameters views of ``flat`` (weight, bias of each layer in turn)."""
+    offset = 0
+    for lin in net.linears:
+        for t in (lin.weight, lin.bias):
+            t.data = flat[offset:offset + t.numel()].view_as(t)
+            offset += t.numel()

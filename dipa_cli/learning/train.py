@@ -24,7 +24,7 @@ import os
 import tempfile
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -34,7 +34,7 @@ from safetensors.torch import save as save_safetensors
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.fit import MLPFit
+from dipa_cli.learning.fit import MLPFit, StackedMLPFit, mean_loss
 from dipa_cli.learning.networks import MLP
 from dipa_cli.learning.normalize import Normalizer
 from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
@@ -182,25 +182,95 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
     ``episode_selection``."""
     started = time.perf_counter()
     device = check_training(episodes, task, method, config)
+    out_dir = _fresh_checkpoint_dir(out_dir)
+    split = split_episodes(len(episodes), config.val_fraction, config.seed)
+    steps = _Steps.stack(episodes, *split[:2])
+    networks: dict[str, tuple] = {}
+    with _training_torch(config.threads):
+        threads = torch.get_num_threads()
+        for spec in network_specs(task, method):
+            data = _network_data(spec, task, steps, config, device)
+            net = _new_network(spec, config, data)
+            curves = _fit(net, data.x, data.y, data.x_val, data.y_val, spec.classifier, config,
+                          torch.Generator().manual_seed(data.seed))
+            fit, entry, curves, tensors = _network_result(spec, net, data, curves, config)
+            _write_atomic(out_dir / spec.file, tensors)
+            networks[spec.name] = (fit, entry, curves)
+    return _write_checkpoint(out_dir, episodes, task, method, config, device, threads, split, networks,
+                             selection, time.perf_counter() - started)
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One ``train_system`` call of ``train_systems``."""
+
+    episodes: Sequence[Episode]
+    config: TrainConfig
+    out_dir: Path
+    selection: dict[str, Any] | None = None
+
+
+def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[TrainResult]:
+    """``train_system`` for each job, with the same files byte for byte, training each network
+    together with its counterparts of the other jobs as one stack (``fit.StackedMLPFit``: one
+    batched product and one optimiser step for all), each keeping its own episodes, split,
+    normalisation, initialisation, minibatch order and early stopping. The jobs are typically
+    the seeds of ``dipa train`` (same episodes) or of a study's cell (each its own run's
+    episodes); jobs whose configurations differ in more than the seed go into separate stacks.
+    Everything is checked before anything is written. Each result's ``seconds`` is its share of
+    its stack's time."""
+    devices = [check_training(job.episodes, task, method, job.config) for job in jobs]
+    stacks: dict[TrainConfig, list[int]] = {}
+    for i, job in enumerate(jobs):
+        stacks.setdefault(replace(job.config, seed=0), []).append(i)
+    results: list[TrainResult | None] = [None] * len(jobs)
+    for members in stacks.values():
+        if len(members) == 1:
+            job = jobs[members[0]]
+            results[members[0]] = train_system(job.episodes, task, method, job.config, job.out_dir,
+                                               selection=job.selection)
+            continue
+        started = time.perf_counter()
+        group = [jobs[i] for i in members]
+        device, config = devices[members[0]], group[0].config
+        dirs = [_fresh_checkpoint_dir(job.out_dir) for job in group]
+        splits = [split_episodes(len(job.episodes), job.config.val_fraction, job.config.seed) for job in group]
+        steps = [_Steps.stack(job.episodes, *split[:2]) for job, split in zip(group, splits)]
+        networks: list[dict[str, tuple]] = [{} for _ in group]
+        with _training_torch(config.threads):
+            threads = torch.get_num_threads()
+            for spec in network_specs(task, method):
+                data = [_network_data(spec, task, s, job.config, device) for s, job in zip(steps, group)]
+                nets = [_new_network(spec, job.config, d) for job, d in zip(group, data)]
+                curves = _fit_stacked(nets, data, spec.classifier, config)
+                for member, job in enumerate(group):
+                    fit, entry, curve, tensors = _network_result(spec, nets[member], data[member], curves[member],
+                                                                 job.config)
+                    _write_atomic(dirs[member] / spec.file, tensors)
+                    networks[member][spec.name] = (fit, entry, curve)
+        seconds = (time.perf_counter() - started) / len(group)
+        for member, i in enumerate(members):
+            job = group[member]
+            results[i] = _write_checkpoint(dirs[member], job.episodes, task, method, job.config, device, threads,
+                                           splits[member], networks[member], job.selection, seconds)
+    return results
+
+
+def _fresh_checkpoint_dir(out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # An older system.json would vouch for files this run is about to replace.
     (out_dir / SYSTEM_FILE).unlink(missing_ok=True)
+    return out_dir
+
+
+def _write_checkpoint(out_dir: Path, episodes: Sequence[Episode], task: Task, method: Method,
+                      config: TrainConfig, device: torch.device, threads: int, split: tuple,
+                      networks: dict[str, tuple], selection: dict[str, Any] | None,
+                      seconds: float) -> TrainResult:
+    """losses.json, then system.json, for networks already written; returns the TrainResult."""
     ids = episode_ids(episodes)
-    train_pos, val_pos, validation = split_episodes(len(episodes), config.val_fraction,
-                                                    config.seed)
-    steps = _Steps.stack(episodes, train_pos, val_pos)
-
-    entries: dict[str, dict[str, Any]] = {}
-    losses: dict[str, dict[str, Any]] = {}
-    fits: dict[str, NetworkFit] = {}
-    with _training_torch(config.threads):
-        threads = torch.get_num_threads()
-        for spec in network_specs(task, method):
-            fit, entry, curves, data = _train_network(spec, task, steps, config, device)
-            _write_atomic(out_dir / spec.file, data)
-            entries[spec.name], losses[spec.name], fits[spec.name] = entry, curves, fit
-
+    train_pos, val_pos, validation = split
     meta = {
         "format": SYSTEM_FORMAT,
         "version": SYSTEM_FORMAT_VERSION,
@@ -209,7 +279,7 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
         **task.mode_table(),
         "state_names": list(task.state_names),
         "action_names": list(task.action_names),
-        "networks": entries,
+        "networks": {name: entry for name, (_, entry, _) in networks.items()},
         "training": {
             "seed": config.seed,
             "config": asdict(config),
@@ -223,13 +293,13 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
             **({"episode_selection": selection} if selection is not None else {}),
         },
     }
-    _write_atomic(out_dir / LOSSES_FILE, _json_bytes(losses))
+    _write_atomic(out_dir / LOSSES_FILE, _json_bytes({name: curves for name, (_, _, curves) in networks.items()}))
     # Written last: a folder with a system.json is a complete checkpoint.
     _write_atomic(out_dir / SYSTEM_FILE, _json_bytes(meta))
     return TrainResult(out_dir=out_dir, method=method.name, seed=config.seed,
                        device=device.type, train_episodes=meta["training"]["train_episodes"],
                        val_episodes=meta["training"]["val_episodes"], validation=validation,
-                       networks=fits, seconds=time.perf_counter() - started)
+                       networks={name: fit for name, (fit, _, _) in networks.items()}, seconds=seconds)
 
 
 # Data ------------------------------------------------------------------------------------
@@ -286,9 +356,22 @@ def check_training(episodes: Sequence[Episode], task: Task, method: Method,
 
 # Training --------------------------------------------------------------------------------
 
-def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
-                   device: torch.device):
-    """Fit one network; returns its NetworkFit, system.json entry, loss curves and file bytes."""
+@dataclass(frozen=True)
+class _NetworkData:
+    """One network's training and validation tensors and its normalisation."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    x_val: torch.Tensor | None
+    y_val: torch.Tensor | None
+    input_norm: Normalizer
+    output_norm: Normalizer | None
+    seed: int
+    """Seeds the weight initialisation and the minibatch order."""
+
+
+def _network_data(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainConfig,
+                  device: torch.device) -> _NetworkData:
     rows = (np.ones(len(steps.mode), bool) if spec.modes is None
             else np.isin(steps.mode, spec.modes))
     train_rows, val_rows = rows & steps.in_train, rows & steps.in_val
@@ -309,14 +392,20 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
         return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
     has_val = bool(val_rows.any())
-    seed = zlib.crc32(f"{config.seed}/{spec.name}".encode())
+    return _NetworkData(tensor(x[train_rows]), tensor(y[train_rows]),
+                        tensor(x[val_rows]) if has_val else None, tensor(y[val_rows]) if has_val else None,
+                        input_norm, output_norm, zlib.crc32(f"{config.seed}/{spec.name}".encode()))
+
+
+def _new_network(spec: NetworkSpec, config: TrainConfig, data: _NetworkData) -> MLP:
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        net = MLP(len(spec.inputs), len(spec.outputs), config.hidden).to(device)
-    curves = _fit(net, tensor(x[train_rows]), tensor(y[train_rows]),
-                  tensor(x[val_rows]) if has_val else None,
-                  tensor(y[val_rows]) if has_val else None,
-                  spec.classifier, config, torch.Generator().manual_seed(seed))
+        torch.manual_seed(data.seed)
+        return MLP(len(spec.inputs), len(spec.outputs), config.hidden).to(data.x.device)
+
+
+def _network_result(spec: NetworkSpec, net: MLP, data: _NetworkData, curves: dict[str, Any],
+                    config: TrainConfig) -> tuple:
+    """A trained network's NetworkFit, system.json entry, loss curves and file bytes."""
     losses = curves["train"] + (curves["val"] or [])
     if not (all(math.isfinite(v) for v in losses)
             and all(bool(torch.isfinite(p).all()) for p in net.parameters())):
@@ -324,22 +413,23 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
                         f"infinite loss or weight); try a smaller --lr")
 
     # clone: the parameters are views of one flat training buffer, which safetensors refuses
-    data = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
+    tensors = save_safetensors({k: v.detach().cpu().clone() for k, v in net.state_dict().items()})
+    has_val = data.x_val is not None
     best_val = curves["val"][curves["best_epoch"] - 1] if has_val else None
-    fit = NetworkFit(name=spec.name, file=spec.file, train_steps=int(train_rows.sum()),
-                     val_steps=int(val_rows.sum()), epochs_run=len(curves["train"]),
+    fit = NetworkFit(name=spec.name, file=spec.file, train_steps=len(data.x),
+                     val_steps=len(data.x_val) if has_val else 0, epochs_run=len(curves["train"]),
                      best_epoch=curves["best_epoch"], best_val_loss=best_val,
                      final_train_loss=curves["train"][-1])
     entry = {
         "file": spec.file,
-        "sha256": sha256_hex(data),
+        "sha256": sha256_hex(tensors),
         "modes": None if spec.modes is None else list(spec.modes),
         "inputs": list(spec.inputs),
         "outputs": list(spec.outputs),
         "hidden": list(config.hidden),
         "classifier": spec.classifier,
-        "input_norm": input_norm.to_dict(),
-        "output_norm": None if output_norm is None else output_norm.to_dict(),
+        "input_norm": data.input_norm.to_dict(),
+        "output_norm": None if data.output_norm is None else data.output_norm.to_dict(),
         "train_steps": fit.train_steps,
         "val_steps": fit.val_steps,
         "epochs_run": fit.epochs_run,
@@ -347,7 +437,7 @@ def _train_network(spec: NetworkSpec, task: Task, steps: _Steps, config: TrainCo
     }
     curves["loss"] = ("cross-entropy (nats)" if spec.classifier
                       else "MSE of the normalised action, mean over dimensions")
-    return fit, entry, curves, data
+    return fit, entry, curves, tensors
 
 
 def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
@@ -376,6 +466,40 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
         fit.params.copy_(best_params)
     return {"train": train_curve, "val": val_curve if x_val is not None else None,
             "best_epoch": best_epoch}
+
+
+def _fit_stacked(nets: list[MLP], data: list[_NetworkData], classifier: bool,
+                 config: TrainConfig) -> list[dict[str, Any]]:
+    """``_fit`` for each network at once (``StackedMLPFit``); a network whose patience runs out
+    leaves the stack, frozen, while the others go on."""
+    fit = StackedMLPFit(nets, [d.x for d in data], [d.y for d in data], classifier=classifier,
+                        lr=config.lr, batch_size=config.batch_size)
+    generators = [torch.Generator().manual_seed(d.seed) for d in data]
+    curves = [{"train": [], "val": [] if d.x_val is not None else None, "best_epoch": 0} for d in data]
+    best_loss, best_params = [math.inf] * len(nets), [None] * len(nets)
+    for epoch in range(1, config.epochs + 1):
+        orders = {p: torch.randperm(len(data[p].x), generator=generators[p]).to(data[p].x.device)
+                  for p in fit.active}
+        for p, train_loss in fit.epoch(orders).items():
+            curves[p]["train"].append(train_loss)
+            if data[p].x_val is None:
+                continue
+            curves[p]["val"].append(mean_loss(nets[p], data[p].x_val, data[p].y_val, classifier=classifier))
+            if curves[p]["val"][-1] < best_loss[p]:
+                best_loss[p], curves[p]["best_epoch"] = curves[p]["val"][-1], epoch
+                best_params[p] = fit.flat_params(p).clone()
+            elif config.patience is not None and epoch - curves[p]["best_epoch"] >= config.patience:
+                fit.freeze(p)
+        if not fit.active:
+            break
+    for p in fit.active:
+        fit.freeze(p)
+    for p, best in enumerate(best_params):
+        if best is None:
+            curves[p]["best_epoch"] = len(curves[p]["train"])
+        else:
+            fit.flat_params(p).copy_(best)
+    return curves
 
 
 @contextlib.contextmanager

@@ -8,9 +8,11 @@ another machine and the loop continue there.
 
 from __future__ import annotations
 
+import contextlib
+import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -73,37 +75,60 @@ def train_iteration(config: TrainIterationConfig, progress: Callable[[object], N
     """Train one system per seed on iterations 1..k and make them iteration k's checkpoint set
     in one switch, replacing the previous set only once every seed is written; returns the
     ``TrainResult``s (``out_dir`` in the new set). Everything is checked before anything is
-    written, and a training that fails or is killed leaves the previous set as it was."""
-    from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir
-    from dipa_cli.learning.train import TrainConfig, check_training, train_system
+    written, and a training that fails or is killed leaves the previous set as it was. The
+    seeds' networks train as one stack (``learning.train.train_systems``), each exactly as alone."""
+    return train_iterations([config], progress)[0]
 
-    with DipaDataset.open(config.dataset, write=True) as ds:  # the lock keeps two trainings apart
-        _check_iteration(ds, config.iteration)
-        task, method = dataset_task_and_method(ds, config.method)
-        seeds = range(config.first_seed, config.first_seed + config.seeds)
-        train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]
-        episodes = ds.episodes(range(1, config.iteration + 1))
-        selection = None
-        if config.successful_only:
-            failed = [ep.index for ep in episodes if not ep.success]
-            episodes = [ep for ep in episodes if ep.success]
-            if not episodes:
-                raise DipaError(f"{ds.root} has no successful episodes in iterations 1..{config.iteration} "
-                                f"to train on; train without --successful-only")
-            selection = {"successful_only": True, "left_out_episodes": failed}
-        check_training(episodes, task, method, train_configs[0])
-        check_writable(ds.root, config.iteration)
-        sweep_leftovers(ds)
-        results = []
-        with new_set(ds.root, config.iteration) as staged:
-            for train_config in train_configs:
-                result = train_system(episodes, task, method, train_config, staged.seed_dir(train_config.seed),
-                                      selection=selection)
-                results.append(result)
-                if progress:
-                    progress(result)
-        ds.record_artifacts(policies_dir(ds.root, config.iteration))
-        return [replace(r, out_dir=staged.published / r.out_dir.name) for r in results]
+
+def train_iterations(configs: Sequence[TrainIterationConfig],
+                     progress: Callable[[object], None] | None = None) -> list[list]:
+    """``train_iteration`` for several datasets at once (the runs of a study's cell), their
+    networks trained as stacks across datasets and seeds where task, method and training
+    configuration agree; every dataset is checked before any is written, and each gets its new
+    set only once every dataset's seeds are written. Returns each dataset's results."""
+    from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir
+    from dipa_cli.learning.train import TrainConfig, TrainJob, check_training, train_systems
+
+    if len({Path(c.dataset).resolve() for c in configs}) != len(configs):
+        raise DipaError("a dataset can be trained once per call")
+    with contextlib.ExitStack() as datasets:
+        prepared = []
+        for config in configs:
+            ds = datasets.enter_context(DipaDataset.open(config.dataset, write=True))  # the lock keeps two trainings apart
+            _check_iteration(ds, config.iteration)
+            task, method = dataset_task_and_method(ds, config.method)
+            seeds = range(config.first_seed, config.first_seed + config.seeds)
+            train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]
+            episodes = ds.episodes(range(1, config.iteration + 1))
+            selection = None
+            if config.successful_only:
+                failed = [ep.index for ep in episodes if not ep.success]
+                episodes = [ep for ep in episodes if ep.success]
+                if not episodes:
+                    raise DipaError(f"{ds.root} has no successful episodes in iterations 1..{config.iteration} "
+                                    f"to train on; train without --successful-only")
+                selection = {"successful_only": True, "left_out_episodes": failed}
+            check_training(episodes, task, method, train_configs[0])
+            check_writable(ds.root, config.iteration)
+            prepared.append((ds, task, method, train_configs, episodes, selection))
+        results: list[list] = [[] for _ in configs]
+        with contextlib.ExitStack() as sets:  # every set is published as this block ends without an error
+            stacks: dict[tuple, tuple] = {}
+            for position, (ds, task, method, train_configs, episodes, selection) in enumerate(prepared):
+                sweep_leftovers(ds)
+                staged = sets.enter_context(new_set(ds.root, configs[position].iteration))
+                key = (task.name, json.dumps(task.config, sort_keys=True, default=str), method.name)
+                _, _, jobs = stacks.setdefault(key, (task, method, []))
+                jobs += [(position, TrainJob(episodes, c, staged.seed_dir(c.seed), selection), staged)
+                         for c in train_configs]
+            for task, method, jobs in stacks.values():
+                for (position, _, staged), result in zip(jobs, train_systems([job for _, job, _ in jobs], task, method)):
+                    results[position].append((result, staged))
+                    if progress:
+                        progress(result)
+        for config, (ds, *_) in zip(configs, prepared):
+            ds.record_artifacts(policies_dir(ds.root, config.iteration))
+    return [[replace(r, out_dir=staged.published / r.out_dir.name) for r, staged in done] for done in results]
 
 
 def sweep_leftovers(ds: DipaDataset) -> None:
