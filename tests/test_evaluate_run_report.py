@@ -253,21 +253,42 @@ def run_results(root):
 
 
 def test_a_runs_results_depend_on_neither_worker_count_nor_grouping(tmp_path):
-    """The same four runs, once as one grid on one worker and once as three grids (so planned and
-    finished in another order) on two workers: every run ends with the same data, Σ,
-    checkpoints and evaluations."""
-    base = dict(task="reach", iterations=2, episodes=2, test_episodes=2, train=TINY_TRAIN)
+    """The same four runs, once as one grid on one worker, each cell's two seeds going through
+    their steps together and trained as one stack, and once as three grids (so planned and
+    finished in another order) on two workers, each run alone: every run ends with the same
+    data, Σ, checkpoints and evaluations."""
+    # minibatches of 8 rows: the stack takes both its batched products and short last minibatches
+    base = dict(task="reach", iterations=2, episodes=2, test_episodes=2, train={**TINY_TRAIN, "batch_size": 8})
     one = RunConfig(methods=["dipa", "bc"], seeds=2, out=tmp_path / "one", workers=1, **base)
-    run_experiment(one)
-    grids = [RunConfig(methods=["bc"], seeds=2, out=tmp_path / "three", workers=2, **base),
-             RunConfig(methods=["dipa"], seeds=1, first_seed=1, out=tmp_path / "three", workers=2, **base),
-             RunConfig(methods=["dipa"], seeds=1, out=tmp_path / "three", workers=2, **base)]
+    assert run_experiment(one)["groups"] == 2
+    grids = [RunConfig(methods=["bc"], seeds=2, out=tmp_path / "three", workers=2, stack=1, **base),
+             RunConfig(methods=["dipa"], seeds=1, first_seed=1, out=tmp_path / "three", workers=2, stack=1, **base),
+             RunConfig(methods=["dipa"], seeds=1, out=tmp_path / "three", workers=2, stack=1, **base)]
     summary = run_experiment(grids)
-    assert summary["workers"] == 2 and summary["runs"] == 4
+    assert summary["workers"] == 2 and summary["runs"] == 4 and summary["groups"] == 4
     names = sorted(run.name for run in one.runs())
     assert names == sorted(p.name for p in (tmp_path / "three").iterdir() if p.is_dir())
     for name in names:
         assert run_results(tmp_path / "one" / name) == run_results(tmp_path / "three" / name), name
+
+
+def test_runs_are_grouped_by_cell_in_groups_of_near_equal_size(tmp_path):
+    from dipa_cli.loop.run import plan_groups, plan_runs
+
+    config = RunConfig(task="reach", methods=["dipa", "bc"], seeds=7, out=tmp_path, iterations=1, episodes=2)
+    other = RunConfig(task="reach", methods=["dipa"], seeds=2, first_seed=7, out=tmp_path, iterations=1, episodes=3)
+    plan = plan_runs([config, other])
+
+    def cells(groups):
+        return [(group[0][0].method, group[0][1].episodes, [run.seed for run, _ in group]) for group in groups]
+
+    assert cells(plan_groups(plan, stack=10, workers=2)) == [
+        ("dipa", 2, list(range(7))), ("bc", 2, list(range(7))), ("dipa", 3, [7, 8])]
+    assert cells(plan_groups(plan, stack=3, workers=2)) == [
+        ("dipa", 2, [0, 1]), ("dipa", 2, [2, 3, 4]), ("dipa", 2, [5, 6]), ("bc", 2, [0, 1]), ("bc", 2, [2, 3, 4]),
+        ("bc", 2, [5, 6]), ("dipa", 3, [7, 8])]
+    assert sorted(len(g) for g in plan_groups(plan[:7], stack=10, workers=2)) == [3, 4]  # a group per worker
+    assert all(len(g) == 1 for g in plan_groups(plan, stack=1, workers=2))
 
 
 def test_resuming_with_other_settings_is_refused_and_extending_is_not(tmp_path):

@@ -97,19 +97,22 @@ def test_the_network_reads_the_trained_weights():
 def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier):
     """Five networks with different data sizes (short last minibatches, one a whole number of
     minibatches, one smaller than a minibatch, so the stack's steps mix batched and single
-    products and have different networks), two frozen on the way: every epoch's loss and the
-    final weights equal MLPFit's, bit for bit."""
+    products and have different networks), validation sets of different sizes (one network
+    without), two frozen on the way: every epoch's training and validation loss and the final
+    weights equal MLPFit's, bit for bit."""
     sizes = [600, 700, 512, 300, 120]
-    nets, data = [], []
+    nets, data, val = [], [], []
     for p, rows in enumerate(sizes):
         torch.manual_seed(p)
         nets.append(MLP(7, 4, (64, 64)))
         x, _, target = _data(classifier, rows, seed=10 + p)
         data.append((x, target))
+        x_val, _, y_val = _data(classifier, 50 + 30 * p, seed=20 + p)
+        val.append((x_val, y_val) if p != 2 else (None, None))
     alone = [MLPFit(copy.deepcopy(net), classifier=classifier, lr=1e-3, batch_size=min(256, len(x)))
              for net, (x, _) in zip(nets, data)]
     stack = StackedMLPFit(nets, [x for x, _ in data], [y for _, y in data], classifier=classifier,
-                          lr=1e-3, batch_size=256)
+                          lr=1e-3, batch_size=256, x_val=[x for x, _ in val], y_val=[y for _, y in val])
     frozen_at = {6: 1, 11: 3}
     for epoch in range(16):
         orders = {p: torch.randperm(sizes[p], generator=torch.Generator().manual_seed(100 * epoch + p))
@@ -118,6 +121,10 @@ def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier):
         assert set(losses) == set(orders)
         for p, order in orders.items():
             assert losses[p] == alone[p].epoch(*data[p], order)
+        val_losses = stack.validation_losses()
+        assert set(val_losses) == set(orders) - {2}
+        for p, loss in val_losses.items():
+            assert loss == alone[p].loss(*val[p])
         if epoch in frozen_at:
             stack.freeze(frozen_at[epoch])
     assert stack.active == [0, 2, 4]

@@ -38,6 +38,9 @@ from dipa_cli.cli.report_cmd import show_summary
               help="Takeover methods: consecutive agreeing steps after which the operator hands back [default: 5].")
 @click.option("--out", type=click.Path(path_type=Path), help="Experiment folder [default: datasets/<task>-study].")
 @click.option("--workers", type=int, help="Parallel runs [default: CPU count].")
+@click.option("--stack", type=int, default=10, show_default=True,
+              help="Runs of one cell that go through their steps together and train as one stack "
+                   "(same results as alone); 1: each run alone.")
 @click.option("--cluster", metavar="ray|ray://HOST:PORT",
               help="Run the steps on a Ray cluster: ray (the one RAY_ADDRESS names, else this machine's) or "
                    "ray://HOST:PORT; needs pip install 'dipa[ray]' (see docs/cluster.md).")
@@ -45,7 +48,7 @@ from dipa_cli.cli.report_cmd import show_summary
               help="With --cluster: every node sees --out at the same path, so steps write in place "
                    "instead of sending files.")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
-        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers,
+        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
         cluster, shared_fs):
     """Run Algorithm 1 for methods × variants × runs.
 
@@ -70,7 +73,7 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps,
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
                                  if v is not None},
-                       workers=workers, cluster=cluster, shared_filesystem=shared_fs)
+                       workers=workers, stack=stack, cluster=cluster, shared_filesystem=shared_fs)
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")

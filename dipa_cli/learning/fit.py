@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
 from dipa_cli.learning.networks import MLP
@@ -171,10 +170,13 @@ class StackedMLPFit:
     prefix of it, those taking a full minibatch a prefix of those). A network's short last
     minibatch takes its own products, on its own rows, as alone. Each network keeps its own Adam
     step count. ``freeze`` takes a network out of the stack (early stopping); the others go on.
+    ``validation_losses`` gives each network's ``MLPFit.loss`` on its validation data, the
+    networks' forward passes as one batched product per layer over rows padded to the longest.
     """
 
     def __init__(self, nets: list[MLP], xs: list[torch.Tensor], ys: list[torch.Tensor], *,
-                 classifier: bool, lr: float, batch_size: int):
+                 classifier: bool, lr: float, batch_size: int,
+                 x_val: list[torch.Tensor | None] | None = None, y_val: list[torch.Tensor | None] | None = None):
         self.nets, self.classifier, self.lr = nets, classifier, lr
         shapes = [[tuple(lin.weight.shape) for lin in net.linears] for net in nets]
         if any(shape != shapes[0] for shape in shapes):
@@ -185,6 +187,8 @@ class StackedMLPFit:
         self._dims = [linears[0].in_features] + [lin.out_features for lin in linears]
         self._device = linears[0].weight.device
         self._x, self._y = xs, ys
+        self._x_val = x_val or [None] * len(nets)
+        self._y_val = y_val or [None] * len(nets)
         self._rows = [len(x) for x in xs]
         self._batch_sizes = [min(batch_size, n) for n in self._rows]
         self._minibatches = [-(-n // b) for n, b in zip(self._rows, self._batch_sizes)]
@@ -193,8 +197,7 @@ class StackedMLPFit:
         order = sorted(range(len(nets)), key=lambda p: -self._minibatches[p])
         params = torch.stack([torch.cat([t.detach().reshape(-1) for lin in nets[p].linears
                                          for t in (lin.weight, lin.bias)]) for p in order])
-        self._build(order, params, torch.zeros_like(params), torch.zeros_like(params),
-                    np.zeros(len(order), np.int64))
+        self._build(order, params, torch.zeros_like(params), torch.zeros_like(params), [0] * len(order))
 
     @property
     def active(self) -> list[int]:
@@ -217,7 +220,7 @@ class StackedMLPFit:
             index = torch.tensor(keep, device=self._device)
             self._build([self._stack[i] for i in keep], self.params.index_select(0, index),
                         self._exp_avg.index_select(0, index), self._exp_avg_sq.index_select(0, index),
-                        self._steps[keep])
+                        [self._steps[i] for i in keep])
         else:
             self._stack = []
 
@@ -227,6 +230,7 @@ class StackedMLPFit:
         self.params, self._exp_avg, self._exp_avg_sq, self._steps = params, exp_avg, exp_avg_sq, steps
         self.grads = torch.zeros_like(params)
         self._denom = torch.empty_like(params)
+        self._adam_views: dict[tuple[int, int], tuple] = {}
         for q, p in enumerate(stack):
             _point(self.nets[p], params[q])
         dims, b = self._dims, max(self._batch_sizes[p] for p in stack)
@@ -239,6 +243,16 @@ class StackedMLPFit:
         self._batch_loss = torch.zeros(m, device=dev)
         self._epoch_loss = torch.zeros(m, device=dev)
         self._per_output = torch.full((), 1.0 / dims[-1], device=dev)
+        validated = [q for q, p in enumerate(stack) if self._x_val[p] is not None]
+        self._val = None
+        if validated:
+            hi = validated[-1] + 1
+            longest = max(len(self._x_val[stack[q]]) for q in validated)
+            x_val = torch.zeros(hi, longest, dims[0], device=dev)
+            for q in validated:
+                x_val[q, :len(self._x_val[stack[q]])] = self._x_val[stack[q]]
+            layers = [(weight.transpose(1, 2), bias) for weight, bias in self._layer_views(params, 0, hi)]
+            self._val = (validated, x_val, layers, [torch.empty(hi, longest, d, device=dev) for d in dims[1:]])
         self._plan = []
         for j in range(self._minibatches[stack[0]]):
             taking = [p for p in stack if self._minibatches[p] > j]
@@ -294,6 +308,21 @@ class StackedMLPFit:
         scale = torch.tensor(per_row, dtype=torch.float32, device=self._device).view(m, 1, 1)
         return (stacked, alone, loss_terms, scale, self._ys[:m, start:start + b], [a[:m] for a in self._acts],
                 [d[:m] for d in self._deltas], self._batch_loss[:m], self._epoch_loss[:m], m)
+
+    @torch.no_grad()
+    def validation_losses(self) -> dict[int, float]:
+        """``MLPFit.loss`` of each network in the stack that has validation data."""
+        if self._val is None:
+            return {}
+        validated, h, layers, acts = self._val
+        for i, ((weight_t, bias), out) in enumerate(zip(layers, acts)):
+            torch.baddbmm(bias, h, weight_t, out=out)
+            if i < len(layers) - 1:
+                out.relu_()
+            h = out
+        loss = torch.nn.functional.cross_entropy if self.classifier else torch.nn.functional.mse_loss
+        losses = [loss(h[q, :len(self._y_val[self._stack[q]])], self._y_val[self._stack[q]]) for q in validated]
+        return dict(zip((self._stack[q] for q in validated), torch.stack(losses).tolist()))
 
     @torch.no_grad()
     def epoch(self, orders: dict[int, torch.Tensor]) -> dict[int, float]:
@@ -353,18 +382,29 @@ class StackedMLPFit:
         with the same count are neighbours in the stack, and each such group takes its step
         sizes as ``MLPFit`` does."""
         beta1, beta2 = ADAM_BETAS
-        params, grads, exp_avg, exp_avg_sq, denom = (
-            t[:m] for t in (self.params, self.grads, self._exp_avg, self._exp_avg_sq, self._denom))
-        self._steps[:m] += 1
+        steps = self._steps
+        for q in range(m):
+            steps[q] += 1
+        params, grads, exp_avg, exp_avg_sq, denom = self._adam_slices(0, m)
         exp_avg.lerp_(grads, 1 - beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grads, grads, value=1 - beta2)
         torch.sqrt(exp_avg_sq, out=denom)
-        steps = self._steps[:m]
-        bounds = [0, *(np.flatnonzero(steps[1:] != steps[:-1]) + 1).tolist(), m]
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            t = int(steps[lo])
-            denom[lo:hi].div_(math.sqrt(1 - beta2 ** t)).add_(ADAM_EPS)
-            params[lo:hi].addcdiv_(exp_avg[lo:hi], denom[lo:hi], value=-self.lr / (1 - beta1 ** t))
+        lo = 0
+        for hi in range(1, m + 1):
+            if hi < m and steps[hi] == steps[lo]:
+                continue
+            t = steps[lo]
+            params, _, exp_avg, _, denom = self._adam_slices(lo, hi)
+            denom.div_(math.sqrt(1 - beta2 ** t)).add_(ADAM_EPS)
+            params.addcdiv_(exp_avg, denom, value=-self.lr / (1 - beta1 ** t))
+            lo = hi
+
+    def _adam_slices(self, lo: int, hi: int) -> tuple:
+        """Rows lo..hi of the parameters, gradients, moments and denominator (made once)."""
+        if (lo, hi) not in self._adam_views:
+            self._adam_views[lo, hi] = tuple(t[lo:hi] for t in (self.params, self.grads, self._exp_avg,
+                                                                 self._exp_avg_sq, self._denom))
+        return self._adam_views[lo, hi]
 
 
 def _point(net: MLP, flat: torch.Tensor) -> None:

@@ -34,7 +34,7 @@ from safetensors.torch import save as save_safetensors
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.fit import MLPFit, StackedMLPFit, mean_loss
+from dipa_cli.learning.fit import MLPFit, StackedMLPFit
 from dipa_cli.learning.networks import MLP
 from dipa_cli.learning.normalize import Normalizer
 from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
@@ -473,18 +473,21 @@ def _fit_stacked(nets: list[MLP], data: list[_NetworkData], classifier: bool,
     """``_fit`` for each network at once (``StackedMLPFit``); a network whose patience runs out
     leaves the stack, frozen, while the others go on."""
     fit = StackedMLPFit(nets, [d.x for d in data], [d.y for d in data], classifier=classifier,
-                        lr=config.lr, batch_size=config.batch_size)
+                        lr=config.lr, batch_size=config.batch_size, x_val=[d.x_val for d in data],
+                        y_val=[d.y_val for d in data])
     generators = [torch.Generator().manual_seed(d.seed) for d in data]
     curves = [{"train": [], "val": [] if d.x_val is not None else None, "best_epoch": 0} for d in data]
     best_loss, best_params = [math.inf] * len(nets), [None] * len(nets)
     for epoch in range(1, config.epochs + 1):
         orders = {p: torch.randperm(len(data[p].x), generator=generators[p]).to(data[p].x.device)
                   for p in fit.active}
-        for p, train_loss in fit.epoch(orders).items():
+        train_losses = fit.epoch(orders)
+        val_losses = fit.validation_losses()
+        for p, train_loss in train_losses.items():
             curves[p]["train"].append(train_loss)
-            if data[p].x_val is None:
+            if p not in val_losses:
                 continue
-            curves[p]["val"].append(mean_loss(nets[p], data[p].x_val, data[p].y_val, classifier=classifier))
+            curves[p]["val"].append(val_losses[p])
             if curves[p]["val"][-1] < best_loss[p]:
                 best_loss[p], curves[p]["best_epoch"] = curves[p]["val"][-1], epoch
                 best_params[p] = fit.flat_params(p).clone()

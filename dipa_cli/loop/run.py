@@ -29,7 +29,7 @@ from dipa_cli.methods import Takeover, get_method
 from dipa_cli.rollout.evaluate import STALL_STEPS
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
-EXECUTION = ("workers", "cluster", "shared_filesystem")
+EXECUTION = ("workers", "stack", "cluster", "shared_filesystem")
 """Where a study's steps run: not part of what it computes, so not recorded with it."""
 EXPERIMENT_FILE = "experiment.json"
 
@@ -82,6 +82,11 @@ class RunConfig:
     """The takeover methods' gate for every run: ``margin`` and/or ``handback_steps`` (``methods.Takeover``)
     [default: each method's own]."""
     workers: int | None = None
+    stack: int = 10
+    """Local runs of one cell (method variant and task variant, consecutive seeds) go through
+    their steps together in groups of at most this many, one group per worker, so that their
+    networks train as one stack (``learning.train.train_systems``, each exactly as alone); 1
+    runs each alone. Groups are made smaller when there would be fewer than workers."""
     cluster: str | None = None
     """Run the steps on a Ray cluster (``loop.cluster``): ``ray`` (the cluster RAY_ADDRESS names,
     else the one this machine belongs to) or ``ray://HOST:PORT``; None: local processes."""
@@ -114,6 +119,7 @@ class RunConfig:
         check_range("stall steps", self.stall_steps, 0, limits.MAX_EPISODE_FRAMES)
         if self.workers is not None:
             check_range("workers", self.workers, 1, limits.MAX_WORKERS)
+        check_range("runs trained together", self.stack, 1, limits.MAX_SEEDS)
         if self.cluster is not None and self.cluster != "ray" and not self.cluster.startswith("ray://"):
             raise DipaError(f"--cluster takes ray or ray://HOST:PORT, got {self.cluster!r}")
         if self.shared_filesystem and self.cluster is None:
@@ -189,17 +195,69 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
 
 def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[str], None]) -> dict:
     """Every missing step of one run, in Alg. 1's order; returns the run's timing per step."""
-    seconds = {step: 0.0 for step in STEPS}
-    for k, step in missing_steps(run, config, root):
-        if not computes(run, step):
-            report(f"{run.name} iter {k} {step} (none for {run.method})")
-            continue
-        start = time.perf_counter()
-        run_step(run, config, root, k, step)
-        seconds[step] += time.perf_counter() - start
-        add_run_time(root, step, time.perf_counter() - start)
-        report(f"{run.name} iter {k} {step}")
+    seconds, failures = execute_group([(run, config)], root.parent, report)
+    if failures:
+        raise failures[0][1]
     return seconds
+
+
+def execute_group(group: Sequence[tuple[RunSpec, RunConfig]], out: Path,
+                  report: Callable[[str], None]) -> tuple[dict, list[tuple[str, Exception]]]:
+    """Every missing step of the runs of ``group`` (runs of one cell), iteration by iteration
+    and step by step in Alg. 1's order, the runs due for training trained together. A run that
+    fails is left out of the group's later steps (it resumes next time) and the others go on;
+    a failed joint training is retried run by run, so that only the failing run stops. Returns
+    the timing per step summed over the runs, and the failures."""
+    seconds = {step: 0.0 for step in STEPS}
+    missing = {run.name: set(missing_steps(run, config, out / run.name)) for run, config in group}
+    failures: list[tuple[str, Exception]] = []
+
+    def spent(run: RunSpec, step: str, took: float) -> None:
+        seconds[step] += took
+        add_run_time(out / run.name, step, took)
+
+    for k in range(1, max(config.iterations for _, config in group) + 1):
+        for step in STEPS:
+            due = [(run, config) for run, config in group if (k, step) in missing[run.name]
+                   and run.name not in dict(failures)]
+            for run, _ in due:
+                if not computes(run, step):
+                    report(f"{run.name} iter {k} {step} (none for {run.method})")
+            due = [(run, config) for run, config in due if computes(run, step)]
+            if step == "train" and len(due) > 1:
+                start = time.perf_counter()
+                try:
+                    train_together(due, out, k)
+                except Exception:  # noqa: BLE001 - each run is trained alone next, to find which fails
+                    pass
+                else:
+                    for run, _ in due:
+                        spent(run, step, (time.perf_counter() - start) / len(due))
+                        report(f"{run.name} iter {k} {step}")
+                    continue
+            for run, config in due:
+                start = time.perf_counter()
+                try:
+                    run_step(run, config, out / run.name, k, step)
+                except Exception as err:  # noqa: BLE001 - the group's other runs go on
+                    failures.append((run.name, err))
+                    continue
+                spent(run, step, time.perf_counter() - start)
+                report(f"{run.name} iter {k} {step}")
+    return seconds, failures
+
+
+def train_together(due: Sequence[tuple[RunSpec, RunConfig]], out: Path, k: int) -> None:
+    """The train step of several runs at iteration k, their networks as one stack."""
+    from dipa_cli.loop.steps import train_iterations
+
+    train_iterations([_train_config(run, config, out / run.name, k) for run, config in due])
+
+
+def _train_config(run: RunSpec, config: RunConfig, root: Path, k: int):
+    from dipa_cli.loop.steps import TrainIterationConfig
+
+    return TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed, train=dict(config.train))
 
 
 def computes(run: RunSpec, step: str) -> bool:
@@ -215,7 +273,7 @@ def missing_steps(run: RunSpec, config: RunConfig, root: Path) -> list[tuple[int
 
 def run_step(run: RunSpec, config: RunConfig, root: Path, k: int, step: str) -> None:
     """One step of ``run``: its outputs land in the dataset at ``root``."""
-    from dipa_cli.loop.steps import DisturbanceConfig, TrainIterationConfig, train_iteration, update_disturbance_iteration
+    from dipa_cli.loop.steps import DisturbanceConfig, train_iteration, update_disturbance_iteration
     from dipa_cli.rollout.collect import CollectConfig, collect
     from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 
@@ -226,8 +284,7 @@ def run_step(run: RunSpec, config: RunConfig, root: Path, k: int, step: str) -> 
                               - _episodes_in(root, k), method=run.method, task_options=run.task_options,
                               seed=run.seed, **gate))
     elif step == "train":
-        train_iteration(TrainIterationConfig(dataset=root, iteration=k, seeds=1, first_seed=run.seed,
-                                             train=dict(config.train)))
+        train_iteration(_train_config(run, config, root, k))
     elif step == "disturbance":
         update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
     else:
@@ -255,9 +312,30 @@ def _episodes_in(root: Path, k: int) -> int:
     return sum(1 for e in DipaDataset.open(root).episodes_meta if e["iteration"] == k)
 
 
-def _worker(run: RunSpec, config: RunConfig, root: Path, queue) -> tuple[str, dict]:
+def _worker(group: list[tuple[RunSpec, RunConfig]], out: Path, queue) -> tuple[dict, list[str]]:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    return run.name, execute_run(run, config, root, queue.put)
+    seconds, failures = execute_group(group, out, queue.put)
+    return seconds, [f"{name}: {err}" for name, err in failures]
+
+
+def plan_groups(plan: list[tuple[RunSpec, RunConfig]], stack: int, workers: int) -> list[list[tuple[RunSpec, RunConfig]]]:
+    """The runs of ``plan`` in groups of one cell each (same task, method variant, task variant
+    and settings), of at most ``stack`` runs and near-equal sizes, small enough that there are
+    at least ``workers`` groups when there are that many runs; in the plan's order (longest
+    first) by each group's first run."""
+    size = max(1, min(stack, -(-len(plan) // workers)))
+    cells: dict[str, list] = {}
+    for run, config in plan:
+        key = json.dumps([run.task, run.method, run.mask, run.task_options, _run_settings(config),
+                          config.decodings], sort_keys=True, default=str)
+        cells.setdefault(key, []).append((run, config))
+    groups = []
+    for members in cells.values():
+        count = -(-len(members) // size)
+        bounds = [round(i * len(members) / count) for i in range(count + 1)]
+        groups += [members[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+    position = {run.name: i for i, (run, _) in enumerate(plan)}
+    return sorted(groups, key=lambda group: position[group[0][0].name])
 
 
 def read_experiment(out: Path) -> dict:
@@ -392,7 +470,7 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
 
         seconds, failures, execution = run_on_cluster(plan, out, configs[0], report)
     else:
-        seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, report)
+        seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, configs[0].stack, report)
     summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
                "steps_done_before": already, "steps_total": total, **execution}
     timing = out / "timing.json"
@@ -405,13 +483,15 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     return summary
 
 
-def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers: int | None,
+def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers: int | None, stack: int,
                       report: Callable[[str], None]) -> tuple[dict, list[str], dict]:
-    """Every run in a pool of local processes, each run in one; returns the seconds per step,
-    the failed runs' messages and the pool's size."""
+    """Every run in a pool of local processes, each group of runs (``plan_groups``) in one;
+    returns the seconds per step, the failed runs' messages and the pool's size."""
     seconds = {step: 0.0 for step in STEPS}
     failures = []
     workers = max(1, min(len(plan), workers or os.cpu_count() or 1))
+    groups = plan_groups(plan, stack, workers)
+    workers = min(workers, len(groups))
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
     with ctx.Manager() as manager:
         queue = manager.Queue()
@@ -421,21 +501,22 @@ def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers:
                 report(queue.get())
 
         with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            pending = {pool.submit(_worker, r, c, out / r.name, queue): r.name for r, c in plan}
+            pending = {pool.submit(_worker, group, out, queue): group for group in groups}
             while pending:
                 drain()
                 for f in [f for f in pending if f.done()]:
-                    name = pending.pop(f)
+                    group = pending.pop(f)
                     try:
-                        _, run_seconds = f.result()
-                    except Exception as err:  # the other runs go on; this one resumes next time
-                        failures.append(f"{name}: {err}")
+                        group_seconds, group_failures = f.result()
+                    except Exception as err:  # the other groups go on; this one resumes next time
+                        failures += [f"{run.name}: {err}" for run, _ in group]
                         continue
-                    for step, s in run_seconds.items():
+                    failures += group_failures
+                    for step, s in group_seconds.items():
                         seconds[step] += s
                 time.sleep(0.1)
             drain()
-    return seconds, failures, {"workers": workers}
+    return seconds, failures, {"workers": workers, "groups": len(groups)}
 
 
 def parse_methods(spec: str) -> list[str]:
