@@ -272,6 +272,42 @@ def test_a_runs_results_depend_on_neither_worker_count_nor_grouping(tmp_path):
         assert run_results(tmp_path / "one" / name) == run_results(tmp_path / "three" / name), name
 
 
+def test_a_failing_run_of_a_group_stops_alone(tmp_path, monkeypatch):
+    """A group's joint training that fails is retried run by run; a run whose step fails is left
+    out of the group's later steps and the other goes on to the end, with the results it has
+    alone; run again, the failed run resumes and completes."""
+    import dipa_cli.loop.run as run_module
+
+    base = dict(task="reach", methods=["dipa"], iterations=2, episodes=2, test_episodes=2, train=TINY_TRAIN)
+    alone = RunConfig(seeds=2, out=tmp_path / "alone", workers=1, stack=1, **base)
+    run_experiment(alone)
+    config = RunConfig(seeds=2, out=tmp_path / "group", workers=1, **base)
+    plan = run_module.plan_runs([config])
+    real_step = run_module.run_step
+
+    def joint_training_fails(due, out, k):
+        raise DipaError("joint training failed")
+
+    def second_run_cannot_evaluate(run, config, root, k, step):
+        if run.seed == 1 and step == "evaluate":
+            raise DipaError("no display")
+        real_step(run, config, root, k, step)
+
+    monkeypatch.setattr(run_module, "train_together", joint_training_fails)
+    monkeypatch.setattr(run_module, "run_step", second_run_cannot_evaluate)
+    (tmp_path / "group").mkdir()
+    seconds, failures = run_module.execute_group(plan, tmp_path / "group", lambda message: None)
+    assert [(name, str(err)) for name, err in failures] == [(plan[1][0].name, "no display")]
+    first, second = (run.name for run, _ in plan)
+    assert len(run_steps_done(tmp_path / "group" / first, plan[0][0], config)) == 2 * 4
+    assert run_steps_done(tmp_path / "group" / second, plan[1][0], config) == [(1, "collect"), (1, "train"),
+                                                                              (1, "disturbance")]
+    monkeypatch.setattr(run_module, "run_step", real_step)
+    assert run_module.execute_group(plan, tmp_path / "group", lambda message: None)[1] == []
+    for name in (first, second):
+        assert run_results(tmp_path / "alone" / name) == run_results(tmp_path / "group" / name), name
+
+
 def test_runs_are_grouped_by_cell_in_groups_of_near_equal_size(tmp_path):
     from dipa_cli.loop.run import plan_groups, plan_runs
 

@@ -211,6 +211,7 @@ def execute_group(group: Sequence[tuple[RunSpec, RunConfig]], out: Path,
     seconds = {step: 0.0 for step in STEPS}
     missing = {run.name: set(missing_steps(run, config, out / run.name)) for run, config in group}
     failures: list[tuple[str, Exception]] = []
+    failed: set[str] = set()
 
     def spent(run: RunSpec, step: str, took: float) -> None:
         seconds[step] += took
@@ -218,8 +219,7 @@ def execute_group(group: Sequence[tuple[RunSpec, RunConfig]], out: Path,
 
     for k in range(1, max(config.iterations for _, config in group) + 1):
         for step in STEPS:
-            due = [(run, config) for run, config in group if (k, step) in missing[run.name]
-                   and run.name not in dict(failures)]
+            due = [(run, config) for run, config in group if (k, step) in missing[run.name] and run.name not in failed]
             for run, _ in due:
                 if not computes(run, step):
                     report(f"{run.name} iter {k} {step} (none for {run.method})")
@@ -241,6 +241,7 @@ def execute_group(group: Sequence[tuple[RunSpec, RunConfig]], out: Path,
                     run_step(run, config, out / run.name, k, step)
                 except Exception as err:  # noqa: BLE001 - the group's other runs go on
                     failures.append((run.name, err))
+                    failed.add(run.name)
                     continue
                 spent(run, step, time.perf_counter() - start)
                 report(f"{run.name} iter {k} {step}")
