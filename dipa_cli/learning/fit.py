@@ -160,9 +160,10 @@ class StackedMLPFit:
     The networks' parameters are the rows of one (networks × parameters) buffer. A step of
     networks that all take full minibatches is one batched product (``bmm``/``baddbmm``) per
     product of ``MLPFit.step``; on the CPU those run each matrix through the same kernel ``mm``
-    does, so the values do not change, and launching one product instead of one per network is
-    where the time goes (``benchmarks/bench_stacked.py``). The elementwise kernels and the Adam
-    update run once for the whole stack.
+    does, so the values do not change, and at these shapes they take about 1.3× less time than
+    one product per network. The elementwise kernels and the Adam update run once for the whole
+    stack, on tensors as many times larger, which saves their launches but not their memory
+    traffic (``benchmarks/bench_stacked.py``).
 
     Data sizes may differ. A network's minibatches hold ``batch_size`` rows (all of its rows
     when it has fewer), and a network whose epoch has fewer minibatches sits the remaining steps
