@@ -94,13 +94,15 @@ def test_the_network_reads_the_trained_weights():
 
 
 @pytest.mark.parametrize("classifier", [False, True])
-def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier):
+@pytest.mark.parametrize("sizes", [[600, 700, 300, 512, 120], [96, 97, 96, 95, 96]])
+def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier, sizes):
     """Five networks with different data sizes (short last minibatches, one a whole number of
-    minibatches, one smaller than a minibatch, so the stack's steps mix batched and single
-    products and have different networks), validation sets of different sizes (one network
-    without), two frozen on the way: every epoch's training and validation loss and the final
-    weights equal MLPFit's, bit for bit."""
-    sizes = [600, 700, 512, 300, 120]
+    minibatches after one with as many minibatches and a short last one, one smaller than a
+    minibatch; or all smaller than a minibatch, one of them one row longer, so that it alone
+    takes a whole one), so the stack's steps mix batched and single products and have different
+    networks; validation sets of different sizes (one network without); two frozen on the way:
+    every epoch's training and validation loss and the final weights equal MLPFit's, bit for
+    bit."""
     nets, data, val = [], [], []
     for p, rows in enumerate(sizes):
         torch.manual_seed(p)
@@ -127,7 +129,7 @@ def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier):
             assert loss == alone[p].loss(*val[p])
         if epoch in frozen_at:
             stack.freeze(frozen_at[epoch])
-    assert stack.active == [0, 2, 4]
+    assert sorted(stack.active) == [0, 2, 4]
     for p, fit in enumerate(alone):
         assert torch.equal(stack.flat_params(p), fit.params)
         for mine, theirs in zip(nets[p].parameters(), fit.net.parameters()):

@@ -167,8 +167,8 @@ class StackedMLPFit:
 
     Data sizes may differ. A network's minibatches hold ``batch_size`` rows (all of its rows
     when it has fewer), and a network whose epoch has fewer minibatches sits the remaining steps
-    of the epoch out (the stack is ordered by minibatch count, so the networks of a step are a
-    prefix of it, those taking a full minibatch a prefix of those). A network's short last
+    of the epoch out (the stack is ordered by row count, so the networks of a step are a prefix
+    of it, those taking a full minibatch a prefix of those). A network's short last
     minibatch takes its own products, on its own rows, as alone. Each network keeps its own Adam
     step count. ``freeze`` takes a network out of the stack (early stopping); the others go on.
     ``validation_losses`` gives each network's ``MLPFit.loss`` on its validation data, the
@@ -195,7 +195,7 @@ class StackedMLPFit:
         self._minibatches = [-(-n // b) for n, b in zip(self._rows, self._batch_sizes)]
         self._flat: dict[int, torch.Tensor] = {}
         """A network taken out of the stack: its parameters in their own flat tensor."""
-        order = sorted(range(len(nets)), key=lambda p: -self._minibatches[p])
+        order = sorted(range(len(nets)), key=lambda p: -self._rows[p])
         params = torch.stack([torch.cat([t.detach().reshape(-1) for lin in nets[p].linears
                                          for t in (lin.weight, lin.bias)]) for p in order])
         self._build(order, params, torch.zeros_like(params), torch.zeros_like(params), [0] * len(order))
