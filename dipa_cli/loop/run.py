@@ -119,7 +119,7 @@ class RunConfig:
         check_range("stall steps", self.stall_steps, 0, limits.MAX_EPISODE_FRAMES)
         if self.workers is not None:
             check_range("workers", self.workers, 1, limits.MAX_WORKERS)
-        check_range("runs trained together", self.stack, 1, limits.MAX_SEEDS)
+        check_range("stack", self.stack, 1, limits.MAX_SEEDS)
         if self.cluster is not None and self.cluster != "ray" and not self.cluster.startswith("ray://"):
             raise DipaError(f"--cluster takes ray or ray://HOST:PORT, got {self.cluster!r}")
         if self.shared_filesystem and self.cluster is None:
