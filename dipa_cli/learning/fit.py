@@ -25,13 +25,11 @@ ADAM_EPS = 1e-8
 """torch.optim.Adam's defaults."""
 
 
-@torch.no_grad()
-def mean_loss(net: MLP, x: torch.Tensor, y: torch.Tensor, *, classifier: bool) -> float:
-    """The loss of ``net``'s current weights on (x, y), as a mean per row."""
-    out = net(x)
+def _mean_loss(out: torch.Tensor, y: torch.Tensor, classifier: bool) -> torch.Tensor:
+    """The mean loss of outputs ``out`` against targets ``y`` (a 0-d tensor)."""
     if classifier:
-        return torch.nn.functional.cross_entropy(out, y).item()
-    return torch.nn.functional.mse_loss(out, y).item()
+        return torch.nn.functional.cross_entropy(out, y)
+    return torch.nn.functional.mse_loss(out, y)
 
 
 class MLPFit:
@@ -137,9 +135,10 @@ class MLPFit:
         self._adam()
         return loss_sum
 
+    @torch.no_grad()
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> float:
         """The mean loss of the current weights on (x, y) (the validation loss)."""
-        return mean_loss(self.net, x, y, classifier=self.classifier)
+        return _mean_loss(self.net(x), y, self.classifier).item()
 
     def _adam(self) -> None:
         """torch.optim.Adam's update (no weight decay, no amsgrad) on the flat buffers."""
@@ -321,8 +320,8 @@ class StackedMLPFit:
             if i < len(layers) - 1:
                 out.relu_()
             h = out
-        loss = torch.nn.functional.cross_entropy if self.classifier else torch.nn.functional.mse_loss
-        losses = [loss(h[q, :len(self._y_val[self._stack[q]])], self._y_val[self._stack[q]]) for q in validated]
+        losses = [_mean_loss(h[q, :len(self._y_val[self._stack[q]])], self._y_val[self._stack[q]], self.classifier)
+                  for q in validated]
         return dict(zip((self._stack[q] for q in validated), torch.stack(losses).tolist()))
 
     @torch.no_grad()
