@@ -158,11 +158,14 @@ class StackedMLPFit:
 
     The networks' parameters are the rows of one (networks × parameters) buffer. A step of
     networks that all take full minibatches is one batched product (``bmm``/``baddbmm``) per
-    product of ``MLPFit.step``; on the CPU those run each matrix through the same kernel ``mm``
-    does, so the values do not change, and at these shapes they take about 1.3× less time than
-    one product per network. The elementwise kernels and the Adam update run once for the whole
-    stack, on tensors as many times larger, which saves their launches but not their memory
-    traffic (``benchmarks/bench_stacked.py``).
+    product of ``MLPFit.step``, at these shapes about 1.3× faster than one product per network.
+    Whether a batched product gives each matrix exactly ``mm``'s values depends on the BLAS
+    build and the CPU (on some machines it does not for a few shapes, e.g. outputs of 2 or 3
+    columns), so each one is checked once on the stack's own buffers, with random values,
+    against one product per network, and where they differ the step takes one product per
+    network. The elementwise kernels and the Adam update run once for the whole stack, on
+    tensors as many times larger, which saves their launches but not their memory traffic
+    (``benchmarks/bench_stacked.py``).
 
     Data sizes may differ. A network's minibatches hold ``batch_size`` rows (all of its rows
     when it has fewer), and a network whose epoch has fewer minibatches sits the remaining steps
@@ -227,19 +230,25 @@ class StackedMLPFit:
     def _build(self, stack: list[int], params, exp_avg, exp_avg_sq, steps) -> None:
         """Buffers, views and the step plan for the networks ``stack``, in stack order."""
         self._stack, m, dev = stack, len(stack), self._device
-        self.params, self._exp_avg, self._exp_avg_sq, self._steps = params, exp_avg, exp_avg_sq, steps
-        self.grads = torch.zeros_like(params)
-        self._denom = torch.empty_like(params)
+        self._exact: dict[tuple, bool] = {}
+        self._steps = steps
+        # Every network's block of every buffer starts 64 bytes aligned, as its own buffers
+        # would alone: on some CPUs a BLAS kernel's values depend on its operands' alignment.
+        self.params, self._exp_avg, self._exp_avg_sq, self.grads, self._denom = (
+            _aligned_blocks(m, (params.shape[1],), dev) for _ in range(5))
+        for buffer, values in ((self.params, params), (self._exp_avg, exp_avg), (self._exp_avg_sq, exp_avg_sq)):
+            buffer.copy_(values)
         self._adam_views: dict[tuple[int, int], tuple] = {}
         for q, p in enumerate(stack):
-            _point(self.nets[p], params[q])
+            _point(self.nets[p], self.params[q])
+        params = self.params
         dims, b = self._dims, max(self._batch_sizes[p] for p in stack)
         length = max(self._minibatches[p] * self._batch_sizes[p] for p in stack)
         # zeros: rows past a network's data are never read by a product, but stay finite
-        self._xs = torch.zeros(m, length, dims[0], device=dev)
-        self._ys = torch.zeros(m, length, dims[-1], device=dev)
-        self._acts = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
-        self._deltas = [torch.zeros(m, b, d, device=dev) for d in dims[1:]]
+        self._xs = _aligned_blocks(m, (length, dims[0]), dev)
+        self._ys = _aligned_blocks(m, (length, dims[-1]), dev)
+        self._acts = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
+        self._deltas = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
         self._batch_loss = torch.zeros(m, device=dev)
         self._epoch_loss = torch.zeros(m, device=dev)
         self._per_output = torch.full((), 1.0 / dims[-1], device=dev)
@@ -248,17 +257,21 @@ class StackedMLPFit:
         if validated:
             hi = validated[-1] + 1
             longest = max(len(self._x_val[stack[q]]) for q in validated)
-            x_val = torch.zeros(hi, longest, dims[0], device=dev)
+            x_val = _aligned_blocks(hi, (longest, dims[0]), dev)
             for q in validated:
                 x_val[q, :len(self._x_val[stack[q]])] = self._x_val[stack[q]]
             layers = [(weight.transpose(1, 2), bias) for weight, bias in self._layer_views(params, 0, hi)]
-            self._val = (validated, x_val, layers, [torch.empty(hi, longest, d, device=dev) for d in dims[1:]])
+            self._val = (validated, x_val, layers, [_aligned_blocks(hi, (longest, d), dev) for d in dims[1:]])
+            if not self._batched_validation_is_exact():
+                self._val = None
         self._plan = []
         for j in range(self._minibatches[stack[0]]):
             taking = [p for p in stack if self._minibatches[p] > j]
             counts = [min(self._rows[p] - j * self._batch_sizes[p], self._batch_sizes[p]) for p in taking]
             full = sum(1 for r in counts if r == b)
             self._plan.append(self._step_views(len(taking), full, counts, j * b))
+        for scratch in (self._xs, self._ys, self.grads, *self._acts, *self._deltas):
+            scratch.zero_()  # the checks above wrote random values into them
 
     def _layer_views(self, tensor: torch.Tensor, lo: int, hi: int) -> list[tuple]:
         """Rows lo..hi of a (networks × parameters) buffer as each layer's (weights, bias)
@@ -283,12 +296,15 @@ class StackedMLPFit:
         if full:
             x = self._xs[:full, start:start + b]
             below = [x, *(a[:full] for a in self._acts[:-1])]
+            deltas = [d[:full] for d in self._deltas]
+            weights = [params[i][0][:full] for i in range(layers)]
             stacked = (
-                [(params[i][1][:full], below[i], params[i][0][:full].transpose(1, 2), self._acts[i][:full])
-                 for i in range(layers)],
-                [(self._deltas[i][:full].transpose(1, 2), below[i], grads[i][0][:full]) for i in range(layers)],
-                [(self._deltas[i][:full], grads[i][1][:full]) for i in range(layers)],
-                [(self._deltas[i][:full], params[i][0][:full], self._deltas[i - 1][:full])
+                [self._checked(torch.baddbmm, torch.addmm, (params[i][1][:full], below[i], weights[i].transpose(1, 2)),
+                               self._acts[i][:full], scratch=(below[i],), bias=True) for i in range(layers)],
+                [self._checked(torch.bmm, torch.mm, (deltas[i].transpose(1, 2), below[i]), grads[i][0][:full],
+                               scratch=(deltas[i], below[i])) for i in range(layers)],
+                [self._checked_bias_sum(deltas[i], grads[i][1][:full]) for i in range(layers)],
+                [self._checked(torch.bmm, torch.mm, (deltas[i], weights[i]), deltas[i - 1], scratch=(deltas[i],))
                  for i in range(1, layers)])
         alone = []
         for q in range(full, m):  # a short last minibatch: this network's own products
@@ -309,11 +325,62 @@ class StackedMLPFit:
         return (stacked, alone, loss_terms, scale, self._ys[:m, start:start + b], [a[:m] for a in self._acts],
                 [d[:m] for d in self._deltas], self._batch_loss[:m], self._epoch_loss[:m], m)
 
+    def _checked(self, batched, single, args: tuple, out: torch.Tensor, *, scratch: tuple, bias: bool = False):
+        """A call computing ``batched(*args, out=out)``, or, where that does not give each network
+        exactly ``single``'s values on its own matrices, ``single`` network by network. Checked
+        on random values written into the ``scratch`` inputs (the stack's own buffers; the
+        parameters are inputs only), once per layout and alignment."""
+        def looped():
+            for q in range(len(out)):
+                single(*((a[q, 0] if bias and k == 0 else a[q]) for k, a in enumerate(args)), out=out[q])
+
+        def at_once():
+            batched(*args, out=out)
+
+        key = (batched, *_layout(*args, out))
+        if key not in self._exact:
+            self._exact[key] = _same_values(at_once, looped, out, scratch)
+        return at_once if self._exact[key] else looped
+
+    def _checked_bias_sum(self, deltas: torch.Tensor, out: torch.Tensor):
+        """The bias gradients' row sums, checked as ``_checked`` checks a product."""
+        def looped():
+            for q in range(len(out)):
+                torch.sum(deltas[q], dim=0, out=out[q, 0])
+
+        def at_once():
+            torch.sum(deltas, dim=1, keepdim=True, out=out)
+
+        key = (torch.sum, *_layout(deltas, out))
+        if key not in self._exact:
+            self._exact[key] = _same_values(at_once, looped, out, (deltas,))
+        return at_once if self._exact[key] else looped
+
+    def _batched_validation_is_exact(self) -> bool:
+        """Whether the batched validation pass over padded rows gives each network exactly
+        ``MLPFit.loss``'s outputs (checked on random inputs); if not, each network is validated
+        alone."""
+        validated, x_val, layers, acts = self._val
+        saved = x_val.clone()
+        x_val.normal_(generator=torch.Generator(device=x_val.device).manual_seed(0))
+        h = x_val
+        for i, ((weight_t, bias), out) in enumerate(zip(layers, acts)):
+            torch.baddbmm(bias, h, weight_t, out=out)
+            if i < len(layers) - 1:
+                out.relu_()
+            h = out
+        exact = all(torch.equal(h[q, :len(self._x_val[self._stack[q]])],
+                                self.nets[self._stack[q]](x_val[q, :len(self._x_val[self._stack[q]])]))
+                    for q in validated)
+        x_val.copy_(saved)
+        return exact
+
     @torch.no_grad()
     def validation_losses(self) -> dict[int, float]:
         """``MLPFit.loss`` of each network in the stack that has validation data."""
         if self._val is None:
-            return {}
+            return {p: _mean_loss(self.nets[p](self._x_val[p]), self._y_val[p], self.classifier).item()
+                    for p in self._stack if self._x_val[p] is not None}
         validated, h, layers, acts = self._val
         for i, ((weight_t, bias), out) in enumerate(zip(layers, acts)):
             torch.baddbmm(bias, h, weight_t, out=out)
@@ -342,7 +409,7 @@ class StackedMLPFit:
         layers = len(acts)
         for i in range(layers):
             if stacked:
-                torch.baddbmm(*stacked[0][i][:3], out=stacked[0][i][3])
+                stacked[0][i]()
             for forward, *_ in alone:
                 torch.addmm(*forward[i][:3], out=forward[i][3])
             if i < layers - 1:
@@ -364,10 +431,10 @@ class StackedMLPFit:
 
         for i in range(layers - 1, -1, -1):
             if stacked:
-                torch.bmm(*stacked[1][i][:2], out=stacked[1][i][2])
-                torch.sum(stacked[2][i][0], dim=1, keepdim=True, out=stacked[2][i][1])
+                stacked[1][i]()
+                stacked[2][i]()
                 if i:
-                    torch.bmm(*stacked[3][i - 1][:2], out=stacked[3][i - 1][2])
+                    stacked[3][i - 1]()
             for _, weight_grads, bias_grads, back in alone:
                 torch.mm(*weight_grads[i][:2], out=weight_grads[i][2])
                 torch.sum(bias_grads[i][0], dim=0, out=bias_grads[i][1])
@@ -405,6 +472,31 @@ class StackedMLPFit:
             self._adam_views[lo, hi] = tuple(t[lo:hi] for t in (self.params, self.grads, self._exp_avg,
                                                                  self._exp_avg_sq, self._denom))
         return self._adam_views[lo, hi]
+
+
+def _aligned_blocks(m: int, shape: tuple[int, ...], device) -> torch.Tensor:
+    """Zeros of shape (m, *shape) whose m blocks each start at a multiple of 64 bytes (16 floats)."""
+    size = math.prod(shape)
+    block = -(-size // 16) * 16
+    inner = [math.prod(shape[i + 1:]) for i in range(len(shape))]
+    return torch.zeros(m * block, device=device).as_strided((m, *shape), (block, *inner))
+
+
+def _layout(*tensors: torch.Tensor) -> tuple:
+    """What a BLAS kernel's choice may depend on: shapes, strides and 64-byte alignment."""
+    return tuple((tuple(t.shape), t.stride(), t.data_ptr() % 64) for t in tensors)
+
+
+def _same_values(first, second, out: torch.Tensor, scratch: tuple) -> bool:
+    """Whether calls ``first`` and ``second``, both writing ``out``, give the same values, with
+    random values in the ``scratch`` tensors."""
+    generator = torch.Generator(device=out.device).manual_seed(0)
+    for t in scratch:
+        t.normal_(generator=generator)
+    first()
+    result = out.clone()
+    second()
+    return torch.equal(result, out)
 
 
 def _point(net: MLP, flat: torch.Tensor) -> None:
