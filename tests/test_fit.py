@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from dipa_cli.learning import fit as fit_module
 from dipa_cli.learning.fit import MLPFit, StackedMLPFit
 from dipa_cli.learning.networks import MLP
 
@@ -94,22 +95,30 @@ def test_the_network_reads_the_trained_weights():
 
 
 @pytest.mark.parametrize("classifier", [False, True])
-@pytest.mark.parametrize("sizes", [[600, 700, 300, 512, 120], [96, 97, 96, 95, 96]])
-def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier, sizes):
+@pytest.mark.parametrize("sizes, shape", [([600, 700, 300, 512, 120], (7, 4, (64, 64))),
+                                          ([96, 97, 96, 95, 96], (7, 4, (64, 64))),
+                                          ([200, 130, 70, 200, 99], (5, 3, (16, 8)))])
+@pytest.mark.parametrize("batched", ["where checked exact", "never"])
+def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier, sizes, shape, batched, monkeypatch):
     """Five networks with different data sizes (short last minibatches, one a whole number of
     minibatches after one with as many minibatches and a short last one, one smaller than a
     minibatch; or all smaller than a minibatch, one of them one row longer, so that it alone
     takes a whole one), so the stack's steps mix batched and single products and have different
     networks; validation sets of different sizes (one network without); two frozen on the way:
     every epoch's training and validation loss and the final weights equal MLPFit's, bit for
-    bit."""
+    bit. The small shape has parameter counts that are no multiple of 16 and products whose
+    values on some CPUs depend on alignment and batch count; "never" takes the per-network
+    fallback of every batched product and of the batched validation."""
+    if batched == "never":
+        monkeypatch.setattr(fit_module, "_same_values", lambda *args: False)
+    in_dim, out_dim, hidden = shape
     nets, data, val = [], [], []
     for p, rows in enumerate(sizes):
         torch.manual_seed(p)
-        nets.append(MLP(7, 4, (64, 64)))
-        x, _, target = _data(classifier, rows, seed=10 + p)
+        nets.append(MLP(in_dim, out_dim, hidden))
+        x, _, target = _data(classifier, rows, in_dim, out_dim, seed=10 + p)
         data.append((x, target))
-        x_val, _, y_val = _data(classifier, 50 + 30 * p, seed=20 + p)
+        x_val, _, y_val = _data(classifier, 50 + 30 * p, in_dim, out_dim, seed=20 + p)
         val.append((x_val, y_val) if p != 2 else (None, None))
     alone = [MLPFit(copy.deepcopy(net), classifier=classifier, lr=1e-3, batch_size=min(256, len(x)))
              for net, (x, _) in zip(nets, data)]
@@ -117,6 +126,7 @@ def test_a_stack_trains_each_network_as_it_would_be_trained_alone(classifier, si
                           lr=1e-3, batch_size=256, x_val=[x for x, _ in val], y_val=[y for _, y in val])
     frozen_at = {6: 1, 11: 3}
     for epoch in range(16):
+        assert all(stack.flat_params(p).data_ptr() % 64 == 0 for p in stack.active)
         orders = {p: torch.randperm(sizes[p], generator=torch.Generator().manual_seed(100 * epoch + p))
                   for p in stack.active}
         losses = stack.epoch(orders)
