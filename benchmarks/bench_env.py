@@ -13,15 +13,16 @@ in this process's CPU time (on a shared machine wall time also counts other work
 
 pick_place's physics options are measured the same way: its env replayed with sleeping switched
 off ("sleep" = rate with ÷ rate without), with the scene's former options, ``implicitfast``
-and no sleeping ("vs former"), and with its former control step, 50 physics steps of 2 ms
-instead of 40 of 2.5 ms ("vs 2 ms"). Those replays leave the recorded trajectory by the sleeping
-bodies' residual motion and the integrators' difference, so they are the same work, not
-bit-identical work.
+and no sleeping ("vs former"), and in an env made with its former control step, 50 physics
+steps of 2 ms and stiffer servos instead of 20 steps of 5 ms ("vs 2 ms"). Those replays leave
+the recorded trajectory (sleeping bodies' residual motion, the integrators', timesteps' and
+servos' differences), so they are the same actions, not bit-identical work.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -120,28 +121,34 @@ def awake_rate(env, episodes, integrator: int | None = None) -> float:
         opt.enableflags, opt.integrator = flags, original
 
 
-FORMER_STEP = {"TIMESTEP": 0.002, "FINGER_SUBSTEPS": 10, "RAMP_CHUNK_SUBSTEPS": 5, "SETTLE_SUBSTEPS": 15}
-"""pick_place's former control step: 50 physics steps of 2 ms, contacts of 4 ms."""
+FORMER_STEP = {"TIMESTEP": 0.002, "FINGER_SUBSTEPS": 10, "RAMP_CHUNKS": 5, "RAMP_CHUNK_SUBSTEPS": 5,
+               "SETTLE_SUBSTEPS": 15, "SOLREF": 0.004, "ARM_OMEGA": 150.0, "FINGER_STIFFNESS": 4000.0}
+"""pick_place's former control step: 50 physics steps of 2 ms, contacts of 4 ms, stiffer servos."""
 
 
-def former_step_rate(env, episodes) -> float:
-    """env_rate with pick_place's former timestep and substeps, then restored."""
+@contextlib.contextmanager
+def pick_place_settings(**settings):
+    """pick_place's module constants set to ``settings`` (for envs made and stepped inside)."""
     from dipa_cli.tasks import pick_place
 
-    model = env.model
-    saved = {name: getattr(pick_place, name) for name in FORMER_STEP}
-    solref = model.geom_solref.copy(), model.eq_solref.copy()
-    for name, value in FORMER_STEP.items():
+    saved = {name: getattr(pick_place, name) for name in settings}
+    for name, value in settings.items():
         setattr(pick_place, name, value)
-    model.opt.timestep = FORMER_STEP["TIMESTEP"]
-    model.geom_solref[:, 0] = model.eq_solref[:, 0] = 2 * FORMER_STEP["TIMESTEP"]
     try:
-        return env_rate(env, episodes)
+        yield
     finally:
         for name, value in saved.items():
             setattr(pick_place, name, value)
-        model.opt.timestep = saved["TIMESTEP"]
-        model.geom_solref[:], model.eq_solref[:] = solref
+
+
+def former_step_rate(task, episodes) -> float:
+    """env_rate of the same actions in an env made with pick_place's former control step."""
+    with pick_place_settings(**FORMER_STEP):
+        env = task.make_env().unwrapped
+        try:
+            return env_rate(env, episodes)
+        finally:
+            env.close()
 
 
 def sleeps(env) -> bool:
@@ -173,7 +180,7 @@ def main() -> None:
             if sleeps(env):
                 awake_rates.append(awake_rate(env, episodes))
                 former_rates.append(awake_rate(env, episodes, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)))
-                two_ms_rates.append(former_step_rate(env, episodes))
+                two_ms_rates.append(former_step_rate(task, episodes))
         e, b = statistics.median(env_rates), statistics.median(bare_rates)
         sleep = f"{e / statistics.median(awake_rates):.2f}" if awake_rates else "–"
         former = f"{e / statistics.median(former_rates):.2f}" if former_rates else "–"

@@ -48,21 +48,23 @@ def episode_ids(episodes) -> list[int]:
     return [i if ep.index is None else int(ep.index) for i, ep in enumerate(episodes)]
 
 
-def choose_modes(probs: np.ndarray, current: np.ndarray, cycle: tuple[int, ...],
+def choose_modes(scores: np.ndarray, current: np.ndarray, cycle: tuple[int, ...],
                  constrained: bool = True) -> np.ndarray:
-    """The mode-decoding rule, shared by rollouts and the Σ estimate.
+    """The mode-decoding rule, shared by rollouts and the Σ estimate, on (T, M) mode scores:
+    the mode network's probabilities or its logits, which rank the modes alike (a rollout step
+    reads the logits and skips the softmax).
 
     Constrained: from ``current`` the system may only stay or advance to the next mode of the
     cycle; it advances when the next mode is strictly more probable (a tie stays). Otherwise:
     the arg-max over all modes.
     """
-    probs = np.asarray(probs)
+    scores = np.asarray(scores)
     if not constrained:
-        return probs.argmax(axis=1)
+        return scores.argmax(axis=1)
     current = np.asarray(current, np.int64)
-    nxt = _following(tuple(cycle), probs.shape[1])[current]
+    nxt = _following(tuple(cycle), scores.shape[1])[current]
     rows = np.arange(len(current))
-    return np.where(probs[rows, nxt] > probs[rows, current], nxt, current)
+    return np.where(scores[rows, nxt] > scores[rows, current], nxt, current)
 
 
 @functools.lru_cache(maxsize=None)
@@ -187,27 +189,32 @@ class LearnedSystem:
 
     # Mode-switching policy ---------------------------------------------------------------
 
-    def mode_probs(self, states: np.ndarray) -> np.ndarray:
-        """(T, S) states → (T, M) mode probabilities (all ones without partial automation)."""
+    def mode_logits(self, states: np.ndarray) -> np.ndarray:
+        """(T, S) states → (T, M) logits of the mode network (all zeros without partial
+        automation)."""
         states = self._check_states(states)
         if self._mode_network is None:
-            return np.ones(states.shape[:-1] + (1,), np.float32)
-        return _softmax(self._mode_network(states))
+            return np.zeros(states.shape[:-1] + (1,), np.float32)
+        return self._mode_network(states)
+
+    def mode_probs(self, states: np.ndarray) -> np.ndarray:
+        """(T, S) states → (T, M) mode probabilities (all ones without partial automation)."""
+        return _softmax(self.mode_logits(states))
 
     def decide_modes(self, states: np.ndarray, current_modes: np.ndarray,
                      constrained: bool = True) -> np.ndarray:
         """Batch ``decide_mode``: one decision per row, each from its own current mode."""
-        return choose_modes(self.mode_probs(states), current_modes, self.cycle, constrained)
+        return choose_modes(self.mode_logits(states), current_modes, self.cycle, constrained)
 
     def decide_mode(self, state: np.ndarray, current_mode: int, constrained: bool = True) -> int:
         """The mode for this step. Constrained: stay in ``current_mode`` or advance to the next
         mode of the cycle, whichever is more probable; unconstrained: arg-max over all modes."""
-        probs = self.mode_probs(np.asarray(state)[None])[0]
+        logits = self.mode_logits(np.asarray(state)[None])[0]
         if not constrained:
-            return int(probs.argmax())
+            return int(logits.argmax())
         # choose_modes for one row, without its array set-up (a rollout asks once per step)
-        following = int(_following(self.cycle, len(probs))[current_mode])
-        return following if probs[following] > probs[current_mode] else int(current_mode)
+        following = int(_following(self.cycle, len(logits))[current_mode])
+        return following if logits[following] > logits[current_mode] else int(current_mode)
 
     # Action policy -----------------------------------------------------------------------
 

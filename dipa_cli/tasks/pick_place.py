@@ -52,15 +52,20 @@ is executed as recorded instead of clipped on one side; a θ target beyond [0, 1
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
 MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
 
-# Control step: 40 physics steps of 2.5 ms. The finger targets change first and get 20 ms alone,
+# Control step: 25 physics steps of 4 ms. The finger targets change first and get 20 ms alone,
 # so a grasp closes before the arm lifts and a release opens before the arm moves away; then the
-# arm targets move linearly to their new values over 50 ms (a 5 cm jump of a stiff servo's target
-# whips the arm and whatever it holds); 30 ms let the arm settle, so each state is nearly at rest.
-TIMESTEP = 0.0025
-FINGER_SUBSTEPS = 8
+# arm targets move linearly to their new values over 40 ms (a 5 cm jump of a stiff servo's target
+# whips the arm and whatever it holds); 40 ms let the arm settle, so each state is nearly at rest.
+TIMESTEP = 0.004
+FINGER_SUBSTEPS = 5
 RAMP_CHUNKS = 5
-RAMP_CHUNK_SUBSTEPS = 4
-SETTLE_SUBSTEPS = 12
+RAMP_CHUNK_SUBSTEPS = 2
+SETTLE_SUBSTEPS = 10
+ARM_OMEGA = 150.0
+"""Natural frequency (rad/s) of the critically damped X/Y/Z servos."""
+FINGER_STIFFNESS = 1000.0
+"""N/m at each finger. A held box stops each finger 1 cm short of its closed target, so the
+fingers squeeze it with about their force limit (10 N)."""
 SUBSTEPS = FINGER_SUBSTEPS + RAMP_CHUNKS * RAMP_CHUNK_SUBSTEPS + SETTLE_SUBSTEPS
 SOLREF = 2 * TIMESTEP
 """Time constant (s) of contacts and of the finger mirror: as stiff as MuJoCo allows at this
@@ -219,24 +224,23 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     Sleeping is on: a box left at rest is not simulated until something touches it, which
     makes a control step with three boxes about 1.5× cheaper (``benchmarks/bench_env.py``).
     The integrator is MuJoCo's default, Euler, under which a servo's damping is explicit: a
-    critically damped servo is stable while b = dt·kv/m < 2, and its velocity starts to
-    alternate in sign from one step to the next as b grows past 1. At 2.5 ms the arm has
-    b = 0.75 and a finger b = 1.41, and while opening a finger's velocity changes sign 3 times,
-    as at 2 ms; at 4 ms (finger b = 2.26) it changed sign 61 times, and contacts could be no
-    stiffer than 8 ms (docs/tasks.md). The gripper's geoms collide with the boxes only (the
-    joint limits keep them off the floor and the walls): fewer collision tests, the same
-    trajectories."""
+    critically damped servo is stable while b = dt·kv/m = 2·ω·dt < 2, and its velocity starts
+    to alternate in sign from one step to the next as b grows past 1. At 4 ms the arm
+    (ω = 150 rad/s) has b = 1.2 and a finger (ω = 141 rad/s) b = 1.13; with the fingers as
+    stiff as the arm's servos before (4000 N/m, b = 2.26 at 4 ms) a finger rang through its
+    whole opening, which is why the scene ran at 2.5 ms until the fingers were made softer
+    (docs/tasks.md). The gripper's geoms collide with the boxes only (the joint limits keep
+    them off the floor and the walls): fewer collision tests, the same trajectories."""
     u = UNIT_M
     r = FINGER_TRAVEL * u
     hand_mass, finger_mass = 0.1, 0.05
     arm_mass = hand_mass + 2 * finger_mass
-    omega_arm, finger_stiffness = 150.0, 4000.0  # rad/s; N/m at each finger
-    arm_kp, arm_kv = arm_mass * omega_arm**2, 2 * arm_mass * omega_arm
-    finger_kv = 2 * np.sqrt(finger_stiffness * finger_mass)
+    arm_kp, arm_kv = arm_mass * ARM_OMEGA**2, 2 * arm_mass * ARM_OMEGA
+    finger_kv = 2 * np.sqrt(FINGER_STIFFNESS * finger_mass)
     # The θ actuator drives the left finger through gear 1/r, so its gains scale by r² and its
     # force by r; the right finger mirrors the left through a joint equality, which centres a
     # held box (two separately force-limited fingers would let it float sideways).
-    finger_kp_theta, finger_kv_theta, finger_force_theta = finger_stiffness * r**2, finger_kv * r**2, 10.0 * r
+    finger_kp_theta, finger_kv_theta, finger_force_theta = FINGER_STIFFNESS * r**2, finger_kv * r**2, 10.0 * r
 
     def area(name, bounds, rgba):
         x0, x1, y0, y1 = (b * u for b in bounds)
@@ -316,8 +320,8 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
     area on the left (x ∈ [−35, −15] cm) to a blue area on the right (x ∈ [20, 40] cm). Box i
     starts at (−25, yᵢ) cm and is meant for (30, yᵢ), with rows yᵢ 12 cm apart centred on
     y = 0. Every joint is position-controlled. One step is 0.1 s: the finger target changes
-    first (20 ms), then the arm targets move linearly to their new values (50 ms) and the arm
-    settles (30 ms). Units: 1 position unit = 1 cm; θ in rad, each finger moving 3 cm per rad.
+    first (20 ms), then the arm targets move linearly to their new values (40 ms) and the arm
+    settles (40 ms). Units: 1 position unit = 1 cm; θ in rad, each finger moving 3 cm per rad.
 
     ## Action Space
     ``Box(-limit, limit, (4,), float32)``, limit = (10, 10, 10, 2); actions are clipped to it.
