@@ -3,6 +3,9 @@ pre-registered comparisons of docs/results-pick-place.md to be decided by interv
 
     python benchmarks/study_pick_place.py [--out datasets/pick_place-study] [--scale 1.0]
 
+Progress goes to the terminal and to study.log in the output folder (the folder holds the
+experiment record from the first line on, so a resumed study appends to the same log).
+
 Grids, run together in one pool of workers (resumable: run again after a kill and it continues):
   1. six methods × N = 1, 3 × 10 runs;
   2. DIPA with the predicted-recorded and union-recorded Σ (the estimators dipa used before the
@@ -47,14 +50,22 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
+    log_path = args.out / "study.log"
+
+    def log(line: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}"
+        print(line, flush=True)
+        with log_path.open("a") as log_file:
+            log_file.write(line + "\n")
+
     started = time.perf_counter()
     summary = run_experiment(grids(args.out, args.scale, args.workers),
-                             progress=lambda msg, done, total: print(f"[{done}/{total}] {msg}", flush=True))
+                             progress=lambda msg, done, total: log(f"[{done}/{total}] {msg}"))
     wall = time.perf_counter() - started
     paths = write_report(args.out)
-    print(json.dumps({"wall_seconds": round(wall), "runs": summary["runs"],
-                      "worker_seconds_by_step": {k: round(v) for k, v in summary["step_seconds"].items()},
-                      "report": str(paths["markdown"])}, indent=2))
+    log(json.dumps({"wall_seconds": round(wall), "runs": summary["runs"],
+                    "worker_seconds_by_step": {k: round(v) for k, v in summary["step_seconds"].items()},
+                    "report": str(paths["markdown"])}))
 
 
 if __name__ == "__main__":
