@@ -46,6 +46,25 @@ def test_evaluate_stores_metrics_and_rollouts(trained):
     assert [r["steps"] for r in again["per_episode"]] == [r["steps"] for r in m["per_episode"]]
 
 
+def test_lock_stepped_test_episodes_come_out_as_if_run_one_by_one(trained, monkeypatch):
+    """Test episodes stepped together (an env taking the next episode when its own ends) give
+    each episode's result and rollout of running it alone."""
+    import pyarrow.parquet as pq
+
+    import dipa_cli.rollout.evaluate as evaluate_module
+
+    runs = {}
+    for width in (1, 3):
+        monkeypatch.setattr(evaluate_module, "LOCKSTEP_EPISODES", width)
+        metrics = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=7, workers=1,
+                                          name=f"width-{width}"))
+        runs[width] = metrics["per_episode"], pq.read_table(trained / f"dipa/evaluations/width-{width}/rollouts.parquet")
+    (alone, alone_rollouts), (together, together_rollouts) = runs[1], runs[3]
+    assert len({r["steps"] for r in alone}) > 1  # episodes end at different steps
+    assert together == alone
+    assert together_rollouts.equals(alone_rollouts)
+
+
 def test_evaluate_under_another_configuration_and_free_decoding(trained):
     m = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=2, task_options={"max_steps": 10},
                                 constrained=False, workers=1))

@@ -236,6 +236,47 @@ def test_constrained_and_unconstrained_decoding(dipa_run):
         system.manual_action(late, 1)
 
 
+def random_network(rng, inputs, hidden, outputs, n_states):
+    """A network of the given shape with random weights, reading ``inputs`` of ``n_states``."""
+    from dipa_cli.learning.normalize import Normalizer
+    from dipa_cli.learning.system import NumpyMLP
+
+    dims = [inputs, *hidden, outputs]
+    f32 = lambda *shape, scale=1.0: (rng.normal(size=shape) * scale).astype(np.float32)  # noqa: E731
+    return NumpyMLP(input_index=np.sort(rng.choice(n_states, inputs, replace=False)),
+                    input_norm=Normalizer(f32(inputs), np.abs(f32(inputs)) + 0.5),
+                    weights=tuple(f32(a, b, scale=a ** -0.5) for a, b in zip(dims, dims[1:])),
+                    biases=tuple(f32(b) for b in dims[1:]),
+                    output_norm=Normalizer(f32(outputs), np.abs(f32(outputs)) + 0.5))
+
+
+@pytest.mark.parametrize("shape", [(14, (64, 64), 4), (13, (64, 64), 3), (5, (16, 8), 2)])
+def test_a_network_on_each_row_of_a_batch_gives_each_rows_answer_alone(shape):
+    """What lock-stepped test episodes rely on: every bit of a row's output is that of the row
+    alone, whatever the batch (inputs picked out of the state, so their columns are strided)."""
+    rng = np.random.default_rng(0)
+    net = random_network(rng, *shape, n_states=20)
+    assert all(w.dtype == np.float32 for w in net.weights)
+    states = (rng.normal(size=(600, 20)) * 10).astype(np.float32)
+    alone = np.stack([net(s) for s in states])
+    for lo, hi in ((0, 600), (3, 20), (7, 8)):
+        np.testing.assert_array_equal(net.each(states[lo:hi]), alone[lo:hi])
+
+
+def test_a_systems_batch_decisions_are_its_decisions_row_by_row(dipa_run):
+    _, _, system = dipa_run
+    states = np.concatenate([ep.state for ep in make_episodes(4, seed=9)])
+    current = np.roll(np.floor(states[:, 0]).astype(int), 1) % 4
+    for constrained in (True, False):
+        assert system.decide_modes_each(states, current, constrained).tolist() == [
+            system.decide_mode(s, c, constrained) for s, c in zip(states, current)]
+    manual = np.where(current % 2 == 0, current, 0)
+    np.testing.assert_array_equal(system.manual_actions_each(states, manual),
+                                  np.stack([system.manual_action(s, m) for s, m in zip(states, manual)]))
+    with pytest.raises(ValueError, match="not manual modes"):
+        system.manual_actions_each(states[:2], np.array([0, 1]))
+
+
 def test_s_dipa_learns_one_network_per_manual_mode(tmp_path):
     task, method = PointTask(), get_method("s-dipa-minus")
     # mode 2's actions are the negation of mode 0's: one shared (y, z) network cannot fit both

@@ -103,14 +103,26 @@ class NumpyMLP:
 
     def raw(self, states: np.ndarray) -> np.ndarray:
         """The network's output before output denormalisation, for (S,) or (T, S) states."""
-        h = self.input_norm.normalize(states[..., self.input_index])
+        return self._layers(self.input_norm.normalize(states[..., self.input_index]))
+
+    def _layers(self, h: np.ndarray) -> np.ndarray:
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h = np.maximum(h @ w + b, 0.0)
         return h @ self.weights[-1] + self.biases[-1]
 
-    def __call__(self, states: np.ndarray) -> np.ndarray:
-        out = self.raw(states)
+    def _denormalized(self, out: np.ndarray) -> np.ndarray:
         return out if self.output_norm is None else self.output_norm.denormalize(out)
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        return self._denormalized(self.raw(states))
+
+    def each(self, states: np.ndarray) -> np.ndarray:
+        """The network on each row of (B, S) states exactly as on that row alone. A product of
+        many rows may round differently from one of a row; numpy multiplies each (1, K) matrix
+        of a C-ordered (B, 1, K) stack by the vector-matrix kernel it uses for a lone row. (Rows
+        picked by fancy indexing come out column-ordered, and would take another kernel.)"""
+        h = np.ascontiguousarray(self.input_norm.normalize(states[:, self.input_index]))
+        return self._denormalized(self._layers(h[:, None, :])[:, 0, :])
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
@@ -216,6 +228,16 @@ class LearnedSystem:
         following = int(_following(self.cycle, len(logits))[current_mode])
         return following if logits[following] > logits[current_mode] else int(current_mode)
 
+    def decide_modes_each(self, states: np.ndarray, current_modes: np.ndarray,
+                          constrained: bool = True) -> np.ndarray:
+        """``decide_mode`` for each row of (B, S) states, each row's logits exactly those of the
+        row alone: a lock-stepped rollout's episodes come out as if run one by one. (A matrix
+        product of many rows, as in ``decide_modes``, may round differently from a row's.)"""
+        states = self._check_states(states)
+        if self._mode_network is None:
+            return np.zeros(len(states), np.int64)
+        return choose_modes(self._mode_network.each(states), current_modes, self.cycle, constrained)
+
     # Action policy -----------------------------------------------------------------------
 
     def manual_action(self, state: np.ndarray, mode: int) -> np.ndarray:
@@ -230,6 +252,14 @@ class LearnedSystem:
     def manual_actions(self, states: np.ndarray, modes: np.ndarray) -> np.ndarray:
         """(T, S) states and (T,) manual modes → (T, A) actions, each row from its mode's
         network."""
+        return self._actions_by_network(states, modes, NumpyMLP.__call__)
+
+    def manual_actions_each(self, states: np.ndarray, modes: np.ndarray) -> np.ndarray:
+        """``manual_action`` for each row of (B, S) states and (B,) manual modes, each row
+        exactly as alone (see ``decide_modes_each``)."""
+        return self._actions_by_network(states, modes, NumpyMLP.each)
+
+    def _actions_by_network(self, states, modes, run) -> np.ndarray:
         states = self._check_states(states)
         modes = np.asarray(modes, np.int64)
         unknown = sorted(set(np.unique(modes).tolist()) - set(self._action_network))
@@ -240,7 +270,7 @@ class LearnedSystem:
         for network, served in self._action_groups:
             rows = np.isin(modes, served)
             if rows.any():
-                out[rows] = network(states[rows])
+                out[rows] = run(network, states[rows])
         return out
 
 

@@ -107,46 +107,130 @@ def evaluations_dir(dataset: Path) -> Path:
     return Path(dataset) / layout.ARTIFACTS_DIR / "evaluations"
 
 
+LOCKSTEP_EPISODES = 16
+"""Test episodes stepped together, their states going through the learned system as one batch."""
+
+
+class _TestEpisode:
+    """One test episode in progress: its env, its judge, what it has recorded so far."""
+
+    def __init__(self, task, env, judge, *, env_seed: int, rng):
+        n = task.max_steps
+        self.env, self.judge, self.limit = env, judge, n
+        self.states = np.empty((n, len(task.state_names)), np.float32)
+        self.actions = np.empty((n, len(task.action_names)), np.float32)
+        self.modes = np.empty(n, np.int64)
+        self.judged = np.full(n, -1, np.int64)
+        self.state, _ = env.reset(seed=env_seed)
+        if judge is not None:
+            judge.reset(self.state, rng=rng)
+        self.mode, self.t, self.still = task.cycle[0], 0, 0
+        self.first_wrong, self.success, self.stalled, self.over = None, False, False, False
+
+    def switch(self, new_mode: int, stall_steps: int) -> None:
+        """Take the system's mode for this step, unless the episode ends here standing still."""
+        t = self.t
+        if self.judge is not None:
+            self.judged[t] = self.judge.next_mode(self.state, self.mode)
+            if self.first_wrong is None and new_mode != self.mode and self.judged[t] != new_mode:
+                self.first_wrong = {"from": int(self.mode), "to": int(new_mode), "step": t}
+        unmoved = t > 0 and new_mode == self.mode and _unmoved(self.states[t - 1], self.state)
+        self.still = self.still + 1 if unmoved else 0
+        if stall_steps and self.still >= stall_steps:
+            self.stalled = self.over = True
+        else:
+            self.mode = new_mode
+
+    def act(self, action: np.ndarray) -> None:
+        t = self.t
+        self.states[t], self.actions[t], self.modes[t] = self.state, action, self.mode
+        self.state, _, terminated, truncated, _ = self.env.step(action)
+        self.t += 1
+        self.success = bool(terminated)
+        self.over = bool(terminated or truncated) or self.t >= self.limit
+
+    def outcome(self, n_modes: int) -> tuple[dict, dict]:
+        t, m = self.t, self.modes[:self.t]
+        result = {"success": self.success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
+                  "steps_per_mode": np.bincount(m, minlength=n_modes).tolist(),
+                  "first_wrong_switch": self.first_wrong,
+                  "disagreement_steps": (int(np.count_nonzero(self.judged[:t] != m))
+                                         if self.judge is not None else None),
+                  "stalled": self.stalled}
+        return result, {"state": self.states[:t], "action": self.actions[:t], "mode": m,
+                        "operator_mode": self.judged[:t]}
+
+
+def _batch_calls(system):
+    """The system's decisions for a batch of states, and how many episodes may be stepped
+    together. A learned system answers each row as it would the row alone; any other policy (a
+    LeRobot policy remembers its earlier steps and watches one env) runs one episode at a time."""
+    if hasattr(system, "decide_modes_each"):
+        return system.decide_modes_each, system.manual_actions_each, LOCKSTEP_EPISODES
+
+    def decide(states, modes, constrained):
+        return [system.decide_mode(s, int(m), constrained) for s, m in zip(states, modes)]
+
+    def act(states, modes):
+        return [system.manual_action(s, int(m)) for s, m in zip(states, modes)]
+
+    return decide, act, 1
+
+
+def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
+                  stall_steps: int) -> list[tuple[dict, dict]]:
+    """Run the test episodes ``starts`` ((env_seed, rng) each) on ``envs`` stepped together: at
+    each control step every running episode's state goes to the system in one batch, and an env
+    whose episode ends takes the next. Each episode comes out as it would alone: its env is reset
+    from its seed, its judge draws from its own ``rng``, the system's answer for a row is its
+    answer for that row alone."""
+    decide, act, _ = _batch_calls(system)
+    manual = np.array([m.manual for m in task.modes])
+    multimodal = len(task.modes) > 1
+    outcomes: list = [None] * len(starts)
+    queue = iter(enumerate(starts))
+    lanes: dict[int, tuple[int, _TestEpisode]] = {}
+
+    def begin(lane: int) -> None:
+        for i, (env_seed, rng) in queue:
+            if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
+                system.reset(env_seed)
+            lanes[lane] = (i, _TestEpisode(task, envs[lane], judges[lane], env_seed=env_seed, rng=rng))
+            return
+
+    for lane in range(len(envs)):
+        begin(lane)
+    while lanes:
+        running = [episode for _, episode in lanes.values()]
+        if multimodal:
+            states = np.stack([e.state for e in running])
+            for e, mode in zip(running, decide(states, np.array([e.mode for e in running]), constrained)):
+                e.switch(int(mode), stall_steps)
+        else:
+            for e in running:
+                e.switch(e.mode, stall_steps)
+        stepping = [e for e in running if not e.over]
+        by_hand = [e for e in stepping if manual[e.mode]]
+        if by_hand:
+            actions = act(np.stack([e.state for e in by_hand]), np.array([e.mode for e in by_hand]))
+            for e, action in zip(by_hand, actions):
+                e.act(action)
+        for e in stepping:
+            if not manual[e.mode]:
+                e.act(task.auto_action(e.mode, e.state))
+        for lane, (i, e) in list(lanes.items()):
+            if e.over:
+                outcomes[i] = e.outcome(len(task.modes))
+                del lanes[lane]
+                begin(lane)
+    return outcomes
+
+
 def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool,
                  stall_steps: int) -> tuple[dict, dict]:
-    n, a_dim = task.max_steps, len(task.action_names)
-    states = np.empty((n, len(task.state_names)), np.float32)
-    actions = np.empty((n, a_dim), np.float32)
-    modes = np.empty(n, np.int64)
-    judged = np.full(n, -1, np.int64)
-    manual = [m.manual for m in task.modes]
-    state, _ = env.reset(seed=env_seed)
-    if judge is not None:
-        judge.reset(state, rng=rng)
-    mode, first_wrong, success, t = task.cycle[0], None, False, 0
-    still, stalled = 0, False
-    while t < n:
-        new_mode = system.decide_mode(state, mode, constrained) if len(task.modes) > 1 else mode
-        if judge is not None:
-            judged[t] = judge.next_mode(state, mode)
-            if first_wrong is None and new_mode != mode and judged[t] != new_mode:
-                first_wrong = {"from": int(mode), "to": int(new_mode), "step": t}
-        still = still + 1 if new_mode == mode and t and _unmoved(states[t - 1], state) else 0
-        if stall_steps and still >= stall_steps:
-            stalled = True
-            break
-        mode = new_mode
-        action = system.manual_action(state, mode) if manual[mode] else task.auto_action(mode, state)
-        states[t], actions[t], modes[t] = state, action, mode
-        state, _, terminated, truncated, _ = env.step(action)
-        t += 1
-        if terminated:
-            success = True
-            break
-        if truncated:
-            break
-    m = modes[:t]
-    result = {"success": success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
-              "steps_per_mode": np.bincount(m, minlength=len(task.modes)).tolist(),
-              "first_wrong_switch": first_wrong,
-              "disagreement_steps": int(np.count_nonzero(judged[:t] != m)) if judge is not None else None,
-              "stalled": stalled}
-    return result, {"state": states[:t], "action": actions[:t], "mode": m, "operator_mode": judged[:t]}
+    """One test episode on its own."""
+    return _run_episodes(task, [env], system, [judge], [(env_seed, rng)], constrained=constrained,
+                         stall_steps=stall_steps)[0]
 
 
 def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
@@ -169,23 +253,24 @@ def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
 
     system = job["system"]
     task = load_task(job["task"], **job["task_config"])
-    judge = load_operator(task.judge, task) if task.judge else None
-    env = task.make_env()
-    if hasattr(system, "watch"):  # a policy that sees camera views of the env
-        system.watch(env)
-    results, rollouts = [], []
+    _, _, width = _batch_calls(system)
+    width = 1 if task.single_env else min(width, len(job["episodes"]))
+    envs = []
     try:
-        for e in job["episodes"]:
-            env_seed, rng = episode_seed(job["seed"], "evaluate", e)
-            if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
-                system.reset(env_seed)
-            result, rollout = _run_episode(task, env, system, judge, env_seed=env_seed, rng=rng,
-                                           constrained=job["constrained"], stall_steps=job["stall_steps"])
-            results.append(asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result)))
-            rollouts.append(rollout)
+        for _ in range(width):
+            envs.append(task.make_env())
+        judges = [load_operator(task.judge, task) if task.judge else None for _ in envs]
+        if hasattr(system, "watch"):  # a policy that sees camera views of the env
+            system.watch(envs[0])
+        starts = [episode_seed(job["seed"], "evaluate", e) for e in job["episodes"]]
+        outcomes = _run_episodes(task, envs, system, judges, starts, constrained=job["constrained"],
+                                 stall_steps=job["stall_steps"])
     finally:  # however it ends (a robot's env disconnects it)
-        env.close()
-    return results, rollouts
+        for env in envs:
+            env.close()
+    results = [asdict(EpisodeResult(training_seed=system.seed, episode=e, env_seed=env_seed, **result))
+               for e, (env_seed, _), (result, _) in zip(job["episodes"], starts, outcomes)]
+    return results, [rollout for _, rollout in outcomes]
 
 
 def summarize(results: list[dict]) -> dict:
@@ -245,9 +330,9 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
         workers = 1 if task.single_env else config.workers or os.cpu_count() or 1
     out = evaluations_dir(root) / check_name(label, "evaluation name")
     check_no_links(root, out.relative_to(root), "evaluation")
-    # Several workers: a few episodes per job, so both cores stay busy even with one seed. One:
-    # one job per seed, as every job builds its own env and judge.
-    per_job = max(1, config.episodes // (2 * workers)) if workers > 1 else config.episodes
+    # Several workers: each seed's episodes split in as many jobs, so every core is busy even
+    # with one seed. One: one job per seed. A job steps its episodes together (_run_episodes).
+    per_job = -(-config.episodes // workers)
     jobs = [{"system": system, "task": ds.task_name, "task_config": task_config,
              "episodes": list(range(lo, min(lo + per_job, config.episodes))),
              "seed": config.seed, "constrained": config.constrained, "stall_steps": config.stall_steps}
