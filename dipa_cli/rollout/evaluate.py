@@ -164,8 +164,9 @@ class _TestEpisode:
 def _batch_calls(system):
     """The system's decisions for a batch of states, and how many episodes may be stepped
     together. A learned system answers each row as it would the row alone; any other policy (a
-    LeRobot policy remembers its earlier steps and watches one env) runs one episode at a time."""
-    if hasattr(system, "decide_modes_each"):
+    LeRobot policy remembers its earlier steps and watches one env) runs one episode at a time,
+    as does every policy when ``LOCKSTEP_EPISODES`` is 1."""
+    if hasattr(system, "decide_modes_each") and LOCKSTEP_EPISODES > 1:
         return system.decide_modes_each, system.manual_actions_each, LOCKSTEP_EPISODES
 
     def decide(states, modes, constrained):
