@@ -14,8 +14,8 @@ shared machine wall time also counts the time other work holds the core):
   pass, the weight gradients and the back-propagated deltas of every minibatch, and the
   validation forward pass; as many epochs as the training ran). The FLOPs are counted and the
   products' GFLOP/s on this machine printed;
-- evaluation: ``evaluate`` (one worker, as the study runs it; and with its test episodes run one
-  at a time instead of stepped together) of the iteration-k system against
+- evaluation: ``evaluate`` (one worker, as the study runs it; and, alternating with it, with its
+  test episodes run one at a time instead of stepped together) of the iteration-k system against
   bare ``mj_step`` calls making the same physics steps: every call the env made, recorded with
   its actuator targets, replayed from the same reset states (checked to end in the same state);
 - collection: ``collect`` of fresh episodes with the scripted operator (iteration 1, into an
@@ -249,15 +249,14 @@ def main() -> None:
 
         times = {key: [] for key in ("train", "products", "evaluate", "evaluate_alone", "eval_bare", "collect",
                                      "collect_bare")}
-        for _ in range(args.repeats):
+        for repeat in range(args.repeats):
             times["train"].append(cpu_time(lambda: train_system(episodes, task, method, config,
                                                                 scratch / "system")))
             times["products"].append(sum(epochs * cpu_time(run_epoch, 3) for run_epoch, epochs in products))
-            times["evaluate"].append(cpu_time(lambda: evaluate(EvaluateConfig(
-                dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name="floors"))))
-            with one_episode_at_a_time():
-                times["evaluate_alone"].append(cpu_time(lambda: evaluate(EvaluateConfig(
-                    dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name="floors-alone"))))
+            for key in ("evaluate", "evaluate_alone")[::1 if repeat % 2 == 0 else -1]:
+                with one_episode_at_a_time() if key == "evaluate_alone" else contextlib.nullcontext():
+                    times[key].append(cpu_time(lambda: evaluate(EvaluateConfig(
+                        dataset=run, iteration=k, episodes=args.episodes, seed=0, workers=1, name=key))))
             times["eval_bare"].append(bare_replay_seconds(eval_env, eval_calls))
             fresh_dataset(scratch / "collect", args.objects)
             times["collect"].append(cpu_time(lambda: collect(CollectConfig(
@@ -278,7 +277,8 @@ def main() -> None:
     print(f"evaluation ({args.episodes} test episodes, {eval_steps} steps):")
     print(f"  evaluate {med['evaluate']:7.2f} s   bare physics {med['eval_bare']:6.2f} s   "
           f"bare ÷ real {med['eval_bare'] / med['evaluate']:.2f}")
-    print(f"  one episode at a time {med['evaluate_alone']:.2f} s (bare ÷ real {med['eval_bare'] / med['evaluate_alone']:.2f}): "
+    print(f"  one episode at a time {med['evaluate_alone']:.2f} s "
+          f"(bare ÷ real {med['eval_bare'] / med['evaluate_alone']:.2f}): "
           f"lock-stepped {med['evaluate_alone'] / med['evaluate']:.2f}× faster")
     print(f"collection ({args.episodes} episodes, {coll_steps} steps):")
     print(f"  collect {med['collect']:8.2f} s   bare physics {med['collect_bare']:6.2f} s   "

@@ -58,7 +58,8 @@ def test_lock_stepped_test_episodes_come_out_as_if_run_one_by_one(trained, monke
         monkeypatch.setattr(evaluate_module, "LOCKSTEP_EPISODES", width)
         metrics = evaluate(EvaluateConfig(dataset=trained, iteration=1, episodes=7, workers=1,
                                           name=f"width-{width}"))
-        runs[width] = metrics["per_episode"], pq.read_table(trained / f"dipa/evaluations/width-{width}/rollouts.parquet")
+        rollouts = pq.read_table(trained / f"dipa/evaluations/width-{width}/rollouts.parquet")
+        runs[width] = metrics["per_episode"], rollouts
     (alone, alone_rollouts), (together, together_rollouts) = runs[1], runs[3]
     assert len({r["steps"] for r in alone}) > 1  # episodes end at different steps
     assert together == alone

@@ -228,8 +228,9 @@ def _scene_xml(n_objects: int, threshold_x: float) -> str:
     to alternate in sign from one step to the next as b grows past 1. At 4 ms the arm
     (ω = 150 rad/s) has b = 1.2 and a finger (ω = 141 rad/s) b = 1.13; at their former 4000 N/m
     (b = 2.26 at 4 ms) a finger rang through its whole opening, which is why the scene ran at
-    2.5 ms until the fingers were made softer (docs/tasks.md). The gripper's geoms collide with the boxes only (the joint limits keep
-    them off the floor and the walls): fewer collision tests, the same trajectories."""
+    2.5 ms until the fingers were made softer (docs/tasks.md). The gripper's geoms collide with
+    the boxes only (the joint limits keep them off the floor and the walls): fewer collision
+    tests, the same trajectories."""
     u = UNIT_M
     r = FINGER_TRAVEL * u
     hand_mass, finger_mass = 0.1, 0.05
