@@ -337,10 +337,7 @@ class StackedMLPFit:
         def at_once():
             batched(*args, out=out)
 
-        key = (batched, *_layout(*args, out))
-        if key not in self._exact:
-            self._exact[key] = _same_values(at_once, looped, out, scratch)
-        return at_once if self._exact[key] else looped
+        return self._exact_or_looped((batched, *_layout(*args, out)), at_once, looped, out, scratch)
 
     def _checked_bias_sum(self, deltas: torch.Tensor, out: torch.Tensor):
         """The bias gradients' row sums, checked as ``_checked`` checks a product."""
@@ -351,9 +348,12 @@ class StackedMLPFit:
         def at_once():
             torch.sum(deltas, dim=1, keepdim=True, out=out)
 
-        key = (torch.sum, *_layout(deltas, out))
+        return self._exact_or_looped((torch.sum, *_layout(deltas, out)), at_once, looped, out, (deltas,))
+
+    def _exact_or_looped(self, key: tuple, at_once, looped, out: torch.Tensor, scratch: tuple):
+        """``at_once`` if it gives ``looped``'s values (checked once per ``key``), else ``looped``."""
         if key not in self._exact:
-            self._exact[key] = _same_values(at_once, looped, out, (deltas,))
+            self._exact[key] = _same_values(at_once, looped, out, scratch)
         return at_once if self._exact[key] else looped
 
     def _batched_validation_is_exact(self) -> bool:
