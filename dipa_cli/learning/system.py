@@ -262,10 +262,12 @@ class LearnedSystem:
     def _actions_by_network(self, states, modes, run) -> np.ndarray:
         states = self._check_states(states)
         modes = np.asarray(modes, np.int64)
-        unknown = sorted(set(np.unique(modes).tolist()) - set(self._action_network))
+        unknown = sorted(set(modes.tolist()) - set(self._action_network))
         if unknown:
             raise ValueError(f"modes {unknown} are not manual modes of this system "
                              f"(manual: {list(self.manual_modes)})")
+        if len(self._action_groups) == 1 and len(states):  # one network for every manual mode
+            return run(self._action_groups[0][0], states)
         out = np.empty((len(states), len(self.action_names)), np.float32)
         for network, served in self._action_groups:
             rows = np.isin(modes, served)

@@ -55,15 +55,22 @@ class Controller(abc.ABC):
         """Start ``segment`` with the memory the state alone implies; False where it does not."""
 
 
-def _saturated(gain: float, error: np.ndarray, limit: float) -> np.ndarray:
-    return np.clip(gain * error, -limit, limit)
+def _saturated(gain: float, error, limit: float):
+    """``gain · error`` clipped to ±``limit``, for one numpy scalar (as ``np.clip`` would)."""
+    return min(max(gain * error, -limit), limit)
+
+
+def _larger(a, b):
+    """``np.max((a, b))`` of two numpy scalars: NaN if either is."""
+    return a if a >= b or a != a else b
 
 
 class PickPlaceController(Controller):
     """Segments 0 move left & open, 1 reach, 2 move up-right & close, 3 place. Lengths in cm.
 
     The object to move is always the lowest-numbered one not yet resting in the blue area, and
-    it goes to ``task.targets[i]``.
+    it goes to ``task.targets[i]``. The state is read as numpy scalars, so every comparison and
+    difference is made at the state's precision, as numpy makes it on arrays.
     """
 
     GAIN = 0.7
@@ -91,63 +98,77 @@ class PickPlaceController(Controller):
         self.task = task
         self.segment: int | None = None
         self._lowering = False
+        self._targets = [tuple(target) for target in task.targets]
+        self._box_slots = range(4, 4 + 3 * task.n_objects, 3)
 
     def start(self, segment: int) -> None:
         self.segment = segment
         self._lowering = False
 
     def _current(self, state: np.ndarray) -> int | None:
-        unplaced = np.flatnonzero(~pick_place.resting_in_blue_area(self.task.objects(state)))
-        return int(unplaced[0]) if len(unplaced) else None
+        for i, slot in enumerate(self._box_slots):
+            if not pick_place.rests_in_blue_area(state[slot], state[slot + 1], state[slot + 2]):
+                return i
+        return None
 
-    def _holds(self, gripper: np.ndarray, box: np.ndarray) -> bool:
+    def _box(self, state: np.ndarray, i: int) -> tuple:
+        slot = self._box_slots[i]
+        return state[slot], state[slot + 1], state[slot + 2]
+
+    def _holds(self, gripper: tuple, box: tuple) -> bool:
+        (gx, gy, gz, theta), (bx, by, bz) = gripper, box
         lo, hi = self.HELD_THETA
-        return bool(lo <= gripper[3] <= hi and np.all(np.abs(box[:2] - gripper[:2]) < 2.5)
-                    and -2.0 <= box[2] - gripper[2] <= 3.0)
+        return bool(lo <= theta <= hi and abs(bx - gx) < 2.5 and abs(by - gy) < 2.5
+                    and -2.0 <= bz - gz <= 3.0)
 
     def finished(self, segment: int, state: np.ndarray) -> bool:
-        gripper, current = self.task.gripper(state), self._current(state)
+        gripper = gx, gy, gz, theta = tuple(state[:4])
         if segment == 2:
-            return bool(gripper[0] > self.task.threshold_x)
+            return bool(gx > self.task.threshold_x)
+        current = self._current(state)
         if current is None:
             return False
-        box = self.task.objects(state)[current]
+        box = bx, by, bz = self._box(state, current)
         if segment == 0:
-            return bool(gripper[0] <= box[0] + self.ARRIVED_X and gripper[3] >= self.OPEN_THETA)
+            return bool(gx <= bx + self.ARRIVED_X and theta >= self.OPEN_THETA)
         if segment == 1:
             dx, dy, z = self.GRASP_TOLERANCE
-            return bool(abs(box[0] - gripper[0]) < dx and abs(box[1] - gripper[1]) < dy
-                        and gripper[2] <= z and gripper[3] >= self.OPEN_THETA)
+            return bool(abs(bx - gx) < dx and abs(by - gy) < dy and gz <= z and theta >= self.OPEN_THETA)
         # Segment 3 ends with the box low over its target, or at once if there is no box to
         # place (a missed grasp), so that the cycle comes round to a new reach.
-        over_target = (np.max(np.abs(self.task.targets[current] - box[:2])) < self.RELEASE_XY
-                       and box[2] - pick_place.BOX_HALF <= self.RELEASE_BOTTOM_MAX)
+        tx, ty = self._targets[current]
+        over_target = (abs(tx - bx) < self.RELEASE_XY and abs(ty - by) < self.RELEASE_XY
+                       and bz - pick_place.BOX_HALF <= self.RELEASE_BOTTOM_MAX)
         return bool(over_target or not self._holds(gripper, box))
 
     def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
-        gripper, current = self.task.gripper(state), self._current(state)
         action = np.zeros(4, np.float32)
+        current = self._current(state)
         if current is None:
             return action
-        box = self.task.objects(state)[current]
+        gx, gy, gz, _ = state[:4]
+        bx, by, bz = self._box(state, current)
         if segment == 1:
-            error = box[:2] - gripper[:2]
-            self._update_lowering(np.max(np.abs(error)), self.REACH_LOWER, self.REACH_ABANDON)
+            ex, ey = bx - gx, by - gy
+            misalignment = _larger(abs(ex), abs(ey))
+            self._update_lowering(misalignment, self.REACH_LOWER, self.REACH_ABANDON)
             z_goal = self.GRASP_Z if self._lowering else self.HOVER_Z
-            if np.max(np.abs(error)) > 2 * self.ARRIVED_X and gripper[2] < self.CLEAR_Z:
-                error = np.zeros(2)
+            if misalignment > 2 * self.ARRIVED_X and gz < self.CLEAR_Z:
+                ex = ey = 0.0
             action[3] = 1.0  # keep open
         else:
-            error = self.task.targets[current] - box[:2]
-            self._update_lowering(np.max(np.abs(error)), self.PLACE_LOWER, self.PLACE_ABANDON)
+            tx, ty = self._targets[current]
+            ex, ey = tx - bx, ty - by
+            self._update_lowering(_larger(abs(ex), abs(ey)), self.PLACE_LOWER, self.PLACE_ABANDON)
             if self._lowering:
-                z_goal = gripper[2] + self.RELEASE_BOTTOM - (box[2] - pick_place.BOX_HALF)
+                z_goal = gz + self.RELEASE_BOTTOM - (bz - pick_place.BOX_HALF)
             else:
-                z_goal = max(gripper[2], self.CARRY_Z)
+                z_goal = max(gz, self.CARRY_Z)
             action[3] = -1.0  # keep squeezing
         limit = self.MAX_STEP[self.task.pace]
-        action[:2] = _saturated(self.GAIN, error, limit)
-        action[2] = _saturated(self.GAIN, z_goal - gripper[2], limit)
+        action[0] = _saturated(self.GAIN, ex, limit)
+        action[1] = _saturated(self.GAIN, ey, limit)
+        action[2] = _saturated(self.GAIN, z_goal - gz, limit)
         return action
 
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:
@@ -195,7 +216,7 @@ class ReachController(Controller):
 
     def manual_action(self, segment: int, state: np.ndarray) -> np.ndarray:
         error = np.array([state[3] - state[0], state[4] - state[1], self.HOVER_Z - state[2]])
-        return _saturated(self.GAIN, error, self.MAX_STEP).astype(np.float32)
+        return np.clip(self.GAIN * error, -self.MAX_STEP, self.MAX_STEP).astype(np.float32)
 
 
 class ScriptedOperator(Operator):
@@ -215,18 +236,20 @@ class ScriptedOperator(Operator):
                           else type(task)(**{**task.config, "partial_automation": True}))
         self._controller = self._controller_class(self._segments)
         self._segment = self._segments.cycle[0]
+        self._partial_automation = task.partial_automation
+        self._manual_segments = [m.manual for m in self._segments.modes]
 
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
         self._segment = self._segments.cycle[0]
         self._controller.start(self._segment)
 
     def next_mode(self, state: np.ndarray, mode: int) -> int:
-        if not self.task.partial_automation:
+        if not self._partial_automation:
             return mode
         return self.task.next_mode(mode) if self._controller.finished(mode, state) else mode
 
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
-        if self.task.partial_automation:
+        if self._partial_automation:
             segment = mode
         else:
             if self._controller.finished(self._segment, state):
@@ -234,7 +257,7 @@ class ScriptedOperator(Operator):
             segment = self._segment
         if segment != self._controller.segment:
             self._controller.start(segment)
-        if self._segments.is_manual(segment):
+        if self._manual_segments[segment]:
             return self._controller.manual_action(segment, state)
         return self._segments.auto_action(segment, state)
 

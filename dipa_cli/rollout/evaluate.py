@@ -235,7 +235,7 @@ def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: b
 
 
 def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
-    return float(np.max(np.abs(after - before))) <= STALL_TOLERANCE
+    return float(np.abs(after - before).max()) <= STALL_TOLERANCE
 
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:

@@ -49,6 +49,8 @@ ACTION_LIMIT = np.array([10.0, 10.0, 10.0, 2.0], np.float32)
 """Twice the automatic actions, so that a disturbed action on the automatic segments (DART, BC)
 is executed as recorded instead of clipped on one side; a θ target beyond [0, 1] saturates."""
 
+_LOWEST_ACTION = -ACTION_LIMIT
+
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
 MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
 
@@ -100,6 +102,17 @@ def resting_in_blue_area(objects: np.ndarray) -> np.ndarray:
     ``objects`` has shape (..., N, 3) in task units; held against the floor counts as resting.
     """
     return ((objects >= _RESTING_LOW) & (objects <= _RESTING_HIGH)).all(axis=-1)
+
+
+_X_LOW, _Y_LOW, _ = _RESTING_LOW.tolist()
+_X_HIGH, _Y_HIGH, _Z_HIGH = _RESTING_HIGH.tolist()
+
+
+def rests_in_blue_area(x, y, z) -> bool:
+    """``resting_in_blue_area`` of one box whose centre is given as three scalars, for the
+    per-step code of the env and the scripted operator: the bounds are the float32 ones, so a
+    float32, a float64 or a Python float is compared as the array function compares it."""
+    return _X_LOW <= x <= _X_HIGH and _Y_LOW <= y <= _Y_HIGH and z <= _Z_HIGH
 
 
 class PickPlaceTask(ConstantAutomation, Task):
@@ -381,14 +394,18 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
 
         # Views into MjData: the hand's joints come first in the tree, then the fingers', then
         # one free joint (7 numbers) per box, in order.
-        qpos, ctrl = self.data.qpos, self.data.ctrl
+        self._qpos = qpos = self.data.qpos
+        ctrl = self.data.ctrl
         arm, fingers = self.model.joint("x").qposadr[0], self.model.joint("finger_left").qposadr[0]
         boxes = self.model.joint("object0").qposadr[0]
         self._arm_qpos, self._finger_qpos = qpos[arm:arm + 3], qpos[fingers:fingers + 2]
         self._box_qpos = qpos[boxes:boxes + 7 * n_objects].reshape(n_objects, 7)
         self._arm_ctrl, self._theta_ctrl = ctrl[0:3], ctrl[3:4]
-        self._arm_low, self._arm_high = self.model.actuator_ctrlrange[:3].T.copy()
-        self._ramp = (np.arange(1, RAMP_CHUNKS + 1) / RAMP_CHUNKS)[:, None]
+        self._arm_limits = self.model.actuator_ctrlrange[:3].tolist()
+        self._ramp = [chunk / RAMP_CHUNKS for chunk in range(1, RAMP_CHUNKS + 1)]
+        # The observation's positions, in qpos (slot 3, θ, is then computed from both fingers).
+        self._observed_qpos = np.array([arm, arm + 1, arm + 2, fingers]
+                                       + [boxes + 7 * i + k for i in range(n_objects) for k in range(3)])
         self._initial_boxes = np.stack([np.full(n_objects, PICK_X), row_y(n_objects)], axis=1)
 
         self.action_space = gymnasium.spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, dtype=np.float32)
@@ -399,15 +416,14 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
                                                       np.array(high, np.float32), dtype=np.float32)
 
     def _observation(self) -> np.ndarray:
-        obs = np.empty(4 + 3 * self.n_objects + 1, np.float32)
-        obs[0:3] = self._arm_qpos
+        positions = self._qpos.take(self._observed_qpos)
         # mean finger travel (m) / FINGER_TRAVEL (cm per rad): the division by UNIT_M below
         # turns it into rad, as it turns the positions into cm.
-        obs[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL)
-        boxes = obs[4:-1].reshape(self.n_objects, 3)
-        boxes[:] = self._box_qpos[:, :3]
-        obs[:-1] /= UNIT_M
-        obs[-1] = np.count_nonzero(resting_in_blue_area(boxes))
+        positions[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL)
+        obs = np.empty(len(positions) + 1, np.float32)
+        np.divide(positions, UNIT_M, out=obs[:-1], dtype=np.float32)  # float32 in, as stored
+        boxes = obs[4:-1].tolist()
+        obs[-1] = sum([rests_in_blue_area(*boxes[i:i + 3]) for i in range(0, len(boxes), 3)])
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -425,13 +441,22 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
 
     def step(self, action):
         mujoco, model, data = self._mujoco, self.model, self.data
-        a = np.minimum(np.maximum(action, -ACTION_LIMIT), ACTION_LIMIT)
+        a = np.minimum(np.maximum(action, _LOWEST_ACTION), ACTION_LIMIT)
         self._theta_ctrl[0] = min(max(self._theta_ctrl[0] + a[3], 0.0), 1.0)
         mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
-        start = self._arm_ctrl.copy()
-        goal = np.minimum(np.maximum(self._arm_qpos + a[:3] * UNIT_M, self._arm_low), self._arm_high)
-        for targets in start + self._ramp * (goal - start):
-            self._arm_ctrl[:] = targets
+        # Python floats from here: the same float64 arithmetic as numpy's on three-element
+        # arrays, at a fraction of the cost. The move is in the action's precision, as before.
+        (x_low, x_high), (y_low, y_high), (z_low, z_high) = self._arm_limits
+        x, y, z = self._arm_qpos.tolist()
+        dx, dy, dz = (a[:3] * UNIT_M).tolist()
+        goal_x, goal_y, goal_z = (min(max(x + dx, x_low), x_high), min(max(y + dy, y_low), y_high),
+                                  min(max(z + dz, z_low), z_high))
+        ctrl = self._arm_ctrl
+        start_x, start_y, start_z = ctrl.tolist()
+        for f in self._ramp:
+            ctrl[0] = start_x + f * (goal_x - start_x)
+            ctrl[1] = start_y + f * (goal_y - start_y)
+            ctrl[2] = start_z + f * (goal_z - start_z)
             mujoco.mj_step(model, data, nstep=RAMP_CHUNK_SUBSTEPS)
         mujoco.mj_step(model, data, nstep=SETTLE_SUBSTEPS)
         obs = self._observation()
