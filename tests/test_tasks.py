@@ -84,6 +84,28 @@ def test_one_action_unit_is_one_centimetre_and_theta_opens_in_one_step():
     np.testing.assert_allclose(env.unwrapped.data.qpos[0] - 0.3, 0.05, atol=5e-4)  # metres
 
 
+def test_one_box_rests_in_blue_area_as_the_array_test_says_at_every_precision():
+    # the bounds themselves, and the floats just beside them, in float32 and in float64
+    bounds = [(20.0, 40.0), (-20.0, 20.0), (-5.0, float(np.float32(2.3)))]
+    values = []
+    for low, high in bounds:
+        axis = []
+        for v in (low, high):
+            for dtype in (np.float32, np.float64):
+                b = dtype(v)
+                axis += [b, np.nextafter(b, dtype(-np.inf)), np.nextafter(b, dtype(np.inf))]
+        axis += [np.float64(2.3), np.nan]
+        values.append(axis)
+    boxes = np.array([(x, y, z) for x in values[0][:4] + [30.0] for y in values[1][:4] + [0.0]
+                      for z in values[2]])
+    for dtype in (np.float32, np.float64):
+        typed = boxes.astype(dtype)
+        expected = pick_place.resting_in_blue_area(typed)
+        assert expected.any() and not expected.all()
+        assert [pick_place.rests_in_blue_area(*box) for box in typed] == expected.tolist()
+        assert [pick_place.rests_in_blue_area(*box) for box in typed.tolist()] == expected.tolist()
+
+
 def test_success_needs_every_box_resting_inside_the_blue_area():
     inside, lifted, outside = [30, 0, 2.0], [30, 0, 2.5], [19, 0, 2.0]
     np.testing.assert_array_equal(pick_place.resting_in_blue_area(np.array([inside, lifted, outside])),
