@@ -403,9 +403,11 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         self._arm_ctrl, self._theta_ctrl = ctrl[0:3], ctrl[3:4]
         self._arm_limits = self.model.actuator_ctrlrange[:3].tolist()
         self._ramp = [chunk / RAMP_CHUNKS for chunk in range(1, RAMP_CHUNKS + 1)]
-        # The observation's positions, in qpos (slot 3, θ, is then computed from both fingers).
+        # The observation's positions in qpos, then the right finger in the slot of n_moved:
+        # θ (slot 3) is computed from both fingers, n_moved written last.
         self._observed_qpos = np.array([arm, arm + 1, arm + 2, fingers]
-                                       + [boxes + 7 * i + k for i in range(n_objects) for k in range(3)])
+                                       + [boxes + 7 * i + k for i in range(n_objects) for k in range(3)]
+                                       + [fingers + 1])
         self._initial_boxes = np.stack([np.full(n_objects, PICK_X), row_y(n_objects)], axis=1)
 
         self.action_space = gymnasium.spaces.Box(-ACTION_LIMIT, ACTION_LIMIT, dtype=np.float32)
@@ -419,9 +421,9 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         positions = self._qpos.take(self._observed_qpos)
         # mean finger travel (m) / FINGER_TRAVEL (cm per rad): the division by UNIT_M below
         # turns it into rad, as it turns the positions into cm.
-        positions[3] = (self._finger_qpos[0] + self._finger_qpos[1]) / (2 * FINGER_TRAVEL)
-        obs = np.empty(len(positions) + 1, np.float32)
-        np.divide(positions, UNIT_M, out=obs[:-1], dtype=np.float32)  # float32 in, as stored
+        positions[3] = (positions[3] + positions[-1]) / (2 * FINGER_TRAVEL)
+        obs = np.empty(len(positions), np.float32)
+        np.divide(positions, UNIT_M, out=obs, dtype=np.float32)  # float32 in, as stored
         boxes = obs[4:-1].tolist()
         obs[-1] = sum([rests_in_blue_area(*boxes[i:i + 3]) for i in range(0, len(boxes), 3)])
         return obs
