@@ -944,18 +944,39 @@ def _write_episodes_file(table: pa.Table, path: Path) -> None:
 
 def _episodes_table(rows: list[dict]) -> pa.Table:
     """Rows of ``meta/episodes`` with LeRobot's column types (stats as lists of float64)."""
+    names = list(rows[0])
+    stat_names = [n for n in names if n.startswith("stats/")]
+    lists = {}
+    for leaf, counts in ((pa.float64(), False), (pa.int64(), True)):
+        vectors = [n for n in stat_names if n.endswith("/count") == counts and np.ndim(rows[0][n]) == 1]
+        lists |= _list_columns(rows, vectors, leaf)
     columns = {}
-    for name in rows[0]:
-        values = [r[name] for r in rows]
-        if name == "tasks":
-            columns[name] = pa.array(values, pa.list_(pa.string()))
-        elif name.startswith("stats/"):
-            columns[name] = _nested_lists(np.stack(values), pa.int64() if name.endswith("/count") else pa.float64())
-        elif name.endswith("_timestamp"):
-            columns[name] = pa.array(values, pa.float64())
+    for name in names:
+        if name in lists:
+            columns[name] = lists[name]
+        elif name in stat_names:
+            columns[name] = _nested_lists(np.stack([r[name] for r in rows]),
+                                          pa.int64() if name.endswith("/count") else pa.float64())
+        elif name == "tasks":
+            columns[name] = pa.array([r[name] for r in rows], pa.list_(pa.string()))
         else:
-            columns[name] = pa.array(values, pa.int64())
+            columns[name] = pa.array([r[name] for r in rows],
+                                     pa.float64() if name.endswith("_timestamp") else pa.int64())
     return pa.table(columns)
+
+
+def _list_columns(rows: list[dict], names: list[str], leaf: pa.DataType) -> dict[str, pa.Array]:
+    """Columns ``names`` of one list per row (each row's value a vector), as slices of one list
+    array: building a list array costs far more than its values, and a commit of one episode
+    builds a hundred of them."""
+    vectors = [np.asarray(r[name]) for name in names for r in rows]
+    sizes = [len(v) for v in vectors]
+    if not vectors or sum(sizes) > np.iinfo(np.int32).max:  # list offsets are int32
+        return {name: _nested_lists(np.stack([r[name] for r in rows]), leaf) for name in names}
+    offsets = np.zeros(len(sizes) + 1, np.int32)
+    np.cumsum(sizes, out=offsets[1:])
+    every = pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.concatenate(vectors), leaf))
+    return {name: every.slice(k * len(rows), len(rows)) for k, name in enumerate(names)}
 
 
 def _nested_lists(stacked: np.ndarray, leaf: pa.DataType) -> pa.Array:
