@@ -211,3 +211,24 @@ def test_the_episodes_table_is_what_pyarrow_makes_of_the_same_rows():
     as_lists = [{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in row.items()} for row in rows]
     ours, theirs = _episodes_table(rows), pa.Table.from_pylist(as_lists)
     assert ours.schema.equals(theirs.schema) and ours.equals(theirs)
+
+
+def test_episodes_table_lists_are_the_per_column_lists_of_each_statistic():
+    from dipa_cli.dataset.dataset import _episodes_table, _nested_lists
+
+    rng = np.random.default_rng(3)
+    rows = [{"episode_index": i, "tasks": ["t"], "dataset_from_index": 10 * i, "from_timestamp": 0.5 * i,
+             "stats/observation.state/mean": rng.normal(size=11), "stats/observation.state/count": np.array([7 + i]),
+             "stats/action/min": rng.normal(size=4).astype(np.float32), "stats/mode/max": rng.normal(size=1),
+             "stats/observation.images.top/mean": rng.random((3, 1, 1))} for i in range(4)]
+    for some in (rows[:1], rows):
+        table = _episodes_table(some)
+        assert table.column_names == list(some[0])
+        for name in table.column_names:
+            if name.startswith("stats/"):
+                leaf = pa.int64() if name.endswith("/count") else pa.float64()
+                expected = _nested_lists(np.stack([r[name] for r in some]), leaf)
+                assert table.column(name).type == expected.type
+                assert table.column(name).to_pylist() == expected.to_pylist()
+        assert table.column("from_timestamp").type == pa.float64()
+        assert table.column("dataset_from_index").to_pylist() == [r["dataset_from_index"] for r in some]
