@@ -83,7 +83,8 @@ class MLPFit:
             self._views[rows] = (
                 [a[:rows] for a in self._activations], [d[:rows] for d in self._deltas],
                 [d[:rows].t() for d in self._deltas], [s[:rows] for s in self._relu_slopes],
-                self._deltas[-1][:rows].view(-1), torch.full((), scale, device=self._device))
+                self._deltas[-1][:rows].view(1, -1), torch.full((), scale, device=self._device),
+                _logits_by_class(out_dim, rows, self._device) if self.classifier else None)
         return self._views[rows]
 
     @torch.no_grad()
@@ -106,7 +107,7 @@ class MLPFit:
     def step(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """One Adam step on the minibatch (x, y); returns the minibatch's loss *sum* over rows
         (a 0-d tensor, so an epoch's total needs no synchronisation)."""
-        activations, deltas, deltas_t, slopes, delta_flat, scale = self._buffers(len(x))
+        activations, deltas, deltas_t, slopes, delta_row, scale, by_class = self._buffers(len(x))
         h = x
         for (_, weight_t, bias), z in zip(self._layers[:-1], activations):
             torch.addmm(bias, h, weight_t, out=z).relu_()
@@ -116,12 +117,12 @@ class MLPFit:
 
         delta = deltas[-1]
         if self.classifier:
-            torch.log_softmax(out, dim=1, out=delta)
-            loss_sum = torch.dot(delta_flat, y.view(-1)).neg_()
+            _log_softmax_by_class(out, *by_class, delta)
+            loss_sum = torch.linalg.vecdot(delta_row, y.view(1, -1))[0].neg_()
             delta.exp_().sub_(y)
         else:
             torch.sub(out, y, out=delta)
-            loss_sum = torch.dot(delta_flat, delta_flat).mul_(self._per_output)
+            loss_sum = torch.linalg.vecdot(delta_row, delta_row)[0].mul_(self._per_output)
         delta.mul_(scale)
 
         for i in range(len(self._layers) - 1, -1, -1):
@@ -149,6 +150,23 @@ class MLPFit:
         self._exp_avg_sq.mul_(self._beta2).addcmul_(self.grads, self.grads, value=1 - beta2)
         torch.sqrt(self._exp_avg_sq, out=self._denom).div_(self._bias_correction2_sqrt).add_(self._eps)
         self.params.addcdiv_(self._exp_avg, self._denom, value=-self.lr / (1 - beta1 ** self._steps))
+
+
+def _logits_by_class(classes: int, rows: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Buffers for ``_log_softmax_by_class`` of (rows, classes) logits."""
+    return torch.empty(classes, rows, device=device), torch.empty(classes, rows, device=device)
+
+
+def _log_softmax_by_class(logits: torch.Tensor, by_class: torch.Tensor, log_probs: torch.Tensor,
+                          out: torch.Tensor) -> None:
+    """``log_softmax`` of (…, rows, classes) logits over the classes, into ``out``, computed on a
+    (…, classes, rows) copy: over a handful of contiguous classes the kernel runs element by
+    element, across contiguous rows it vectorises (ten times faster at 256 × 4). A row's values
+    depend on how many rows there are (the vector kernel's tail), so a network's rows are always
+    given in a buffer of their own count."""
+    by_class.copy_(logits.transpose(-1, -2))
+    torch.log_softmax(by_class, dim=-2, out=log_probs)
+    out.copy_(log_probs.transpose(-1, -2))
 
 
 class StackedMLPFit:
@@ -249,6 +267,7 @@ class StackedMLPFit:
         self._ys = _aligned_blocks(m, (length, dims[-1]), dev)
         self._acts = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
         self._deltas = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
+        self._by_class = [_aligned_blocks(m, (dims[-1], b), dev) for _ in range(2)]
         self._batch_loss = torch.zeros(m, device=dev)
         self._epoch_loss = torch.zeros(m, device=dev)
         self._per_output = torch.full((), 1.0 / dims[-1], device=dev)
@@ -317,13 +336,24 @@ class StackedMLPFit:
                 [(deltas[i].t(), below[i], grads[i][0][q]) for i in range(layers)],
                 [(deltas[i], grads[i][1][q, 0]) for i in range(layers)],
                 [(deltas[i], params[i][0][q], deltas[i - 1]) for i in range(1, layers)]))
-        loss_terms = list(zip([d[:r].reshape(-1) for d, r in zip(self._deltas[-1][:m].unbind(0), counts)],
-                              [t[start:start + r].reshape(-1) for t, r in zip(self._ys[:m].unbind(0), counts)],
-                              self._batch_loss[:m].unbind(0)))
+        # Each network's loss terms as rows: the full minibatches' in one (full, b · outputs)
+        # block, each short one's alone; its log-softmax input by class, in buffers of its rows.
+        loss_terms, by_class = [], []
+        if full:
+            loss_terms.append((self._deltas[-1][:full].view(full, -1), self._ys[:full, start:start + b].view(full, -1),
+                               self._batch_loss[:full]))
+            by_class.append((self._acts[-1][:full], *(t[:full] for t in self._by_class), self._deltas[-1][:full]))
+        for q in range(full, m):
+            r = counts[q]
+            loss_terms.append((self._deltas[-1][q, :r].reshape(1, -1), self._ys[q, start:start + r].reshape(1, -1),
+                               self._batch_loss[q:q + 1]))
+            by_class.append((self._acts[-1][q, :r], *_logits_by_class(self._dims[-1], r, self._device),
+                             self._deltas[-1][q, :r]))
         per_row = [1.0 / r if self.classifier else 2.0 / (r * self._dims[-1]) for r in counts]
         scale = torch.tensor(per_row, dtype=torch.float32, device=self._device).view(m, 1, 1)
-        return (stacked, alone, loss_terms, scale, self._ys[:m, start:start + b], [a[:m] for a in self._acts],
-                [d[:m] for d in self._deltas], self._batch_loss[:m], self._epoch_loss[:m], m)
+        return (stacked, alone, loss_terms, by_class if self.classifier else None, scale,
+                self._ys[:m, start:start + b], [a[:m] for a in self._acts], [d[:m] for d in self._deltas],
+                self._batch_loss[:m], self._epoch_loss[:m], m)
 
     def _checked(self, batched, single, args: tuple, out: torch.Tensor, *, scratch: tuple, bias: bool = False):
         """A call computing ``batched(*args, out=out)``, or, where that does not give each network
@@ -404,7 +434,8 @@ class StackedMLPFit:
             self._step(*views)
         return {p: total / self._rows[p] for p, total in zip(self._stack, self._epoch_loss.tolist())}
 
-    def _step(self, stacked, alone, loss_terms, scale, y, acts, deltas, batch_loss, epoch_loss, m) -> None:
+    def _step(self, stacked, alone, loss_terms, by_class, scale, y, acts, deltas, batch_loss, epoch_loss,
+              m) -> None:
         """``MLPFit.step`` for the networks of one step."""
         layers = len(acts)
         for i in range(layers):
@@ -417,15 +448,16 @@ class StackedMLPFit:
 
         delta = deltas[-1]
         if self.classifier:
-            torch.log_softmax(acts[-1], dim=2, out=delta)
-            for delta_flat, target, loss in loss_terms:
-                torch.dot(delta_flat, target, out=loss)
+            for buffers in by_class:
+                _log_softmax_by_class(*buffers)
+            for delta_rows, target_rows, loss in loss_terms:
+                torch.linalg.vecdot(delta_rows, target_rows, out=loss)
             epoch_loss.sub_(batch_loss)
             delta.exp_().sub_(y)
         else:
             torch.sub(acts[-1], y, out=delta)
-            for delta_flat, _, loss in loss_terms:
-                torch.dot(delta_flat, delta_flat, out=loss)
+            for delta_rows, _, loss in loss_terms:
+                torch.linalg.vecdot(delta_rows, delta_rows, out=loss)
             epoch_loss.add_(batch_loss.mul_(self._per_output))
         delta.mul_(scale)
 
