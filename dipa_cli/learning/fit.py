@@ -162,8 +162,8 @@ def _log_softmax_by_class(logits: torch.Tensor, by_class: torch.Tensor, log_prob
     """``log_softmax`` of (…, rows, classes) logits over the classes, into ``out``, computed on a
     (…, classes, rows) copy: over a handful of contiguous classes the kernel runs element by
     element, across contiguous rows it vectorises (ten times faster at 256 × 4). A row's values
-    depend on how many rows there are (the vector kernel's tail), so a network's rows are always
-    given in a buffer of their own count."""
+    may depend on how many rows there are (the vector kernel's tail), so a network's rows are
+    always given in a buffer of their own count."""
     by_class.copy_(logits.transpose(-1, -2))
     torch.log_softmax(by_class, dim=-2, out=log_probs)
     out.copy_(log_probs.transpose(-1, -2))
@@ -267,7 +267,7 @@ class StackedMLPFit:
         self._ys = _aligned_blocks(m, (length, dims[-1]), dev)
         self._acts = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
         self._deltas = [_aligned_blocks(m, (b, d), dev) for d in dims[1:]]
-        self._by_class = [_aligned_blocks(m, (dims[-1], b), dev) for _ in range(2)]
+        self._by_class = [_aligned_blocks(m, (dims[-1], b), dev) for _ in range(2 if self.classifier else 0)]
         self._batch_loss = torch.zeros(m, device=dev)
         self._epoch_loss = torch.zeros(m, device=dev)
         self._per_output = torch.full((), 1.0 / dims[-1], device=dev)
@@ -342,16 +342,19 @@ class StackedMLPFit:
         if full:
             loss_terms.append((self._deltas[-1][:full].view(full, -1), self._ys[:full, start:start + b].view(full, -1),
                                self._batch_loss[:full]))
-            by_class.append((self._acts[-1][:full], *(t[:full] for t in self._by_class), self._deltas[-1][:full]))
+            if self.classifier:
+                by_class.append((self._acts[-1][:full], *(t[:full] for t in self._by_class),
+                                 self._deltas[-1][:full]))
         for q in range(full, m):
             r = counts[q]
             loss_terms.append((self._deltas[-1][q, :r].reshape(1, -1), self._ys[q, start:start + r].reshape(1, -1),
                                self._batch_loss[q:q + 1]))
-            by_class.append((self._acts[-1][q, :r], *_logits_by_class(self._dims[-1], r, self._device),
-                             self._deltas[-1][q, :r]))
+            if self.classifier:
+                by_class.append((self._acts[-1][q, :r], *_logits_by_class(self._dims[-1], r, self._device),
+                                 self._deltas[-1][q, :r]))
         per_row = [1.0 / r if self.classifier else 2.0 / (r * self._dims[-1]) for r in counts]
         scale = torch.tensor(per_row, dtype=torch.float32, device=self._device).view(m, 1, 1)
-        return (stacked, alone, loss_terms, by_class if self.classifier else None, scale,
+        return (stacked, alone, loss_terms, by_class, scale,
                 self._ys[:m, start:start + b], [a[:m] for a in self._acts], [d[:m] for d in self._deltas],
                 self._batch_loss[:m], self._epoch_loss[:m], m)
 

@@ -423,7 +423,7 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         # turns it into rad, as it turns the positions into cm.
         positions[3] = (positions[3] + positions[-1]) / (2 * FINGER_TRAVEL)
         obs = np.empty(len(positions), np.float32)
-        np.divide(positions, UNIT_M, out=obs, dtype=np.float32)  # float32 in, as stored
+        np.divide(positions, UNIT_M, out=obs, dtype=np.float32)  # cast to float32, then divided
         boxes = obs[4:-1].tolist()
         obs[-1] = sum([rests_in_blue_area(*boxes[i:i + 3]) for i in range(0, len(boxes), 3)])
         return obs
@@ -447,7 +447,7 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         self._theta_ctrl[0] = min(max(self._theta_ctrl[0] + a[3], 0.0), 1.0)
         mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
         # Python floats from here: the same float64 arithmetic as numpy's on three-element
-        # arrays, at a fraction of the cost. The move is in the action's precision, as before.
+        # arrays, at a fraction of the cost; the move a · UNIT_M keeps the action's precision.
         (x_low, x_high), (y_low, y_high), (z_low, z_high) = self._arm_limits
         x, y, z = self._arm_qpos.tolist()
         dx, dy, dz = (a[:3] * UNIT_M).tolist()
