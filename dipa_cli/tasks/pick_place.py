@@ -422,8 +422,7 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         # mean finger travel (m) / FINGER_TRAVEL (cm per rad): the division by UNIT_M below
         # turns it into rad, as it turns the positions into cm.
         positions[3] = (positions[3] + positions[-1]) / (2 * FINGER_TRAVEL)
-        obs = np.empty(len(positions), np.float32)
-        np.divide(positions, UNIT_M, out=obs, dtype=np.float32)  # cast to float32, then divided
+        obs = np.divide(positions, UNIT_M, dtype=np.float32)  # cast to float32, then divided
         boxes = obs[4:-1].tolist()
         obs[-1] = sum([rests_in_blue_area(*boxes[i:i + 3]) for i in range(0, len(boxes), 3)])
         return obs
