@@ -237,3 +237,81 @@ def test_discovery_and_clear_errors():
         load_operator("scripted", task, speed=2)
     with pytest.raises(OperatorConfigError, match="no scripted operator for task 'juggle'; controllers are installed for .*reach"):
         ScriptedOperator(SimpleNamespace(name="juggle"))
+
+
+class _ArrayPickPlaceController(PickPlaceController):
+    """The pick-and-place controller written on arrays, as numpy reads it most plainly: the
+    oracle of the scalar code, which must make the same decisions at the same precision."""
+
+    def _current(self, state):
+        unplaced = np.flatnonzero(~pick_place.resting_in_blue_area(self.task.objects(state)))
+        return int(unplaced[0]) if len(unplaced) else None
+
+    def finished(self, segment, state):
+        gripper, current = self.task.gripper(state), self._current(state)
+        if segment == 2:
+            return bool(gripper[0] > self.task.threshold_x)
+        if current is None:
+            return False
+        box = self.task.objects(state)[current]
+        if segment == 0:
+            return bool(gripper[0] <= box[0] + self.ARRIVED_X and gripper[3] >= self.OPEN_THETA)
+        if segment == 1:
+            dx, dy, z = self.GRASP_TOLERANCE
+            return bool(abs(box[0] - gripper[0]) < dx and abs(box[1] - gripper[1]) < dy
+                        and gripper[2] <= z and gripper[3] >= self.OPEN_THETA)
+        lo, hi = self.HELD_THETA
+        holds = (lo <= gripper[3] <= hi and np.all(np.abs(box[:2] - gripper[:2]) < 2.5)
+                 and -2.0 <= box[2] - gripper[2] <= 3.0)
+        over_target = (np.max(np.abs(self.task.targets[current] - box[:2])) < self.RELEASE_XY
+                       and box[2] - pick_place.BOX_HALF <= self.RELEASE_BOTTOM_MAX)
+        return bool(over_target or not holds)
+
+    def manual_action(self, segment, state):
+        gripper, current = self.task.gripper(state), self._current(state)
+        action = np.zeros(4, np.float32)
+        if current is None:
+            return action
+        box = self.task.objects(state)[current]
+        if segment == 1:
+            error = box[:2] - gripper[:2]
+            self._update_lowering(np.max(np.abs(error)), self.REACH_LOWER, self.REACH_ABANDON)
+            z_goal = self.GRASP_Z if self._lowering else self.HOVER_Z
+            if np.max(np.abs(error)) > 2 * self.ARRIVED_X and gripper[2] < self.CLEAR_Z:
+                error = np.zeros(2)
+            action[3] = 1.0
+        else:
+            error = self.task.targets[current] - box[:2]
+            self._update_lowering(np.max(np.abs(error)), self.PLACE_LOWER, self.PLACE_ABANDON)
+            if self._lowering:
+                z_goal = gripper[2] + self.RELEASE_BOTTOM - (box[2] - pick_place.BOX_HALF)
+            else:
+                z_goal = max(gripper[2], self.CARRY_Z)
+            action[3] = -1.0
+        limit = self.MAX_STEP[self.task.pace]
+        action[:2] = np.clip(self.GAIN * error, -limit, limit)
+        action[2] = np.clip(self.GAIN * (z_goal - gripper[2]), -limit, limit)
+        return action
+
+
+@pytest.mark.parametrize("n, pace", [(1, "paper"), (2, "fast"), (3, "paper")])
+def test_the_scalar_controller_decides_and_acts_bit_for_bit_as_the_array_one(n, pace):
+    task = load_task("pick_place", n_objects=n, pace=pace)
+    states = np.concatenate([run(task, seed=seed, sigma_cm=sigma).state
+                             for seed, sigma in ((0, 0.0), (1, 0.5), (2, 2.0), (3, 5.0))])
+    # and states the episodes do not reach: boxes lifted, dropped, at the areas' edges
+    rng = np.random.default_rng(n)
+    moved = states[rng.choice(len(states), 300)].copy()
+    moved[:, 4:-1] += rng.normal(0, 3, (300, 3 * n)).astype(np.float32)
+    moved[:50, 4:-1:3] = np.float32(pick_place.BLUE_AREA[0])
+    moved[50:100, 6:-1:3] = np.float32(pick_place.BOX_HALF + pick_place.REST_TOLERANCE)
+    scalar, array = PickPlaceController(task), _ArrayPickPlaceController(task)
+    for state in np.concatenate([states, moved]):
+        for segment in range(4):
+            assert scalar.finished(segment, state) == array.finished(segment, state)
+            if segment in (1, 3):
+                for lowering in (False, True):
+                    scalar._lowering = array._lowering = lowering
+                    assert scalar.manual_action(segment, state).tobytes() == \
+                        array.manual_action(segment, state).tobytes()
+                    assert scalar._lowering == array._lowering
