@@ -225,3 +225,45 @@ def test_rgb_array_render():
     frame = env.render()
     env.close()
     assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 10
+
+
+def _array_step(env, action):
+    """The pick-and-place control step written on arrays: the oracle of the env's scalar code."""
+    import mujoco
+
+    model, data = env.model, env.data
+    a = np.minimum(np.maximum(action, -pick_place.ACTION_LIMIT), pick_place.ACTION_LIMIT)
+    env._theta_ctrl[0] = min(max(env._theta_ctrl[0] + a[3], 0.0), 1.0)
+    mujoco.mj_step(model, data, nstep=pick_place.FINGER_SUBSTEPS)
+    start = env._arm_ctrl.copy()
+    low, high = model.actuator_ctrlrange[:3].T
+    goal = np.minimum(np.maximum(env._arm_qpos + a[:3] * pick_place.UNIT_M, low), high)
+    ramp = (np.arange(1, pick_place.RAMP_CHUNKS + 1) / pick_place.RAMP_CHUNKS)[:, None]
+    for targets in start + ramp * (goal - start):
+        env._arm_ctrl[:] = targets
+        mujoco.mj_step(model, data, nstep=pick_place.RAMP_CHUNK_SUBSTEPS)
+    mujoco.mj_step(model, data, nstep=pick_place.SETTLE_SUBSTEPS)
+    n = env.n_objects
+    obs = np.empty(4 + 3 * n + 1, np.float32)
+    obs[0:3] = env._arm_qpos
+    obs[3] = (env._finger_qpos[0] + env._finger_qpos[1]) / (2 * pick_place.FINGER_TRAVEL)
+    boxes = obs[4:-1].reshape(n, 3)
+    boxes[:] = env._box_qpos[:, :3]
+    obs[:-1] /= pick_place.UNIT_M
+    obs[-1] = np.count_nonzero(pick_place.resting_in_blue_area(boxes))
+    return obs
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_env_steps_bit_for_bit_as_its_array_formulation(n):
+    scalar, array = (PickPlaceTask(n_objects=n).make_env().unwrapped for _ in range(2))
+    rng = np.random.default_rng(n)
+    for episode in range(2):
+        assert np.array_equal(scalar.reset(seed=episode)[0], array.reset(seed=episode)[0])
+        for t in range(60):
+            action = rng.normal(0, 4, 4) * [1, 1, 1, 0.3]  # beyond the limits at times
+            action = action.astype(np.float32) if t % 3 else action  # float64 actions too
+            obs = scalar.step(action)[0]
+            assert obs.tobytes() == _array_step(array, action).tobytes()
+            assert np.array_equal(scalar.data.qpos, array.data.qpos)
+            assert np.array_equal(scalar.data.ctrl, array.data.ctrl)
