@@ -99,7 +99,8 @@ class PickPlaceController(Controller):
         self.segment: int | None = None
         self._lowering = False
         self._targets = [tuple(target) for target in task.targets]
-        self._box_slots = range(4, 4 + 3 * task.n_objects, 3)
+        first = task.state_names.index("object0.x")  # each box's x, y, z follow in the state
+        self._box_slots = range(first, first + 3 * task.n_objects, 3)
 
     def start(self, segment: int) -> None:
         self.segment = segment
