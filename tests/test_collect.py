@@ -9,6 +9,7 @@ from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
 from dipa_cli.rollout.collect import CollectConfig, collect
+from dipa_cli.rollout.episode import Disturbance
 from dipa_cli.tasks.registry import load_task
 
 
@@ -25,6 +26,32 @@ def collect_with_sigma(root, method, sigma, task="reach", episodes=4, seed=0, op
     collect(CollectConfig(task=task, iteration=2, dataset=root, episodes=episodes, method=method, seed=seed,
                           task_options=options or {}))
     return DipaDataset.open(root)
+
+
+def _executed_by_matrix(sigma, clean, rng, bound, low, high):
+    """The disturbance's executed ε written with the Σ factor's matrix product and ``np.clip``:
+    the oracle of ``Disturbance.executed_on``."""
+    sigma = np.asarray(sigma, np.float64)
+    factor = np.diag(np.sqrt(sigma)) if sigma.ndim == 1 else None
+    if factor is None:
+        eigval, eigvec = np.linalg.eigh((sigma + sigma.T) / 2)
+        factor = eigvec * np.sqrt(np.clip(eigval, 0, None))
+    sample = (factor @ rng.standard_normal(len(clean))).astype(np.float32)
+    if bound is not None:
+        sample = np.clip(sample, -bound, bound)
+    return np.clip(clean + sample, low, high) - clean
+
+
+@pytest.mark.parametrize("sigma", [[0.0, 1e-6, 4.0, 25.0], [[2.0, 0.5, 0, 0], [0.5, 1.0, 0, 0], [0, 0, 9.0, 0], [0, 0, 0, 0.0]]])
+@pytest.mark.parametrize("bound", [None, np.array([1.0, 1.0, 0.5, 0.2], np.float32)])
+def test_the_executed_disturbance_is_the_factors_product_clipped(sigma, bound):
+    disturbance, draws = Disturbance(sigma, 4), np.random.default_rng(7)
+    high = np.array([10.0, 10.0, 10.0, 2.0], np.float32)
+    for _ in range(300):
+        clean = (draws.normal(size=4) * draws.choice([0.1, 5.0, 20.0])).astype(np.float32)
+        seed = int(draws.integers(1 << 31))
+        eps = disturbance.executed_on(clean, np.random.default_rng(seed), bound, -high, high)
+        assert eps.tobytes() == _executed_by_matrix(sigma, clean, np.random.default_rng(seed), bound, -high, high).tobytes()
 
 
 @pytest.mark.parametrize("task, options", [("reach", {}), ("pick_place", {"n_objects": 1})])

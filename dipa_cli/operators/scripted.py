@@ -56,8 +56,10 @@ class Controller(abc.ABC):
 
 
 def _saturated(gain: float, error, limit: float):
-    """``gain · error`` clipped to ±``limit``, for one numpy scalar (as ``np.clip`` would)."""
-    return min(max(gain * error, -limit), limit)
+    """``gain · error`` clipped to ±``limit``, for one numpy scalar (as ``np.clip`` would; by
+    comparisons, at a fraction of ``min``'s and ``max``'s cost)."""
+    value = gain * error
+    return -limit if -limit > value else limit if limit < value else value
 
 
 def _larger(a, b):
@@ -164,7 +166,7 @@ class PickPlaceController(Controller):
             if self._lowering:
                 z_goal = gz + self.RELEASE_BOTTOM - (bz - pick_place.BOX_HALF)
             else:
-                z_goal = max(gz, self.CARRY_Z)
+                z_goal = self.CARRY_Z if self.CARRY_Z > gz else gz  # max(gz, CARRY_Z)
             action[3] = -1.0  # keep squeezing
         limit = self.MAX_STEP[self.task.pace]
         action[0] = _saturated(self.GAIN, ex, limit)

@@ -20,10 +20,14 @@ class Disturbance:
 
     def __init__(self, sigma, action_dim: int):
         sigma = np.zeros(action_dim) if sigma is None else np.asarray(sigma, np.float64)
+        self._scale = None
+        """The standard deviations of a diagonal Σ: a sample is then their product with z, which
+        is the factor's product with z (the other terms are zeros) without a matrix product."""
         if sigma.ndim == 1:
             if sigma.shape != (action_dim,) or np.any(sigma < 0):
                 raise ValueError(f"Σ must be {action_dim} non-negative variances, got {sigma.tolist()}")
-            self._factor = np.diag(np.sqrt(sigma))
+            self._scale = np.sqrt(sigma)
+            self._factor = np.diag(self._scale)
         else:
             if sigma.shape != (action_dim, action_dim):
                 raise ValueError(f"Σ must be {action_dim}×{action_dim}, got shape {sigma.shape}")
@@ -36,14 +40,17 @@ class Disturbance:
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         z = rng.standard_normal(self.action_dim)
-        return (self._factor @ z).astype(np.float32)
+        return (self._factor @ z if self._scale is None else self._scale * z).astype(np.float32)
 
     def executed_on(self, clean: np.ndarray, rng: np.random.Generator, bound, low, high) -> np.ndarray:
         """The disturbance that runs on ``clean``: a sample clipped to the task's per-dimension
         ``bound`` (None: none), the action then clipped to the env's ``low``..``high``; returned
-        as executed minus clean, so that ``clean + ε`` is exactly what ran."""
-        sample = self.sample(rng) if bound is None else np.clip(self.sample(rng), -bound, bound)
-        return np.clip(clean + sample, low, high) - clean
+        as executed minus clean, so that ``clean + ε`` is exactly what ran. (Clipped as
+        ``np.clip`` clips, by ``np.minimum`` of ``np.maximum``, at a third of its cost.)"""
+        sample = self.sample(rng)
+        if bound is not None:
+            sample = np.minimum(np.maximum(sample, -bound), bound)
+        return np.minimum(np.maximum(clean + sample, low), high) - clean
 
 
 def run_operator_episode(task, env, operator, *, seed: int, disturbance: Disturbance,

@@ -112,28 +112,25 @@ LOCKSTEP_EPISODES = 16
 
 
 class _TestEpisode:
-    """One test episode in progress: its env, its judge, what it has recorded so far."""
+    """One test episode in progress: its env, what it has recorded so far. The judge watches
+    the recorded steps once the episode is over (``outcome``): its ``next_mode`` depends on
+    (state, mode) alone, so asking it then gives what asking it at each step would, and the
+    steps run without it in between."""
 
     def __init__(self, task, env, judge, *, env_seed: int, rng):
         n = task.max_steps
-        self.env, self.judge, self.limit = env, judge, n
+        self.env, self.judge, self.rng, self.limit = env, judge, rng, n
         self.states = np.empty((n, len(task.state_names)), np.float32)
         self.actions = np.empty((n, len(task.action_names)), np.float32)
         self.modes = np.empty(n, np.int64)
-        self.judged = np.full(n, -1, np.int64)
         self.state, _ = env.reset(seed=env_seed)
-        if judge is not None:
-            judge.reset(self.state, rng=rng)
-        self.mode, self.t, self.still = task.cycle[0], 0, 0
-        self.first_wrong, self.success, self.stalled, self.over = None, False, False, False
+        self.first_state, self.first_mode = self.state, task.cycle[0]
+        self.mode, self.t, self.still = self.first_mode, 0, 0
+        self.success, self.stalled, self.over = False, False, False
 
     def switch(self, new_mode: int, stall_steps: int) -> None:
         """Take the system's mode for this step, unless the episode ends here standing still."""
         t = self.t
-        if self.judge is not None:
-            self.judged[t] = self.judge.next_mode(self.state, self.mode)
-            if self.first_wrong is None and new_mode != self.mode and self.judged[t] != new_mode:
-                self.first_wrong = {"from": int(self.mode), "to": int(new_mode), "step": t}
         unmoved = t > 0 and new_mode == self.mode and _unmoved(self.states[t - 1], self.state)
         self.still = self.still + 1 if unmoved else 0
         if stall_steps and self.still >= stall_steps:
@@ -149,16 +146,29 @@ class _TestEpisode:
         self.success = bool(terminated)
         self.over = bool(terminated or truncated) or self.t >= self.limit
 
+    def judged(self) -> tuple[np.ndarray, dict | None]:
+        """The judge's mode in each recorded state, from the mode the system was in as the step
+        began, and the system's first switch the judge would not have made: {from, to, step}."""
+        t, modes = self.t, self.modes[:self.t].tolist()
+        judge, judged, first_wrong = self.judge, np.empty(t, np.int64), None
+        judge.reset(self.first_state, rng=self.rng)
+        for step, (before, mode) in enumerate(zip([self.first_mode, *modes], modes)):
+            judged[step] = choice = judge.next_mode(self.states[step], before)
+            if first_wrong is None and mode != before and choice != mode:
+                first_wrong = {"from": before, "to": mode, "step": step}
+        return judged, first_wrong
+
     def outcome(self, n_modes: int) -> tuple[dict, dict]:
         t, m = self.t, self.modes[:self.t]
+        judged, first_wrong = self.judged() if self.judge is not None else (np.full(t, -1, np.int64), None)
         result = {"success": self.success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
                   "steps_per_mode": np.bincount(m, minlength=n_modes).tolist(),
-                  "first_wrong_switch": self.first_wrong,
-                  "disagreement_steps": (int(np.count_nonzero(self.judged[:t] != m))
+                  "first_wrong_switch": first_wrong,
+                  "disagreement_steps": (int(np.count_nonzero(judged != m))
                                          if self.judge is not None else None),
                   "stalled": self.stalled}
         return result, {"state": self.states[:t], "action": self.actions[:t], "mode": m,
-                        "operator_mode": self.judged[:t]}
+                        "operator_mode": judged}
 
 
 def _batch_calls(system):
@@ -186,7 +196,7 @@ def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
     from its seed, its judge draws from its own ``rng``, the system's answer for a row is its
     answer for that row alone."""
     decide, act, _ = _batch_calls(system)
-    manual = np.array([m.manual for m in task.modes])
+    manual = tuple(m.manual for m in task.modes)
     multimodal = len(task.modes) > 1
     outcomes: list = [None] * len(starts)
     queue = iter(enumerate(starts))
@@ -205,8 +215,9 @@ def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
         running = [episode for _, episode in lanes.values()]
         if multimodal:
             states = np.stack([e.state for e in running])
-            for e, mode in zip(running, decide(states, np.array([e.mode for e in running]), constrained)):
-                e.switch(int(mode), stall_steps)
+            for e, mode in zip(running, np.asarray(decide(states, np.array([e.mode for e in running]),
+                                                          constrained)).tolist()):
+                e.switch(mode, stall_steps)
         else:
             for e in running:
                 e.switch(e.mode, stall_steps)

@@ -13,6 +13,7 @@ scene when it is constructed.
 
 from __future__ import annotations
 
+from array import array
 from typing import Any
 
 import gymnasium
@@ -50,6 +51,10 @@ ACTION_LIMIT = np.array([10.0, 10.0, 10.0, 2.0], np.float32)
 is executed as recorded instead of clipped on one side; a θ target beyond [0, 1] saturates."""
 
 _LOWEST_ACTION = -ACTION_LIMIT
+_ACTION_BOUNDS = tuple(zip(_LOWEST_ACTION.tolist(), ACTION_LIMIT.tolist()))
+_SINGLE_PRECISION = (np.dtype(np.float16), np.dtype(np.float32))
+"""Action dtypes that numpy clips to float32 against the float32 limits."""
+_UNIT_M_SINGLE = float(np.float32(UNIT_M))
 
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
 MOVE_UP_RIGHT_CLOSE = np.array([5.0, 0.0, 3.0, -1.0], np.float32)
@@ -422,9 +427,10 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         # mean finger travel (m) / FINGER_TRAVEL (cm per rad): the division by UNIT_M below
         # turns it into rad, as it turns the positions into cm.
         positions[3] = (positions[3] + positions[-1]) / (2 * FINGER_TRAVEL)
-        obs = np.divide(positions, UNIT_M, dtype=np.float32)  # cast to float32, then divided
-        boxes = obs[4:-1].tolist()
-        obs[-1] = sum([rests_in_blue_area(*boxes[i:i + 3]) for i in range(0, len(boxes), 3)])
+        obs = positions.astype(np.float32)
+        obs /= UNIT_M  # in float32, by float32(UNIT_M)
+        coordinates = iter(obs[4:-1].tolist())  # x, y, z of each box in turn
+        obs[-1] = sum([rests_in_blue_area(x, y, z) for x, y, z in zip(coordinates, coordinates, coordinates)])
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -442,16 +448,32 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
 
     def step(self, action):
         mujoco, model, data = self._mujoco, self.model, self.data
-        a = np.minimum(np.maximum(action, _LOWEST_ACTION), ACTION_LIMIT)
-        self._theta_ctrl[0] = min(max(self._theta_ctrl[0] + a[3], 0.0), 1.0)
+        # Python floats throughout: the arithmetic numpy does on the action and on three-element
+        # arrays, at a fraction of the cost (and clipping by comparisons, which keep a NaN as
+        # np.minimum and np.maximum do, at a fraction of min's and max's). The action is clipped
+        # to the float32 limits, a float32 result for a float32 action and float64 for any other,
+        # and the move a · UNIT_M keeps that precision: the product of two float32s is exact in
+        # float64, so rounding it to float32 gives float32's product.
+        action = np.asarray(action)
+        (x_low, x_high), (y_low, y_high), (z_low, z_high), (t_low, t_high) = _ACTION_BOUNDS
+        ax, ay, az, at = action.tolist()
+        ax = x_low if x_low > ax else x_high if x_high < ax else ax
+        ay = y_low if y_low > ay else y_high if y_high < ay else ay
+        az = z_low if z_low > az else z_high if z_high < az else az
+        at = t_low if t_low > at else t_high if t_high < at else at
+        if action.dtype in _SINGLE_PRECISION:
+            dx, dy, dz = array("f", (ax * _UNIT_M_SINGLE, ay * _UNIT_M_SINGLE, az * _UNIT_M_SINGLE)).tolist()
+        else:
+            dx, dy, dz = ax * UNIT_M, ay * UNIT_M, az * UNIT_M
+        theta = self._theta_ctrl.item() + at
+        self._theta_ctrl[0] = 0.0 if 0.0 > theta else 1.0 if 1.0 < theta else theta
         mujoco.mj_step(model, data, nstep=FINGER_SUBSTEPS)
-        # Python floats from here: the same float64 arithmetic as numpy's on three-element
-        # arrays, at a fraction of the cost; the move a · UNIT_M keeps the action's precision.
         (x_low, x_high), (y_low, y_high), (z_low, z_high) = self._arm_limits
         x, y, z = self._arm_qpos.tolist()
-        dx, dy, dz = (a[:3] * UNIT_M).tolist()
-        goal_x, goal_y, goal_z = (min(max(x + dx, x_low), x_high), min(max(y + dy, y_low), y_high),
-                                  min(max(z + dz, z_low), z_high))
+        x, y, z = x + dx, y + dy, z + dz
+        goal_x = x_low if x_low > x else x_high if x_high < x else x
+        goal_y = y_low if y_low > y else y_high if y_high < y else y
+        goal_z = z_low if z_low > z else z_high if z_high < z else z
         ctrl = self._arm_ctrl
         start_x, start_y, start_z = ctrl.tolist()
         for f in self._ramp:
