@@ -448,12 +448,10 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
 
     def step(self, action):
         mujoco, model, data = self._mujoco, self.model, self.data
-        # Python floats throughout: the arithmetic numpy does on the action and on three-element
-        # arrays, at a fraction of the cost (and clipping by comparisons, which keep a NaN as
-        # np.minimum and np.maximum do, at a fraction of min's and max's). The action is clipped
-        # to the float32 limits, a float32 result for a float32 action and float64 for any other,
-        # and the move a · UNIT_M keeps that precision: the product of two float32s is exact in
-        # float64, so rounding it to float32 gives float32's product.
+        # Python floats: the arithmetic numpy does on the action and on three-element arrays, at
+        # a fraction of the cost; clipping by comparisons keeps a NaN, as np.minimum does. The
+        # move a · UNIT_M has the clipped action's precision, float32 for a float32 action: the
+        # product of two float32s is exact in float64, so rounding it gives float32's product.
         action = np.asarray(action)
         (x_low, x_high), (y_low, y_high), (z_low, z_high), (t_low, t_high) = _ACTION_BOUNDS
         ax, ay, az, at = action.tolist()
