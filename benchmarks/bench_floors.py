@@ -3,6 +3,7 @@ physics of an evaluation batch and of a collection batch.
 
     python benchmarks/bench_floors.py                         # DIPA, N = 3, iteration 5
     python benchmarks/bench_floors.py --work /tmp/floors --repeats 5 --episodes 30
+    python benchmarks/bench_floors.py --work /tmp/floors --repeats 15 --rollouts-only
 
 Set-up (once per ``--work`` folder, resumable): one run of the pick-and-place study's loop,
 ``dipa run`` for DIPA at N objects, 5 iterations × 10 episodes, 300 epochs with patience 20.
@@ -20,6 +21,9 @@ shared machine wall time also counts the time other work holds the core):
   its actuator targets, replayed from the same reset states (checked to end in the same state);
 - collection: ``collect`` of fresh episodes with the scripted operator (iteration 1, into an
   empty dataset made beforehand) against its bare physics, recorded and replayed the same way.
+
+Each ratio is also given repeat by repeat (a real run and its floor measured seconds apart): on a
+shared machine their spread is the noise a single run carries.
 """
 
 from __future__ import annotations
@@ -217,6 +221,8 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="the study's iterations; the last is measured")
     parser.add_argument("--episodes", type=int, default=10, help="test and collected episodes measured")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rollouts-only", action="store_true",
+                        help="only evaluation and collection (more repeats in the same time)")
     args = parser.parse_args()
 
     import torch
@@ -236,23 +242,25 @@ def main() -> None:
     torch.set_num_threads(config.threads)
     scratch = Path(tempfile.mkdtemp(prefix="floors-"))
     try:
-        result = train_system(episodes, task, method, config, scratch / "system")
-        entries = json.loads((scratch / "system" / "system.json").read_text())["networks"]
-        products, flops = [], 0
-        for name, fit in result.networks.items():
-            dims = [len(entries[name]["inputs"]), *config.hidden, len(entries[name]["outputs"])]
-            run_epoch, epoch_flops = epoch_products(dims, fit.train_steps, fit.val_steps, config.batch_size)
-            products.append((run_epoch, fit.epochs_run))
-            flops += epoch_flops * fit.epochs_run
+        products, flops, result = [], 0, None
+        if not args.rollouts_only:
+            result = train_system(episodes, task, method, config, scratch / "system")
+            entries = json.loads((scratch / "system" / "system.json").read_text())["networks"]
+            for name, fit in result.networks.items():
+                dims = [len(entries[name]["inputs"]), *config.hidden, len(entries[name]["outputs"])]
+                run_epoch, epoch_flops = epoch_products(dims, fit.train_steps, fit.val_steps, config.batch_size)
+                products.append((run_epoch, fit.epochs_run))
+                flops += epoch_flops * fit.epochs_run
         eval_env, eval_calls, eval_steps = evaluation_calls(run, k, args.episodes)
         coll_env, coll_calls, coll_steps = collection_calls(args.objects, args.episodes, seed=1)
 
         times = {key: [] for key in ("train", "products", "evaluate", "evaluate_alone", "eval_bare", "collect",
                                      "collect_bare")}
         for repeat in range(args.repeats):
-            times["train"].append(cpu_time(lambda: train_system(episodes, task, method, config,
-                                                                scratch / "system")))
-            times["products"].append(sum(epochs * cpu_time(run_epoch, 3) for run_epoch, epochs in products))
+            if not args.rollouts_only:
+                times["train"].append(cpu_time(lambda: train_system(episodes, task, method, config,
+                                                                    scratch / "system")))
+                times["products"].append(sum(epochs * cpu_time(run_epoch, 3) for run_epoch, epochs in products))
             for key in ("evaluate", "evaluate_alone")[::1 if repeat % 2 == 0 else -1]:
                 with one_episode_at_a_time() if key == "evaluate_alone" else contextlib.nullcontext():
                     times[key].append(cpu_time(lambda: evaluate(EvaluateConfig(
@@ -265,24 +273,31 @@ def main() -> None:
             times["collect_bare"].append(bare_replay_seconds(coll_env, coll_calls))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    med = {key: statistics.median(v) for key, v in times.items()}
+    med = {key: statistics.median(v) for key, v in times.items() if v}
 
-    fits = ", ".join(f"{n}: {f.train_steps} rows, {f.epochs_run} epochs" for n, f in result.networks.items())
+    def paired(floor: str, real: str) -> str:
+        """Each repeat's own ratio, measured seconds apart: the spread shows the machine's noise."""
+        ratios = sorted(f / r for f, r in zip(times[floor], times[real]))
+        return f"per repeat {ratios[0]:.2f}–{ratios[-1]:.2f}, median {statistics.median(ratios):.2f}"
+
     print(f"pick_place N={args.objects}, DIPA iteration {k} ({len(episodes)} episodes); CPU seconds, "
           f"median of {args.repeats} interleaved repeats, {config.threads} torch thread(s)")
-    print(f"training ({fits}):")
-    print(f"  train_system {med['train']:7.2f} s   products alone {med['products']:6.2f} s "
-          f"({flops / 1e9:.1f} GFLOP, {flops / med['products'] / 1e9:.0f} GFLOP/s)   "
-          f"real ÷ floor {med['train'] / med['products']:.2f}")
+    if result is not None:
+        fits = ", ".join(f"{n}: {f.train_steps} rows, {f.epochs_run} epochs" for n, f in result.networks.items())
+        print(f"training ({fits}):")
+        print(f"  train_system {med['train']:7.2f} s   products alone {med['products']:6.2f} s "
+              f"({flops / 1e9:.1f} GFLOP, {flops / med['products'] / 1e9:.0f} GFLOP/s)   "
+              f"real ÷ floor {med['train'] / med['products']:.2f}")
+        print(f"  floor ÷ real {paired('products', 'train')}")
     print(f"evaluation ({args.episodes} test episodes, {eval_steps} steps):")
     print(f"  evaluate {med['evaluate']:7.2f} s   bare physics {med['eval_bare']:6.2f} s   "
-          f"bare ÷ real {med['eval_bare'] / med['evaluate']:.2f}")
+          f"bare ÷ real {med['eval_bare'] / med['evaluate']:.2f} ({paired('eval_bare', 'evaluate')})")
     print(f"  one episode at a time {med['evaluate_alone']:.2f} s "
           f"(bare ÷ real {med['eval_bare'] / med['evaluate_alone']:.2f}): "
           f"lock-stepped {med['evaluate_alone'] / med['evaluate']:.2f}× faster")
     print(f"collection ({args.episodes} episodes, {coll_steps} steps):")
     print(f"  collect {med['collect']:8.2f} s   bare physics {med['collect_bare']:6.2f} s   "
-          f"bare ÷ real {med['collect_bare'] / med['collect']:.2f}")
+          f"bare ÷ real {med['collect_bare'] / med['collect']:.2f} ({paired('collect_bare', 'collect')})")
 
 
 if __name__ == "__main__":
