@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.errors import DipaError
-from dipa_cli.loop.run import RunConfig, run_experiment, run_steps_done
+from dipa_cli.loop.run import RunConfig, read_experiment, record_experiment, run_experiment, run_steps_done
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
 from dipa_cli.report.document import write_report
 from dipa_cli.rollout.collect import CollectConfig, collect
@@ -345,6 +345,18 @@ def test_runs_are_grouped_by_cell_in_groups_of_near_equal_size(tmp_path):
         ("bc", 2, [5, 6]), ("dipa", 3, [7, 8])]
     assert sorted(len(g) for g in plan_groups(plan[:7], stack=10, workers=2)) == [3, 4]  # a group per worker
     assert all(len(g) == 1 for g in plan_groups(plan, stack=1, workers=2))
+
+
+def test_a_grid_resumed_under_another_name_of_its_folder_is_recorded_once(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.chdir(tmp_path)
+    grid = dict(task="reach", methods=["dipa"], iterations=1, episodes=1, seeds=1, test_episodes=1, train=TINY_TRAIN)
+    for out in (Path("exp"), tmp_path / "exp", Path("exp/../exp")):
+        record_experiment(RunConfig(out=out, **grid))
+    assert [i["out"] for i in read_experiment(tmp_path / "exp")["invocations"]] == ["exp"]
+    record_experiment(RunConfig(out=tmp_path / "exp", **{**grid, "seeds": 2}))  # another grid: recorded
+    assert len(read_experiment(tmp_path / "exp")["invocations"]) == 2
 
 
 def test_resuming_with_other_settings_is_refused_and_extending_is_not(tmp_path):

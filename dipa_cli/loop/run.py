@@ -364,10 +364,16 @@ def record_experiment(config: RunConfig) -> None:
     existing = read_experiment(Path(config.out))
     entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in _recorded(config).items() if k not in EXECUTION}
     entry["runs"] = [r.name for r in config.runs()]
-    if entry not in existing["invocations"]:
+    # The same grid resumed with the folder named another way (relative, absolute, moved to
+    # another machine) is the same invocation: ``out`` is where it was first run from.
+    if not any(_without_out(entry) == _without_out(known) for known in existing["invocations"]):
         existing["invocations"].append(entry)
     Path(config.out).mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))
+
+
+def _without_out(entry: dict) -> dict:
+    return {k: v for k, v in entry.items() if k != "out"}
 
 
 SETTINGS = ("episodes", "test_episodes", "final_test_episodes", "train", "stall_steps", "takeover")
