@@ -502,3 +502,28 @@ def test_a_commit_waiting_on_a_reader_of_its_own_thread_ends_in_an_error(tmp_pat
     reader.close()
     assert validate(root) == [] and DipaDataset.open(root).num_episodes == 1
     assert not [p for p in root.rglob("*") if ".tmp-" in p.name]  # the refused commit's files are gone
+
+
+def test_a_sidecar_is_validated_once_per_content_and_again_when_it_changes(world, monkeypatch):
+    from dipa_cli.dataset import sidecar
+    from dipa_cli.errors import DatasetError
+
+    root, _ = world
+    checked, validate_sidecar = [], sidecar.validate_sidecar
+
+    def counted(meta):
+        checked.append(meta["episodes"][0]["length"])
+        validate_sidecar(meta)
+
+    monkeypatch.setattr(sidecar, "_VALIDATED", type(sidecar._VALIDATED)())
+    monkeypatch.setattr(sidecar, "validate_sidecar", counted)
+    DipaDataset.open(root)
+    DipaDataset.open(root)
+    assert len(checked) == 1  # the same bytes: checked once
+    meta = json.loads((root / layout.SIDECAR).read_text())
+    meta["episodes"][0]["length"] = -1
+    (root / layout.SIDECAR).write_text(json.dumps(meta))
+    for _ in range(2):  # other bytes: checked, refused, and checked again the next time
+        with pytest.raises(DatasetError, match="does not match its schema"):
+            DipaDataset.open(root)
+    assert checked[1:] == [-1, -1]

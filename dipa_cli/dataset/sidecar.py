@@ -6,11 +6,14 @@ repository's ``schema/dipa-dataset.schema.json`` is a link to it.
 
 from __future__ import annotations
 
+import hashlib
 import json
+from collections import OrderedDict
 from functools import lru_cache
 from importlib.resources import files
 from pathlib import Path
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout, paths
 from dipa_cli.errors import DatasetError
 
@@ -54,10 +57,28 @@ def check_format_version(root: Path, meta) -> None:
                        f"format {FORMAT_VERSION}")
 
 
+_VALIDATED: OrderedDict[bytes, None] = OrderedDict()
+"""sha256 of the sidecar files this process has read and found valid, newest last: validating
+one takes about 0.35 ms per episode entry, and a study's steps open an unchanged dataset again
+and again (train, Σ, evaluate)."""
+_VALIDATED_KEPT = 256
+
+
 def load_sidecar(root: Path) -> dict:
-    meta = paths.read_json(root / layout.SIDECAR)
+    """``meta/dipa.json`` of the dataset at ``root``, checked against the schema (unless these
+    very bytes were found valid before in this process)."""
+    path = root / layout.SIDECAR
+    data = paths.read_file(path, limits.MAX_METADATA_BYTES)
+    meta = paths.loads_json(data, path)
     check_format_version(root, meta)
-    validate_sidecar(meta)
+    digest = hashlib.sha256(data).digest()
+    if digest in _VALIDATED:
+        _VALIDATED.move_to_end(digest)
+    else:
+        validate_sidecar(meta)
+        _VALIDATED[digest] = None
+        if len(_VALIDATED) > _VALIDATED_KEPT:
+            _VALIDATED.popitem(last=False)
     return meta
 
 
