@@ -262,7 +262,7 @@ def test_the_env_steps_bit_for_bit_as_its_array_formulation(n):
         assert np.array_equal(scalar.reset(seed=episode)[0], array.reset(seed=episode)[0])
         for t in range(60):
             action = rng.normal(0, 4, 4) * [1, 1, 1, 0.3]  # beyond the limits at times
-            action = action.astype(np.float32) if t % 3 else action  # float64 actions too
+            action = action.astype(["<f8", "<f4", ">f4", "<f2", "<i8"][t % 5])  # as numpy promotes each
             obs = scalar.step(action)[0]
             assert obs.tobytes() == _array_step(array, action).tobytes()
             assert np.array_equal(scalar.data.qpos, array.data.qpos)

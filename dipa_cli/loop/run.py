@@ -366,7 +366,8 @@ def record_experiment(config: RunConfig) -> None:
     entry["runs"] = [r.name for r in config.runs()]
     # The same grid resumed with the folder named another way (relative, absolute, moved to
     # another machine) is the same invocation: ``out`` is where it was first run from.
-    if not any(_without_out(entry) == _without_out(known) for known in existing["invocations"]):
+    if not any(isinstance(known, dict) and _without_out(known) == _without_out(entry)
+               for known in existing["invocations"]):
         existing["invocations"].append(entry)
     Path(config.out).mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))

@@ -52,8 +52,6 @@ is executed as recorded instead of clipped on one side; a θ target beyond [0, 1
 
 _LOWEST_ACTION = -ACTION_LIMIT
 _ACTION_BOUNDS = tuple(zip(_LOWEST_ACTION.tolist(), ACTION_LIMIT.tolist()))
-_SINGLE_PRECISION = (np.dtype(np.float16), np.dtype(np.float32))
-"""Action dtypes that numpy clips to float32 against the float32 limits."""
 _UNIT_M_SINGLE = float(np.float32(UNIT_M))
 
 MOVE_LEFT_OPEN = np.array([-5.0, 0.0, 0.0, 1.0], np.float32)
@@ -459,7 +457,7 @@ class PickPlaceEnv(OverviewRendering, gymnasium.Env):
         ay = y_low if y_low > ay else y_high if y_high < ay else ay
         az = z_low if z_low > az else z_high if z_high < az else az
         at = t_low if t_low > at else t_high if t_high < at else at
-        if action.dtype in _SINGLE_PRECISION:
+        if action.dtype.kind == "f" and action.dtype.itemsize <= 4:  # clipped to float32 by numpy
             dx, dy, dz = array("f", (ax * _UNIT_M_SINGLE, ay * _UNIT_M_SINGLE, az * _UNIT_M_SINGLE)).tolist()
         else:
             dx, dy, dz = ax * UNIT_M, ay * UNIT_M, az * UNIT_M
