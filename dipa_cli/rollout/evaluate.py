@@ -188,13 +188,13 @@ def _batch_calls(system):
     return decide, act, 1
 
 
-def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
+def _run_episodes(task, envs, system, judge, starts, *, constrained: bool,
                   stall_steps: int) -> list[tuple[dict, dict]]:
     """Run the test episodes ``starts`` ((env_seed, rng) each) on ``envs`` stepped together: at
     each control step every running episode's state goes to the system in one batch, and an env
     whose episode ends takes the next. Each episode comes out as it would alone: its env is reset
-    from its seed, its judge draws from its own ``rng``, the system's answer for a row is its
-    answer for that row alone."""
+    from its seed, the system's answer for a row is its answer for that row alone, and the one
+    ``judge`` (or None) watches each finished episode in turn, reset with its own ``rng``."""
     decide, act, _ = _batch_calls(system)
     manual = tuple(m.manual for m in task.modes)
     multimodal = len(task.modes) > 1
@@ -206,7 +206,7 @@ def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
         for i, (env_seed, rng) in queue:
             if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
                 system.reset(env_seed)
-            lanes[lane] = (i, _TestEpisode(task, envs[lane], judges[lane], env_seed=env_seed, rng=rng))
+            lanes[lane] = (i, _TestEpisode(task, envs[lane], judge, env_seed=env_seed, rng=rng))
             return
 
     for lane in range(len(envs)):
@@ -241,7 +241,7 @@ def _run_episodes(task, envs, system, judges, starts, *, constrained: bool,
 def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool,
                  stall_steps: int) -> tuple[dict, dict]:
     """One test episode on its own."""
-    return _run_episodes(task, [env], system, [judge], [(env_seed, rng)], constrained=constrained,
+    return _run_episodes(task, [env], system, judge, [(env_seed, rng)], constrained=constrained,
                          stall_steps=stall_steps)[0]
 
 
@@ -271,11 +271,11 @@ def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
     try:
         for _ in range(width):
             envs.append(task.make_env())
-        judges = [load_operator(task.judge, task) if task.judge else None for _ in envs]
+        judge = load_operator(task.judge, task) if task.judge else None
         if hasattr(system, "watch"):  # a policy that sees camera views of the env
             system.watch(envs[0])
         starts = [episode_seed(job["seed"], "evaluate", e) for e in job["episodes"]]
-        outcomes = _run_episodes(task, envs, system, judges, starts, constrained=job["constrained"],
+        outcomes = _run_episodes(task, envs, system, judge, starts, constrained=job["constrained"],
                                  stall_steps=job["stall_steps"])
     finally:  # however it ends (a robot's env disconnects it)
         for env in envs:
