@@ -20,14 +20,12 @@ class Disturbance:
 
     def __init__(self, sigma, action_dim: int):
         sigma = np.zeros(action_dim) if sigma is None else np.asarray(sigma, np.float64)
-        self._scale = None
-        """The standard deviations of a diagonal Σ: a sample is then their product with z, which
-        is the factor's product with z (the other terms are zeros) without a matrix product."""
         if sigma.ndim == 1:
             if sigma.shape != (action_dim,) or np.any(sigma < 0):
                 raise ValueError(f"Σ must be {action_dim} non-negative variances, got {sigma.tolist()}")
-            self._scale = np.sqrt(sigma)
-            self._factor = np.diag(self._scale)
+            # the standard deviations: their product with z is diag(σ)^½ @ z (the other terms
+            # are zeros) without a matrix product
+            self._factor = np.sqrt(sigma)
         else:
             if sigma.shape != (action_dim, action_dim):
                 raise ValueError(f"Σ must be {action_dim}×{action_dim}, got shape {sigma.shape}")
@@ -40,7 +38,7 @@ class Disturbance:
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         z = rng.standard_normal(self.action_dim)
-        return (self._factor @ z if self._scale is None else self._scale * z).astype(np.float32)
+        return (self._factor * z if self._factor.ndim == 1 else self._factor @ z).astype(np.float32)
 
     def executed_on(self, clean: np.ndarray, rng: np.random.Generator, bound, low, high) -> np.ndarray:
         """The disturbance that runs on ``clean``: a sample clipped to the task's per-dimension
