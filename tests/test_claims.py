@@ -4,8 +4,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.report.claims import (PICK_PLACE_CLAIMS, SIGMA, SOIL_FLATTEN_CLAIMS, SUCCESS, Cell, Claim, decide,
-                                     verdict_rows)
+from dipa_cli.report.claims import (PICK_PLACE_CLAIMS, SIGMA, SOIL_FLATTEN_CLAIMS, SUCCESS, UNTESTABLE_CEILING,
+                                     UNTESTABLE_FLOOR, Cell, Claim, decide, final_successes, verdict_rows)
 from dipa_cli.report.intervals import HELD, NOT_HELD, UNRESOLVED
 from dipa_cli.report.results import RunResult
 
@@ -91,3 +91,66 @@ def test_soil_claims_are_the_runs_tasks_and_read_the_second_iterations_success()
     # a pick-and-place cell never takes a soil run
     assert not Cell("dipa", 3).holds(runs[0]) and not Cell("dipa", task="soil_fill").holds(runs[0])
     assert decide([soil_run("reach", "dipa", 0, [1], [1], (0, 0, 0, 0))]) == []
+
+
+def test_cells_at_zero_or_at_one_hundred_percent_are_untestable():
+    runs = [fake_run(m, 1, s, [0] * 30) for m in ("dart", "bc") for s in range(10)]
+    runs += [fake_run(m, 3, s, [1] * 30) for m in ("dipa", "dipa-minus") for s in range(10)]
+    runs += [fake_run("bcpa", 3, s, [1] * 29 + [0] if s == 0 else [1] * 30) for s in range(10)]
+    by_name = {v.claim.name: v for v in decide(runs)}
+    assert by_name["DART > BC at N = 1"].verdict == UNTESTABLE_FLOOR
+    assert by_name["DIPA > DIPA(-) at N = 3"].verdict == UNTESTABLE_CEILING
+    # one failed episode in one cell: the comparison could tell, and does not
+    assert by_name["DIPA > BCPA at N = 3"].verdict == UNRESOLVED
+    rows = {r[0]: r for r in verdict_rows(list(by_name.values()))}
+    assert rows["DART > BC at N = 1"][4] == "untestable (floor)"
+    # Σ at 0 in both cells is a level, not a floor of success
+    sigma = Claim("x", "", SIGMA, Cell("dart", 1), Cell("bc", 1))
+    assert decide(runs, [sigma])[0].verdict == UNRESOLVED
+
+
+def _seed_spread_runs(seeds_b=range(10), episodes_b=30):
+    """Ten seeds whose success ranges from 10 % to 90 %; DIPA wins 3 more of the same 30 test
+    episodes than DIPA(-) in every seed."""
+    rng = np.random.default_rng(0)
+    runs = []
+    for seed, seed_b, rate in zip(range(10), seeds_b, np.linspace(0.1, 0.9, 10)):
+        outcomes = (rng.random(30) < rate).astype(float)
+        better = outcomes.copy()
+        better[np.flatnonzero(outcomes == 0)[:3]] = 1.0
+        runs += [fake_run("dipa", 3, seed, better), fake_run("dipa-minus", 3, seed_b, outcomes[:episodes_b])]
+    return runs
+
+
+def test_cells_that_share_seeds_are_compared_paired():
+    claim = PICK_PLACE_CLAIMS[0]
+    assert claim.name == "DIPA > DIPA(-) at N = 3"
+    (v,) = decide(_seed_spread_runs(), [claim])
+    assert v.comparison.paired and v.verdict == HELD
+    assert v.comparison.unpaired.verdict == UNRESOLVED
+    assert abs(v.comparison.difference.mean - 0.1) < 1e-9
+    (row,) = verdict_rows([v])
+    assert row[3].startswith("paired: 10 % [") and "; unpaired: 10 % [" in row[3]
+
+
+def test_cells_without_common_seeds_or_test_episodes_are_compared_unpaired():
+    claim = PICK_PLACE_CLAIMS[0]
+    for runs in (_seed_spread_runs(seeds_b=range(10, 20)), _seed_spread_runs(episodes_b=29)):
+        (v,) = decide(runs, [claim])
+        assert not v.comparison.paired and v.comparison.unpaired is None and v.verdict == UNRESOLVED
+    # the same seeds in two task variants are not common random numbers of one comparison
+    runs = [r for r in _seed_spread_runs() if r.method == "dipa"]
+    runs += [fake_run("dipa", 3, s, final_successes(r), threshold="xs")
+             for s, r in enumerate(runs)]
+    (v,) = decide(runs, [Claim("x", "", SUCCESS, Cell("dipa", 3), Cell("dipa", 3, "xs"))])
+    assert not v.comparison.paired
+
+
+def test_paired_sigma_claims_compare_per_seed():
+    """Σ levels spread over a factor of 3 across seeds, DIPA 5 % above DIPA(-) in each."""
+    levels = np.linspace(1.0, 3.0, 10)
+    runs = [fake_run("dipa", 3, s, [1], sigma=(1.05 * x, 0, 0, 0)) for s, x in enumerate(levels)]
+    runs += [fake_run("dipa-minus", 3, s, [1], sigma=(x, 0, 0, 0)) for s, x in enumerate(levels)]
+    by_name = {v.claim.name: v for v in decide(runs)}
+    v = by_name["Σ: DIPA > DIPA(-) at N = 3"]
+    assert v.comparison.paired and v.verdict == HELD and v.comparison.unpaired.verdict == UNRESOLVED

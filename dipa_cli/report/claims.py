@@ -6,6 +6,13 @@ final iteration's test success (per episode, so runs and episodes are resampled)
 success after the second iteration, or the level of the last Σ a run estimated (one value per
 run). ``docs/results-pick-place.md`` and ``docs/results-soil.md`` list the same comparisons;
 they are fixed before the study's results are seen, and never added to or dropped afterwards.
+
+Two cells of one task variant pair when they hold the same run seeds (one run each) and each
+seed's test episodes are the same (episode numbers and start seeds): the runs of different
+methods then share their common random numbers, and the paired comparison decides, the unpaired
+one shown beside it; otherwise the unpaired one decides. A success comparison whose cells are
+all at 0 % (every test episode of every run failed) or all at 100 % is untestable (floor or
+ceiling): no method could have been told from another there.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ MIN_RUNS = 5
 """A comparison with a cell of fewer runs gets no verdict: a bootstrap over two or three runs
 cannot see how much runs vary."""
 TOO_FEW = f"too few runs (< {MIN_RUNS} in a cell)"
+UNTESTABLE_FLOOR, UNTESTABLE_CEILING = "untestable (floor)", "untestable (ceiling)"
 POSITION_ACTIONS = ("delta.x", "delta.y", "delta.z", "velocity.x", "velocity.y", "velocity.z")
 """Σ is compared on the position actions (pick-and-place's deltas, the soil tasks' bucket velocities):
 θ's unit differs, and only PA methods leave it out."""
@@ -63,6 +71,9 @@ class Claim:
     lesser_low: Cell | None = None
     """With these, the claim is about drops: ``lesser`` loses more from ``lesser → lesser_low``
     than ``greater`` does from ``greater → greater_low``."""
+
+    def cells(self) -> list[Cell]:
+        return [c for c in (self.greater, self.lesser, self.greater_low, self.lesser_low) if c is not None]
 
     def statement(self) -> str:
         if self.greater_low is None:
@@ -121,12 +132,27 @@ RESULTS_DOC = {"pick_place": "docs/results-pick-place.md", "soil_flatten": "docs
                "soil_fill": "docs/results-soil.md"}
 
 
+def _episode_outcomes(metrics: dict) -> tuple[list[float], list]:
+    """A evaluation's per-episode outcomes (1 success, 0 failure) and which test episode each
+    is (its number and start seed)."""
+    rows = metrics["per_episode"]
+    return [float(e["success"]) for e in rows], [(e.get("episode"), e.get("env_seed")) for e in rows]
+
+
+def final_outcomes(run: RunResult) -> tuple[list[float], list] | None:
+    final = run.final_evaluation()
+    return None if final is None else _episode_outcomes(final[1])
+
+
+def early_outcomes(run: RunResult) -> tuple[list[float], list] | None:
+    found = [m for m in run.evaluations_with() if m["iteration"] == 2 and m["per_episode"]]
+    return _episode_outcomes(found[-1]) if found else None
+
+
 def final_successes(run: RunResult) -> list[float] | None:
     """The final iteration's per-episode test outcomes (1 success, 0 failure), or None."""
-    final = run.final_evaluation()
-    if final is None:
-        return None
-    return [float(e["success"]) for e in final[1]["per_episode"]]
+    found = final_outcomes(run)
+    return None if found is None else found[0]
 
 
 def early_successes(run: RunResult) -> list[float] | None:
@@ -146,9 +172,43 @@ def final_sigma_level(run: RunResult) -> list[float] | None:
     return [float(diag[picked].sum())]
 
 
-def _values(runs: list[RunResult], cell: Cell, quantity: str) -> list[list[float]]:
-    read = {SUCCESS: final_successes, EARLY_SUCCESS: early_successes, SIGMA: final_sigma_level}[quantity]
-    return [v for r in runs if cell.holds(r) and (v := read(r)) is not None]
+def _sigma_outcome(run: RunResult) -> tuple[list[float], list] | None:
+    level = final_sigma_level(run)
+    return None if level is None else (level, [None])
+
+
+READERS = {SUCCESS: final_outcomes, EARLY_SUCCESS: early_outcomes, SIGMA: _sigma_outcome}
+
+
+@dataclass(frozen=True)
+class CellRuns:
+    """A cell's runs as a comparison reads them."""
+
+    seeds: list[int | None]
+    values: list[list[float]]
+    episodes: list[list]
+    """Per run, which test episode each value is (None for a value per run)."""
+
+
+def cell_runs(runs: list[RunResult], cell: Cell, quantity: str) -> CellRuns:
+    found = [(r.seed, *read) for r in runs if cell.holds(r) and (read := READERS[quantity](r)) is not None]
+    return CellRuns([f[0] for f in found], [f[1] for f in found], [f[2] for f in found])
+
+
+def paired_by_seed(a: CellRuns, b: CellRuns) -> tuple[list[list[float]], list[list[float]]] | None:
+    """A's and B's values in the order of their common seeds when the cells pair (module
+    docstring), else None."""
+    if None in a.seeds or len(set(a.seeds)) != len(a.seeds) or sorted(a.seeds) != sorted(b.seeds):
+        return None
+    order_b = {seed: i for i, seed in enumerate(b.seeds)}
+    pairs = [(i, order_b[seed]) for i, seed in enumerate(a.seeds)]
+    if any(a.episodes[i] != b.episodes[j] for i, j in pairs):
+        return None
+    return [a.values[i] for i, _ in pairs], [b.values[j] for _, j in pairs]
+
+
+def _same_variant(a: Cell, b: Cell) -> bool:
+    return (a.task, a.n_objects, a.threshold, a.pace) == (b.task, b.n_objects, b.threshold, b.pace)
 
 
 @dataclass(frozen=True)
@@ -163,6 +223,12 @@ class Verdict:
     def verdict(self) -> str:
         if self.comparison is None:
             return "not measured"
+        if self.claim.quantity != SIGMA:
+            means = {iv.mean for iv in self.cells.values()}
+            if means == {0.0}:
+                return UNTESTABLE_FLOOR
+            if means == {1.0}:
+                return UNTESTABLE_CEILING
         if min(iv.runs for iv in self.cells.values()) < MIN_RUNS:
             return TOO_FEW
         return self.comparison.verdict
@@ -175,28 +241,41 @@ def decide(runs: list[RunResult], claims=None, *, seed: int = 0) -> list[Verdict
         claims = CLAIMS_BY_TASK.get(runs[0].task, ()) if runs else ()
     out = []
     for claim in claims:
-        cells = [c for c in (claim.greater, claim.lesser, claim.greater_low, claim.lesser_low) if c is not None]
-        values = {str(c): _values(runs, c, claim.quantity) for c in cells}
-        measured = {name: intervals.interval(v, seed=seed) for name, v in values.items() if v}
+        cells = claim.cells()
+        found = {str(c): cell_runs(runs, c, claim.quantity) for c in cells}
+        measured = {name: intervals.interval(f.values, seed=seed) for name, f in found.items() if f.values}
         if len(measured) < len(cells):
             out.append(Verdict(claim, measured, None))
             continue
-        v = [values[str(c)] for c in cells]
-        comparison = (intervals.compare(v[0], v[1], seed=seed) if claim.greater_low is None else
-                      intervals.compare_drops(v[0], v[2], v[1], v[3], seed=seed))
+        v = [found[str(c)] for c in cells]
+        if claim.greater_low is None:
+            pairs = paired_by_seed(v[0], v[1]) if _same_variant(*cells) else None
+            comparison = (intervals.compare_paired(*pairs, seed=seed) if pairs else
+                          intervals.compare(v[0].values, v[1].values, seed=seed))
+        else:
+            high, low = paired_by_seed(v[0], v[1]), paired_by_seed(v[2], v[3])
+            if high and low and _same_variant(cells[0], cells[1]) and _same_variant(cells[2], cells[3]):
+                comparison = intervals.compare_drops(high[0], low[0], high[1], low[1], seed=seed, paired=True)
+            else:
+                comparison = intervals.compare_drops(v[0].values, v[2].values, v[1].values, v[3].values, seed=seed)
         out.append(Verdict(claim, measured, comparison))
     return out
 
 
 def verdict_rows(verdicts: list[Verdict]) -> list[list[str]]:
-    """One row a claim: the claim, each cell's mean and interval, the difference, the verdict."""
+    """One row a claim: the claim, each cell's mean and interval, the difference (paired, the
+    paired one, which decides, then the unpaired one), the verdict."""
     rows = []
     for v in verdicts:
         scale, digits, unit = (1, 3, "") if v.claim.quantity == SIGMA else (100, 0, " %")
         cells = "; ".join(f"{name}: {iv.format(scale, digits, unit)}" for name, iv in v.cells.items()) or "-"
-        diff = v.comparison.difference.format(scale, digits, unit) if v.comparison else "-"
+        c = v.comparison
+        diff = "-" if c is None else c.difference.format(scale, digits, unit)
+        if c is not None and c.paired:
+            diff = f"paired: {diff}; unpaired: {c.unpaired.difference.format(scale, digits, unit)}"
         rows.append([v.claim.name, v.claim.statement(), cells, diff, v.verdict])
     return rows
 
 
-VERDICT_HEADER = ["claim", "compared", "cells: mean [95 % interval] (runs)", "difference [95 % interval]", "verdict"]
+VERDICT_HEADER = ["claim", "compared", "cells: mean [95 % interval] (runs)",
+                  "difference [95 % interval] (paired: seeds)", "verdict"]
