@@ -245,3 +245,68 @@ def test_a_threshold_grid_gets_its_bars_with_intervals(copy):
     paths = write_report(copy)
     assert (paths["figures"] / "success_by_threshold.png").stat().st_size > 5000
     assert "## Threshold comparison X_L / X_M / X_S" in paths["markdown"].read_text()
+
+
+def test_the_per_run_and_per_episode_values_are_written(copy):
+    import csv
+
+    set_outcomes(copy, DIPA, [False, True, True])
+    paths = write_report(copy)
+    per_run = {r["run"]: r for r in csv.DictReader((paths["tables"] / "per_run.csv").open())}
+    assert set(per_run) == {DIPA, BCPA}
+    dipa = per_run[DIPA]
+    assert (dipa["method"], dipa["seed"], dipa["iterations completed"]) == ("dipa", "0", "2")
+    assert (dipa["final test episodes"], dipa["final successes"]) == ("3", "2")
+    assert float(dipa["final success"]) == pytest.approx(2 / 3)
+    meta = json.loads((copy / DIPA / "meta" / "dipa.json").read_text())
+    last = [e for e in meta["sigma_history"] if e["provenance"].get("source") == "estimate"][-1]
+    sigma = np.asarray(last["sigma"])
+    sigma = np.diag(sigma) if sigma.ndim == 2 else sigma
+    assert float(dipa["final Σ (position)"]) == pytest.approx(sigma[:3].sum(), rel=1e-12)
+    episodes = list(csv.DictReader((paths["tables"] / "per_episode.csv").open()))
+    for run in (DIPA, BCPA):
+        for evaluation in ("iter-001", "iter-002"):
+            metrics = json.loads((copy / run / "dipa" / "evaluations" / evaluation / "metrics.json").read_text())
+            rows = [e for e in episodes if e["run"] == run and e["evaluation"] == evaluation]
+            assert [int(e["success"]) for e in rows] == [int(e["success"]) for e in metrics["per_episode"]]
+            assert [int(e["env seed"]) for e in rows] == [e["env_seed"] for e in metrics["per_episode"]]
+            assert [e["first wrong switch step"] for e in rows] == [
+                str(e["first_wrong_switch"]["step"]) if e["first_wrong_switch"] else "" for e in metrics["per_episode"]]
+
+
+def test_the_protocol_is_recorded_at_the_start_and_shown_in_the_report(study, copy, tmp_path):
+    from dipa_cli.loop.run import RunConfig, run_experiment
+    from dipa_cli.report.provenance import code_version
+
+    [start] = json.loads((study / "protocol.json").read_text())["starts"]
+    assert start["code"] == code_version() and start["command"] and start["started"].startswith("20")
+    [grid] = start["settings"]
+    assert grid["methods"] == ["dipa", "bcpa"] and grid["episodes"] == 2 and grid["task_grid"]["n_objects"] == [1]
+    planned = tmp_path / "preregistered.json"
+    planned.write_text(json.dumps({"code": "0" * 12, "settings": {**grid, "episodes": 30, "test_episodes": 3}}))
+    summary = run_experiment(RunConfig(task="pick_place", methods=["dipa", "bcpa"], out=copy, iterations=2,
+                                       episodes=2, seeds=1, task_grid={"n_objects": [1], "pace": ["fast"]},
+                                       test_episodes=3, train={"epochs": 5, "patience": 5}, workers=1),
+                             preregistered=planned)
+    differences = summary["protocol_differences"]
+    assert len(differences) == 2 and differences[0].startswith("code: pre-registered 000000000000, run ")
+    assert differences[1] == "episodes: pre-registered 30, run 2"
+    starts = json.loads((copy / "protocol.json").read_text())["starts"]
+    assert len(starts) == 2 and starts[1]["preregistered"]["differences"] == differences
+    md = write_report(copy)["markdown"].read_text()
+    assert "2 difference(s): code: pre-registered 000000000000" in md and "episodes: pre-registered 30, run 2" in md
+    assert md.count("Started 20") == 2
+
+
+def test_a_pre_registration_that_is_not_one_is_refused_before_anything_runs(copy, tmp_path):
+    from dipa_cli.loop.run import RunConfig, run_experiment
+
+    before = (copy / "protocol.json").read_bytes()
+    bad = tmp_path / "bad.json"
+    for text in ("not json", json.dumps({"settings": 3}), json.dumps({"code": 1, "settings": {}})):
+        bad.write_text(text)
+        with pytest.raises(DipaError, match="pre-registered protocol"):
+            run_experiment(RunConfig(task="pick_place", methods=["dipa"], out=copy, iterations=2, episodes=2,
+                                     seeds=1, task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=3,
+                                     train={"epochs": 5, "patience": 5}, workers=1), preregistered=bad)
+    assert (copy / "protocol.json").read_bytes() == before

@@ -47,17 +47,21 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.option("--shared-fs", is_flag=True,
               help="With --cluster: every node sees --out at the same path, so steps write in place "
                    "instead of sending files.")
+@click.option("--preregistered", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+              help="A pre-registered protocol (JSON: settings, code): every difference from it is recorded in "
+                   "OUT/protocol.json, printed and shown in the report.")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
         final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
-        cluster, shared_fs):
+        cluster, shared_fs, preregistered):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
     with Σ_k, train on 1..k, estimate Σ_{k+1}, evaluate iteration k's policies. Each run is a
     normal dipa dataset under the experiment folder.
     Killed and started again, it continues where it stopped; runs go in parallel, on local
-    processes or, with --cluster, as Ray tasks on a cluster (docs/cluster.md). Ends with
-    the summary table of `dipa report`.
+    processes or, with --cluster, as Ray tasks on a cluster (docs/cluster.md). Every start
+    adds its protocol (code commit, settings, command line, time) to OUT/protocol.json. Ends
+    with the summary table of `dipa report`.
 
     \b
     Example:
@@ -74,7 +78,11 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
                                  if v is not None},
                        workers=workers, stack=stack, cluster=cluster, shared_filesystem=shared_fs)
-    summary = run_and_show(config)
+    summary = run_and_show(config, preregistered)
+    if preregistered is not None:
+        differences = summary["protocol_differences"]
+        click.echo(f"differences from the pre-registered protocol {preregistered}: "
+                   + ("; ".join(differences) if differences else "none"))
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")
     if summary.get("nodes"):
@@ -82,7 +90,7 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
     show_summary(config.out)
 
 
-def run_and_show(config) -> dict:
+def run_and_show(config, preregistered: Path | None = None) -> dict:
     """Run the experiment with a progress bar on stderr; the bar appears with the first
     progress report, so a refused configuration prints only its error."""
     from tqdm import tqdm
@@ -101,7 +109,7 @@ def run_and_show(config) -> dict:
         bar.refresh()
 
     try:
-        return run_experiment(config, progress=progress)
+        return run_experiment(config, progress=progress, preregistered=preregistered)
     finally:
         if bar is not None:
             bar.close()

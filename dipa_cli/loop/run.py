@@ -14,6 +14,8 @@ import itertools
 import json
 import multiprocessing
 import os
+import shlex
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -32,6 +34,7 @@ STEPS = ("collect", "train", "disturbance", "evaluate")
 EXECUTION = ("workers", "stack", "cluster", "shared_filesystem")
 """Where a study's steps run: not part of what it computes, so not recorded with it."""
 EXPERIMENT_FILE = "experiment.json"
+PROTOCOL_FILE = "protocol.json"
 
 
 @dataclass(frozen=True)
@@ -362,8 +365,7 @@ def record_experiment(config: RunConfig) -> None:
     """Add this invocation's configuration to ``experiment.json`` (an experiment folder can
     gather several grids, e.g. the N sweep and the threshold sweep)."""
     existing = read_experiment(Path(config.out))
-    entry = {k: (str(v) if isinstance(v, Path) else v) for k, v in _recorded(config).items() if k not in EXECUTION}
-    entry["runs"] = [r.name for r in config.runs()]
+    entry = {**_settings_entry(config), "runs": [r.name for r in config.runs()]}
     # The same grid resumed with the folder named another way (relative, absolute, moved to
     # another machine) is the same invocation: ``out`` is where it was first run from.
     if not any(isinstance(known, dict) and _without_out(known) == _without_out(entry)
@@ -371,6 +373,70 @@ def record_experiment(config: RunConfig) -> None:
         existing["invocations"].append(entry)
     Path(config.out).mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(Path(config.out) / EXPERIMENT_FILE, dumps_json(existing))
+
+
+def _settings_entry(config: RunConfig) -> dict:
+    """A grid's settings as the experiment and protocol records keep them (JSON values)."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in _recorded(config).items() if k not in EXECUTION}
+
+
+def read_preregistration(path: Path) -> dict:
+    """A pre-registered protocol: a JSON object with ``settings`` (a grid's settings as
+    ``protocol.json`` records them, or a list of them, one per grid; the keys it names are
+    compared) and optionally ``code`` (a git describe, commit or its prefix, or a version)."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise DipaError(f"cannot read the pre-registered protocol {path}: {err}") from None
+    settings = record.get("settings") if isinstance(record, dict) else None
+    grids = [settings] if isinstance(settings, dict) else settings
+    if not (isinstance(grids, list) and grids and all(isinstance(g, dict) for g in grids)
+            and isinstance(record.get("code", ""), str)):
+        raise DipaError(f"{path} is not a pre-registered protocol: it needs \"settings\", an object of a grid's "
+                        f"settings (or a list of them), and \"code\", if any, a string")
+    return {"settings": grids, "code": record.get("code")}
+
+
+def protocol_differences(preregistered: dict, entry: dict) -> list[str]:
+    """Every difference between a pre-registered protocol and a start's protocol record: the
+    code when the pre-registration names it, the number of grids, and each setting it names but
+    ``out`` (where the study was started is no part of what it computes)."""
+    differences = []
+    code, ran = preregistered["code"], entry["code"]
+    if code and not (code in (ran["describe"], ran["version"]) or (ran["commit"] or "").startswith(code)):
+        differences.append(f"code: pre-registered {code}, run {ran['describe'] or ran['version']}")
+    planned, grids = preregistered["settings"], entry["settings"]
+    if len(planned) != len(grids):
+        differences.append(f"grids: {len(planned)} pre-registered, {len(grids)} run")
+    for number, (before, now) in enumerate(zip(planned, grids), 1):
+        prefix = f"grid {number}: " if len(planned) > 1 else ""
+        for key, value in _without_out(before).items():
+            if key not in now:
+                differences.append(f"{prefix}{key}: pre-registered {json.dumps(value)}, not a setting of the run")
+            elif json.loads(json.dumps(value)) != now[key]:
+                differences.append(f"{prefix}{key}: pre-registered {json.dumps(value)}, run {json.dumps(now[key])}")
+    return differences
+
+
+def record_protocol(configs: Sequence[RunConfig], planned: dict | None = None, source: Path | None = None) -> dict:
+    """Add this start's protocol to the experiment folder's ``protocol.json``: the start time,
+    the command line, the code (``provenance.code_version``), every grid's settings and, with a
+    pre-registered protocol (``read_preregistration`` of the file ``source``), every difference
+    from it."""
+    from dipa_cli.report.provenance import code_version
+
+    out = Path(configs[0].out)
+    entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": shlex.join(sys.argv),
+             "code": code_version(), "settings": json.loads(json.dumps([_settings_entry(c) for c in configs]))}
+    if planned is not None:
+        entry["preregistered"] = {"file": str(source), "differences": protocol_differences(planned, entry)}
+    path = out / PROTOCOL_FILE
+    record = paths.read_json(path) if path.exists() else {"format": "dipa-protocol", "starts": []}
+    if not (isinstance(record, dict) and record.get("format") == "dipa-protocol" and isinstance(record.get("starts"), list)):
+        raise DipaError(f"{path} is not a dipa protocol record; move it aside")
+    record["starts"].append(entry)
+    write_bytes_atomic(path, dumps_json(record))
+    return entry
 
 
 def _without_out(entry: dict) -> dict:
@@ -445,19 +511,23 @@ def plan_runs(configs: Sequence[RunConfig]) -> list[tuple[RunSpec, RunConfig]]:
 
 
 def run_experiment(configs: RunConfig | Sequence[RunConfig],
-                   progress: Callable[[str, int, int], None] | None = None) -> dict:
+                   progress: Callable[[str, int, int], None] | None = None, preregistered: Path | None = None) -> dict:
     """Run (or resume) every run of one grid or several (in one pool, so no grid waits for
-    another's last run); returns wall time and per-step time totals."""
+    another's last run), after recording the start's protocol (``record_protocol``, compared with
+    ``preregistered`` if given); returns wall time and per-step time totals and the differences
+    from the pre-registered protocol."""
     from dipa_cli.loop.steps import record_unlisted_checkpoints
 
     configs = [configs] if isinstance(configs, RunConfig) else list(configs)
     if not configs or len({Path(c.out) for c in configs}) != 1:
         raise DipaError("the grids of one experiment must share one output folder")
     out = Path(configs[0].out)
+    planned = read_preregistration(preregistered) if preregistered is not None else None
     plan = plan_runs(configs)
     check_settings_unchanged(read_experiment(out), plan)
     for config in configs:
         record_experiment(config)
+    protocol = record_protocol(configs, planned, preregistered)
     for run, _ in plan:
         record_unlisted_checkpoints(out / run.name)
     total = sum(c.iterations for _, c in plan) * len(STEPS)
@@ -486,6 +556,8 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     if not isinstance(history, list):
         raise DipaError(f"{timing} is not a list of invocations' timings; move it aside")
     write_bytes_atomic(timing, dumps_json(history + [summary]))
+    if planned is not None:
+        summary["protocol_differences"] = protocol["preregistered"]["differences"]
     if failures:
         raise DipaError(f"{len(failures)} of {len(plan)} runs failed (run again to resume): {failures[0]}")
     return summary

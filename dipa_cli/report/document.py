@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -262,7 +263,12 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
              f"final iteration's policies: the mean over runs, with a 95 % bootstrap interval that resamples "
              f"runs and the test episodes within them. Σ cells give trace Σ_k and, in "
              f"brackets, the share of it that comes from steps with a wrong mode prediction and the share "
-             f"carried by timing slips (a wrong mode one step before or after a demonstrated switch).")
+             f"carried by timing slips (a wrong mode one step before or after a demonstrated switch). "
+             f"A quantity measured once per run (a Σ) has a studentized bootstrap interval over runs. "
+             f"A comparison of two cells that share run seeds and test episodes is decided paired, by the "
+             f"interval of the mean per-seed difference, the unpaired one beside it; success cells all at 0 % or "
+             f"all at 100 % are untestable. Every run's values and every test episode's outcome are in "
+             f"tables/per_run.csv and tables/per_episode.csv.")
     if any(e["provenance"].get("mask") in LEGACY_SIGMA_MASKS for r in runs for e in r.sigma_history):
         intro += (" Some Σ were recorded under the old mask names 'union' and 'predicted'; they are shown as "
                   "union-recorded and predicted-recorded, which compare with the recorded action (the "
@@ -287,7 +293,8 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
               ("Settings of the study (experiment.json)", provenance.SETTINGS_HEADER, settings)]
     tables = [(caption, header, body) for caption, header, body in tables if body]
     made_with = f"Made with dipa {provenance.dipa_version()}, git commit {provenance.git_commit()}."
-    md = [f"# {title}", "", intro, "", made_with, ""]
+    protocol = provenance.protocol_lines(info.get("protocol"), info.get("experiment"), path)
+    md = [f"# {title}", "", intro, "", made_with, ""] + [line for p in protocol for line in (p, "")]
     if timing_text:
         md += [timing_text, ""]
     for caption, header, body in tables:
@@ -301,6 +308,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
             "th{background:#f3f3f3}img{max-width:100%}.wide{overflow-x:auto;max-width:100%}</style></head><body>",
             f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p><p>{html.escape(made_with)}</p>",
+            *(f"<p>{html.escape(p)}</p>" for p in protocol),
             f"<p>{html.escape(timing_text)}</p>" if timing_text else ""]
     for caption, header, body in tables:
         page += [f"<h2>{html.escape(caption)}</h2>", _html_table(header, body)]
@@ -311,6 +319,7 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     page.append("</body></html>")
     write_bytes_atomic(out / "report.html", "".join(page).encode())
     write_tables(out, tables)
+    write_run_values(out / "tables", runs)
     return {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir,
             "tables": out / "tables"}
 
@@ -371,3 +380,60 @@ def write_tables(out: Path, tables: list[tuple[str, list[str], list[list[str]]]]
         write_bytes_atomic(folder / f"{name}.csv", text.getvalue().encode())
         record[name] = {"caption": caption, "header": header, "rows": body}
     write_bytes_atomic(folder / "tables.json", dumps_json(record))
+
+
+PER_RUN_HEADER = ["run", "method", "task", "variant", "task configuration", "seed", "iterations completed",
+                  "final test episodes", "final successes", "final success", "final Σ (position)"]
+PER_EPISODE_HEADER = ["run", "method", "variant", "seed", "evaluation", "iteration", "decoding", "training seed",
+                      "episode", "env seed", "success", "steps", "mode switches", "first wrong switch step",
+                      "first wrong switch from", "first wrong switch to"]
+
+
+def per_run_rows(runs: list[RunResult]) -> list[list]:
+    """One row a run: its cell, seed, the last iteration whose policies were evaluated, and the
+    values the comparisons read (the final evaluation's successes, the last Σ over the position
+    actions; empty where the run has none), in full precision."""
+    rows = []
+    for r in runs:
+        final = r.final_evaluation()
+        outcomes = claims.final_successes(r) or []
+        sigma = claims.final_sigma_level(r)
+        rows.append([r.name, r.label, r.task, figures._variant_title(r.variant()),
+                     json.dumps(r.task_config, sort_keys=True), "" if r.seed is None else r.seed,
+                     final[1]["iteration"] if final else "", len(outcomes) if final else "",
+                     int(sum(outcomes)) if final else "", repr(float(np.mean(outcomes))) if outcomes else "",
+                     repr(sigma[0]) if sigma else ""])
+    return rows
+
+
+def per_episode_rows(runs: list[RunResult]) -> list[list]:
+    """One row a test episode of every stored evaluation of every run, with its outcome and the
+    first switch the task's judge would not have made (modes by name)."""
+    rows = []
+    for r in runs:
+        mode_name = {i: m["name"] for i, m in enumerate(r.modes)}
+        for name, metrics in sorted(r.evaluations.items()):
+            for e in metrics["per_episode"]:
+                wrong = e.get("first_wrong_switch") or {}
+                rows.append([r.name, r.label, figures._variant_title(r.variant()), "" if r.seed is None else r.seed,
+                             name, metrics["iteration"],
+                             "constrained" if metrics.get("constrained_decoding", True) else "free",
+                             e.get("training_seed", ""), e.get("episode", ""), e.get("env_seed", ""),
+                             int(e["success"]), e.get("steps", ""), e.get("mode_switches", ""),
+                             wrong.get("step", ""), mode_name.get(wrong.get("from"), wrong.get("from", "")),
+                             mode_name.get(wrong.get("to"), wrong.get("to", ""))])
+    return rows
+
+
+def write_run_values(folder: Path, runs: list[RunResult]) -> None:
+    """``per_run.csv`` and ``per_episode.csv``: the values every interval and verdict of the
+    report is computed from, so that anybody can compute them again."""
+    import csv
+    import io
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, header, rows in (("per_run", PER_RUN_HEADER, per_run_rows(runs)),
+                               ("per_episode", PER_EPISODE_HEADER, per_episode_rows(runs))):
+        text = io.StringIO()
+        csv.writer(text).writerows([header, *rows])
+        write_bytes_atomic(folder / f"{name}.csv", text.getvalue().encode())

@@ -50,3 +50,53 @@ def git_commit(directory: Path | None = None) -> str:
         return "unknown"
     commit = done.stdout.strip()
     return commit if done.returncode == 0 and commit else "unknown"
+
+
+def code_version() -> dict:
+    """The code a study runs: ``git describe --always --dirty`` and the commit of dipa's own
+    checkout (None when the package is not in one, e.g. installed from a wheel), and dipa's version."""
+    import dipa_cli
+
+    checkout = Path(dipa_cli.__file__).resolve().parent.parent
+    describe = commit = None
+    if _git(checkout, "rev-parse", "--show-toplevel") == str(checkout):
+        describe = _git(checkout, "describe", "--always", "--dirty", "--tags")
+        commit = _git(checkout, "rev-parse", "HEAD")
+    return {"describe": describe, "commit": commit, "version": dipa_version()}
+
+
+def _git(directory: Path, *args: str) -> str | None:
+    try:
+        done = subprocess.run(["git", "-C", str(directory), *args], capture_output=True, text=True, timeout=10,
+                              check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (done.stdout.strip() or None) if done.returncode == 0 else None
+
+
+def protocol_lines(protocol: dict | None, experiment: dict | None, path: Path) -> list[str]:
+    """One line per start of the study recorded in ``protocol.json``: when, the command, the
+    code, and the differences from the pre-registered protocol when one was given; for a study
+    folder without the record, a line that says so."""
+    if protocol is None:
+        return [] if experiment is None else ["No protocol record (protocol.json): the study was started before "
+                                              "dipa wrote one, so its code commit at the start is not known."]
+    starts = protocol.get("starts") if isinstance(protocol, dict) else None
+    if not (isinstance(starts, list) and all(isinstance(s, dict) and isinstance(s.get("code"), dict)
+                                             for s in starts)):
+        raise DipaError(f"{path / 'protocol.json'} is not a protocol record (no list of starts); move it aside")
+    lines = []
+    for start in starts:
+        code = start["code"]
+        line = (f"Started {start.get('started', '?')}: `{start.get('command', '?')}` with the code at "
+                f"{code.get('describe') or 'no git checkout'} (dipa {code.get('version', '?')}).")
+        planned = start.get("preregistered")
+        if isinstance(planned, dict):
+            differences = planned.get("differences") or []
+            line += (f" Pre-registered protocol {planned.get('file')}: "
+                     + (f"{len(differences)} difference(s): " + "; ".join(map(str, differences)) + "."
+                        if differences else "no difference."))
+        else:
+            line += " No pre-registered protocol was given to compare with."
+        lines.append(line)
+    return lines

@@ -230,7 +230,7 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
     if not runs:
         raise DipaError(f"{path} holds no dipa datasets")
     info = {}
-    for name in ("experiment.json", "timing.json"):
+    for name in ("experiment.json", "timing.json", "protocol.json"):
         if (path / name).exists():
             info[name.removesuffix(".json")] = paths.read_json(path / name)
     return runs, info
