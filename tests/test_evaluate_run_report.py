@@ -164,8 +164,9 @@ def test_run_completes_and_a_second_run_redoes_nothing(tmp_path):
     for run in config.runs():
         assert len(run_steps_done(tmp_path / "exp" / run.name, run, config)) == 2 * 4
     marks = {p: p.stat().st_mtime_ns for p in (tmp_path / "exp").rglob("*") if p.is_file()
-             and "timing" not in p.name and "experiment" not in p.name}
+             and "timing" not in p.name and "experiment" not in p.name and p.name != "protocol.json"}
     again = run_experiment(config)
+    assert len(json.loads((tmp_path / "exp" / "protocol.json").read_text())["starts"]) == 2  # a resume is a start
     assert again["steps_done_before"] == again["steps_total"]
     assert all(p.stat().st_mtime_ns == t for p, t in marks.items())
     paths = write_report(tmp_path / "exp")

@@ -66,10 +66,9 @@ def studentized_interval(samples: Sequence[np.ndarray], *, level: float = LEVEL,
     """The symmetric bootstrap-t interval of mean(samples[0]) − mean(samples[1]) (of
     mean(samples[0]) with one sample), each sample resampled independently, its standard error
     the unpooled (Welch) one: d ± q·se for q the ``level`` quantile of |d* − d| / se*. (The
-    equal-tailed one covers about 1.5 points less for two cells of ten values, 1.5 more
-    for one strongly skewed cell.) A sample of one
-    value, or all of them constant, gives the point; replicates whose se* is 0 (every drawn value
-    the same) are left out."""
+    equal-tailed one covers about 1.5 points less for two cells of ten values, 1.5 more for one
+    strongly skewed cell.) A sample of one value, or all of them constant, gives the point;
+    replicates whose se* is 0 (every drawn value the same) are left out."""
     samples = [np.asarray(x, np.float64) for x in samples]
     signs = (1.0, -1.0)[:len(samples)]
     estimate = sum(sign * x.mean() for sign, x in zip(signs, samples))
