@@ -168,8 +168,10 @@ def test_paired_cells_need_the_same_seeds_and_episodes():
 def test_paired_drop_comparison():
     """Within each condition A and B pair by seed; seeds vary, the drops do not."""
     rates = np.linspace(0.3, 1.0, 8)
-    runs = lambda shift: [np.r_[np.ones(int(30 * max(r - shift, 0))), np.zeros(30 - int(30 * max(r - shift, 0)))]  # noqa: E731
-                          for r in rates]
+
+    def runs(drop):
+        return [np.r_[np.ones(k), np.zeros(30 - k)] for k in (int(30 * max(r - drop, 0)) for r in rates)]
+
     a_high, a_low, b_high, b_low = runs(0.0), runs(0.0), runs(0.0), runs(0.2)
     c = compare_drops(a_high, a_low, b_high, b_low, paired=True)
-    assert c.paired and c.verdict == HELD and c.unpaired is not None
+    assert c.paired and c.verdict == HELD and c.unpaired.verdict == UNRESOLVED

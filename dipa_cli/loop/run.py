@@ -432,7 +432,8 @@ def record_protocol(configs: Sequence[RunConfig], planned: dict | None = None, s
         entry["preregistered"] = {"file": str(source), "differences": protocol_differences(planned, entry)}
     path = out / PROTOCOL_FILE
     record = paths.read_json(path) if path.exists() else {"format": "dipa-protocol", "starts": []}
-    if not (isinstance(record, dict) and record.get("format") == "dipa-protocol" and isinstance(record.get("starts"), list)):
+    if not (isinstance(record, dict) and record.get("format") == "dipa-protocol"
+            and isinstance(record.get("starts"), list)):
         raise DipaError(f"{path} is not a dipa protocol record; move it aside")
     record["starts"].append(entry)
     write_bytes_atomic(path, dumps_json(record))
