@@ -16,8 +16,11 @@ partially automated variant, and provides two things for them:
   the Σ update); False where the state does not determine it.
 
 With partial automation the operator switches modes with ``finished`` and acts in manual modes.
-Without it there is one manual mode, and the operator walks the same segments itself, giving
-in the segments that are automatic under PA exactly the automatic action.
+Without it there is one manual mode. A controller that drives the whole task by hand
+(``Controller.by_hand``; pick_place's ``operator_style = "manual"``) gives each step's action
+as a function of the state, every motion bounded by the pace. Otherwise (pick_place's
+``"pa_segments"``, reach) the operator walks the same segments itself, with a counter of its
+own, and gives in the segments that are automatic under PA exactly the automatic action.
 """
 
 from __future__ import annotations
@@ -53,6 +56,14 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def derive_memory(self, segment: int, state: np.ndarray) -> bool:
         """Start ``segment`` with the memory the state alone implies; False where it does not."""
+
+    drives_by_hand: bool = False
+    """Without partial automation, ``by_hand`` drives the whole task (no segments)."""
+
+    def by_hand(self, state: np.ndarray) -> np.ndarray:
+        """The clean action at ``state`` of a person doing the whole task by hand: a pure
+        function of the state. Only where ``drives_by_hand``."""
+        raise NotImplementedError
 
 
 def _saturated(gain: float, error, limit: float):
@@ -96,9 +107,16 @@ class PickPlaceController(Controller):
     OPEN_THETA = 0.9
     HELD_THETA = (0.15, 0.6)  # the fingers stopped by a box (≈ 0.33), not closed on nothing (0)
 
+    # By hand (operator_style "manual"): θ moves at most this much per step; at the paper's pace
+    # about as fast as a finger moves (0.3 cm per step).
+    THETA_RATE = {"paper": 0.1, "fast": 0.5}
+    GRIP_THETA = (0.15, 0.4)  # the fingers on a box (≈ 0.33), not still closing towards it
+    LIFT_BOTTOM = 2.0         # lift the box this high before carrying it sideways
+
     def __init__(self, task: pick_place.PickPlaceTask):
         self.task = task
         self.segment: int | None = None
+        self.drives_by_hand = task.operator_style == "manual"
         self._lowering = False
         self._targets = [tuple(target) for target in task.targets]
         first = task.state_names.index("object0.x")  # each box's x, y, z follow in the state
@@ -183,6 +201,72 @@ class PickPlaceController(Controller):
         self.start(segment)
         return True
 
+    def by_hand(self, state: np.ndarray) -> np.ndarray:
+        """The whole task by hand, decided from the state alone, in the first of these cases:
+
+        1. the box is low over its target: open (release) while easing it down;
+        2. the fingers hold it: squeeze, lift it straight up to ``LIFT_BOTTOM``, then carry it
+           at ``CARRY_Z`` and lower it once aligned with its target;
+        3. the fingertips are low around it: close in place while going down to ``GRASP_Z``;
+           closed on nothing, rise without opening (so as not to close again at once);
+        4. otherwise reach: open, rise clear before a long sideways move, hover and go down
+           once aligned and open.
+
+        Each axis moves by a saturated proportional step of at most ``MAX_STEP``, θ by at most
+        ``THETA_RATE``, and no decision keeps memory (no hysteresis band, no segment counter),
+        so the label changes between steps by at most ``MAX_STEP`` per axis. What the state
+        does not show is the env's θ target, which accumulates the Δθ: a release starts to
+        open the fingers only once the target has climbed back to the held opening (about 3
+        steps), over which state and action stay alike.
+        """
+        action = np.zeros(4, np.float32)
+        current = self._current(state)
+        if current is None:
+            return action
+        gx, gy, gz, theta = tuple(state[:4])
+        bx, by, bz = self._box(state, current)
+        rate = self.THETA_RATE[self.task.pace]
+        tx, ty = self._targets[current]
+        bottom = bz - pick_place.BOX_HALF
+        over_target = (abs(tx - bx) < self.RELEASE_XY and abs(ty - by) < self.RELEASE_XY
+                       and bottom <= self.RELEASE_BOTTOM_MAX)
+        lo, hi = self.GRIP_THETA
+        between = abs(bx - gx) < 2.5 and abs(by - gy) < 2.5 and -2.0 <= bz - gz <= 3.0
+        if over_target:
+            ex, ey, z_goal, action[3] = tx - bx, ty - by, gz + self.RELEASE_BOTTOM - bottom, rate
+        elif between and lo <= theta <= hi:
+            ex, ey = tx - bx, ty - by
+            misalignment = _larger(abs(ex), abs(ey))
+            if misalignment < self.PLACE_LOWER:
+                z_goal = gz + self.RELEASE_BOTTOM - bottom
+            else:
+                z_goal = self.CARRY_Z if self.CARRY_Z > gz else gz
+                if bottom < self.LIFT_BOTTOM:
+                    ex = ey = 0.0
+            action[3] = -rate
+        else:
+            ex, ey = bx - gx, by - gy
+            misalignment = _larger(abs(ex), abs(ey))
+            dx, dy, grasp_z = self.GRASP_TOLERANCE
+            if abs(ex) < dx and abs(ey) < dy and gz <= grasp_z:
+                if theta >= lo:
+                    z_goal, action[3] = self.GRASP_Z, -rate
+                else:
+                    ex = ey = 0.0
+                    z_goal = self.HOVER_Z
+            else:
+                opened = theta >= self.OPEN_THETA
+                z_goal = self.GRASP_Z if opened and misalignment < self.REACH_LOWER else self.HOVER_Z
+                if misalignment > 2 * self.ARRIVED_X and gz < self.CLEAR_Z:
+                    ex = ey = 0.0
+                if not opened:
+                    action[3] = rate
+        limit = self.MAX_STEP[self.task.pace]
+        action[0] = _saturated(self.GAIN, ex, limit)
+        action[1] = _saturated(self.GAIN, ey, limit)
+        action[2] = _saturated(self.GAIN, z_goal - gz, limit)
+        return action
+
     def _update_lowering(self, misalignment: float, lower_below: float, abandon_above: float) -> None:
         if misalignment < lower_below:
             self._lowering = True
@@ -227,6 +311,7 @@ class ScriptedOperator(Operator):
 
     ``next_mode`` depends only on (state, mode), and so does ``manual_action`` (a fresh
     controller per query, its memory derived from the state). Without partial automation ``act``
+    is the controller's ``by_hand`` where it drives by hand, a function of the state; else it
     tracks the segment itself, so it must be called once per step, in order, after ``reset``.
     """
 
@@ -240,6 +325,7 @@ class ScriptedOperator(Operator):
         self._controller = self._controller_class(self._segments)
         self._segment = self._segments.cycle[0]
         self._partial_automation = task.partial_automation
+        self._by_hand = not task.partial_automation and self._controller.drives_by_hand
         self._manual_segments = [m.manual for m in self._segments.modes]
 
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
@@ -252,6 +338,8 @@ class ScriptedOperator(Operator):
         return self.task.next_mode(mode) if self._controller.finished(mode, state) else mode
 
     def act(self, state: np.ndarray, mode: int) -> np.ndarray:
+        if self._by_hand:
+            return self._controller.by_hand(state)
         if self._partial_automation:
             segment = mode
         else:
@@ -267,8 +355,11 @@ class ScriptedOperator(Operator):
     def manual_action(self, state: np.ndarray, mode: int) -> np.ndarray | None:
         """The controller's action in manual ``mode`` at ``state`` with its memory derived from
         the state (the controllers' ``derive_memory``), or None where the state does not
-        determine that memory. Without partial automation always None: which segment the
-        operator walks is memory of the episode, not a function of the state."""
+        determine that memory. Without partial automation: the action by hand where the
+        controller drives by hand (a function of the state), else None, since which segment
+        the operator walks is memory of the episode."""
+        if self._by_hand:
+            return self._controller_class(self._segments).by_hand(state)
         if not self.task.partial_automation:
             return None
         if not self.task.is_manual(mode):

@@ -85,6 +85,21 @@ quick tests and the demo. The learned policies imitate that motion, so it is par
 config and every dataset records it."""
 
 
+OPERATOR_STYLES = ("manual", "pa_segments")
+"""How the scripted operator drives without partial automation (``operators/scripted.py``):
+``manual`` does everything by hand, each step's action decided from the state and bounded by
+the pace; ``pa_segments`` walks the partially automated variant's segments with a counter of
+its own and gives, in the automatic ones, their automatic action (a 5 cm step and a closing
+grasp as one jump of the label). With partial automation the operator switches modes and the
+option does not apply."""
+
+
+def manual_step_limit(n_objects: int) -> int:
+    """The default ``max_steps`` of the ``manual`` style at the paper's pace: every motion by
+    hand at 0.5 cm per step takes about 250 steps per box (docs/tasks.md)."""
+    return 400 * n_objects
+
+
 def fast_step_limit(n_objects: int) -> int:
     """The default ``max_steps`` at the fast pace; at the paper's, the registered env's limit."""
     return 100 * n_objects + 50
@@ -127,8 +142,11 @@ class PickPlaceTask(ConstantAutomation, Task):
     threshold (``xl`` +15 cm, ``xm`` 0, ``xs`` −15 cm) and the action policy does not see θ.
     Without it there is one manual mode and the operator does every segment by hand.
     An episode succeeds when every box rests in the blue area (``resting_in_blue_area``).
-    ``pace`` is the scripted operator's speed by hand (``PACES``); ``max_steps`` defaults to
-    the registered limit at the paper's pace and to ``fast_step_limit`` at the fast one.
+    ``pace`` is the scripted operator's speed by hand (``PACES``); ``operator_style`` how it
+    drives without partial automation (``OPERATOR_STYLES``; with it, the option is accepted
+    and left out of ``config``, which is as it was before the option). ``max_steps`` defaults
+    to ``fast_step_limit`` at the fast pace, at the paper's to ``manual_step_limit`` for the
+    manual style without partial automation and to the registered limit otherwise.
     """
 
     name = "pick_place"
@@ -138,7 +156,7 @@ class PickPlaceTask(ConstantAutomation, Task):
     cameras = ("overview",)
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
-                 pace: str = "paper", max_steps: int | None = None):
+                 pace: str = "paper", operator_style: str = "manual", max_steps: int | None = None):
         if type(n_objects) is not int or not 1 <= n_objects <= MAX_OBJECTS:
             raise TaskConfigError(f"n_objects must be 1, 2 or 3, got {n_objects!r}")
         if threshold not in THRESHOLDS:
@@ -147,10 +165,17 @@ class PickPlaceTask(ConstantAutomation, Task):
             raise TaskConfigError(f"partial_automation must be true or false, got {partial_automation!r}")
         if pace not in PACES:
             raise TaskConfigError(f"pace must be one of {', '.join(PACES)}, got {pace!r}")
+        if operator_style not in OPERATOR_STYLES:
+            raise TaskConfigError(f"operator_style must be one of {', '.join(OPERATOR_STYLES)}, "
+                                  f"got {operator_style!r}")
         self.env_id = f"dipa/PickPlace{n_objects}-v0"
+        self.operator_style = operator_style
+        """Without partial automation, how the scripted operator drives (``OPERATOR_STYLES``)."""
+        by_hand = not partial_automation and operator_style == "manual"
         if max_steps is None:
-            max_steps = (gymnasium.spec(self.env_id).max_episode_steps if pace == "paper"
-                         else fast_step_limit(n_objects))
+            max_steps = (fast_step_limit(n_objects) if pace == "fast"
+                         else manual_step_limit(n_objects) if by_hand
+                         else gymnasium.spec(self.env_id).max_episode_steps)
         elif type(max_steps) is not int or max_steps < 1:
             raise TaskConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
         self.n_objects = n_objects
@@ -177,8 +202,9 @@ class PickPlaceTask(ConstantAutomation, Task):
 
     @property
     def config(self) -> dict[str, Any]:
+        style = {} if self._partial_automation else {"operator_style": self.operator_style}
         return {"n_objects": self.n_objects, "threshold": self.threshold,
-                "partial_automation": self._partial_automation, "pace": self.pace,
+                "partial_automation": self._partial_automation, "pace": self.pace, **style,
                 "max_steps": self._max_steps}
 
     @property
