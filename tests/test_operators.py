@@ -73,16 +73,18 @@ def test_next_mode_is_a_function_of_state_and_previous_mode_only():
 
 def test_without_partial_automation_it_does_the_automatic_segments_by_hand_identically():
     with_pa = run(load_task("pick_place", n_objects=2), seed=1)
-    by_hand = run(load_task("pick_place", n_objects=2, partial_automation=False), seed=1)
+    by_hand = run(load_task("pick_place", n_objects=2, partial_automation=False, operator_style="pa_segments"),
+                  seed=1)
     assert by_hand.success and set(by_hand.mode.tolist()) == {0}
     np.testing.assert_array_equal(by_hand.state, with_pa.state)
     np.testing.assert_array_equal(by_hand.action, with_pa.action)
     assert (by_hand.action == pick_place.MOVE_UP_RIGHT_CLOSE).all(axis=1).sum() >= 2
 
 
-@pytest.mark.parametrize("partial_automation", [True, False])
-def test_recovers_from_a_moderate_disturbance_by_feedback(partial_automation):
-    task = load_task("pick_place", n_objects=2, partial_automation=partial_automation)
+@pytest.mark.parametrize("options", [{}, {"partial_automation": False},
+                                     {"partial_automation": False, "operator_style": "pa_segments"}])
+def test_recovers_from_a_moderate_disturbance_by_feedback(options):
+    task = load_task("pick_place", n_objects=2, **options)
     clean = run(task, seed=2)
     for seed in (2, 3, 4):
         ep = run(task, seed=seed, sigma_cm=0.5)
@@ -170,8 +172,8 @@ def test_who_cannot_answer_the_manual_action_query():
     task = load_task("pick_place", n_objects=1)
     state = _reach_state(task, dx=0.5)
     assert Operator.manual_action(PrematureGrasp(task, 1, 1), state, 1) is None  # the default
-    by_hand = load_task("pick_place", n_objects=1, partial_automation=False)
-    assert ScriptedOperator(by_hand).manual_action(state, 0) is None  # its segment is memory
+    segments = load_task("pick_place", n_objects=1, partial_automation=False, operator_style="pa_segments")
+    assert ScriptedOperator(segments).manual_action(state, 0) is None  # its segment is memory
     with pytest.raises(ValueError, match="automatic"):
         ScriptedOperator(task).manual_action(state, 0)
 
@@ -315,3 +317,71 @@ def test_the_scalar_controller_decides_and_acts_bit_for_bit_as_the_array_one(n, 
                     assert scalar.manual_action(segment, state).tobytes() == \
                         array.manual_action(segment, state).tobytes()
                     assert scalar._lowering == array._lowering
+
+
+def by_hand_task(n, pace="paper"):
+    return load_task("pick_place", n_objects=n, partial_automation=False, pace=pace)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_by_hand_it_moves_every_box(n):
+    task = by_hand_task(n)
+    assert task.config["operator_style"] == "manual" and task.max_steps == pick_place.manual_step_limit(n)
+    for seed in range(3):
+        ep = run(task, seed=seed)
+        assert ep.success, f"N={n} seed={seed} failed after {len(ep)} steps"
+        assert set(ep.mode.tolist()) == {0} and ep.state[-1, -1] == n - 1
+        # every motion at the pace's 0.5 cm per step: 55 cm there and back per box
+        assert 200 * n <= len(ep) <= 300 * n
+
+
+@pytest.mark.parametrize("n, pace", [(1, "paper"), (2, "paper"), (3, "paper"), (1, "fast"), (3, "fast")])
+def test_by_hand_no_label_changes_by_more_than_the_step_bound(n, pace):
+    """A property over seeds: every action within the pace's step (θ within its rate), and in
+    an undisturbed episode no change of the label from one step to the next beyond the step
+    bound. (Disturbed, a correction may turn a saturated step round: the state jumped too.)"""
+    task = by_hand_task(n, pace)
+    step, rate = PickPlaceController.MAX_STEP[pace], PickPlaceController.THETA_RATE[pace]
+    for seed, sigma in [(seed, 0.0) for seed in range(8)] + [(seed, 0.3) for seed in range(8, 11)]:
+        ep = run(task, seed=seed, sigma_cm=sigma)
+        assert ep.success, f"seed {seed} σ {sigma} failed"
+        assert np.abs(ep.action[:, :3]).max() == pytest.approx(step)  # saturated: the bound is the pace
+        assert np.abs(ep.action[:, 3]).max() == pytest.approx(rate)
+        if sigma == 0:
+            jumps = np.abs(np.diff(ep.action, axis=0)).max(axis=1)
+            assert jumps.max() <= step, f"seed {seed}: a jump of {jumps.max():.3f} at step {jumps.argmax() + 1}"
+
+
+def test_the_segment_walk_jumps_where_by_hand_it_does_not():
+    """The reason for the manual style: the former no-PA operator's grasp is one jump."""
+    segments = run(load_task("pick_place", n_objects=1, partial_automation=False, operator_style="pa_segments"))
+    assert np.abs(np.diff(segments.action, axis=0)).max() > 4.0
+
+
+def test_by_hand_the_action_is_a_function_of_the_state():
+    task = by_hand_task(2)
+    episodes = [run(task, seed=seed, sigma_cm=sigma) for seed, sigma in ((0, 0.0), (5, 0.5))]
+    fresh = ScriptedOperator(task)  # no memory of the episodes, queried out of order
+    for ep in episodes:
+        for t in np.random.default_rng(0).permutation(len(ep)):
+            np.testing.assert_array_equal(fresh.act(ep.state[t], 0), ep.action[t])
+            np.testing.assert_array_equal(fresh.manual_action(ep.state[t], 0), ep.action[t])
+
+
+def test_by_hand_it_closes_in_place_lifts_once_held_and_rises_after_closing_on_nothing():
+    task = by_hand_task(1)
+    operator, rate = ScriptedOperator(task), PickPlaceController.THETA_RATE["paper"]
+    around = _reach_state(task, dx=0.3, z=PickPlaceController.GRASP_Z)
+    closing = operator.act(around, 0)
+    assert closing[3] == -rate and np.abs(closing[:3]).max() < 0.25  # close where it is
+    held = around.copy()
+    held[3] = 0.33
+    lifting = operator.act(held, 0)
+    assert lifting[2] > 0 and lifting[3] == -rate and not lifting[:2].any()  # squeeze, straight up
+    missed = around.copy()
+    missed[3] = 0.0
+    rising = operator.act(missed, 0)
+    assert rising[2] > 0 and rising[3] == 0 and not rising[:2].any()  # up without opening
+    above = _reach_state(task, dx=0.3, z=PickPlaceController.HOVER_Z)
+    above[3] = 0.5
+    assert operator.act(above, 0)[2] == 0 and operator.act(above, 0)[3] == rate  # open before going down

@@ -204,17 +204,23 @@ class PickPlaceController(Controller):
     def by_hand(self, state: np.ndarray) -> np.ndarray:
         """The whole task by hand, decided from the state alone, in the first of these cases:
 
-        1. the box is low over its target: open (release) while easing it down;
+        1. the box is low over its target: open in place (release);
         2. the fingers hold it: squeeze, lift it straight up to ``LIFT_BOTTOM``, then carry it
            at ``CARRY_Z`` and lower it once aligned with its target;
-        3. the fingertips are low around it: close in place while going down to ``GRASP_Z``;
-           closed on nothing, rise without opening (so as not to close again at once);
+        3. the fingertips are low around it: close in place (no motion); closed on nothing,
+           rise without opening (so as not to close again at once);
         4. otherwise reach: open, rise clear before a long sideways move, hover and go down
            once aligned and open.
 
         Each axis moves by a saturated proportional step of at most ``MAX_STEP``, θ by at most
-        ``THETA_RATE``, and no decision keeps memory (no hysteresis band, no segment counter),
-        so the label changes between steps by at most ``MAX_STEP`` per axis. What the state
+        ``THETA_RATE``, and no decision keeps memory (no segment counter, no hysteresis).
+        Where ``manual_action``'s controller has a hysteresis band for going down (lower
+        within one tolerance, abandon beyond another), this one holds its height inside the
+        band: the position, which the state shows, keeps what the memory kept (without it,
+        1 in 4 episodes fails at σ = 5 mm per step, N = 1).
+        A descent's speed grows from 0 at the alignment tolerance to ``MAX_STEP`` when aligned,
+        so that the label is continuous in the state where the descent begins; undisturbed, it
+        changes between steps by at most ``MAX_STEP`` per axis. What the state
         does not show is the env's θ target, which accumulates the Δθ: a release starts to
         open the fingers only once the target has climbed back to the held opening (about 3
         steps), over which state and action stay alike.
@@ -225,7 +231,8 @@ class PickPlaceController(Controller):
             return action
         gx, gy, gz, theta = tuple(state[:4])
         bx, by, bz = self._box(state, current)
-        rate = self.THETA_RATE[self.task.pace]
+        rate, limit = self.THETA_RATE[self.task.pace], self.MAX_STEP[self.task.pace]
+        z_limit = limit
         tx, ty = self._targets[current]
         bottom = bz - pick_place.BOX_HALF
         over_target = (abs(tx - bx) < self.RELEASE_XY and abs(ty - by) < self.RELEASE_XY
@@ -233,14 +240,18 @@ class PickPlaceController(Controller):
         lo, hi = self.GRIP_THETA
         between = abs(bx - gx) < 2.5 and abs(by - gy) < 2.5 and -2.0 <= bz - gz <= 3.0
         if over_target:
-            ex, ey, z_goal, action[3] = tx - bx, ty - by, gz + self.RELEASE_BOTTOM - bottom, rate
+            ex = ey = 0.0
+            z_goal, action[3] = gz, rate
         elif between and lo <= theta <= hi:
             ex, ey = tx - bx, ty - by
             misalignment = _larger(abs(ex), abs(ey))
             if misalignment < self.PLACE_LOWER:
                 z_goal = gz + self.RELEASE_BOTTOM - bottom
+                z_limit = limit * (1 - misalignment / self.PLACE_LOWER)
+            elif misalignment < self.PLACE_ABANDON:
+                z_goal = gz
             else:
-                z_goal = self.CARRY_Z if self.CARRY_Z > gz else gz
+                z_goal = self.CARRY_Z
                 if bottom < self.LIFT_BOTTOM:
                     ex = ey = 0.0
             action[3] = -rate
@@ -249,22 +260,25 @@ class PickPlaceController(Controller):
             misalignment = _larger(abs(ex), abs(ey))
             dx, dy, grasp_z = self.GRASP_TOLERANCE
             if abs(ex) < dx and abs(ey) < dy and gz <= grasp_z:
+                ex = ey = 0.0
                 if theta >= lo:
-                    z_goal, action[3] = self.GRASP_Z, -rate
+                    z_goal, action[3] = gz, -rate
                 else:
-                    ex = ey = 0.0
                     z_goal = self.HOVER_Z
             else:
-                opened = theta >= self.OPEN_THETA
-                z_goal = self.GRASP_Z if opened and misalignment < self.REACH_LOWER else self.HOVER_Z
+                z_goal = self.HOVER_Z
+                if theta < self.OPEN_THETA:
+                    action[3] = rate
+                elif misalignment < self.REACH_LOWER:
+                    z_goal = self.GRASP_Z
+                    z_limit = limit * (1 - misalignment / self.REACH_LOWER)
+                elif misalignment < self.REACH_ABANDON and gz < self.HOVER_Z:
+                    z_goal = gz
                 if misalignment > 2 * self.ARRIVED_X and gz < self.CLEAR_Z:
                     ex = ey = 0.0
-                if not opened:
-                    action[3] = rate
-        limit = self.MAX_STEP[self.task.pace]
         action[0] = _saturated(self.GAIN, ex, limit)
         action[1] = _saturated(self.GAIN, ey, limit)
-        action[2] = _saturated(self.GAIN, z_goal - gz, limit)
+        action[2] = _saturated(self.GAIN, z_goal - gz, z_limit)
         return action
 
     def _update_lowering(self, misalignment: float, lower_below: float, abandon_above: float) -> None:
