@@ -2,6 +2,7 @@
 
     python benchmarks/operator_success.py                         # the tables in docs/tasks.md
     python benchmarks/operator_success.py --episodes 20 --sigma-mm 0 10 20 --pace fast
+    python benchmarks/operator_success.py --episodes 50 --sigma-mm 0 2 5 10 --operator-style manual
 
 Episodes go through ``run_operator_episode`` as in collection: env seed i, disturbance
 ε ~ N(0, diag(σ², σ², σ², σ_θ²)) on manual actions (without partial automation every step is
@@ -70,6 +71,9 @@ def main() -> None:
     parser.add_argument("--sigma-mm", type=float, nargs="+", default=[0, 2, 5, 10, 20])
     parser.add_argument("--pace", choices=["paper", "fast"], default="paper",
                         help="pick_place's pace: how fast the scripted operator moves by hand")
+    parser.add_argument("--operator-style", nargs="+", choices=["manual", "pa_segments"],
+                        default=["manual", "pa_segments"],
+                        help="pick_place without PA: how the scripted operator drives (rows for each)")
     args = parser.parse_args()
     started = time.perf_counter()
 
@@ -84,9 +88,13 @@ def main() -> None:
             cells.append(f"{100 * rate:.0f} ({steps:.0f})")
         print(f"| pick_place N={n} | {' | '.join(cells)} |", flush=True)
 
-    pick_place = [(f"pick_place N={n} {'PA' if pa else 'no PA'}", "pick_place",
-                   options_key(n_objects=n, threshold="xl", pace=args.pace, partial_automation=pa))
-                  for pa in (True, False) for n in (1, 2, 3)]
+    pick_place = [(f"pick_place N={n} PA", "pick_place",
+                   options_key(n_objects=n, threshold="xl", pace=args.pace, partial_automation=True))
+                  for n in (1, 2, 3)]
+    pick_place += [(f"pick_place N={n} no PA, {style}", "pick_place",
+                    options_key(n_objects=n, threshold="xl", pace=args.pace, partial_automation=False,
+                                operator_style=style))
+                   for style in args.operator_style for n in (1, 2, 3)]
     reach = [(f"reach {'PA' if pa else 'no PA'}", "reach", options_key(partial_automation=pa)) for pa in (True, False)]
     disturbed_table("Disturbed on ΔX, ΔY, ΔZ (σ per step)", pick_place + reach, args, 0.0)
     disturbed_table(f"Disturbed on ΔX, ΔY, ΔZ and Δθ (σ per step, σ_θ = {THETA_PER_CM:g} rad per cm of σ)",

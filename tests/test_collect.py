@@ -155,3 +155,29 @@ def test_progress_counts_committed_episodes_apart_from_recorded_ones(tmp_path, c
                       progress=lambda ep, n: seen.append(n))
     assert seen == committed
     assert summary.episodes == 3 and DipaDataset.open(tmp_path / "ds").num_episodes == 3  # the rest at the end
+
+
+def test_the_no_pa_operator_style_is_chosen_by_option_and_recorded_in_the_dataset(tmp_path):
+    """``dipa collect --option operator_style=...``: the dataset's task configuration says which
+    operator drove; a PA dataset's configuration is as it was before the option existed."""
+    runner = CliRunner()
+    common = ["collect", "--task", "pick_place", "--iter", "1", "--episodes", "1", "--option", "max_steps=60"]
+    for method, style in (("bc", None), ("bc", "pa_segments"), ("dipa", "pa_segments")):
+        root = tmp_path / f"{method}-{style}"
+        result = runner.invoke(cli, common + ["--method", method, "--dataset", str(root)]
+                               + (["--option", f"operator_style={style}"] if style else []))
+        assert result.exit_code == 0, result.output
+        ds = DipaDataset.open(root)
+        if method == "dipa":
+            assert "operator_style" not in ds.task_config
+            continue
+        assert ds.task_config["operator_style"] == (style or "manual")
+        jumps = np.abs(np.diff(ds.episodes()[0].action, axis=0)).max()
+        assert (jumps > 4.0) == (style == "pa_segments")  # the segment walk's 5 cm steps, or by hand
+    other = runner.invoke(cli, common + ["--method", "bc", "--dataset", str(tmp_path / "bc-None"),
+                                         "--option", "operator_style=pa_segments"])
+    assert other.exit_code == 2 and "operator_style" in other.stderr  # one dataset, one operator
+    bad = runner.invoke(cli, common + ["--method", "bc", "--dataset", str(tmp_path / "bad"),
+                                       "--option", "operator_style=robot"])
+    assert bad.exit_code == 2 and "operator_style must be one of manual, pa_segments" in bad.stderr
+    assert not (tmp_path / "bad").exists()

@@ -372,3 +372,15 @@ def test_resuming_with_other_settings_is_refused_and_extending_is_not(tmp_path):
     summary = run_experiment(RunConfig(**{**base, "iterations": 3, "seeds": 2}))  # extends: only new work
     # iterations 1 and 2 of both runs, and bc's iteration-3 Σ step, which has nothing to do
     assert summary["runs"] == 4 and summary["steps_done_before"] == 2 * 2 * 4 + 1
+
+
+def test_the_run_grid_takes_the_no_pa_operator_style(tmp_path):
+    """``dipa run --option operator_style=...``: a grid axis, in every run's name; a PA method
+    accepts it (it does not apply there); a style that does not exist is refused up front."""
+    grid = {"n_objects": [1], "operator_style": ["manual", "pa_segments"]}
+    config = RunConfig(task="pick_place", methods=["bc", "dipa"], out=tmp_path, task_grid=grid, seeds=1)
+    names = sorted(run.name for run in config.runs())
+    assert names == [f"pick_place_{m}_n_objects-1_operator_style-{s}_seed-0"
+                     for m in ("bc", "dipa") for s in ("manual", "pa_segments")]
+    with pytest.raises(DipaError, match="operator_style must be one of manual, pa_segments"):
+        RunConfig(task="pick_place", methods=["bc"], out=tmp_path, task_grid={"operator_style": ["robot"]})
