@@ -19,8 +19,10 @@
   episodes, and where they stood (gripper X minus the box's X: median [10 %, 90 %], fingertip
   height, θ).
 
-Without PA the scripted operator walks the segments of the PA variant itself; the segment of
-each recorded step is found again by the same walk (``PickPlaceController.finished``).
+The runs are of the no-PA operator style ``pa_segments`` (``dipa run … --option
+operator_style=pa_segments``; ``variant`` uses it), the one this diagnosis is about: the scripted
+operator walks the segments of the PA variant itself, and the segment of each recorded step is
+found again by the same walk (``PickPlaceController.finished``).
 
 ``variant`` runs Alg. 1 for DART with one change, through the same steps and seeds as
 ``dipa run`` (collection seeds, one training seed = the run's seed, test seeds):
@@ -234,9 +236,9 @@ def variant_plan(args: argparse.Namespace) -> tuple[object, set[int], dict[int, 
     """The task, the disturbed segments and seed → run folder; DipaError or ValueError for a bad
     option or a run folder that exists already, before any work."""
     _next_sigma(args.sigma, np.zeros(1))
-    task = resolve_task("pick_place", {"n_objects": args.objects}, get_method("dart"))
+    task = resolve_task("pick_place", {"n_objects": args.objects, "operator_style": "pa_segments"}, get_method("dart"))
     segments = {int(s) for s in args.disturb_segments.split(",")}
-    roots = {s: args.out / f"pick_place_dart_n_objects-{args.objects}_seed-{s}"
+    roots = {s: args.out / f"pick_place_dart_n_objects-{args.objects}_operator_style-pa_segments_seed-{s}"
              for s in range(args.first_seed, args.first_seed + args.runs)}
     for root in roots.values():
         if root.exists():
