@@ -48,6 +48,8 @@ class Excavation:
       below travel height — the hysteresis of the pick-and-place grasp, kept in the observed
       height rather than in memory — or when its edge is less than ``HEIGHT_TOLERANCE`` above
       the soil ahead (pushed out of it mid-stroke: it goes back down where it is);
+    - the lift aims ``lift_past`` (height, angle) beyond travel height and the carry angle, which
+      ``carrying`` tests (default: at them);
     - **approach** otherwise: to the stroke's start, one footprint length on the +X side of the
       highest point (so that the strip ahead covers it), at travel height and the dig angle,
       rising first when below travel height so as not to drag through the soil.
@@ -61,12 +63,13 @@ class Excavation:
 
     def __init__(self, site: SoilSite, *, aligned: float, depth: float, floor: float, min_cut: float,
                  stroke_speed: float, dig_angle: float, carry_angle: float, min_load: float, gain: float,
-                 speed: float, angle_speed: float):
+                 speed: float, angle_speed: float, lift_past: tuple[float, float] = (0.0, 0.0)):
         self.length, self.aligned = site.bucket.length, aligned
         self.reach = np.array(site.limits[:2])
         self.depth, self.floor, self.min_cut, self.stroke_speed = depth, floor, min_cut, stroke_speed
         self.dig_angle, self.carry_angle, self.min_load = dig_angle, carry_angle, min_load
         self.gain, self.speed, self.angle_speed = gain, speed, angle_speed
+        self.lift_past = lift_past
 
     def start_point(self, state: np.ndarray) -> np.ndarray:
         """X, Y where a stroke through the highest point begins, within the reach."""
@@ -102,8 +105,8 @@ class Excavation:
         action = np.zeros(4, np.float32)
         phase = self.phase(state, travel_z)
         if phase == "lift":
-            action[2] = _toward(travel_z, z, self.gain, self.speed)
-            action[3] = _toward(self.carry_angle, theta, self.gain, self.angle_speed)
+            action[2] = _toward(travel_z + self.lift_past[0], z, self.gain, self.speed)
+            action[3] = _toward(self.carry_angle + self.lift_past[1], theta, self.gain, self.angle_speed)
             return action
         action[3] = _toward(self.dig_angle, theta, self.gain, self.angle_speed)
         if phase == "stroke":
@@ -183,13 +186,20 @@ class SoilFillController(Controller):
     TIPPED_ANGLE = soil_fill.BUCKET.empty_angle - 0.1
     GAIN, SPEED, ANGLE_SPEED = 4.0, 0.5, 1.0
     ANGLE_TOLERANCE = 0.02
+    LIFT_PAST = (0.05, 0.15)
+    """With the task's ``lift_past_carry``: the lift aims at (0.20 m, 0.95 rad), within the joint
+    ranges, instead of at the carry pose (0.15 m, 0.8 rad) that it switches within 3 cm and
+    0.02 rad of. At the switch the operator then still lifts at 0.32 m/s and 0.68 rad/s, more
+    than one standard deviation of its manual actions (0.15 m/s, 0.57 rad/s), instead of at
+    0.12 m/s and 0.08 rad/s, the tail of its proportional approach."""
 
     def __init__(self, task: soil_fill.SoilFillTask):
         self.task = task
         self.segment: int | None = None
         self._excavation = Excavation(soil_fill.SITE, aligned=0.03, depth=0.03, floor=0.0, min_cut=0.005,
                                       stroke_speed=0.1, dig_angle=0.5, carry_angle=0.8, min_load=self.MIN_LOAD,
-                                      gain=self.GAIN, speed=self.SPEED, angle_speed=self.ANGLE_SPEED)
+                                      gain=self.GAIN, speed=self.SPEED, angle_speed=self.ANGLE_SPEED,
+                                      lift_past=self.LIFT_PAST if task.lift_past_carry else (0.0, 0.0))
         self._centres = soil_fill.block_centres()
 
     def start(self, segment: int) -> None:

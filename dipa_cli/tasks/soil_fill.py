@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from dipa_cli.tasks.base import Mode
+from dipa_cli.tasks.base import Mode, TaskConfigError
 from dipa_cli.tasks.soil import Bucket, SoilGrid, block_means
 from dipa_cli.tasks.soil_env import (
     COMMON_STATE,
@@ -87,6 +87,22 @@ class SoilFillTask(SoilTask):
     automatic = {1: MOVE_LEFT, 3: MOVE_RIGHT}
     task_state = OCCUPANCY_STATE
     grid_shape = GRID.shape
+
+    def __init__(self, partial_automation: bool = True, max_steps: int | None = None, height_map: int = 0,
+                 lift_past_carry: bool = False):
+        """``lift_past_carry``: the scripted operator's lift aims past the pose that ends the
+        excavation (``operators.scripted_soil.SoilFillController.LIFT_PAST``) instead of at it;
+        the switch itself, the scene and success are the same (docs/results-soil.md, "Why every
+        method is at 0 % at 3 demonstrations")."""
+        super().__init__(partial_automation, max_steps, height_map)
+        if not isinstance(lift_past_carry, bool):
+            raise TaskConfigError(f"lift_past_carry must be true or false, got {lift_past_carry!r}")
+        self.lift_past_carry = lift_past_carry
+
+    @property
+    def config(self) -> dict:
+        # the option only when set: datasets and checkpoints of the default stay byte-identical
+        return {**super().config, **({"lift_past_carry": True} if self.lift_past_carry else {})}
 
     def occupancy(self, state: np.ndarray) -> np.ndarray:
         """(..., BLOCKS, BLOCKS) occupancy of the dump area's blocks."""
