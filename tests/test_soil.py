@@ -306,6 +306,32 @@ def test_the_manual_action_follows_from_what_the_action_policy_sees(name, sigma)
         assert {"to the point", "tip"} <= phases
 
 
+def test_lift_past_carry_aims_the_lift_past_the_switch_and_leaves_the_switch_and_the_default_alone():
+    from dipa_cli.tasks.base import TaskConfigError
+
+    default, past = load_task("soil_fill"), load_task("soil_fill", lift_past_carry=True)
+    assert "lift_past_carry" not in default.config  # the default's datasets stay byte-identical
+    assert task_from_config("soil_fill", past.config).lift_past_carry is True
+    with pytest.raises(TaskConfigError, match="lift_past_carry"):
+        load_task("soil_fill", lift_past_carry="yes")
+    ep, _ = run(default, seed=0)
+    lifting = [t for t, (s, m) in enumerate(zip(ep.state, ep.mode))
+               if m == 0 and ScriptedOperator(default)._controller.phase(0, s) == "lift"]
+    assert lifting
+    for t in lifting:
+        state = ep.state[t]
+        at, beyond = (ScriptedOperator(task).manual_action(state, 0) for task in (default, past))
+        assert beyond[2] >= at[2] and beyond[3] >= at[3]  # toward a pose past the switch's (both may saturate)
+        assert ScriptedOperator(past).next_mode(state, 0) == ScriptedOperator(default).next_mode(state, 0)
+    switch = next(t for t in range(1, len(ep)) if ep.mode[t - 1] == 0 and ep.mode[t] == 1)
+    at, beyond = (ScriptedOperator(task).manual_action(ep.state[switch - 1], 0) for task in (default, past))
+    assert beyond[2] > at[2] and beyond[3] >= 0.5 > at[3]  # the last step before the switch: still lifting fast
+    for partial_automation in (True, False):
+        ep, _ = run(load_task("soil_fill", lift_past_carry=True, partial_automation=partial_automation), seed=1,
+                    sigma=0.1)
+        assert ep.success
+
+
 def test_a_stroke_holds_the_edge_below_the_soil_ahead_and_ends_on_what_the_state_shows():
     task = load_task("soil_fill")
     controller = ScriptedOperator(task)._controller
