@@ -98,6 +98,9 @@ def test_episodes(metrics_path: Path, scale: np.ndarray):
     key = np.asarray(table["training_seed"]) * 1_000_000 + np.asarray(table["episode"])
     state, action = np.asarray(table["state"], np.float32), np.asarray(table["action"], np.float32)
     mode, judged, step = np.asarray(table["mode"]), np.asarray(table["operator_mode"]), np.asarray(table["step"])
+    from dipa_cli.operators.registry import controller_class
+
+    rule = controller_class(task.name)(load_task(task.name, **{**task.config, "partial_automation": True}))
     occupancy = slice(task.index("dump.occupancy.0.0"), task.index("dump.occupancy.0.0") + 25)
     load, z, theta = (task.index(n) for n in ("bucket.load", "bucket.z", "bucket.theta"))
     for r in metrics["per_episode"]:
@@ -114,7 +117,18 @@ def test_episodes(metrics_path: Path, scale: np.ndarray):
                     missed = {"from": int(m[t]), "step": t, "phase": phase[t]}
                     break
         wrong = r["first_wrong_switch"]
-        drops = sum(1 for t in range(1, len(segment)) if segment[t - 1] == 2 and segment[t] == 3)
+        fatal = None  # the first switch the rule makes at none of the states before, at and after it
+        if task.partial_automation:
+            for t in range(1, len(m)):
+                if m[t] != m[t - 1] and not any(rule.finished(int(m[t - 1]), s[i]) for i in range(t - 1, min(t + 2, len(m)))):
+                    fatal = {"from": int(m[t - 1]), "to": int(m[t]), "step": t, "phase": phase[t - 1]}
+                    break
+        occupied = np.round(s[:, occupancy].mean(1) * 100)
+        drop_starts = [t for t in range(1, len(segment)) if segment[t] == 2 and segment[t - 1] != 2]
+        drop_ends = [t for t in range(1, len(segment)) if segment[t - 1] == 2 and segment[t] == 3]
+        drops = len(drop_ends)
+        drop_starts = drop_starts[:drops]  # a drop still under way at the end is not counted
+        added = [occupied[e] - occupied[b] for b, e in zip(drop_starts, drop_ends)]
         yield {
             "method": metrics["method"], "iteration": metrics["iteration"], "run": metrics_path.parents[3].name,
             "training_seed": r["training_seed"], "episode": r["episode"], "success": bool(r["success"]),
@@ -123,6 +137,9 @@ def test_episodes(metrics_path: Path, scale: np.ndarray):
             "first_wrong_switch": f"{wrong['from']}->{wrong['to']}" if wrong else "",
             "first_wrong_switch_step": wrong["step"] if wrong else "",
             "first_wrong_switch_phase": phase[wrong["step"] - 1] if wrong else "",
+            "first_wrong_switch_not_a_slip": f"{fatal['from']}->{fatal['to']}" if fatal else "",
+            "first_wrong_switch_not_a_slip_step": fatal["step"] if fatal else "",
+            "first_wrong_switch_not_a_slip_phase": fatal["phase"] if fatal else "",
             "first_missed_switch": f"{missed['from']}" if missed else "",
             "first_missed_switch_step": missed["step"] if missed else "",
             "first_missed_switch_phase": missed["phase"] if missed else "",
@@ -130,7 +147,9 @@ def test_episodes(metrics_path: Path, scale: np.ndarray):
             "end_phase": phase[-1], "end_load": round(float(s[-1, load]), 3),
             "end_z": round(float(s[-1, z]), 3), "end_theta": round(float(s[-1, theta]), 3),
             "fullest_excavated_load": round(float(s[segment == 0, load].max(initial=0.0)), 3),
-            "drops": drops, "occupied_cells": int(round(float(s[-1, occupancy].mean()) * 100)),
+            "drops": drops, "cells_added_per_drop": " ".join(f"{a:.0f}" for a in added),
+            "load_at_drop_start": " ".join(f"{float(s[b, load]):.2f}" for b in drop_starts),
+            "occupied_cells": int(round(float(s[-1, occupancy].mean()) * 100)),
             "most_occupied_cells": int(round(float(s[:, occupancy].mean(1).max()) * 100)),
             "_error": (a[acting] - op[acting]) / scale, "_phase": phase[acting],
         }
@@ -143,6 +162,15 @@ def demonstrations(n: int):
     pa_episodes, no_pa_episodes = record(pa, n, 0.0), record(no_pa, n, 0.0)
     manual = np.concatenate([ep.action[np.isin(ep.mode, pa.manual_modes)] for ep in pa_episodes])
     return {True: (pa, pa_episodes), False: (no_pa, no_pa_episodes)}, manual.std(0)
+
+
+def operator_fills(demos) -> list[str]:
+    """Occupied cells after each of the operator's drops (its last one, under way when the episode
+    succeeds, not counted), for each demonstration."""
+    task, episodes = demos
+    first = task.index("dump.occupancy.0.0")
+    return ["/".join(f"{ep.state[t, first:first + 25].mean() * 100:.0f}" for t in range(1, len(ep))
+                     if ep.mode[t - 1] == 2 and ep.mode[t] == 3) for ep in episodes]
 
 
 def on_demonstrations(run: Path, iteration: int, demos, scale):
@@ -197,12 +225,21 @@ def summarize(method, rows, demo_rows):
         "stalled; timed out": f"{sum(r['stalled'] for r in rows)}; {sum(r['timed_out'] for r in rows)}",
         "manual steps": f"{np.mean([r['manual_steps'] for r in rows]):.0f}",
         "drops per episode (≥ 1)": f"{np.mean([r['drops'] for r in rows]):.1f} ({sum(r['drops'] >= 1 for r in rows)}/{n})",
+        "cells added per drop (drops with a load ≥ 0.6 at its start)": (
+            f"{np.mean(added):.0f} ({sum(x >= CARRY_LOAD for r in rows for x in map(float, r['load_at_drop_start'].split()))}"
+            f"/{len(added)})" if (added := [float(x) for r in rows for x in r["cells_added_per_drop"].split()]) else "–"),
         "occupied cells at the end, mean (max; 86 needed)": (
             f"{np.mean([r['occupied_cells'] for r in rows]):.0f} ({max(r['most_occupied_cells'] for r in rows)})"),
         "fullest excavated load": f"{np.mean([r['fullest_excavated_load'] for r in rows]):.2f}",
         "first wrong switch (episodes; median step)": (
             (", ".join(f"{k} {v}" for k, v in sorted(wrong.items())) or "none")
             + (f"; {np.median(wrong_steps):.0f}" if wrong_steps else "")) if pa else "– (no PA)",
+        "first wrong switch the rule makes at no neighbouring step (episodes; by the operator's phase)": (
+            (", ".join(f"{k} {v}" for k, v in Counter(r["first_wrong_switch_not_a_slip"] for r in rows
+                                                         if r["first_wrong_switch_not_a_slip"]).most_common()) or "none")
+            + "; " + (", ".join(f"{k} {v}" for k, v in Counter(r["first_wrong_switch_not_a_slip_phase"] for r in rows
+                                                              if r["first_wrong_switch_not_a_slip"]).most_common(3)) or "–")
+        ) if pa else "– (no PA)",
         "first missed switch, by the operator's phase": (
             ", ".join(f"{k} {v}" for k, v in missed.most_common()) or "none") if pa else "– (no PA)",
         "failures end in": ", ".join(f"{k} {v}" for k, v in ends.most_common(4)),
@@ -251,7 +288,8 @@ def main() -> None:
     print(f"operator's demonstrations (env seeds 1000…{999 + args.demos}): steps "
           f"{np.mean([len(e) for e in demos[True][1]]):.0f} ± {np.std([len(e) for e in demos[True][1]]):.0f}, "
           f"manual {np.mean([np.isin(e.mode, demos[True][0].manual_modes).sum() for e in demos[True][1]]):.0f}; "
-          f"action std on manual steps (x, y, z, θ) {', '.join(f'{v:.3f}' for v in scale)}")
+          f"action std on manual steps (x, y, z, θ) {', '.join(f'{v:.3f}' for v in scale)}; occupied cells after "
+          f"each drop: {', '.join(operator_fills(demos[True]))}")
     all_episodes, all_summaries, all_phases = [], [], []
     for folder in args.folders:
         runs = list(evaluations(folder, args.iteration))

@@ -2,6 +2,7 @@
 
     python benchmarks/soil_operator_success.py                          # 100 episodes per row
     python benchmarks/soil_operator_success.py --episodes 20 --levels 0,0.1
+    python benchmarks/soil_operator_success.py --tasks soil_fill --option lift_past_carry=true
 
 Disturbance level c: ε ~ N(0, diag((c · action limit)²)) is added to every manual action, as
 ``dipa collect`` does with that Σ (automatic steps stay undisturbed; without partial
@@ -13,6 +14,7 @@ excavations per episode in soft (ρ < 65 %) and hard (ρ ≥ 65 %) soil.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import numpy as np
@@ -22,13 +24,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 TASKS = ("soil_flatten", "soil_fill")
 
 
-def rows(name: str, partial_automation: bool, level: float, episodes: int) -> str:
+def rows(name: str, partial_automation: bool, level: float, episodes: int, options: dict) -> str:
     from dipa_cli.operators import load_operator
     from dipa_cli.rollout.episode import Disturbance, run_operator_episode
     from dipa_cli.tasks import load_task
     from dipa_cli.tasks.soil_env import COMMON_STATE
 
-    task = load_task(name, partial_automation=partial_automation)
+    task = load_task(name, partial_automation=partial_automation, **options)
     env = task.make_env()
     limit = np.asarray(env.unwrapped.site.action_limit)
     disturbance = Disturbance((level * limit) ** 2, len(limit))
@@ -55,14 +57,24 @@ def main() -> None:
     parser.add_argument("--levels", default="0,0.05,0.1,0.2,0.3",
                         help="disturbance levels c (σ = c × action limit), comma-separated")
     parser.add_argument("--no-pa-levels", default="0,0.1", help="levels for the variants without PA")
+    parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a task option (VALUE as JSON where it parses), repeatable")
     args = parser.parse_args()
+    options = {}
+    for item in args.option:
+        key, _, value = item.partition("=")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
 
     print("| task | PA | level c | success | steps | manual steps | excavations soft / hard |")
     print("|---|---|---|---|---|---|---|")
-    for name in TASKS:
+    for name in args.tasks.split(","):
         for partial_automation, levels in ((True, args.levels), (False, args.no_pa_levels)):
             for level in (float(v) for v in levels.split(",") if v):
-                print(rows(name, partial_automation, level, args.episodes), flush=True)
+                print(rows(name, partial_automation, level, args.episodes, options), flush=True)
 
 
 if __name__ == "__main__":
