@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 from collections import Counter, defaultdict
@@ -45,8 +46,17 @@ from soil_mode_learnability import decoded_modes, record, switches
 MISSED = 5
 """A stay counts as a missed switch when the judge advances this many steps in a row."""
 DIMENSIONS = ("x", "y", "z", "theta")
-CARRY_LOAD, CARRY_Z, CARRY_THETA = 0.6, 0.12, 0.78
-"""The scripted operator's switch out of the excavation: load, height and curl (``SoilFillController``)."""
+
+
+def carry_switch() -> tuple[float, float, float]:
+    """The least load, height and curl at which the filling operator ends the excavation
+    (``SoilFillController.finished(0, ·)``: 0.6, 0.12 m, 0.78 rad)."""
+    from dipa_cli.operators.scripted_soil import SoilFillController
+    from dipa_cli.tasks import load_task
+
+    controller = SoilFillController(load_task("soil_fill"))
+    dig = controller._excavation
+    return controller.MIN_LOAD, controller.CARRY_Z - dig.HEIGHT_TOLERANCE, dig.carry_angle - dig.ANGLE_TOLERANCE
 
 
 def operator_actions(task, states, modes):
@@ -215,8 +225,9 @@ def summarize(method, rows, demo_rows):
     wrong_steps = [r["first_wrong_switch_step"] for r in rows if r["first_wrong_switch"]]
     missed = Counter(f"{r['first_missed_switch_phase']}" for r in rows if r["first_missed_switch"])
     ends = Counter(r["end_phase"] for r in failures)
-    loaded = [r for r in failures if r["end_phase"].startswith("excavate") and r["end_load"] >= CARRY_LOAD]
-    short = Counter(" and ".join(name for name, below in (("z", r["end_z"] < CARRY_Z), ("θ", r["end_theta"] < CARRY_THETA))
+    carry_load, carry_z, carry_theta = carry_switch()
+    loaded = [r for r in failures if r["end_phase"].startswith("excavate") and r["end_load"] >= carry_load]
+    short = Counter(" and ".join(name for name, below in (("z", r["end_z"] < carry_z), ("θ", r["end_theta"] < carry_theta))
                                  if below) or "neither" for r in loaded)
     pa = demo_rows[0]["same_switches"] is not None
     return {
@@ -226,7 +237,7 @@ def summarize(method, rows, demo_rows):
         "manual steps": f"{np.mean([r['manual_steps'] for r in rows]):.0f}",
         "drops per episode (≥ 1)": f"{np.mean([r['drops'] for r in rows]):.1f} ({sum(r['drops'] >= 1 for r in rows)}/{n})",
         "cells added per drop (drops with a load ≥ 0.6 at its start)": (
-            f"{np.mean(added):.0f} ({sum(x >= CARRY_LOAD for r in rows for x in map(float, r['load_at_drop_start'].split()))}"
+            f"{np.mean(added):.0f} ({sum(x >= carry_load for r in rows for x in map(float, r['load_at_drop_start'].split()))}"
             f"/{len(added)})" if (added := [float(x) for r in rows for x in r["cells_added_per_drop"].split()]) else "–"),
         "occupied cells at the end, mean (max; 86 needed)": (
             f"{np.mean([r['occupied_cells'] for r in rows]):.0f} ({max(r['most_occupied_cells'] for r in rows)})"),
@@ -269,7 +280,6 @@ def by_phase(method, rows, demo_rows):
 def write_csv(path: Path, rows: list[dict]) -> None:
     from dipa_cli.dataset.storage import write_bytes_atomic
 
-    import io
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
     writer.writeheader()
@@ -284,6 +294,11 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=10, help="held-out undisturbed demonstrations")
     parser.add_argument("--csv-dir", type=Path)
     args = parser.parse_args()
+    found = {folder: list(evaluations(folder, args.iteration)) for folder in args.folders}
+    for folder, runs in found.items():
+        if not runs:
+            print(f"error: no evaluations under {folder}", file=sys.stderr)
+            sys.exit(2)
     demos, scale = demonstrations(args.demos)
     print(f"operator's demonstrations (env seeds 1000…{999 + args.demos}): steps "
           f"{np.mean([len(e) for e in demos[True][1]]):.0f} ± {np.std([len(e) for e in demos[True][1]]):.0f}, "
@@ -291,10 +306,7 @@ def main() -> None:
           f"action std on manual steps (x, y, z, θ) {', '.join(f'{v:.3f}' for v in scale)}; occupied cells after "
           f"each drop: {', '.join(operator_fills(demos[True]))}")
     all_episodes, all_summaries, all_phases = [], [], []
-    for folder in args.folders:
-        runs = list(evaluations(folder, args.iteration))
-        if not runs:
-            sys.exit(f"error: no evaluations under {folder}")
+    for folder, runs in found.items():
         rows, demo_rows = defaultdict(list), defaultdict(list)
         for run, metrics_path in runs:
             iteration = int(metrics_path.parent.name[5:])
