@@ -48,11 +48,12 @@ class Excavation:
       below travel height — the hysteresis of the pick-and-place grasp, kept in the observed
       height rather than in memory — or when its edge is less than ``HEIGHT_TOLERANCE`` above
       the soil ahead (pushed out of it mid-stroke: it goes back down where it is);
-    - the lift aims ``lift_past`` (height, angle) beyond travel height and the carry angle, which
-      ``carrying`` tests (default: at them);
     - **approach** otherwise: to the stroke's start, one footprint length on the +X side of the
       highest point (so that the strip ahead covers it), at travel height and the dig angle,
       rising first when below travel height so as not to drag through the soil.
+
+    The lift aims ``lift_past`` (height, angle) beyond travel height and the carry angle, which
+    ``carrying`` tests (default: at them).
     """
 
     LOWERED = 0.02       # the edge this close above the cut height pulls
