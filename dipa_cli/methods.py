@@ -28,6 +28,35 @@ LEGACY_SIGMA_MASKS = {"union": "union-recorded", "predicted": "predicted-recorde
 """Names Σ masks had in datasets written before ``predicted-manual`` existed."""
 
 
+OR_DECODING_MEANINGS = {
+    "demonstrated-previous": "bound to the cycle from the mode the operator ran at the previous step (stay or "
+                             "advance): a prediction can differ from the demonstrated mode only next to a switch",
+    "own-previous": "bound to the cycle from the mode policy's own previous prediction along the episode, from "
+                    "the cycle's first mode: a wrong mode persists, as when the learned system drives",
+    "free": "arg-max of the mode policy over all modes at each state, the paper's literal o^R_t = φ(s_t)",
+}
+"""How the Σ update decodes o^R_t, the mode the learned mode policy predicts on a recorded step
+(``learning.disturbance.predicted_modes_on_data``)."""
+OR_DECODINGS = tuple(OR_DECODING_MEANINGS)
+DEFAULT_OR_DECODING = "demonstrated-previous"
+SIGMA_ESTIMATES = ("in-sample", "held-out")
+"""The paper's in-sample Σ, or cross-fitted by episode (``learning.crossfit``)."""
+
+
+def check_or_decoding(name: str) -> None:
+    if name not in OR_DECODINGS:
+        raise DipaError(f"unknown o^R decoding {name!r}; choose from {', '.join(OR_DECODINGS)}")
+
+
+def recorded_or_decoding(provenance: dict) -> str:
+    """The o^R decoding a Σ entry's provenance records; entries written before the decodings had
+    names record only ``constrained_modes`` (cycle-bound from the demonstrated mode, or free)."""
+    name = provenance.get("or_decoding")
+    if isinstance(name, str):
+        return name
+    return DEFAULT_OR_DECODING if provenance.get("constrained_modes", True) else "free"
+
+
 def canonical_sigma_mask(name: str | None) -> str | None:
     """The current name of a Σ mask recorded in a dataset (old names of ``LEGACY_SIGMA_MASKS``)."""
     return LEGACY_SIGMA_MASKS.get(name, name)

@@ -314,7 +314,7 @@ def test_predicted_modes_use_the_previous_demonstrated_mode_as_current():
     demo = np.array([0, 0, 1, 1])
     cycle = (0, 1, 2, 3)
     np.testing.assert_array_equal(predicted_modes_on_data(probs, demo, cycle), [1, 0, 0, 2])
-    np.testing.assert_array_equal(predicted_modes_on_data(probs, demo, cycle, constrained=False),
+    np.testing.assert_array_equal(predicted_modes_on_data(probs, demo, cycle, "free"),
                                   [3, 0, 2, 0])
 
 

@@ -293,7 +293,7 @@ def test_s_dipa_learns_one_network_per_manual_mode(tmp_path):
         residual = system.manual_actions(states[rows], modes[rows]) - truth
         assert np.mean(residual ** 2) < 0.05 * np.var(truth)
     # Σ of S-DIPA(-) compares the demonstrated mode's network
-    arrays = sigma_inputs(system, test, task, method, constrained=True)
+    arrays = sigma_inputs(system, test, task, method)
     rows = arrays["demo_mode"] == 2
     np.testing.assert_allclose(arrays["policy_action"][rows],
                                system.networks["action-mode2"](states[rows]), rtol=1e-5, atol=1e-6)

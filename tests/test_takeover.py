@@ -301,7 +301,7 @@ def test_sigma_compares_with_the_operator_s_intent_where_the_learned_system_drov
     task, ep = takeover_episode(lambda op: OperatorAsSystem(op, shift=0.2, frozen=True), handback=100)
     learned = ~ep.intervention
     assert learned.any() and ep.intervention.any()
-    inputs = sigma_inputs(StaysInReach(), [ep], task, METHODS["hg-dipa-disturbed"], constrained=True)
+    inputs = sigma_inputs(StaysInReach(), [ep], task, METHODS["hg-dipa-disturbed"])
     np.testing.assert_array_equal(inputs["demo_mode"], ep.operator_mode)
     np.testing.assert_array_equal(inputs["clean_action"], ep.operator_action)
     # where the learned system drove, what ran (its action, 0.2 off) is not the label

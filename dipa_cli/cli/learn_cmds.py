@@ -8,7 +8,7 @@ import click
 
 from dipa_cli import limits
 from dipa_cli.cli.options import ITERATION, FiniteFloatRange, decoding_option, parse_task_options, task_options
-from dipa_cli.methods import METHODS, SIGMA_MASKS
+from dipa_cli.methods import DEFAULT_OR_DECODING, METHODS, OR_DECODINGS, SIGMA_MASKS
 
 DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
 
@@ -103,7 +103,12 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
 @click.option("--held-out", is_flag=True, help="Cross-fit by episode instead of the paper's in-sample estimate.")
 @click.option("--folds", type=click.IntRange(2, limits.MAX_EPISODES), default=5, show_default=True,
               help="Folds for --held-out.")
-@decoding_option()
+@click.option("--decoding", type=click.Choice([*OR_DECODINGS, "constrained"]), default=DEFAULT_OR_DECODING,
+              show_default=True,
+              help="How o^R, the mode the mode policy predicts on a recorded step, is decoded: bound to the cycle "
+                   "from the demonstrated previous mode, from its own previous prediction (errors persist, as "
+                   "when it drives), or the free arg-max of φ(s_t); constrained is the old name of "
+                   "demonstrated-previous.")
 def update_disturbance(dataset, iteration, mask, full_covariance, held_out, folds, decoding):
     """Estimate Σ_{k+1} from iteration k's policy errors.
 
@@ -128,12 +133,23 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 
     est = update_disturbance_iteration(DisturbanceConfig(dataset=dataset, iteration=iteration, mask=mask,
                                                          full_covariance=full_covariance, held_out=held_out,
-                                                         folds=folds, constrained=decoding == "constrained"))
+                                                         folds=folds,
+                                                         or_decoding="demonstrated-previous"
+                                                         if decoding == "constrained" else decoding))
     ds = DipaDataset.open(dataset)
     units = task_from_config(ds.task_name, ds.task_config).action_units
     click.echo(f"Σ_{iteration + 1} ({est.mask} mask{', full covariance, its diagonal' if full_covariance else ''}): "
                f"{est.steps} steps, {est.mode_error_steps} with a wrong mode, {est.timing_slip_steps} of them "
                f"timing slips")
+    wrong = est.wrong_modes
+    if wrong:
+        minus = est.provenance.get("dipa_minus", {})
+        click.echo(f"o^R decoded {est.provenance['or_decoding']}: {wrong['wrong']} of {wrong['steps']} steps with a "
+                   f"wrong mode ({wrong['timing_slips']} timing slips, {wrong['near_switch']} others next to a "
+                   f"switch, {wrong['away_from_switch']} away from any switch)"
+                   + (f"; DIPA(-)'s Σ on the same systems: trace {minus['trace']:.3g} (this Σ: "
+                      f"{est.trace():.3g})"
+                      if "trace" in minus else ""))
     columns = [np.asarray(v, np.float64) for v in (est.sigma, est.action_error_part, est.mode_error_part)]
     sigma, action_part, mode_part = (np.diag(v) if v.ndim == 2 else v for v in columns)
     squared = [f" {u}²" if u else "" for u in units]

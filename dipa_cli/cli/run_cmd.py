@@ -14,7 +14,9 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.command()
 @click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
 @click.option("--methods", default="dipa,dipa-minus,s-dipa-minus,bcpa,dart,bc", show_default=True,
-              help="Comma-separated methods; METHOD:MASK runs a method with another Σ mask (dipa:union-recorded).")
+              help="Comma-separated methods; METHOD:PART[:PART] runs a method with another Σ mask "
+                   "(dipa:union-recorded), o^R decoding (dipa:own-previous, dipa:free) or estimate "
+                   "(dipa:held-out), or several (dipa:own-previous:held-out).")
 @click.option("--iterations", type=int, default=5, show_default=True, help="DIPA iterations K of each run.")
 @click.option("--episodes", type=int, default=10, show_default=True, help="Episodes collected per iteration.")
 @click.option("--runs", type=click.IntRange(1, limits.MAX_SEEDS), default=3, show_default=True,

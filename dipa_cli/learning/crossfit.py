@@ -11,7 +11,7 @@ Fold systems are written to ``out_dir/seed{s}/fold{f}/``; the provenance names t
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -23,20 +23,31 @@ from dipa_cli.learning.disturbance import (POOLING, ManualActionQueries, SigmaEs
                                            pooled_sigma, resolve_sigma_mask, sigma_diagnostics, sigma_inputs)
 from dipa_cli.learning.system import LearnedSystem, episode_ids
 from dipa_cli.learning.train import TrainConfig, train_system
-from dipa_cli.methods import Method
+from dipa_cli.methods import DEFAULT_OR_DECODING, Method, check_or_decoding
 from dipa_cli.tasks.base import Task
 
 
-def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
-                   out_dir: Path, *, seeds: Sequence[int] | None = None, folds: int = 5,
-                   score_iteration: int | None = None, fold_seed: int = 0,
-                   mask: str | None = None, full_covariance: bool = False,
-                   constrained: bool = True) -> SigmaEstimate:
-    """Σ scored on the episodes of ``score_iteration`` (default: the latest) by fold systems
-    trained on all other ``episodes`` (all iterations), one per fold and seed (default:
-    ``config.seed``), pooled as ``update_disturbance`` pools seeds, with the same estimator
-    (the method's mask, the operators answering the manual-action queries)."""
-    mask = resolve_sigma_mask(method, mask)
+@dataclass
+class FoldSystems:
+    """The fold systems of a cross-fit: per seed, each fold's system and the positions (in
+    ``episodes``) of the episodes it scores."""
+
+    episodes: Sequence[Episode]
+    score_iteration: int
+    fold_positions: list[list[int]]
+    fold_seed: int
+    seeds: tuple[int, ...]
+    systems: list[list[LearnedSystem]]
+    """``systems[seed index][fold]``."""
+    checkpoints: list[dict]
+
+
+def train_fold_systems(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
+                       out_dir: Path, *, seeds: Sequence[int] | None = None, folds: int = 5,
+                       score_iteration: int | None = None, fold_seed: int = 0) -> FoldSystems:
+    """The episodes of ``score_iteration`` (default: the latest) cut into folds, and for each
+    fold and seed (default: ``config.seed``) a system trained on all other ``episodes`` (all
+    iterations), written to ``out_dir/seed{s}/fold{f}/``."""
     seeds = (config.seed,) if seeds is None else tuple(seeds)
     if not seeds:
         raise DipaError("no seeds to train fold systems with")
@@ -51,9 +62,7 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
     fold_positions = [sorted(order[f::k].tolist()) for f in range(k)]
 
     out_dir = Path(out_dir)
-    ids = episode_ids(episodes)
-    queries = ManualActionQueries(task)
-    inputs, checkpoints = [], []
+    systems, checkpoints = [], []
     for seed in seeds:
         per_fold = []
         for f, held_out in enumerate(fold_positions):
@@ -63,27 +72,61 @@ def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, conf
             train_system(kept, task, method, replace(config, seed=seed), run_dir)
             system = LearnedSystem.load(run_dir)
             check_system_fits(system, task, method)
-            per_fold.append(sigma_inputs(system, [episodes[i] for i in held_out], task, method,
-                                         constrained=constrained, queries=queries))
+            per_fold.append(system)
             checkpoints.append({"dir": run_dir.relative_to(out_dir).as_posix(), "seed": seed, "fold": f,
                                 "sha256": system.checkpoint_sha256})
-        inputs.append({key: np.concatenate([p[key] for p in per_fold]) for key in per_fold[0]})
+        systems.append(per_fold)
+    return FoldSystems(episodes=episodes, score_iteration=score_iteration, fold_positions=fold_positions,
+                       fold_seed=fold_seed, seeds=seeds, systems=systems, checkpoints=checkpoints)
+
+
+def crossfit_estimate(fitted: FoldSystems, task: Task, method: Method, *, mask: str | None = None,
+                      full_covariance: bool = False, decoding: str = DEFAULT_OR_DECODING) -> SigmaEstimate:
+    """Σ with every held-out episode scored by its fold's system, pooled as ``update_disturbance``
+    pools seeds, with the same estimator (the mask, o^R decoded by ``decoding``, the operators
+    answering the manual-action queries)."""
+    mask = resolve_sigma_mask(method, mask)
+    check_or_decoding(decoding)
+    queries = ManualActionQueries(task)
+    episodes = fitted.episodes
+    inputs = []
+    for per_fold in fitted.systems:
+        scored = [sigma_inputs(system, [episodes[i] for i in held_out], task, method, decoding=decoding,
+                               queries=queries)
+                  for system, held_out in zip(per_fold, fitted.fold_positions)]
+        inputs.append({key: np.concatenate([p[key] for p in scored]) for key in scored[0]})
 
     estimate, per_seed = pooled_sigma(inputs, manual_modes=task.manual_modes, mask=mask,
                                       uses_mode_policy=method.sigma_uses_mode_policy,
                                       full_covariance=full_covariance)
+    ids = episode_ids(episodes)
     estimate.provenance = {
         "method": method.name,
         "estimate": "cross-fitted by episode",
-        "constrained_modes": constrained,
+        "or_decoding": decoding,
+        "constrained_modes": decoding != "free",
         "pooling": POOLING,
-        "score_iteration": score_iteration,
-        "folds": [[ids[i] for i in fold] for fold in fold_positions],
-        "fold_seed": fold_seed,
-        "episodes": [ids[i] for i in scored],
-        "seeds": list(seeds),
-        "checkpoints": checkpoints,
+        "score_iteration": fitted.score_iteration,
+        "folds": [[ids[i] for i in fold] for fold in fitted.fold_positions],
+        "fold_seed": fitted.fold_seed,
+        "episodes": [ids[i] for i, ep in enumerate(episodes) if ep.iteration == fitted.score_iteration],
+        "seeds": list(fitted.seeds),
+        "checkpoints": fitted.checkpoints,
         **sigma_diagnostics(estimate, inputs, task, method, queries),
         "per_seed": [e.to_dict() for e in per_seed],
     }
     return estimate
+
+
+def crossfit_sigma(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
+                   out_dir: Path, *, seeds: Sequence[int] | None = None, folds: int = 5,
+                   score_iteration: int | None = None, fold_seed: int = 0,
+                   mask: str | None = None, full_covariance: bool = False,
+                   decoding: str = DEFAULT_OR_DECODING) -> SigmaEstimate:
+    """Σ scored on the episodes of ``score_iteration`` by fold systems trained on all other
+    episodes (``train_fold_systems``, then ``crossfit_estimate``)."""
+    resolve_sigma_mask(method, mask)
+    check_or_decoding(decoding)
+    fitted = train_fold_systems(episodes, task, method, config, out_dir, seeds=seeds, folds=folds,
+                                score_iteration=score_iteration, fold_seed=fold_seed)
+    return crossfit_estimate(fitted, task, method, mask=mask, full_covariance=full_covariance, decoding=decoding)

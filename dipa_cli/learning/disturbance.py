@@ -28,6 +28,13 @@ the same |S|, so they sum to Σ. Within the mode-error part, ``timing_slip_part`
 timing slips: a wrong mode one step before or after a demonstrated switch, where the learned
 switch comes one step early or late (``switch_diagnostics``) — not the fatal mode error of a
 switch far from where the operator switches.
+
+``o^R_t`` on a recorded episode is decoded one of three ways (``methods.OR_DECODINGS``,
+``predicted_modes_on_data``): bound to the cycle from the demonstrated previous mode (the
+default), bound to it from the mode policy's own previous prediction (errors persist, as when
+the learned system drives), or the free arg-max of φ(s_t). Every estimate records its wrong-mode
+steps split into timing slips, other steps next to a switch and steps away from any switch
+(``wrong_modes``), and, for DIPA, DIPA(-)'s Σ on the same systems and steps.
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ import numpy as np
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.system import LearnedSystem, choose_modes, episode_ids
-from dipa_cli.methods import Method, check_sigma_mask
+from dipa_cli.methods import DEFAULT_OR_DECODING, Method, check_or_decoding, check_sigma_mask
 from dipa_cli.tasks.base import Task
 
 POOLING = ("(seed, step) pairs pooled: Σ = Σ_seeds Σ_{t∈S_seed} e_t² / Σ_seeds |S_seed|, "
@@ -83,6 +90,11 @@ class SigmaEstimate:
     """Every wrong-mode step (in S or not), by whether the mode policy predicted a manual or an
     automatic mode: distance in steps to the nearest demonstrated switch → count ("none": the
     episode has no switch)."""
+    wrong_modes: dict[str, int] = field(default_factory=dict)
+    """Every scored step (in S or not): ``steps``, ``wrong`` (predicted ≠ demonstrated mode) and its
+    split into ``timing_slips``, ``near_switch`` (other wrong steps within one step of a switch) and
+    ``away_from_switch`` (more than one step from any switch, or in an episode without one); empty
+    when switches were not given."""
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -93,7 +105,8 @@ class SigmaEstimate:
                 "targets": self.targets,
                 "timing_slip_part": None if self.timing_slip_part is None else self.timing_slip_part.tolist(),
                 "timing_slip_steps": self.timing_slip_steps,
-                "wrong_mode_distances": self.wrong_mode_distances, "provenance": self.provenance}
+                "wrong_mode_distances": self.wrong_mode_distances, "wrong_modes": self.wrong_modes,
+                "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SigmaEstimate":
@@ -106,7 +119,11 @@ class SigmaEstimate:
                    timing_slip_part=None if slips is None else np.asarray(slips, np.float64),
                    timing_slip_steps=int(d.get("timing_slip_steps", 0)),
                    wrong_mode_distances=dict(d.get("wrong_mode_distances", {})),
+                   wrong_modes=dict(d.get("wrong_modes", {})),
                    provenance=dict(d.get("provenance", {})))
+
+    def trace(self) -> float:
+        return _trace(self.sigma)
 
     def share(self, part: np.ndarray | None) -> float | None:
         """trace(part) / trace(Σ); None when unknown or Σ is 0."""
@@ -119,17 +136,31 @@ def _trace(a: np.ndarray) -> float:
     return float(np.trace(a) if a.ndim == 2 else a.sum())
 
 
-def predicted_modes_on_data(mode_probs: np.ndarray, ran_mode: np.ndarray,
-                            cycle: Sequence[int], constrained: bool = True) -> np.ndarray:
-    """The learned system's mode at each step of one recorded episode.
+def predicted_modes_on_data(mode_probs: np.ndarray, ran_mode: np.ndarray, cycle: Sequence[int],
+                            decoding: str = DEFAULT_OR_DECODING) -> np.ndarray:
+    """The learned system's mode o^R_t at each step of one recorded episode (``methods.OR_DECODINGS``).
 
-    "Current" is the mode that ran at the previous step (``cycle[0]`` at the first) — the
-    demonstrated one, or in a takeover episode whoever's mode ran — so a constrained prediction
-    is either that mode or the next one of the cycle, as the operator's own choice there was.
+    ``demonstrated-previous``: "current" is the mode that ran at the previous step (``cycle[0]``
+    at the first) — the demonstrated one, or in a takeover episode whoever's mode ran — so a
+    prediction is either that mode or the next one of the cycle, as the operator's own choice
+    there was. ``own-previous``: "current" is the prediction at the previous step (``cycle[0]``
+    at the first), as in a rollout, so a wrong switch stays wrong until the policy advances
+    again. ``free``: the arg-max over all modes.
     """
-    ran_mode = np.asarray(ran_mode, np.int64)
-    current = np.concatenate([[cycle[0]], ran_mode[:-1]]).astype(np.int64)
-    return choose_modes(mode_probs, current, tuple(cycle), constrained)
+    check_or_decoding(decoding)
+    cycle = tuple(cycle)
+    if decoding == "free":
+        return choose_modes(mode_probs, np.zeros(len(mode_probs), np.int64), cycle, constrained=False)
+    if decoding == "demonstrated-previous":
+        ran_mode = np.asarray(ran_mode, np.int64)
+        current = np.concatenate([[cycle[0]], ran_mode[:-1]]).astype(np.int64)
+        return choose_modes(mode_probs, current, cycle)
+    predicted = np.empty(len(mode_probs), np.int64)
+    current = np.array([cycle[0]], np.int64)
+    for t in range(len(mode_probs)):
+        current = choose_modes(mode_probs[t:t + 1], current, cycle)
+        predicted[t] = current[0]
+    return predicted
 
 
 def switch_diagnostics(demo_mode: np.ndarray, predicted_mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,17 +245,27 @@ def estimate_sigma(*, demo_mode: np.ndarray, clean_action: np.ndarray,
     if timing_slip is not None:
         slips_in_s = np.asarray(timing_slip, bool)[in_s] & wrong_in_s
         slip_part, slip_steps = products[slips_in_s].sum(axis=0) / steps, int(slips_in_s.sum())
-    distances = {}
+    distances, wrong_modes = {}, {}
     if switch_distance is not None:
         switch_distance = np.asarray(switch_distance, np.int64)
         distances = {"predicted manual": _histogram(switch_distance[wrong & predicted_manual]),
                      "predicted automatic": _histogram(switch_distance[wrong & ~predicted_manual])}
+        if timing_slip is not None:
+            wrong_modes = wrong_mode_counts(wrong, switch_distance, np.asarray(timing_slip, bool))
     return SigmaEstimate(sigma=action_part + mode_part, action_error_part=action_part,
                          mode_error_part=mode_part, steps=steps,
                          mode_error_steps=int(wrong_in_s.sum()), mask=mask,
                          full_covariance=full_covariance, uses_mode_policy=uses_mode_policy,
                          targets=targets, timing_slip_part=slip_part, timing_slip_steps=slip_steps,
-                         wrong_mode_distances=distances)
+                         wrong_mode_distances=distances, wrong_modes=wrong_modes)
+
+
+def wrong_mode_counts(wrong: np.ndarray, switch_distance: np.ndarray, timing_slip: np.ndarray) -> dict[str, int]:
+    """``SigmaEstimate.wrong_modes`` from per-step arrays (``switch_diagnostics``)."""
+    slips = wrong & timing_slip
+    away = wrong & ((switch_distance > 1) | (switch_distance < 0))
+    return {"steps": len(wrong), "wrong": int(wrong.sum()), "timing_slips": int(slips.sum()),
+            "near_switch": int((wrong & ~slips & ~away).sum()), "away_from_switch": int(away.sum())}
 
 
 # The operators' manual actions --------------------------------------------------------------
@@ -317,9 +358,10 @@ def check_system_fits(system: LearnedSystem, task: Task, method: Method) -> None
 
 
 def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task, method: Method,
-                 *, constrained: bool, queries: ManualActionQueries | None = None) -> dict[str, np.ndarray]:
-    """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes;
-    without ``queries`` no operator is asked (``queried_action`` all NaN). The demonstrated mode
+                 *, decoding: str = DEFAULT_OR_DECODING,
+                 queries: ManualActionQueries | None = None) -> dict[str, np.ndarray]:
+    """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes, with
+    o^R decoded by ``decoding`` (``predicted_modes_on_data``); without ``queries`` no operator is asked (``queried_action`` all NaN). The demonstrated mode
     and clean action are the operator's (``Episode.operator_labels``): in a takeover episode its
     intended ones on every step, also where the learned system acted."""
     uses_mode_policy = method.sigma_uses_mode_policy
@@ -328,7 +370,7 @@ def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task,
         demo_mode, clean_action = ep.operator_labels()
         if system.partial_automation:
             predicted = predicted_modes_on_data(system.mode_probs(ep.state), ep.mode,
-                                                system.cycle, constrained)
+                                                system.cycle, decoding)
         else:
             predicted = demo_mode
         distance, slip = switch_diagnostics(demo_mode, predicted)
@@ -379,7 +421,8 @@ def sigma_diagnostics(estimate: SigmaEstimate, inputs: list[dict[str, np.ndarray
     """Provenance beside an estimate: Σ per action dimension with names and units, the
     operators asked, the fallback, and — for a method with the mode policy under partial
     automation — the Σ of each of ``RECORDED_VARIANTS`` on the same inputs with its mode-error
-    and timing-slip shares."""
+    and timing-slip shares, and with one action network for all manual modes DIPA(-)'s Σ on
+    the same systems (``demonstrated`` mask without the mode policy: it does not depend on o^R)."""
     def diagonal(a: np.ndarray | None) -> list[float | None]:
         if a is None:
             return [None] * len(task.action_names)
@@ -409,16 +452,26 @@ def sigma_diagnostics(estimate: SigmaEstimate, inputs: list[dict[str, np.ndarray
                               "mode_error_share": variant.share(variant.mode_error_part),
                               "timing_slip_share": variant.share(variant.timing_slip_part)}
         out["variants"] = variants
+        if not method.action_policy_per_mode:
+            try:
+                minus = estimate_sigma(**pooled, manual_modes=task.manual_modes, mask="demonstrated",
+                                       uses_mode_policy=False, full_covariance=estimate.full_covariance)
+                out["dipa_minus"] = {"sigma": minus.sigma.tolist(), "trace": _trace(minus.sigma),
+                                     "steps": minus.steps}
+            except DipaError as err:
+                out["dipa_minus"] = {"undefined": str(err)}
     return out
 
 
 def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Episode], task: Task,
                        method: Method, *, mask: str | None = None, full_covariance: bool = False,
-                       constrained: bool = True) -> SigmaEstimate:
+                       decoding: str = DEFAULT_OR_DECODING) -> SigmaEstimate:
     """Σ_{k+1} from the trained systems (one per seed) run on the recorded iteration-k
-    episodes: the paper's in-sample estimate, pooled over seeds (``POOLING``). The operators of
+    episodes: the paper's in-sample estimate, pooled over seeds (``POOLING``), o^R decoded by
+    ``decoding`` (``predicted_modes_on_data``). The operators of
     the episodes answer the manual-action queries (``ManualActionQueries``)."""
     mask = resolve_sigma_mask(method, mask)
+    check_or_decoding(decoding)
     if not systems:
         raise DipaError("no trained systems to estimate Σ with")
     if not episodes:
@@ -426,7 +479,7 @@ def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Epis
     for system in systems:
         check_system_fits(system, task, method)
     queries = ManualActionQueries(task)
-    inputs = [sigma_inputs(s, episodes, task, method, constrained=constrained, queries=queries)
+    inputs = [sigma_inputs(s, episodes, task, method, decoding=decoding, queries=queries)
               for s in systems]
     estimate, per_seed = pooled_sigma(inputs, manual_modes=task.manual_modes, mask=mask,
                                       uses_mode_policy=method.sigma_uses_mode_policy,
@@ -434,7 +487,8 @@ def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Epis
     estimate.provenance = {
         "method": method.name,
         "estimate": "in-sample",
-        "constrained_modes": constrained,
+        "or_decoding": decoding,
+        "constrained_modes": decoding != "free",
         "pooling": POOLING,
         "episodes": episode_ids(episodes),
         "iterations": sorted({int(ep.iteration) for ep in episodes}),

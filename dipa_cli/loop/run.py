@@ -25,7 +25,8 @@ from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.limits import check_range
-from dipa_cli.methods import Takeover, get_method
+from dipa_cli.methods import (DEFAULT_OR_DECODING, LEGACY_SIGMA_MASKS, OR_DECODINGS, SIGMA_ESTIMATES, SIGMA_MASKS,
+                              Takeover, get_method)
 from dipa_cli.rollout.evaluate import STALL_STEPS
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
@@ -43,24 +44,61 @@ class RunSpec:
     mask: str | None
     task_options: dict[str, Any]
     seed: int
+    or_decoding: str | None = None
+    """The Σ update's o^R decoding when not the default (``methods.OR_DECODINGS``)."""
+    held_out: bool = False
+    """Σ cross-fitted by episode instead of in-sample."""
+
+    @property
+    def variant_parts(self) -> list[str]:
+        return [p for p in (self.mask, self.or_decoding, "held-out" if self.held_out else None) if p]
 
     @property
     def name(self) -> str:
-        parts = [self.task, self.method + (f"+{self.mask}" if self.mask else "")]
+        parts = [self.task, "+".join([self.method, *self.variant_parts])]
         parts += [f"{k}-{v}" for k, v in sorted(self.task_options.items())]
         return "_".join(parts + [f"seed-{self.seed}"])
 
     @property
     def label(self) -> str:
         """The method variant as reports show it."""
-        return self.method + (f" ({self.mask})" if self.mask else "")
+        return self.method + (f" ({', '.join(self.variant_parts)})" if self.variant_parts else "")
+
+
+def parse_method_entry(entry: str) -> tuple[str, str | None, str | None, bool]:
+    """``METHOD[:PART]...`` → (method, Σ mask, o^R decoding, held-out), each PART a Σ mask
+    (``methods.SIGMA_MASKS``), an o^R decoding (``methods.OR_DECODINGS``) or ``in-sample`` /
+    ``held-out``; the default decoding and in-sample are dropped, so they name the plain run.
+    ``dipa:own-previous:held-out`` is DIPA with Σ cross-fitted and o^R from its own previous
+    predictions."""
+    name, *parts = entry.split(":")
+    method = get_method(name)
+    kinds: dict[str, str] = {}
+    for part in parts:
+        kind = ("mask" if part in SIGMA_MASKS or part in LEGACY_SIGMA_MASKS else "o^R decoding"
+                if part in OR_DECODINGS else "estimate" if part in SIGMA_ESTIMATES else None)
+        if kind is None:
+            raise DipaError(f"{entry!r}: {part!r} is neither a Σ mask ({', '.join(SIGMA_MASKS)}), an o^R decoding "
+                            f"({', '.join(OR_DECODINGS)}) nor an estimate ({', '.join(SIGMA_ESTIMATES)})")
+        if kind in kinds:
+            raise DipaError(f"{entry!r} names two {kind}s, {kinds[kind]!r} and {part!r}")
+        kinds[kind] = part
+    if kinds and not method.disturbance:
+        raise DipaError(f"method {name!r} injects no disturbance; a Σ {next(iter(kinds))} does not apply")
+    method = method.with_mask(kinds.get("mask"))
+    decoding = kinds.get("o^R decoding")
+    if decoding and not (method.partial_automation and method.sigma_uses_mode_policy):
+        raise DipaError(f"the Σ of method {name!r} does not use the mode policy; an o^R decoding does not apply")
+    return (name, kinds.get("mask"), None if decoding == DEFAULT_OR_DECODING else decoding,
+            kinds.get("estimate") == "held-out")
 
 
 @dataclass
 class RunConfig:
     task: str
     methods: list[str]
-    """Method names, each optionally with a Σ mask: ``dipa``, ``dipa:union-recorded``."""
+    """Method names, each optionally with a Σ mask, o^R decoding and estimate (``parse_method_entry``):
+    ``dipa``, ``dipa:union-recorded``, ``dipa:own-previous:held-out``."""
     out: Path
     iterations: int = 5
     episodes: int = 10
@@ -99,14 +137,10 @@ class RunConfig:
             raise DipaError("no method given; name one or more, e.g. --methods dipa,bc")
         methods = []
         for m in self.methods:
-            name, _, mask = m.partition(":")
             try:
-                method = get_method(name)
-                if mask:
-                    method.with_mask(mask)
+                methods.append(get_method(parse_method_entry(m)[0]))
             except ValueError as err:
                 raise DipaError(str(err)) from None
-            methods.append(method)
         if set(self.decodings) - {"constrained", "free"} or not self.decodings:
             raise DipaError(f"decodings must be constrained and/or free, got {self.decodings}")
         check_range("iterations", self.iterations, 1, limits.MAX_ITERATIONS)
@@ -161,8 +195,9 @@ class RunConfig:
         out = []
         for m, options, seed in itertools.product(self.methods, grid, range(self.first_seed,
                                                                           self.first_seed + self.seeds)):
-            name, _, mask = m.partition(":")
-            out.append(RunSpec(task=self.task, method=name, mask=mask or None, task_options=options, seed=seed))
+            name, mask, decoding, held_out = parse_method_entry(m)
+            out.append(RunSpec(task=self.task, method=name, mask=mask, task_options=options, seed=seed,
+                               or_decoding=decoding, held_out=held_out))
         return out
 
 
@@ -287,7 +322,8 @@ def run_step(run: RunSpec, config: RunConfig, root: Path, k: int, step: str) -> 
     elif step == "train":
         train_iteration(_train_config(run, config, root, k))
     elif step == "disturbance":
-        update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask))
+        update_disturbance_iteration(DisturbanceConfig(dataset=root, iteration=k, mask=run.mask, held_out=run.held_out,
+                                                       or_decoding=run.or_decoding or DEFAULT_OR_DECODING))
     else:
         for decoding in config.decodings:
             evaluate(EvaluateConfig(dataset=root, iteration=k, episodes=config.episodes_tested(k),
@@ -327,7 +363,7 @@ def plan_groups(plan: list[tuple[RunSpec, RunConfig]], stack: int, workers: int)
     size = max(1, min(stack, -(-len(plan) // workers)))
     cells: dict[str, list] = {}
     for run, config in plan:
-        key = json.dumps([run.task, run.method, run.mask, run.task_options, _run_settings(config),
+        key = json.dumps([run.task, run.method, *run.variant_parts, run.task_options, _run_settings(config),
                           config.decodings], sort_keys=True, default=str)
         cells.setdefault(key, []).append((run, config))
     groups = []

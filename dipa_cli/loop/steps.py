@@ -18,7 +18,7 @@ import numpy as np
 
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
-from dipa_cli.methods import Method, get_method
+from dipa_cli.methods import DEFAULT_OR_DECODING, Method, check_or_decoding, get_method
 
 
 @dataclass
@@ -184,9 +184,12 @@ class DisturbanceConfig:
     held_out: bool = False
     """Cross-fit by episode instead of the paper's in-sample estimate (trains fold models)."""
     folds: int = 5
-    constrained: bool = True
-    """Mode decoding on recorded data bound to the cycle (from the previous demonstrated mode)."""
+    or_decoding: str = DEFAULT_OR_DECODING
+    """How o^R is decoded on the recorded episodes (``methods.OR_DECODINGS``)."""
     method: str | None = None
+
+    def __post_init__(self):
+        check_or_decoding(self.or_decoding)
 
 
 def update_disturbance_iteration(config: DisturbanceConfig):
@@ -211,14 +214,14 @@ def update_disturbance_iteration(config: DisturbanceConfig):
                 estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
                                           staging, seeds=policy_set.seeds, folds=config.folds,
                                           score_iteration=config.iteration, mask=config.mask,
-                                          full_covariance=config.full_covariance, constrained=config.constrained)
+                                          full_covariance=config.full_covariance, decoding=config.or_decoding)
             crossfit = policies_dir(ds.root, config.iteration) / CROSSFIT_DIR
             ds.record_artifacts(crossfit)
             held_out = {"crossfit_dir": crossfit.relative_to(ds.root).as_posix()}
         else:
             estimate = update_disturbance(list(policy_set.systems), ds.episodes([config.iteration]), task, method,
                                           mask=config.mask, full_covariance=config.full_covariance,
-                                          constrained=config.constrained)
+                                          decoding=config.or_decoding)
         provenance = {
             "source": "estimate", "method": method.name, "mask": estimate.mask,
             "estimate": "held-out" if config.held_out else "in-sample",
@@ -231,7 +234,9 @@ def update_disturbance_iteration(config: DisturbanceConfig):
                                  else np.asarray(estimate.timing_slip_part).tolist()),
             "timing_slip_steps": int(estimate.timing_slip_steps),
             "wrong_mode_distances": estimate.wrong_mode_distances,
-            "constrained_modes": config.constrained,
+            "wrong_modes": estimate.wrong_modes,
+            "or_decoding": config.or_decoding,
+            "constrained_modes": config.or_decoding != "free",
             "estimator": {k: v for k, v in estimate.provenance.items() if k != "episodes"},
         }
         ds.set_sigma(config.iteration + 1, estimate.sigma, full_covariance=config.full_covariance,

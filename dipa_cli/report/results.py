@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli.errors import DipaError
-from dipa_cli.methods import METHODS, canonical_sigma_mask
+from dipa_cli.methods import DEFAULT_OR_DECODING, METHODS, canonical_sigma_mask, recorded_or_decoding
 
 
 VARIANT_KEYS = ("n_objects", "threshold", "pace")
@@ -38,10 +38,18 @@ class RunResult:
     timing: dict[str, float] = field(default_factory=dict)
     workload: list[dict] = field(default_factory=list)
     """The NASA-TLX ratings of its human operators (``meta/dipa.json`` ``workload``)."""
+    or_decoding: str | None = None
+    """The o^R decoding of its estimates (``methods.recorded_or_decoding``) when they share one."""
+    held_out: bool = False
+    """Its estimates are cross-fitted by episode."""
 
     @property
     def label(self) -> str:
-        return self.method + (f" ({self.mask})" if self.mask and self.mask != default_mask(self.method) else "")
+        parts = [self.mask if self.mask and self.mask != default_mask(self.method) else None,
+                 self.or_decoding if self.or_decoding != DEFAULT_OR_DECODING else None,
+                 "held-out" if self.held_out else None]
+        parts = [p for p in parts if p]
+        return self.method + (f" ({', '.join(parts)})" if parts else "")
 
     def variant(self, keys=VARIANT_KEYS) -> tuple:
         return tuple(self.task_config.get(k) for k in keys)
@@ -155,8 +163,9 @@ def load_runs(root: Path) -> list[RunResult]:
 
     ds = DipaDataset.open(root)
     meta = ds.meta
-    masks = {canonical_sigma_mask(e["provenance"].get("mask")) for e in meta["sigma_history"]
-             if e["provenance"].get("source") == "estimate"}
+    estimates = [e["provenance"] for e in meta["sigma_history"] if e["provenance"].get("source") == "estimate"]
+    masks = {canonical_sigma_mask(p.get("mask")) for p in estimates}
+    decodings = {recorded_or_decoding(p) for p in estimates}
     seed = None
     if "seed-" in root.name:
         try:
@@ -176,7 +185,9 @@ def load_runs(root: Path) -> list[RunResult]:
                       method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
                       state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
                       sigma_history=meta["sigma_history"], episodes=meta["episodes"], evaluations=evaluations,
-                      workload=meta.get("workload", []), timing=timing)]
+                      workload=meta.get("workload", []), timing=timing,
+                      or_decoding=next(iter(decodings)) if len(decodings) == 1 else None,
+                      held_out=bool(estimates) and all(p.get("estimate") == "held-out" for p in estimates))]
     for method, found in sorted(lerobot.items()):
         first = next(iter(found.values()))
         config, modes = first.get("task_config"), first.get("modes")

@@ -6,7 +6,7 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
-from dipa_cli.methods import canonical_sigma_mask
+from dipa_cli.methods import canonical_sigma_mask, recorded_or_decoding
 
 
 def _is_number(cell: str) -> bool:
@@ -78,10 +78,15 @@ def dataset_summary(ds) -> str:
     sigma_rows = []
     for s in ds.sigma_history:
         p = s["provenance"]
+        estimated = p.get("source") == "estimate"
+        wrong = p.get("wrong_modes")
         sigma_rows.append([s["iteration"], format_sigma(s), p.get("source", "-"), p.get("method", "-"),
-                           canonical_sigma_mask(p.get("mask")) or "-", p.get("steps", "-"), p.get("estimate", "-")])
-    sigma = format_table(["Σ for iter", "Σ (variance per action dim)", "source", "method", "mask", "steps", "estimate"],
-                         sigma_rows)
+                           canonical_sigma_mask(p.get("mask")) or "-", p.get("steps", "-"), p.get("estimate", "-"),
+                           recorded_or_decoding(p) if estimated else "-",
+                           f"{wrong['wrong']} ({wrong['timing_slips']}, {wrong['away_from_switch']})"
+                           if isinstance(wrong, dict) and wrong else "-"])
+    sigma = format_table(["Σ for iter", "Σ (variance per action dim)", "source", "method", "mask", "steps", "estimate",
+                          "o^R decoding", "wrong-mode steps (timing slips, away from a switch)"], sigma_rows)
     return "\n".join(head) + episodes + "\n\n" + sigma + (f"\n\n{workload_summary(ds.workload)}" if ds.workload else "")
 
 
