@@ -17,6 +17,11 @@ with at least one step away from a switch, trace Σ of the estimate and DIPA(-)'
 the same systems and steps; beside it, what iteration k's policies did when they drove
 (``dipa/evaluations/iter-k/metrics.json``): test episodes, those with a wrong switch, failures
 and failures after a wrong switch. The printed table sums the rows over runs and iterations.
+
+``--rollouts-csv`` also writes, per evaluation, what the learned system's modes were when it
+drove, against the judge's (the scripted operator's choice in each visited state, from the
+system's mode): test steps, steps in another mode than the judge's, and per episode the longest
+run of consecutive such steps, split by success and failure (``--rollouts-only``: only this).
 """
 
 from __future__ import annotations
@@ -60,6 +65,56 @@ def evaluation_columns(root: Path, k: int) -> dict:
     m = paths.read_json(path)
     return {"test_episodes": m["episodes"], "test_episodes_with_wrong_switch": m["episodes_with_wrong_switch"],
             "test_failures": m["failed_episodes"], "test_failures_with_wrong_switch": m["failed_with_wrong_switch"]}
+
+
+ROLLOUT_COLUMNS = ["run", "iteration", "test_episodes", "test_steps", "steps_off_the_judges_mode", "failures",
+                   "failures_off_for_more_than_1_step", "failures_off_for_more_than_10_steps",
+                   "median_longest_off_run_in_failures", "successes", "successes_off_for_more_than_1_step"]
+
+
+def longest_run(flags: np.ndarray) -> int:
+    best = current = 0
+    for flag in flags:
+        current = current + 1 if flag else 0
+        best = max(best, current)
+    return best
+
+
+def rollout_rows(root: Path) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    rows = []
+    for metrics_path in sorted((root / "dipa" / "evaluations").glob("iter-*/metrics.json")):
+        if metrics_path.parent.name.endswith("_free"):
+            continue
+        m = paths.read_json(metrics_path)
+        table = pq.read_table(metrics_path.parent / "rollouts.parquet",
+                              columns=["training_seed", "episode", "mode", "operator_mode"])
+        seed, episode, mode, judged = (table.column(c).to_numpy() for c in
+                                       ("training_seed", "episode", "mode", "operator_mode"))
+        longest = {True: [], False: []}
+        for e in m["per_episode"]:
+            rows_of = (seed == e["training_seed"]) & (episode == e["episode"])
+            longest[bool(e["success"])].append(longest_run(mode[rows_of] != judged[rows_of]))
+        failed, succeeded = np.array(longest[False]), np.array(longest[True])
+        rows.append({"run": root.name, "iteration": m["iteration"], "test_episodes": m["episodes"],
+                     "test_steps": len(mode), "steps_off_the_judges_mode": int((mode != judged).sum()),
+                     "failures": len(failed), "failures_off_for_more_than_1_step": int((failed > 1).sum()),
+                     "failures_off_for_more_than_10_steps": int((failed > 10).sum()),
+                     "median_longest_off_run_in_failures": float(np.median(failed)) if len(failed) else "",
+                     "successes": len(succeeded), "successes_off_for_more_than_1_step": int((succeeded > 1).sum())})
+    return rows
+
+
+def rollout_summary(rows: list[dict]) -> str:
+    total = {c: sum(r[c] for r in rows) for c in ROLLOUT_COLUMNS[2:8]}
+    successes = sum(r["successes"] for r in rows)
+    off_successes = sum(r["successes_off_for_more_than_1_step"] for r in rows)
+    return (f"When they drove ({len(rows)} evaluations, {total['test_episodes']} test episodes, "
+            f"{total['test_steps']} steps): {total['steps_off_the_judges_mode']} steps in another mode than the "
+            f"judge's; of {total['failures']} failures, {total['failures_off_for_more_than_1_step']} had a run of "
+            f"more than 1 step off the judge's mode and {total['failures_off_for_more_than_10_steps']} of more than "
+            f"10; of {successes} successes, {off_successes} more than 1.")
 
 
 def row(run: str, k: int, estimate_kind: str, decoding: str, est, episodes: int, away_episodes: int,
@@ -143,23 +198,35 @@ def main() -> None:
     parser.add_argument("experiments", nargs="+", type=Path, help="dipa run experiment folders")
     parser.add_argument("--csv", type=Path, help="write the per-run rows here")
     parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--rollouts-csv", type=Path, help="write the per-evaluation rollout rows here")
+    parser.add_argument("--rollouts-only", action="store_true", help="only the rollout rows, no Σ estimates")
     parser.add_argument("--held-out-iterations", default="all",
                         help="comma-separated iterations to cross-fit, 'all' or 'none' [default: all]")
     args = parser.parse_args()
     chosen = {"all": None, "none": set()}.get(args.held_out_iterations)
     if chosen is None and args.held_out_iterations != "all":
         chosen = {int(k) for k in args.held_out_iterations.split(",")}
-    rows = []
-    for experiment in args.experiments:
-        for root in sorted(p for p in experiment.iterdir() if (p / "meta" / "dipa.json").exists()):
-            rows += run_rows(root, chosen, args.folds)
+    roots = [root for experiment in args.experiments
+             for root in sorted(p for p in experiment.iterdir() if (p / "meta" / "dipa.json").exists())]
+    if args.rollouts_csv or args.rollouts_only:
+        driven = [r for root in roots for r in rollout_rows(root)]
+        if args.rollouts_csv:
+            write_csv(args.rollouts_csv, ROLLOUT_COLUMNS, driven)
+        print(rollout_summary(driven))
+        if args.rollouts_only:
+            return
+    rows = [r for root in roots for r in run_rows(root, chosen, args.folds)]
     if args.csv:
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            writer = csv.DictWriter(f, COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
+        write_csv(args.csv, COLUMNS, rows)
     print(summary(rows))
+
+
+def write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from dipa_cli.learning.disturbance import (predicted_modes_on_data, switch_diagn
                                            wrong_mode_counts)
 from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.methods import OR_DECODINGS, get_method, recorded_or_decoding
+from dipa_cli.report.document import write_report
 from dipa_cli.tasks import load_task
 
 CYCLE = (0, 1, 2, 3)
@@ -194,6 +195,8 @@ def test_a_run_with_a_decoding_and_held_out_records_them_and_the_cli_selects_the
     assert entry["estimator"]["or_decoding"] == "own-previous"
     assert set(entry["wrong_modes"]) == {"steps", "wrong", "timing_slips", "near_switch", "away_from_switch"}
     assert "trace" in entry["estimator"]["dipa_minus"]
+    md = write_report(tmp_path / "exp")["markdown"].read_text()
+    assert "| dipa (own-previous, held-out) |" in md
     # Re-estimated through the CLI with the old name of the default decoding: recorded as its new name.
     result = CliRunner().invoke(cli, ["update-disturbance", "--dataset", str(root), "--iter", "1",
                                       "--decoding", "constrained"])
