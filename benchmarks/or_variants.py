@@ -42,7 +42,7 @@ from dipa_cli.loop.steps import _training_config_of, dataset_task_and_method
 from dipa_cli.methods import OR_DECODINGS
 
 COLUMNS = ["run", "iteration", "estimate", "or_decoding", "scored_steps", "wrong_mode_steps", "timing_slips",
-           "near_switch", "away_from_switch", "episodes_scored", "episodes_with_away_steps", "trace_sigma",
+           "near_switch", "away_from_switch", "wrong_mode_steps_in_S", "mode_error_share", "episodes_scored", "episodes_with_away_steps", "trace_sigma",
            "trace_sigma_dipa_minus", "test_episodes", "test_episodes_with_wrong_switch", "test_failures",
            "test_failures_with_wrong_switch"]
 
@@ -123,6 +123,7 @@ def row(run: str, k: int, estimate_kind: str, decoding: str, est, episodes: int,
     return {"run": run, "iteration": k, "estimate": estimate_kind, "or_decoding": decoding,
             "scored_steps": wrong["steps"], "wrong_mode_steps": wrong["wrong"], "timing_slips": wrong["timing_slips"],
             "near_switch": wrong["near_switch"], "away_from_switch": wrong["away_from_switch"],
+            "wrong_mode_steps_in_S": est.mode_error_steps, "mode_error_share": est.share(est.mode_error_part),
             "episodes_scored": episodes, "episodes_with_away_steps": away_episodes,
             "trace_sigma": est.trace(), "trace_sigma_dipa_minus": est.provenance["dipa_minus"]["trace"],
             **evaluation}
@@ -172,19 +173,24 @@ def summary(rows: list[dict]) -> str:
     keys = sorted({(r["estimate"], r["or_decoding"]) for r in rows},
                   key=lambda kd: (kd[0] != "in-sample", OR_DECODINGS.index(kd[1])))
     lines = ["| estimate | o^R decoding | cells | scored steps | wrong-mode steps | timing slips | near a switch | "
-             "away from a switch | recorded episodes with a step away | trace Σ / DIPA(-)'s (mean [min, max]) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "away from a switch | recorded episodes with a step away | share of trace Σ from wrong modes (mean [max]) | "
+             "trace Σ / DIPA(-)'s (mean [min, max]) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for estimate_kind, decoding in keys:
         chosen = [r for r in rows if (r["estimate"], r["or_decoding"]) == (estimate_kind, decoding)]
-        total = {c: sum(r[c] for r in chosen) for c in COLUMNS[4:11]}
+        total = {c: sum(r[c] for r in chosen) for c in ("scored_steps", "wrong_mode_steps", "timing_slips",
+                                                         "near_switch", "away_from_switch", "episodes_scored",
+                                                         "episodes_with_away_steps")}
+        share = np.array([r["mode_error_share"] for r in chosen])
         ratio = np.array([r["trace_sigma"] / r["trace_sigma_dipa_minus"] for r in chosen])
         lines.append(f"| {estimate_kind} | {decoding} | {len(chosen)} | {total['scored_steps']} | "
                      f"{total['wrong_mode_steps']} | {total['timing_slips']} | {total['near_switch']} | "
                      f"{total['away_from_switch']} | {total['episodes_with_away_steps']} of "
-                     f"{total['episodes_scored']} | {ratio.mean():.3f} [{ratio.min():.3f}, {ratio.max():.3f}] |")
+                     f"{total['episodes_scored']} | {share.mean():.3f} [{share.max():.3f}] | "
+                     f"{ratio.mean():.3f} [{ratio.min():.3f}, {ratio.max():.3f}] |")
     evaluated = {(r["run"], r["iteration"]): r for r in rows if "test_episodes" in r}
     if evaluated:
-        test = {c: sum(r[c] for r in evaluated.values()) for c in COLUMNS[13:]}
+        test = {c: sum(r[c] for r in evaluated.values()) for c in COLUMNS[-4:]}
         lines.append("")
         lines.append(f"When the same policies drove ({len(evaluated)} evaluations): {test['test_episodes']} test "
                      f"episodes, {test['test_episodes_with_wrong_switch']} with a wrong switch; "
