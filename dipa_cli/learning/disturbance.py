@@ -361,9 +361,10 @@ def sigma_inputs(system: LearnedSystem, episodes: Sequence[Episode], task: Task,
                  *, decoding: str = DEFAULT_OR_DECODING,
                  queries: ManualActionQueries | None = None) -> dict[str, np.ndarray]:
     """The per-step arrays ``estimate_sigma`` needs, for one system on recorded episodes, with
-    o^R decoded by ``decoding`` (``predicted_modes_on_data``); without ``queries`` no operator is asked (``queried_action`` all NaN). The demonstrated mode
-    and clean action are the operator's (``Episode.operator_labels``): in a takeover episode its
-    intended ones on every step, also where the learned system acted."""
+    o^R decoded by ``decoding`` (``predicted_modes_on_data``); without ``queries`` no operator
+    is asked (``queried_action`` all NaN). The demonstrated mode and clean action are the
+    operator's (``Episode.operator_labels``): in a takeover episode its intended ones on every
+    step, also where the learned system acted."""
     uses_mode_policy = method.sigma_uses_mode_policy
     parts = []
     for ep in episodes:
@@ -468,8 +469,8 @@ def update_disturbance(systems: Sequence[LearnedSystem], episodes: Sequence[Epis
                        decoding: str = DEFAULT_OR_DECODING) -> SigmaEstimate:
     """Σ_{k+1} from the trained systems (one per seed) run on the recorded iteration-k
     episodes: the paper's in-sample estimate, pooled over seeds (``POOLING``), o^R decoded by
-    ``decoding`` (``predicted_modes_on_data``). The operators of
-    the episodes answer the manual-action queries (``ManualActionQueries``)."""
+    ``decoding`` (``predicted_modes_on_data``). The operators of the episodes answer the
+    manual-action queries (``ManualActionQueries``)."""
     mask = resolve_sigma_mask(method, mask)
     check_or_decoding(decoding)
     if not systems:
