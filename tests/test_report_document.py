@@ -3,6 +3,7 @@ demonstration table per operator, the study's settings and provenance, and the H
 browser lays it out."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -310,3 +311,58 @@ def test_a_pre_registration_that_is_not_one_is_refused_before_anything_runs(copy
                                      seeds=1, task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=3,
                                      train={"epochs": 5, "patience": 5}, workers=1), preregistered=bad)
     assert (copy / "protocol.json").read_bytes() == before
+
+
+STRESS_COMPARISONS = [
+    {"name": "DIPA > BCPA", "paper": "DIPA stays high where BCPA fails", "quantity": "final success",
+     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"}, "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
+    {"name": "DIPA > BCPA after iteration 2", "paper": "DIPA learns faster", "quantity": "success after iteration 2",
+     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"}, "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
+]
+
+
+def test_a_pre_registration_s_comparisons_are_recorded_and_decided_by_the_report(copy, tmp_path):
+    from dipa_cli.loop.run import RunConfig, run_experiment
+
+    planned = tmp_path / "preregistered.json"
+    planned.write_text(json.dumps({"settings": {"episodes": 2}, "comparisons": STRESS_COMPARISONS}))
+    run_experiment(RunConfig(task="pick_place", methods=["dipa", "bcpa"], out=copy, iterations=2, episodes=2, seeds=1,
+                             task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=3,
+                             train={"epochs": 5, "patience": 5}, workers=1), preregistered=planned)
+    starts = json.loads((copy / "protocol.json").read_text())["starts"]
+    assert starts[-1]["preregistered"]["comparisons"] == STRESS_COMPARISONS
+    md = write_report(copy)["markdown"].read_text()
+    assert f"Pre-registered comparisons ({planned})" in md
+    assert "| DIPA > BCPA | final success: dipa N=1 > bcpa N=1 |" in md
+    assert "success after iteration 2: dipa N=1 > bcpa N=1" in md
+    # the task's own claims are not decided beside the pre-registered ones
+    assert "DIPA > DIPA(-) at N = 3" not in md
+
+
+@pytest.mark.parametrize("comparisons, problem", [
+    ([], "a list of 1 to"),
+    ([{**STRESS_COMPARISONS[0], "quantity": "final vibes"}], "quantity must be one of"),
+    ([{**STRESS_COMPARISONS[0], "greater": {"method": "dipa", "n_objects": "3"}}], "greater.n_objects must be"),
+    ([{**STRESS_COMPARISONS[0], "lesser": {"method": "bcpa", "colour": "red"}}], "unknown key 'colour'"),
+    ([{**STRESS_COMPARISONS[0], "greater_low": {"method": "dipa"}}], "names both greater_low and lesser_low"),
+])
+def test_a_pre_registration_with_bad_comparisons_is_refused_before_anything_runs(copy, tmp_path, comparisons, problem):
+    from dipa_cli.loop.run import RunConfig, run_experiment
+
+    before = (copy / "protocol.json").read_bytes()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"settings": {"episodes": 2}, "comparisons": comparisons}))
+    with pytest.raises(DipaError, match=problem):
+        run_experiment(RunConfig(task="pick_place", methods=["dipa"], out=copy, iterations=2, episodes=2,
+                                 seeds=1, task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=3,
+                                 train={"epochs": 5, "patience": 5}, workers=1), preregistered=bad)
+    assert (copy / "protocol.json").read_bytes() == before
+
+
+def test_a_pre_registration_that_is_a_fifo_is_refused_without_blocking(copy, tmp_path):
+    from dipa_cli.loop.run import read_preregistration
+
+    fifo = tmp_path / "planned.json"
+    os.mkfifo(fifo)
+    with pytest.raises(DipaError, match="not a regular file"):
+        read_preregistration(fifo)

@@ -419,10 +419,12 @@ def _settings_entry(config: RunConfig) -> dict:
 def read_preregistration(path: Path) -> dict:
     """A pre-registered protocol: a JSON object with ``settings`` (a grid's settings as
     ``protocol.json`` records them, or a list of them, one per grid; the keys it names are
-    compared) and optionally ``code`` (a git describe, commit or its prefix, or a version)."""
+    compared), optionally ``code`` (a git describe, commit or its prefix, or a version) and
+    ``comparisons`` (``report.claims.claims_from_record``), which the study's report then decides
+    instead of the task's own claims. Read as untrusted input (``paths.read_json``)."""
     try:
-        record = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as err:
+        record = paths.read_json(Path(path).resolve())  # a link the user made to the file is followed, once
+    except DipaError as err:
         raise DipaError(f"cannot read the pre-registered protocol {path}: {err}") from None
     settings = record.get("settings") if isinstance(record, dict) else None
     grids = [settings] if isinstance(settings, dict) else settings
@@ -430,7 +432,15 @@ def read_preregistration(path: Path) -> dict:
             and isinstance(record.get("code", ""), str)):
         raise DipaError(f"{path} is not a pre-registered protocol: it needs \"settings\", an object of a grid's "
                         f"settings (or a list of them), and \"code\", if any, a string")
-    return {"settings": grids, "code": record.get("code")}
+    comparisons = record.get("comparisons")
+    if comparisons is not None:
+        from dipa_cli.report.claims import claims_from_record
+
+        try:
+            claims_from_record(comparisons)
+        except ValueError as err:
+            raise DipaError(f"{path}: {err}") from None
+    return {"settings": grids, "code": record.get("code"), "comparisons": comparisons}
 
 
 def protocol_differences(preregistered: dict, entry: dict) -> list[str]:
@@ -465,7 +475,8 @@ def record_protocol(configs: Sequence[RunConfig], planned: dict | None = None, s
     entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": shlex.join(sys.argv),
              "code": code_version(), "settings": json.loads(json.dumps([_settings_entry(c) for c in configs]))}
     if planned is not None:
-        entry["preregistered"] = {"file": str(source), "differences": protocol_differences(planned, entry)}
+        entry["preregistered"] = {"file": str(source), "differences": protocol_differences(planned, entry),
+                                  **({"comparisons": planned["comparisons"]} if planned.get("comparisons") else {})}
     path = out / PROTOCOL_FILE
     record = paths.read_json(path) if path.exists() else {"format": "dipa-protocol", "starts": []}
     if not (isinstance(record, dict) and record.get("format") == "dipa-protocol"

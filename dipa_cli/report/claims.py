@@ -132,6 +132,53 @@ RESULTS_DOC = {"pick_place": "docs/results-pick-place.md", "soil_flatten": "docs
                "soil_fill": "docs/results-soil.md"}
 
 
+QUANTITIES = (SUCCESS, EARLY_SUCCESS, SIGMA)
+_CELL_KEYS = {"method": str, "n_objects": int, "threshold": str, "pace": str, "task": str}
+_MAX_COMPARISONS, _MAX_TEXT = 100, 500
+
+
+def _cell_from_record(record, where: str) -> Cell:
+    if not isinstance(record, dict) or not isinstance(record.get("method"), str):
+        raise ValueError(f"{where} must be an object with a \"method\" (a run label such as \"dipa (own-previous)\")")
+    unknown = sorted(set(record) - set(_CELL_KEYS))
+    if unknown:
+        raise ValueError(f"{where} has an unknown key {unknown[0]!r}; cells take {', '.join(_CELL_KEYS)}")
+    for key, value in record.items():
+        kind = _CELL_KEYS[key]
+        if type(value) is not kind or (kind is str and not 0 < len(value) <= _MAX_TEXT):
+            raise ValueError(f"{where}.{key} must be a {'whole number' if kind is int else 'short string'}")
+    return Cell(**record)
+
+
+def claims_from_record(records) -> tuple[Claim, ...]:
+    """The comparisons a pre-registered protocol lists (``loop.run.read_preregistration``): each
+    ``{"name", "paper", "quantity", "greater", "lesser"}`` and, for a claim about drops,
+    ``"greater_low"`` and ``"lesser_low"``; a cell is ``{"method": run label, "n_objects", "threshold",
+    "pace", "task"}`` (``Cell``'s fields). Raises ValueError naming the first thing wrong."""
+    if not isinstance(records, list) or not 0 < len(records) <= _MAX_COMPARISONS:
+        raise ValueError(f"\"comparisons\" must be a list of 1 to {_MAX_COMPARISONS} comparisons")
+    out = []
+    for number, record in enumerate(records, 1):
+        where = f"comparison {number}"
+        if not isinstance(record, dict):
+            raise ValueError(f"{where} must be an object")
+        for key in ("name", "paper"):
+            if not (isinstance(record.get(key), str) and 0 < len(record[key]) <= _MAX_TEXT):
+                raise ValueError(f"{where} needs a {key!r} (a string of at most {_MAX_TEXT} characters)")
+        if record.get("quantity") not in QUANTITIES:
+            raise ValueError(f"{where}: quantity must be one of {', '.join(map(repr, QUANTITIES))}")
+        unknown = sorted(set(record) - {"name", "paper", "quantity", "greater", "lesser", "greater_low", "lesser_low"})
+        if unknown:
+            raise ValueError(f"{where} has an unknown key {unknown[0]!r}")
+        if ("greater_low" in record) != ("lesser_low" in record):
+            raise ValueError(f"{where}: a claim about drops names both greater_low and lesser_low")
+        cells = {key: _cell_from_record(record.get(key), f"{where}.{key}")
+                 for key in ("greater", "lesser", "greater_low", "lesser_low") if key in record or key in
+                 ("greater", "lesser")}
+        out.append(Claim(record["name"], record["paper"], record["quantity"], **cells))
+    return tuple(out)
+
+
 def _episode_outcomes(metrics: dict) -> tuple[list[float], list]:
     """A evaluation's per-episode outcomes (1 success, 0 failure) and which test episode each
     is (its number and start seed)."""

@@ -279,9 +279,12 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
                   "their mean; the interval resamples runs and the ratings within them.")
     dimension_caption = "Last estimated Σ per action dimension, σ per step [95 % interval over runs]"
 
-    verdicts = [v for v in claims.decide(runs) if v.comparison is not None]
+    preregistered = provenance.preregistered_comparisons(info.get("protocol"), path)
+    verdicts = [v for v in claims.decide(runs, preregistered[1] if preregistered else None)
+                if v.comparison is not None]
     verdict_rows = claims.verdict_rows(verdicts)
-    claims_caption = f"Pre-registered comparisons ({claims.RESULTS_DOC.get(runs[0].task, 'none')})"
+    claims_caption = (f"Pre-registered comparisons ({preregistered[0]})" if preregistered else
+                      f"Pre-registered comparisons ({claims.RESULTS_DOC.get(runs[0].task, 'none')})")
     tables = [("Summary", SUMMARY_HEADER, rows),
               ("Demonstration burden and test success (cf. paper TABLE III)", *demonstration_table(runs)),
               (claims_caption, claims.VERDICT_HEADER, verdict_rows),

@@ -7,6 +7,7 @@ import subprocess
 from pathlib import Path
 
 from dipa_cli.errors import DipaError
+from dipa_cli.report.claims import claims_from_record
 
 SETTINGS_HEADER = ["invocation", "setting", "value"]
 
@@ -72,6 +73,22 @@ def _git(directory: Path, *args: str) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return (done.stdout.strip() or None) if done.returncode == 0 else None
+
+
+def preregistered_comparisons(protocol: dict | None, path: Path) -> tuple[str, tuple] | None:
+    """The comparisons of the first pre-registered protocol a start of the study was given that
+    lists any (``report.claims.claims_from_record``), as ``(file, claims)``; None when none
+    does, and the report then decides the task's own claims."""
+    starts = protocol.get("starts") if isinstance(protocol, dict) else None
+    planned = next((s["preregistered"] for s in starts or () if isinstance(s, dict)
+                    and isinstance(s.get("preregistered"), dict) and s["preregistered"].get("comparisons") is not None),
+                   None) if isinstance(starts, list) else None
+    if planned is None:
+        return None
+    try:
+        return str(planned.get("file")), claims_from_record(planned["comparisons"])
+    except ValueError as err:
+        raise DipaError(f"{path / 'protocol.json'}: its pre-registered {err}; move it aside") from None
 
 
 def protocol_lines(protocol: dict | None, experiment: dict | None, path: Path) -> list[str]:
