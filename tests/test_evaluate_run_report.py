@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.policy import Policy
 from dipa_cli.loop.run import RunConfig, read_experiment, record_experiment, run_experiment, run_steps_done
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
 from dipa_cli.report.document import write_report
@@ -74,7 +75,7 @@ def test_evaluate_under_another_configuration_and_free_decoding(trained):
     assert (trained / "dipa/evaluations/iter-001_max_steps-10_free/metrics.json").exists()
 
 
-class AlwaysAdvance:
+class AlwaysAdvance(Policy):
     """A stand-in learned system that switches mode at every step."""
 
     def decide_mode(self, state, mode, constrained=True):
@@ -104,7 +105,7 @@ def test_first_wrong_switch_is_judged_against_the_operator():
     np.testing.assert_array_equal(rollout["operator_mode"][1:], rollout["mode"][:-1])
 
 
-class StandStill:
+class StandStill(Policy):
     """A stand-in learned system that stays in the manual mode and does nothing for a while,
     then moves."""
 

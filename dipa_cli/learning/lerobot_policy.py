@@ -17,12 +17,15 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from dipa_cli.dataset import paths
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.policy import Policy
 
 SUPPORTED_TYPES = ("act", "diffusion")
 """Policy types run and tested on dipa data (``docs/lerobot.md``)."""
@@ -142,9 +145,10 @@ def _training_seed(directory: Path) -> int:
     return seed if type(seed) is int and seed >= 0 else 0
 
 
-class LeRobotPolicy:
-    """What the evaluation rollout asks of a learned system without partial automation:
-    ``manual_action`` for every step, ``reset`` at the start of each episode, ``seed``."""
+class LeRobotPolicy(Policy):
+    """A policy trained by lerobot-train as a learned system without partial automation:
+    ``manual_action`` for every step, ``reset`` at the start of each episode, one episode at a
+    time (it remembers its earlier steps)."""
 
     partial_automation = False
 
@@ -196,6 +200,9 @@ class LeRobotPolicy:
         torch.manual_seed(seed)
         self._policy.reset()
 
+    def decide_mode(self, state: np.ndarray, current_mode: int, constrained: bool = True) -> int:
+        return current_mode  # one manual mode
+
     def manual_action(self, state: np.ndarray, mode: int) -> np.ndarray:
         import torch
 
@@ -212,3 +219,43 @@ class LeRobotPolicy:
             batch = self._pre({**observation, "task": self._task_string})
             action = self._post(self._policy.select_action(batch))
         return action.reshape(-1).numpy().astype(np.float32)
+
+
+@dataclass
+class LeRobotSet:
+    """One LeRobot policy in the place of a checkpoint set (``systems``, ``provenance``)."""
+
+    policy: Any
+    iteration: int
+    """The dataset's last iteration: lerobot-train reads every episode of the dataset."""
+    modes: list[dict]
+    """The mode table of the task it is evaluated on (one manual mode)."""
+
+    @classmethod
+    def load(cls, directory: Path, task, ds) -> "LeRobotSet":
+        if task.partial_automation:
+            raise DipaError(f"task {task.name} has automatic modes with this configuration; a LeRobot policy "
+                            f"gives every action and is evaluated without partial automation")
+        return cls(LeRobotPolicy.load(directory, task), max(ds.iterations, default=1), task.mode_table()["modes"])
+
+    @property
+    def systems(self) -> list:
+        return [self.policy]
+
+    @property
+    def policy_type(self) -> str:
+        return self.policy.policy_type
+
+    @property
+    def method(self) -> str:
+        """What the metrics and the report call it: ``lerobot-act``, ``lerobot-diffusion``."""
+        return f"lerobot-{self.policy_type}"
+
+    def provenance(self, root: Path) -> dict:
+        from dipa_cli.dataset.manifest import file_entry
+
+        directory = Path(self.policy.directory)
+        return {"lerobot_policy": {"path": str(directory.resolve()), "type": self.policy.policy_type,
+                                   "training_seed": self.policy.seed,
+                                   "model_sha256": file_entry(directory / "model.safetensors")["sha256"]},
+                "modes": self.modes}

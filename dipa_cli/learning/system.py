@@ -30,6 +30,7 @@ from dipa_cli.dataset import paths
 from dipa_cli.dataset.paths import check_name
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.normalize import Normalizer
+from dipa_cli.learning.policy import Policy
 from dipa_cli.tasks.base import Mode
 
 SYSTEM_FILE = "system.json"
@@ -130,12 +131,14 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
     return z / z.sum(axis=-1, keepdims=True)
 
 
-class LearnedSystem:
+class LearnedSystem(Policy):
     """The learned action policy (or policies) and mode-switching policy of one training run.
 
     States are full state vectors in ``state_names`` order; each network picks its own inputs.
     Without partial automation the system has one manual mode and only an action policy.
     """
+
+    lockstep = True
 
     def __init__(self, directory: Path, meta: dict[str, Any], networks: dict[str, NumpyMLP],
                  system_sha256: str | None = None):

@@ -7,7 +7,7 @@ state it says which mode it would choose, so each episode's first wrong switch (
 is recorded.
 
 An episode also ends, as a failure, once the system has stalled: ``stall_steps`` control steps
-in a row in which no state component moved by more than ``STALL_TOLERANCE`` and the mode did not
+in a row in which no state component moved by more than ``rollout.episode.STALL_TOLERANCE`` and the mode did not
 change. The learned system and the simulation are deterministic, so a system that has come to
 rest this way stays there: re-evaluating the pick-and-place study's final iterations without
 the rule changed no outcome (``benchmarks/stall_check.py``), and about a quarter of all test
@@ -29,10 +29,10 @@ from dipa_cli.dataset import layout
 from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.policy import Policy
+from dipa_cli.rollout.episode import Driver, EpisodeRun, run_episodes
 from dipa_cli.rollout.seeding import episode_seed
 
-STALL_TOLERANCE = 1e-4
-"""Largest per-step change of every state component (task units) that counts as standing still."""
 STALL_STEPS = 10
 """Steps standing still that end a test episode, unless configured otherwise."""
 
@@ -111,131 +111,81 @@ LOCKSTEP_EPISODES = 16
 """Test episodes stepped together, their states going through the learned system as one batch."""
 
 
-class _TestEpisode:
-    """One test episode in progress: its env, what it has recorded so far. The judge watches
-    the recorded steps once the episode is over (``outcome``): its ``next_mode`` depends on
-    (state, mode) alone, so asking it then gives what asking it at each step would, and the
-    steps run without it in between."""
+class PolicyDriver(Driver):
+    """A learned system alone (``Policy``): its modes and manual actions for all running test
+    episodes in one batch when it answers each row as alone (``lockstep``), row by row
+    otherwise; the task's automation in automatic modes; no disturbance."""
 
-    def __init__(self, task, env, judge, *, env_seed: int, rng):
-        n = task.max_steps
-        self.env, self.judge, self.rng, self.limit = env, judge, rng, n
-        self.states = np.empty((n, len(task.state_names)), np.float32)
-        self.actions = np.empty((n, len(task.action_names)), np.float32)
-        self.modes = np.empty(n, np.int64)
-        self.state, _ = env.reset(seed=env_seed)
-        self.first_state, self.first_mode = self.state, task.cycle[0]
-        self.mode, self.t, self.still = self.first_mode, 0, 0
-        self.success, self.stalled, self.over = False, False, False
-
-    def switch(self, new_mode: int, stall_steps: int) -> None:
-        """Take the system's mode for this step, unless the episode ends here standing still."""
-        t = self.t
-        unmoved = t > 0 and new_mode == self.mode and _unmoved(self.states[t - 1], self.state)
-        self.still = self.still + 1 if unmoved else 0
-        if stall_steps and self.still >= stall_steps:
-            self.stalled = self.over = True
+    def __init__(self, task, system: Policy, *, constrained: bool):
+        self.task, self.system, self.constrained = task, system, constrained
+        self.manual = tuple(m.manual for m in task.modes)
+        self.multimodal = len(task.modes) > 1
+        if system.lockstep and LOCKSTEP_EPISODES > 1:
+            self.decide, self.actions, self.width = system.decide_modes_each, system.manual_actions_each, LOCKSTEP_EPISODES
         else:
-            self.mode = new_mode
+            self.decide, self.actions, self.width = self._decide_each, self._act_each, 1
 
-    def act(self, action: np.ndarray) -> None:
-        t = self.t
-        self.states[t], self.actions[t], self.modes[t] = self.state, action, self.mode
-        self.state, _, terminated, truncated, _ = self.env.step(action)
-        self.t += 1
-        self.success = bool(terminated)
-        self.over = bool(terminated or truncated) or self.t >= self.limit
+    def _decide_each(self, states, modes, constrained):
+        return [self.system.decide_mode(s, int(m), constrained) for s, m in zip(states, modes)]
 
-    def judged(self) -> tuple[np.ndarray, dict | None]:
-        """The judge's mode in each recorded state, from the mode the system was in as the step
-        began, and the system's first switch the judge would not have made: {from, to, step}."""
-        t, modes = self.t, self.modes[:self.t].tolist()
-        judge, judged, first_wrong = self.judge, np.empty(t, np.int64), None
-        judge.reset(self.first_state, rng=self.rng)
-        for step, (before, mode) in enumerate(zip([self.first_mode, *modes], modes)):
-            judged[step] = choice = judge.next_mode(self.states[step], before)
-            if first_wrong is None and mode != before and choice != mode:
-                first_wrong = {"from": before, "to": mode, "step": step}
-        return judged, first_wrong
+    def _act_each(self, states, modes):
+        return [self.system.manual_action(s, int(m)) for s, m in zip(states, modes)]
 
-    def outcome(self, n_modes: int) -> tuple[dict, dict]:
-        t, m = self.t, self.modes[:self.t]
-        judged, first_wrong = self.judged() if self.judge is not None else (np.full(t, -1, np.int64), None)
-        result = {"success": self.success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
-                  "steps_per_mode": np.bincount(m, minlength=n_modes).tolist(),
-                  "first_wrong_switch": first_wrong,
-                  "disagreement_steps": (int(np.count_nonzero(judged != m))
-                                         if self.judge is not None else None),
-                  "stalled": self.stalled}
-        return result, {"state": self.states[:t], "action": self.actions[:t], "mode": m,
-                        "operator_mode": judged}
+    def begin(self, run: EpisodeRun) -> None:
+        self.system.reset(run.seed)
+
+    def modes(self, runs) -> list[int]:
+        if not self.multimodal:
+            return [run.mode for run in runs]
+        states = np.stack([run.state for run in runs])
+        return np.asarray(self.decide(states, np.array([run.mode for run in runs]), self.constrained)).tolist()
+
+    def act(self, runs) -> None:
+        by_hand = [run for run in runs if self.manual[run.mode]]
+        if by_hand:
+            actions = self.actions(np.stack([run.state for run in by_hand]), np.array([run.mode for run in by_hand]))
+            for run, action in zip(by_hand, actions):
+                run.act(action, disturbed=False)
+        for run in runs:
+            if not self.manual[run.mode]:
+                run.act(self.task.auto_action(run.mode, run.state), disturbed=False)
 
 
-def _batch_calls(system):
-    """The system's decisions for a batch of states, and how many episodes may be stepped
-    together. A learned system answers each row as it would the row alone; any other policy (a
-    LeRobot policy remembers its earlier steps and watches one env) runs one episode at a time,
-    as does every policy when ``LOCKSTEP_EPISODES`` is 1."""
-    if hasattr(system, "decide_modes_each") and LOCKSTEP_EPISODES > 1:
-        return system.decide_modes_each, system.manual_actions_each, LOCKSTEP_EPISODES
+def judged(run: EpisodeRun, judge, rng) -> tuple[np.ndarray, dict | None]:
+    """The judge's mode in each recorded state of a finished test episode, from the mode the
+    system was in as the step began, and the system's first switch the judge would not have
+    made: {from, to, step}. The judge's ``next_mode`` depends on (state, mode) alone, so asking
+    it once the episode is over gives what asking it at each step would."""
+    t, modes = run.t, run.modes[:run.t].tolist()
+    judgements, first_wrong = np.empty(t, np.int64), None
+    judge.reset(run.first_state, rng=rng)
+    for step, (before, mode) in enumerate(zip([run.first_mode, *modes], modes)):
+        judgements[step] = choice = judge.next_mode(run.states[step], before)
+        if first_wrong is None and mode != before and choice != mode:
+            first_wrong = {"from": before, "to": mode, "step": step}
+    return judgements, first_wrong
 
-    def decide(states, modes, constrained):
-        return [system.decide_mode(s, int(m), constrained) for s, m in zip(states, modes)]
 
-    def act(states, modes):
-        return [system.manual_action(s, int(m)) for s, m in zip(states, modes)]
-
-    return decide, act, 1
+def outcome(run: EpisodeRun, judge, rng, n_modes: int) -> tuple[dict, dict]:
+    """A finished test episode's result (``EpisodeResult``'s fields but the seeds) and rollout."""
+    t, m = run.t, run.modes[:run.t]
+    judgements, first_wrong = judged(run, judge, rng) if judge is not None else (np.full(t, -1, np.int64), None)
+    result = {"success": run.success, "steps": t, "mode_switches": int(np.count_nonzero(np.diff(m))),
+              "steps_per_mode": np.bincount(m, minlength=n_modes).tolist(),
+              "first_wrong_switch": first_wrong,
+              "disagreement_steps": int(np.count_nonzero(judgements != m)) if judge is not None else None,
+              "stalled": run.stalled}
+    return result, {"state": run.states[:t], "action": run.actions[:t], "mode": m, "operator_mode": judgements}
 
 
 def _run_episodes(task, envs, system, judge, starts, *, constrained: bool,
                   stall_steps: int) -> list[tuple[dict, dict]]:
-    """Run the test episodes ``starts`` ((env_seed, rng) each) on ``envs`` stepped together: at
-    each control step every running episode's state goes to the system in one batch, and an env
-    whose episode ends takes the next. Each episode comes out as it would alone: its env is reset
-    from its seed, the system's answer for a row is its answer for that row alone, and the one
-    ``judge`` (or None) watches each finished episode in turn, reset with its own ``rng``."""
-    decide, act, _ = _batch_calls(system)
-    manual = tuple(m.manual for m in task.modes)
-    multimodal = len(task.modes) > 1
-    outcomes: list = [None] * len(starts)
-    queue = iter(enumerate(starts))
-    lanes: dict[int, tuple[int, _TestEpisode]] = {}
-
-    def begin(lane: int) -> None:
-        for i, (env_seed, rng) in queue:
-            if hasattr(system, "reset"):  # a policy that remembers earlier steps (LeRobot's)
-                system.reset(env_seed)
-            lanes[lane] = (i, _TestEpisode(task, envs[lane], judge, env_seed=env_seed, rng=rng))
-            return
-
-    for lane in range(len(envs)):
-        begin(lane)
-    while lanes:
-        running = [episode for _, episode in lanes.values()]
-        if multimodal:
-            states = np.stack([e.state for e in running])
-            for e, mode in zip(running, np.asarray(decide(states, np.array([e.mode for e in running]),
-                                                          constrained)).tolist()):
-                e.switch(mode, stall_steps)
-        else:
-            for e in running:
-                e.switch(e.mode, stall_steps)
-        stepping = [e for e in running if not e.over]
-        by_hand = [e for e in stepping if manual[e.mode]]
-        if by_hand:
-            actions = act(np.stack([e.state for e in by_hand]), np.array([e.mode for e in by_hand]))
-            for e, action in zip(by_hand, actions):
-                e.act(action)
-        for e in stepping:
-            if not manual[e.mode]:
-                e.act(task.auto_action(e.mode, e.state))
-        for lane, (i, e) in list(lanes.items()):
-            if e.over:
-                outcomes[i] = e.outcome(len(task.modes))
-                del lanes[lane]
-                begin(lane)
-    return outcomes
+    """The test episodes ``starts`` ((env_seed, rng) each) on ``envs`` stepped together
+    (``run_episodes``); the one ``judge`` (or None) watches each finished episode in turn,
+    reset with its own ``rng``."""
+    runs = run_episodes(task, envs, PolicyDriver(task, system, constrained=constrained),
+                        [env_seed for env_seed, _ in starts], stall_steps=stall_steps)
+    return [outcome(run, judge, rng, len(task.modes)) for run, (_, rng) in zip(runs, starts)]
 
 
 def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: bool,
@@ -243,10 +193,6 @@ def _run_episode(task, env, system, judge, *, env_seed: int, rng, constrained: b
     """One test episode on its own."""
     return _run_episodes(task, [env], system, judge, [(env_seed, rng)], constrained=constrained,
                          stall_steps=stall_steps)[0]
-
-
-def _unmoved(before: np.ndarray, after: np.ndarray) -> bool:
-    return float(np.abs(after - before).max()) <= STALL_TOLERANCE
 
 
 def _evaluate_system(job: dict) -> tuple[list[dict], list[dict]]:
@@ -265,15 +211,14 @@ def _evaluate_episodes(job: dict) -> tuple[list[dict], list[dict]]:
 
     system = job["system"]
     task = load_task(job["task"], **job["task_config"])
-    _, _, width = _batch_calls(system)
+    width = PolicyDriver(task, system, constrained=job["constrained"]).width
     width = 1 if task.single_env else min(width, len(job["episodes"]))
     envs = []
     try:
         for _ in range(width):
             envs.append(task.make_env())
         judge = load_operator(task.judge, task) if task.judge else None
-        if hasattr(system, "watch"):  # a policy that sees camera views of the env
-            system.watch(envs[0])
+        system.watch(envs[0])
         starts = [episode_seed(job["seed"], "evaluate", e) for e in job["episodes"]]
         outcomes = _run_episodes(task, envs, system, judge, starts, constrained=job["constrained"],
                                  stall_steps=job["stall_steps"])
@@ -333,6 +278,8 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     except TaskConfigError as err:
         raise DipaError(str(err)) from None
     if config.lerobot_policy is not None:
+        from dipa_cli.learning.lerobot_policy import LeRobotSet
+
         policy_set = LeRobotSet.load(config.lerobot_policy, task, ds)
         label, iteration, method = config.lerobot_label(policy_set.policy_type), policy_set.iteration, policy_set.method
         workers = 1  # one policy, held in this process (torch runs its own threads)
@@ -374,48 +321,6 @@ def _without_partial_automation(task_config: dict) -> dict:
     if task_config.get("partial_automation") is True:
         return {**task_config, "partial_automation": False}
     return task_config
-
-
-@dataclass
-class LeRobotSet:
-    """One LeRobot policy in the place of a checkpoint set (``systems``, ``provenance``)."""
-
-    policy: Any
-    iteration: int
-    """The dataset's last iteration: lerobot-train reads every episode of the dataset."""
-    modes: list[dict]
-    """The mode table of the task it is evaluated on (one manual mode)."""
-
-    @classmethod
-    def load(cls, directory: Path, task, ds) -> "LeRobotSet":
-        from dipa_cli.learning.lerobot_policy import LeRobotPolicy
-
-        if task.partial_automation:
-            raise DipaError(f"task {task.name} has automatic modes with this configuration; a LeRobot policy "
-                            f"gives every action and is evaluated without partial automation")
-        return cls(LeRobotPolicy.load(directory, task), max(ds.iterations, default=1), task.mode_table()["modes"])
-
-    @property
-    def systems(self) -> list:
-        return [self.policy]
-
-    @property
-    def policy_type(self) -> str:
-        return self.policy.policy_type
-
-    @property
-    def method(self) -> str:
-        """What the metrics and the report call it: ``lerobot-act``, ``lerobot-diffusion``."""
-        return f"lerobot-{self.policy_type}"
-
-    def provenance(self, root: Path) -> dict:
-        from dipa_cli.dataset.manifest import file_entry
-
-        directory = Path(self.policy.directory)
-        return {"lerobot_policy": {"path": str(directory.resolve()), "type": self.policy.policy_type,
-                                   "training_seed": self.policy.seed,
-                                   "model_sha256": file_entry(directory / "model.safetensors")["sha256"]},
-                "modes": self.modes}
 
 
 class _InProcess:

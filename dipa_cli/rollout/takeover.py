@@ -20,14 +20,12 @@ operator's label on every visited state; training uses the intervention steps (H
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from dipa_cli.dataset.episode import Episode
-from dipa_cli.dataset.layout import video_key
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import Takeover
+from dipa_cli.rollout.episode import EpisodeRun, OperatorDriver, run_episodes
 
 
 def disagrees(learned_mode: int, learned_action: np.ndarray, operator_mode: int, operator_action: np.ndarray,
@@ -78,70 +76,66 @@ def check_gate_operator(operator) -> None:
                         f"takeover collection needs one that can (the scripted operator)")
 
 
+class TakeoverDriver(OperatorDriver):
+    """``system`` (a ``learning.policy.Policy``) drives with ``operator`` as the gate (see the
+    module docstring); ε from ``disturbance`` only on the operator's manual steps. Records, per
+    step, who acted and the operator's intended mode and action."""
+
+    def __init__(self, task, env, system, operator, takeover: Takeover, disturbance, rng: np.random.Generator,
+                 *, constrained: bool = True):
+        super().__init__(task, env, operator, disturbance, rng)
+        self.system, self.takeover, self.constrained = system, takeover, constrained
+
+    def begin(self, run: EpisodeRun) -> None:
+        super().begin(run)
+        n, a_dim = run.limit, run.actions.shape[1]
+        self.operator_actions = np.empty((n, a_dim), np.float32)
+        self.operator_modes = np.empty(n, np.int64)
+        self.intervention = np.zeros(n, bool)
+        self.gate = Gate(self.takeover.handback_steps)
+
+    def modes(self, runs) -> list[int]:
+        run, = runs
+        t, state, manual = run.t, run.state, self.manual
+        operator_mode = self.operator.next_mode(state, run.mode)
+        operator_action = _operator_action(self.task, self.operator, state, operator_mode)
+        learned_mode = self.system.decide_mode(state, run.mode, self.constrained)
+        learned_action = (self.system.manual_action(state, learned_mode) if manual[learned_mode]
+                          else self.task.auto_action(learned_mode, state))
+        self.operator_modes[t], self.operator_actions[t] = operator_mode, operator_action
+        if self.gate.step(disagrees(learned_mode, learned_action, operator_mode, operator_action,
+                                    manual[learned_mode], self.takeover.margin)):
+            self.intervention[t] = True
+            self.clean = operator_action
+            return [operator_mode]
+        self.clean = learned_action
+        return [learned_mode]
+
+    def act(self, runs) -> None:
+        run, = runs
+        if self.intervention[run.t] and self.manual[run.mode]:
+            self.disturb(run, self.clean)
+        run.act(self.clean)
+
+    def recorded(self, run: EpisodeRun, system_label: str | None) -> dict:
+        """The takeover fields of the episode's ``Episode``."""
+        t = run.t
+        record = {"margin": float(self.takeover.margin), "handback_steps": int(self.takeover.handback_steps),
+                  "takeovers": self.gate.takeovers, "system": system_label}
+        return {"intervention": self.intervention[:t], "operator_mode": self.operator_modes[:t],
+                "operator_action": self.operator_actions[:t], "takeover": record}
+
+
 def run_takeover_episode(task, env, system, operator, takeover: Takeover, *, seed: int, disturbance,
                          rng: np.random.Generator, iteration: int, constrained: bool = True,
                          system_label: str | None = None, cameras: tuple[str, ...] = (),
                          camera_size: tuple[int, int] = (128, 128)) -> Episode:
-    """One episode of ``system`` (a ``LearnedSystem``) driving ``env`` with ``operator`` as the
-    gate (see the module docstring); ε from ``disturbance`` only on the operator's manual steps.
+    """One episode of ``system`` driving ``env`` with ``operator`` as the gate (``TakeoverDriver``).
     Ends, and renders ``cameras``, as ``run_operator_episode`` does. ``system_label`` names the
     system in the episode's takeover record."""
-    n, a_dim = task.max_steps, len(task.action_names)
-    states = np.empty((n, len(task.state_names)), np.float32)
-    actions = np.empty((n, a_dim), np.float32)
-    eps = np.zeros((n, a_dim), np.float32)
-    modes = np.empty(n, np.int64)
-    operator_actions = np.empty((n, a_dim), np.float32)
-    operator_modes = np.empty(n, np.int64)
-    intervention = np.zeros(n, bool)
-    manual = [m.manual for m in task.modes]
-    low, high = env.action_space.low, env.action_space.high
-    bound = task.disturbance_bound
-
-    state, _ = env.reset(seed=seed)
-    operator.reset(state, rng=rng)
-    gate = Gate(takeover.handback_steps)
-    mode = task.cycle[0]
-    success = False
-    started = time.perf_counter()
-    frames: dict[str, list[np.ndarray]] = {name: [] for name in cameras}
-    t = 0
-    while t < n:
-        if cameras:
-            for name, frame in env.unwrapped.render_cameras(cameras, *camera_size).items():
-                frames[name].append(frame)
-        operator_mode = operator.next_mode(state, mode)
-        operator_action = _operator_action(task, operator, state, operator_mode)
-        learned_mode = system.decide_mode(state, mode, constrained)
-        learned_action = (system.manual_action(state, learned_mode) if manual[learned_mode]
-                          else task.auto_action(learned_mode, state))
-        if gate.step(disagrees(learned_mode, learned_action, operator_mode, operator_action,
-                               manual[learned_mode], takeover.margin)):
-            mode, clean = operator_mode, operator_action
-            if manual[mode]:
-                if not disturbance.is_zero:
-                    eps[t] = disturbance.executed_on(clean, rng, bound, low, high)
-                operator.executed(eps[t])
-            intervention[t] = True
-        else:
-            mode, clean = learned_mode, learned_action
-        states[t], actions[t], modes[t] = state, clean, mode
-        operator_modes[t], operator_actions[t] = operator_mode, operator_action
-        state, _, terminated, truncated, _ = env.step(actions[t] + eps[t])
-        t += 1
-        if terminated:
-            success = True
-            break
-        if truncated or operator.done():
-            break
-    record = {"margin": float(takeover.margin), "handback_steps": int(takeover.handback_steps),
-              "takeovers": gate.takeovers, "system": system_label}
-    return Episode(state=states[:t], action=actions[:t], disturbance=eps[:t], mode=modes[:t],
-                   iteration=iteration, operator_kind=operator.kind, operator_id=operator.id,
-                   seed=seed, success=success, duration_s=time.perf_counter() - started,
-                   intervention=intervention[:t], operator_mode=operator_modes[:t],
-                   operator_action=operator_actions[:t], takeover=record,
-                   images={video_key(name): np.stack(shots) for name, shots in frames.items()})
+    driver = TakeoverDriver(task, env, system, operator, takeover, disturbance, rng, constrained=constrained)
+    run, = run_episodes(task, [env], driver, [seed], cameras=cameras, camera_size=camera_size)
+    return run.episode(iteration, operator, **driver.recorded(run, system_label))
 
 
 def _operator_action(task, operator, state: np.ndarray, mode: int) -> np.ndarray:
