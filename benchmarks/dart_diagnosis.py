@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dipa_cli.artifacts import evaluations_dir
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.checkpoints import load_set
@@ -48,7 +49,7 @@ from dipa_cli.operators.registry import load_operator
 from dipa_cli.operators.scripted import PickPlaceController
 from dipa_cli.rollout.collect import open_for_collection, resolve_task, sigma_for_iteration
 from dipa_cli.rollout.episode import Disturbance, run_operator_episode
-from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate, evaluations_dir
+from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 from dipa_cli.rollout.seeding import episode_seed
 from dipa_cli.tasks import pick_place
 from dipa_cli.tasks.registry import load_task

@@ -18,7 +18,8 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate, evaluations_dir
+from dipa_cli.artifacts import evaluations_dir
+from dipa_cli.rollout.evaluate import EvaluateConfig, evaluate
 
 
 def main() -> None:

@@ -47,7 +47,8 @@ def file_entry(path: Path) -> dict:
 
 
 def is_temporary(rel: PurePosixPath) -> bool:
-    # dipa's own temporaries carry TMP_MARK; the trainer's are ".<name>.<random>.tmp"
+    # dipa's temporaries carry TMP_MARK; ".<name>.<random>.tmp" is what trainings wrote before they
+    # used storage.tmp_name, which a killed one may have left in a dataset
     return layout.TMP_MARK in rel.name or (rel.name.startswith(".") and rel.name.endswith(".tmp"))
 
 

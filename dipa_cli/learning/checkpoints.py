@@ -31,16 +31,16 @@ import re
 import shutil
 import uuid
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Iterator
 
-from dipa_cli.dataset import layout, paths
+from dipa_cli.artifacts import POLICIES_DIR
+from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.system import MAX_JSON_BYTES, SYSTEM_FILE, LearnedSystem, parse_json, sha256_hex
 
-POLICIES_DIR = layout.ARTIFACTS_DIR / "policies"
 CURRENT_FILE = "current.json"
 CROSSFIT_DIR = "crossfit"
 SET_FORMAT = "dipa.checkpoint-set"
@@ -285,7 +285,7 @@ def _sweep_iteration(folder: Path, keep: str) -> bool:
             return False
         stale = [Path(e.path) for e in os.scandir(folder)
                  if (_SET_NAME.fullmatch(e.name) and e.name != keep) or _SEED_NAME.fullmatch(e.name)
-                 or layout.TMP_MARK in e.name or (e.name.startswith(".") and e.name.endswith(".tmp"))]
+                 or manifest.is_temporary(PurePosixPath(e.name))]
         for path in stale:
             _remove(path)
         return bool(stale)

@@ -18,10 +18,7 @@ there the recorded mode and action are the operator's; elsewhere a learned syste
 from __future__ import annotations
 
 import contextlib
-import json
 import math
-import os
-import tempfile
 import time
 import zlib
 from dataclasses import asdict, dataclass, replace
@@ -33,6 +30,7 @@ import torch
 from safetensors.torch import save as save_safetensors
 
 from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.fit import MLPFit, StackedMLPFit
 from dipa_cli.learning.networks import MLP
@@ -194,7 +192,7 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
             curves = _fit(net, data.x, data.y, data.x_val, data.y_val, spec.classifier, config,
                           torch.Generator().manual_seed(data.seed))
             fit, entry, curves, tensors = _network_result(spec, net, data, curves, config)
-            _write_atomic(out_dir / spec.file, tensors)
+            write_bytes_atomic(out_dir / spec.file, tensors)
             networks[spec.name] = (fit, entry, curves)
     return _write_checkpoint(out_dir, episodes, task, method, config, device, threads, split, networks,
                              selection, time.perf_counter() - started)
@@ -246,7 +244,7 @@ def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[
                 for member, job in enumerate(group):
                     fit, entry, curve, tensors = _network_result(spec, nets[member], data[member], curves[member],
                                                                  job.config)
-                    _write_atomic(dirs[member] / spec.file, tensors)
+                    write_bytes_atomic(dirs[member] / spec.file, tensors)
                     networks[member][spec.name] = (fit, entry, curve)
         seconds = (time.perf_counter() - started) / len(group)
         for member, i in enumerate(members):
@@ -293,9 +291,9 @@ def _write_checkpoint(out_dir: Path, episodes: Sequence[Episode], task: Task, me
             **({"episode_selection": selection} if selection is not None else {}),
         },
     }
-    _write_atomic(out_dir / LOSSES_FILE, _json_bytes({name: curves for name, (_, _, curves) in networks.items()}))
+    write_bytes_atomic(out_dir / LOSSES_FILE, dumps_json({name: curves for name, (_, _, curves) in networks.items()}))
     # Written last: a folder with a system.json is a complete checkpoint.
-    _write_atomic(out_dir / SYSTEM_FILE, _json_bytes(meta))
+    write_bytes_atomic(out_dir / SYSTEM_FILE, dumps_json(meta))
     return TrainResult(out_dir=out_dir, method=method.name, seed=config.seed,
                        device=device.type, train_episodes=meta["training"]["train_episodes"],
                        val_episodes=meta["training"]["val_episodes"], validation=validation,
@@ -521,22 +519,3 @@ def _training_torch(threads: int | None):
     finally:
         torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
         torch.set_num_threads(previous_threads)
-
-
-# Files -----------------------------------------------------------------------------------
-
-def _json_bytes(obj: Any) -> bytes:
-    return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode()
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise

@@ -33,6 +33,7 @@ from pathlib import Path, PurePosixPath
 from typing import Callable
 
 from dipa_cli import limits
+from dipa_cli.artifacts import EVALUATIONS_DIR, METRICS_FILE, POLICIES_DIR
 from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.dataset.storage import Transaction, dumps_json, new_folder, reading, write_bytes_atomic
 from dipa_cli.errors import DipaError
@@ -49,7 +50,6 @@ from a task's CPUs only when it is unset). No GPU: a run's numbers must not depe
 the node that trained it had one (``TrainConfig.device`` is auto)."""
 NODE_RETRIES = 3
 """Times Ray runs a step again when its node or worker process dies."""
-EVALUATIONS_DIR = layout.ARTIFACTS_DIR / "evaluations"
 _SET_FOLDER = re.compile(r"set-[0-9a-f]{16}")
 _SEED_FOLDER = re.compile(r"seed-(\d+)")
 
@@ -284,8 +284,6 @@ def land_step(root: Path, run: RunSpec, config: RunConfig, k: int, step: str, re
               sent_files: set[str]) -> None:
     """Put the files a step wrote on a node into the run's dataset at ``root``, committed as the
     step commits them; refuses, before writing anything, a file the step does not write."""
-    from dipa_cli.learning.checkpoints import POLICIES_DIR
-
     node = result["node"]
     dataset, checkpoints, evaluations = {}, {}, {}
     set_prefix = f"{POLICIES_DIR.as_posix()}/iter-{k:03d}/"
@@ -378,10 +376,10 @@ def _land_checkpoint_set(root: Path, run: RunSpec, k: int, files: dict[str, byte
 def _land_evaluations(root: Path, files: dict[str, bytes]) -> None:
     """Each evaluation's files, its ``metrics.json`` (which marks it done) last, naming the
     dataset where it is stored, as an evaluation there would."""
-    for rel in sorted(files, key=lambda rel: rel.endswith("/metrics.json")):
+    for rel in sorted(files, key=lambda rel: rel.endswith(f"/{METRICS_FILE}")):
         data = files[rel]
         path = paths.inside(root, rel, "an evaluation")
-        if path.name == "metrics.json":
+        if path.name == METRICS_FILE:
             metrics = paths.loads_json(data, path)
             if not isinstance(metrics, dict) or "dataset" not in metrics:
                 raise DipaError(f"{path} sent back is not an evaluation's metrics; nothing more was landed")

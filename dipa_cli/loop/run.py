@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from dipa_cli import limits
+from dipa_cli.artifacts import EXPERIMENT_FILE, EXPERIMENT_TIMING, metrics_path, run_timing_path
 from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
@@ -31,7 +32,6 @@ from dipa_cli.rollout.evaluate import STALL_STEPS
 STEPS = ("collect", "train", "disturbance", "evaluate")
 EXECUTION = ("workers", "stack", "cluster", "shared_filesystem")
 """Where a study's steps run: not part of what it computes, so not recorded with it."""
-EXPERIMENT_FILE = "experiment.json"
 
 
 @dataclass(frozen=True)
@@ -174,7 +174,6 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
     """The (iteration, step) pairs of ``run`` whose outputs are already complete."""
     from dipa_cli.dataset import DipaDataset
     from dipa_cli.learning.checkpoints import set_seeds
-    from dipa_cli.rollout.evaluate import evaluations_dir
 
     done = []
     if not (root / "meta" / "info.json").exists():
@@ -188,7 +187,7 @@ def run_steps_done(root: Path, run: RunSpec, config: RunConfig) -> list[tuple[in
             done.append((k, "train"))
         if not method.disturbance or ds.sigma(k + 1) is not None:
             done.append((k, "disturbance"))
-        if all((evaluations_dir(root) / evaluation_name(k, d) / "metrics.json").exists() for d in config.decodings):
+        if all(metrics_path(root, evaluation_name(k, d)).exists() for d in config.decodings):
             done.append((k, "evaluate"))
     return done
 
@@ -297,7 +296,7 @@ def run_step(run: RunSpec, config: RunConfig, root: Path, k: int, step: str) -> 
 
 def add_run_time(root: Path, step: str, seconds: float) -> None:
     """Accumulate wall time per step in ``<run>/dipa/timing.json`` (read by the report)."""
-    path = root / "dipa" / "timing.json"
+    path = run_timing_path(root)
     timing = paths.read_json(path) if path.exists() else {s: 0.0 for s in STEPS}
     if not (isinstance(timing, dict) and all(isinstance(v, (int, float)) for v in timing.values())):
         raise DipaError(f"{path} is not a table of seconds; move it aside to resume")
@@ -481,7 +480,7 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
         seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, configs[0].stack, report)
     summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
                "steps_done_before": already, "steps_total": total, **execution}
-    timing = out / "timing.json"
+    timing = out / EXPERIMENT_TIMING
     history = paths.read_json(timing) if timing.exists() else []
     if not isinstance(history, list):
         raise DipaError(f"{timing} is not a list of invocations' timings; move it aside")

@@ -146,7 +146,7 @@ def record_unlisted_checkpoints(root: Path) -> None:
     recording (between its set's switch and its manifest commit), so a resumed study's datasets
     verify; nothing is opened for writing when the manifest already names every file."""
     from dipa_cli.dataset import manifest
-    from dipa_cli.learning.checkpoints import POLICIES_DIR
+    from dipa_cli.artifacts import POLICIES_DIR
 
     if not (Path(root) / "meta" / "info.json").exists():
         return

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dipa_cli.artifacts import (EXPERIMENT_FILE, EXPERIMENT_TIMING, METRICS_FILE, checked_metrics, evaluations_dir,
+                                metrics_path, rollouts_path, run_timing_path)
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import METHODS, canonical_sigma_mask
 
@@ -28,6 +30,7 @@ class RunResult:
     mask: str | None
     """The Σ mask of its estimates, by its current name (``methods.canonical_sigma_mask``)."""
     seed: int | None
+    """The training seed its evaluations name (``dipa run``'s run seed), if one."""
     state_names: list[str]
     action_names: list[str]
     modes: list[dict]
@@ -157,21 +160,16 @@ def load_runs(root: Path) -> list[RunResult]:
     meta = ds.meta
     masks = {canonical_sigma_mask(e["provenance"].get("mask")) for e in meta["sigma_history"]
              if e["provenance"].get("source") == "estimate"}
-    seed = None
-    if "seed-" in root.name:
-        try:
-            seed = int(root.name.rsplit("seed-", 1)[1])
-        except ValueError:
-            seed = None
     evaluations = {}
-    for metrics in sorted((root / "dipa" / "evaluations").glob("*/metrics.json")):
-        evaluations[metrics.parent.name] = _checked_metrics(paths.read_json(metrics), metrics)
-    timing_path = root / "dipa" / "timing.json"
+    for metrics in sorted(evaluations_dir(root).glob(f"*/{METRICS_FILE}")):
+        evaluations[metrics.parent.name] = checked_metrics(paths.read_json(metrics), metrics)
+    timing_path = run_timing_path(root)
     timing = _checked_numbers(paths.read_json(timing_path), timing_path) if timing_path.exists() else {}
     lerobot: dict[str, dict[str, dict]] = {}
     for name in [n for n, m in evaluations.items() if "lerobot_policy" in m]:
         metrics = evaluations.pop(name)
         lerobot.setdefault(str(metrics.get("method")), {})[name] = metrics
+    seed = _training_seed(evaluations)
     runs = [RunResult(name=root.name, root=root, task=meta["task"]["name"], task_config=meta["task"]["config"],
                       method=meta["method"] or "-", mask=next(iter(masks)) if len(masks) == 1 else None, seed=seed,
                       state_names=meta["state_names"], action_names=meta["action_names"], modes=meta["modes"],
@@ -182,7 +180,7 @@ def load_runs(root: Path) -> list[RunResult]:
         config, modes = first.get("task_config"), first.get("modes")
         if not (isinstance(config, dict) and isinstance(modes, list)
                 and all(isinstance(m, dict) and isinstance(m.get("name"), str) for m in modes)):
-            raise DipaError(f"{root}/dipa/evaluations/{next(iter(found))}/metrics.json lacks the task configuration "
+            raise DipaError(f"{metrics_path(root, next(iter(found)))} lacks the task configuration "
                             f"or the mode table of a LeRobot policy's evaluation; run `dipa evaluate` again")
         runs.append(RunResult(name=f"{root.name} ({method})", root=root, task=meta["task"]["name"], task_config=config,
                               method=method, mask=None, seed=seed, state_names=meta["state_names"],
@@ -191,22 +189,12 @@ def load_runs(root: Path) -> list[RunResult]:
     return runs
 
 
-_METRIC_FIELDS = {"iteration": int, "success_rate": (int, float), "episodes": int, "per_episode": list}
-
-
-def _checked_metrics(metrics, path: Path) -> dict:
-    problems = [] if isinstance(metrics, dict) else ["not a table"]
-    if not problems:
-        problems = [f"{key} is missing or not {getattr(kind, '__name__', 'a number')}"
-                    for key, kind in _METRIC_FIELDS.items()
-                    if not isinstance(metrics.get(key), kind) or isinstance(metrics.get(key), bool)]
-    if not problems and not all(isinstance(e, dict) and isinstance(e.get("success"), bool)
-                                for e in metrics["per_episode"]):
-        problems = ["per_episode entries lack a success flag"]
-    if problems:
-        raise DipaError(f"{path} is not an evaluation's metrics ({problems[0]}); move it aside or run "
-                        f"`dipa evaluate` again")
-    return metrics
+def _training_seed(evaluations: dict[str, dict]) -> int | None:
+    """The one training seed its evaluations name (``training_seeds``), or None: a run of
+    ``dipa run`` trains, collects and tests with its seed; a dataset trained with several seeds
+    is no one seed's run."""
+    seeds = {seed for m in evaluations.values() for seed in m.get("training_seeds") or []}
+    return next(iter(seeds)) if len(seeds) == 1 and type(next(iter(seeds))) is int else None
 
 
 def _checked_numbers(record, path: Path) -> dict:
@@ -230,7 +218,7 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
     if not runs:
         raise DipaError(f"{path} holds no dipa datasets")
     info = {}
-    for name in ("experiment.json", "timing.json"):
+    for name in (EXPERIMENT_FILE, EXPERIMENT_TIMING):
         if (path / name).exists():
             info[name.removesuffix(".json")] = paths.read_json(path / name)
     return runs, info
@@ -240,5 +228,5 @@ def load_rollouts(run: RunResult, evaluation: str):
     """The stored test rollouts of one evaluation as a pyarrow table."""
     import pyarrow.parquet as pq
 
-    path = run.root / "dipa" / "evaluations" / evaluation / "rollouts.parquet"
+    path = rollouts_path(run.root, evaluation)
     return pq.read_table(path) if path.exists() else None

@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dipa_cli.dataset import layout
+from dipa_cli.artifacts import METRICS_FILE, ROLLOUTS_FILE, EvaluationMetrics, evaluations_dir
 from dipa_cli.dataset.paths import check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
@@ -101,10 +101,6 @@ class EpisodeResult:
     """Steps whose learned mode differs from the operator's choice in the same state."""
     stalled: bool
     """Ended before the step limit because the system stood still (see ``stall_steps``)."""
-
-
-def evaluations_dir(dataset: Path) -> Path:
-    return Path(dataset) / layout.ARTIFACTS_DIR / "evaluations"
 
 
 LOCKSTEP_EPISODES = 16
@@ -259,7 +255,7 @@ def summarize(results: list[dict]) -> dict:
     }
 
 
-def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = None) -> dict:
+def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = None) -> EvaluationMetrics:
     """Evaluate every training seed's system of iteration k's checkpoint set (loaded once, so a
     training finishing meanwhile changes nothing); store metrics, with the set used, and
     rollouts; return the metrics."""
@@ -305,7 +301,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
             if progress:
                 for r in res:
                     progress(r)
-    metrics = {"dataset": str(config.dataset), "iteration": iteration, "method": method,
+    metrics: EvaluationMetrics = {"dataset": str(config.dataset), "iteration": iteration, "method": method,
                "task": ds.task_name, "task_config": task_config, "constrained_decoding": config.constrained,
                "test_seed": config.seed, "stall_steps": config.stall_steps, "judge": task.judge,
                "training_seeds": sorted({r["training_seed"] for r in results}), **policy_set.provenance(root),
@@ -344,7 +340,7 @@ def _pool(workers: int):
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
 
 
-def _store(out: Path, metrics: dict, results: list[dict], rollouts: list[dict]) -> None:
+def _store(out: Path, metrics: EvaluationMetrics, results: list[dict], rollouts: list[dict]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -365,7 +361,7 @@ def _store(out: Path, metrics: dict, results: list[dict], rollouts: list[dict]) 
                                               v[0].shape[1]) if k in ("state", "action")
             else pa.array(np.concatenate(v).astype(np.int64)))
         for k, v in cols.items()})
-    tmp = tmp_name(out / "rollouts.parquet")
+    tmp = tmp_name(out / ROLLOUTS_FILE)
     pq.write_table(table, tmp)
-    os.replace(tmp, out / "rollouts.parquet")
-    write_bytes_atomic(out / "metrics.json", dumps_json(metrics))
+    os.replace(tmp, out / ROLLOUTS_FILE)
+    write_bytes_atomic(out / METRICS_FILE, dumps_json(metrics))
