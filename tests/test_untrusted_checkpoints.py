@@ -427,6 +427,17 @@ def test_a_failed_training_leaves_the_old_set_and_sweeps_leftovers(dataset_copy,
     assert verified(ds)
 
 
+def test_temporaries_of_trainings_before_one_convention_are_ignored_then_swept(dataset_copy, failing_second_seed):
+    """Trainings once wrote their files through ``.<name>.<random>.tmp``; one killed then may have
+    left such a file in a dataset: no unlisted file to verify, and the next training removes it."""
+    ds, _ = dataset_copy
+    leftover = pointer_path(ds).parent / ".current.json.k1ll3d.tmp"
+    leftover.write_text("{")
+    assert verified(ds)
+    train_failing_on_seed_1(ds)
+    assert not leftover.exists() and verified(ds)
+
+
 def test_a_set_being_read_is_kept_until_the_next_training(dataset_copy, failing_second_seed):
     ds, _ = dataset_copy
     folder = pointer_path(ds).parent
