@@ -11,9 +11,12 @@ camera), a DIPA loop and a takeover loop on reach (datasets, a checkpoint from `
 ``update-disturbance``, ``evaluate``'s metrics and rollouts), an evaluation on pick_place (whose
 judge watches), and a tiny ``dipa run`` (2 methods, 2 iterations).
 
-Bytes are hashed as they are, except what records the clock or the machine: JSON files are
-hashed with the keys in ``VOLATILE`` removed (and a manifest without the hashes of those JSON
-files), and a parquet file's ``duration_s`` column is left out.
+Bytes are hashed as they are, except what records the clock, the machine or a random name: JSON
+files are hashed with the keys in ``VOLATILE`` removed (and a manifest without the hashes of
+those JSON files), a parquet file's ``duration_s`` column is left out, and a checkpoint set's
+random name reads ``set-<id>``.
+
+``--rehash`` hashes the folders of an earlier call again (after a change to the hashing).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -29,15 +33,17 @@ from pathlib import Path
 VOLATILE = {"duration_s", "created", "host", "seconds", "wall_seconds", "step_seconds", "stored_in",
             "dataset", "out", "train_seconds", "time_s", "elapsed_s", "trained_at", "started", "finished"}
 """JSON keys whose values are the clock, the machine or the folder the run wrote to."""
+SET_NAME = re.compile(r"set-[0-9a-f]{16}")
+"""A checkpoint set's name is random (``learning.checkpoints``): paths and records name it ``set-<id>``."""
 
 
 def _strip(value):
     if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if k not in VOLATILE}
+        return {SET_NAME.sub("set-<id>", k): _strip(v) for k, v in value.items() if k not in VOLATILE}
     if isinstance(value, list):
         return [_strip(v) for v in value]
-    if isinstance(value, str) and "/tmp/" in value:
-        return "<path>"
+    if isinstance(value, str):
+        return "<path>" if "/tmp/" in value else SET_NAME.sub("set-<id>", value)
     return value
 
 
@@ -60,7 +66,7 @@ def file_hash(path: Path) -> str:
 
 def tree_hash(root: Path, under: str = "") -> dict[str, str]:
     base = root / under if under else root
-    return {p.relative_to(root).as_posix(): file_hash(p) for p in sorted(base.rglob("*"))
+    return {SET_NAME.sub("set-<id>", p.relative_to(root).as_posix()): file_hash(p) for p in sorted(base.rglob("*"))
             if p.is_file() and not p.name.startswith(".") and "timing.json" != p.name}
 
 
@@ -68,8 +74,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkout", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--rehash", action="store_true")
     args = parser.parse_args()
     checkout, out = args.checkout.resolve(), args.out.resolve()
+    if args.rehash:
+        print("\n".join(f"{p.name}/{rel} {digest}" for p in sorted(out.iterdir()) if p.is_dir()
+                        for rel, digest in tree_hash(p).items()))
+        return
     out.mkdir(parents=True, exist_ok=False)
     env = {**os.environ, "PYTHONPATH": str(checkout), "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl",
            "OMP_NUM_THREADS": "1"}
