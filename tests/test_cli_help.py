@@ -66,3 +66,34 @@ def test_one_vocabulary():
     assert {"--iter", "--test-episodes", "--decoding"} <= flags(COMMANDS[("evaluate",)])
     assert "--episodes" not in flags(COMMANDS[("evaluate",)])
     assert {"--dataset", "--episode-ids"} <= flags(COMMANDS[("export-mcap",)])
+
+
+def test_a_task_declares_the_flags_that_set_its_options(monkeypatch):
+    """The flags beside --option come from the tasks' declarations (``Task.flags``), not from the
+    CLI: a task declaring one adds it, with its help, to the commands taking task options."""
+    import dipa_cli.cli.options as options
+    from dipa_cli.tasks.base import TaskFlag
+
+    colour = TaskFlag("--colour", "colour", "Painting: the colour.", "Painting: the colours; repeat.",
+                      choices=("red", "blue"), dataset_suffix="-{}")
+    monkeypatch.setattr(options, "task_flags", lambda: [colour])
+    got = {}
+
+    @click.command(cls=options.TaskOptionsCommand)
+    @options.task_options
+    def paint(task_flags, extra_options):
+        """Paint."""
+        got.update(options.parse_task_options(task_flags, extra_options))
+
+    result = CliRunner().invoke(paint, ["--colour", "red", "--option", "coats=2"])
+    assert result.exit_code == 0, result.output
+    assert got == {"colour": "red", "coats": 2}
+    assert "Painting: the colour." in CliRunner().invoke(paint, ["--help"]).output
+    assert CliRunner().invoke(paint, ["--colour", "green"]).exit_code == 2
+    assert options.default_dataset("paint", "dipa", got).name == "paint-dipa-red"
+
+
+def test_pick_and_place_declares_objects_and_threshold():
+    from dipa_cli.cli.options import task_flags
+
+    assert [(f.flag, f.option) for f in task_flags()][:2] == [("--objects", "n_objects"), ("--threshold", "threshold")]

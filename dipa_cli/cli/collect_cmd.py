@@ -8,11 +8,11 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import (default_dataset, method_option, parse_device_options, parse_key_values,
-                                  parse_size, parse_task_options, task_options)
+from dipa_cli.cli.options import (TaskOptionsCommand, default_dataset, method_option, parse_device_options,
+                                  parse_key_values, parse_size, parse_task_options, task_options)
 
 
-@click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@click.command(cls=TaskOptionsCommand, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 @click.option("--task", help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
 @click.option("--task-file", type=click.Path(path_type=Path),
               help="A TOML file naming the task (task = \"lerobot_robot\") and its options (docs/robots.md).")
@@ -48,7 +48,7 @@ from dipa_cli.cli.options import (default_dataset, method_option, parse_device_o
                    "default) keeps the renders closest; h264 costs less than half its CPU time. "
                    "[default: the dataset's; libsvtav1 for a new one]")
 @click.pass_context
-def collect(ctx, task, task_file, iteration, episodes, operator, operator_options, method, objects, threshold,
+def collect(ctx, task, task_file, iteration, episodes, operator, operator_options, method, task_flags,
             extra_options, dataset, seed, commit_every, tlx, takeover_margin, handback_steps, cameras, camera_size,
             camera_codec):
     """Record demonstrations for iteration k.
@@ -90,7 +90,7 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
     if tlx and operator != "human":
         raise DipaError(f"--tlx asks the person who demonstrated for their workload; it needs --operator human, "
                         f"not {operator}")
-    options = parse_task_options(objects, threshold, extra_options)
+    options = parse_task_options(task_flags, extra_options)
     if task_file is not None:
         task, from_file = read_task_file(task_file)
         options = from_file | options

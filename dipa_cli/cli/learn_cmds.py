@@ -7,7 +7,8 @@ from pathlib import Path
 import click
 
 from dipa_cli import limits
-from dipa_cli.cli.options import ITERATION, FiniteFloatRange, decoding_option, parse_task_options, task_options
+from dipa_cli.cli.options import (ITERATION, FiniteFloatRange, TaskOptionsCommand, decoding_option, parse_task_options,
+                                  task_options)
 from dipa_cli.methods import METHODS, SIGMA_MASKS
 
 DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
@@ -146,7 +147,7 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
                + (f", {targets['fallback']} left out (the operator could not say)" if targets["fallback"] else ""))
 
 
-@click.command()
+@click.command(cls=TaskOptionsCommand)
 @DATASET
 @click.option("--iter", "iteration", type=ITERATION, help="Evaluate the iteration-k policies.  [required unless "
               "--lerobot-policy]")
@@ -163,7 +164,7 @@ def update_disturbance(dataset, iteration, mask, full_covariance, held_out, fold
 @click.option("--name", help="Name of the stored evaluation, a plain folder name [default: from the options].")
 @click.option("--stall-steps", type=click.IntRange(0, limits.MAX_EPISODE_FRAMES), default=10, show_default=True,
               help="End an episode as failed after this many steps without motion or mode change; 0: never.")
-def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, threshold, extra_options, decoding, seed,
+def evaluate(dataset, iteration, lerobot_policy, test_episodes, task_flags, extra_options, decoding, seed,
              workers, name, stall_steps):
     """Test the learned system alone on held-out seeds.
 
@@ -190,7 +191,7 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, thresho
     if (iteration is None) == (lerobot_policy is None):
         raise click.UsageError("give --iter K (dipa's policies) or --lerobot-policy PATH, one of them")
     config = EvaluateConfig(dataset=dataset, iteration=iteration or 1, episodes=test_episodes,
-                            task_options=parse_task_options(objects, threshold, extra_options),
+                            task_options=parse_task_options(task_flags, extra_options),
                             constrained=decoding == "constrained", seed=seed, workers=workers, name=name,
                             stall_steps=stall_steps, lerobot_policy=lerobot_policy)
 

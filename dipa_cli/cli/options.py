@@ -33,33 +33,68 @@ def method_option(**kw):
                         help=METHOD_HELP, **kw)
 
 
+def task_flags() -> list:
+    """The ``TaskFlag``s the installed tasks declare (``Task.flags``), each flag once, in the
+    order of the tasks' names and their declarations. Read when a command that takes task
+    options parses its arguments or prints its help, so that other commands load no task."""
+    from dipa_cli.tasks.registry import available_tasks, task_class
+
+    found: dict[str, object] = {}
+    for name in available_tasks():
+        try:
+            flags = task_class(name).flags
+        except Exception:  # noqa: BLE001 - a task that cannot load offers no flags; `--task` it to see why
+            continue
+        for flag in flags:
+            found.setdefault(flag.flag, flag)
+    return list(found.values())
+
+
+def _click_option(flag, repeated: bool) -> click.Option:
+    kind = click.Choice(list(flag.choices)) if flag.choices else click.IntRange(*flag.int_range)
+    return click.Option([flag.flag, flag.option], type=kind, multiple=repeated,
+                        help=flag.repeated_help if repeated else flag.help)
+
+
+class TaskOptionsCommand(click.Command):
+    """A command whose task flags (``task_flags``) stand before its ``--option``, found when it
+    parses its arguments or prints its help; the callback gets them as ``task_flags``."""
+
+    _flag_params: list | None = None
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)
+        if self._flag_params is None:
+            repeated = getattr(self.callback, "repeated_task_flags", False)
+            self._flag_params = [_click_option(flag, repeated) for flag in task_flags()]
+        at = next(i for i, p in enumerate(params) if p.name == "extra_options")
+        return params[:at] + self._flag_params + params[at:]
+
+    def invoke(self, ctx):
+        flags = {param.name for param in self._flag_params or ()}
+        ctx.params["task_flags"] = {key: ctx.params.pop(key) for key in list(ctx.params) if key in flags}
+        return super().invoke(ctx)
+
+
 def task_options(f):
-    """--objects, --threshold and --option KEY=VALUE, collected into ``task_options``."""
-    f = click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
-                     help="Any other task option (repeatable); VALUE is parsed as JSON when it can be.")(f)
-    f = click.option("--threshold", type=click.Choice(["xl", "xm", "xs"]),
-                     help="Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm).")(f)
-    f = click.option("--objects", type=click.IntRange(1, 3), help="Pick-and-place: number of objects N.")(f)
-    return f
+    """The task flags (``--objects``, ``--threshold``: ``TaskOptionsCommand``) and --option
+    KEY=VALUE; the command (``cls=TaskOptionsCommand``) gets ``task_flags`` and ``extra_options``."""
+    return click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
+                        help="Any other task option (repeatable); VALUE is parsed as JSON when it can be.")(f)
 
 
 def task_grid_options(f):
     """The same task options for ``dipa run``, each repeatable: the runs cover every value given."""
-    f = click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
-                     help="Any other task option (repeatable; repeat a KEY for several values); VALUE is parsed "
-                          "as JSON when it can be.")(f)
-    f = click.option("--threshold", type=click.Choice(["xl", "xm", "xs"]), multiple=True,
-                     help="Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm); "
-                          "repeat for several.")(f)
-    f = click.option("--objects", type=click.IntRange(1, 3), multiple=True,
-                     help="Pick-and-place: number of objects N; repeat for several (--objects 1 --objects 2).")(f)
-    return f
+    f.repeated_task_flags = True
+    return click.option("--option", "extra_options", multiple=True, metavar="KEY=VALUE",
+                        help="Any other task option (repeatable; repeat a KEY for several values); VALUE is parsed "
+                             "as JSON when it can be.")(f)
 
 
-def parse_task_grid(objects: tuple[int, ...], threshold: tuple[str, ...], extra: tuple[str, ...]) -> dict:
+def parse_task_grid(flags: dict[str, tuple], extra: tuple[str, ...]) -> dict:
     """Task option → the values given for it, in the order given, without repeats."""
     grid: dict[str, list] = {}
-    pairs = [("n_objects", n) for n in objects] + [("threshold", t) for t in threshold]
+    pairs = [(key, value) for key, values in flags.items() for value in values]
     for item in extra:
         pairs += parse_key_values((item,), "--option").items()
     for key, value in pairs:
@@ -77,13 +112,9 @@ def decoding_option(multiple: bool = False):
                              "over all modes" + ("; repeat to evaluate with both." if multiple else "."))
 
 
-def parse_task_options(objects: int | None, threshold: str | None, extra: tuple[str, ...]) -> dict:
-    options = {}
-    if objects is not None:
-        options["n_objects"] = objects
-    if threshold is not None:
-        options["threshold"] = threshold
-    return options | parse_key_values(extra, "--option")
+def parse_task_options(flags: dict, extra: tuple[str, ...]) -> dict:
+    """The task flags given and ``--option KEY=VALUE``s as task options."""
+    return {key: value for key, value in flags.items() if value is not None} | parse_key_values(extra, "--option")
 
 
 def parse_key_values(items: tuple[str, ...], param_hint: str) -> dict:
@@ -122,12 +153,10 @@ def parse_device_options(args: list[str], devices: tuple[str, ...]) -> dict:
 
 
 def default_dataset(task: str, method: str, options: dict) -> Path:
-    """``datasets/<task>-<method>[-n<N>][-<threshold>]`` under the current folder."""
-    name = f"{task}-{method}"
-    if "n_objects" in options:
-        name += f"-n{options['n_objects']}"
-    if "threshold" in options:
-        name += f"-{options['threshold']}"
+    """``datasets/<task>-<method>`` and a part per task flag set (``TaskFlag.dataset_suffix``:
+    ``-n<N>``, ``-<threshold>``) under the current folder."""
+    name = f"{task}-{method}" + "".join(flag.dataset_suffix.format(options[flag.option])
+                                        for flag in task_flags() if flag.option in options)
     return DEFAULT_DATASETS / name
 
 

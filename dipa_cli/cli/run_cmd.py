@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 
 from dipa_cli import limits
-from dipa_cli.cli.options import decoding_option, parse_task_grid, task_grid_options
+from dipa_cli.cli.options import TaskOptionsCommand, decoding_option, parse_task_grid, task_grid_options
 from dipa_cli.cli.report_cmd import show_summary
 
 
-@click.command()
+@click.command(cls=TaskOptionsCommand)
 @click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
 @click.option("--methods", default="dipa,dipa-minus,s-dipa-minus,bcpa,dart,bc", show_default=True,
               help="Comma-separated methods; METHOD:MASK runs a method with another Σ mask (dipa:union-recorded).")
@@ -47,7 +47,7 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.option("--shared-fs", is_flag=True,
               help="With --cluster: every node sees --out at the same path, so steps write in place "
                    "instead of sending files.")
-def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
+def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra_options, test_episodes,
         final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
         cluster, shared_fs):
     """Run Algorithm 1 for methods × variants × runs.
@@ -68,7 +68,7 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
 
     config = RunConfig(task=task, methods=parse_methods(methods), out=out or Path("datasets") / f"{task}-study",
                        iterations=iterations, episodes=episodes, seeds=runs, first_seed=first_seed,
-                       task_grid=parse_task_grid(objects, threshold, extra_options), test_episodes=test_episodes,
+                       task_grid=parse_task_grid(task_flags, extra_options), test_episodes=test_episodes,
                        final_test_episodes=final_test_episodes, decodings=list(decoding),
                        train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps,
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))

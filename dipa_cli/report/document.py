@@ -48,7 +48,7 @@ def report_cells(runs: list[RunResult], record=lambda r: r) -> list[tuple[str, s
     for r in runs:
         value = record(r)
         if value is not None:
-            groups[(r.label, figures._variant_title(r.variant()))].append(value)
+            groups[(r.label, r.variant_title())].append(value)
     return [(label, variant, groups[(label, variant)])
             for label, variant in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0]))]
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dipa_cli.report import figures
-from dipa_cli.report.results import RunResult, load_rollouts
+from dipa_cli.report.results import RunResult, load_rollouts, task_type
 
 ABLATIONS = ("dipa-minus", "s-dipa-minus", "bcpa")
 """Methods with partial automation whose mode timelines stand beside DIPA's (paper Fig. 3(e))."""
@@ -59,11 +59,11 @@ def trajectory_figure(runs: list[RunResult], path):
                            final[2], e["training_seed"], e["episode"]))
     first = mine[0]
     iterations = sorted({final[1]["iteration"] for _, final, _ in chosen.values()})
-    fig = figures.trajectory_planes(first, panels, path, f"{label}, {figures._variant_title(first.variant())}, "
+    fig = figures.trajectory_planes(first, panels, path, f"{label}, {first.variant_title()}, "
                                     f"final iteration {', '.join(map(str, iterations))}", geometry(first))
     if fig is None:
         return None
-    caption = (f"Test trajectories of {label} ({figures._variant_title(first.variant())}): the first successful "
+    caption = (f"Test trajectories of {label} ({first.variant_title()}): the first successful "
                f"and the first failed episode of its final evaluations in XY and XZ, coloured by the mode chosen, "
                f"over the white and blue areas and the threshold line — {'; '.join(p[0] for p in panels)} — cf. "
                f"paper Fig. 3(d)")
@@ -120,19 +120,11 @@ def _timeline(dipa, other, episodes, a, b, path):
     fig = figures.mode_timeline(panels, dipa.modes, path, title)
     caption = (f"Modes chosen along test episode {mine['episode']} of training seed {mine['training_seed']} (the "
                f"same test seed) by {dipa.label} ({word[mine['success']]}) and {other.label} "
-               f"({word[theirs['success']]}), {figures._variant_title(dipa.variant())} — cf. paper Fig. 3(e)")
+               f"({word[theirs['success']]}), {dipa.variant_title()} — cf. paper Fig. 3(e)")
     return caption, fig
 
 
 def geometry(run: RunResult) -> dict:
     """The areas, threshold line and position unit of a run's task (pick-and-place only; other
     tasks get bare axes)."""
-    if run.task != "pick_place":
-        return {"areas": {}, "threshold_x": None, "unit": None}
-    from dipa_cli.tasks import pick_place
-
-    task = pick_place.PickPlaceTask()
-    unit = dict(zip(task.action_names, task.action_units))
-    return {"areas": {"white area": (pick_place.WHITE_AREA, "white"), "blue area": (pick_place.BLUE_AREA, "#3459d9")},
-            "threshold_x": pick_place.THRESHOLDS.get(run.task_config.get("threshold", "xl")),
-            "unit": unit["delta.x"]}
+    return task_type(run.task).drawing(run.task_config)

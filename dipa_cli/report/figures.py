@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.report.results import VARIANT_KEYS
+from dipa_cli.report.results import task_type
 
 METHOD_ORDER = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc", "hg-dipa", "hg-dipa-disturbed"]
 COLORS = {"dipa": "#d62728", "dipa-minus": "#1f77b4", "s-dipa-minus": "#17becf", "bcpa": "#2ca02c",
@@ -44,28 +44,17 @@ def _color(label: str, i: int = 0):
     return COLORS.get(base) if " " not in label else f"C{(i + 3) % 10}"
 
 
-def _variant_title(variant: tuple) -> str:
-    n, threshold, pace = variant
-    parts = []
-    if n is not None:
-        parts.append(f"N = {n}")
-    if threshold is not None:
-        parts.append(f"threshold {threshold.upper()}")
-    if pace is not None and pace != "paper":
-        parts.append(f"{pace} pace")
-    return ", ".join(parts) or "all runs"
-
-
 def success_vs_iteration(runs, path: Path) -> Path | None:
     """Success rate against iteration per method, one panel per variant: the mean over runs
     with its 95 % interval (runs and episodes resampled) as a band, each run a thin line."""
     from dipa_cli.report.intervals import interval
 
-    by_variant = defaultdict(lambda: defaultdict(list))
+    by_variant, titles = defaultdict(lambda: defaultdict(list)), {}
     for r in runs:
         outcomes = r.outcomes_by_iteration()
         if outcomes:
             by_variant[r.variant()][r.label].append(outcomes)
+            titles.setdefault(r.variant(), r.variant_title())
     if not by_variant:
         return None
     plt = _plt()
@@ -84,7 +73,7 @@ def success_vs_iteration(runs, path: Path) -> Path | None:
                     color=color)
             ax.fill_between(iters, [100 * c.low for c in cells], [100 * c.high for c in cells], alpha=0.15,
                             color=color)
-        ax.set_title(_variant_title(variant))
+        ax.set_title(titles[variant])
         ax.set_xlabel("iteration")
         _integer_x(ax)
         ax.set_ylim(-5, 105)
@@ -106,7 +95,7 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     others = defaultdict(set)
     for r in runs:
         if group_key in r.task_config:
-            rest = tuple((k, v) for k, v in zip(VARIANT_KEYS, r.variant()) if k != group_key)
+            rest = tuple((k, v) for k, v in r.variant_options().items() if k != group_key)
             others[rest].add(r.task_config[group_key])
     if not others:
         return None
@@ -116,11 +105,11 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     table = defaultdict(lambda: defaultdict(list))
     for r in runs:
         outcomes = r.outcomes_by_iteration()
-        same = tuple((k, v) for k, v in zip(VARIANT_KEYS, r.variant()) if k != group_key) == rest
+        same = tuple((k, v) for k, v in r.variant_options().items() if k != group_key) == rest
         if outcomes and same and group_key in r.task_config:
             table[r.label][r.task_config[group_key]].append(outcomes[max(outcomes)])
     fixed = dict(rest)
-    title = f"{title} ({_variant_title(tuple(fixed.get(k) for k in VARIANT_KEYS))})"
+    title = f"{title} ({task_type(runs[0].task).variant_title(fixed)})"
     groups = sorted({g for v in table.values() for g in v}, key=str)
     if len(groups) < 2:
         return None
@@ -149,10 +138,11 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
 def sigma_vs_iteration(runs, path: Path) -> Path | None:
     """trace Σ_k per method (mean over seeds) for the estimated Σ_2, Σ_3, ... (Σ_1 = 0), and the
     share of Σ from wrong mode predictions."""
-    by_variant = defaultdict(lambda: defaultdict(list))
+    by_variant, titles = defaultdict(lambda: defaultdict(list)), {}
     for r in runs:
         if any(e["provenance"].get("source") == "estimate" for e in r.sigma_history):
             by_variant[r.variant()][r.label].append(r.sigma_trace())
+            titles.setdefault(r.variant(), r.variant_title())
     if not by_variant:
         return None
     plt = _plt()
@@ -169,7 +159,7 @@ def sigma_vs_iteration(runs, path: Path) -> Path | None:
             if has_share.any():
                 axes[1][col].plot(np.asarray(iters)[has_share], np.nanmean(shares[:, has_share], 0), marker="o",
                                   label=label, color=_color(label, i))
-        axes[0][col].set_title(_variant_title(variant))
+        axes[0][col].set_title(titles[variant])
         axes[0][col].set_yscale("log")
         axes[1][col].set_xlabel("iteration k")
         axes[1][col].set_ylim(-5, 105)

@@ -3,6 +3,7 @@ records for tables and figures. Reads JSON and parquet only (no torch, no simula
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,8 +15,18 @@ from dipa_cli.errors import DipaError
 from dipa_cli.methods import METHODS, canonical_sigma_mask
 
 
-VARIANT_KEYS = ("n_objects", "threshold", "pace")
-"""Task options that make runs different cells (absent ones are None)."""
+@functools.cache
+def task_type(name: str):
+    """The class of the installed task ``name``, whose declarations the report follows (its
+    ``variant_options``, ``variant_title``, ``drawing``); the base ``Task`` for a task not
+    installed here."""
+    from dipa_cli.tasks.base import Task, TaskConfigError
+    from dipa_cli.tasks.registry import task_class
+
+    try:
+        return task_class(name)
+    except TaskConfigError:
+        return Task
 
 
 @dataclass
@@ -46,8 +57,16 @@ class RunResult:
     def label(self) -> str:
         return self.method + (f" ({self.mask})" if self.mask and self.mask != default_mask(self.method) else "")
 
-    def variant(self, keys=VARIANT_KEYS) -> tuple:
-        return tuple(self.task_config.get(k) for k in keys)
+    def variant_options(self) -> dict:
+        """The task's ``variant_options`` with this run's values (None: not set)."""
+        return {key: self.task_config.get(key) for key in task_type(self.task).variant_options}
+
+    def variant(self) -> tuple:
+        """The values that make this run's cell (``variant_options``)."""
+        return tuple(self.variant_options().values())
+
+    def variant_title(self) -> str:
+        return task_type(self.task).variant_title(self.variant_options())
 
     def success_by_iteration(self, decoding: str = "constrained") -> dict[int, float]:
         """Iteration k → success rate of k's policies, on the task configuration collected with."""

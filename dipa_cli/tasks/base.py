@@ -28,6 +28,25 @@ class TaskConfigError(ValueError):
     """A task option has a value the task does not accept."""
 
 
+@dataclass(frozen=True)
+class TaskFlag:
+    """A task option that the commands taking task options (collect, evaluate, run) offer under
+    a flag of its own, beside ``--option KEY=VALUE`` (``--objects`` for ``n_objects``)."""
+
+    flag: str
+    """The flag, e.g. ``--objects``."""
+    option: str
+    """The task's keyword option it sets, e.g. ``n_objects``."""
+    help: str
+    repeated_help: str
+    """Its help in ``dipa run``, where it is repeated for several values."""
+    choices: tuple[str, ...] = ()
+    """The values it takes; empty: a whole number in ``int_range``."""
+    int_range: tuple[int, int] | None = None
+    dataset_suffix: str = "-{}"
+    """How its value names the default dataset folder (``-n{}``: ``datasets/pick_place-dipa-n2``)."""
+
+
 class Task(abc.ABC):
     """One configured task variant (for example pick-and-place, N = 2, threshold X_M, with PA).
 
@@ -49,6 +68,22 @@ class Task(abc.ABC):
     then runs in one process."""
     cameras: ClassVar[tuple[str, ...]] = ()
     """Views its env can record as camera streams (``env.unwrapped.render_cameras``)."""
+    flags: ClassVar[tuple[TaskFlag, ...]] = ()
+    """Its options that the commands offer as flags of their own (``TaskFlag``)."""
+    variant_options: ClassVar[tuple[str, ...]] = ()
+    """The options whose values make a study's runs different cells of its report."""
+
+    @classmethod
+    def variant_title(cls, variant: dict[str, Any]) -> str:
+        """How the report names a cell: ``variant`` holds ``variant_options``' values (None: unset)."""
+        return ", ".join(f"{key} = {value}" for key, value in variant.items() if value is not None) or "all runs"
+
+    @classmethod
+    def drawing(cls, config: dict[str, Any]) -> dict[str, Any]:
+        """What the report draws under a test trajectory of this task configured with ``config``:
+        ``areas`` (name → ((x0, x1, y0, y1), colour)), ``threshold_x`` (a line, or None) and
+        ``unit`` (of positions, or None)."""
+        return {"areas": {}, "threshold_x": None, "unit": None}
 
     @property
     @abc.abstractmethod

@@ -19,7 +19,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError
+from dipa_cli.tasks.base import ConstantAutomation, Mode, Task, TaskConfigError, TaskFlag
 from dipa_cli.tasks.rendering import OverviewRendering
 
 # Scene geometry, in task units (cm) ---------------------------------------------------------
@@ -136,6 +136,32 @@ class PickPlaceTask(ConstantAutomation, Task):
     """Before ``pace`` existed the scripted operator moved up to 3 cm per step by hand."""
     judge = "scripted"
     cameras = ("overview",)
+    flags = (TaskFlag("--objects", "n_objects", "Pick-and-place: number of objects N.",
+                      "Pick-and-place: number of objects N; repeat for several (--objects 1 --objects 2).",
+                      int_range=(1, MAX_OBJECTS), dataset_suffix="-n{}"),
+             TaskFlag("--threshold", "threshold", "Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, "
+                      "X_S -15 cm).", "Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm); "
+                      "repeat for several.", choices=tuple(THRESHOLDS)))
+    variant_options = ("n_objects", "threshold", "pace")
+
+    @classmethod
+    def variant_title(cls, variant: dict[str, Any]) -> str:
+        n, threshold, pace = (variant.get(key) for key in cls.variant_options)
+        parts = []
+        if n is not None:
+            parts.append(f"N = {n}")
+        if threshold is not None:
+            parts.append(f"threshold {threshold.upper()}")
+        if pace is not None and pace != "paper":
+            parts.append(f"{pace} pace")
+        return ", ".join(parts) or "all runs"
+
+    @classmethod
+    def drawing(cls, config: dict[str, Any]) -> dict[str, Any]:
+        task = cls()
+        return {"areas": {"white area": (WHITE_AREA, "white"), "blue area": (BLUE_AREA, "#3459d9")},
+                "threshold_x": THRESHOLDS.get(config.get("threshold", "xl")),
+                "unit": dict(zip(task.action_names, task.action_units))["delta.x"]}
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
                  pace: str = "paper", max_steps: int | None = None):
