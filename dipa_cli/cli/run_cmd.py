@@ -64,7 +64,7 @@ def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra
       dipa run --task pick_place --methods dipa,bc --iterations 5 --episodes 10 --runs 3 \\
                --objects 1 --objects 2 --objects 3
     """
-    from dipa_cli.loop.run import RunConfig, parse_methods
+    from dipa_cli.loop.plan import RunConfig, parse_methods
 
     config = RunConfig(task=task, methods=parse_methods(methods), out=out or Path("datasets") / f"{task}-study",
                        iterations=iterations, episodes=episodes, seeds=runs, first_seed=first_seed,
@@ -126,7 +126,7 @@ def demo(out: Path, workers: int | None):
                --objects 1 --option pace=fast --test-episodes 8 --out datasets/demo
       dipa report --experiment datasets/demo
     """
-    from dipa_cli.loop.run import RunConfig
+    from dipa_cli.loop.plan import RunConfig
     from dipa_cli.report.document import write_report
 
     config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=8, seeds=1,
