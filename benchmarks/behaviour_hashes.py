@@ -14,7 +14,9 @@ judge watches), and a tiny ``dipa run`` (2 methods, 2 iterations).
 Bytes are hashed as they are, except what records the clock, the machine or a random name: JSON
 files are hashed with the keys in ``VOLATILE`` removed (and a manifest without the hashes of
 those JSON files), a parquet file's ``duration_s`` column is left out, and a checkpoint set's
-random name reads ``set-<id>``.
+random name reads ``set-<id>``. ``collect`` commits every episode (``--commit-every 0``): by
+default it commits what is done every 2 s, and ``meta/stats.json``, merged commit by commit,
+differs in the last digits with the grouping, that is with the machine's speed.
 
 ``--rehash`` hashes the folders of an earlier call again (after a change to the hashing).
 """
@@ -86,6 +88,8 @@ def main() -> None:
            "OMP_NUM_THREADS": "1"}
 
     def dipa(*words) -> None:
+        if words[0] == "collect":  # commits by the clock would group episodes by the machine's speed
+            words += ("--commit-every", 0)
         subprocess.run([sys.executable, "-m", "dipa_cli", *map(str, words)], env=env, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=out)
 

@@ -44,21 +44,27 @@ def _color(label: str, i: int = 0):
     return COLORS.get(base) if " " not in label else f"C{(i + 3) % 10}"
 
 
+def _by_variant(runs, record):
+    """Variant → method label → ``record`` of each run (runs whose record is None left out),
+    each variant's title, and the variants in the order of their panels."""
+    by_variant, titles = defaultdict(lambda: defaultdict(list)), {}
+    for r in runs:
+        value = record(r)
+        if value is not None:
+            by_variant[r.variant()][r.label].append(value)
+            titles.setdefault(r.variant(), r.variant_title())
+    return by_variant, titles, sorted(by_variant, key=lambda v: tuple(str(x) for x in v))
+
+
 def success_vs_iteration(runs, path: Path) -> Path | None:
     """Success rate against iteration per method, one panel per variant: the mean over runs
     with its 95 % interval (runs and episodes resampled) as a band, each run a thin line."""
     from dipa_cli.report.intervals import interval
 
-    by_variant, titles = defaultdict(lambda: defaultdict(list)), {}
-    for r in runs:
-        outcomes = r.outcomes_by_iteration()
-        if outcomes:
-            by_variant[r.variant()][r.label].append(outcomes)
-            titles.setdefault(r.variant(), r.variant_title())
+    by_variant, titles, variants = _by_variant(runs, lambda r: r.outcomes_by_iteration() or None)
     if not by_variant:
         return None
     plt = _plt()
-    variants = sorted(by_variant, key=lambda v: tuple(str(x) for x in v))
     fig, axes = plt.subplots(1, len(variants), figsize=(4.2 * len(variants), 3.4), squeeze=False, sharey=True)
     for ax, variant in zip(axes[0], variants):
         for i, label in enumerate(_order(by_variant[variant])):
@@ -138,15 +144,11 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
 def sigma_vs_iteration(runs, path: Path) -> Path | None:
     """trace Σ_k per method (mean over seeds) for the estimated Σ_2, Σ_3, ... (Σ_1 = 0), and the
     share of Σ from wrong mode predictions."""
-    by_variant, titles = defaultdict(lambda: defaultdict(list)), {}
-    for r in runs:
-        if any(e["provenance"].get("source") == "estimate" for e in r.sigma_history):
-            by_variant[r.variant()][r.label].append(r.sigma_trace())
-            titles.setdefault(r.variant(), r.variant_title())
+    by_variant, titles, variants = _by_variant(runs, lambda r: r.sigma_trace() if any(
+        e["provenance"].get("source") == "estimate" for e in r.sigma_history) else None)
     if not by_variant:
         return None
     plt = _plt()
-    variants = sorted(by_variant, key=lambda v: tuple(str(x) for x in v))
     fig, axes = plt.subplots(2, len(variants), figsize=(4.2 * len(variants), 5.6), squeeze=False, sharex=True)
     for col, variant in enumerate(variants):
         for i, label in enumerate(_order(by_variant[variant])):
