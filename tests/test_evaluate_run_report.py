@@ -373,3 +373,18 @@ def test_resuming_with_other_settings_is_refused_and_extending_is_not(tmp_path):
     summary = run_experiment(RunConfig(**{**base, "iterations": 3, "seeds": 2}))  # extends: only new work
     # iterations 1 and 2 of both runs, and bc's iteration-3 Σ step, which has nothing to do
     assert summary["runs"] == 4 and summary["steps_done_before"] == 2 * 2 * 4 + 1
+
+
+def test_a_runs_seed_is_read_from_its_evaluations_not_its_folder_name(tmp_path):
+    """The report pairs runs by seed: the training seed its evaluations record, whatever the
+    folder is called; a dataset whose evaluations name several seeds is no one seed's run."""
+    from dipa_cli.report.results import load_runs
+
+    root = tmp_path / "renamed_seed-9"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=3, seed=4))
+    train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=1, first_seed=4, train=TINY_TRAIN))
+    evaluate(EvaluateConfig(dataset=root, iteration=1, episodes=2, seed=4, workers=1))
+    assert load_runs(root)[0].seed == 4
+    train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=2, first_seed=4, train=TINY_TRAIN))
+    evaluate(EvaluateConfig(dataset=root, iteration=1, episodes=2, seed=4, workers=1, name="both"))
+    assert load_runs(root)[0].seed is None
