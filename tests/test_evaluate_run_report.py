@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.errors import DipaError
+from dipa_cli.learning.policy import Policy
 from dipa_cli.loop.run import RunConfig, read_experiment, record_experiment, run_experiment, run_steps_done
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
 from dipa_cli.report.document import write_report
@@ -74,7 +75,7 @@ def test_evaluate_under_another_configuration_and_free_decoding(trained):
     assert (trained / "dipa/evaluations/iter-001_max_steps-10_free/metrics.json").exists()
 
 
-class AlwaysAdvance:
+class AlwaysAdvance(Policy):
     """A stand-in learned system that switches mode at every step."""
 
     def decide_mode(self, state, mode, constrained=True):
@@ -104,7 +105,7 @@ def test_first_wrong_switch_is_judged_against_the_operator():
     np.testing.assert_array_equal(rollout["operator_mode"][1:], rollout["mode"][:-1])
 
 
-class StandStill:
+class StandStill(Policy):
     """A stand-in learned system that stays in the manual mode and does nothing for a while,
     then moves."""
 
@@ -385,3 +386,18 @@ def test_the_run_grid_takes_the_no_pa_operator_style(tmp_path):
                      for m in ("bc", "dipa") for s in ("manual", "pa_segments")]
     with pytest.raises(DipaError, match="operator_style must be one of manual, pa_segments"):
         RunConfig(task="pick_place", methods=["bc"], out=tmp_path, task_grid={"operator_style": ["robot"]})
+
+
+def test_a_runs_seed_is_read_from_its_evaluations_not_its_folder_name(tmp_path):
+    """The report pairs runs by seed: the training seed its evaluations record, whatever the
+    folder is called; a dataset whose evaluations name several seeds is no one seed's run."""
+    from dipa_cli.report.results import load_runs
+
+    root = tmp_path / "renamed_seed-9"
+    collect(CollectConfig(task="reach", iteration=1, dataset=root, episodes=3, seed=4))
+    train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=1, first_seed=4, train=TINY_TRAIN))
+    evaluate(EvaluateConfig(dataset=root, iteration=1, episodes=2, seed=4, workers=1))
+    assert load_runs(root)[0].seed == 4
+    train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=2, first_seed=4, train=TINY_TRAIN))
+    evaluate(EvaluateConfig(dataset=root, iteration=1, episodes=2, seed=4, workers=1, name="both"))
+    assert load_runs(root)[0].seed is None

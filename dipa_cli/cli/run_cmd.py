@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 
 from dipa_cli import limits
-from dipa_cli.cli.options import decoding_option, parse_task_grid, task_grid_options
+from dipa_cli.cli.options import TaskOptionsCommand, decoding_option, parse_task_grid, task_grid_options
 from dipa_cli.cli.report_cmd import show_summary
 
 
-@click.command()
+@click.command(cls=TaskOptionsCommand)
 @click.option("--task", required=True, help="Task name, e.g. pick_place or reach (see `dipa tasks`).")
 @click.option("--methods", default="dipa,dipa-minus,s-dipa-minus,bcpa,dart,bc", show_default=True,
               help="Comma-separated methods; METHOD:PART[:PART] runs a method with another Σ mask "
@@ -50,9 +50,9 @@ from dipa_cli.cli.report_cmd import show_summary
               help="With --cluster: every node sees --out at the same path, so steps write in place "
                    "instead of sending files.")
 @click.option("--preregistered", type=click.Path(path_type=Path, exists=True, dir_okay=False),
-              help="A pre-registered protocol (JSON: settings, code): every difference from it is recorded in "
-                   "OUT/protocol.json, printed and shown in the report.")
-def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
+              help="A pre-registered protocol (JSON: settings, code, comparisons): every difference from it is "
+                   "recorded in OUT/protocol.json, printed and shown in the report, which decides its comparisons.")
+def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra_options, test_episodes,
         final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
         cluster, shared_fs, preregistered):
     """Run Algorithm 1 for methods × variants × runs.
@@ -70,11 +70,11 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
       dipa run --task pick_place --methods dipa,bc --iterations 5 --episodes 10 --runs 3 \\
                --objects 1 --objects 2 --objects 3
     """
-    from dipa_cli.loop.run import RunConfig, parse_methods
+    from dipa_cli.loop.plan import RunConfig, parse_methods
 
     config = RunConfig(task=task, methods=parse_methods(methods), out=out or Path("datasets") / f"{task}-study",
                        iterations=iterations, episodes=episodes, seeds=runs, first_seed=first_seed,
-                       task_grid=parse_task_grid(objects, threshold, extra_options), test_episodes=test_episodes,
+                       task_grid=parse_task_grid(task_flags, extra_options), test_episodes=test_episodes,
                        final_test_episodes=final_test_episodes, decodings=list(decoding),
                        train={"epochs": epochs, "patience": patience}, stall_steps=stall_steps,
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
@@ -136,7 +136,7 @@ def demo(out: Path, workers: int | None):
                --objects 1 --option pace=fast --test-episodes 8 --out datasets/demo
       dipa report --experiment datasets/demo
     """
-    from dipa_cli.loop.run import RunConfig
+    from dipa_cli.loop.plan import RunConfig
     from dipa_cli.report.document import write_report
 
     config = RunConfig(task="pick_place", methods=["dipa", "bc"], out=out, iterations=3, episodes=8, seeds=1,
