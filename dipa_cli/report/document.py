@@ -401,7 +401,7 @@ def per_run_rows(runs: list[RunResult]) -> list[list]:
         final = r.final_evaluation()
         outcomes = claims.final_successes(r) or []
         sigma = claims.final_sigma_level(r)
-        rows.append([r.name, r.label, r.task, figures._variant_title(r.variant()),
+        rows.append([r.name, r.label, r.task, r.variant_title(),
                      json.dumps(r.task_config, sort_keys=True), "" if r.seed is None else r.seed,
                      final[1]["iteration"] if final else "", len(outcomes) if final else "",
                      int(sum(outcomes)) if final else "", repr(float(np.mean(outcomes))) if outcomes else "",
@@ -418,7 +418,7 @@ def per_episode_rows(runs: list[RunResult]) -> list[list]:
         for name, metrics in sorted(r.evaluations.items()):
             for e in metrics["per_episode"]:
                 wrong = e.get("first_wrong_switch") or {}
-                rows.append([r.name, r.label, figures._variant_title(r.variant()), "" if r.seed is None else r.seed,
+                rows.append([r.name, r.label, r.variant_title(), "" if r.seed is None else r.seed,
                              name, metrics["iteration"],
                              "constrained" if metrics.get("constrained_decoding", True) else "free",
                              e.get("training_seed", ""), e.get("episode", ""), e.get("env_seed", ""),
