@@ -193,17 +193,18 @@ class ProgressLine:
     def _tick(self, steps: int, success: bool, committed: int | None = None) -> None:
         import time
 
-        if self._bar is None:
-            from tqdm import tqdm
+        from dipa_cli.cli.progress import ProgressBar, rate_is_meaningful
 
+        if self._bar is None:
             total = self.total() if callable(self.total) else self.total
-            self._bar = tqdm(total=total, desc=self.label, unit="ep", dynamic_ncols=True)
+            self._bar = ProgressBar(total=total, desc=self.label, unit="ep", started=self._start)
         self.steps += steps
         self.successes += bool(success)
         self._bar.update(1)
-        rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
+        seconds = time.perf_counter() - self._start
+        rate = f"{self.steps / seconds:.0f} steps/s, " if rate_is_meaningful(self._bar.n, seconds) else ""
         saved = "" if committed is None else f", {committed} committed"
-        self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}{saved}")
+        self._bar.set_postfix_str(f"{rate}success {self.successes}/{self._bar.n}{saved}")
 
     def episode_done(self, ep, committed: int) -> None:
         """A collected episode finished; ``committed`` of them are safely in the dataset."""

@@ -68,12 +68,14 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                                   successful_only=successful_only)
 
     at_limit = []
+    epochs_bar = EpochBar()
 
     def report(result):
         import json
 
         from dipa_cli.learning.system import LOSSES_FILE
 
+        epochs_bar.close()
         losses = json.loads((result.out_dir / LOSSES_FILE).read_text())  # this training's own file, just written
         click.echo(f"seed {result.seed} [{result.seconds:.1f} s, {result.device}]:")
         for name, fit in result.networks.items():
@@ -85,11 +87,44 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                        f"final train loss {fit.final_train_loss:.4g}; "
                        + (f"ran all {epochs} epochs" if limit else f"early stopping ended it after {fit.epochs_run}"))
 
-    results = train_iteration(config, progress=report)
+    with epochs_bar:
+        results = train_iteration(config, progress=report, on_epoch=epochs_bar.epoch_done)
     click.echo(f"trained {len(results)} seed(s) on iterations 1..{iteration}: {results[0].out_dir.parent}")
     if at_limit:
         click.echo(f"warning: the --epochs {epochs} limit, not early stopping, ended training of "
                    f"{', '.join(at_limit)}; more epochs may fit better", err=True)
+
+
+class EpochBar:
+    """On a terminal, a bar per network over its epochs: the loss, the validation loss and the
+    epochs since its best against the patience; nothing when stderr is not a terminal."""
+
+    def __init__(self):
+        self._bar = self._network = None
+
+    def epoch_done(self, p) -> None:
+        from dipa_cli.cli.progress import ProgressBar
+
+        if self._bar is None or p.network != self._network:
+            self.close()
+            self._network = p.network
+            self._bar = ProgressBar(total=p.epochs, desc=f"train {p.network}", unit="epoch", terminal_only=True)
+        val = "" if p.val_loss is None else f", validation {p.val_loss:.4g}"
+        patience = "" if p.val_loss is None or p.patience is None else f", patience {p.since_best}/{p.patience}"
+        seeds = "" if p.networks == 1 else f", {p.training}/{p.networks} seeds training"
+        self._bar.set_postfix_str(f"loss {p.train_loss:.4g}{val}{patience}{seeds}", refresh=False)
+        self._bar.update(p.epoch - self._bar.n)  # redrawn at most every 0.1 s
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 @click.command(name="update-disturbance")

@@ -82,22 +82,30 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
     show_summary(config.out)
 
 
+def shorten(text: str, width: int) -> str:
+    """``text`` in at most ``width`` characters, cut in the middle: a step's message begins with
+    its run (task and method) and ends with its iteration and step, both worth keeping."""
+    if len(text) <= width:
+        return text
+    head = (width - 1) // 2
+    return text[:head] + "…" + text[len(text) - (width - 1 - head):]
+
+
 def run_and_show(config) -> dict:
     """Run the experiment with a progress bar on stderr; the bar appears with the first
     progress report, so a refused configuration prints only its error."""
-    from tqdm import tqdm
-
+    from dipa_cli.cli.progress import ProgressBar
     from dipa_cli.loop.run import run_experiment
 
     bar = None
 
     def progress(message: str, done: int, total: int) -> None:
         nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc="dipa run", unit="step", dynamic_ncols=True)
+        if bar is None:  # the steps a resumed study had done are not counted as speed
+            bar = ProgressBar(total=total, initial=done, desc="dipa run", unit="step")
         bar.total = total
         bar.n = done
-        bar.set_postfix_str(message[-60:])
+        bar.set_postfix_str(shorten(message, 60))
         bar.refresh()
 
     try:

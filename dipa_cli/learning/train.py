@@ -18,6 +18,7 @@ there the recorded mode and action are the operator's; elsewhere a learned syste
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -26,7 +27,7 @@ import time
 import zlib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -137,6 +138,30 @@ class TrainResult:
     seconds: float
 
 
+@dataclass(frozen=True)
+class EpochProgress:
+    """One finished epoch of a network (or of a stack of them), for a progress display."""
+
+    network: str
+    epoch: int
+    epochs: int
+    """The epoch limit."""
+    train_loss: float
+    """The epoch's train loss, the mean over the networks still training."""
+    val_loss: float | None
+    """Their mean validation loss; None without validation."""
+    since_best: int
+    """Epochs since the best validation loss, the most among the networks still training."""
+    patience: int | None
+    training: int
+    """Networks of the stack still training after this epoch (1 alone)."""
+    networks: int
+    """Networks of the stack."""
+
+
+OnEpoch = Callable[[EpochProgress], None]
+
+
 def network_specs(task: Task, method: Method) -> list[NetworkSpec]:
     actions = tuple(task.action_names)
     if not method.partial_automation:
@@ -175,11 +200,12 @@ def resolve_device(device: str) -> torch.device:
 
 
 def train_system(episodes: Sequence[Episode], task: Task, method: Method, config: TrainConfig,
-                 out_dir: Path, *, selection: dict[str, Any] | None = None) -> TrainResult:
+                 out_dir: Path, *, selection: dict[str, Any] | None = None,
+                 on_epoch: OnEpoch | None = None) -> TrainResult:
     """Train ``method``'s networks on ``episodes`` (all data of iterations 1..k) and write the
     checkpoint folder ``out_dir`` (layout in ``system.py``). ``selection``: how ``episodes``
     were chosen from those iterations when not all of them, recorded as the training's
-    ``episode_selection``."""
+    ``episode_selection``. ``on_epoch`` is told of every finished epoch."""
     started = time.perf_counter()
     device = check_training(episodes, task, method, config)
     out_dir = _fresh_checkpoint_dir(out_dir)
@@ -192,7 +218,8 @@ def train_system(episodes: Sequence[Episode], task: Task, method: Method, config
             data = _network_data(spec, task, steps, config, device)
             net = _new_network(spec, config, data)
             curves = _fit(net, data.x, data.y, data.x_val, data.y_val, spec.classifier, config,
-                          torch.Generator().manual_seed(data.seed))
+                          torch.Generator().manual_seed(data.seed),
+                          on_epoch and functools.partial(_tell_epoch, on_epoch, spec.name, config))
             fit, entry, curves, tensors = _network_result(spec, net, data, curves, config)
             _write_atomic(out_dir / spec.file, tensors)
             networks[spec.name] = (fit, entry, curves)
@@ -210,7 +237,8 @@ class TrainJob:
     selection: dict[str, Any] | None = None
 
 
-def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[TrainResult]:
+def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method,
+                  on_epoch: OnEpoch | None = None) -> list[TrainResult]:
     """``train_system`` for each job, with the same files byte for byte, training each network
     together with its counterparts of the other jobs as one stack (``fit.StackedMLPFit``: one
     batched product and one optimiser step for all), each keeping its own episodes, split,
@@ -218,7 +246,7 @@ def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[
     the seeds of ``dipa train`` (same episodes) or of a study's cell (each its own run's
     episodes); jobs whose configurations differ in more than the seed go into separate stacks.
     Everything is checked before anything is written. Each result's ``seconds`` is its share of
-    its stack's time."""
+    its stack's time. ``on_epoch`` is told of every finished epoch of every stack."""
     devices = [check_training(job.episodes, task, method, job.config) for job in jobs]
     stacks: dict[TrainConfig, list[int]] = {}
     for i, job in enumerate(jobs):
@@ -228,7 +256,7 @@ def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[
         if len(members) == 1:
             job = jobs[members[0]]
             results[members[0]] = train_system(job.episodes, task, method, job.config, job.out_dir,
-                                               selection=job.selection)
+                                               selection=job.selection, on_epoch=on_epoch)
             continue
         started = time.perf_counter()
         group = [jobs[i] for i in members]
@@ -242,7 +270,8 @@ def train_systems(jobs: Sequence[TrainJob], task: Task, method: Method) -> list[
             for spec in network_specs(task, method):
                 data = [_network_data(spec, task, s, job.config, device) for s, job in zip(steps, group)]
                 nets = [_new_network(spec, job.config, d) for job, d in zip(group, data)]
-                curves = _fit_stacked(nets, data, spec.classifier, config)
+                curves = _fit_stacked(nets, data, spec.classifier, config,
+                                      on_epoch and functools.partial(_tell_epoch, on_epoch, spec.name, config))
                 for member, job in enumerate(group):
                     fit, entry, curve, tensors = _network_result(spec, nets[member], data[member], curves[member],
                                                                  job.config)
@@ -440,9 +469,16 @@ def _network_result(spec: NetworkSpec, net: MLP, data: _NetworkData, curves: dic
     return fit, entry, curves, tensors
 
 
+def _tell_epoch(on_epoch: OnEpoch, network: str, config: TrainConfig, epoch: int, train_losses: list[float],
+                val_losses: list[float], since_best: int, training: int, networks: int) -> None:
+    on_epoch(EpochProgress(network, epoch, config.epochs, sum(train_losses) / len(train_losses),
+                           sum(val_losses) / len(val_losses) if val_losses else None, since_best, config.patience,
+                           training, networks))
+
+
 def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
          y_val: torch.Tensor | None, classifier: bool, config: TrainConfig,
-         generator: torch.Generator) -> dict[str, Any]:
+         generator: torch.Generator, tell: Callable[..., None] | None = None) -> dict[str, Any]:
     """Adam on shuffled minibatches of tensors already on the device; early stopping on the
     validation loss, restoring the best weights. The train loss of an epoch is the mean
     minibatch loss during it."""
@@ -453,12 +489,19 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
     for epoch in range(1, config.epochs + 1):
         train_curve.append(fit.epoch(x, y, torch.randperm(len(x), generator=generator).to(x.device)))
         if x_val is None:
+            if tell:
+                tell(epoch, train_curve[-1:], [], 0, 1, 1)
             continue
         val_curve.append(fit.loss(x_val, y_val))
+        stop = False
         if val_curve[-1] < best_loss:
             best_loss, best_epoch = val_curve[-1], epoch
             best_params = fit.params.clone()
         elif config.patience is not None and epoch - best_epoch >= config.patience:
+            stop = True
+        if tell:
+            tell(epoch, train_curve[-1:], val_curve[-1:], epoch - best_epoch, 0 if stop else 1, 1)
+        if stop:
             break
     if best_params is None:
         best_epoch = len(train_curve)
@@ -469,7 +512,7 @@ def _fit(net: MLP, x: torch.Tensor, y: torch.Tensor, x_val: torch.Tensor | None,
 
 
 def _fit_stacked(nets: list[MLP], data: list[_NetworkData], classifier: bool,
-                 config: TrainConfig) -> list[dict[str, Any]]:
+                 config: TrainConfig, tell: Callable[..., None] | None = None) -> list[dict[str, Any]]:
     """``_fit`` for each network at once (``StackedMLPFit``); a network whose patience runs out
     leaves the stack, frozen, while the others go on."""
     fit = StackedMLPFit(nets, [d.x for d in data], [d.y for d in data], classifier=classifier,
@@ -493,6 +536,10 @@ def _fit_stacked(nets: list[MLP], data: list[_NetworkData], classifier: bool,
                 best_params[p] = fit.flat_params(p).clone()
             elif config.patience is not None and epoch - curves[p]["best_epoch"] >= config.patience:
                 fit.freeze(p)
+        if tell:
+            waiting = [epoch - curves[p]["best_epoch"] for p in fit.active if p in val_losses]
+            tell(epoch, list(train_losses.values()), list(val_losses.values()), max(waiting, default=0),
+                 len(fit.active), len(nets))
         if not fit.active:
             break
     for p in fit.active:

@@ -71,17 +71,20 @@ def _check_iteration(ds: DipaDataset, k: int) -> None:
         raise DipaError(f"{ds.root} has no episodes of iteration {k} (iterations: {have})")
 
 
-def train_iteration(config: TrainIterationConfig, progress: Callable[[object], None] | None = None) -> list:
+def train_iteration(config: TrainIterationConfig, progress: Callable[[object], None] | None = None,
+                    on_epoch: Callable[[object], None] | None = None) -> list:
     """Train one system per seed on iterations 1..k and make them iteration k's checkpoint set
     in one switch, replacing the previous set only once every seed is written; returns the
     ``TrainResult``s (``out_dir`` in the new set). Everything is checked before anything is
     written, and a training that fails or is killed leaves the previous set as it was. The
-    seeds' networks train as one stack (``learning.train.train_systems``), each exactly as alone."""
-    return train_iterations([config], progress)[0]
+    seeds' networks train as one stack (``learning.train.train_systems``), each exactly as alone;
+    ``on_epoch`` is told of each of its epochs (``learning.train.EpochProgress``)."""
+    return train_iterations([config], progress, on_epoch)[0]
 
 
 def train_iterations(configs: Sequence[TrainIterationConfig],
-                     progress: Callable[[object], None] | None = None) -> list[list]:
+                     progress: Callable[[object], None] | None = None,
+                     on_epoch: Callable[[object], None] | None = None) -> list[list]:
     """``train_iteration`` for several datasets at once (the runs of a study's cell), their
     networks trained as stacks across datasets and seeds where task, method and training
     configuration agree; every dataset is checked before any is written, and each gets its new
@@ -122,7 +125,8 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
                 jobs += [(position, TrainJob(episodes, c, staged.seed_dir(c.seed), selection), staged)
                          for c in train_configs]
             for task, method, jobs in stacks.values():
-                for (position, _, staged), result in zip(jobs, train_systems([job for _, job, _ in jobs], task, method)):
+                trained = train_systems([job for _, job, _ in jobs], task, method, on_epoch)
+                for (position, _, staged), result in zip(jobs, trained):
                     results[position].append((result, staged))
                     if progress:
                         progress(result)
