@@ -47,9 +47,12 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.option("--shared-fs", is_flag=True,
               help="With --cluster: every node sees --out at the same path, so steps write in place "
                    "instead of sending files.")
+@click.option("--dry-run", is_flag=True,
+              help="Print the grid, its steps and their expected time (from the study's own step records where "
+                   "it has any), and write nothing.")
 def run(task, methods, iterations, episodes, runs, first_seed, objects, threshold, extra_options, test_episodes,
         final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
-        cluster, shared_fs):
+        cluster, shared_fs, dry_run):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
@@ -74,12 +77,41 @@ def run(task, methods, iterations, episodes, runs, first_seed, objects, threshol
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
                                  if v is not None},
                        workers=workers, stack=stack, cluster=cluster, shared_filesystem=shared_fs)
+    if dry_run:
+        from dipa_cli.loop.estimate import estimate_study
+
+        show_estimate(estimate_study(config))
+        return
     summary = run_and_show(config)
     click.echo(f"{config.out}: {summary['runs']} runs, {summary['wall_seconds']:.0f} s wall "
                f"({', '.join(f'{k} {v:.0f} s' for k, v in summary['step_seconds'].items())} of worker time)")
     if summary.get("nodes"):
         click.echo("steps per node: " + ", ".join(f"{node} {n}" for node, n in summary["nodes"].items()))
     show_summary(config.out)
+
+
+def show_estimate(estimate) -> None:
+    from dipa_cli.loop.run import STEPS
+    from dipa_cli.report.tables import format_table
+
+    rows = [[cell.method, ", ".join(f"{k}={v}" for k, v in sorted(cell.task_options.items())) or "-", cell.runs,
+             cell.steps, sum(cell.to_do.values()), duration(cell.seconds), cell.source] for cell in estimate.cells]
+    click.echo(f"{estimate.out} (dry run: nothing written)")
+    click.echo(format_table(["method", "task options", "runs", "steps", "to do", "expected", "per-step times from"],
+                            rows))
+    to_do = estimate.to_do
+    click.echo(f"{estimate.steps} steps, {sum(to_do.values())} to do ("
+               + ", ".join(f"{to_do[step]} {step}" for step in STEPS) + f"): about {duration(estimate.wall_seconds)} "
+               f"on {estimate.workers} worker(s) ({duration(estimate.worker_seconds)} of worker time)")
+
+
+def duration(seconds: float) -> str:
+    """Seconds as a person reads them: 45 s, 12 min, 3.4 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def shorten(text: str, width: int) -> str:
