@@ -3,6 +3,7 @@ library function; errors become one line on stderr and exit status 2, here and o
 
 from __future__ import annotations
 
+import difflib
 import os
 import sys
 
@@ -11,7 +12,38 @@ import click
 from dipa_cli.errors import DipaError
 
 
+VOCABULARY = {
+    "--iter": "one DIPA iteration k",
+    "--iterations": "how many iterations",
+    "--episodes": "how many episodes",
+    "--episode-ids": "a list of episode indices",
+    "--test-episodes": "evaluation episodes per seed",
+    "--seeds": "how many training seeds",
+    "--seed": "a root seed",
+    "--runs": "runs per method and variant",
+    "--dataset": "a dataset folder",
+    "--experiment": "a dipa run folder",
+}
+"""The options whose names people mix up (``--iters``, ``--episode``), with what each means."""
+
+
 class DipaGroup(click.Group):
+    def resolve_command(self, ctx, args):
+        name, command, args = super().resolve_command(ctx, args)
+        if command is not None and command.context_settings.get("ignore_unknown_options"):
+            # such a command (collect) passes LeRobot's --DEVICE.KEY=VALUE on; any other unknown
+            # option would otherwise surface later as a missing required one
+            known = {opt for param in command.params for opt in param.opts} | set(ctx.help_option_names)
+            for arg in args:
+                if arg == "--":
+                    break
+                option = arg.partition("=")[0]
+                if option.startswith("--") and "." not in option and option not in known:
+                    err = click.NoSuchOption(option)
+                    err.command = command
+                    raise err
+        return name, command, args
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
@@ -20,6 +52,11 @@ class DipaGroup(click.Group):
             sys.exit(2)
         except click.exceptions.NoArgsIsHelpError:
             raise
+        except click.NoSuchOption as err:
+            command = err.ctx.command if err.ctx is not None else err.command
+            path = err.ctx.command_path if err.ctx is not None else f"{ctx.command_path} {command.name}"
+            click.echo(f"error: {no_such_option(err.option_name, command)} (see `{path} --help`)", err=True)
+            sys.exit(2)
         except click.ClickException as err:
             # an option of the wrong type or out of range: one line like every other refusal
             hint = f" (see `{err.ctx.command_path} --help`)" if getattr(err, "ctx", None) else ""
@@ -63,6 +100,28 @@ def cli():
       --dataset DIR     the dataset a command reads or writes; --out  what it writes anew
       --decoding constrained|free   how the mode policy picks modes
     """
+
+
+def no_such_option(option: str, command: click.Command) -> str:
+    """No such option, and the options of this command or of the vocabulary it may have meant."""
+    own = _long_options(command)
+    elsewhere: dict[str, str] = {}
+    for name, other in cli.commands.items():
+        for opt in _long_options(other):
+            elsewhere.setdefault(opt, name)
+    vocabulary = [opt for opt in VOCABULARY if opt in elsewhere]
+    close = difflib.get_close_matches(option, [*own, *(o for o in vocabulary if o not in own)], n=4, cutoff=0.7)
+    close += [o for o in vocabulary if o.startswith(option) and o != option and o not in close]
+    named = []
+    for match in close:
+        meaning = VOCABULARY.get(match)
+        where = "" if match in own else f", an option of `dipa {elsewhere[match]}`"
+        named.append(match + (f" ({meaning}{where})" if meaning else ""))
+    return f"no such option {option}" + (f"; did you mean {' or '.join(named)}?" if named else "")
+
+
+def _long_options(command) -> list[str]:
+    return [opt for param in command.params for opt in param.opts if opt.startswith("--")]
 
 
 def main() -> None:

@@ -115,15 +115,31 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
                          f"{ep.duration_s:.1f} s")
 
         summary = run_collect(config, progress=progress)
-    click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "
+    from dipa_cli.report.tables import count
+
+    click.echo(f"{summary.dataset}: iteration {summary.iteration}: {count(summary.episodes, 'episode')}, "
                f"{summary.frames} frames, success {summary.successes}/{summary.episodes}, "
                f"{summary.manual_steps} manual steps, "
                + (f"{summary.takeover_steps} takeover steps, " if summary.takeover_steps is not None else "")
-               + f"Σ_{summary.iteration} = "
-               f"{[round(v, 6) for v in summary.sigma] if not isinstance(summary.sigma[0], list) else 'full'}, "
-               f"{summary.steps_per_s:.0f} steps/s")
+               + f"Σ_{summary.iteration} ({sigma_in_words(summary)}), {summary.steps_per_s:.0f} steps/s")
     if tlx and summary.episodes:
         record_tlx(summary, ask_tlx(summary.episodes))
+
+
+def sigma_in_words(summary) -> str:
+    """The Σ a collection drew ε from, the variance per named action dimension in its units."""
+    import numpy as np
+
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.tasks.registry import task_from_config
+
+    ds = DipaDataset.open(summary.dataset)
+    units = task_from_config(ds.task_name, ds.task_config).action_units
+    sigma = np.asarray(summary.sigma, np.float64)
+    full = sigma.ndim == 2
+    variances = ", ".join(f"{name} {v:.3g}{f' {u}²' if u else ''}"
+                          for name, u, v in zip(ds.action_names, units, np.diag(sigma) if full else sigma))
+    return f"{'full covariance, its diagonal' if full else 'variance per action dimension'}: {variances}"
 
 
 class TlxRating(click.ParamType):

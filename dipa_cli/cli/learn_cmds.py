@@ -36,8 +36,11 @@ DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=Tr
 @click.option("--method", type=click.Choice(list(METHODS)), help="Method to train as [default: the dataset's].")
 @click.option("--successful-only", is_flag=True,
               help="Leave out failed demonstrations (episodes recorded with success false).")
+@click.option("--force", is_flag=True,
+              help="Replace iteration k's policies even when later iterations were built on them (Σ_{k+1} "
+                   "estimated from them, episodes of k + 1 collected); refused otherwise.")
 def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch_size, lr, val_fraction, device,
-          method, successful_only):
+          method, successful_only, force):
     """Train the action and mode policies on iterations 1..k.
 
     Action policy: manual steps only, clean action as the label (one network for all manual
@@ -45,7 +48,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     every step. Without partial automation: one policy on every step. The seeds' checkpoints
     (safetensors + JSON) become iteration k's checkpoint set in
     <dataset>/dipa/policies/iter-<k>/ once all are written, replacing the previous set; a
-    training that fails or is interrupted leaves the previous set as it was.
+    training that fails or is interrupted leaves the previous set as it was. Once Σ_{k+1}
+    was estimated from the set or iteration k + 1 collected, replacing it needs --force.
 
     \b
     Example:
@@ -65,7 +69,7 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,
                                                             val_fraction=val_fraction, device=device),
-                                  successful_only=successful_only)
+                                  successful_only=successful_only, force=force)
 
     at_limit = []
     epochs_bar = EpochBar()
@@ -256,6 +260,10 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, thresho
                    f"{m['episodes_with_wrong_switch']} episodes{switches(m['first_wrong_switches'])}; in "
                    f"{m['failed_with_wrong_switch']} of the {m['failed_episodes']} failed episodes"
                    f"{switches(m['first_wrong_switches_in_failures'])}")
+        succeeded = m["episodes_with_wrong_switch"] - m["failed_with_wrong_switch"]
+        if succeeded:
+            click.echo(f"  {succeeded} of the episodes with a wrong switch succeeded all the same: a switch the "
+                       f"operator would not make at that step need not fail the episode")
     if m["stalled_episodes"]:
         click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
     click.echo(f"stored in {m['stored_in']}")

@@ -37,11 +37,39 @@ def report(experiment: Path | None, dataset: Path | None, out: Path | None):
     show_summary(path)
 
 
+TERMINAL_WIDTH = 100
+SUMMARY_COLUMNS = ["method", "variant", "runs", "final success % [95 % interval]", "wall s/run", "manual steps/ep",
+                   "episodes with a wrong switch % [95 % interval]", "test mode switches per episode [95 % interval]",
+                   "free decoding %", "Σ mask", "frames/run"]
+"""The summary's columns on a terminal, by priority: as many as fit ``TERMINAL_WIDTH``."""
+
+
 def show_summary(path: Path) -> None:
-    """The report's headline table (one row per method and task variant) on stdout."""
+    """The report's headline table (one row per method and task variant) on stdout, in at most
+    ``TERMINAL_WIDTH`` columns: the variant's parts that differ between rows (all of it when
+    none do), the intervals without their counts (the report has those), and of the columns of
+    ``SUMMARY_COLUMNS`` that say something, those that fit, in that order."""
+    import re
+
     from dipa_cli.report.document import SUMMARY_HEADER, summary_rows
     from dipa_cli.report.results import load_results
     from dipa_cli.report.tables import format_table
 
     runs, _ = load_results(path)
-    click.echo(format_table(SUMMARY_HEADER, summary_rows(runs)))
+    rows = [[re.sub(r" \(\d+ runs?, \d+ episodes?\)$", "", cell) for cell in row] for row in summary_rows(runs)]
+    at = SUMMARY_HEADER.index("variant")
+    parts = [row[at].split(", ") for row in rows]
+    shared = set.intersection(*map(set, parts))
+    if any(len(variant) > len(shared) for variant in parts):
+        for row, variant in zip(rows, parts):
+            row[at] = ", ".join(p for p in variant if p not in shared)
+    chosen: list[int] = []
+    for name in SUMMARY_COLUMNS:
+        column = SUMMARY_HEADER.index(name)
+        if all(row[column] == "-" for row in rows):
+            continue
+        trial = sorted(chosen + [column])
+        table = format_table([SUMMARY_HEADER[i] for i in trial], [[row[i] for i in trial] for row in rows])
+        if name in ("method", "runs") or max(map(len, table.splitlines())) <= TERMINAL_WIDTH:
+            chosen = trial
+    click.echo(format_table([SUMMARY_HEADER[i] for i in chosen], [[row[i] for i in chosen] for row in rows]))

@@ -39,6 +39,9 @@ class TrainIterationConfig:
     successful_only: bool = False
     """Leave out the episodes whose ``meta/dipa.json`` entry says they failed (botched or
     timed-out demonstrations); recorded in each checkpoint's training metadata."""
+    force: bool = False
+    """Replace iteration k's checkpoint set even when later iterations were built on it (their
+    episodes collected with Σ_{k+1} estimated from it, or driven by it); refused otherwise."""
 
     def __post_init__(self):
         if self.seeds < 1:
@@ -68,7 +71,67 @@ def dataset_task_and_method(ds: DipaDataset, method_name: str | None) -> tuple[o
 def _check_iteration(ds: DipaDataset, k: int) -> None:
     if k not in ds.iterations:
         have = ", ".join(map(str, ds.iterations)) or "none"
-        raise DipaError(f"{ds.root} has no episodes of iteration {k} (iterations: {have})")
+        raise DipaError(f"{ds.root} has no episodes of iteration {k} (iterations: {have}); next run "
+                        + "; ".join(f"`{c}`" for c in _commands_to_collect(ds, min(set(range(1, k + 1))
+                                                                                  - set(ds.iterations)))))
+
+
+def _check_not_built_on(ds: DipaDataset, k: int) -> None:
+    """Refuse to replace iteration k's set once Σ_{k+1} was estimated from it or a later
+    iteration collected: what they hold would no longer follow from iteration k's policies."""
+    from dipa_cli.learning.checkpoints import set_seeds
+
+    later = sorted(i for i in ds.iterations if i > k)
+    estimated = any(e["iteration"] == k + 1 and e.get("provenance", {}).get("source") == "estimate"
+                    for e in ds.sigma_history)
+    if set_seeds(ds.root, k) and (later or estimated):
+        built = (f"iteration {', '.join(map(str, later))}'s episodes" if later else "") \
+            + (" and " if later and estimated else "") + (f"Σ_{k + 1}" if estimated else "")
+        raise DipaError(f"{ds.root}: {built} came from iteration {k}'s current policies; training iteration {k} "
+                        f"again would replace them under what was built on them. Pass --force to replace them "
+                        f"anyway, or train a copy of the dataset")
+
+
+def _commands_to_collect(ds: DipaDataset, m: int) -> list[str]:
+    """The dipa commands that collect iteration m of ``ds`` from where it stands."""
+    import shlex
+
+    from dipa_cli.learning.checkpoints import set_seeds
+
+    root = shlex.quote(str(ds.root))
+    commands = []
+    method = get_method(ds.method) if ds.method else None
+    if m > 1 and method is not None and method.disturbance and ds.sigma(m) is None:
+        if not set_seeds(ds.root, m - 1):
+            commands.append(f"dipa train --dataset {root} --iter {m - 1}")
+        commands.append(f"dipa update-disturbance --dataset {root} --iter {m - 1}")
+    options = _options_to_collect(ds, method) if method is not None else {}
+    options = "".join(f" --option {shlex.quote(f'{k}={v if isinstance(v, str) else json.dumps(v)}')}"
+                      for k, v in options.items())
+    method_option = f" --method {ds.method}" if ds.method and ds.method != "dipa" else ""
+    commands.append(f"dipa collect --task {ds.task_name} --dataset {root} --iter {m}{method_option}{options}")
+    return commands
+
+
+def _options_to_collect(ds: DipaDataset, method: Method) -> dict:
+    """Few task options under which collect configures the dataset's task as recorded: one at a
+    time, the one that leaves the fewest keys different (n_objects sets max_steps too)."""
+    from dipa_cli.rollout.collect import resolve_task
+
+    def differing(options: dict) -> list[str]:
+        try:
+            config = json.loads(json.dumps(resolve_task(ds.task_name, options, method).config))
+        except DipaError:
+            return [k for k in ds.task_config if k not in options]
+        return sorted(k for k in config.keys() | ds.task_config.keys() if config.get(k) != ds.task_config.get(k))
+
+    options: dict = {}
+    left = differing(options)
+    while candidates := [k for k in left if k not in options]:
+        key = min(candidates, key=lambda k: len(differing({**options, k: ds.task_config.get(k)})))
+        options[key] = ds.task_config.get(key)
+        left = differing(options)
+    return options
 
 
 def train_iteration(config: TrainIterationConfig, progress: Callable[[object], None] | None = None,
@@ -99,6 +162,8 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
         for config in configs:
             ds = datasets.enter_context(DipaDataset.open(config.dataset, write=True))  # the lock keeps two trainings apart
             _check_iteration(ds, config.iteration)
+            if not config.force:
+                _check_not_built_on(ds, config.iteration)
             task, method = dataset_task_and_method(ds, config.method)
             seeds = range(config.first_seed, config.first_seed + config.seeds)
             train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]

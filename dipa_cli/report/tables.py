@@ -17,6 +17,11 @@ def _is_number(cell: str) -> bool:
         return False
 
 
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``1 run``, ``3 runs``."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
 def format_table(header: list[str], rows: list[list]) -> str:
     """A plain-text table; columns whose cells are all numbers are right-aligned."""
     body = [[str(c) for c in r] for r in rows]

@@ -147,9 +147,16 @@ def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tup
     problem = None
     if ds.method != method.name:
         problem = f"{root} was collected for method {ds.method}, not {method.name}; use another --dataset"
-    elif ds.task_name != task.name or ds.task_config != wanted:
-        problem = (f"{root} holds task {ds.task_name} {json.dumps(ds.task_config, sort_keys=True)}, "
-                   f"not {task.name} {json.dumps(wanted, sort_keys=True)}")
+    elif ds.task_name != task.name:
+        problem = f"{root} holds task {ds.task_name}, not {task.name}; use another --dataset"
+    elif ds.task_config != wanted:
+        keys = sorted(k for k in ds.task_config.keys() | wanted.keys() if ds.task_config.get(k) != wanted.get(k))
+        differ = "; ".join(f"{k} {json.dumps(ds.task_config.get(k))} there, {json.dumps(wanted.get(k))} asked"
+                           for k in keys)
+        same = " ".join(f"--option {k}={v if isinstance(v := ds.task_config[k], str) else json.dumps(v)}"
+                        for k in keys if k in ds.task_config)
+        problem = (f"{root} holds task {task.name} with other options ({differ}): collect with the dataset's "
+                   f"({same}) or use another --dataset")
     elif (have := {key[len(layout.IMAGES):]: ds.camera_shape(key)[:2] for key in ds.video_keys}) != cameras:
         problem = (f"{root} records {_describe_cameras(have)}, not {_describe_cameras(cameras)}; "
                    f"collect with the same --camera and --camera-size, or use another --dataset")
