@@ -93,3 +93,25 @@ def test_a_study_summary_fits_a_terminal_of_100_columns(tmp_path):
     variants = [line.split()[1:4] for line in table[2:]]
     assert variants == [["N", "=", "1"]] * 2 + [["N", "=", "2"]] * 2, out  # what differs, not the shared pace
     assert "(1 runs" not in out and "final success % [95 % interval]" in table[0]
+
+
+def test_cameras_without_a_display_render_with_egl_or_say_in_one_line_what_to_set(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY",
+                                                          "WAYLAND_DISPLAY")}
+    env |= {"PYTHONPATH": str(Path(__file__).resolve().parents[1]), "HF_HUB_OFFLINE": "1"}
+    args = [sys.executable, "-m", "dipa_cli", "collect", "--task", "reach", "--iter", "1", "--episodes", "1",
+            "--camera", "overview", "--camera-size", "32x32", "--dataset"]
+    done = subprocess.run([*args, str(tmp_path / "egl")], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert list((tmp_path / "egl" / "videos").rglob("*.mp4"))
+    refused = subprocess.run([*args, str(tmp_path / "glfw")], env=env | {"MUJOCO_GL": "glfw"}, capture_output=True,
+                             text=True, timeout=300)
+    errors = [line for line in refused.stderr.splitlines() if line.startswith("error: ")]
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert errors == ["error: MuJoCo could not render offscreen with MUJOCO_GL=glfw: set MUJOCO_GL=egl (a GPU's "
+                      "or Mesa's EGL) or MUJOCO_GL=osmesa, or run under a display"]

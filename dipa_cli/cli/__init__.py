@@ -69,6 +69,14 @@ class DipaGroup(click.Group):
         except OSError as err:
             click.echo(f"error: {err.strerror or err}{f': {err.filename}' if err.filename else ''}", err=True)
             sys.exit(2)
+        except Exception as err:
+            if type(err).__module__ == "mujoco" and "OpenGL" in str(err):
+                gl = os.environ.get("MUJOCO_GL")
+                click.echo(f"error: MuJoCo could not render offscreen{f' with MUJOCO_GL={gl}' if gl else ''}: "
+                           f"set MUJOCO_GL=egl (a GPU's or Mesa's EGL) or MUJOCO_GL=osmesa, or run under a "
+                           f"display", err=True)
+                sys.exit(2)
+            raise
         except KeyboardInterrupt:
             click.echo("interrupted; every completed episode is kept", err=True)
             sys.exit(130)

@@ -8,8 +8,8 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import (default_dataset, method_option, parse_device_options, parse_key_values,
-                                  parse_size, parse_task_options, task_options)
+from dipa_cli.cli.options import (choose_offscreen_gl, default_dataset, method_option, parse_device_options,
+                                  parse_key_values, parse_size, parse_task_options, task_options)
 
 
 @click.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
@@ -86,6 +86,8 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
 
     if (task is None) == (task_file is None):
         raise click.UsageError("give one of --task and --task-file")
+    if cameras:
+        choose_offscreen_gl()
     devices = parse_device_options(ctx.args, ("teleop", "events"))
     if tlx and operator != "human":
         raise DipaError(f"--tlx asks the person who demonstrated for their workload; it needs --operator human, "

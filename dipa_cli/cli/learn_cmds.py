@@ -228,6 +228,10 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, objects, thresho
 
     if (iteration is None) == (lerobot_policy is None):
         raise click.UsageError("give --iter K (dipa's policies) or --lerobot-policy PATH, one of them")
+    if lerobot_policy is not None:  # its camera inputs are rendered offscreen
+        from dipa_cli.cli.options import choose_offscreen_gl
+
+        choose_offscreen_gl()
     config = EvaluateConfig(dataset=dataset, iteration=iteration or 1, episodes=test_episodes,
                             task_options=parse_task_options(objects, threshold, extra_options),
                             constrained=decoding == "constrained", seed=seed, workers=workers, name=name,

@@ -172,6 +172,16 @@ class ModeLabelType(click.ParamType):
         return number, name, kind == "manual"
 
 
+def choose_offscreen_gl() -> None:
+    """Before MuJoCo is imported: without a display and without MUJOCO_GL, render offscreen with
+    EGL (MuJoCo would otherwise fail to find an OpenGL platform); PYOPENGL_PLATFORM follows."""
+    import os
+
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
 def parse_size(text: str, option: str) -> tuple[int, int]:
     """``WxH`` as (width, height)."""
     from dipa_cli.errors import DipaError
