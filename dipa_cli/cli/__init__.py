@@ -77,8 +77,8 @@ class DipaGroup(click.Group):
                            f"display", err=True)
                 sys.exit(2)
             raise
-        except KeyboardInterrupt:
-            click.echo("interrupted; every completed episode is kept", err=True)
+        except KeyboardInterrupt as err:
+            click.echo(str(err) or "interrupted; every completed episode is kept", err=True)
             sys.exit(130)
 
 

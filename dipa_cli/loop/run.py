@@ -10,12 +10,14 @@ count, the run's seed in the iteration's checkpoint set, a Σ entry, an evaluati
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing.managers import SyncManager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -473,12 +475,16 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
         if progress:
             progress(message, count, total)
 
-    if configs[0].cluster:
-        from dipa_cli.loop.cluster import run_on_cluster
+    try:
+        if configs[0].cluster:
+            from dipa_cli.loop.cluster import run_on_cluster
 
-        seconds, failures, execution = run_on_cluster(plan, out, configs[0], report)
-    else:
-        seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, configs[0].stack, report)
+            seconds, failures, execution = run_on_cluster(plan, out, configs[0], report)
+        else:
+            seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, configs[0].stack, report)
+    except KeyboardInterrupt:
+        raise StudyInterrupted(f"interrupted: the workers were stopped; the {count} of {total} steps done are kept "
+                               f"(a step cut short is redone); run the same command again to resume") from None
     summary = {"wall_seconds": time.perf_counter() - started, "step_seconds": seconds, "runs": len(plan),
                "steps_done_before": already, "steps_total": total, **execution}
     timing = out / "timing.json"
@@ -491,6 +497,17 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     return summary
 
 
+class StudyInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped a study; its message says what was kept and how to resume."""
+
+
+def _ignore_sigint() -> None:
+    """Workers and the queue's manager leave Ctrl-C to the main process, which stops them."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers: int | None, stack: int,
                       report: Callable[[str], None]) -> tuple[dict, list[str], dict]:
     """Every run in a pool of local processes, each group of runs (``plan_groups``) in one;
@@ -501,14 +518,17 @@ def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers:
     groups = plan_groups(plan, stack, workers)
     workers = min(workers, len(groups))
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: torch and MuJoCo are not fork-safe
-    with ctx.Manager() as manager:
+    manager = SyncManager(ctx=ctx)
+    manager.start(_ignore_sigint)
+    with manager:
         queue = manager.Queue()
 
         def drain() -> None:
             while not queue.empty():
                 report(queue.get())
 
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_ignore_sigint) as pool, \
+                _killed_on_interrupt(pool):
             pending = {pool.submit(_worker, group, out, queue): group for group in groups}
             while pending:
                 drain()
@@ -525,6 +545,26 @@ def _run_on_processes(plan: list[tuple[RunSpec, RunConfig]], out: Path, workers:
                 time.sleep(0.1)
             drain()
     return seconds, failures, {"workers": workers, "groups": len(groups)}
+
+
+@contextlib.contextmanager
+def _killed_on_interrupt(pool: ProcessPoolExecutor):
+    """On Ctrl-C, kill the pool's workers at once (every step's output lands atomically, so a
+    step cut short is simply redone) instead of waiting for their runs to end; a second Ctrl-C
+    while they are stopped is ignored."""
+    import signal
+
+    try:
+        yield
+    except KeyboardInterrupt:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.kill()
+            pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        raise
 
 
 def parse_methods(spec: str) -> list[str]:
