@@ -20,7 +20,8 @@ def report(experiment: Path | None, dataset: Path | None, out: Path | None):
     """Report on an experiment or a dataset.
 
     Reads only what the commands stored: Σ histories, evaluations, rollouts, timings. Writes
-    report.md, report.html (Markdown and HTML) and PNG figures, and prints the summary table.
+    report.md, report.html (Markdown and HTML), report.pdf (printed by headless Chromium where
+    there is one, else the figures) and PNG figures, and prints the summary table.
 
     \b
     Examples:
@@ -32,8 +33,8 @@ def report(experiment: Path | None, dataset: Path | None, out: Path | None):
     if (experiment is None) == (dataset is None):
         raise DipaError("give one of --experiment and --dataset")
     path = experiment or dataset
-    paths = write_report(path, out)
-    click.echo(f"{paths['markdown']}\n{paths['html']}")
+    paths = write_report(path, out, pdf=True)
+    click.echo(f"{paths['markdown']}\n{paths['html']}" + (f" and {paths['pdf']}" if "pdf" in paths else ""))
     show_summary(path)
 
 

@@ -173,7 +173,7 @@ def demo(out: Path, workers: int | None):
                        task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=8,
                        train={"epochs": 300, "patience": 20}, workers=workers)
     summary = run_and_show(config)
-    paths = write_report(out)
+    paths = write_report(out, pdf=True)
     click.echo(f"{out}: {summary['runs']} runs in {summary['wall_seconds']:.0f} s")
-    click.echo(f"report: {paths['markdown']} and {paths['html']}")
+    click.echo(f"report: {paths['markdown']}, {paths['html']}" + (f" and {paths['pdf']}" if "pdf" in paths else ""))
     show_summary(out)

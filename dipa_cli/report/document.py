@@ -17,6 +17,7 @@ from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
 from dipa_cli.operators import tlx
 from dipa_cli.report import claims, episodes, figures, intervals, provenance
 from dipa_cli.report.results import RunResult, load_results, operator_manual_steps
+from dipa_cli.report.tables import count
 
 
 def _episode_interval(rs: list[RunResult], value, decoding: str = "constrained", scale: float = 100,
@@ -33,7 +34,7 @@ def _episode_interval(rs: list[RunResult], value, decoding: str = "constrained",
     iv = intervals.interval(per_run)
     f = f"{{:.{digits}f}}"
     return (f"{f.format(iv.mean * scale)} [{f.format(iv.low * scale)}, {f.format(iv.high * scale)}] "
-            f"({iv.runs} runs, {iv.episodes} episodes)")
+            f"({count(iv.runs, 'run')}, {count(iv.episodes, 'episode')})")
 
 
 def _success_interval(rs: list[RunResult], decoding: str = "constrained") -> str:
@@ -51,6 +52,26 @@ def report_cells(runs: list[RunResult], record=lambda r: r) -> list[tuple[str, s
             groups[(r.label, figures._variant_title(r.variant()))].append(value)
     return [(label, variant, groups[(label, variant)])
             for label, variant in sorted(groups, key=lambda k: (k[1], figures.method_rank(k[0]), k[0]))]
+
+
+def runs_cell(rs: list[RunResult]) -> str:
+    """The number of runs, and of them those stopped before their study's last iteration."""
+    stopped = [r for r in rs if r.incomplete]
+    if not stopped:
+        return str(len(rs))
+    at = sorted({f"k = {r.last_iteration or 0} of {r.planned_iterations}" for r in stopped})
+    return f"{len(rs)}, {len(stopped)} incomplete† ({'; '.join(at)})"
+
+
+def incomplete_note(runs: list[RunResult]) -> str:
+    """A sentence on the runs stopped before their last iteration, or nothing."""
+    stopped = [r for r in runs if r.incomplete]
+    if not stopped:
+        return ""
+    return (f"† Incomplete: {count(len(stopped), 'run')} of {len(runs)} stopped before the last iteration their "
+            f"study asked for; their final success is that of their last evaluated iteration, so a cell that "
+            f"holds them compares other iterations than the rest. Resume the study (the same `dipa run`) to "
+            f"complete them.")
 
 
 def summary_rows(runs: list[RunResult]) -> list[list[str]]:
@@ -74,7 +95,7 @@ def summary_rows(runs: list[RunResult]) -> list[list[str]]:
                         if e["provenance"].get("source") == "estimate"}) or ["-"]
         frames = np.mean([sum(e["length"] for e in r.episodes) for r in rs])
         wall = np.mean([sum(r.timing.values()) for r in rs]) if any(r.timing for r in rs) else None
-        rows.append([label, variant, str(len(rs)), _success_interval(rs),
+        rows.append([label, variant, runs_cell(rs), _success_interval(rs),
                      _success_interval(rs, "free") if free else "-",
                      f"{np.mean([r.manual_steps_per_episode() for r in rs]):.0f}",
                      _episode_interval(rs, lambda e: e["mode_switches"], scale=1, digits=1),
@@ -106,7 +127,8 @@ def _html_table(header, rows) -> str:
 
 DEMONSTRATION_HEADER = ["method", "variant", "operator", "runs", "test success % [95 % interval]",
                         "manual steps per demonstration [95 % interval]",
-                        "mode switches per demonstration [95 % interval]", "demonstration time s [95 % interval]",
+                        "mode switches per demonstration [95 % interval]",
+                        "a person's demonstration time s [95 % interval]",
                         "takeover steps per takeover episode [95 % interval]"]
 
 
@@ -121,7 +143,8 @@ def _demonstration_cell(per_run: list[list[float]], digits: int, counted: str = 
     iv = intervals.interval(per_run, replicates=2000)
     f = f"{{:.{digits}f}}"
     return f"{f.format(iv.mean)} [{f.format(iv.low)}, {f.format(iv.high)}]" + (
-        f" ({iv.runs} runs, {iv.episodes} {counted})" if n else "")
+        f" ({count(iv.runs, 'run')}, {iv.episodes} {counted.removesuffix('s') if iv.episodes == 1 else counted})"
+        if n else "")
 
 
 def _tlx_cells(rs: list[RunResult], operator: str | None) -> list[str]:
@@ -157,12 +180,12 @@ def demonstration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str
             alone = [r for r in chosen if all(mine(e) for e in r.episodes)]
             figures_of = (("manual steps", operator_manual_steps, 0),
                           ("mode switches", lambda e: e["mode_switches"], 1),
-                          ("time", lambda e: e.get("duration_s"), 2),
+                          ("time", lambda e: e.get("duration_s") if e["operator"]["kind"] == "human" else None, 2),
                           ("takeover steps", lambda e: e["takeover"]["steps"] if "takeover" in e else None, 0))
             cells = [_demonstration_cell([[float(value(e)) for e in r.episodes
                                            if mine(e) and value(e) is not None] for r in chosen], digits)
                      for _, value, digits in figures_of]
-            rows.append([label, variant, "all" if operator is None else operator, str(len(chosen)),
+            rows.append([label, variant, "all" if operator is None else operator, runs_cell(chosen),
                          _success_interval(alone) if alone else "-", *cells,
                          *(_tlx_cells(chosen, operator) if rated else [])])
     return DEMONSTRATION_HEADER + (TLX_HEADER if rated else []), rows
@@ -170,17 +193,19 @@ def demonstration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str
 
 def _sigma_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
-    for label, variant, traces in report_cells(runs, RunResult.sigma_trace):
+    for label, variant, traces in report_cells(runs, RunResult.sigma_by_unit):
         iters = sorted(set().union(*traces))
         cells = []
         for k in iters:
             vals = [t[k] for t in traces if k in t]
-            trace = np.mean([v[0] for v in vals])
+            units = list(dict.fromkeys(u for v in vals for u in v[0]))
+            sums = ", ".join(f"{np.mean([v[0][u] for v in vals if u in v[0]]):.3g}" + (f" {u}²" if u else "")
+                             for u in units)
             shares = [v[1] for v in vals if not np.isnan(v[1])]
             slips = [v[2] for v in vals if not np.isnan(v[2])]
             brackets = ([f"{np.mean(shares) * 100:.0f}%"] if shares else []) + (
                 [f"slips {np.mean(slips) * 100:.0f}%"] if slips else [])
-            cells.append(f"{trace:.3g}" + (f" ({', '.join(brackets)})" if brackets else ""))
+            cells.append(sums + (f" ({', '.join(brackets)})" if brackets else ""))
         rows.append([label, variant] + cells)
     return rows
 
@@ -212,9 +237,10 @@ def _dimension_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]
     return header, rows
 
 
-def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, Path]:
+def write_report(path: str | Path, out: str | Path | None = None, pdf: bool = False) -> dict[str, Path]:
     """Write ``report.md``, ``report.html`` and ``figures/*.png`` for the runs under ``path``
-    (into ``out``; by default ``path/report``, or ``path/dipa/report`` when ``path`` is a dataset)."""
+    (into ``out``; by default ``path/report``, or ``path/dipa/report`` when ``path`` is a dataset),
+    and with ``pdf`` ``report.pdf`` (``write_pdf``)."""
     path = Path(path)
     runs, info = load_results(path)
     settings = provenance.settings_rows(info.get("experiment"), path)
@@ -230,14 +256,16 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
         if fig is not None:
             made.append((title, fig))
 
-    add("Test success against iteration (mean over runs, 95 % interval band, thin lines per run) — cf. paper "
+    add("Test success against iteration (mean over runs, 95 % interval band, thin lines per run, dashed where a "
+        "run stopped before its last iteration) — cf. paper "
         "Fig. 3(b) / 4(b)",
         figures.success_vs_iteration(runs, fig_dir / "success_vs_iteration.png"))
     add("Final success per method at each N", figures.final_success_bars(
         runs, fig_dir / "success_by_n.png", "n_objects", "final-iteration success by N"))
     add("Threshold comparison X_L / X_M / X_S — cf. paper Fig. 3(c)", figures.final_success_bars(
         runs, fig_dir / "success_by_threshold.png", "threshold", "final-iteration success by threshold"))
-    add("Disturbance level trace Σ_k and its mode-error share — cf. paper Fig. 3(f) / 4(c)",
+    add("Disturbance level Σ_k per unit of the action dimensions (the sum of their variances, cm² apart from "
+        "rad²) and its mode-error share — cf. paper Fig. 3(f) / 4(c)",
         figures.sigma_vs_iteration(runs, fig_dir / "sigma_vs_iteration.png"))
     add(*episodes.trajectory_figure(runs, fig_dir / "trajectories.png") or (None, None))
     add(*episodes.timeline_figure(runs, fig_dir / "mode_timeline.png") or (None, None))
@@ -249,24 +277,21 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     max_iter = max((len(r.sigma_history) for r in runs), default=1)
     sigma_header = ["method", "variant"] + [f"Σ_{k}" for k in range(1, max_iter + 1)]
     sigma_rows = _sigma_rows(runs)
-    timing = info.get("timing", [])
-    timing_text = ""
-    if timing:
-        wall = sum(t["wall_seconds"] for t in timing)
-        steps = ", ".join(f"{k} {sum(t['step_seconds'][k] for t in timing):.0f} s" for k in timing[0]["step_seconds"])
-        timing_text = (f"`dipa run`: {wall:.0f} s wall over {len(timing)} invocation(s) on "
-                       f"{timing[-1]['workers']} workers; worker time by step: {steps}.")
+    timing_text = _timing_text(info.get("timing", []), runs)
     title = f"dipa report: {path.name}"
     dimension_header, dimension_rows = _dimension_table(runs)
-    intro = (f"{len(runs)} run(s) from `{path}`. Success rates are over the stored test episodes of the "
+    intro = (f"{count(len(runs), 'run')} from `{path}`. Success rates are over the stored test episodes of the "
              f"final iteration's policies: the mean over runs, with a 95 % bootstrap interval that resamples "
-             f"runs and the test episodes within them. Σ cells give trace Σ_k and, in "
-             f"brackets, the share of it that comes from steps with a wrong mode prediction and the share "
-             f"carried by timing slips (a wrong mode one step before or after a demonstrated switch).")
+             f"runs and the test episodes within them. Σ cells give the sum of Σ_k's variances over the action "
+             f"dimensions of each unit (cm² and rad² apart) and, in brackets, the share of it that comes from "
+             f"steps with a wrong mode prediction and the share carried by timing slips (a wrong mode one step "
+             f"before or after a demonstrated switch).")
     if any(e["provenance"].get("mask") in LEGACY_SIGMA_MASKS for r in runs for e in r.sigma_history):
         intro += (" Some Σ were recorded under the old mask names 'union' and 'predicted'; they are shown as "
                   "union-recorded and predicted-recorded, which compare with the recorded action (the "
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
+    if incomplete_note(runs):
+        intro += " " + incomplete_note(runs)
     if any(r.workload for r in runs):
         intro += (" NASA-TLX ratings are the workload people reported after collecting (`dipa collect --tlx`): "
                   "each scale from 0 (very low; for performance: perfect) to 100 (very high; failure), the raw TLX "
@@ -297,22 +322,115 @@ def write_report(path: str | Path, out: str | Path | None = None) -> dict[str, P
     write_bytes_atomic(out / "report.md", "\n".join(md).encode())
 
     page = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-            "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
-            "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}"
-            "th{background:#f3f3f3}img{max-width:100%}.wide{overflow-x:auto;max-width:100%}</style></head><body>",
+            f"<style>{STYLE}</style></head><body>",
             f"<h1>{html.escape(title)}</h1><p>{html.escape(intro)}</p><p>{html.escape(made_with)}</p>",
             f"<p>{html.escape(timing_text)}</p>" if timing_text else ""]
     for caption, header, body in tables:
-        page += [f"<h2>{html.escape(caption)}</h2>", _html_table(header, body)]
+        page += [_html_heading(caption), _html_table(header, body)]
     for caption, fig in made:
         data = base64.b64encode(fig.read_bytes()).decode()
-        page.append(f"<h2>{html.escape(caption)}</h2><img alt='{html.escape(caption)}' "
-                    f"src='data:image/png;base64,{data}'>")
+        page.append(f"<div class='figure'>{_html_heading(caption)}<img alt='{html.escape(caption)}' "
+                    f"src='data:image/png;base64,{data}'></div>")
     page.append("</body></html>")
     write_bytes_atomic(out / "report.html", "".join(page).encode())
     write_tables(out, tables)
-    return {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir,
-            "tables": out / "tables"}
+    written = {"markdown": out / "report.md", "html": out / "report.html", "figures": fig_dir,
+               "tables": out / "tables"}
+    if pdf and (printed := write_pdf(out / "report.html", out / "report.pdf", made, title, intro)):
+        written["pdf"] = printed
+    return written
+
+
+STYLE = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;font-size:15px}"
+         "table{border-collapse:collapse;font-size:12px;width:100%;table-layout:fixed}"
+         "td,th{border:1px solid #ccc;padding:2px 4px;overflow-wrap:break-word;vertical-align:top}"
+         "th{background:#f3f3f3;font-weight:600}h2{font-size:1.2em;margin:1.5em 0 .2em}"
+         "p.caption{margin:0 0 .6em;font-size:13px;color:#333}img{max-width:100%;height:auto}"
+         ".wide{overflow-x:auto;max-width:100%}"
+         "@media print{body{max-width:none;margin:0;font-size:11px}h2{break-after:avoid}"
+         ".figure,tr{break-inside:avoid}}")
+"""Tables take the page's width in equal columns and wrap their cells (a long word too) rather
+than overflow it."""
+
+SHORT_HEADINGS = [("Summary", "Summary"), ("Demonstration burden", "Demonstration burden"),
+                  ("Pre-registered comparisons", "Pre-registered comparisons"),
+                  ("Test success per iteration", "Test success per iteration"),
+                  ("Operator's manual steps", "Operator's manual steps per iteration"),
+                  ("Takeover steps", "Takeover steps per iteration"),
+                  ("Disturbance level per iteration", "Disturbance per iteration"),
+                  ("Last estimated Σ per action dimension", "Σ per action dimension"),
+                  ("Settings of the study", "Settings"),
+                  ("Test success against iteration", "Test success per iteration"),
+                  ("Final success per method at each N", "Final success by N"),
+                  ("Threshold comparison", "Final success by threshold"),
+                  ("Disturbance level Σ_k", "Disturbance Σ_k per iteration"),
+                  ("Test trajectories", "Test trajectories"), ("Modes chosen along", "Modes along a test episode")]
+"""Caption → the short heading the HTML and the PDF show above it (Markdown keeps the caption)."""
+
+
+def _html_heading(caption: str) -> str:
+    heading = next((short for start, short in SHORT_HEADINGS if caption.startswith(start)), caption)
+    rest = "" if heading == caption else f"<p class='caption'>{html.escape(caption)}</p>"
+    return f"<h2>{html.escape(heading)}</h2>{rest}"
+
+
+CHROMIUM = ("chromium", "chromium-browser", "google-chrome")
+
+
+def write_pdf(page: Path, pdf: Path, made: list[tuple[str, Path]], title: str, intro: str) -> Path | None:
+    """``page`` printed to ``pdf`` by headless Chromium where there is one; else the figures,
+    one a page, by matplotlib. Returns ``pdf``, or None when neither could write it."""
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    browser = next((found for name in CHROMIUM if (found := shutil.which(name))), None)
+    fd, tmp = tempfile.mkstemp(dir=pdf.parent, prefix=f".{pdf.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        if browser is not None:
+            with tempfile.TemporaryDirectory() as profile:
+                done = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                                       "--disable-background-networking", "--disable-component-update",
+                                       "--disable-sync", f"--user-data-dir={profile}", "--no-pdf-header-footer",
+                                       f"--print-to-pdf={tmp}", page.resolve().as_uri()],
+                                      capture_output=True, timeout=180)
+            if done.returncode != 0 or os.path.getsize(tmp) == 0:
+                browser = None
+        if browser is None:
+            figures.pdf_of_figures(Path(tmp), made, title, intro)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, pdf)
+        return pdf
+    except (OSError, subprocess.SubprocessError):
+        return None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _timing_text(timing: list[dict], runs: list[RunResult]) -> str:
+    """The study's time: the wall time of the invocations that ended (each records its own), and
+    the worker time of every step of every invocation, from the runs' own step records (a step
+    records its time as it ends, so invocations stopped before their end count too)."""
+    recorded = {step: sum(r.timing.get(step, 0.0) for r in runs) for step in dict.fromkeys(
+        step for r in runs for step in r.timing)}
+    if not timing and not recorded:
+        return ""
+    parts = []
+    if timing:
+        wall = sum(t["wall_seconds"] for t in timing)
+        parts.append(f"`dipa run`: {wall:.0f} s wall over {count(len(timing), 'invocation')} that ended, on "
+                     f"{timing[-1]['workers']} workers.")
+    if recorded:
+        ended = sum(sum(t["step_seconds"].values()) for t in timing)
+        total = sum(recorded.values())
+        parts.append(f"Worker time of every step, from the runs' step records: {total:.0f} s ("
+                     + ", ".join(f"{k} {v:.0f} s" for k, v in recorded.items()) + ")"
+                     + (f", {total - ended:.0f} s of it in invocations stopped before their end (their wall time "
+                        f"is not recorded)" if total - ended > 1 else "") + ".")
+    return " ".join(parts)
 
 
 def iteration_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]:
@@ -333,7 +451,8 @@ def _per_iteration(groups, scale: float) -> tuple[list[str], list[list[str]]]:
                 cells.append("-")
                 continue
             iv = intervals.interval(values, replicates=2000)
-            cells.append(f"{iv.mean * scale:.0f} [{iv.low * scale:.0f}, {iv.high * scale:.0f}]")
+            fewer = f" ({count(len(values), 'run')})" if len(values) < len(per_run) else ""
+            cells.append(f"{iv.mean * scale:.0f} [{iv.low * scale:.0f}, {iv.high * scale:.0f}]{fewer}")
         rows.append([label, variant, str(len(per_run))] + cells)
     return ["method", "variant", "runs"] + [f"k = {k}" for k in iterations], rows
 

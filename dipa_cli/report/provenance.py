@@ -7,6 +7,7 @@ import subprocess
 from pathlib import Path
 
 from dipa_cli.errors import DipaError
+from dipa_cli.report.tables import count
 
 SETTINGS_HEADER = ["invocation", "setting", "value"]
 
@@ -24,7 +25,7 @@ def settings_rows(experiment: dict | None, path: Path) -> list[list[str]]:
     for number, invocation in enumerate(invocations, 1):
         for key, value in invocation.items():
             if key == "runs" and isinstance(value, list):
-                text = f"{len(value)} runs"
+                text = count(len(value), "run")
             else:
                 text = value if isinstance(value, str) else json.dumps(value, sort_keys=True, ensure_ascii=False)
             rows.append([str(number), str(key), text])

@@ -38,6 +38,18 @@ class RunResult:
     timing: dict[str, float] = field(default_factory=dict)
     workload: list[dict] = field(default_factory=list)
     """The NASA-TLX ratings of its human operators (``meta/dipa.json`` ``workload``)."""
+    planned_iterations: int | None = None
+    """The iterations the study asked of it (``experiment.json``); None outside a study."""
+
+    @property
+    def last_iteration(self) -> int | None:
+        """The last iteration whose policies were evaluated."""
+        return max(self.success_by_iteration(), default=None)
+
+    @property
+    def incomplete(self) -> bool:
+        """Stopped before the last iteration its study asked for."""
+        return self.planned_iterations is not None and (self.last_iteration or 0) < self.planned_iterations
 
     @property
     def label(self) -> str:
@@ -87,17 +99,37 @@ class RunResult:
                 counts[name] = counts.get(name, 0) + 1
         return counts
 
-    def sigma_trace(self) -> dict[int, tuple[float, float, float]]:
-        """Iteration k → (trace Σ_k, share of it from wrong mode predictions, share of it from
-        timing slips); a share is NaN where not recorded (timing slips: before they were)."""
+    def action_units(self) -> list[str]:
+        """Each action dimension's unit, as the Σ estimates record it ("" where none does)."""
+        for entry in self.sigma_history:
+            dims = entry["provenance"].get("estimator", {}).get("per_dimension")
+            if dims and len(dims) == len(self.action_names):
+                return [d.get("unit") or "" for d in dims]
+        return [""] * len(self.action_names)
+
+    def sigma_by_unit(self) -> dict[int, tuple[dict[str, float], float, float]]:
+        """Iteration k → (the sum of Σ_k's variances per unit of the action dimensions, the share
+        of Σ_k from wrong mode predictions, the share from timing slips); each share is the mean
+        over units of that unit's share, NaN where not recorded."""
+        units = self.action_units()
+
+        def per_unit(a) -> dict[str, float]:
+            a = np.asarray(a, np.float64)
+            diagonal = np.diag(a) if a.ndim == 2 else a
+            sums: dict[str, float] = {}
+            for unit, v in zip(units, diagonal):
+                sums[unit] = sums.get(unit, 0.0) + float(v)
+            return sums
+
         out = {}
         for entry in self.sigma_history:
-            trace = _trace(entry["sigma"])
+            total = per_unit(entry["sigma"])
             shares = []
             for key in ("mode_error_part", "timing_slip_part"):
                 part = entry["provenance"].get(key)
-                shares.append(_trace(part) / trace if part is not None and trace > 0 else float("nan"))
-            out[int(entry["iteration"])] = (trace, *shares)
+                ratios = [per_unit(part)[u] / t for u, t in total.items() if t > 0] if part is not None else []
+                shares.append(float(np.mean(ratios)) if ratios else float("nan"))
+            out[int(entry["iteration"])] = (total, *shares)
         return dict(sorted(out.items()))
 
     def final_sigma_per_dimension(self) -> list[dict] | None:
@@ -135,11 +167,6 @@ def operator_manual_steps(episode: dict) -> int:
     entry): every manual step of a demonstration, the manual steps of its takeovers in a
     takeover episode."""
     return episode["takeover"]["manual_steps"] if "takeover" in episode else episode["manual_steps"]
-
-
-def _trace(a) -> float:
-    a = np.asarray(a, np.float64)
-    return float(np.trace(a) if a.ndim == 2 else a.sum())
 
 
 def default_mask(method: str) -> str | None:
@@ -233,6 +260,14 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
     for name in ("experiment.json", "timing.json"):
         if (path / name).exists():
             info[name.removesuffix(".json")] = paths.read_json(path / name)
+    planned: dict[str, int] = {}
+    invocations = info.get("experiment", {}).get("invocations") if isinstance(info.get("experiment"), dict) else None
+    for invocation in invocations if isinstance(invocations, list) else []:
+        if isinstance(invocation, dict) and isinstance(invocation.get("iterations"), int):
+            for name in invocation.get("runs", []) if isinstance(invocation.get("runs"), list) else []:
+                planned[name] = max(planned.get(name, 0), invocation["iterations"])
+    for run in runs:
+        run.planned_iterations = planned.get(run.name.split(" (")[0])
     return runs, info
 
 
