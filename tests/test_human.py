@@ -127,8 +127,9 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
     # the episode waits for Space); then the person closes the window
     keys = [[], [32], [262, 262], [257], [], []]  # SPACE, RIGHT RIGHT, ENTER
 
-    def launch_passive(model, data, *, key_callback):
+    def launch_passive(model, data, *, key_callback, **panels):
         assert model.nq == 3  # the reach scene
+        assert panels == {"show_left_ui": False, "show_right_ui": False}  # the scene, not MuJoCo's panels
         return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
                                m=model, d=data, lock=contextlib.nullcontext)
@@ -316,7 +317,7 @@ def viewer_stand_in(monkeypatch, keys, shown):
     def show(texts):
         shown.append(dict(zip(texts[2].split("\n"), texts[3].split("\n"))))
 
-    def launch_passive(model, data, *, key_callback):
+    def launch_passive(model, data, *, key_callback, **panels):
         return SimpleNamespace(set_texts=show, is_running=lambda: bool(keys),
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
                                m=model, d=data, lock=contextlib.nullcontext)
@@ -344,7 +345,7 @@ def test_each_episode_waits_for_space_and_runs_at_the_persons_rate(tmp_path, mon
     steps = shown[4:7]
     assert all(text["step rate"] == "4 steps/s (task: 10)" for text in steps)
     assert all(text["automation"] == "after Enter: press (automatic)" for text in steps)
-    assert steps[0]["ε, last manual step"] == "-" and steps[1]["ε, last manual step"] == "+0, +0, +0"  # Σ_1 = 0
+    assert steps[0]["eps, last manual step"] == "-" and steps[1]["eps, last manual step"] == "+0, +0, +0"  # Σ_1 = 0
 
 
 def test_wait_false_starts_at_once(tmp_path, monkeypatch):
@@ -365,10 +366,10 @@ def test_the_overlay_shows_the_disturbance_injected_on_the_last_manual_step(tmp_
     ep = DipaDataset.open(root).episodes([2])[0]
     assert len(ep) == 3 and ep.disturbance.any()
     steps = shown[2:5]
-    assert steps[0]["ε, last manual step"] == "-"
+    assert steps[0]["eps, last manual step"] == "-"
     for t in (1, 2):
-        assert steps[t]["ε, last manual step"] == ", ".join(f"{v:+.3g}" for v in ep.disturbance[t - 1])
-    assert steps[0]["disturbance σ"] == "0.2, 0.2, 0.2"
+        assert steps[t]["eps, last manual step"] == ", ".join(f"{v:+.3g}" for v in ep.disturbance[t - 1])
+    assert steps[0]["disturbance sigma"] == "0.2, 0.2, 0.2"
 
 
 def test_the_viewer_takes_the_keys_of_a_key_map_file_and_shows_them(tmp_path, monkeypatch):
@@ -379,5 +380,19 @@ def test_the_viewer_takes_the_keys_of_a_key_map_file_and_shows_them(tmp_path, mo
                           operator_options={"keys": str(tmp_path / "keys.json")}))
     [ep] = DipaDataset.open(tmp_path / "ds").episodes()
     assert ep.action.tolist() == [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    assert shown[0]["keys"] == ("Right Left Up Down = - move; Enter: next mode; Esc/END: end episode; "
-                                "Backspace: discard; Space/KP_ENTER: start")
+    assert shown[0]["keys"] == "Right Left Up Down = - move"
+    assert shown[0]["controls"] == "Enter: next mode; Esc/END: end episode; Backspace: discard; Space/KP_ENTER: start"
+
+
+def test_the_overlay_is_ascii_its_lines_fit_and_a_discarded_episode_is_said_to_be(tmp_path, monkeypatch):
+    # SPACE, RIGHT, then BACKSPACE discards episode 0; while the redo waits the overlay says so;
+    # SPACE, ESCAPE ends the redo; the window closes while the next one waits
+    viewer_stand_in(monkeypatch, [[], [32], [262], [259], [], [32], [256], []], shown := [])
+    collect(CollectConfig(task="reach", iteration=1, dataset=tmp_path / "ds", episodes=3, operator="human"))
+    assert DipaDataset.open(tmp_path / "ds").num_episodes == 1
+    assert all(label.isascii() and value.isascii() for text in shown for label, value in text.items())
+    assert all(len(label) + len(value) <= 90 for text in shown for label, value in text.items())
+    notes = [text["last episode"] for text in shown]
+    assert notes[0] == "-" and "0 discarded: nothing of it recorded, its scene again" in notes
+    assert notes[-1] == "1 ended and recorded"
+    assert shown[0]["disturbance sigma"] == "0, 0, 0"

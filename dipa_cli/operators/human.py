@@ -339,8 +339,11 @@ class ViewerKeyboard(InputSource):
 
         before = set(threading.enumerate())
         try:
+            # without MuJoCo's side panels (Tab and Shift+Tab bring them back), which would cover
+            # most of the window and the task's areas
             self._viewer = mujoco.viewer.launch_passive(env.unwrapped.model, env.unwrapped.data,
-                                                        key_callback=self.on_key)
+                                                        key_callback=self.on_key, show_left_ui=False,
+                                                        show_right_ui=False)
         except RuntimeError as err:  # macOS outside the mjpython launcher
             raise OperatorConfigError(f"human operator: cannot open MuJoCo's viewer ({err})") from None
         # The window lives in a daemon thread that launch_passive starts; close() waits for it.
@@ -349,7 +352,7 @@ class ViewerKeyboard(InputSource):
         self._show(status)
 
     def _show(self, status: tuple[str, str]) -> None:
-        self._viewer.set_texts((None, self._status_grid, *status))
+        self._viewer.set_texts((None, self._status_grid, *(overlay_text(text) for text in status)))
         self._viewer.sync()
 
     def poll(self, episode: int, step: int, status: tuple[str, str]) -> list[str]:
@@ -409,12 +412,22 @@ class ViewerKeyboard(InputSource):
             self._viewer, self._window_threads = None, []
 
 
-def describe_keys(key_map: dict[str, np.ndarray | str]) -> str:
-    """The overlay's line of keys: which move, then each control's keys."""
+OVERLAY_ASCII = {"σ": "sigma", "ε": "eps", "Σ": "Sigma", "→": "->", "±": "+/-", "²": "^2", "×": "x", "−": "-"}
+"""MuJoCo's overlay font has ASCII glyphs only: what it shows for the others."""
+
+
+def overlay_text(text: str) -> str:
+    """``text`` as MuJoCo's overlay can draw it (``OVERLAY_ASCII``, else ``?``)."""
+    return "".join(OVERLAY_ASCII.get(c, c if c.isascii() else "?") for c in text)
+
+
+def describe_keys(key_map: dict[str, np.ndarray | str]) -> tuple[str, str]:
+    """The overlay's lines of keys: which move, and each control's keys (two lines, so that
+    neither runs past the window's edge)."""
     moving = " ".join(shown(key) for key, command in key_map.items() if not isinstance(command, str))
     controls = "; ".join(f"{'/'.join(map(shown, keys_of(key_map, control)))}: {control.replace('_', ' ')}"
                          for control in CONTROLS)
-    return f"{moving} move; {controls}"
+    return f"{moving} move", controls
 
 
 def _login_name() -> str:
@@ -463,7 +476,8 @@ class HumanOperator(Operator):
         self._command = np.zeros(len(task.action_names), np.float32)
         self._end_episode = self._discard = False
         self._last_disturbance: np.ndarray | None = None
-        self._keys_line = describe_keys(self.key_map)
+        self._keys_lines = describe_keys(self.key_map)
+        self._last_episode = "-"
 
     def attach(self, env, *, iteration: int, sigma: np.ndarray) -> None:
         self._low, self._high = env.action_space.low, env.action_space.high
@@ -476,6 +490,9 @@ class HumanOperator(Operator):
         self.source.close()
 
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
+        if self._episode >= 0:
+            self._last_episode = (f"{self._episode} discarded: nothing of it recorded, its scene again"
+                                  if self._discard else f"{self._episode} ended and recorded")
         self._episode += 1
         self._step = 0
         self._end_episode = self._discard = False
@@ -494,9 +511,10 @@ class HumanOperator(Operator):
         epsilon = "-" if self._last_disturbance is None else ", ".join(f"{v:+.3g}" for v in self._last_disturbance)
         rate = f"{self.rate_hz:g} steps/s" + (f" (task: {self.task.fps})" if self.rate_hz != self.task.fps else "")
         labels = ("mode\nrole\niteration\ndisturbance σ\nε, last manual step\nautomation\nstep rate\n"
-                  "episode / step\nkeys")
+                  "episode / step\nlast episode\nkeys\ncontrols")
         values = (f"{m.id} {m.name}\n{role}\n{self._iteration or '-'}\n{sigma}\n{epsilon}\n"
-                  f"{self._automation(mode, state)}\n{rate}\n{self._episode} / {self._step}\n{self._keys_line}")
+                  f"{self._automation(mode, state)}\n{rate}\n{self._episode} / {self._step}\n{self._last_episode}\n"
+                  + "\n".join(self._keys_lines))
         return labels, values
 
     def _automation(self, mode: int, state: np.ndarray | None) -> str:
