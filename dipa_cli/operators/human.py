@@ -346,6 +346,8 @@ class ViewerKeyboard(InputSource):
                                                         show_right_ui=False)
         except RuntimeError as err:  # macOS outside the mjpython launcher
             raise OperatorConfigError(f"human operator: cannot open MuJoCo's viewer ({err})") from None
+        with self._viewer.lock():  # the scene lower in the window, below the status lines
+            self._viewer.cam.lookat[2] += 0.2 * self._viewer.m.stat.extent
         # The window lives in a daemon thread that launch_passive starts; close() waits for it.
         self._window_threads = [t for t in threading.enumerate() if t not in before]
         self._status_grid = mujoco.mjtGridPos.mjGRID_TOPLEFT
