@@ -347,7 +347,7 @@ STYLE = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0
          "th{background:#f3f3f3;font-weight:600}h2{font-size:1.2em;margin:1.5em 0 .2em}"
          "p.caption{margin:0 0 .6em;font-size:13px;color:#333}img{max-width:100%;height:auto}"
          ".wide{overflow-x:auto;max-width:100%}"
-         "@media print{body{max-width:none;margin:0;font-size:11px}h2{break-after:avoid}"
+         "@page{size:A4;margin:15mm}@media print{body{max-width:none;margin:0;font-size:11px}h2{break-after:avoid}"
          ".figure,tr{break-inside:avoid}}")
 """Tables take the page's width in equal columns and wrap their cells (a long word too) rather
 than overflow it."""
