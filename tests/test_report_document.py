@@ -76,7 +76,7 @@ def test_no_cell_shows_a_spread_of_one_run_as_plus_minus_zero(study, tmp_path):
     tables = json.loads((paths["tables"] / "tables.json").read_text())
     summary = tables["summary"]
     wrong = summary["header"].index("episodes with a wrong switch % [95 % interval]")
-    assert all("(1 runs, 3 episodes)" in row[wrong] for row in summary["rows"])
+    assert all("(1 run, 3 episodes)" in row[wrong] for row in summary["rows"])
     dims = tables["last-estimated-per-action-dimension"]
     assert dims["header"][3:] == ["delta.x σ [cm]", "delta.y σ [cm]", "delta.z σ [cm]", "delta.theta σ [rad]"]
     assert [row[0] for row in dims["rows"]] == ["dipa"]
@@ -97,9 +97,9 @@ def test_the_demonstration_table_has_a_row_per_human_operator(copy):
     for i, operator in enumerate(("alice", "bob")):
         mine = [e["manual_steps"] for e in meta["episodes"][i::2]]
         assert rows[("dipa", operator)][steps].startswith(f"{np.mean(mine):.0f} [")
-        assert f"(1 runs, {len(mine)} episodes)" in rows[("dipa", operator)][steps]
+        assert f"(1 run, {len(mine)} episodes)" in rows[("dipa", operator)][steps]
         assert rows[("dipa", operator)][4] == "-"  # two operators demonstrated the run: no test success of one
-    assert rows[("dipa", "all")][4].endswith("(1 runs, 3 episodes)")
+    assert rows[("dipa", "all")][4].endswith("(1 run, 3 episodes)")
 
 
 def test_the_settings_version_and_commit_are_stated(study, tmp_path, monkeypatch):
@@ -205,7 +205,7 @@ def test_the_demonstration_table_gives_the_nasa_tlx_per_method_and_operator(copy
         if len(rated) == 1:  # one rating: a point, no interval
             assert row[t + 1] == f"{raw:.1f} (1 rating)" and row[t + 2:] == [str(v) for v in rated[0].values()]
             continue
-        assert row[t + 1].startswith(f"{raw:.1f} [") and row[t + 1].endswith(f"(1 runs, {len(rated)} ratings)")
+        assert row[t + 1].startswith(f"{raw:.1f} [") and row[t + 1].endswith(f"(1 run, {len(rated)} ratings)")
         for column, scale in enumerate(tlx.SCALES, start=t + 2):
             assert row[column].startswith(f"{np.mean([r[scale] for r in rated]):.0f} [")
     low, high = rows[("dipa", "all")][t + 1].split("[")[1].split("]")[0].split(", ")

@@ -377,6 +377,40 @@ def _html_heading(caption: str) -> str:
 CHROMIUM = ("chromium", "chromium-browser", "google-chrome")
 
 
+def _print_with(browser: str, page: Path, pdf: Path, profile: str, seconds: float = 180) -> bool:
+    """Print ``page`` to ``pdf`` with headless Chromium; True once a whole PDF is written. Its
+    processes run in a session of their own and are ended together: Chromium now and then
+    stays up after writing the file."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    process = subprocess.Popen([browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                                "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                                "--disable-crash-reporter", f"--user-data-dir={profile}", "--no-pdf-header-footer",
+                                f"--print-to-pdf={pdf}", page.resolve().as_uri()],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+
+    def whole() -> bool:
+        with open(pdf, "rb") as f:
+            f.seek(max(0, os.path.getsize(pdf) - 64))
+            return b"%%EOF" in f.read()
+
+    deadline = time.monotonic() + seconds
+    try:
+        while process.poll() is None and time.monotonic() < deadline and not whole():
+            time.sleep(0.2)
+        if process.poll() is None:
+            time.sleep(0.5)  # the file ends with %%EOF: let the browser close it
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    return whole()
+
+
 def write_pdf(page: Path, pdf: Path, made: list[tuple[str, Path]], title: str, intro: str) -> Path | None:
     """``page`` printed to ``pdf`` by headless Chromium where there is one; else the figures,
     one a page, by matplotlib. Returns ``pdf``, or None when neither could write it."""
@@ -391,12 +425,8 @@ def write_pdf(page: Path, pdf: Path, made: list[tuple[str, Path]], title: str, i
     try:
         if browser is not None:
             with tempfile.TemporaryDirectory() as profile:
-                done = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-                                       "--disable-background-networking", "--disable-component-update",
-                                       "--disable-sync", f"--user-data-dir={profile}", "--no-pdf-header-footer",
-                                       f"--print-to-pdf={tmp}", page.resolve().as_uri()],
-                                      capture_output=True, timeout=180)
-            if done.returncode != 0 or os.path.getsize(tmp) == 0:
+                printed = _print_with(browser, page, Path(tmp), profile)
+            if not printed:
                 browser = None
         if browser is None:
             figures.pdf_of_figures(Path(tmp), made, title, intro)
