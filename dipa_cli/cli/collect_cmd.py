@@ -8,8 +8,8 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import (TaskOptionsCommand, default_dataset, method_option, parse_device_options,
-                                  parse_key_values, parse_size, parse_task_options, task_options)
+from dipa_cli.cli.options import (TaskOptionsCommand, choose_offscreen_gl, default_dataset, method_option,
+                                  parse_device_options, parse_key_values, parse_size, parse_task_options, task_options)
 
 
 @click.command(cls=TaskOptionsCommand, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
@@ -86,6 +86,8 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
 
     if (task is None) == (task_file is None):
         raise click.UsageError("give one of --task and --task-file")
+    if cameras:
+        choose_offscreen_gl()
     devices = parse_device_options(ctx.args, ("teleop", "events"))
     if tlx and operator != "human":
         raise DipaError(f"--tlx asks the person who demonstrated for their workload; it needs --operator human, "
@@ -115,15 +117,31 @@ def collect(ctx, task, task_file, iteration, episodes, operator, operator_option
                          f"{ep.duration_s:.1f} s")
 
         summary = run_collect(config, progress=progress)
-    click.echo(f"{summary.dataset}: iteration {summary.iteration}: {summary.episodes} episodes, "
+    from dipa_cli.report.tables import count
+
+    click.echo(f"{summary.dataset}: iteration {summary.iteration}: {count(summary.episodes, 'episode')}, "
                f"{summary.frames} frames, success {summary.successes}/{summary.episodes}, "
                f"{summary.manual_steps} manual steps, "
                + (f"{summary.takeover_steps} takeover steps, " if summary.takeover_steps is not None else "")
-               + f"Σ_{summary.iteration} = "
-               f"{[round(v, 6) for v in summary.sigma] if not isinstance(summary.sigma[0], list) else 'full'}, "
-               f"{summary.steps_per_s:.0f} steps/s")
+               + f"Σ_{summary.iteration} ({sigma_in_words(summary)}), {summary.steps_per_s:.0f} steps/s")
     if tlx and summary.episodes:
         record_tlx(summary, ask_tlx(summary.episodes))
+
+
+def sigma_in_words(summary) -> str:
+    """The Σ a collection drew ε from, the variance per named action dimension in its units."""
+    import numpy as np
+
+    from dipa_cli.dataset import DipaDataset
+    from dipa_cli.tasks.registry import task_from_config
+
+    ds = DipaDataset.open(summary.dataset)
+    units = task_from_config(ds.task_name, ds.task_config).action_units
+    sigma = np.asarray(summary.sigma, np.float64)
+    full = sigma.ndim == 2
+    variances = ", ".join(f"{name} {v:.3g}{f' {u}²' if u else ''}"
+                          for name, u, v in zip(ds.action_names, units, np.diag(sigma) if full else sigma))
+    return f"{'full covariance, its diagonal' if full else 'variance per action dimension'}: {variances}"
 
 
 class TlxRating(click.ParamType):
@@ -193,17 +211,18 @@ class ProgressLine:
     def _tick(self, steps: int, success: bool, committed: int | None = None) -> None:
         import time
 
-        if self._bar is None:
-            from tqdm import tqdm
+        from dipa_cli.cli.progress import ProgressBar, rate_is_meaningful
 
+        if self._bar is None:
             total = self.total() if callable(self.total) else self.total
-            self._bar = tqdm(total=total, desc=self.label, unit="ep", dynamic_ncols=True)
+            self._bar = ProgressBar(total=total, desc=self.label, unit="ep", started=self._start)
         self.steps += steps
         self.successes += bool(success)
         self._bar.update(1)
-        rate = self.steps / max(time.perf_counter() - self._start, 1e-9)
+        seconds = time.perf_counter() - self._start
+        rate = f"{self.steps / seconds:.0f} steps/s, " if rate_is_meaningful(self._bar.n, seconds) else ""
         saved = "" if committed is None else f", {committed} committed"
-        self._bar.set_postfix_str(f"{rate:.0f} steps/s, success {self.successes}/{self._bar.n}{saved}")
+        self._bar.set_postfix_str(f"{rate}success {self.successes}/{self._bar.n}{saved}")
 
     def episode_done(self, ep, committed: int) -> None:
         """A collected episode finished; ``committed`` of them are safely in the dataset."""

@@ -37,8 +37,11 @@ DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=Tr
 @click.option("--method", type=click.Choice(list(METHODS)), help="Method to train as [default: the dataset's].")
 @click.option("--successful-only", is_flag=True,
               help="Leave out failed demonstrations (episodes recorded with success false).")
+@click.option("--force", is_flag=True,
+              help="Replace iteration k's policies even when later iterations were built on them (Σ_{k+1} "
+                   "estimated from them, episodes of k + 1 collected); refused otherwise.")
 def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch_size, lr, val_fraction, device,
-          method, successful_only):
+          method, successful_only, force):
     """Train the action and mode policies on iterations 1..k.
 
     Action policy: manual steps only, clean action as the label (one network for all manual
@@ -46,7 +49,8 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     every step. Without partial automation: one policy on every step. The seeds' checkpoints
     (safetensors + JSON) become iteration k's checkpoint set in
     <dataset>/dipa/policies/iter-<k>/ once all are written, replacing the previous set; a
-    training that fails or is interrupted leaves the previous set as it was.
+    training that fails or is interrupted leaves the previous set as it was. Once Σ_{k+1}
+    was estimated from the set or iteration k + 1 collected, replacing it needs --force.
 
     \b
     Example:
@@ -66,15 +70,17 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,
                                                             val_fraction=val_fraction, device=device),
-                                  successful_only=successful_only)
+                                  successful_only=successful_only, force=force)
 
     at_limit = []
+    epochs_bar = EpochBar()
 
     def report(result):
         import json
 
         from dipa_cli.learning.system import LOSSES_FILE
 
+        epochs_bar.close()
         losses = json.loads((result.out_dir / LOSSES_FILE).read_text())  # this training's own file, just written
         click.echo(f"seed {result.seed} [{result.seconds:.1f} s, {result.device}]:")
         for name, fit in result.networks.items():
@@ -86,11 +92,44 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
                        f"final train loss {fit.final_train_loss:.4g}; "
                        + (f"ran all {epochs} epochs" if limit else f"early stopping ended it after {fit.epochs_run}"))
 
-    results = train_iteration(config, progress=report)
+    with epochs_bar:
+        results = train_iteration(config, progress=report, on_epoch=epochs_bar.epoch_done)
     click.echo(f"trained {len(results)} seed(s) on iterations 1..{iteration}: {results[0].out_dir.parent}")
     if at_limit:
         click.echo(f"warning: the --epochs {epochs} limit, not early stopping, ended training of "
                    f"{', '.join(at_limit)}; more epochs may fit better", err=True)
+
+
+class EpochBar:
+    """On a terminal, a bar per network over its epochs: the loss, the validation loss and the
+    epochs since its best against the patience; nothing when stderr is not a terminal."""
+
+    def __init__(self):
+        self._bar = self._network = None
+
+    def epoch_done(self, p) -> None:
+        from dipa_cli.cli.progress import ProgressBar
+
+        if self._bar is None or p.network != self._network:
+            self.close()
+            self._network = p.network
+            self._bar = ProgressBar(total=p.epochs, desc=f"train {p.network}", unit="epoch", terminal_only=True)
+        val = "" if p.val_loss is None else f", validation {p.val_loss:.4g}"
+        patience = "" if p.val_loss is None or p.patience is None else f", patience {p.since_best}/{p.patience}"
+        seeds = "" if p.networks == 1 else f", {p.training}/{p.networks} seeds training"
+        self._bar.set_postfix_str(f"loss {p.train_loss:.4g}{val}{patience}{seeds}", refresh=False)
+        self._bar.update(p.epoch - self._bar.n)  # redrawn at most every 0.1 s
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 @click.command(name="update-disturbance")
@@ -206,6 +245,10 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, task_flags, extr
 
     if (iteration is None) == (lerobot_policy is None):
         raise click.UsageError("give --iter K (dipa's policies) or --lerobot-policy PATH, one of them")
+    if lerobot_policy is not None:  # its camera inputs are rendered offscreen
+        from dipa_cli.cli.options import choose_offscreen_gl
+
+        choose_offscreen_gl()
     config = EvaluateConfig(dataset=dataset, iteration=iteration or 1, episodes=test_episodes,
                             task_options=parse_task_options(task_flags, extra_options),
                             constrained=decoding == "constrained", seed=seed, workers=workers, name=name,
@@ -238,6 +281,10 @@ def evaluate(dataset, iteration, lerobot_policy, test_episodes, task_flags, extr
                    f"{m['episodes_with_wrong_switch']} episodes{switches(m['first_wrong_switches'])}; in "
                    f"{m['failed_with_wrong_switch']} of the {m['failed_episodes']} failed episodes"
                    f"{switches(m['first_wrong_switches_in_failures'])}")
+        succeeded = m["episodes_with_wrong_switch"] - m["failed_with_wrong_switch"]
+        if succeeded:
+            click.echo(f"  {succeeded} of the episodes with a wrong switch succeeded all the same: a switch the "
+                       f"operator would not make at that step need not fail the episode")
     if m["stalled_episodes"]:
         click.echo(f"{m['stalled_episodes']} episodes ended early, standing still for {stall_steps} steps")
     click.echo(f"stored in {m['stored_in']}")

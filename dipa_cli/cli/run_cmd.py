@@ -52,9 +52,12 @@ from dipa_cli.cli.report_cmd import show_summary
 @click.option("--preregistered", type=click.Path(path_type=Path, exists=True, dir_okay=False),
               help="A pre-registered protocol (JSON: settings, code, comparisons): every difference from it is "
                    "recorded in OUT/protocol.json, printed and shown in the report, which decides its comparisons.")
+@click.option("--dry-run", is_flag=True,
+              help="Print the grid, its steps and their expected time (from the study's own step records where "
+                   "it has any), and write nothing.")
 def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra_options, test_episodes,
         final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
-        cluster, shared_fs, preregistered):
+        cluster, shared_fs, preregistered, dry_run):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k
@@ -80,6 +83,11 @@ def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra
                        takeover={k: v for k, v in (("margin", takeover_margin), ("handback_steps", handback_steps))
                                  if v is not None},
                        workers=workers, stack=stack, cluster=cluster, shared_filesystem=shared_fs)
+    if dry_run:
+        from dipa_cli.loop.estimate import estimate_study
+
+        show_estimate(estimate_study(config))
+        return
     summary = run_and_show(config, preregistered)
     if preregistered is not None:
         differences = summary["protocol_differences"]
@@ -92,22 +100,54 @@ def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra
     show_summary(config.out)
 
 
+def show_estimate(estimate) -> None:
+    from dipa_cli.loop.run import STEPS
+    from dipa_cli.report.tables import format_table
+
+    rows = [[cell.method, ", ".join(f"{k}={v}" for k, v in sorted(cell.task_options.items())) or "-", cell.runs,
+             cell.steps, sum(cell.to_do.values()), duration(cell.seconds), cell.source] for cell in estimate.cells]
+    click.echo(f"{estimate.out} (dry run: nothing written)")
+    click.echo(format_table(["method", "task options", "runs", "steps", "to do", "expected", "per-step times from"],
+                            rows))
+    to_do = estimate.to_do
+    click.echo(f"{estimate.steps} steps, {sum(to_do.values())} to do ("
+               + ", ".join(f"{to_do[step]} {step}" for step in STEPS) + f"): about {duration(estimate.wall_seconds)} "
+               f"on {estimate.workers} worker(s) ({duration(estimate.worker_seconds)} of worker time)")
+
+
+def duration(seconds: float) -> str:
+    """Seconds as a person reads them: 45 s, 12 min, 3.4 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def shorten(text: str, width: int) -> str:
+    """``text`` in at most ``width`` characters, cut in the middle: a step's message begins with
+    its run (task and method) and ends with its iteration and step, both worth keeping."""
+    if len(text) <= width:
+        return text
+    head = (width - 1) // 2
+    return text[:head] + "…" + text[len(text) - (width - 1 - head):]
+
+
 def run_and_show(config, preregistered: Path | None = None) -> dict:
     """Run the experiment with a progress bar on stderr; the bar appears with the first
     progress report, so a refused configuration prints only its error."""
-    from tqdm import tqdm
-
+    from dipa_cli.cli.progress import ProgressBar
     from dipa_cli.loop.run import run_experiment
 
     bar = None
 
     def progress(message: str, done: int, total: int) -> None:
         nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc="dipa run", unit="step", dynamic_ncols=True)
+        if bar is None:  # the steps a resumed study had done are not counted as speed
+            bar = ProgressBar(total=total, initial=done, desc="dipa run", unit="step")
         bar.total = total
         bar.n = done
-        bar.set_postfix_str(message[-60:])
+        bar.set_postfix_str(shorten(message, 60))
         bar.refresh()
 
     try:
@@ -143,7 +183,7 @@ def demo(out: Path, workers: int | None):
                        task_grid={"n_objects": [1], "pace": ["fast"]}, test_episodes=8,
                        train={"epochs": 300, "patience": 20}, workers=workers)
     summary = run_and_show(config)
-    paths = write_report(out)
+    paths = write_report(out, pdf=True)
     click.echo(f"{out}: {summary['runs']} runs in {summary['wall_seconds']:.0f} s")
-    click.echo(f"report: {paths['markdown']} and {paths['html']}")
+    click.echo(f"report: {paths['markdown']}, {paths['html']}" + (f" and {paths['pdf']}" if "pdf" in paths else ""))
     show_summary(out)
