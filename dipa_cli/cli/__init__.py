@@ -33,7 +33,7 @@ class DipaGroup(click.Group):
         if command is not None and command.context_settings.get("ignore_unknown_options"):
             # such a command (collect) passes LeRobot's --DEVICE.KEY=VALUE on; any other unknown
             # option would otherwise surface later as a missing required one
-            known = {opt for param in command.params for opt in param.opts} | set(ctx.help_option_names)
+            known = {opt for param in command.get_params(ctx) for opt in param.opts}
             for arg in args:
                 if arg == "--":
                     break
@@ -129,7 +129,9 @@ def no_such_option(option: str, command: click.Command) -> str:
 
 
 def _long_options(command) -> list[str]:
-    return [opt for param in command.params for opt in param.opts if opt.startswith("--")]
+    """Its long options, the task flags a ``TaskOptionsCommand`` adds among them."""
+    params = command.get_params(click.Context(command))
+    return [opt for param in params for opt in param.opts if opt.startswith("--")]
 
 
 def main() -> None:
