@@ -202,7 +202,7 @@ def test_the_episodes_table_is_what_pyarrow_makes_of_the_same_rows():
     conversion of the same rows as Python lists is the oracle (types and values)."""
     import pyarrow as pa
 
-    from dipa_cli.dataset.dataset import _episodes_table
+    from dipa_cli.dataset.io_utils import episodes_table as _episodes_table
 
     rng = np.random.default_rng(0)
     rows = [{"episode_index": i, "tasks": ["pick"], "length": 10 + i, "videos/cam/from_timestamp": 0.5 * i,
@@ -214,7 +214,7 @@ def test_the_episodes_table_is_what_pyarrow_makes_of_the_same_rows():
 
 
 def test_episodes_table_lists_are_the_per_column_lists_of_each_statistic():
-    from dipa_cli.dataset.dataset import _episodes_table, _nested_lists
+    from dipa_cli.dataset.io_utils import _nested_lists, episodes_table as _episodes_table
 
     rng = np.random.default_rng(3)
     rows = [{"episode_index": i, "tasks": ["t"], "dataset_from_index": 10 * i, "from_timestamp": 0.5 * i,

@@ -60,7 +60,7 @@ def test_dropping_keeps_the_rest_renumbered_valid_and_verified(tmp_path, spec):
     assert [e["seed"] for e in ds.episodes_meta] == [0, 2, 5]
     assert ds.info["splits"] == {"train": "0:3"}
     assert len(list((root / "data").glob("*/*.parquet"))) == 1
-    stats = DipaDataset.open(root)._load_stats()
+    stats = DipaDataset.open(root).load_stats()
     actions = np.concatenate([e.action for e in kept]).astype(np.float64)
     np.testing.assert_allclose(stats["action"]["mean"], actions.mean(0), rtol=1e-6)
     assert stats["index"]["max"][0] == ds.num_frames - 1 and stats["episode_index"]["max"][0] == 2

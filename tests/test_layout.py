@@ -138,7 +138,7 @@ def test_an_interrupted_upgrade_leaves_the_format_1_dataset_as_it_was(format_1, 
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(upgrade_module, "_write_episodes_file", fail)
+    monkeypatch.setattr(upgrade_module, "write_episodes_file", fail)
     with pytest.raises(OSError, match="disk full"):
         upgrade_module.upgrade(format_1)
     assert tree_digest(format_1) == before

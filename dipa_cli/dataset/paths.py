@@ -72,6 +72,24 @@ def links_under(root: Path) -> list[Path]:
     return sorted(found)
 
 
+def check_regular_file(path: Path) -> Path:
+    """``path`` when it is a regular file, refused in one line before anything opens it when it is
+    a link, a FIFO (opening one blocks until a writer comes), a device or a folder. For the files
+    a library opens by name (parquet, mp4, safetensors, MCAP); ``read_file`` checks its own."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        raise DatasetError(f"{path} is missing") from None
+    except OSError as err:
+        raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
+    if stat.S_ISLNK(mode):
+        raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links (copy the file in instead)")
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
+        raise DatasetError(f"{path} is {kind}, not a regular file; nothing was read — move it out of the way")
+    return path
+
+
 def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
     """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
     would block), or over ``limit`` bytes."""

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from dipa_cli.dataset import layout, paths, sidecar, stats
-from dipa_cli.dataset.dataset import (_checked_column, write_data_file, _write_episodes_file, check_is_dipa_dataset,
-                                      dipa_features, info_problems, read_parquet, state_split)
+from dipa_cli.dataset import layout, paths, rules, sidecar, stats
+from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet, write_data_file, write_episodes_file
+from dipa_cli.dataset.metadata import check_is_dipa_dataset, dipa_features, info_problems, state_split
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.dataset.verify import verify
@@ -133,12 +133,17 @@ def _upgrade_format_1(root: Path, meta: dict) -> UpgradeReport:
             for path in layout.parquet_files(root, layout.DATA_DIR):
                 where = path.relative_to(root)
                 table = read_parquet(path)
-                state = _checked_column(table.column(layout.STATE), len(state_names), f"{where}: {layout.STATE}")
+                feature = {layout.STATE: {"dtype": "float32", "shape": [len(state_names)], "names": state_names}}
+                problems = rules.column_problems(table, feature, str(where))
+                state = None if problems else column_to_numpy(table.column(layout.STATE), len(state_names))
+                problems = problems or rules.finite_problems({layout.STATE: state}, str(where))
+                if problems:
+                    raise DatasetError(f"{problems[0]}; nothing was changed — run `dipa dataset validate`")
                 write_data_file(_split_data(table, state, robot, environment), tx.stage_path(where))
                 files += 1
             for path in layout.parquet_files(root, layout.EPISODES_DIR):
                 table = _split_episode_stats(read_parquet(path), robot, environment)
-                _write_episodes_file(table, tx.stage_path(path.relative_to(root)))
+                write_episodes_file(table, tx.stage_path(path.relative_to(root)))
                 files += 1
             if (root / layout.STATS).exists():
                 split = _split_stats(paths.read_json(root / layout.STATS), robot, environment)

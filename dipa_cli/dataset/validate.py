@@ -11,17 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, sidecar, video
-from dipa_cli.dataset.dataset import (DatasetSpec, column_to_numpy, dipa_features, environment_names_problems,
-                                      info_problems, read_parquet)
+from dipa_cli.dataset import rules
+from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
+from dipa_cli.dataset.metadata import DatasetSpec, dipa_features, info_problems, template_problems
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 
-_ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
 _STATISTICS = ("min", "max", "mean", "std", "count")
 _EPISODE_COLUMNS = ("episode_index", "dataset_from_index", "dataset_to_index")
 
@@ -36,31 +35,6 @@ def _finite_numbers(values, count: int) -> bool:
 
 
 # The layout: task, modes, names, fps, method ------------------------------------------------
-
-def mode_table_problems(modes, cycle) -> list[str]:
-    """What is wrong with a mode table and its cycle (ids 0..M-1 in order, at least one manual
-    mode, a cycle of distinct modes of the table)."""
-    if not (isinstance(modes, list) and modes and all(
-            isinstance(m, dict) and _is_int(m.get("id")) and isinstance(m.get("name"), str) and m["name"]
-            and type(m.get("manual")) is bool for m in modes)):
-        return ["the mode table must be a non-empty list of {id: integer, name: non-empty string, manual: boolean}"]
-    problems = []
-    if len(modes) > limits.MAX_MODES:
-        problems.append(f"the mode table has {len(modes)} modes, more than {limits.MAX_MODES}")
-    if [m["id"] for m in modes] != list(range(len(modes))):
-        problems.append("mode ids must be 0..M-1, in order")
-    if len({m["name"] for m in modes}) != len(modes):
-        problems.append("two modes have the same name")
-    if not any(m["manual"] for m in modes):
-        problems.append("no mode is manual: an operator's demonstrations need at least one")
-    if not (isinstance(cycle, list) and cycle and all(_is_int(c) for c in cycle)):
-        problems.append("the cycle must be a non-empty list of mode ids")
-    elif any(c not in {m["id"] for m in modes} for c in cycle):
-        problems.append("the cycle names a mode that is not in the mode table")
-    elif len(set(cycle)) != len(cycle):
-        problems.append("the cycle names a mode twice")
-    return problems
-
 
 def _names_problems(what: str, names) -> list[str]:
     if not (isinstance(names, list) and 1 <= len(names) <= limits.MAX_VECTOR_WIDTH
@@ -88,8 +62,8 @@ def spec_problems(spec: DatasetSpec) -> list[str]:
         problems.append(f"unknown method {spec.method!r}; dipa knows {', '.join(METHODS)}")
     problems += _names_problems("state", spec.state_names) + _names_problems("action", spec.action_names)
     if not problems:
-        problems += environment_names_problems(spec.state_names, spec.environment_state_names)
-    problems += mode_table_problems(spec.modes, spec.cycle)
+        problems += rules.environment_names_problems(spec.state_names, spec.environment_state_names)
+    problems += rules.mode_table_problems(spec.modes, spec.cycle)
     return problems or _task_problems(spec)
 
 
@@ -162,7 +136,7 @@ def _info_problems(root: Path) -> list[str]:
     for key in ("total_episodes", "total_frames"):
         if not (_is_int(info.get(key)) and info[key] >= 0):
             problems.append(f"meta/info.json: {key} must be a non-negative integer, got {info.get(key)!r}")
-    return problems
+    return problems + [f"meta/info.json: {p}" for p in template_problems(info)]
 
 
 def _feature_problems(features: dict, expected: dict) -> list[str]:
@@ -231,33 +205,6 @@ def _read_parquet(path: Path, problems: list[str]) -> pa.Table | None:
     except DatasetError as err:
         problems.append(str(err))
         return None
-
-
-def _check_column_type(name: str, column: pa.ChunkedArray, feature: dict, problems: list[str], where: str) -> bool:
-    want = _ARROW_TYPES.get(feature["dtype"])
-    typ = column.type
-    if column.null_count:
-        problems.append(f"{where}: column {name} has {column.null_count} missing values")
-        return False
-    if feature["names"] is not None or feature["shape"] != [1]:
-        width = feature["shape"][0]
-        if not (pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ)):
-            problems.append(f"{where}: column {name} is {typ}, expected a list of {feature['dtype']}")
-            return False
-        if typ.value_type != want:
-            problems.append(f"{where}: column {name} holds {typ.value_type}, expected {feature['dtype']}")
-            return False
-        if pa.types.is_fixed_size_list(typ) and typ.list_size != width:
-            problems.append(f"{where}: column {name} has width {typ.list_size}, expected {width}")
-            return False
-        if pa.types.is_list(typ) and len(column) and pc.min_max(pc.list_value_length(column)).as_py() != {
-                "min": width, "max": width}:
-            problems.append(f"{where}: column {name} has rows that are not {width} wide")
-            return False
-    elif typ != want:
-        problems.append(f"{where}: column {name} is {typ}, expected {feature['dtype']}")
-        return False
-    return True
 
 
 def _episode_rows(root: Path, problems: list[str]) -> list[dict] | None:
@@ -339,7 +286,7 @@ def _problems(root: Path, frames: bool, meta: dict | None) -> list[str]:
 
 def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigma_iters: list[int]) -> list[str]:
     root, info, problems = ds.root, ds.info, []
-    mode_ids = {m["id"] for m in ds.modes}
+    frame_rules = rules.FrameRules.of(ds)
     episode_rows = _episode_rows(root, problems)
     if episode_rows is None:
         return problems
@@ -354,35 +301,20 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
         table = _read_parquet(path, problems)
         if table is None:
             continue
-        missing = [k for k in expected if k not in table.column_names]
-        if missing:
-            problems.append(f"{where}: columns {missing} are missing")
-            continue
         if table.num_rows == 0:
             problems.append(f"{where} holds no frames")
             continue
-        if not all(_check_column_type(k, table.column(k), expected[k], problems, where) for k in expected):
+        column_problems = rules.column_problems(table, expected, where)
+        if column_problems:
+            problems += column_problems
             continue
-        cols = {k: column_to_numpy(table.column(k), expected[k]["shape"][0] if expected[k]["names"] else None)
-                for k in expected}
-        for key in (layout.STATE, layout.ENVIRONMENT_STATE, layout.ACTION, layout.DISTURBANCE):
-            if key in cols and not np.all(np.isfinite(cols[key])):
-                problems.append(f"{where}: {key} has NaN or infinite values")
-        bad_modes = sorted(set(np.unique(cols[layout.MODE]).tolist()) - mode_ids)
-        if bad_modes:
-            problems.append(f"{where}: modes {bad_modes} are not in the mode table {sorted(mode_ids)}")
-        else:
-            auto = ~np.isin(cols[layout.MODE], ds.manual_modes)
-            if np.any(cols[layout.DISTURBANCE][auto] != 0):
-                problems.append(f"{where}: disturbance is non-zero on automatic steps")
-        if ds.has_takeover:
-            problems += _takeover_frame_problems(cols, ds, mode_ids, where)
+        cols = {k: column_to_numpy(table.column(k), frame_rules.width(k)) for k in expected}
+        problems += rules.frame_problems(cols, frame_rules, where) + rules.episode_problems(cols, frame_rules, where)
         bad_tasks = sorted(set(np.unique(cols["task_index"]).tolist()) - task_indices)
         if bad_tasks:
             problems.append(f"{where}: task indices {bad_tasks} are not in {layout.TASKS}")
         ep = cols["episode_index"]
-        bounds = np.flatnonzero(np.diff(ep)) + 1
-        for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(ep)]):
+        for lo, hi in rules.episode_bounds(ep):
             e = int(ep[lo])
             if e in frames:
                 problems.append(f"{where}: episode {e} is split or repeated")
@@ -391,8 +323,6 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
                 problems.append(f"{where}: episode {e} frame_index is not 0..{hi - lo - 1}")
             if not np.array_equal(cols["index"][lo:hi], np.arange(cols["index"][lo], cols["index"][lo] + hi - lo)):
                 problems.append(f"{where}: episode {e} index is not contiguous")
-            if len(np.unique(cols[layout.ITERATION][lo:hi])) != 1:
-                problems.append(f"{where}: episode {e} mixes iterations")
             if not np.allclose(cols["timestamp"][lo:hi], np.arange(hi - lo) / ds.fps, atol=1e-4):
                 problems.append(f"{where}: episode {e} timestamps are not frame_index / fps")
             frames[e] = (int(cols["index"][lo]), hi - lo, int(cols[layout.ITERATION][lo]))
@@ -420,9 +350,8 @@ def _frame_problems(ds, expected: dict, task_indices: set[int], side: dict, sigm
         problems.append(f"meta/dipa.json lists {len(side)} episodes, data/ holds {len(frames)}")
     for e, (_, length, iteration) in frames.items():
         entry = side.get(e)
-        if entry and (entry["length"], entry["iteration"]) != (length, iteration):
-            problems.append(f"episode {e}: meta/dipa.json length/iteration {entry['length']}/{entry['iteration']} "
-                            f"differ from data/ {length}/{iteration}")
+        if entry and entry["length"] != length:
+            problems.append(f"episode {e}: meta/dipa.json length {entry['length']} differs from data/ {length}")
     if ds.has_takeover:
         problems += _takeover_entry_problems(side, operator_steps)
     for it in {i for _, _, i in frames.values()}:
@@ -439,7 +368,7 @@ def _video_problems(ds, lengths: dict[int, int]) -> list[str]:
     if not ds.video_keys:
         return []
     try:
-        spans = ds._video_spans()
+        spans = ds.reader.video_spans()
     except DatasetError as err:
         return [str(err)]
     problems = []
@@ -487,26 +416,6 @@ def _per_channel(value) -> bool:
     return (isinstance(value, list) and len(value) == 3
             and all(isinstance(c, list) and len(c) == 1 and isinstance(c[0], list) and len(c[0]) == 1
                     and _finite_numbers(c[0], 1) for c in value))
-
-
-def _takeover_frame_problems(cols: dict, ds, mode_ids: set[int], where: str) -> list[str]:
-    """Who acted and the operator's intent: finite intended actions, intended modes of the mode
-    table, and on intervention steps the intent equal to what ran; no disturbance where the
-    learned system acted."""
-    problems = []
-    acted = cols[layout.INTERVENTION].astype(bool)
-    if not np.all(np.isfinite(cols[layout.OPERATOR_ACTION])):
-        problems.append(f"{where}: {layout.OPERATOR_ACTION} has NaN or infinite values")
-    elif np.any(cols[layout.OPERATOR_ACTION][acted] != cols[layout.ACTION][acted]):
-        problems.append(f"{where}: on intervention steps {layout.OPERATOR_ACTION} differs from {layout.ACTION}")
-    bad = sorted(set(np.unique(cols[layout.OPERATOR_MODE]).tolist()) - mode_ids)
-    if bad:
-        problems.append(f"{where}: operator modes {bad} are not in the mode table {sorted(mode_ids)}")
-    elif np.any(cols[layout.OPERATOR_MODE][acted] != cols[layout.MODE][acted]):
-        problems.append(f"{where}: on intervention steps {layout.OPERATOR_MODE} differs from {layout.MODE}")
-    if np.any(cols[layout.DISTURBANCE][~acted] != 0):
-        problems.append(f"{where}: disturbance is non-zero on steps a learned system acted on")
-    return problems
 
 
 def _takeover_entry_problems(side: dict, operator_steps: dict[int, int]) -> list[str]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import socket
 
-from dipa_cli.dataset.dataset import utc_now
+from dipa_cli.dataset.metadata import utc_now
 from dipa_cli.errors import DipaError
 
 SCALES = {
