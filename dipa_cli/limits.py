@@ -70,6 +70,8 @@ MAX_CAMERA_WIDTH, MAX_CAMERA_HEIGHT = 640, 480
 encoder fails on sides below 32."""
 MAX_VIDEO_BYTES = 4 << 30
 """One video file of a camera stream."""
+MAX_FILE_BYTES = 1 << 40
+"""Any one file of a dataset as its manifest lists it (checkpoints included): a size beyond is not one."""
 
 
 def check_range(what: str, value, low, high) -> None:

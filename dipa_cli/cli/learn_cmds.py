@@ -10,7 +10,17 @@ from dipa_cli import limits
 from dipa_cli.cli.options import ITERATION, FiniteFloatRange, decoding_option, parse_task_options, task_options
 from dipa_cli.methods import METHODS, SIGMA_MASKS
 
-DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, help="Dataset folder.")
+def _dataset_folder(ctx, param, value: Path) -> Path:
+    """What ``--dataset`` names is checked before torch is imported: a folder that is no dataset
+    (``/``, a file) is refused in a second, not after the imports."""
+    from dipa_cli.dataset import check_is_dipa_dataset
+
+    check_is_dipa_dataset(value)
+    return value
+
+
+DATASET = click.option("--dataset", type=click.Path(path_type=Path), required=True, callback=_dataset_folder,
+                       help="Dataset folder.")
 
 
 @click.command()

@@ -42,6 +42,7 @@ from dipa_cli.dataset import layout, paths, sidecar
 from dipa_cli.dataset.dataset import DipaDataset
 from dipa_cli.dataset.io_utils import read_parquet, write_data_file
 from dipa_cli.dataset.metadata import state_split
+from dipa_cli.dataset.reader import DatasetReader
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.merge import configuration_conflicts, merged_sigma_history
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
@@ -123,7 +124,7 @@ def _rebuilt_sidecar(root: Path, sources: list[DipaDataset]) -> tuple[dict, list
     reader = DipaDataset(root, paths.read_json(root / layout.INFO), meta, None)
     entries, unmatched = [], []
     try:
-        for ep in reader.iter_episodes():
+        for ep in DatasetReader(reader, locked=False, recorded=False).iter_episodes():
             matches = by_steps.get(fingerprint(ep))
             if matches:
                 entries.append({**matches.popleft(), "episode_index": ep.index})

@@ -23,6 +23,7 @@ import hashlib
 import json
 from pathlib import Path, PurePosixPath
 
+from dipa_cli import limits
 from dipa_cli.dataset import layout, paths
 from dipa_cli.errors import DatasetError
 
@@ -75,6 +76,11 @@ def load(root: Path) -> dict[str, dict] | None:
     paths.check_no_links(root, layout.MANIFEST, "the manifest")
     if not path.exists():
         return None
+    return read(path)
+
+
+def read(path: Path) -> dict[str, dict]:
+    """The entries of the manifest file at ``path`` (the dataset's, or one a journal stages)."""
     advice = "check the copy with the original, or delete it to rebuild it from the files at the next commit"
     try:
         manifest = paths.read_json(path)
@@ -85,6 +91,9 @@ def load(root: Path) -> dict[str, dict] | None:
     if (not isinstance(manifest, dict) or manifest.get("format") != FORMAT or not isinstance(files, dict)
             or not all(_is_entry(rel, e) for rel, e in files.items())):
         raise DatasetError(f"{path} is not a readable manifest (not a dipa manifest); {advice}")
+    if manifest.get("version") != VERSION:
+        raise DatasetError(f"{path} is a dipa manifest of version {manifest.get('version')!r}; this dipa reads "
+                           f"version {VERSION} — {advice}")
     return files
 
 
@@ -93,7 +102,7 @@ def _is_entry(rel, entry) -> bool:
         paths.check_relative(rel, "the manifest")
     except DatasetError:
         return False
-    return (isinstance(entry, dict) and type(entry.get("size")) is int and entry["size"] >= 0
+    return (isinstance(entry, dict) and type(entry.get("size")) is int and 0 <= entry["size"] <= limits.MAX_FILE_BYTES
             and isinstance(entry.get("sha256"), str) and len(entry["sha256"]) == 64)
 
 

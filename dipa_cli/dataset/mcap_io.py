@@ -393,6 +393,7 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
     from mcap.reader import make_reader
 
     damaged = f"{path} is not a complete MCAP file (truncated or damaged"
+    paths.check_regular_file(Path(path))
     try:
         with open(path, "rb") as f:
             metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}

@@ -84,10 +84,14 @@ def check_regular_file(path: Path) -> Path:
         raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
     if stat.S_ISLNK(mode):
         raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links (copy the file in instead)")
+    _check_regular_mode(path, mode)
+    return path
+
+
+def _check_regular_mode(path: Path, mode: int) -> None:
     if not stat.S_ISREG(mode):
         kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
         raise DatasetError(f"{path} is {kind}, not a regular file; nothing was read — move it out of the way")
-    return path
 
 
 def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
@@ -103,10 +107,11 @@ def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
             raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links "
                                f"(copy the file in instead)") from None
         raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        _check_regular_mode(path, info.st_mode)
     with os.fdopen(fd, "rb") as f:
-        info = os.fstat(f.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise DatasetError(f"{path} is not a regular file")
         if info.st_size > limit:
             raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
                                f"kind may have; refused unread")

@@ -26,9 +26,11 @@ class DatasetReader:
     lock, so no commit lands while it reads (otherwise each read is of one commit,
     ``storage.reading``)."""
 
-    def __init__(self, metadata: DatasetMetadata, *, locked: bool):
+    def __init__(self, metadata: DatasetMetadata, *, locked: bool, recorded: bool = True):
         self.metadata = metadata
         self.locked = locked
+        self.recorded = recorded
+        """Whether ``meta/dipa.json`` lists the episodes (not while ``adopt`` rebuilds it)."""
 
     def _snapshot(self):
         return contextlib.nullcontext() if self.locked else reading(self.metadata.root)
@@ -37,7 +39,7 @@ class DatasetReader:
         """Each data file's dipa columns as numpy (file path relative to the root, key → array),
         after the file passed every frame rule; a rule broken is a one-line ``DatasetError``."""
         ds = self.metadata
-        frame_rules = rules.FrameRules.of(ds)
+        frame_rules = rules.FrameRules.of(ds, recorded=self.recorded)
         features = {k: f for k, f in frame_rules.features.items()
                     if k not in ("timestamp", "frame_index", "index", "task_index")}
         for path in layout.parquet_files(ds.root, layout.DATA_DIR):
@@ -77,7 +79,7 @@ class DatasetReader:
                 for lo, hi in rules.episode_bounds(ep_index):
                     if wanted is not None and int(iteration[lo]) not in wanted:
                         continue
-                    meta = by_index[int(ep_index[lo])]
+                    meta = by_index.get(int(ep_index[lo]), {})
                     operator = meta.get("operator", {"kind": "imported", "id": "unknown"})
                     yield Episode(
                         state=state[lo:hi], action=cols[layout.ACTION][lo:hi],

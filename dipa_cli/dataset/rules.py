@@ -83,18 +83,22 @@ class FrameRules:
     mode_ids: frozenset
     manual_modes: tuple
     takeover: bool
-    iterations: dict
-    """Episode index → the iteration ``meta/dipa.json`` records for it."""
+    num_episodes: int
+    """Episodes ``meta/info.json`` counts: the episode indices are 0..N-1."""
+    iterations: dict | None
+    """Episode index → the iteration ``meta/dipa.json`` records for it; None while the sidecar
+    is being rebuilt from the data (``adopt``)."""
 
     @classmethod
-    def of(cls, metadata) -> "FrameRules":
+    def of(cls, metadata, *, recorded: bool = True) -> "FrameRules":
         from dipa_cli.dataset.metadata import dipa_features
 
         return cls(features=dipa_features(metadata.state_names, metadata.action_names,
                                           metadata.environment_state_names, metadata.has_takeover),
                    mode_ids=frozenset(m["id"] for m in metadata.modes), manual_modes=tuple(metadata.manual_modes),
-                   takeover=metadata.has_takeover,
-                   iterations={e["episode_index"]: e["iteration"] for e in metadata.episodes_meta})
+                   takeover=metadata.has_takeover, num_episodes=metadata.num_episodes,
+                   iterations={e["episode_index"]: e["iteration"] for e in metadata.episodes_meta} if recorded
+                   else None)
 
     def width(self, key: str) -> int | None:
         """A vector feature's width, None for a scalar."""
@@ -169,19 +173,19 @@ def episode_bounds(episode_index: np.ndarray) -> list[tuple[int, int]]:
 
 
 def episode_problems(cols: dict[str, np.ndarray], rules: FrameRules, where: str) -> list[str]:
-    """Each episode's index one that ``meta/dipa.json`` lists, and its steps of one iteration, the
-    one recorded there, at least 1."""
+    """Each episode's index one of 0..N-1 that ``meta/dipa.json`` lists, and its steps of one
+    iteration, the one recorded there, at least 1."""
     problems = []
     index, iteration = cols["episode_index"], cols[layout.ITERATION]
     for lo, hi in episode_bounds(index):
         e, k = int(index[lo]), int(iteration[lo])
-        recorded = rules.iterations.get(e)
-        if recorded is None:
-            problems.append(f"{where}: episode_index {e} is not an episode of meta/dipa.json "
-                            f"(0..{len(rules.iterations) - 1})")
+        recorded = None if rules.iterations is None else rules.iterations.get(e)
+        if not 0 <= e < rules.num_episodes or (rules.iterations is not None and recorded is None):
+            problems.append(f"{where}: episode_index {e} is not an episode of the dataset "
+                            f"(0..{rules.num_episodes - 1} in meta/info.json and meta/dipa.json)")
         elif np.any(iteration[lo:hi] != k):
             problems.append(f"{where}: episode {e} mixes iterations")
-        elif k != recorded:
+        elif recorded is not None and k != recorded:
             problems.append(f"{where}: episode {e} is of iteration {k}, meta/dipa.json records {recorded}")
         elif k < 1:
             problems.append(f"{where}: episode {e} has iteration {k}, not ≥ 1")

@@ -276,6 +276,24 @@ def check_journal(root: Path, journal, *, staged: bool = False) -> None:
         if not isinstance(rel, str) or not _DELETABLE_FILES.match(rel):
             raise DatasetError(f"{where} deletes {rel!r}, which is not a data file; nothing of it was applied")
         paths.inside(root, rel, where)
+    if journal["deletes"]:
+        _check_deletes_replaced(root, journal, where)
+
+
+def _check_deletes_replaced(root: Path, journal: dict, where: str) -> None:
+    """A commit deletes only what it replaces: every file it deletes is absent from the
+    manifest it renames into place (staged beside the journal, or already renamed when the
+    commit was interrupted). A journal that deletes a file its own commit still lists, or
+    deletes without renaming a manifest, is not one dipa wrote."""
+    staged = [tmp for tmp, final in journal["renames"] if final == layout.MANIFEST.as_posix()]
+    fix = ("nothing of it was applied — if no dipa was interrupted writing this dataset, move the journal "
+           f"out of it and run `dipa dataset verify --dataset {root}`")
+    path = root / staged[0] if staged and (root / staged[0]).exists() else root / layout.MANIFEST
+    if not (staged and path.exists()):
+        raise DatasetError(f"{where} deletes {journal['deletes'][0]!r} in a commit that writes no manifest; {fix}")
+    kept = [rel for rel in journal["deletes"] if rel in manifest.read(path)]
+    if kept:
+        raise DatasetError(f"{where} deletes {kept[0]!r}, which the commit it completes keeps; {fix}")
 
 
 def load_journal(root: Path) -> dict | None:
@@ -284,6 +302,9 @@ def load_journal(root: Path) -> dict | None:
     paths.check_no_links(root, layout.JOURNAL, "the commit journal")
     if not path.exists():
         return None
+    if path.is_dir():
+        raise DatasetError(f"{path} is a folder, not a commit journal; nothing was changed — move it out of "
+                           f"the dataset (`mv {path} ELSEWHERE`) and run the command again")
     if path.stat().st_size > limits.MAX_JOURNAL_BYTES:
         raise DatasetError(f"{path} is {path.stat().st_size} bytes, larger than any commit journal; "
                            f"nothing of it was applied")

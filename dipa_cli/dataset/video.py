@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import stat
 import subprocess
 import sys
 import tempfile
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.dataset import stats
+from dipa_cli.dataset import paths, stats
 from dipa_cli.errors import DatasetError
 
 TIMESTAMP_TOLERANCE_S = 1e-4
@@ -199,11 +198,10 @@ def info(path: Path) -> dict:
 def check_file(path: Path, where: str) -> None:
     """Refuse a video file that is a link, not a regular file, or larger than a video may be."""
     try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        raise DatasetError(f"{where}: {path} is missing") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise DatasetError(f"{where}: {path} is not a regular file")
+        paths.check_regular_file(path)
+    except DatasetError as err:
+        raise DatasetError(f"{where}: {err}") from None
+    st = os.lstat(path)
     if st.st_size > limits.MAX_VIDEO_BYTES:
         raise DatasetError(f"{where}: {path} is {st.st_size} bytes, more than the {limits.MAX_VIDEO_BYTES} "
                            f"a video file may have; refused unread")

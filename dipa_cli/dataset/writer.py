@@ -371,7 +371,7 @@ class DatasetWriter:
         problems += self._takeover_shape_problems(ep, t, a)
         if not problems:
             cols = self._frame_columns(ep, index, 0)
-            frame_rules = replace(frame_rules, iterations={index: ep.iteration})
+            frame_rules = replace(frame_rules, num_episodes=index + 1, iterations={index: ep.iteration})
             problems = [p.removeprefix("episode: ") for p in (rules.frame_problems(cols, frame_rules, "episode")
                                                               + rules.episode_problems(cols, frame_rules, "episode"))]
         keys = set(ds.video_keys)
