@@ -85,11 +85,11 @@ def main(work: Path) -> None:
         print(f"evaluation {name} {_file_hash(evaluation / name)}")
 
     # a takeover method: iteration 2 is driven by the learned system, the operator takes over
+    # (hg-dipa injects no disturbance: no Σ update between the iterations)
     dipa("collect", "--task", "reach", "--method", "hg-dipa", "--iter", "1", "--episodes", "3", "--seed", "7",
          "--dataset", str(work / "reach-hg"))
     dipa("train", "--dataset", str(work / "reach-hg"), "--iter", "1", "--seeds", "1", "--epochs", "5",
          "--device", "cpu")
-    dipa("update-disturbance", "--dataset", str(work / "reach-hg"), "--iter", "1")
     dipa("collect", "--task", "reach", "--method", "hg-dipa", "--iter", "2", "--episodes", "3", "--seed", "7",
          "--dataset", str(work / "reach-hg"))
     print(f"dataset reach-hg {_tree_hash(work / 'reach-hg', 'data')} {_tree_hash(work / 'reach-hg', 'meta')}")

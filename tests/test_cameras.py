@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DatasetSpec, DipaDataset, layout
-from dipa_cli.dataset.merge import merge_datasets
+from dipa_cli.convert.merge import merge_datasets
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from conftest import make_episode, tree_digest
@@ -595,7 +595,7 @@ def test_upgrading_a_format_1_dataset_writes_nothing_of_video(tmp_path):
     dataset is one without cameras to every command (collect refuses a camera on it)."""
     from lerobot.datasets import LeRobotDataset
 
-    from dipa_cli.dataset.upgrade import upgrade
+    from dipa_cli.convert.upgrade import upgrade
 
     from test_layout import FORMAT_1
 
@@ -630,7 +630,7 @@ def test_adopt_after_lerobots_edits_of_a_camera_dataset(tmp_path, spec):
     edit = pytest.importorskip("lerobot.scripts.lerobot_edit_dataset")
     from lerobot.datasets import LeRobotDataset
 
-    from dipa_cli.dataset.adopt import adopt
+    from dipa_cli.convert.adopt import adopt
 
     def run_edit(handler, operation, **paths):
         handler(edit.EditDatasetConfig(operation=operation, **{k: str(v) for k, v in paths.items()}))

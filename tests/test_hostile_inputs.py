@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import shutil
 import signal
 import struct
@@ -32,7 +33,7 @@ from mcap.writer import Writer
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
-from dipa_cli.dataset.mcap_io import export_mcap
+from dipa_cli.convert.mcap_export import export_mcap
 from dipa_cli.tasks.registry import load_task
 
 DATA = "ds/data/chunk-000/file-000.parquet"
@@ -89,7 +90,8 @@ def template(tmp_path_factory) -> Path:
 
 def snapshot(root: Path) -> dict[str, str]:
     """Every file (sha256) and folder under ``root``, the writer lock aside."""
-    return {str(p.relative_to(root)): "folder" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+    return {str(p.relative_to(root)): "folder" if p.is_dir() else "special" if not p.is_file()
+            else hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.name != ".dipa.lock"}
 
 
@@ -886,6 +888,89 @@ probe("view saved onto a folder", *VIEW, "sentinel")
 probe("view saved below a file", *VIEW, "sentinel/notes.txt/x.rrd")
 probe("view a dataset with truncated data", *VIEW, "x.rrd",
       setup=lambda ws: (ws / DATA).write_bytes((ws / DATA).read_bytes()[:300]))
+
+
+# Every reader as strict as validate; special files; journals; templates; the manifest -----
+
+def fifo(rel: str) -> Callable[[Path], None]:
+    """``rel`` replaced by a FIFO: opening it for reading would block until a writer comes."""
+    def setup(ws: Path) -> None:
+        (ws / rel).unlink()
+        os.mkfifo(ws / rel)
+    return setup
+
+
+def vectors(name: str, width: int, value: float, dtype=pa.float32()) -> Callable[[Path], None]:
+    return data_file(replace_column(name, lambda t: pa.FixedSizeListArray.from_arrays(
+        pa.array(np.full(t.num_rows * width, value), dtype), width)))
+
+
+def column(name: str, value: int) -> Callable[[Path], None]:
+    return data_file(replace_column(name, lambda t: pa.array(np.full(t.num_rows, value, np.int64))))
+
+
+IN_DS = (*COLLECT, "--dataset", "ds")
+for name, rel, commands in [("data file", DATA, {"validate": VALIDATE, "collect": IN_DS, "train": TRAIN}),
+                            ("tasks.parquet", "ds/meta/tasks.parquet", {"validate": VALIDATE, "collect": IN_DS})]:
+    for command, args in commands.items():
+        probe(f"{command} with a FIFO for the {name}", *args, setup=fifo(rel), says="FIFO")
+
+for name, setup, says in [
+    ("modes outside the table", MODES_OUTSIDE, "not in the mode table"),
+    ("an iteration meta/dipa.json does not record", column("iteration", 2), "meta/dipa.json records 1"),
+    ("all-NaN actions", vectors("action", 3, float("nan")), "action has NaN"),
+    ("+inf states", vectors("observation.state", 3, float("inf")), "observation.state has NaN or infinite"),
+    ("episode_index -3", column("episode_index", -3), "episode_index -3 is not an episode"),
+    ("episode_index 2**62", column("episode_index", 2**62), f"episode_index {2**62} is not an episode"),
+    ("float64 actions", vectors("action", 3, 0.5, pa.float64()), "holds double, expected float32"),
+    ("duplicate mode ids in the sidecar", sidecar(lambda m: m["modes"][1].update(id=0)), "mode ids must be 0..M-1"),
+]:
+    probe(f"collect into a dataset with {name}", *IN_DS, setup=setup, says=says)
+    if name != "modes outside the table":  # "train on a dataset with modes outside the table" above
+        probe(f"train on a dataset with {name}", *TRAIN, setup=setup, says=says)
+probe("update-disturbance on a dataset with an iteration meta/dipa.json does not record", *UPDATE,
+      setup=column("iteration", 2), says="meta/dipa.json records 1")
+probe("export-mcap a dataset with float64 actions", *EXPORT, setup=vectors("action", 3, 0.5, pa.float64()),
+      says="holds double, expected float32")
+probe("merge a source with episode_index -3", *MERGE, setup=column("episode_index", -3),
+      says="episode_index -3 is not an episode")
+probe("evaluate a dataset whose cycle is [0, 5, 0]", *EVALUATE,
+      setup=sidecar(lambda m: m.update(cycle=[0, 5, 0])), says="the cycle names a mode that is not in the mode table")
+
+probe("info with a journal that deletes a committed data file", "dataset", "info", "--dataset", "ds",
+      setup=write("ds/meta/.dipa-journal.json", json.dumps({"renames": [], "deletes": [DATA.removeprefix("ds/")]})),
+      says="nothing of it was applied")
+probe("info with a folder in the journal's place", "dataset", "info", "--dataset", "ds",
+      setup=lambda ws: (ws / "ds/meta/.dipa-journal.json").mkdir(), says=".dipa-journal.json is a folder")
+
+for name, data_path in [("pointing outside", "../sentinel/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"),
+                       ("with attribute access", "data/chunk-{chunk_index.__class__}/file-{file_index:03d}.parquet"),
+                       ("malformed", "data/chunk-{chunk_index:03d/file-{file_index:03d}.parquet")]:
+    for command, args in [("validate", VALIDATE), ("collect", IN_DS), ("train", TRAIN)]:
+        probe(f"{command} with a data_path template {name}", *args,
+              setup=info(lambda i, t=data_path: i.update(data_path=t)), says="expected LeRobot's")
+probe("validate with a video_path template pointing outside", *VALIDATE,
+      setup=info(lambda i: i.update(video_path="../../{video_key}.mp4")), says="expected LeRobot's")
+
+for name, change, says in [("of version 99", lambda m: m.update(version=99), "version 99"),
+                           ("listing a size of 10**30", lambda m: next(iter(m["files"].values())).update(size=10**30),
+                            "not a readable manifest")]:
+    probe(f"collect into a dataset with a manifest {name}", *IN_DS, setup=edit_json("ds/meta/manifest.json", change),
+          says=says)
+
+
+def moved_out(rel: str) -> Callable[[Path], None]:
+    """``plain/rel`` moved to the sentinel folder, a symbolic link left in its place."""
+    def setup(ws: Path) -> None:
+        outside = ws / "sentinel" / Path(rel).name
+        shutil.move(ws / "plain" / rel, outside)
+        (ws / "plain" / rel).symlink_to(outside)
+    return setup
+
+
+for name, rel in [("data file", "data/chunk-000/file-000.parquet"), ("meta/episodes folder", "meta/episodes")]:
+    probe(f"import-lerobot a source whose {name} is a link out of it", *LEROBOT, setup=moved_out(rel),
+          says="is a symbolic link")
 
 
 # The check ---------------------------------------------------------------------------------

@@ -13,8 +13,8 @@ from conftest import tree_digest
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
-from dipa_cli.dataset import upgrade as upgrade_module
-from dipa_cli.dataset.importing import ModeLabel, import_lerobot
+from dipa_cli.convert import upgrade as upgrade_module
+from dipa_cli.convert.import_lerobot import ModeLabel, import_lerobot
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError, DipaError
@@ -228,7 +228,7 @@ def test_a_missing_environment_state_feature_is_refused_on_open(tmp_path):
 
 
 def test_a_recording_exported_before_the_split_gets_the_tasks_environment_state():
-    from dipa_cli.dataset.mcap_io import recording_spec
+    from dipa_cli.convert.mcap_import import recording_spec
 
     task = load_task("reach")
     spec = DatasetSpec.from_task(task, method="dipa")

@@ -21,7 +21,7 @@ from click.testing import CliRunner
 from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
-from dipa_cli.dataset.adopt import adopt
+from dipa_cli.convert.adopt import adopt
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError

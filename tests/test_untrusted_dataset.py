@@ -8,6 +8,8 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,6 +216,18 @@ def test_the_dataset_folder_itself_may_be_a_link(world, tmp_path):
     os.symlink(root, tmp_path / "shortcut")
     code, out, err = run("dataset", "validate", "--dataset", tmp_path / "shortcut")
     assert code == 0, err
+
+
+
+@pytest.mark.parametrize("command", ["validate", "train", "update-disturbance", "evaluate"])
+def test_the_root_folder_is_refused_at_once_without_walking_it(command):
+    """``--dataset /`` is not a dataset: said before anything walks the filesystem below it
+    (or imports torch), in well under the seconds a walk of ``/`` takes."""
+    args = {k: v for k, v in commands(Path("/")).items()}[command]
+    started = time.monotonic()
+    code, out, err = run(*args)
+    assert time.monotonic() - started < 5.0
+    assert code == 2 and err == "error: / is not a dataset (no meta/info.json)\n", (code, out, err)
 
 
 # Metadata of the wrong type or size -------------------------------------------------------
@@ -439,8 +453,8 @@ import sys, time
 from pathlib import Path
 import dipa_cli.dataset.dataset as dataset
 import mcap.writer
-from dipa_cli.dataset.merge import merge_datasets
-from dipa_cli.dataset.mcap_io import export_mcap
+from dipa_cli.convert.merge import merge_datasets
+from dipa_cli.convert.mcap_export import export_mcap
 
 def stall(*args, **kwargs):
     print("staged", flush=True)

@@ -91,7 +91,7 @@ def import_lerobot_cmd(source: Path, out: Path, mode_table: tuple, mode_name: st
       dipa dataset import-lerobot ~/lerobot/reach --out datasets/reach \\
           --mode 0=reach:manual --mode 1=press:auto
     """
-    from dipa_cli.dataset.importing import ModeLabel, import_lerobot
+    from dipa_cli.convert.import_lerobot import ModeLabel, import_lerobot
     from dipa_cli.errors import DatasetError
 
     if mode_table and mode_name is not None:
@@ -122,7 +122,7 @@ def label_modes_cmd(source: Path, rules: Path, out: Path):
       dipa dataset label-modes ~/lerobot/my_arm --rules modes.toml --out datasets/my_arm-modes
       dipa train --dataset datasets/my_arm-modes --iter 1 --method bcpa
     """
-    from dipa_cli.dataset.labelling import label_modes
+    from dipa_cli.convert.labelling import label_modes
     from dipa_cli.dataset.paths import read_toml
 
     result = label_modes(source, read_toml(rules, "rules file"), out, rules_name=str(rules))
@@ -226,7 +226,7 @@ def merge_cmd(a: Path, b: Path, out: Path):
     Example:
       dipa dataset merge robot-a/reach-dipa robot-b/reach-dipa --out datasets/reach-dipa
     """
-    from dipa_cli.dataset.merge import merge_datasets
+    from dipa_cli.convert.merge import merge_datasets
 
     merged = merge_datasets(a, b, out)
     click.echo(f"{out}: {merged.num_episodes} episodes, {merged.num_frames} frames, "
@@ -256,7 +256,7 @@ def adopt_cmd(root: Path, sources: tuple[Path, ...]):
       dipa dataset adopt --dataset datasets/pp-short --from datasets/pp
       dipa dataset adopt --dataset datasets/pp-restats
     """
-    from dipa_cli.dataset.adopt import adopt
+    from dipa_cli.convert.adopt import adopt
 
     report = adopt(root, sources)
     how = f"meta/dipa.json rebuilt from {len(sources)} source{'s' if len(sources) > 1 else ''}" if report.rebuilt \
@@ -292,7 +292,7 @@ def upgrade_cmd(root: Path | None, experiment: Path | None):
       dipa dataset upgrade --experiment datasets/pick_place-study
     """
     from dipa_cli.dataset.sidecar import FORMAT_VERSION
-    from dipa_cli.dataset.upgrade import datasets_in, upgrade
+    from dipa_cli.convert.upgrade import datasets_in, upgrade
 
     if (root is None) == (experiment is None):
         raise click.UsageError("give one of --dataset and --experiment")

@@ -49,7 +49,7 @@ def export_mcap_cmd(dataset: Path, out: Path, episode_ids: str | None):
     Example:
       dipa export-mcap --dataset datasets/reach-dipa --out reach.mcap --episode-ids 0-4
     """
-    from dipa_cli.dataset.mcap_io import export_mcap
+    from dipa_cli.convert.mcap_export import export_mcap
 
     count = export_mcap(dataset, out, parse_episode_ids(episode_ids))
     click.echo(f"{out}: {count} episodes of {dataset}")
@@ -75,7 +75,7 @@ def import_mcap_cmd(recording: Path, dataset: Path, iteration: int, mapping: Pat
       dipa import-mcap teleop.mcap --dataset datasets/soil-real --iter 1 --map ur5e.json
       dipa import-mcap reach.mcap --dataset datasets/reach-copy --iter 1
     """
-    from dipa_cli.dataset.mcap_io import import_mcap, load_mapping
+    from dipa_cli.convert.mcap_import import import_mcap, load_mapping
 
     loaded = load_mapping(mapping) if mapping else None
     spec = _task_spec(loaded.task) if loaded and loaded.task else None

@@ -17,7 +17,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from dipa_cli.dataset import video, writer
+from dipa_cli.dataset import manifest, video, writer
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, check_is_dipa_dataset, load_metadata
 from dipa_cli.dataset.reader import DatasetReader
@@ -75,6 +75,7 @@ class DipaDataset(DatasetMetadata):
         lock.acquire()
         try:
             roll_forward(root)
+            manifest.load(root)  # a manifest the commit could not extend is refused before anything is recorded
             info, meta = load_metadata(root)
             writer.check_files(root, info)
             dataset = cls(root, info, meta, lock)

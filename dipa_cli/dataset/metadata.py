@@ -324,7 +324,4 @@ def check_is_dipa_dataset(root: Path) -> None:
         what = f"no {', '.join(missing)} feature{'s' if len(missing) > 1 else ''}" if missing else "no meta/dipa.json"
         raise DatasetError(f"{root} is a plain LeRobot dataset ({what}); "
                            f"bring it in with `dipa dataset import-lerobot {root} --out DIR`")
-    links = paths.links_under(root)
-    if links:
-        raise DatasetError(f"{links[0]} is a symbolic link; a dataset may not hold links "
-                           f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
+    paths.check_no_links_under(root)

@@ -94,6 +94,15 @@ def _check_regular_mode(path: Path, mode: int) -> None:
         raise DatasetError(f"{path} is {kind}, not a regular file; nothing was read — move it out of the way")
 
 
+def check_no_links_under(root: Path) -> None:
+    """Refuse a folder from elsewhere (a dataset, an import's source) that holds a symbolic link
+    anywhere below it: a link could point anywhere, and nothing behind one is read."""
+    links = links_under(root)
+    if links:
+        raise DatasetError(f"{links[0]} is a symbolic link; a dataset may not hold links "
+                           f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
+
+
 def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
     """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
     would block), or over ``limit`` bytes."""

@@ -51,8 +51,8 @@ class DatasetReader:
                 problems = (rules.frame_problems(cols, frame_rules, where)
                             + rules.episode_problems(cols, frame_rules, where))
             if problems:
-                raise DatasetError(f"{problems[0]}; nothing was read from it — run "
-                                   f"`dipa dataset validate --dataset {ds.root}`")
+                raise DatasetError(f"{problems[0]}; nothing is trained, estimated, exported or appended from it "
+                                   f"— run `dipa dataset validate --dataset {ds.root}`")
             yield where, cols
 
     def check_frames(self) -> None:

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, sidecar, video

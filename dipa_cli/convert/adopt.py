@@ -44,7 +44,7 @@ from dipa_cli.dataset.io_utils import read_parquet, write_data_file
 from dipa_cli.dataset.metadata import state_split
 from dipa_cli.dataset.reader import DatasetReader
 from dipa_cli.dataset.episode import Episode
-from dipa_cli.dataset.merge import configuration_conflicts, merged_sigma_history
+from dipa_cli.convert.merge import configuration_conflicts, merged_sigma_history
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.dataset.validate import check_valid, validate
 from dipa_cli.errors import DatasetError
@@ -73,9 +73,7 @@ def _check_edited_folder(root: Path) -> None:
     without links that still has every dipa column."""
     if not root.is_dir():
         raise DatasetError(f"{root} is not a folder" if root.exists() else f"{root} does not exist")
-    links = paths.links_under(root)
-    if links:
-        raise DatasetError(f"{links[0]} is a symbolic link; a dataset may not hold links (copy the files in instead)")
+    paths.check_no_links_under(root)
     if not (root / layout.INFO).exists():
         raise DatasetError(f"{root} is not a LeRobot dataset (no meta/info.json)")
     info = paths.read_json(root / layout.INFO)

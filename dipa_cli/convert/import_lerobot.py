@@ -43,8 +43,10 @@ def _vector_feature(source: Path, features: dict, key: str) -> tuple[int, list[s
 
 def _read_info(source: Path) -> dict:
     info_path = source / layout.INFO
+    paths.check_no_links(source, layout.INFO, "the source")
     if not info_path.exists():
         raise DatasetError(f"{source} is not a LeRobot dataset (no meta/info.json)")
+    paths.check_no_links_under(source)  # nothing is read from outside the source
     info = paths.read_json(info_path)
     if not isinstance(info, dict):
         raise DatasetError(f"{info_path} is not a JSON object")
