@@ -14,13 +14,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 VOLATILE = {"created", "host", "duration_s", "timing", "elapsed_s", "wall_s", "started", "finished",
-            "provenance", "hostname", "seconds"}
+            "provenance", "hostname", "seconds", "dataset"}
+SET_ID = re.compile(r"set-[0-9a-f]{16}")
+"""A checkpoint set's random folder name (``set-<16 hex>``): named, not hashed."""
 
 
 def _strip(value):
@@ -33,7 +36,7 @@ def _strip(value):
 
 def _file_hash(path: Path) -> str:
     if path.suffix == ".json":
-        data = json.dumps(_strip(json.loads(path.read_bytes())), sort_keys=True).encode()
+        data = SET_ID.sub("set-X", json.dumps(_strip(json.loads(path.read_bytes())), sort_keys=True)).encode()
     else:
         data = path.read_bytes()
     return hashlib.sha256(data).hexdigest()[:16]
@@ -42,8 +45,8 @@ def _file_hash(path: Path) -> str:
 def _tree_hash(root: Path, under: str) -> str:
     digest = hashlib.sha256()
     for path in sorted((root / under).rglob("*")):
-        rel = path.relative_to(root).as_posix()
-        if not path.is_file() or rel.endswith((".lock", "manifest.json")) or "timing" in path.name:
+        rel = SET_ID.sub("set-X", path.relative_to(root).as_posix())
+        if not path.is_file() or rel.endswith((".lock", "manifest.json", "current.json")) or "timing" in path.name:
             continue
         digest.update(f"{rel} {_file_hash(path)}\n".encode())
     return digest.hexdigest()[:16]
