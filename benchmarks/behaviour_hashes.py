@@ -53,6 +53,8 @@ def _tree_hash(root: Path, under: str) -> str:
 
 
 def dipa(*args: str) -> None:
+    if args[0] == "collect":  # one commit per collection: commits by wall time aggregate statistics
+        args = (*args, "--commit-every", "1000000")  # in another order, which moves their last bits
     subprocess.run([sys.executable, "-m", "dipa_cli", *args], check=True, stdout=subprocess.DEVNULL)
 
 

@@ -27,6 +27,7 @@ class Clock:
 
     def __init__(self):
         self.seconds = 0.0
+        self.by_name: dict[str, float] = {}
         self._depth = 0
         self._restore = []
 
@@ -41,7 +42,9 @@ class Clock:
             finally:
                 self._depth -= 1
                 if self._depth == 0:
-                    self.seconds += time.perf_counter() - started
+                    spent = time.perf_counter() - started
+                    self.seconds += spent
+                    self.by_name[name] = self.by_name.get(name, 0.0) + spent
 
         setattr(owner, name, timed)
         self._restore.append((owner, name, original))
@@ -85,13 +88,14 @@ def main() -> None:
                 total = dipa(*args)
             finally:
                 clock.unwrap()
-            rows.append((name, total, clock.seconds))
+            rows.append((name, total, clock.seconds, clock.by_name))
 
     print(f"dataset: pick_place N=1, {options.existing} episodes; collect appends {options.new}, "
           f"train {options.epochs} epochs, 1 seed")
-    print(f"{'command':<8} {'total s':>9} {'checks s':>9} {'share':>7}")
-    for name, total, checks in rows:
-        print(f"{name:<8} {total:9.2f} {checks:9.3f} {100 * checks / total:6.2f}%")
+    print(f"{'command':<8} {'total s':>9} {'checks s':>9} {'share':>7}  of which")
+    for name, total, checks, by_name in rows:
+        parts = ", ".join(f"{n} {s:.3f} s" for n, s in by_name.items())
+        print(f"{name:<8} {total:9.2f} {checks:9.3f} {100 * checks / total:6.2f}%  {parts}")
 
 
 if __name__ == "__main__":

@@ -238,7 +238,7 @@ def load_results(path: Path) -> tuple[list[RunResult], dict]:
 
 def load_rollouts(run: RunResult, evaluation: str):
     """The stored test rollouts of one evaluation as a pyarrow table."""
-    import pyarrow.parquet as pq
+    from dipa_cli.dataset.io_utils import read_parquet
 
     path = run.root / "dipa" / "evaluations" / evaluation / "rollouts.parquet"
-    return pq.read_table(path) if path.exists() else None
+    return read_parquet(path) if path.exists() else None
