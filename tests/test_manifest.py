@@ -117,7 +117,7 @@ def test_a_damaged_manifest_is_one_line_and_blocks_commits(root):
     code, _, err = run("dataset", "verify", "--dataset", root)
     assert code == 2 and "not a readable manifest" in err and err.count("\n") == 1
     before = sorted(p.name for p in root.rglob("*"))
-    with DipaDataset.open(root, write=True) as ds, pytest.raises(DatasetError, match="not a readable manifest"):
-        ds.append_episode(make_episode(np.random.default_rng(3)))
+    with pytest.raises(DatasetError, match="not a readable manifest"):  # a writer is refused before it records anything
+        DipaDataset.open(root, write=True)
     assert sorted(p.name for p in root.rglob("*")) == before  # no temporary files left behind
     assert json.loads((root / "meta/info.json").read_text())["total_episodes"] == 3

@@ -91,7 +91,7 @@ def check_regular_file(path: Path) -> Path:
 def _check_regular_mode(path: Path, mode: int) -> None:
     if not stat.S_ISREG(mode):
         kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
-        raise DatasetError(f"{path} is {kind}, not a regular file; nothing was read — move it out of the way")
+        raise DatasetError(f"{path} is not a regular file ({kind}); nothing was read — move it out of the way")
 
 
 def check_no_links_under(root: Path) -> None:
