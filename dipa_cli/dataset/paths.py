@@ -72,6 +72,37 @@ def links_under(root: Path) -> list[Path]:
     return sorted(found)
 
 
+def check_regular_file(path: Path) -> Path:
+    """``path`` when it is a regular file, refused in one line before anything opens it when it is
+    a link, a FIFO (opening one blocks until a writer comes), a device or a folder. For the files
+    a library opens by name (parquet, mp4, safetensors, MCAP); ``read_file`` checks its own."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        raise DatasetError(f"{path} is missing") from None
+    except OSError as err:
+        raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
+    if stat.S_ISLNK(mode):
+        raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links (copy the file in instead)")
+    _check_regular_mode(path, mode)
+    return path
+
+
+def _check_regular_mode(path: Path, mode: int) -> None:
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
+        raise DatasetError(f"{path} is not a regular file ({kind}); nothing was read — move it out of the way")
+
+
+def check_no_links_under(root: Path) -> None:
+    """Refuse a folder from elsewhere (a dataset, an import's source) that holds a symbolic link
+    anywhere below it: a link could point anywhere, and nothing behind one is read."""
+    links = links_under(root)
+    if links:
+        raise DatasetError(f"{links[0]} is a symbolic link; a dataset may not hold links "
+                           f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
+
+
 def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
     """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
     would block), or over ``limit`` bytes."""
@@ -85,10 +116,11 @@ def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
             raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links "
                                f"(copy the file in instead)") from None
         raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        _check_regular_mode(path, info.st_mode)
     with os.fdopen(fd, "rb") as f:
-        info = os.fstat(f.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise DatasetError(f"{path} is not a regular file")
         if info.st_size > limit:
             raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
                                f"kind may have; refused unread")

@@ -19,7 +19,8 @@ import pyarrow as pa
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths
-from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset, column_to_numpy, read_parquet
+from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
+from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import new_folder
 from dipa_cli.dataset.validate import spec_problems
@@ -42,8 +43,10 @@ def _vector_feature(source: Path, features: dict, key: str) -> tuple[int, list[s
 
 def _read_info(source: Path) -> dict:
     info_path = source / layout.INFO
+    paths.check_no_links(source, layout.INFO, "the source")
     if not info_path.exists():
         raise DatasetError(f"{source} is not a LeRobot dataset (no meta/info.json)")
+    paths.check_no_links_under(source)  # nothing is read from outside the source
     info = paths.read_json(info_path)
     if not isinstance(info, dict):
         raise DatasetError(f"{info_path} is not a JSON object")
