@@ -13,12 +13,13 @@ export MUJOCO_GL := egl
 
 env: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(wildcard plugins/*/pyproject.toml)
 	@python3 -c 'import sys; sys.exit(sys.version_info < (3, 12))' || \
 	  { echo "dipa needs Python >= 3.12 (python3 is $$(python3 --version)); with pyenv: pyenv install 3.12" >&2; exit 1; }
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet $(addprefix -e ,$(wildcard plugins/*))  # LeRobot's plugins (docs/lerobot.md)
 	@touch $@
 
 demo: $(STAMP)

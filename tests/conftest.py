@@ -92,3 +92,21 @@ def install_plugin(tmp_path, monkeypatch):
     yield install
     registry._entry_points.cache_clear()
     operators._group.cache_clear()
+
+
+PLUGINS = Path(__file__).resolve().parents[1] / "plugins"
+
+
+@pytest.fixture
+def lerobot_plugins(tmp_path) -> dict[str, str]:
+    """The environment of a subprocess that sees dipa's LeRobot plugin distributions (``plugins/``)
+    as ``pip install -e plugins/<name>`` would make them seen: a dist-info of each in a folder on
+    its path, the plugin's folder and this checkout on ``PYTHONPATH``."""
+    site = tmp_path / "plugin-site"
+    for folder in sorted(PLUGINS.iterdir()):
+        info = site / f"{folder.name}-0.1.0.dist-info"
+        info.mkdir(parents=True)
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {folder.name}\nVersion: 0.1.0\n")
+    path = [str(site), *(str(p) for p in sorted(PLUGINS.iterdir())), str(PLUGINS.parent)]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(path + [os.environ.get("PYTHONPATH", "")]),
+            "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
