@@ -72,6 +72,7 @@ def main() -> None:
 def _add_commands() -> None:
     from dipa_cli.cli.collect_cmd import collect
     from dipa_cli.cli.dataset_cmds import dataset
+    from dipa_cli.cli.export_policy_cmd import export_policy
 
     from dipa_cli.cli.learn_cmds import evaluate, train, update_disturbance
 
@@ -82,7 +83,7 @@ def _add_commands() -> None:
     from dipa_cli.cli.view_cmd import view
 
     for command in (collect, train, update_disturbance, evaluate, run, report, demo, dataset, export_mcap_cmd,
-                    import_mcap_cmd, view, methods, tasks, operators):
+                    import_mcap_cmd, export_policy, view, methods, tasks, operators):
         cli.add_command(command)
 
 

@@ -48,19 +48,21 @@ class DipaPolicy(PreTrainedPolicy):
         from dipa_cli.tasks import task_from_config
 
         self.task = task_from_config(config.task_name, config.task_config)
-        names = [n for key in config.state_layout for n in config.state_layout[key]]
-        if sorted(names) != sorted(meta["state_names"]):
-            raise DipaError(f"{where}: state_layout names {names}, not the system's state {meta['state_names']}")
-        self._layout = [(key, np.array([meta["state_names"].index(n) for n in dims], np.int64))
-                        for key, dims in config.state_layout.items()]
+        observed = [n for key in config.state_layout for n in config.state_layout[key]]
+        missing = [n for n in meta["state_names"] if n not in observed]
+        if missing or len(set(observed)) != len(observed):
+            raise DipaError(f"{where}: state_layout must name each dimension once and every state name; "
+                            f"{missing[:1] or 'a name twice'}")
+        self._state_index = np.array([observed.index(n) for n in meta["state_names"]], np.int64)
         self.networks = nn.ModuleDict({name: _Network(network_dims(entry)) for name, entry in meta["networks"].items()})
         if config.robot_targets:
-            missing = [n for n in config.action_feature_names or [] if n not in meta["state_names"]]
-            if missing or not config.action_feature_names:
-                raise DipaError(f"{where}: robot targets need every action feature among the observed state "
-                                f"names; {missing[:1] or 'none named'}")
-            self._moved = [(config.action_feature_names.index(n), a) for a, n in enumerate(meta["action_names"])]
-            self._held = np.array([meta["state_names"].index(n) for n in config.action_feature_names], np.int64)
+            targets = config.action_feature_names or []
+            unobserved = [n for n in targets if n not in observed]
+            if unobserved or not targets:
+                raise DipaError(f"{where}: robot targets need every action feature observed; "
+                                f"{unobserved[:1] or 'none named'}")
+            self._moved = [(targets.index(n), a) for a, n in enumerate(meta["action_names"])]
+            self._held = np.array([observed.index(n) for n in targets], np.int64)
         self._system: LearnedSystem | None = None
         self._modes: np.ndarray | None = None
 
@@ -92,19 +94,16 @@ class DipaPolicy(PreTrainedPolicy):
     def forward(self, batch):
         raise NotImplementedError("a dipa policy is trained by `dipa train`, then exported with `dipa export-policy`")
 
-    def states(self, batch) -> np.ndarray:
-        """The (B, S) state vectors in the system's order, from the observation vectors."""
-        parts = [(index, batch[key].detach().cpu().numpy().astype(np.float32)) for key, index in self._layout]
-        rows = parts[0][1].shape[0]
-        states = np.empty((rows, len(self.config.system["state_names"])), np.float32)
-        for index, values in parts:
-            states[:, index] = values.reshape(rows, -1)
-        return states
+    def observed(self, batch) -> np.ndarray:
+        """The (B, N) observation vectors of ``state_layout``, side by side."""
+        return np.concatenate([batch[key].detach().cpu().numpy().astype(np.float32).reshape(len(batch[key]), -1)
+                               for key in self.config.state_layout], axis=1)
 
     @torch.no_grad()
     def select_action(self, batch, **kwargs) -> torch.Tensor:
         system, task = self.system(), self.task
-        states = self.states(batch)
+        observed = self.observed(batch)
+        states = np.ascontiguousarray(observed[:, self._state_index])
         if self._modes is None or len(self._modes) != len(states):
             self._modes = np.full(len(states), task.cycle[0], np.int64)
         if system.partial_automation:
@@ -116,13 +115,13 @@ class DipaPolicy(PreTrainedPolicy):
         for row in np.flatnonzero(~manual):
             actions[row] = task.auto_action(int(self._modes[row]), states[row])
         if self.config.robot_targets:
-            actions = self._robot_targets(states, actions)
+            actions = self._robot_targets(observed, actions)
         return torch.from_numpy(actions)
 
-    def _robot_targets(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def _robot_targets(self, observed: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Where the robot is plus the dipa action, as dipa's robot env sends it."""
         task = self.task
-        targets = states[:, self._held].astype(np.float64)
+        targets = observed[:, self._held].astype(np.float64)
         change = np.clip(actions.astype(np.float64), -task.max_step, task.max_step)
         for column, a in self._moved:
             targets[:, column] = np.clip(targets[:, column] + change[:, a], task.low[a], task.high[a])

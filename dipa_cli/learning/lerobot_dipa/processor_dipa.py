@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.processor import AddBatchDimensionProcessorStep, DeviceProcessorStep, RenameObservationsProcessorStep
+from lerobot.processor.factory import make_policy_processor_pipelines
 
 
 def make_dipa_pre_post_processors(config, dataset_stats=None):
-    steps = make_default_policy_processor_steps(config, None)
-    return make_policy_processor_pipelines(input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device],
-                                           output_steps=[steps.to_cpu])
+    return make_policy_processor_pipelines(
+        input_steps=[RenameObservationsProcessorStep(rename_map={}), AddBatchDimensionProcessorStep(),
+                     DeviceProcessorStep(device=config.device)],
+        output_steps=[DeviceProcessorStep(device="cpu")])
