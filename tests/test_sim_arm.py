@@ -3,8 +3,10 @@
 ``lerobot-rollout`` runs the exported DIPA policy on it, and LeRobot's keyboard teleoperator
 drives it in ``dipa collect``, ``lerobot-teleoperate`` and ``lerobot-record`` (under Xvfb)."""
 
+import importlib.util
 import json
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -135,25 +137,33 @@ def test_lerobot_rollout_runs_the_exported_dipa_policy_on_the_sim_arm(trained_ar
 
 # The keyboard, under a virtual X display ---------------------------------------------------
 
-needs_x = [pytest.mark.skipif(shutil.which("Xvfb") is None, reason="needs Xvfb (Debian: apt-get install xvfb)"),
-           pytest.mark.skipif(shutil.which("xdotool") is None, reason="needs xdotool (Debian: apt-get install xdotool)")]
+def needs_x(test):
+    for program, package in (("Xvfb", "xvfb"), ("xdotool", "xdotool")):
+        test = pytest.mark.skipif(shutil.which(program) is None,
+                                  reason=f"needs {program} (Debian: apt-get install {package})")(test)
+    return pytest.mark.skipif(importlib.util.find_spec("pynput") is None,
+                              reason="LeRobot's keyboard needs pynput (lerobot[pynput-dep])")(test)
 
 
 @pytest.fixture
 def display():
-    pytest.importorskip("pynput", reason="LeRobot's keyboard needs pynput (lerobot[pynput-dep])")
-    read, write = os.pipe()
-    server = subprocess.Popen(["Xvfb", "-displayfd", str(write), "-screen", "0", "640x480x24", "-nolisten", "tcp"],
-                              pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(write)
-    number = os.read(read, 16).decode().strip()
-    os.close(read)
-    if not number:
+    """A virtual X display of its own: a random number, since machines shared by several sessions
+    share X's abstract socket names."""
+    for number in random.Random().sample(range(100, 30000), 5):
+        server = subprocess.Popen(["Xvfb", f":{number}", "-screen", "0", "640x480x24", "-nolisten", "tcp"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 20
+        while server.poll() is None and time.monotonic() < deadline:
+            if subprocess.run(["xdotool", "getmouselocation"], env={**os.environ, "DISPLAY": f":{number}"},
+                              capture_output=True).returncode == 0:
+                yield f":{number}"
+                server.terminate()
+                server.wait()
+                return
+            time.sleep(0.2)
         server.kill()
-        pytest.fail("Xvfb did not start")
-    yield f":{number}"
-    server.kill()
-    server.wait()
+        server.wait()
+    pytest.fail("Xvfb did not start")
 
 
 def keys(display, *args):
@@ -166,12 +176,12 @@ def hold(display, key, seconds):
     keys(display, "keyup", key)
 
 
-def start(command, env, ready: str, log: Path):
-    """``command`` in the background, once its stderr shows ``ready``."""
+def start(command, env, ready, log: Path):
+    """``command`` in the background, once its output shows ``ready`` (text) or ``ready()`` holds."""
     stream = log.open("w")
     process = subprocess.Popen(command, stdout=stream, stderr=subprocess.STDOUT, env=env)
     deadline = time.monotonic() + 300
-    while ready not in log.read_text():
+    while not (ready() if callable(ready) else ready in log.read_text()):
         if process.poll() is not None or time.monotonic() > deadline:
             process.kill()
             pytest.fail(f"{command[0]} did not start: {log.read_text()[-2000:]}")
@@ -180,13 +190,11 @@ def start(command, env, ready: str, log: Path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("_", [None], ids=["keyboard"])
-def test_lerobot_s_keyboard_drives_the_sim_arm_in_dipa_collect(_, display, tmp_path, lerobot_plugins):
-    for mark in needs_x:
-        if mark.args[0]:
-            pytest.skip(mark.kwargs["reason"])
+@needs_x
+def test_lerobot_s_keyboard_drives_the_sim_arm_in_dipa_collect(display, tmp_path, lerobot_plugins):
     task_file = tmp_path / "sim_arm.toml"  # paced: a person's key presses last many steps
-    task_file.write_text(TASK_FILE.read_text().replace("realtime = false", "realtime = true"))
+    task_file.write_text(TASK_FILE.read_text().replace("realtime = false", "realtime = true")
+                         .replace("max_steps = 80", "max_steps = 300"))
     env = {**lerobot_plugins, "DISPLAY": display, "HF_LEROBOT_CALIBRATION": str(tmp_path / "calibration")}
     root = tmp_path / "keyboard"
     command = [str(BIN / "dipa"), "collect", "--task-file", str(task_file), "--iter", "1", "--episodes", "1",
@@ -194,13 +202,16 @@ def test_lerobot_s_keyboard_drives_the_sim_arm_in_dipa_collect(_, display, tmp_p
                "--events.type=keyboard", "--operator-option", "switch=n", "--operator-option", "stop=q",
                "--operator-option", "end=e", "--operator-option", "absolute=false", "--operator-option",
                'keys={"x.pos": "delta_x", "y.pos": "delta_y", "z.pos": "delta_z"}']
-    process = start(command, env, "collect iter 1", tmp_path / "collect.log")
-    time.sleep(1.5)
+    # LeRobot makes a device's calibration folder as it makes the device, just before connecting it
+    events_made = (tmp_path / "calibration" / "teleoperators" / "keyboard").is_dir
+    process = start(command, env, events_made, tmp_path / "collect.log")
+    time.sleep(2.0)
     hold(display, "Left", 0.6)   # keyboard_ee: left is +x
     hold(display, "Down", 0.4)   # down is +y
-    keys(display, "key", "n")    # the automatic press
+    # LeRobot's keyboard reports the keys held when it is read: a press must outlast a step (0.1 s)
+    hold(display, "n", 0.3)      # the automatic press
     time.sleep(1.5)
-    keys(display, "key", "e")    # end the episode, kept
+    hold(display, "e", 0.3)      # end the episode, kept
     assert process.wait(timeout=120) == 0, (tmp_path / "collect.log").read_text()[-3000:]
     ds = DipaDataset.open(root)
     (episode,) = list(ds.iter_episodes())
@@ -211,10 +222,8 @@ def test_lerobot_s_keyboard_drives_the_sim_arm_in_dipa_collect(_, display, tmp_p
 
 
 @pytest.mark.slow
+@needs_x
 def test_lerobot_teleoperate_and_lerobot_record_drive_the_sim_arm(display, tmp_path, lerobot_plugins):
-    for mark in needs_x:
-        if mark.args[0]:
-            pytest.skip(mark.kwargs["reason"])
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     env = {**lerobot_plugins, "DISPLAY": display, "HF_LEROBOT_CALIBRATION": str(tmp_path / "calibration")}
@@ -234,10 +243,11 @@ def test_lerobot_teleoperate_and_lerobot_record_drive_the_sim_arm(display, tmp_p
                "--dataset.fps=10", "--display_data=false", "--play_sounds=false"]
     process = start(command, env, "Recording episode", tmp_path / "record.log")
     time.sleep(1.0)
-    hold(display, "Left", 1.0)
+    hold(display, "Down", 1.0)  # +y (lerobot-record's own listener takes left, right and escape)
     assert process.wait(timeout=300) == 0, (tmp_path / "record.log").read_text()[-3000:]
     ds = LeRobotDataset("local/sim_arm", root=recorded)
-    x = np.array([ds[i]["observation.state"][0].item() for i in range(len(ds))])
-    delta_x = np.array([ds[i]["action"][0].item() for i in range(len(ds))])
+    y = np.array([ds[i]["observation.state"][1].item() for i in range(len(ds))])
+    delta_y = np.array([ds[i]["action"][1].item() for i in range(len(ds))])
     assert ds.meta.robot_type == "dipa_sim_arm"
-    assert np.any(delta_x == 1.0) and x[-1] - x[0] >= 2.0  # the held key moved the arm in +x
+    assert ds.meta.features["action"]["names"] == ["delta_x", "delta_y", "delta_z"]
+    assert np.any(delta_y == 1.0) and y[-1] - y[0] >= 2.0  # the held key moved the arm

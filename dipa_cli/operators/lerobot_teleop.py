@@ -26,6 +26,15 @@ from dipa_cli.operators.base import Operator
 from dipa_cli.operators.registry import OperatorConfigError
 
 
+def _given(features: dict) -> list[str]:
+    """The keys of a teleoperator's action: its ``action_features``, or, where those are a
+    dataset feature (``dtype``, ``shape``, ``names``: LeRobot's keyboard end-effector
+    teleoperator), its names."""
+    if set(features) == {"dtype", "shape", "names"} and isinstance(features["names"], dict):
+        return list(features["names"])
+    return list(features)
+
+
 def _pressed(action: dict, key: str | None) -> bool:
     return key is not None and key in action and (action[key] is None or bool(action[key]))
 
@@ -91,10 +100,11 @@ class LeRobotTeleopOperator(Operator):
             if not device.is_connected:  # LeRobot's keyboard without a desktop session to listen to
                 raise OperatorConfigError(f"lerobot-teleop {role}: the {options['type']} teleoperator did not "
                                           f"connect (see LeRobot's log above)")
-        missing = [k for k in self._keys if k not in self._devices["teleop"].action_features]
+        given = _given(self._devices["teleop"].action_features)
+        missing = [k for k in self._keys if k not in given]
         if missing:
             raise OperatorConfigError(f"lerobot-teleop: the teleoperator gives no {missing[0]!r}; it gives "
-                                      f"{', '.join(self._devices['teleop'].action_features)} (map with keys)")
+                                      f"{', '.join(given)} (map with keys)")
 
     def close(self) -> None:
         for device in self._devices.values():

@@ -67,6 +67,7 @@ class SimArm(Robot):
     def __init__(self, config: SimArmConfig):
         super().__init__(config)
         self.config = config
+        self.cameras: dict = {}  # LeRobot's camera devices (lerobot-record counts them); the view is rendered
         self._model = self._data = self._renderer = None
 
     @property
