@@ -17,9 +17,17 @@ from dipa_cli.cli.options import ITERATION, decoding_option
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="The policy folder to write (new).")
 @decoding_option()
 def export_policy(dataset, iteration, seed, out, decoding):
-    """Write a trained system (mode policy, action policy, the task's automatic motions) as a
-    LeRobot policy, type dipa: `lerobot-eval`, `lerobot-rollout` take it as --policy.path=OUT
-    (with the lerobot_policy_dipa plugin installed; docs/lerobot.md)."""
+    """Write a trained system as a LeRobot policy (type dipa).
+
+    The folder holds the mode policy and the action policy (weights in safetensors) and the
+    task whose automatic motions it runs; `lerobot-eval` and `lerobot-rollout` take it as
+    --policy.path=OUT with the lerobot_policy_dipa plugin installed (docs/lerobot.md).
+
+    \b
+    Example:
+      dipa export-policy --dataset datasets/reach-dipa --iter 2 --out outputs/dipa-reach
+      lerobot-eval --policy.path=outputs/dipa-reach --env.type=dipa --env.dataset=datasets/reach-dipa
+    """
     from dipa_cli.learning.lerobot_dipa.export import export_policy as export
 
     written = export(dataset, iteration, out, seed=seed, constrained=decoding == "constrained")
