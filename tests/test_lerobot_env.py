@@ -76,3 +76,25 @@ def test_lerobot_eval_runs_act_trained_by_lerobot_train_on_a_dipa_task(tmp_path,
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 2
     assert all(Path(p).stat().st_size > 0 for p in overall["video_paths"])
+
+
+@pytest.mark.slow
+def test_lerobot_eval_renders_the_camera_an_act_policy_was_trained_with(tmp_path, lerobot_plugins):
+    pytest.importorskip("accelerate")
+    from test_lerobot_policies import TINY_ACT, lerobot_train
+
+    dataset = tmp_path / "reach"
+    result = CliRunner().invoke(cli, ["collect", "--task", "reach", "--method", "bc", "--iter", "1", "--episodes", "2",
+                                      "--camera", "overview", "--camera-size", "64x48", "--dataset", str(dataset)])
+    assert result.exit_code == 0, result.output
+    model = lerobot_train(dataset, tmp_path / "act", [*TINY_ACT, "--policy.pretrained_backbone_weights=null"])
+    out = tmp_path / "eval"
+    command = [LEROBOT_EVAL, f"--policy.path={model}", "--policy.device=cpu", "--env.type=dipa",
+               f"--env.dataset={dataset}", "--eval.n_episodes=1", "--eval.batch_size=1", "--env.render_mode=null",
+               f"--output_dir={out}"]
+    done = subprocess.run(command, capture_output=True, text=True, env=lerobot_plugins, timeout=900)
+    assert done.returncode != 0 and "observation.images.overview" in done.stderr  # without the camera: refused
+    done = subprocess.run([*command, "--env.cameras=[overview]", "--env.camera_width=64", "--env.camera_height=48"],
+                          capture_output=True, text=True, env=lerobot_plugins, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
