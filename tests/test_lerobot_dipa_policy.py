@@ -14,7 +14,8 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.learning.checkpoints import load_set
-from dipa_cli.tasks import load_task
+from dipa_cli.dataset import DipaDataset
+from dipa_cli.tasks import task_from_config
 
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
 
@@ -27,11 +28,19 @@ def dipa(*args, code=0):
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
+    """Pick-and-place: four modes, two of them automatic, so that the cycle binds (from a mode
+    the system may reach only one other) and the mode a row is in matters."""
     root = tmp_path_factory.mktemp("dipa-policy")
-    dataset = root / "reach"
-    dipa("collect", "--task", "reach", "--iter", 1, "--episodes", 8, "--dataset", dataset)
-    dipa("train", "--dataset", dataset, "--iter", 1, "--seeds", 2, "--epochs", 60, "--patience", 60)
+    dataset = root / "pick_place"
+    dipa("collect", "--task", "pick_place", "--objects", 1, "--option", "pace=fast", "--iter", 1, "--episodes", 8,
+         "--dataset", dataset)
+    dipa("train", "--dataset", dataset, "--iter", 1, "--seeds", 2, "--epochs", 100, "--patience", 100)
     return dataset
+
+
+def dataset_task(dataset: Path):
+    ds = DipaDataset.open(dataset)
+    return task_from_config(ds.task_name, ds.task_config)
 
 
 def load(folder: Path):
@@ -69,7 +78,7 @@ def reference_episode(task, system, env, seed: int, constrained: bool = True):
 
 @pytest.mark.parametrize("decoding", ["constrained", "free"])
 def test_select_action_is_the_learned_systems_step_for_step(trained, tmp_path, decoding):
-    task = load_task("reach")
+    task = dataset_task(trained)
     folder = tmp_path / "policy"
     dipa("export-policy", "--dataset", trained, "--iter", 1, "--seed", 1, "--out", folder, "--decoding", decoding)
     assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors",
@@ -85,12 +94,12 @@ def test_select_action_is_the_learned_systems_step_for_step(trained, tmp_path, d
             np.testing.assert_array_equal(policy.select_action(observation(task, state))[0].numpy(), action)
             assert int(policy._modes[0]) == mode
             seen_modes.add(mode)
-    assert seen_modes == {m.id for m in task.modes}  # manual and automatic steps both compared
+    assert seen_modes & set(task.manual_modes) and seen_modes - set(task.manual_modes)  # manual and automatic steps
     env.close()
 
 
 def test_each_row_of_a_batch_keeps_its_own_mode(trained, tmp_path):
-    task = load_task("reach")
+    task = dataset_task(trained)
     folder = tmp_path / "policy"
     dipa("export-policy", "--dataset", trained, "--iter", 1, "--out", folder)
     system = load_set(trained, 1, task).systems[0]  # the default: the set's first seed
@@ -103,15 +112,42 @@ def test_each_row_of_a_batch_keeps_its_own_mode(trained, tmp_path):
         actions = policy.select_action(observation(task, states)).numpy()
         np.testing.assert_array_equal(actions, np.stack([e[t][2] for e in episodes]))
         np.testing.assert_array_equal(policy._modes, [e[t][1] for e in episodes])
-    # without reset, a new episode would start in the mode the last one ended in
-    assert np.any(policy._modes != task.cycle[0])  # an episode is in a later mode at the end
+    # reset: the next step decides from the cycle's first mode again, not from where the rows are
+    carried = policy._modes.copy()
+    assert carried[0] != task.cycle[0]
+    states = np.concatenate([ep.state for ep in DipaDataset.open(trained).iter_episodes()])
+    from_first = system.decide_modes_each(states, np.full(len(states), task.cycle[0]))
+    differs = np.flatnonzero(from_first != system.decide_modes_each(states, np.full(len(states), carried[0])))
+    assert len(differs)  # states where the mode a row is in changes the decision
     policy.reset()
-    first = np.stack([e[0][0] for e in episodes])
-    np.testing.assert_array_equal(policy.select_action(observation(task, first)).numpy(),
-                                  np.stack([e[0][2] for e in episodes]))
-    np.testing.assert_array_equal(policy._modes, [e[0][1] for e in episodes])
+    policy.select_action(observation(task, states[[differs[0]] * 2]))
+    assert policy._modes.tolist() == [from_first[differs[0]]] * 2
     for env in envs:
         env.close()
+
+
+def test_the_decoding_chosen_at_export_is_the_one_that_runs(trained, tmp_path):
+    """From a mode, constrained decoding reaches only the next mode of the cycle; free decoding
+    any mode: on the dataset's states, from modes drawn at random, both as dipa decides them."""
+    task = dataset_task(trained)
+    system = load_set(trained, 1, task).systems[0]
+    states = np.concatenate([ep.state for ep in DipaDataset.open(trained).iter_episodes()])
+    current = np.random.default_rng(0).integers(0, len(task.modes), len(states))
+    decided = {}
+    for decoding in ("constrained", "free"):
+        folder = tmp_path / decoding
+        dipa("export-policy", "--dataset", trained, "--iter", 1, "--out", folder, "--decoding", decoding)
+        policy = load(folder)
+        policy._modes = current.copy()  # each row in its drawn mode
+        actions = policy.select_action(observation(task, states)).numpy()
+        decided[decoding] = policy._modes.copy()
+        reference = system.decide_modes_each(states, current, decoding == "constrained")
+        np.testing.assert_array_equal(decided[decoding], reference)
+        manual = np.isin(reference, task.manual_modes)
+        np.testing.assert_array_equal(actions[manual], system.manual_actions_each(states[manual], reference[manual]))
+    assert np.any(decided["constrained"] != decided["free"])
+    following = np.array([task.next_mode(int(m)) for m in current])
+    assert np.all((decided["constrained"] == current) | (decided["constrained"] == following))
 
 
 def test_export_refuses_in_one_line(trained, tmp_path):
