@@ -19,7 +19,8 @@ from torch import nn
 
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.lerobot_dipa.configuration_dipa import DipaConfig
-from dipa_cli.learning.system import SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta, _validator
+from dipa_cli.learning.system import (MAX_NETWORK_BYTES, SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta,
+                                      _validator)
 
 
 def network_dims(entry: dict) -> list[int]:
@@ -54,13 +55,19 @@ class DipaPolicy(PreTrainedPolicy):
             raise DipaError(f"{where}: state_layout must name each dimension once and every state name; "
                             f"{missing[:1] or 'a name twice'}")
         self._state_index = np.array([observed.index(n) for n in meta["state_names"]], np.int64)
+        weights = sum(a * b + b for entry in meta["networks"].values()
+                      for a, b in zip(network_dims(entry)[:-1], network_dims(entry)[1:]))
+        if 4 * weights > MAX_NETWORK_BYTES:
+            raise DipaError(f"{where}: the system declares {4 * weights} bytes of weights, more than the "
+                            f"{MAX_NETWORK_BYTES} dipa reads")
         self.networks = nn.ModuleDict({name: _Network(network_dims(entry)) for name, entry in meta["networks"].items()})
         if config.robot_targets:
             targets = config.action_feature_names or []
             unobserved = [n for n in targets if n not in observed]
-            if unobserved or not targets:
-                raise DipaError(f"{where}: robot targets need every action feature observed; "
-                                f"{unobserved[:1] or 'none named'}")
+            unsent = [n for n in meta["action_names"] if n not in targets]
+            if unobserved or unsent:
+                raise DipaError(f"{where}: robot targets need every action feature observed and every action "
+                                f"among them; {(unobserved + unsent)[:1]}")
             self._moved = [(targets.index(n), a) for a, n in enumerate(meta["action_names"])]
             self._held = np.array([observed.index(n) for n in targets], np.int64)
         self._system: LearnedSystem | None = None
@@ -82,7 +89,9 @@ class DipaPolicy(PreTrainedPolicy):
                 if not all(np.all(np.isfinite(t)) for t in tensors.values()):
                     raise DipaError(f"dipa policy: network {name!r} holds NaN or infinite weights")
                 networks[name] = NumpyMLP.from_checkpoint(entry, tensors, meta["state_names"])
-            self._system = LearnedSystem(Path(str(self.config.pretrained_path or ".")), meta, networks)
+            system = LearnedSystem(Path(str(self.config.pretrained_path or ".")), meta, networks)
+            system.check_fits(self.task)
+            self._system = system
         return self._system
 
     def reset(self):
