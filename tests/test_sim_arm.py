@@ -251,3 +251,14 @@ def test_lerobot_teleoperate_and_lerobot_record_drive_the_sim_arm(display, tmp_p
     assert ds.meta.robot_type == "dipa_sim_arm"
     assert ds.meta.features["action"]["names"] == ["delta_x", "delta_y", "delta_z"]
     assert np.any(delta_y == 1.0) and y[-1] - y[0] >= 2.0  # the held key moved the arm
+
+
+def test_the_keys_lerobot_s_keyboard_end_effector_teleoperator_gives(tmp_path):
+    """Its ``action_features`` are a dataset feature (dtype, shape, names), not a dict of keys."""
+    from lerobot.teleoperators.keyboard import KeyboardEndEffectorTeleop, KeyboardEndEffectorTeleopConfig
+
+    from dipa_cli.operators.lerobot_teleop import _given
+
+    keyboard = KeyboardEndEffectorTeleop(KeyboardEndEffectorTeleopConfig(calibration_dir=tmp_path))
+    assert _given(keyboard.action_features) == ["delta_x", "delta_y", "delta_z", "gripper"]
+    assert _given({"x.pos": float, "names": float}) == ["x.pos", "names"]
