@@ -60,11 +60,13 @@ def test_kill_inside_a_commit(tmp_path, kill_at_replace):
     first = proc.stdout.readline()
     proc.kill(), proc.wait()
     assert first.strip() == "1"
+    # on a loaded machine the first child may commit more than one episode before the kill lands
+    committed = DipaDataset.open(root).num_episodes
     proc = run_child(root, 100, kill_at_replace=kill_at_replace)
     out = proc.stdout.read().split()
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    check_after_kill(root, int(out[-1]) if out else 1)
+    check_after_kill(root, int(out[-1]) if out else committed)
 
 
 def test_kill_at_random_moments_then_continue(tmp_path):

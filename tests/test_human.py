@@ -132,7 +132,7 @@ def test_the_viewer_shows_mode_iteration_and_sigma_and_takes_keys(tmp_path, monk
         assert panels == {"show_left_ui": False, "show_right_ui": False}  # the scene, not MuJoCo's panels
         return SimpleNamespace(set_texts=lambda texts: shown.append(texts[3]), is_running=lambda: bool(keys),
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
-                               m=model, d=data, lock=contextlib.nullcontext)
+                               m=model, d=data, cam=mujoco.MjvCamera(), lock=contextlib.nullcontext)
 
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr(human, "screen_problem", lambda: None)  # the stand-in needs no screen
@@ -320,7 +320,7 @@ def viewer_stand_in(monkeypatch, keys, shown):
     def launch_passive(model, data, *, key_callback, **panels):
         return SimpleNamespace(set_texts=show, is_running=lambda: bool(keys),
                                sync=lambda: [key_callback(k) for k in keys.pop(0)], close=lambda: None,
-                               m=model, d=data, lock=contextlib.nullcontext)
+                               m=model, d=data, cam=mujoco.MjvCamera(), lock=contextlib.nullcontext)
 
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr(human, "screen_problem", lambda: None)

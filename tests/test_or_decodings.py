@@ -179,8 +179,9 @@ def test_run_refuses_a_bad_method_entry_in_one_line(tmp_path, entry, message):
 
 
 def test_update_disturbance_refuses_an_unknown_decoding_in_one_line(tmp_path):
-    result = CliRunner().invoke(cli, ["update-disturbance", "--dataset", str(tmp_path), "--iter", "1",
-                                      "--decoding", "sideways"])
+    # given first, the decoding is checked before the folder (which, empty, is refused on its own)
+    result = CliRunner().invoke(cli, ["update-disturbance", "--decoding", "sideways", "--dataset", str(tmp_path),
+                                      "--iter", "1"])
     assert result.exit_code == 2 and result.stderr.startswith("error: ")
     assert len(result.stderr.strip().splitlines()) == 1 and "'sideways'" in result.stderr
 

@@ -466,7 +466,7 @@ def test_the_layout_before_sets_is_read_then_replaced(tmp_path):
     assert metrics["policy_set"] is None
     assert metrics["policies"] == [{"path": "dipa/policies/iter-001/seed-0", "seed": 0,
                                     "sha256": sha256_hex((legacy / "system.json").read_bytes())}]
-    result = CliRunner().invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", *TINY])
+    result = CliRunner().invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", "--force", *TINY])
     assert result.exit_code == 0, result.stderr
     assert not legacy.exists() and (seed_dir(ds) / "system.json").exists()
     result = CliRunner().invoke(cli, ["dataset", "verify", "--dataset", str(ds)])
@@ -477,7 +477,7 @@ def test_the_layout_before_sets_is_read_then_replaced(tmp_path):
 
 def kill_training_after_its_first_seed(ds: Path) -> None:
     """``train --seeds 3`` in a subprocess, SIGKILLed once its first seed is written."""
-    args = [sys.executable, "-m", "dipa_cli", "train", "--dataset", str(ds), "--iter", "1", "--seeds", "3",
+    args = [sys.executable, "-m", "dipa_cli", "train", "--dataset", str(ds), "--iter", "1", "--seeds", "3", "--force",
             "--epochs", "3000", "--patience", "3000"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     first_seed = str(ds / "dipa" / ".staging-iter-001-set.tmp-*" / "seed-0" / "system.json")
@@ -514,7 +514,7 @@ def test_after_a_killed_training_readers_see_the_old_complete_set(tmp_path):
     result = run.invoke(cli, ["dataset", "verify", "--dataset", str(ds)])
     assert result.exit_code == 0, result.stdout  # the staging folder is outside what the manifest covers
 
-    result = run.invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", *TINY])
+    result = run.invoke(cli, ["train", "--dataset", str(ds), "--iter", "1", "--seeds", "1", "--force", *TINY])
     assert result.exit_code == 0, result.stderr
     assert not list((ds / "dipa").glob(".staging-*"))
     assert sorted(p.name for p in pointer_path(ds).parent.iterdir()) == ["current.json", current(ds)["set"]]
