@@ -1,6 +1,7 @@
-# Two entry points that set everything up on a fresh machine:
+# Entry points that set everything up on a fresh machine:
 #   make demo   — create the environment if missing, then run a small DIPA job end to end
 #   make test   — create the environment if missing, then run the test suite
+#   make lint   — create the environment if missing, then check lint and import order (ruff)
 # The environment is .venv, made with Python ≥ 3.12 (.python-version selects pyenv's 3.12).
 
 VENV   := .venv
@@ -9,7 +10,7 @@ STAMP  := $(VENV)/.installed-stamp
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL := egl
 
-.PHONY: demo test bench env
+.PHONY: demo test lint bench env
 
 env: $(STAMP)
 
@@ -26,6 +27,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check dipa_cli tests benchmarks
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

@@ -32,7 +32,8 @@ from bench_collect import env_only  # noqa: E402
 CAMERA = "overview"
 
 
-def with_dataset(root: Path, options: dict, episodes: int, size: tuple[int, int], codec: str) -> tuple[int, float, float]:
+def with_dataset(root: Path, options: dict, episodes: int, size: tuple[int, int],
+                 codec: str) -> tuple[int, float, float]:
     """(frames, seconds, CPU seconds of the encoding processes) of one collection."""
     shutil.rmtree(root, ignore_errors=True)
     children = _children_cpu()
@@ -77,7 +78,8 @@ def main() -> None:
     for codec in codecs:
         rate = statistics.median(collect_rates[codec])
         print(f"dipa collect --camera-codec {codec:9s} {rate:6.0f} steps/s   (each repeat: "
-              f"{[round(r) for r in collect_rates[codec]]}); encoder CPU {statistics.median(encoder_ms[codec]):.2f} ms/frame")
+              f"{[round(r) for r in collect_rates[codec]]}); "
+              f"encoder CPU {statistics.median(encoder_ms[codec]):.2f} ms/frame")
         print(f"  ratio collect / env + render:  {rate / floor:6.2f}  (target >= 0.8)")
 
 

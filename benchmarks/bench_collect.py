@@ -16,7 +16,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 from dipa_cli.methods import get_method
 from dipa_cli.operators.registry import load_operator
 from dipa_cli.rollout.collect import CollectConfig, collect, resolve_task

@@ -146,12 +146,12 @@ def recorded(env, run_episode, seeds) -> list[tuple[int, list, np.ndarray]]:
 def evaluation_calls(run: Path, iteration: int, episodes: int):
     """The env, the mj_step calls and the step count of ``evaluate``'s test episodes (test seed
     0) for the run's trained system."""
+    from dipa_cli.dataset import DipaDataset
     from dipa_cli.learning.checkpoints import load_set
     from dipa_cli.operators.registry import load_operator
     from dipa_cli.rollout.evaluate import STALL_STEPS, _run_episode
     from dipa_cli.rollout.seeding import episode_seed
     from dipa_cli.tasks.registry import load_task
-    from dipa_cli.dataset import DipaDataset
 
     ds = DipaDataset.open(run)
     task = load_task(ds.task_name, **ds.task_config)

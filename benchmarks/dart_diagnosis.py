@@ -167,7 +167,8 @@ def analyse(folders: list[Path]) -> None:
                      f"{np.percentile(at[:, 0], 90):+.1f}], {np.median(at[:, 1]):.1f}, {np.median(at[:, 2]):.2f}"
                      if len(at) else "–")
             print(f"| {folder.name} | {method} | {len(rs)} | {' / '.join(f'{v:.2f}' for v in sigma)} "
-                  f"| {np.mean([r['reach_steps'] for r in rs]):.1f} | {np.mean([r['grasp_share'] for r in rs]) * 100:.0f} % "
+                  f"| {np.mean([r['reach_steps'] for r in rs]):.1f} "
+                  f"| {np.mean([r['grasp_share'] for r in rs]) * 100:.0f} % "
                   f"| {np.mean([r['delta_theta'] for r in rs]):+.2f} | {sum(final)}/{len(final)} "
                   f"| {sum(pooled)}/{len(pooled)} | {len(at)}/{len(final)} | {where} |")
 

@@ -42,7 +42,8 @@ from dipa_cli.loop.steps import _training_config_of, dataset_task_and_method
 from dipa_cli.methods import OR_DECODINGS
 
 COLUMNS = ["run", "iteration", "estimate", "or_decoding", "scored_steps", "wrong_mode_steps", "timing_slips",
-           "near_switch", "away_from_switch", "wrong_mode_steps_in_S", "mode_error_share", "episodes_scored", "episodes_with_away_steps", "trace_sigma",
+           "near_switch", "away_from_switch", "wrong_mode_steps_in_S", "mode_error_share", "episodes_scored",
+           "episodes_with_away_steps", "trace_sigma",
            "trace_sigma_dipa_minus", "test_episodes", "test_episodes_with_wrong_switch", "test_failures",
            "test_failures_with_wrong_switch"]
 
@@ -173,7 +174,8 @@ def summary(rows: list[dict]) -> str:
     keys = sorted({(r["estimate"], r["or_decoding"]) for r in rows},
                   key=lambda kd: (kd[0] != "in-sample", OR_DECODINGS.index(kd[1])))
     lines = ["| estimate | o^R decoding | cells | scored steps | wrong-mode steps | timing slips | near a switch | "
-             "away from a switch | recorded episodes with a step away | share of trace Σ from wrong modes (mean [max]) | "
+             "away from a switch | recorded episodes with a step away | "
+             "share of trace Σ from wrong modes (mean [max]) | "
              "trace Σ / DIPA(-)'s (mean [min, max]) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for estimate_kind, decoding in keys:

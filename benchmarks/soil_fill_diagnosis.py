@@ -73,7 +73,8 @@ def operator_actions(task, states, modes):
     if task.partial_automation:
         for s, m in zip(states, modes):
             segments.append(int(m))
-            actions.append(operator.manual_action(s, int(m)) if task.is_manual(int(m)) else pa_task.auto_action(int(m), s))
+            actions.append(operator.manual_action(s, int(m)) if task.is_manual(int(m))
+                           else pa_task.auto_action(int(m), s))
     else:
         operator.reset(states[0], rng=np.random.default_rng(0))
         for s in states:
@@ -130,7 +131,8 @@ def test_episodes(metrics_path: Path, scale: np.ndarray):
         fatal = None  # the first switch the rule makes at none of the states before, at and after it
         if task.partial_automation:
             for t in range(1, len(m)):
-                if m[t] != m[t - 1] and not any(rule.finished(int(m[t - 1]), s[i]) for i in range(t - 1, min(t + 2, len(m)))):
+                if m[t] != m[t - 1] and not any(rule.finished(int(m[t - 1]), s[i])
+                                                for i in range(t - 1, min(t + 2, len(m)))):
                     fatal = {"from": int(m[t - 1]), "to": int(m[t]), "step": t, "phase": phase[t - 1]}
                     break
         occupied = np.round(s[:, occupancy].mean(1) * 100)
@@ -227,7 +229,8 @@ def summarize(method, rows, demo_rows):
     ends = Counter(r["end_phase"] for r in failures)
     carry_load, carry_z, carry_theta = carry_switch()
     loaded = [r for r in failures if r["end_phase"].startswith("excavate") and r["end_load"] >= carry_load]
-    short = Counter(" and ".join(name for name, below in (("z", r["end_z"] < carry_z), ("θ", r["end_theta"] < carry_theta))
+    short = Counter(" and ".join(name for name, below in (("z", r["end_z"] < carry_z),
+                                                          ("θ", r["end_theta"] < carry_theta))
                                  if below) or "neither" for r in loaded)
     pa = demo_rows[0]["same_switches"] is not None
     return {
@@ -235,10 +238,13 @@ def summarize(method, rows, demo_rows):
         "steps (mean; limit)": f"{np.mean([r['steps'] for r in rows]):.0f}; {rows[0]['max_steps']}",
         "stalled; timed out": f"{sum(r['stalled'] for r in rows)}; {sum(r['timed_out'] for r in rows)}",
         "manual steps": f"{np.mean([r['manual_steps'] for r in rows]):.0f}",
-        "drops per episode (≥ 1)": f"{np.mean([r['drops'] for r in rows]):.1f} ({sum(r['drops'] >= 1 for r in rows)}/{n})",
+        "drops per episode (≥ 1)": (
+            f"{np.mean([r['drops'] for r in rows]):.1f} ({sum(r['drops'] >= 1 for r in rows)}/{n})"),
         "cells added per drop (drops with a load ≥ 0.6 at its start)": (
-            f"{np.mean(added):.0f} ({sum(x >= carry_load for r in rows for x in map(float, r['load_at_drop_start'].split()))}"
-            f"/{len(added)})" if (added := [float(x) for r in rows for x in r["cells_added_per_drop"].split()]) else "–"),
+            f"{np.mean(added):.0f} "
+            f"({sum(x >= carry_load for r in rows for x in map(float, r['load_at_drop_start'].split()))}"
+            f"/{len(added)})"
+            if (added := [float(x) for r in rows for x in r["cells_added_per_drop"].split()]) else "–"),
         "occupied cells at the end, mean (max; 86 needed)": (
             f"{np.mean([r['occupied_cells'] for r in rows]):.0f} ({max(r['most_occupied_cells'] for r in rows)})"),
         "fullest excavated load": f"{np.mean([r['fullest_excavated_load'] for r in rows]):.2f}",
@@ -246,22 +252,26 @@ def summarize(method, rows, demo_rows):
             (", ".join(f"{k} {v}" for k, v in sorted(wrong.items())) or "none")
             + (f"; {np.median(wrong_steps):.0f}" if wrong_steps else "")) if pa else "– (no PA)",
         "first wrong switch the rule makes at no neighbouring step (episodes; by the operator's phase)": (
-            (", ".join(f"{k} {v}" for k, v in Counter(r["first_wrong_switch_not_a_slip"] for r in rows
-                                                         if r["first_wrong_switch_not_a_slip"]).most_common()) or "none")
-            + "; " + (", ".join(f"{k} {v}" for k, v in Counter(r["first_wrong_switch_not_a_slip_phase"] for r in rows
-                                                              if r["first_wrong_switch_not_a_slip"]).most_common(3)) or "–")
+            (", ".join(f"{k} {v}" for k, v in Counter(
+                r["first_wrong_switch_not_a_slip"] for r in rows
+                if r["first_wrong_switch_not_a_slip"]).most_common()) or "none")
+            + "; " + (", ".join(f"{k} {v}" for k, v in Counter(
+                r["first_wrong_switch_not_a_slip_phase"] for r in rows
+                if r["first_wrong_switch_not_a_slip"]).most_common(3)) or "–")
         ) if pa else "– (no PA)",
         "first missed switch, by the operator's phase": (
             ", ".join(f"{k} {v}" for k, v in missed.most_common()) or "none") if pa else "– (no PA)",
         "failures end in": ", ".join(f"{k} {v}" for k, v in ends.most_common(4)),
         "failures ending loaded in the excavation (below the carry switch's)": (
-            f"{len(loaded)}/{len(failures)}" + (f" ({', '.join(f'{k} {v}' for k, v in short.most_common())})" if loaded else "")),
+            f"{len(loaded)}/{len(failures)}"
+            + (f" ({', '.join(f'{k} {v}' for k, v in short.most_common())})" if loaded else "")),
         "action error, own states (x, y, z, θ)": rms([r["_error"] for r in rows]),
         "action error, operator's states (x, y, z, θ)": rms([d["_error"] for d in demo_rows]),
         "operator's switch sequence on its states": (
             f"{sum(d['same_switches'] for d in demo_rows)}/{sum(d['episodes'] for d in demo_rows)}" if pa else "–"),
         "wrong-mode steps off a switch, operator's states": (
-            f"{sum(d['wrong_mode_off_switch'] for d in demo_rows)}/{sum(d['steps'] for d in demo_rows)}" if pa else "–"),
+            f"{sum(d['wrong_mode_off_switch'] for d in demo_rows)}/{sum(d['steps'] for d in demo_rows)}"
+            if pa else "–"),
     }
 
 

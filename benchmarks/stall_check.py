@@ -40,7 +40,8 @@ def main() -> None:
             copy = Path(tmp) / run.name
             shutil.copytree(run, copy)
             without = evaluate(EvaluateConfig(
-                dataset=copy, iteration=args.iteration, episodes=with_rule["episodes"] // len(with_rule["training_seeds"]),
+                dataset=copy, iteration=args.iteration,
+                episodes=with_rule["episodes"] // len(with_rule["training_seeds"]),
                 seed=with_rule["test_seed"], constrained=with_rule["constrained_decoding"], stall_steps=0,
                 workers=args.workers, name=f"{label}_no-stall"))
             shutil.rmtree(copy)
@@ -55,7 +56,8 @@ def main() -> None:
                     print(f"{run.name} episode {a['episode']}: with the rule {a['success']} "
                           f"{a['first_wrong_switch']}, without {b['success']} {b['first_wrong_switch']}")
     print(f"{episodes} test episodes: {stalled} ended early by the stall rule, {differ} with a different outcome; "
-          f"test steps {steps_with} with the rule, {steps_without} without ({1 - steps_with / steps_without:.0%} saved)")
+          f"test steps {steps_with} with the rule, {steps_without} without "
+          f"({1 - steps_with / steps_without:.0%} saved)")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,8 @@ Grids, run together in one pool of workers (resumable: run again after a kill an
   3. DIPA, DIPA(-) and BCPA × thresholds X_L, X_M, X_S at N = 2 × 5 runs.
 Every run: 5 iterations × 10 episodes at the paper's pace, 10 test episodes per iteration and 30
 at the last. BC and DART run with the no-PA operator's default style, ``manual`` since it exists;
-the resolving study of the docs ran the former one, now ``operator_style=pa_segments``. --scale < 1 shrinks runs, episodes and iterations proportionally for a quick look.
+the resolving study of the docs ran the former one, now ``operator_style=pa_segments``. --scale < 1
+shrinks runs, episodes and iterations proportionally for a quick look.
 """
 
 from __future__ import annotations

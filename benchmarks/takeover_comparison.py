@@ -18,7 +18,8 @@ COMPARISONS = [("hg-dipa", "bcpa"), ("hg-dipa", "dipa"), ("dipa", "hg-dipa"), ("
 
 
 def main() -> None:
-    takeover, resolving = (Path(a) for a in (sys.argv[1:] + ["datasets/takeover-study", "datasets/pick_place-study"])[:2])
+    takeover, resolving = (Path(a) for a in
+                           (sys.argv[1:] + ["datasets/takeover-study", "datasets/pick_place-study"])[:2])
     runs = load_results(takeover)[0] + load_results(resolving)[0]
     cells = {}
     for method in {m for pair in COMPARISONS for m in pair}:

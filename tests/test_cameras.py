@@ -10,12 +10,12 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
+from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
-from dipa_cli.dataset import DatasetSpec, DipaDataset, layout
 from dipa_cli.convert.merge import merge_datasets
+from dipa_cli.dataset import DatasetSpec, DipaDataset, layout
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
-from conftest import make_episode, tree_digest
 
 KEY = "observation.images.overview"
 MAX_MEAN_ABS_ERROR = 3.0
@@ -302,7 +302,8 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path, capfd):
     path, _ = video.encode(rendered, 10, tmp_path, "h264")
     assert "x264" not in capfd.readouterr().err
     segment = video.VideoSegment(path, len(rendered[0]) / 10, (len(rendered[0]) + len(rendered[1])) / 10)
-    assert frame_errors(video.decode(segment, len(rendered[1]), 10, (48, 64, 3), "test"), rendered[1]).max() < MAX_MEAN_ABS_ERROR
+    second = video.decode(segment, len(rendered[1]), 10, (48, 64, 3), "test")
+    assert frame_errors(second, rendered[1]).max() < MAX_MEAN_ABS_ERROR
 
 
 def test_merge_refuses_datasets_of_different_camera_codecs(tmp_path, spec):
@@ -482,7 +483,8 @@ def test_image_statistics_are_lerobots_exactly_computed(shape):
 
     frames = np.random.default_rng(1).integers(0, 200, shape, dtype=np.uint8)
     ours = image_episode_stats(frames)
-    sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in sample_indices(len(frames))])
+    sampled = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1))
+                        for i in sample_indices(len(frames))])
     pixels = sampled.transpose(1, 0, 2, 3).reshape(3, -1).astype(np.float64) / 255
     exact = {"min": pixels.min(1), "max": pixels.max(1), "mean": pixels.mean(1), "std": pixels.std(1),
              **{name: np.quantile(pixels, q, axis=1) for name, q in (("q01", 0.01), ("q50", 0.5), ("q99", 0.99))}}
@@ -537,7 +539,8 @@ def test_a_camera_dataset_of_a_task_with_environment_state_decodes_and_validates
     env, operator = task.make_env(), load_operator("scripted", task)
     operator.attach(env, iteration=1, sigma=np.zeros(len(task.action_names)))
     env_seed, rng = episode_seed(0, "collect", 1, 0)
-    again = run_operator_episode(task, env, operator, seed=env_seed, disturbance=Disturbance(None, len(task.action_names)),
+    again = run_operator_episode(task, env, operator, seed=env_seed,
+                                 disturbance=Disturbance(None, len(task.action_names)),
                                  rng=rng, iteration=1, cameras=("overview",), camera_size=(64, 48))
     env.close()
     np.testing.assert_array_equal(again.state, ep.state)
@@ -596,7 +599,6 @@ def test_upgrading_a_format_1_dataset_writes_nothing_of_video(tmp_path):
     from lerobot.datasets import LeRobotDataset
 
     from dipa_cli.convert.upgrade import upgrade
-
     from test_layout import FORMAT_1
 
     root = tmp_path / "old"

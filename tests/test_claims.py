@@ -4,8 +4,19 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.report.claims import (PICK_PLACE_CLAIMS, SIGMA, SOIL_FLATTEN_CLAIMS, SUCCESS, UNTESTABLE_CEILING,
-                                     UNTESTABLE_FLOOR, Cell, Claim, decide, final_successes, verdict_rows)
+from dipa_cli.report.claims import (
+    PICK_PLACE_CLAIMS,
+    SIGMA,
+    SOIL_FLATTEN_CLAIMS,
+    SUCCESS,
+    UNTESTABLE_CEILING,
+    UNTESTABLE_FLOOR,
+    Cell,
+    Claim,
+    decide,
+    final_successes,
+    verdict_rows,
+)
 from dipa_cli.report.intervals import HELD, NOT_HELD, UNRESOLVED
 from dipa_cli.report.results import RunResult
 
@@ -72,7 +83,8 @@ def soil_run(task, method, seed, early, final, sigma):
     history = [{"iteration": 1, "sigma": [0.0] * 4, "provenance": {"source": "initial"}},
                {"iteration": 5, "sigma": list(sigma), "provenance": {"source": "estimate"}}]
     return RunResult(name=f"{method}-{seed}", root=Path("."), task=task, task_config={}, method=method, mask=None,
-                     seed=seed, state_names=[], action_names=["velocity.x", "velocity.y", "velocity.z", "velocity.theta"],
+                     seed=seed, state_names=[],
+                     action_names=["velocity.x", "velocity.y", "velocity.z", "velocity.theta"],
                      modes=[], sigma_history=history, episodes=[],
                      evaluations={"iter-002": metrics(2, early), "iter-005": metrics(5, final)})
 

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_episode, tree_digest
 
+from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 

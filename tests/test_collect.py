@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import tree_digest
 
+from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.errors import DipaError
@@ -42,7 +42,8 @@ def _executed_by_matrix(sigma, clean, rng, bound, low, high):
     return np.clip(clean + sample, low, high) - clean
 
 
-@pytest.mark.parametrize("sigma", [[0.0, 1e-6, 4.0, 25.0], [[2.0, 0.5, 0, 0], [0.5, 1.0, 0, 0], [0, 0, 9.0, 0], [0, 0, 0, 0.0]]])
+@pytest.mark.parametrize("sigma", [[0.0, 1e-6, 4.0, 25.0],
+                                   [[2.0, 0.5, 0, 0], [0.5, 1.0, 0, 0], [0, 0, 9.0, 0], [0, 0, 0, 0.0]]])
 @pytest.mark.parametrize("bound", [None, np.array([1.0, 1.0, 0.5, 0.2], np.float32)])
 def test_the_executed_disturbance_is_the_factors_product_clipped(sigma, bound):
     disturbance, draws = Disturbance(sigma, 4), np.random.default_rng(7)
@@ -51,7 +52,8 @@ def test_the_executed_disturbance_is_the_factors_product_clipped(sigma, bound):
         clean = (draws.normal(size=4) * draws.choice([0.1, 5.0, 20.0])).astype(np.float32)
         seed = int(draws.integers(1 << 31))
         eps = disturbance.executed_on(clean, np.random.default_rng(seed), bound, -high, high)
-        assert eps.tobytes() == _executed_by_matrix(sigma, clean, np.random.default_rng(seed), bound, -high, high).tobytes()
+        expected = _executed_by_matrix(sigma, clean, np.random.default_rng(seed), bound, -high, high)
+        assert eps.tobytes() == expected.tobytes()
 
 
 @pytest.mark.parametrize("task, options", [("reach", {}), ("pick_place", {"n_objects": 1})])

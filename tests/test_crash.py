@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from dipa_cli.dataset import DipaDataset
-from dipa_cli.dataset.verify import verify
 from dipa_cli.dataset.validate import validate
+from dipa_cli.dataset.verify import verify
 
 CHILD = textwrap.dedent("""
     import os, sys

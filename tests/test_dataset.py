@@ -6,8 +6,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import make_episode
 
+from conftest import make_episode
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate
 from dipa_cli.errors import DatasetError, DatasetLockedError
@@ -214,7 +214,8 @@ def test_the_episodes_table_is_what_pyarrow_makes_of_the_same_rows():
 
 
 def test_episodes_table_lists_are_the_per_column_lists_of_each_statistic():
-    from dipa_cli.dataset.io_utils import _nested_lists, episodes_table as _episodes_table
+    from dipa_cli.dataset.io_utils import _nested_lists
+    from dipa_cli.dataset.io_utils import episodes_table as _episodes_table
 
     rng = np.random.default_rng(3)
     rows = [{"episode_index": i, "tasks": ["t"], "dataset_from_index": 10 * i, "from_timestamp": 0.5 * i,

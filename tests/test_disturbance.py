@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +10,16 @@ import pytest
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.disturbance import (FALLBACK, ManualActionQueries, SigmaEstimate, estimate_sigma,
-                                           predicted_modes_on_data, resolve_sigma_mask, switch_diagnostics,
-                                           update_disturbance)
+from dipa_cli.learning.disturbance import (
+    FALLBACK,
+    ManualActionQueries,
+    SigmaEstimate,
+    estimate_sigma,
+    predicted_modes_on_data,
+    resolve_sigma_mask,
+    switch_diagnostics,
+    update_disturbance,
+)
 from dipa_cli.methods import get_method
 from dipa_cli.operators.scripted import ScriptedOperator
 from dipa_cli.tasks import load_task

@@ -11,8 +11,8 @@ import textwrap
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_episode, tree_digest
 
+from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate

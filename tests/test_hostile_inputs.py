@@ -32,8 +32,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from dipa_cli.cli import cli
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.convert.mcap_export import export_mcap
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.tasks.registry import load_task
 
 DATA = "ds/data/chunk-000/file-000.parquet"

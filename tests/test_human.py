@@ -10,14 +10,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import tree_digest
 
+from conftest import tree_digest
+from dipa_cli import limits
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
-from dipa_cli.operators import OperatorConfigError, load_operator
-from dipa_cli import limits
 from dipa_cli.errors import DipaError
-from dipa_cli.operators import human
+from dipa_cli.operators import OperatorConfigError, human, load_operator
 from dipa_cli.operators.human import default_key_map
 from dipa_cli.rollout.collect import CollectConfig, collect
 from dipa_cli.rollout.seeding import episode_seed

@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from dipa_cli.report.intervals import (HELD, NOT_HELD, UNRESOLVED, bootstrap_means, compare, compare_drops,
-                                        compare_paired, interval)
+from dipa_cli.report.intervals import (
+    HELD,
+    NOT_HELD,
+    UNRESOLVED,
+    bootstrap_means,
+    compare,
+    compare_drops,
+    compare_paired,
+    interval,
+)
 
 
 def test_a_run_that_always_succeeds_has_a_point_interval():

@@ -193,7 +193,8 @@ def test_a_mode_column_labels_the_modes_of_a_trainable_task(lerobot_dataset_with
 @pytest.mark.parametrize("rules, message", [
     (COLUMN_RULES.replace("column = 30\n", ""), "with column, every mode gives one"),
     (COLUMN_RULES.replace("column = 30", "column = 20"), "must be a different whole number"),
-    (COLUMN_RULES.replace("column = 30", "column = 40"), "holds [30], which the mode table does not map; it maps [10, 20, 40]"),
+    (COLUMN_RULES.replace("column = 30", "column = 40"),
+     "holds [30], which the mode table does not map; it maps [10, 20, 40]"),
     (COLUMN_RULES + '[[modes.when]]\nname = "gripper"\nmax = 0.5\n', "with column, every mode gives one"),
 ])
 def test_bad_column_rules_are_one_line_and_write_nothing(lerobot_dataset_with_modes, tmp_path, rules, message):

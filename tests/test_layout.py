@@ -9,12 +9,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
-from conftest import tree_digest
 
+from conftest import tree_digest
 from dipa_cli.cli import cli
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.convert import upgrade as upgrade_module
 from dipa_cli.convert.import_lerobot import ModeLabel, import_lerobot
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError, DipaError
@@ -174,7 +174,8 @@ def test_the_sample_is_format_2():
 def test_import_lerobot_joins_the_robot_and_environment_state(tmp_path):
     out = tmp_path / "imported"
     sample = DipaDataset.open(SAMPLE)
-    imported = import_lerobot(SAMPLE, out, mode_table=[ModeLabel(m["id"], m["name"], m["manual"]) for m in sample.modes])
+    imported = import_lerobot(SAMPLE, out,
+                              mode_table=[ModeLabel(m["id"], m["name"], m["manual"]) for m in sample.modes])
     assert imported.state_names == sample.state_names  # the robot's names first, as in the sample
     assert imported.environment_state_names == sample.environment_state_names
     np.testing.assert_array_equal(np.concatenate([e.state for e in imported.episodes()]),

@@ -10,8 +10,15 @@ from safetensors.torch import load_file
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning import (LearnedSystem, TrainConfig, TrainJob, crossfit_sigma, train_system, train_systems,
-                               update_disturbance)
+from dipa_cli.learning import (
+    LearnedSystem,
+    TrainConfig,
+    TrainJob,
+    crossfit_sigma,
+    train_system,
+    train_systems,
+    update_disturbance,
+)
 from dipa_cli.learning.disturbance import sigma_inputs
 from dipa_cli.learning.networks import MLP
 from dipa_cli.methods import get_method
@@ -321,10 +328,12 @@ def test_update_disturbance_pools_seeds(dipa_run, tmp_path):
     # so the steps predicted manual where the operator was not are left out of S and counted.
     paper = update_disturbance(systems, episodes, PointTask(), get_method("dipa"))
     assert paper.mask == "predicted-manual" and paper.targets["queried"] == 0
-    assert paper.steps == paper.targets["recorded"] == sum(p["targets"]["recorded"] for p in paper.provenance["per_seed"])
+    assert paper.steps == paper.targets["recorded"] == sum(p["targets"]["recorded"]
+                                                           for p in paper.provenance["per_seed"])
     assert paper.provenance["operators"] == [
-        {"kind": "scripted", "id": "scripted", "status": "no scripted operator for task 'fake-point'; controllers "
-                                                         "are installed for pick_place, reach, soil_fill, soil_flatten"}]
+        {"kind": "scripted", "id": "scripted",
+         "status": "no scripted operator for task 'fake-point'; controllers "
+                   "are installed for pick_place, reach, soil_fill, soil_flatten"}]
     assert paper.provenance["variants"]["union-recorded"]["sigma"] == est.sigma.tolist()
     with pytest.raises(DipaError, match="no disturbance"):
         update_disturbance(systems, episodes, PointTask(), get_method("bcpa"))

@@ -73,7 +73,8 @@ def test_lerobot_written_dataset_with_sidecar_is_read_by_dipa(tmp_path, spec, ep
     meta["episodes"] = [{
         "episode_index": i, "iteration": 1, "length": len(ep), "operator": {"kind": "human", "id": "ana"},
         "seed": None, "success": True, "manual_steps": int(np.isin(ep.mode, [1, 3]).sum()),
-        "mode_switches": ep.mode_switches, "duration_s": None, "host": "robot-pc", "created": "2026-12-01T10:00:00+00:00",
+        "mode_switches": ep.mode_switches, "duration_s": None, "host": "robot-pc",
+        "created": "2026-12-01T10:00:00+00:00",
     } for i, ep in enumerate(episodes)]
     (root / "meta/dipa.json").write_text(json.dumps(meta))
     assert validate(root) == []

@@ -20,8 +20,8 @@ from click.testing import CliRunner
 
 from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
-from dipa_cli.dataset import DipaDataset
 from dipa_cli.convert.adopt import adopt
+from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 from dipa_cli.errors import DatasetError
@@ -257,7 +257,8 @@ def test_the_lerobot_edit_dataset_command_then_adopt(tmp_path, source):
     assert done.returncode == 0, done.stderr[-2000:]
     result = CliRunner().invoke(cli, ["dataset", "adopt", "--dataset", str(short), "--from", str(source)])
     assert result.exit_code == 0, result.output
-    assert result.output == f"{short}: adopted 4 episodes, meta/dipa.json rebuilt from 1 source; valid, manifest resealed\n"
+    assert result.output == (f"{short}: adopted 4 episodes, meta/dipa.json rebuilt from 1 source; "
+                             "valid, manifest resealed\n")
     assert_adopted(short, [source], [(0, 0), (0, 1), (0, 3), (0, 4)])
 
 

@@ -6,8 +6,8 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_episode
 
+from conftest import make_episode
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset, manifest
 from dipa_cli.dataset.verify import verify

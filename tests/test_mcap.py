@@ -6,10 +6,10 @@ import jsonschema
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import tree_digest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode
 from dipa_cli.dataset.validate import validate

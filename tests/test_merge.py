@@ -6,12 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_episode
 
+from conftest import make_episode
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
-from dipa_cli.dataset.verify import verify
 from dipa_cli.dataset.validate import validate
+from dipa_cli.dataset.verify import verify
 
 
 def run(*args):

@@ -237,7 +237,8 @@ def test_discovery_and_clear_errors():
         load_operator("joystick", task)
     with pytest.raises(OperatorConfigError, match="'scripted': .*speed.*; its options are operator_id"):
         load_operator("scripted", task, speed=2)
-    with pytest.raises(OperatorConfigError, match="no scripted operator for task 'juggle'; controllers are installed for .*reach"):
+    with pytest.raises(OperatorConfigError,
+                       match="no scripted operator for task 'juggle'; controllers are installed for .*reach"):
         ScriptedOperator(SimpleNamespace(name="juggle"))
 
 

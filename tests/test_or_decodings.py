@@ -11,8 +11,12 @@ from click.testing import CliRunner
 from dipa_cli.cli import cli
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.crossfit import crossfit_estimate, crossfit_sigma, train_fold_systems
-from dipa_cli.learning.disturbance import (predicted_modes_on_data, switch_diagnostics, update_disturbance,
-                                           wrong_mode_counts)
+from dipa_cli.learning.disturbance import (
+    predicted_modes_on_data,
+    switch_diagnostics,
+    update_disturbance,
+    wrong_mode_counts,
+)
 from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.methods import OR_DECODINGS, get_method, recorded_or_decoding
 from dipa_cli.report.document import write_report

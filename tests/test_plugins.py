@@ -90,6 +90,7 @@ def test_the_schema_takes_every_plain_operator_kind_and_only_those():
 
 
 def test_an_operator_whose_kind_is_not_a_plain_name_is_refused(install_plugin):
-    install_plugin("zz_line_plugin", {**ENTRY_POINTS, "dipa.operators": {"shouting": "zz_line_plugin:ShoutingOperator"}})
+    install_plugin("zz_line_plugin",
+                   {**ENTRY_POINTS, "dipa.operators": {"shouting": "zz_line_plugin:ShoutingOperator"}})
     with pytest.raises(OperatorConfigError, match="has kind 'STEADY!'; a kind is a plain name"):
         load_operator("shouting", load_task("zz_line"))

@@ -315,9 +315,11 @@ def test_a_pre_registration_that_is_not_one_is_refused_before_anything_runs(copy
 
 STRESS_COMPARISONS = [
     {"name": "DIPA > BCPA", "paper": "DIPA stays high where BCPA fails", "quantity": "final success",
-     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"}, "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
+     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"},
+     "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
     {"name": "DIPA > BCPA after iteration 2", "paper": "DIPA learns faster", "quantity": "success after iteration 2",
-     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"}, "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
+     "greater": {"method": "dipa", "n_objects": 1, "pace": "fast"},
+     "lesser": {"method": "bcpa", "n_objects": 1, "pace": "fast"}},
 ]
 
 

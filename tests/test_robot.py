@@ -3,7 +3,6 @@
 update-disturbance, collect again under Σ_2, evaluate; the disturbance bound and the stop key."""
 
 import json
-import textwrap
 
 import numpy as np
 import pytest
@@ -212,11 +211,10 @@ def test_the_examples_of_docs_robots_md_are_valid(tmp_path):
 
 
 def test_a_held_switch_advances_once_and_the_events_device_stops(arm):
-    from lerobot_robot_dipa_point import ROBOTS
-
     from dipa_cli.operators import load_operator
     from dipa_cli.rollout.task_file import read_task_file
     from dipa_cli.tasks import load_task
+    from lerobot_robot_dipa_point import ROBOTS
 
     name, options = read_task_file(arm)
     task = load_task(name, **options)
@@ -240,11 +238,10 @@ def test_a_held_switch_advances_once_and_the_events_device_stops(arm):
 
 
 def test_a_delta_device_gives_scaled_changes(arm):
-    from lerobot_robot_dipa_point import ROBOTS
-
     from dipa_cli.operators import load_operator
     from dipa_cli.rollout.task_file import read_task_file
     from dipa_cli.tasks import load_task
+    from lerobot_robot_dipa_point import ROBOTS
 
     name, options = read_task_file(arm)
     task = load_task(name, **options)

@@ -153,7 +153,10 @@ def test_seeded_and_deterministic(name):
 def test_automatic_actions_are_the_papers_velocities_applied_over_the_control_period():
     flatten, fill = load_task("soil_flatten"), load_task("soil_fill")
     state, fill_state = np.zeros(len(flatten.state_names), np.float32), np.zeros(len(fill.state_names))
-    paper = lambda *v: np.array(v, np.float32)
+
+    def paper(*v):
+        return np.array(v, np.float32)
+
     np.testing.assert_array_equal(flatten.auto_action(1, state), paper(0.6, 0.0, 1.0, -0.1))
     np.testing.assert_array_equal(fill.auto_action(1, fill_state), paper(0.5, 0, 0, 0))
     np.testing.assert_array_equal(fill.auto_action(3, fill_state), paper(-0.5, 0, 0, 0))

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from dipa_cli.tasks import TaskConfigError, available_tasks, load_task, task_from_config
-from dipa_cli.tasks import pick_place, reach
+from dipa_cli.tasks import TaskConfigError, available_tasks, load_task, pick_place, reach, task_from_config
 from dipa_cli.tasks.pick_place import PickPlaceTask
 from dipa_cli.tasks.reach import ReachTask
 

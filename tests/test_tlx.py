@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import tree_digest
 
+from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate

@@ -2,12 +2,12 @@
 checkpoint says so; without it every episode is used, as before."""
 
 from click.testing import CliRunner
-from test_human import initial_state, presses_to_button
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.learning.checkpoints import load_set, policies_dir
 from dipa_cli.rollout.collect import CollectConfig, collect
+from test_human import initial_state, presses_to_button
 
 TINY = ("--seeds", 1, "--epochs", 2, "--hidden", "8", "--val-fraction", 0)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import make_episode, tree_digest
 
+from conftest import make_episode, tree_digest
 from dipa_cli import limits
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset, layout
@@ -195,7 +195,8 @@ LINKS = {
     "meta/episodes": lambda r, s: link_folder(r, s, "meta/episodes"),
     "dipa": lambda r, s: link_folder(r, s, "dipa"),
     "dipa/policies/iter-001": lambda r, s: link_folder(r, s, "dipa/policies/iter-001"),
-    "a data file": lambda r, s: (shutil.move(r / DATA_FILE, s / "f.parquet"), os.symlink(s / "f.parquet", r / DATA_FILE)),
+    "a data file": lambda r, s: (shutil.move(r / DATA_FILE, s / "f.parquet"),
+                                 os.symlink(s / "f.parquet", r / DATA_FILE)),
     "meta/dipa.json": lambda r, s: (shutil.move(r / "meta/dipa.json", s / "d.json"),
                                     os.symlink(s / "d.json", r / "meta/dipa.json")),
     "the lock": lambda r, s: os.symlink(s / ".bashrc", r / "meta/.dipa.lock"),

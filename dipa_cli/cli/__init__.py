@@ -11,7 +11,6 @@ import click
 
 from dipa_cli.errors import DipaError
 
-
 VOCABULARY = {
     "--iter": "one DIPA iteration k",
     "--iterations": "how many iterations",
@@ -141,9 +140,7 @@ def main() -> None:
 def _add_commands() -> None:
     from dipa_cli.cli.collect_cmd import collect
     from dipa_cli.cli.dataset_cmds import dataset
-
     from dipa_cli.cli.learn_cmds import evaluate, train, update_disturbance
-
     from dipa_cli.cli.list_cmds import methods, operators, tasks
     from dipa_cli.cli.mcap_cmds import export_mcap_cmd, import_mcap_cmd
     from dipa_cli.cli.report_cmd import report

@@ -8,8 +8,17 @@ from typing import Callable
 
 import click
 
-from dipa_cli.cli.options import (TaskOptionsCommand, choose_offscreen_gl, default_dataset, method_option,
-                                  parse_device_options, parse_key_values, parse_size, parse_task_options, task_options)
+from dipa_cli.cli.options import (
+    TaskOptionsCommand,
+    choose_offscreen_gl,
+    default_dataset,
+    method_option,
+    parse_device_options,
+    parse_key_values,
+    parse_size,
+    parse_task_options,
+    task_options,
+)
 
 
 @click.command(cls=TaskOptionsCommand, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})

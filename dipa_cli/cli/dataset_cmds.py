@@ -291,8 +291,8 @@ def upgrade_cmd(root: Path | None, experiment: Path | None):
       dipa dataset upgrade --dataset datasets/pick_place-dipa-n2
       dipa dataset upgrade --experiment datasets/pick_place-study
     """
-    from dipa_cli.dataset.sidecar import FORMAT_VERSION
     from dipa_cli.convert.upgrade import datasets_in, upgrade
+    from dipa_cli.dataset.sidecar import FORMAT_VERSION
 
     if (root is None) == (experiment is None):
         raise click.UsageError("give one of --dataset and --experiment")

@@ -7,9 +7,16 @@ from pathlib import Path
 import click
 
 from dipa_cli import limits
-from dipa_cli.cli.options import (ITERATION, FiniteFloatRange, TaskOptionsCommand, decoding_option, parse_task_options,
-                                  task_options)
+from dipa_cli.cli.options import (
+    ITERATION,
+    FiniteFloatRange,
+    TaskOptionsCommand,
+    decoding_option,
+    parse_task_options,
+    task_options,
+)
 from dipa_cli.methods import DEFAULT_OR_DECODING, METHODS, OR_DECODINGS, SIGMA_MASKS
+
 
 def _dataset_folder(ctx, param, value: Path) -> Path:
     """What ``--dataset`` names is checked before torch is imported: a folder that is no dataset

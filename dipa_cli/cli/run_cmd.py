@@ -56,8 +56,8 @@ from dipa_cli.cli.report_cmd import show_summary
               help="Print the grid, its steps and their expected time (from the study's own step records where "
                    "it has any), and write nothing.")
 def run(task, methods, iterations, episodes, runs, first_seed, task_flags, extra_options, test_episodes,
-        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers, stack,
-        cluster, shared_fs, preregistered, dry_run):
+        final_test_episodes, decoding, epochs, patience, stall_steps, takeover_margin, handback_steps, out, workers,
+        stack, cluster, shared_fs, preregistered, dry_run):
     """Run Algorithm 1 for methods × variants × runs.
 
     Every method, task variant and run seed gets one run. For each run: collect iteration k

@@ -20,8 +20,8 @@ import pyarrow as pa
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
-from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
 from dipa_cli.dataset.episode import Episode
+from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
 from dipa_cli.dataset.storage import new_folder
 from dipa_cli.dataset.validate import spec_problems
 from dipa_cli.errors import DatasetError

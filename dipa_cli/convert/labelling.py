@@ -60,8 +60,8 @@ from typing import Any
 
 import numpy as np
 
-from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.convert.import_lerobot import LeRobotSource, ModeLabel, read_lerobot, write_imported
+from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.errors import DatasetError
 
 CONDITION_KEYS = {"name", "rate", "speed", "of", "min", "max"}

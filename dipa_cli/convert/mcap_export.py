@@ -10,8 +10,13 @@ frame on each of
 | /dipa/disturbance  | {episode_index, frame_index, values: [ε]}                       |
 | /dipa/mode         | {episode_index, frame_index, mode, name, manual}                |
 | /dipa/iteration    | {episode_index, frame_index, iteration}                         |
-| /dipa/success      | {episode_index, frame_index, success: true}, at the last frame of a successful episode |
-| /dipa/camera/NAME  | foxglove.CompressedImage {timestamp, frame_id, data (base64), format: "png"} + episode_index, frame_index: each camera stream's decoded frames |
+| /dipa/success      | {episode_index, frame_index, success: true}                     |
+| /dipa/camera/NAME  | foxglove.CompressedImage + episode_index, frame_index            |
+
+``/dipa/success`` has its message only at the last frame of a successful episode. A
+``/dipa/camera/NAME`` message is one of that camera stream's decoded frames: a
+foxglove.CompressedImage {timestamp, frame_id, data (base64), format: "png"} with the
+episode_index and frame_index added.
 
 Frame t of an episode is logged ``t / fps`` after the episode's start; the first episode
 starts at time 0 and each next one a second after the previous one ends. Metadata records

@@ -27,8 +27,15 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.convert.mcap_export import (ACTION_TOPIC, CAMERA_TOPIC, DISTURBANCE_TOPIC, MODE_TOPIC, STATE_TOPIC,
-                                          SUCCESS_TOPIC, frame_time_ns)
+from dipa_cli.convert.mcap_export import (
+    ACTION_TOPIC,
+    CAMERA_TOPIC,
+    DISTURBANCE_TOPIC,
+    MODE_TOPIC,
+    STATE_TOPIC,
+    SUCCESS_TOPIC,
+    frame_time_ns,
+)
 from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.dataset.episode import OPERATOR_KIND, Episode
@@ -572,7 +579,8 @@ def import_mcap(recording: str | Path, root: str | Path, *, iteration: int, mapp
         if problems:
             raise RecordingError(f"the dataset to create is not valid: {problems[0]}")
         cameras = _exported_cameras(metadata, recording) if mapping is None else {
-            c: _first_image_shape(messages[s.topic], f"{recording}: {s.topic}") for c, s in (mapping.images or {}).items()}
+            c: _first_image_shape(messages[s.topic], f"{recording}: {s.topic}")
+            for c, s in (mapping.images or {}).items()}
     episodes = episodes_from(recording, messages, used, target, iteration, cameras)
     if exists:
         with DipaDataset.open(root, write=True) as ds:

@@ -17,7 +17,6 @@ end, so a refused or interrupted merge leaves no ``out`` at all.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 from pathlib import Path
 

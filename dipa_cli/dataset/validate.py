@@ -13,8 +13,7 @@ import numpy as np
 import pyarrow as pa
 
 from dipa_cli import limits
-from dipa_cli.dataset import layout, paths, sidecar, video
-from dipa_cli.dataset import rules
+from dipa_cli.dataset import layout, paths, rules, sidecar, video
 from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
 from dipa_cli.dataset.metadata import DatasetSpec, dipa_features, info_problems, template_problems
 from dipa_cli.dataset.storage import reading
@@ -399,7 +398,8 @@ def _video_problems(ds, lengths: dict[int, int]) -> list[str]:
         problems += [f"{layout.video_path(key, n)} is played by no episode"
                      for n in layout.video_numbers(ds.root, key) if n not in used]
         entry = raw_stats.get(key) if isinstance(raw_stats, dict) else None
-        if lengths and not (isinstance(entry, dict) and all(_per_channel(entry.get(n)) for n in ("min", "max", "mean", "std"))):
+        if lengths and not (isinstance(entry, dict)
+                            and all(_per_channel(entry.get(n)) for n in ("min", "max", "mean", "std"))):
             problems.append(f"{layout.STATS}: {key} has no per-channel statistics (min, max, mean, std as [[[v]]] × 3)")
     return problems
 

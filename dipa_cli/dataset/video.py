@@ -125,7 +125,8 @@ class BackgroundEncoder:
         raw = self.folder / f"block-{id(self)}-{self._blocks}.raw"
         self._blocks += 1
         frames.tofile(raw)
-        self._send({"block": str(raw), "shape": list(frames.shape), "sampling": stats.image_sampling(*frames.shape[:3])})
+        self._send({"block": str(raw), "shape": list(frames.shape),
+                    "sampling": stats.image_sampling(*frames.shape[:3])})
 
     def finish(self) -> tuple[Path, list[dict[str, np.ndarray]]]:
         """The file of the blocks added since the last ``finish``, and each block's statistics."""

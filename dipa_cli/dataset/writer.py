@@ -20,10 +20,16 @@ import pyarrow.parquet as pq
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, rules, sidecar, stats, video
 from dipa_cli.dataset.episode import Episode
-from dipa_cli.dataset.io_utils import (column_to_numpy, episodes_table, read_parquet, vector_column, write_data_file,
-                                       write_episodes_file, write_tasks)
-from dipa_cli.dataset.metadata import (DatasetMetadata, DatasetSpec, dipa_features, state_split, utc_now,
-                                       with_cameras)
+from dipa_cli.dataset.io_utils import (
+    column_to_numpy,
+    episodes_table,
+    read_parquet,
+    vector_column,
+    write_data_file,
+    write_episodes_file,
+    write_tasks,
+)
+from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, dipa_features, state_split, utc_now, with_cameras
 from dipa_cli.dataset.reader import DatasetReader
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json
 from dipa_cli.errors import DatasetError

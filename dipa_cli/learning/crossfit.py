@@ -19,8 +19,16 @@ import numpy as np
 
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.errors import DipaError
-from dipa_cli.learning.disturbance import (POOLING, ManualActionQueries, SigmaEstimate, check_system_fits,
-                                           pooled_sigma, resolve_sigma_mask, sigma_diagnostics, sigma_inputs)
+from dipa_cli.learning.disturbance import (
+    POOLING,
+    ManualActionQueries,
+    SigmaEstimate,
+    check_system_fits,
+    pooled_sigma,
+    resolve_sigma_mask,
+    sigma_diagnostics,
+    sigma_inputs,
+)
 from dipa_cli.learning.system import LearnedSystem, episode_ids
 from dipa_cli.learning.train import TrainConfig, train_system
 from dipa_cli.methods import DEFAULT_OR_DECODING, Method, check_or_decoding

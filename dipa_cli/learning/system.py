@@ -305,9 +305,9 @@ def parse_json(data: bytes, path: Path, schema: str) -> Any:
 
 @functools.lru_cache(maxsize=None)
 def _validator(schema: str):
-    import jsonschema
-
     from importlib.resources import files
+
+    import jsonschema
 
     return jsonschema.Draft202012Validator(json.loads(files("dipa_cli.learning").joinpath(schema).read_text()))
 

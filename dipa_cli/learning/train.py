@@ -36,8 +36,15 @@ from dipa_cli.errors import DipaError
 from dipa_cli.learning.fit import MLPFit, StackedMLPFit
 from dipa_cli.learning.networks import MLP
 from dipa_cli.learning.normalize import Normalizer
-from dipa_cli.learning.system import (LOSSES_FILE, MODE_NETWORK, SYSTEM_FILE, SYSTEM_FORMAT,
-                                      SYSTEM_FORMAT_VERSION, episode_ids, sha256_hex)
+from dipa_cli.learning.system import (
+    LOSSES_FILE,
+    MODE_NETWORK,
+    SYSTEM_FILE,
+    SYSTEM_FORMAT,
+    SYSTEM_FORMAT_VERSION,
+    episode_ids,
+    sha256_hex,
+)
 from dipa_cli.methods import Method
 from dipa_cli.tasks.base import Task
 

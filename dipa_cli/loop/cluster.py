@@ -37,8 +37,16 @@ from dipa_cli.artifacts import EVALUATIONS_DIR, METRICS_FILE, POLICIES_DIR
 from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.dataset.storage import Transaction, dumps_json, new_folder, reading, write_bytes_atomic
 from dipa_cli.errors import DipaError
-from dipa_cli.loop.plan import (STEPS, RunConfig, RunSpec, add_run_time, computes, evaluation_name, missing_steps,
-                                run_step)
+from dipa_cli.loop.plan import (
+    STEPS,
+    RunConfig,
+    RunSpec,
+    add_run_time,
+    computes,
+    evaluation_name,
+    missing_steps,
+    run_step,
+)
 
 STEP_CPUS = 1
 """CPUs a step uses: training and evaluation in the runner are single-threaded, and the same

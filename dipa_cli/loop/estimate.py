@@ -17,8 +17,18 @@ from pathlib import Path
 from typing import Sequence
 
 from dipa_cli.dataset import paths
-from dipa_cli.loop.run import (STEPS, RunConfig, RunSpec, check_settings_unchanged, computes, missing_steps,
-                               plan_groups, plan_runs, read_experiment, run_steps_done)
+from dipa_cli.loop.run import (
+    STEPS,
+    RunConfig,
+    RunSpec,
+    check_settings_unchanged,
+    computes,
+    missing_steps,
+    plan_groups,
+    plan_runs,
+    read_experiment,
+    run_steps_done,
+)
 
 DEFAULT_SECONDS_PER_FRAME = {"collect": 7e-4, "train": 3e-3, "disturbance": 6e-5, "evaluate": 3e-4}
 """Seconds per frame of the step limit a step handles (collect and evaluate: its episodes'; train

@@ -25,10 +25,16 @@ from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.limits import check_range
-from dipa_cli.methods import (DEFAULT_OR_DECODING, LEGACY_SIGMA_MASKS, OR_DECODINGS, SIGMA_ESTIMATES, SIGMA_MASKS,
-                              Takeover, get_method)
+from dipa_cli.methods import (
+    DEFAULT_OR_DECODING,
+    LEGACY_SIGMA_MASKS,
+    OR_DECODINGS,
+    SIGMA_ESTIMATES,
+    SIGMA_MASKS,
+    Takeover,
+    get_method,
+)
 from dipa_cli.rollout.evaluate import STALL_STEPS
-
 
 STEPS = ("collect", "train", "disturbance", "evaluate")
 EXECUTION = ("workers", "stack", "cluster", "shared_filesystem")

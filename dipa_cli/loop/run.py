@@ -24,9 +24,24 @@ from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.loop.cluster import run_on_cluster
-from dipa_cli.loop.plan import (STEPS, RunConfig, RunSpec, add_run_time, check_settings_unchanged, computes,
-                                missing_steps, plan_runs, read_experiment, read_preregistration, record_experiment,
-                                record_protocol, run_settings, run_step, run_steps_done, train_together)
+from dipa_cli.loop.plan import (
+    STEPS,
+    RunConfig,
+    RunSpec,
+    add_run_time,
+    check_settings_unchanged,
+    computes,
+    missing_steps,
+    plan_runs,
+    read_experiment,
+    read_preregistration,
+    record_experiment,
+    record_protocol,
+    run_settings,
+    run_step,
+    run_steps_done,
+    train_together,
+)
 
 
 def execute_run(run: RunSpec, config: RunConfig, root: Path, report: Callable[[str], None]) -> dict:
@@ -90,7 +105,8 @@ def _worker(group: list[tuple[RunSpec, RunConfig]], out: Path, queue) -> tuple[d
     return seconds, [f"{name}: {err}" for name, err in failures]
 
 
-def plan_groups(plan: list[tuple[RunSpec, RunConfig]], stack: int, workers: int) -> list[list[tuple[RunSpec, RunConfig]]]:
+def plan_groups(plan: list[tuple[RunSpec, RunConfig]], stack: int,
+                workers: int) -> list[list[tuple[RunSpec, RunConfig]]]:
     """The runs of ``plan`` in groups of one cell each (same task, method variant, task variant
     and settings), of at most ``stack`` runs and near-equal sizes, small enough that there are
     at least ``workers`` groups when there are that many runs; in the plan's order (longest

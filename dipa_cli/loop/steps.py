@@ -160,7 +160,8 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
     with contextlib.ExitStack() as datasets:
         prepared = []
         for config in configs:
-            ds = datasets.enter_context(DipaDataset.open(config.dataset, write=True))  # the lock keeps two trainings apart
+            # the lock keeps two trainings apart
+            ds = datasets.enter_context(DipaDataset.open(config.dataset, write=True))
             _check_iteration(ds, config.iteration)
             if not config.force:
                 _check_not_built_on(ds, config.iteration)
@@ -214,8 +215,8 @@ def record_unlisted_checkpoints(root: Path) -> None:
     """List in the manifest the checkpoints a training published but was killed before
     recording (between its set's switch and its manifest commit), so a resumed study's datasets
     verify; nothing is opened for writing when the manifest already names every file."""
-    from dipa_cli.dataset import manifest
     from dipa_cli.artifacts import POLICIES_DIR
+    from dipa_cli.dataset import manifest
 
     if not (Path(root) / "meta" / "info.json").exists():
         return

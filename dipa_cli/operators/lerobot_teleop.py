@@ -9,10 +9,11 @@ Each step the teleoperator is read once (``get_action``). With ``absolute`` (a l
 action names the positions the operator wants, and the manual action is the change from where
 the robot is: ``teleop[name] - state[name]``; otherwise (a gamepad's or keyboard's deltas)
 it is ``scale * teleop[name]`` (0 where the device leaves the name out); either is clipped to
-the env's action space (the task's ``max_step``), so that the recorded action is what ran. ``keys`` maps an action name to the teleoperator's key for it
-where they differ. The switch, end and stop inputs are keys of the teleoperator's action, or of
-a second teleoperator's (``events``, e.g. ``{"type": "keyboard"}``: LeRobot's keyboard reports
-the keys held as action keys); a key counts when it is present and not false. A press of
+the env's action space (the task's ``max_step``), so that the recorded action is what ran.
+``keys`` maps an action name to the teleoperator's key for it where they differ. The switch,
+end and stop inputs are keys of the teleoperator's action, or of a second teleoperator's
+(``events``, e.g. ``{"type": "keyboard"}``: LeRobot's keyboard reports the keys held as action
+keys); a key counts when it is present and not false. A press of
 ``switch`` advances the mode once (the cycle's next); ``end`` ends the episode as it is (kept);
 ``stop`` ends it unrecorded and stops the collection, so the dataset holds every episode
 completed before; the collection then disconnects the teleoperators and the robot.

@@ -1,8 +1,9 @@
 """Scripted "algorithmic operators" (the paper's heuristic PID-based operator), one per task.
 
 A task's controller is found by the task's name in the ``dipa.controllers`` entry-point group
-(``registry.controller_class``), so a plugin task brings its own. Each task's controller splits an episode into the segments that are the modes of the task's
-partially automated variant, and provides two things for them:
+(``registry.controller_class``), so a plugin task brings its own. Each task's controller splits
+an episode into the segments that are the modes of the task's partially automated variant, and
+provides two things for them:
 
 - ``finished(segment, state)``: whether the segment is over — a pure function of the state,
   so that a learned mode switch can be judged against what this operator would decide there;

@@ -98,7 +98,8 @@ PICK_PLACE_CLAIMS = (
           SIGMA, Cell("dipa", 3), Cell("dipa-minus", 3)),
     Claim("Σ: DIPA(-) > S-DIPA(-) at N = 3", "S-DIPA(-) resulted in a further smaller disturbance level than DIPA(-)",
           SIGMA, Cell("dipa-minus", 3), Cell("s-dipa-minus", 3)),
-    Claim("Σ: DART > DIPA at N = 1", "as at N = 3 (Fig. 3(f) does not name N)", SIGMA, Cell("dart", 1), Cell("dipa", 1)),
+    Claim("Σ: DART > DIPA at N = 1", "as at N = 3 (Fig. 3(f) does not name N)",
+          SIGMA, Cell("dart", 1), Cell("dipa", 1)),
     Claim("Σ: DIPA > DIPA(-) at N = 1", "as at N = 3", SIGMA, Cell("dipa", 1), Cell("dipa-minus", 1)),
 )
 

@@ -178,7 +178,7 @@ def final_success_bars(runs, path: Path, group_key: str, title: str) -> Path | N
     fig, ax = plt.subplots(figsize=(max(4.5, 1.2 + 1.1 * len(labels) * len(groups) / 2), 3.6))
     width = 0.8 / len(groups)
     for j, g in enumerate(groups):
-        cells = [interval(table[l][g], replicates=2000) if table[l][g] else None for l in labels]
+        cells = [interval(table[label][g], replicates=2000) if table[label][g] else None for label in labels]
         means = [100 * c.mean if c else np.nan for c in cells]
         errors = np.array([[100 * (c.mean - c.low), 100 * (c.high - c.mean)] if c else [0, 0] for c in cells]).T
         ax.bar(np.arange(len(labels)) + j * width, means, width, yerr=errors, capsize=3,

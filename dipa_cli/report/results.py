@@ -9,8 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.artifacts import (EXPERIMENT_FILE, EXPERIMENT_TIMING, METRICS_FILE, PROTOCOL_FILE, checked_metrics,
-                                evaluations_dir, metrics_path, rollouts_path, run_timing_path)
+from dipa_cli.artifacts import (
+    EXPERIMENT_FILE,
+    EXPERIMENT_TIMING,
+    METRICS_FILE,
+    PROTOCOL_FILE,
+    checked_metrics,
+    evaluations_dir,
+    metrics_path,
+    rollouts_path,
+    run_timing_path,
+)
 from dipa_cli.errors import DipaError
 from dipa_cli.methods import DEFAULT_OR_DECODING, METHODS, canonical_sigma_mask, recorded_or_decoding
 

@@ -124,7 +124,8 @@ def resolve_task(name: str, options: dict[str, Any], method: Method):
         raise DipaError(f"the task option partial_automation must be true or false, got {wanted!r}")
     if wanted != method.partial_automation:
         raise DipaError(f"method {method.name} {'needs' if method.partial_automation else 'excludes'} partial "
-                        f"automation; the task option partial_automation={options['partial_automation']} contradicts it")
+                        f"automation; the task option partial_automation={options['partial_automation']} "
+                        "contradicts it")
     try:
         return load_task(name, **{**options, "partial_automation": method.partial_automation})
     except TaskConfigError as err:
@@ -202,7 +203,8 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
     task = resolve_task(config.task, config.task_options, method)
     unknown = [name for name in config.cameras if name not in task.cameras]
     if unknown:
-        raise DipaError(f"task {task.name} has no camera {unknown[0]!r}; its cameras: {', '.join(task.cameras) or 'none'}")
+        raise DipaError(f"task {task.name} has no camera {unknown[0]!r}; "
+                        f"its cameras: {', '.join(task.cameras) or 'none'}")
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
     if config.takeover_config() is not None:
         check_gate_operator(operator)

@@ -117,7 +117,8 @@ class PolicyDriver(Driver):
         self.manual = tuple(m.manual for m in task.modes)
         self.multimodal = len(task.modes) > 1
         if system.lockstep and LOCKSTEP_EPISODES > 1:
-            self.decide, self.actions, self.width = system.decide_modes_each, system.manual_actions_each, LOCKSTEP_EPISODES
+            self.decide, self.actions = system.decide_modes_each, system.manual_actions_each
+            self.width = LOCKSTEP_EPISODES
         else:
             self.decide, self.actions, self.width = self._decide_each, self._act_each, 1
 

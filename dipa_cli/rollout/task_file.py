@@ -22,5 +22,6 @@ def read_task_file(path: Path) -> tuple[str, dict[str, Any]]:
     options = paths.read_toml(path, "task file")
     name = options.pop("task", None)
     if not isinstance(name, str):
-        raise DipaError(f"task file {path} must name its task backend, e.g. task = \"lerobot_robot\" (see `dipa tasks`)")
+        raise DipaError(f"task file {path} must name its task backend, "
+                        "e.g. task = \"lerobot_robot\" (see `dipa tasks`)")
     return name, options

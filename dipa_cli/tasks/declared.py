@@ -49,6 +49,7 @@ import numpy as np
 from dipa_cli.limits import MAX_MODES, MAX_VECTOR_WIDTH
 from dipa_cli.tasks.base import Mode, Task, TaskConfigError
 
+
 def _names(value, what: str, *, allow_empty: bool = False) -> tuple[str, ...]:
     if not isinstance(value, list) or not (allow_empty or value) or len(value) > MAX_VECTOR_WIDTH:
         raise TaskConfigError(f"{what} must be a list of 1 to {MAX_VECTOR_WIDTH} names, got {value!r}")
@@ -215,7 +216,8 @@ class DeclaredTask(Task):
         if cycle is None:
             return tuple(m.id for m in self._declared_modes)
         names = [m.name for m in self._declared_modes]
-        if not isinstance(cycle, list) or not cycle or any(c not in names for c in cycle) or len(set(cycle)) != len(cycle):
+        if (not isinstance(cycle, list) or not cycle or any(c not in names for c in cycle)
+                or len(set(cycle)) != len(cycle)):
             raise TaskConfigError(f"cycle must name each of some modes ({', '.join(names)}) once, got {cycle!r}")
         return tuple(names.index(c) for c in cycle)
 

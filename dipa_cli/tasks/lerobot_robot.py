@@ -61,7 +61,8 @@ def lerobot_config(device: str, options: dict):
         except Exception:  # noqa: BLE001 - a device whose own dependencies are missing is not this one
             continue
     if kind not in base.get_known_choices():
-        raise TaskConfigError(f"no LeRobot {device} of type {kind!r}; known: {', '.join(sorted(base.get_known_choices()))}")
+        raise TaskConfigError(f"no LeRobot {device} of type {kind!r}; "
+                              f"known: {', '.join(sorted(base.get_known_choices()))}")
     try:
         return draccus.decode(base.get_choice_class(kind), fields)
     except (draccus.utils.ParsingError, TypeError, ValueError) as err:
@@ -132,7 +133,8 @@ class RobotEnv(gymnasium.Env):
                                   f"{', '.join(k for k, v in observed.items() if v is float)}")
         missing = [n for n in task.action_names if n not in commanded]
         if missing:
-            raise TaskConfigError(f"robot {self.robot.name} takes no action {missing[0]!r}; it takes {', '.join(commanded)}")
+            raise TaskConfigError(f"robot {self.robot.name} takes no action {missing[0]!r}; "
+                                  f"it takes {', '.join(commanded)}")
         unknown_start = [n for n in commanded if n not in observed and n not in task.home]
         if unknown_start:
             raise TaskConfigError(f"robot {self.robot.name} does not observe its action {unknown_start[0]!r}: "
