@@ -4,6 +4,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dipa_cli.operators import Operator, OperatorConfigError, available_operators, load_operator
 from dipa_cli.operators.scripted import PickPlaceController, ScriptedOperator
@@ -336,21 +338,22 @@ def test_by_hand_it_moves_every_box(n):
         assert 200 * n <= len(ep) <= 300 * n
 
 
-@pytest.mark.parametrize("n, pace", [(1, "paper"), (2, "paper"), (3, "paper"), (1, "fast"), (3, "fast")])
-def test_by_hand_no_label_changes_by_more_than_the_step_bound(n, pace):
-    """A property over seeds: every action within the pace's step (θ within its rate), and in
-    an undisturbed episode no change of the label from one step to the next beyond the step
-    bound. (Disturbed, a correction may turn a saturated step round: the state jumped too.)"""
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(1, 3), pace=st.sampled_from(["paper", "fast"]), seed=st.integers(0, 2**32 - 1),
+       sigma=st.sampled_from([0.0, 0.3]))
+def test_by_hand_no_label_changes_by_more_than_the_step_bound(n, pace, seed, sigma):
+    """A property over seeds, N and pace: every action within the pace's step (θ within its
+    rate), and in an undisturbed episode no change of the label from one step to the next beyond
+    the step bound. (Disturbed, a correction may turn a saturated step round: the state jumped too.)"""
     task = by_hand_task(n, pace)
     step, rate = PickPlaceController.MAX_STEP[pace], PickPlaceController.THETA_RATE[pace]
-    for seed, sigma in [(seed, 0.0) for seed in range(8)] + [(seed, 0.3) for seed in range(8, 11)]:
-        ep = run(task, seed=seed, sigma_cm=sigma)
-        assert ep.success, f"seed {seed} σ {sigma} failed"
-        assert np.abs(ep.action[:, :3]).max() == pytest.approx(step)  # saturated: the bound is the pace
-        assert np.abs(ep.action[:, 3]).max() == pytest.approx(rate)
-        if sigma == 0:
-            jumps = np.abs(np.diff(ep.action, axis=0)).max(axis=1)
-            assert jumps.max() <= step, f"seed {seed}: a jump of {jumps.max():.3f} at step {jumps.argmax() + 1}"
+    ep = run(task, seed=seed, sigma_cm=sigma)
+    assert ep.success, f"seed {seed} σ {sigma} failed"
+    assert np.abs(ep.action[:, :3]).max() == pytest.approx(step)  # saturated: the bound is the pace
+    assert np.abs(ep.action[:, 3]).max() == pytest.approx(rate)
+    if sigma == 0:
+        jumps = np.abs(np.diff(ep.action, axis=0)).max(axis=1)
+        assert jumps.max() <= step, f"seed {seed}: a jump of {jumps.max():.3f} at step {jumps.argmax() + 1}"
 
 
 def test_the_segment_walk_jumps_where_by_hand_it_does_not():
