@@ -105,7 +105,8 @@ class DipaEnv(EnvConfig):
         self.fps = task.fps
         unknown = [c for c in self.cameras if c not in task.cameras]
         if unknown:
-            raise ValueError(f"task {task.name!r} has no camera {unknown[0]!r}; it has {', '.join(task.cameras) or 'none'}")
+            raise ValueError(f"task {task.name!r} has no camera {unknown[0]!r}; "
+                             f"it has {', '.join(task.cameras) or 'none'}")
         self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(task.action_names),)),
                          ROBOT_KEY: PolicyFeature(type=FeatureType.STATE, shape=(len(task.robot_state_names),))}
         self.features_map = {ACTION: ACTION, ROBOT_KEY: OBS_STATE}
@@ -115,7 +116,8 @@ class DipaEnv(EnvConfig):
             self.features_map[ENVIRONMENT_KEY] = OBS_ENV_STATE
         for name in self.cameras:
             key = f"{PIXELS_KEY}/{name}"
-            self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.camera_height, self.camera_width, 3))
+            self.features[key] = PolicyFeature(type=FeatureType.VISUAL,
+                                               shape=(self.camera_height, self.camera_width, 3))
             self.features_map[key] = f"{OBS_IMAGES}.{name}"
 
     @property
@@ -128,7 +130,8 @@ class DipaEnv(EnvConfig):
         return LeRobotObservation(task, task.make_env(render_mode=self.render_mode), tuple(self.cameras),
                                   (self.camera_width, self.camera_height))
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gymnasium.vector.VectorEnv]]:
+    def create_envs(self, n_envs: int,
+                    use_async_envs: bool = False) -> dict[str, dict[int, gymnasium.vector.VectorEnv]]:
         from gymnasium.vector import AutoresetMode
 
         if use_async_envs and n_envs > 1:

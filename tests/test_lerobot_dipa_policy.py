@@ -13,8 +13,8 @@ import torch
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
-from dipa_cli.learning.checkpoints import load_set
 from dipa_cli.dataset import DipaDataset
+from dipa_cli.learning.checkpoints import load_set
 from dipa_cli.tasks import task_from_config
 
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
@@ -45,9 +45,10 @@ def dataset_task(dataset: Path):
 
 def load(folder: Path):
     """What ``--policy.path=folder`` does: the config by its type, then the policy class of that type."""
-    import dipa_cli.learning.lerobot_dipa.configuration_dipa  # noqa: F401 - the plugin's registration
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
+
+    import dipa_cli.learning.lerobot_dipa.configuration_dipa  # noqa: F401 - the plugin's registration
 
     config = PreTrainedConfig.from_pretrained(folder)
     config.pretrained_path = folder

@@ -35,7 +35,8 @@ def test_the_env_features_are_the_dataset_features():
     env = config.make_one()
     observation, _ = env.reset(seed=3)
     state, _ = env.env.reset(seed=3)  # the task's own env, reset alike
-    for key, lerobot_key in (("agent_pos", "observation.state"), ("environment_state", "observation.environment_state")):
+    for key, lerobot_key in (("agent_pos", "observation.state"),
+                             ("environment_state", "observation.environment_state")):
         names = info[lerobot_key]["names"]
         np.testing.assert_array_equal(observation[key], state[[task.state_names.index(n) for n in names]])
     observation, _, terminated, _, info_step = env.step(np.zeros(env.action_space.shape, np.float32))
@@ -51,7 +52,8 @@ def test_camera_views_are_lerobot_image_features():
     assert config.features["pixels/overview"].shape == (24, 32, 3)
     env = config.make_one()
     observation, _ = env.reset(seed=0)
-    assert observation["pixels"]["overview"].shape == (24, 32, 3) and observation["pixels"]["overview"].dtype == np.uint8
+    overview = observation["pixels"]["overview"]
+    assert overview.shape == (24, 32, 3) and overview.dtype == np.uint8
     env.close()
     with pytest.raises(ValueError, match="no camera 'wrist'"):
         DipaEnv(task="reach", cameras=["wrist"])

@@ -31,8 +31,9 @@ def dipa(*args, code=0):
 
 
 def sim_arm(**options):
-    from dipa_cli.robots.config_sim_arm import SimArmConfig
     from lerobot.robots import make_robot_from_config
+
+    from dipa_cli.robots.config_sim_arm import SimArmConfig
 
     return make_robot_from_config(SimArmConfig(id="test", calibration_dir=Path("calibration"), **options))
 
@@ -120,8 +121,9 @@ def test_lerobot_rollout_runs_the_exported_dipa_policy_on_the_sim_arm(trained_ar
     assert len(ds) >= 20
 
     # the recorded actions are the dipa policy's, step for step, from the recorded observations
-    from test_lerobot_dipa_policy import load
     import torch
+
+    from test_lerobot_dipa_policy import load
 
     policy = load(policy_dir)
     policy.reset()

@@ -19,8 +19,7 @@ from torch import nn
 
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.lerobot_dipa.configuration_dipa import DipaConfig
-from dipa_cli.learning.system import (MAX_NETWORK_BYTES, SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta,
-                                      _validator)
+from dipa_cli.learning.system import MAX_NETWORK_BYTES, SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta, _validator
 
 
 def network_dims(entry: dict) -> list[int]:
@@ -44,7 +43,8 @@ class DipaPolicy(PreTrainedPolicy):
         where = Path(str(config.pretrained_path or "dipa policy")) / "config.json"
         errors = sorted(_validator(SYSTEM_SCHEMA).iter_errors(meta), key=lambda e: list(e.absolute_path))
         if errors:
-            raise DipaError(f"{where}: system does not match {SYSTEM_SCHEMA}: {' '.join(errors[0].message.split())[:160]}")
+            problem = " ".join(errors[0].message.split())[:160]
+            raise DipaError(f"{where}: system does not match {SYSTEM_SCHEMA}: {problem}")
         _check_meta(meta, where)
         from dipa_cli.tasks import task_from_config
 
