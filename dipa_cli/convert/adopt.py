@@ -43,7 +43,7 @@ from dipa_cli.dataset import layout, paths, sidecar
 from dipa_cli.dataset.dataset import DipaDataset
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.io_utils import read_parquet, write_data_file
-from dipa_cli.dataset.metadata import state_split
+from dipa_cli.dataset.layout import state_split
 from dipa_cli.dataset.reader import DatasetReader
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.dataset.validate import check_valid, validate

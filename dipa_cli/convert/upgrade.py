@@ -23,7 +23,8 @@ import pyarrow as pa
 
 from dipa_cli.dataset import layout, paths, rules, sidecar, stats
 from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet, write_data_file, write_episodes_file
-from dipa_cli.dataset.metadata import check_is_dipa_dataset, dipa_features, info_problems, state_split
+from dipa_cli.dataset.layout import dipa_features, state_split
+from dipa_cli.dataset.metadata import check_is_dipa_dataset, info_problems
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.dataset.verify import verify

@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Sequence
+
+import numpy as np
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -122,3 +125,37 @@ def numbered_file(path: Path) -> int | None:
             and file.endswith(".parquet") and file[5:-8].isdigit()):
         return file_number(int(chunk[6:]), int(file[5:-8]))
     return None
+
+
+def state_split(state_names: Sequence[str], environment_state_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The positions in the state vector of the robot's dimensions and of the environment's."""
+    environment = set(environment_state_names)
+    robot = np.array([i for i, n in enumerate(state_names) if n not in environment], np.int64)
+    return robot, np.array([i for i, n in enumerate(state_names) if n in environment], np.int64)
+
+
+def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
+                  environment_state_names: Sequence[str] = (), takeover: bool = False) -> dict[str, dict]:
+    vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
+    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    robot, environment = state_split(state_names, environment_state_names)
+    states = {STATE: vec([state_names[i] for i in robot])}
+    if len(environment):
+        states[ENVIRONMENT_STATE] = vec([state_names[i] for i in environment])
+    features = {
+        **states,
+        ACTION: vec(action_names),
+        DISTURBANCE: vec(action_names),
+        MODE: scalar("int64"),
+        ITERATION: scalar("int64"),
+    }
+    if takeover:
+        features |= {INTERVENTION: scalar("bool"), OPERATOR_MODE: scalar("int64"),
+                     OPERATOR_ACTION: vec(action_names)}
+    return features | {
+        "timestamp": scalar("float32"),
+        "frame_index": scalar("int64"),
+        "episode_index": scalar("int64"),
+        "index": scalar("int64"),
+        "task_index": scalar("int64"),
+    }

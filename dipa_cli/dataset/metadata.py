@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -47,40 +47,6 @@ class DatasetSpec:
                    cycle=list(task.cycle), state_names=list(task.state_names),
                    action_names=list(task.action_names), fps=int(task.fps), method=method,
                    environment_state_names=list(task.environment_state_names), takeover=takeover)
-
-
-def state_split(state_names: Sequence[str], environment_state_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """The positions in the state vector of the robot's dimensions and of the environment's."""
-    environment = set(environment_state_names)
-    robot = np.array([i for i, n in enumerate(state_names) if n not in environment], np.int64)
-    return robot, np.array([i for i, n in enumerate(state_names) if n in environment], np.int64)
-
-
-def dipa_features(state_names: Sequence[str], action_names: Sequence[str],
-                  environment_state_names: Sequence[str] = (), takeover: bool = False) -> dict[str, dict]:
-    vec = lambda names: {"dtype": "float32", "shape": [len(names)], "names": list(names)}  # noqa: E731
-    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
-    robot, environment = state_split(state_names, environment_state_names)
-    states = {layout.STATE: vec([state_names[i] for i in robot])}
-    if len(environment):
-        states[layout.ENVIRONMENT_STATE] = vec([state_names[i] for i in environment])
-    features = {
-        **states,
-        layout.ACTION: vec(action_names),
-        layout.DISTURBANCE: vec(action_names),
-        layout.MODE: scalar("int64"),
-        layout.ITERATION: scalar("int64"),
-    }
-    if takeover:
-        features |= {layout.INTERVENTION: scalar("bool"), layout.OPERATOR_MODE: scalar("int64"),
-                     layout.OPERATOR_ACTION: vec(action_names)}
-    return features | {
-        "timestamp": scalar("float32"),
-        "frame_index": scalar("int64"),
-        "episode_index": scalar("int64"),
-        "index": scalar("int64"),
-        "task_index": scalar("int64"),
-    }
 
 
 def with_cameras(features: dict[str, dict], cameras: dict[str, tuple[int, int]]) -> dict[str, dict]:
@@ -248,7 +214,7 @@ def info_problems(info: dict, meta: dict) -> list[str]:
     problems += [f"{key} is {info.get(key)!r}, expected a whole number from 0 to {limits.MAX_COUNT}"
                  for key in ("total_episodes", "total_frames") if not count(key)]
     features = info["features"]
-    robot, environment = state_split(meta["state_names"], meta["environment_state_names"])
+    robot, environment = layout.state_split(meta["state_names"], meta["environment_state_names"])
     widths = {layout.STATE: len(robot), layout.ACTION: len(meta["action_names"]),
               layout.DISTURBANCE: len(meta["action_names"]), layout.MODE: 1, layout.ITERATION: 1}
     if len(environment):

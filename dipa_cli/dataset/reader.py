@@ -16,7 +16,8 @@ import numpy as np
 from dipa_cli.dataset import layout, paths, rules, stats, video
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
-from dipa_cli.dataset.metadata import DatasetMetadata, state_split
+from dipa_cli.dataset.layout import state_split
+from dipa_cli.dataset.metadata import DatasetMetadata
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 

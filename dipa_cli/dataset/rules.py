@@ -79,7 +79,7 @@ class FrameRules:
     """What the frames of one dataset must be, from its metadata."""
 
     features: dict
-    """The per-frame features a dipa dataset of this layout has (``metadata.dipa_features``)."""
+    """The per-frame features a dipa dataset of this layout has (``layout.dipa_features``)."""
     mode_ids: frozenset
     manual_modes: tuple
     takeover: bool
@@ -91,10 +91,8 @@ class FrameRules:
 
     @classmethod
     def of(cls, metadata, *, recorded: bool = True) -> "FrameRules":
-        from dipa_cli.dataset.metadata import dipa_features
-
-        return cls(features=dipa_features(metadata.state_names, metadata.action_names,
-                                          metadata.environment_state_names, metadata.has_takeover),
+        return cls(features=layout.dipa_features(metadata.state_names, metadata.action_names,
+                                                 metadata.environment_state_names, metadata.has_takeover),
                    mode_ids=frozenset(m["id"] for m in metadata.modes), manual_modes=tuple(metadata.manual_modes),
                    takeover=metadata.has_takeover, num_episodes=metadata.num_episodes,
                    iterations={e["episode_index"]: e["iteration"] for e in metadata.episodes_meta} if recorded

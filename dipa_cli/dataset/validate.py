@@ -15,7 +15,8 @@ import pyarrow as pa
 from dipa_cli import limits
 from dipa_cli.dataset import layout, paths, rules, sidecar, video
 from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
-from dipa_cli.dataset.metadata import DatasetSpec, dipa_features, info_problems, template_problems
+from dipa_cli.dataset.layout import dipa_features
+from dipa_cli.dataset.metadata import DatasetSpec, info_problems, template_problems
 from dipa_cli.dataset.storage import reading
 from dipa_cli.errors import DatasetError
 

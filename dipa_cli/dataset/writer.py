@@ -29,7 +29,8 @@ from dipa_cli.dataset.io_utils import (
     write_episodes_file,
     write_tasks,
 )
-from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, dipa_features, state_split, utc_now, with_cameras
+from dipa_cli.dataset.layout import dipa_features, state_split
+from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, utc_now, with_cameras
 from dipa_cli.dataset.reader import DatasetReader
 from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json
 from dipa_cli.errors import DatasetError
