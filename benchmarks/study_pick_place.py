@@ -20,12 +20,10 @@ shrinks runs, episodes and iterations proportionally for a quick look.
 from __future__ import annotations
 
 import argparse
-import json
-import time
 from pathlib import Path
 
-from dipa_cli.loop.run import RunConfig, run_experiment
-from dipa_cli.report.document import write_report
+from dipa_cli.loop.run import RunConfig
+from study_log import run_logged
 
 ALL = ["dipa", "dipa-minus", "s-dipa-minus", "bcpa", "dart", "bc"]
 
@@ -52,22 +50,7 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
-    log_path = args.out / "study.log"
-
-    def log(line: str) -> None:
-        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}"
-        print(line, flush=True)
-        with log_path.open("a") as log_file:
-            log_file.write(line + "\n")
-
-    started = time.perf_counter()
-    summary = run_experiment(grids(args.out, args.scale, args.workers),
-                             progress=lambda msg, done, total: log(f"[{done}/{total}] {msg}"))
-    wall = time.perf_counter() - started
-    paths = write_report(args.out)
-    log(json.dumps({"wall_seconds": round(wall), "runs": summary["runs"],
-                    "worker_seconds_by_step": {k: round(v) for k, v in summary["step_seconds"].items()},
-                    "report": str(paths["markdown"])}))
+    run_logged(grids(args.out, args.scale, args.workers), args.out)
 
 
 if __name__ == "__main__":

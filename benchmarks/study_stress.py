@@ -21,12 +21,10 @@ the pre-registration, which the protocol record says).
 from __future__ import annotations
 
 import argparse
-import json
-import time
 from pathlib import Path
 
-from dipa_cli.loop.run import RunConfig, run_experiment
-from dipa_cli.report.document import write_report
+from dipa_cli.loop.run import RunConfig
+from study_log import run_logged
 
 PREREGISTRATION = Path(__file__).resolve().parent.parent / "docs" / "results" / "stress" / "preregistration.json"
 PA_METHODS = ["dipa", "dipa:own-previous", "dipa:free", "dipa-minus", "s-dipa-minus", "bcpa"]
@@ -50,24 +48,7 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
-    log_path = args.out / "study.log"
-
-    def log(line: str) -> None:
-        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}"
-        print(line, flush=True)
-        with log_path.open("a") as log_file:
-            log_file.write(line + "\n")
-
-    started = time.perf_counter()
-    summary = run_experiment(grids(args.out, args.scale, args.workers), preregistered=PREREGISTRATION,
-                             progress=lambda msg, done, total: log(f"[{done}/{total}] {msg}"))
-    wall = time.perf_counter() - started
-    paths = write_report(args.out)
-    log(json.dumps({"wall_seconds": round(wall), "runs": summary["runs"],
-                    "protocol_differences": summary.get("protocol_differences"),
-                    "worker_seconds_by_step": {k: round(v) for k, v in summary["step_seconds"].items()},
-                    "report": str(paths["markdown"])}))
+    run_logged(grids(args.out, args.scale, args.workers), args.out, preregistered=PREREGISTRATION)
 
 
 if __name__ == "__main__":
