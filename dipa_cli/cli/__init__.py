@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import difflib
 import os
+import signal
 import sys
 
 import click
@@ -77,6 +78,9 @@ class DipaGroup(click.Group):
                 sys.exit(2)
             raise
         except KeyboardInterrupt as err:
+            # the command is ending: a second Ctrl-C while it says so must not cut the line or
+            # end the process by the signal instead of the exit status
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
             click.echo(str(err) or "interrupted; every completed episode is kept", err=True)
             sys.exit(130)
 
