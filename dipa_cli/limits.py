@@ -28,7 +28,11 @@ MAX_SEED = 2**63 - 1
 MAX_EPOCHS = 1_000_000
 MAX_WORKERS = 256
 MAX_LAYER_WIDTH = 65_536
-MAX_LAYERS = 64
+MAX_LAYERS = 16
+"""Hidden layers of one network: what a checkpoint may declare (``dipa-learned-system.schema.json``)."""
+MAX_NETWORK_BYTES = 1 << 30
+"""Float32 weights of one network: a checkpoint declaring more is refused unread, a training that
+would make more is refused before it starts."""
 MAX_BATCH_SIZE = 1 << 24
 MAX_VECTOR_WIDTH = 4096
 """Dimensions of a state or an action vector."""

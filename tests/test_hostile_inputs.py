@@ -973,6 +973,79 @@ for name, rel in [("data file", "data/chunk-000/file-000.parquet"), ("meta/episo
           says="is a symbolic link")
 
 
+# Second round: tracebacks, values stored unchecked, operator input --------------------------
+
+ROBOT_TASK_WITHOUT_STATE = """\
+task = "lerobot_robot"
+fps = 10
+max_steps = 40
+[robot]
+type = "so101_follower"
+[action]
+names = ["x.pos"]
+max_step = 1.0
+[limits]
+low = [-1]
+high = [1]
+[[modes]]
+name = "move"
+manual = true
+"""
+NEW_DS = (*COLLECT, "--dataset", "new")
+probe("collect with a lerobot_robot task file without a state table", "collect", "--task-file", "robot.toml",
+      "--iter", 1, "--episodes", 1, "--dataset", "new", setup=write("robot.toml", ROBOT_TASK_WITHOUT_STATE),
+      says="state")
+probe("export-mcap onto /", "export-mcap", "--dataset", "ds", "--out", "/", says="is a folder")
+probe("train hidden 65536,65536", *TRAIN, "--hidden", "65536,65536", says="--hidden")
+probe("train hidden deeper than a checkpoint holds", *TRAIN, "--hidden", ",".join(["8"] * 17), says="--hidden")
+probe("evaluate with a name holding a newline", *EVALUATE, "--name", "ab\ncd", says="--name")
+probe("evaluate with a name holding a tab", *EVALUATE, "--name", "ab\tcd", says="--name")
+probe("import-mcap a task name leaving the dataset", *IMPORT_NEW, setup=task_meta(name="../../../escape_task"),
+      says="task name")
+probe("import-mcap mapping operator kind root", *IMPORT_MAPPED, setup=mapping(operator={"kind": "root"}),
+      says="operator kind")
+probe("import-mcap mapping operator id of 100,000 newlines", *IMPORT_MAPPED,
+      setup=mapping(operator={"kind": "human", "id": "\n" * 100_000}), says="operator id")
+probe("import-mcap mapping operator id empty", *IMPORT_MAPPED,
+      setup=mapping(operator={"kind": "human", "id": ""}), says="operator id")
+probe("info with an operator id of 50 MB in the sidecar", "dataset", "info", "--dataset", "ds",
+      setup=sidecar(lambda m: m["episodes"][0]["operator"].update(id="x" * (50 << 20))), says="operator id")
+probe("validate a task name leaving the dataset in the sidecar", *VALIDATE,
+      setup=sidecar(lambda m: m["task"].update(name="../../../escape_task")), says="task name")
+probe("collect with an operator id holding a newline", *NEW_DS, "--operator-option", "operator_id=a\nb",
+      says="operator id")
+for value in ("nan", "inf", "-1"):
+    probe(f"collect takeover-margin {value}", *NEW_DS, "--method", "hg-dipa", "--takeover-margin", value,
+          says="takeover margin")
+probe("report onto /", "report", "--dataset", "ds", "--out", "/", says="--out")
+probe("report onto /proc", "report", "--dataset", "ds", "--out", "/proc", says="--out")
+probe("report into a folder that is not a report", "report", "--dataset", "ds", "--out", "sentinel", says="--out")
+probe("report onto a file", "report", "--dataset", "ds", "--out", "sentinel/notes.txt", says="--out")
+probe("run on a Ray address where nothing answers", *RUN, "--out", "study", "--cluster", "ray://127.0.0.1:9")
+probe("train a dataset that records no method", *TRAIN, setup=sidecar(lambda m: m.update(method=None)),
+      says="records no method")
+
+
+def fifo_at(rel: str) -> Callable[[Path], None]:
+    return lambda ws: os.mkfifo(ws / rel)
+
+
+HUMAN = (*NEW_DS, "--operator", "human")
+probe("collect with events repeating a press 10**12 times", *HUMAN, "--operator-option", "events=ev.json",
+      setup=write("ev.json", json.dumps([{"step": 0, "key": "RIGHT", "repeat": 10**12}])), says="repeat")
+for name, option, setup in [("events", "events=ev.json", fifo_at("ev.json")), ("events", "events=/dev/zero", None),
+                            ("key map", "keys=keys.json", fifo_at("keys.json")), ("key map", "keys=/dev/zero", None)]:
+    what = "a FIFO" if setup else "/dev/zero"
+    probe(f"collect with {what} for the {name}", *HUMAN, "--operator-option", option, setup=setup)
+probe("collect with a FIFO for the task file", "collect", "--task-file", "task.toml", "--iter", 1, "--episodes", 1,
+      "--dataset", "new", setup=fifo_at("task.toml"))
+probe("collect with /dev/zero for the task file", "collect", "--task-file", "/dev/zero", "--iter", 1,
+      "--episodes", 1, "--dataset", "new")
+LABEL = ("dataset", "label-modes", "plain", "--out", "new", "--rules")
+probe("label-modes with a FIFO for the rules", *LABEL, "rules.toml", setup=fifo_at("rules.toml"))
+probe("label-modes with /dev/zero for the rules", *LABEL, "/dev/zero")
+
+
 # The check ---------------------------------------------------------------------------------
 
 DEADLINE_S = 20

@@ -76,6 +76,10 @@ def train(dataset, iteration, seeds, first_seed, epochs, patience, hidden, batch
     if len(widths) > limits.MAX_LAYERS or not all(1 <= w <= limits.MAX_LAYER_WIDTH for w in widths):
         raise click.BadParameter(f"{hidden!r}: up to {limits.MAX_LAYERS} widths, each from 1 to "
                                  f"{limits.MAX_LAYER_WIDTH}", param_hint="--hidden")
+    between = 4 * sum(a * b + b for a, b in zip(widths, widths[1:]))  # the input and output layers come on top
+    if between > limits.MAX_NETWORK_BYTES:
+        raise click.BadParameter(f"{hidden!r}: the weights between these layers take {between} bytes, more than "
+                                 f"the {limits.MAX_NETWORK_BYTES} a checkpoint may hold", param_hint="--hidden")
     config = TrainIterationConfig(dataset=dataset, iteration=iteration, seeds=seeds, first_seed=first_seed,
                                   method=method, train=dict(epochs=epochs, patience=patience, hidden=widths,
                                                             batch_size=batch_size, lr=lr,

@@ -15,7 +15,8 @@ PATH = click.Path(path_type=Path)
 @click.option("--experiment", type=PATH, help="Experiment folder of `dipa run` (its runs are datasets).")
 @click.option("--dataset", type=PATH, help="One dataset folder, instead of an experiment.")
 @click.option("--out", type=PATH,
-              help="Output folder [default: EXPERIMENT/report; DATASET/dipa/report for a dataset].")
+              help="Output folder: a new or empty one, or one holding an earlier report (its report.md); "
+                   "any other folder is refused [default: EXPERIMENT/report; DATASET/dipa/report for a dataset].")
 def report(experiment: Path | None, dataset: Path | None, out: Path | None):
     """Report on an experiment or a dataset.
 

@@ -122,6 +122,8 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
     out = Path(out)
     if out.resolve().is_relative_to(ds.root.resolve()):
         raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
+    if out.is_dir():
+        raise DatasetError(f"{out} is a folder; --out names the .mcap file to write")
     wanted = set(range(ds.num_episodes)) if episodes is None else {int(e) for e in episodes}
     missing = sorted(e for e in wanted if not 0 <= e < ds.num_episodes)
     if missing:

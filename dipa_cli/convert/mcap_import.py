@@ -29,13 +29,14 @@ import numpy as np
 from dipa_cli import limits
 from dipa_cli.convert.mcap_export import (ACTION_TOPIC, CAMERA_TOPIC, DISTURBANCE_TOPIC, MODE_TOPIC, STATE_TOPIC,
                                           SUCCESS_TOPIC, frame_time_ns)
-from dipa_cli.dataset import layout, paths
+from dipa_cli.dataset import layout, paths, rules
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
-from dipa_cli.dataset.episode import OPERATOR_KIND, Episode
+from dipa_cli.dataset.episode import IMPORTED, Episode
 from dipa_cli.dataset.storage import new_folder
 from dipa_cli.dataset.validate import check_valid, spec_problems
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
+from dipa_cli.operators.registry import available_operators
 
 IMAGE_FORMATS = {"png": "PNG", "jpeg": "JPEG", "jpg": "JPEG"}
 """A compressed image's ``format`` → the decoder (Pillow's name) dipa reads it with."""
@@ -155,9 +156,16 @@ def load_mapping(path: str | Path) -> Mapping:
                              or set(task) - {"name", "config", "method"}):
         raise RecordingError(f"{where}: task must be {{\"name\": str, \"config\": {{...}}, \"method\": str}}")
     operator = raw.get("operator", {})
-    kind = operator.get("kind", "human") if isinstance(operator, dict) else None
-    if not (isinstance(kind, str) and OPERATOR_KIND.fullmatch(kind)) or not isinstance(operator.get("id", ""), str):
-        raise RecordingError(f"{where}: operator must be {{\"kind\": a plain name such as human, \"id\": str}}")
+    if not isinstance(operator, dict):
+        raise RecordingError(f"{where}: operator must be {{\"kind\": an operator kind such as human, \"id\": str}}")
+    kind = operator.get("kind", "human")
+    problems = rules.provenance_problems(operator_kind=kind, operator_id=operator.get("id"))
+    if problems:
+        raise RecordingError(f"{where}: operator: {problems[0]}")
+    kinds = {*available_operators(), IMPORTED}
+    if kind not in kinds:
+        raise RecordingError(f"{where}: operator: the operator kind {kind!r} is not one installed here; "
+                             f"kinds: {', '.join(sorted(kinds))}")
     streams = {name: _stream(where, name, raw[name]) for name in ("state", "action", "mode") + tuple(
         n for n in ("disturbance", "success", "episode") if n in raw)}
     images = raw.get("images")
@@ -178,7 +186,7 @@ def dipa_export_mapping(cameras: Sequence[str] = ()) -> Mapping:
     return Mapping(encoding="json", state=replace(field(STATE_TOPIC, "values"), interpolation="linear"),
                    action=field(ACTION_TOPIC, "values"), mode=field(MODE_TOPIC, "mode"),
                    disturbance=field(DISTURBANCE_TOPIC, "values"), success=field(SUCCESS_TOPIC, "success"),
-                   episode=field(STATE_TOPIC, "episode_index"), operator_kind="imported",
+                   episode=field(STATE_TOPIC, "episode_index"), operator_kind=IMPORTED,
                    images={c: Stream(topic=CAMERA_TOPIC.format(camera=c), fields=("data", "format"))
                            for c in cameras} or None)
 

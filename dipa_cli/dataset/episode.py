@@ -11,6 +11,8 @@ import numpy as np
 OPERATOR_KIND = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 """What an operator kind looks like (the dataset schema's ``operator.kind`` pattern): any plain
 name, so that a plugin's operators are recorded as themselves."""
+IMPORTED = "imported"
+"""The operator kind of episodes imported from a recording or dataset that does not say who recorded them."""
 
 
 @dataclass

@@ -20,12 +20,18 @@ from dipa_cli import limits
 from dipa_cli.errors import DatasetError
 
 
+NAME_MAX = 255
+"""Bytes of one file or folder name on the file systems dipa writes to."""
+
+
 def check_name(name: str, what: str) -> str:
-    """``name`` as one plain file or folder name (no separators, not ``.``/``..``, not hidden)."""
+    """``name`` as one plain file or folder name: printable (no newline, tab or other control
+    character), at most ``NAME_MAX`` bytes, no separators, not ``.``/``..``, not hidden."""
     if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
-            or "\0" in name or name.startswith(".")):
-        raise DatasetError(f"{what} {name!r} is not a plain name (letters, digits, '-', '_', '.'; "
-                           f"no '/', no leading '.')")
+            or not name.isprintable() or name.startswith(".") or len(name.encode("utf-8", "replace")) > NAME_MAX):
+        shown = name if not isinstance(name, str) or len(name) <= 80 else name[:80] + "…"
+        raise DatasetError(f"{what} {shown!r} is not a plain name (printable letters, digits, '-', '_', '.', at most "
+                           f"{NAME_MAX} bytes; no '/', no leading '.')")
     return name
 
 

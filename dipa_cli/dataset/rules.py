@@ -14,11 +14,14 @@ first into a one-line ``DatasetError``, ``validate`` lists them all.
   automatic steps; in a takeover dataset, the operator's intent equal to what ran on
   intervention steps and zero disturbance where the learned system acted (``frame_problems``);
 - episode indices 0..N-1, one iteration per episode, the iteration ``meta/dipa.json`` records
-  for it, and at least 1 (``episode_problems``).
+  for it, and at least 1 (``episode_problems``);
+- who and what recorded it: a task name and operator kinds that are plain names, operator ids
+  of printable text and bounded length (``provenance_problems``).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,12 +30,36 @@ import pyarrow.compute as pc
 
 from dipa_cli import limits
 from dipa_cli.dataset import layout
+from dipa_cli.dataset.episode import OPERATOR_KIND
 
 _ARROW_TYPES = {"float32": pa.float32(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
 FINITE = (layout.STATE, layout.ENVIRONMENT_STATE, layout.ACTION, layout.DISTURBANCE, layout.OPERATOR_ACTION)
 
 
 # The layout -----------------------------------------------------------------------------------
+
+TASK_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+"""A task name as an entry point names a task: it is also part of default folder names."""
+MAX_OPERATOR_ID_CHARS = 256
+
+
+def provenance_problems(*, task_name=None, operator_kind=None, operator_id=None) -> list[str]:
+    """What is wrong with a task name, an operator kind or an operator id about to be recorded in
+    a dataset, or read from one (None: not checked)."""
+    def shown(value) -> str:
+        return repr(value if not isinstance(value, str) or len(value) <= 40 else value[:40] + "…")
+
+    problems = []
+    if task_name is not None and not (isinstance(task_name, str) and TASK_NAME.fullmatch(task_name)):
+        problems.append(f"the task name {shown(task_name)} is not a plain name ({TASK_NAME.pattern})")
+    if operator_kind is not None and not (isinstance(operator_kind, str) and OPERATOR_KIND.fullmatch(operator_kind)):
+        problems.append(f"the operator kind {shown(operator_kind)} is not a plain name ({OPERATOR_KIND.pattern})")
+    if operator_id is not None and not (isinstance(operator_id, str) and operator_id.isprintable()
+                                        and 1 <= len(operator_id) <= MAX_OPERATOR_ID_CHARS):
+        problems.append(f"the operator id {shown(operator_id)} is not 1 to {MAX_OPERATOR_ID_CHARS} printable "
+                        f"characters (no newline or other control character)")
+    return problems
+
 
 def mode_table_problems(modes, cycle) -> list[str]:
     """What is wrong with a mode table and its cycle (ids 0..M-1 in order, at least one manual

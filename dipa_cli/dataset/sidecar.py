@@ -14,7 +14,7 @@ from importlib.resources import files
 from pathlib import Path
 
 from dipa_cli import limits
-from dipa_cli.dataset import layout, paths
+from dipa_cli.dataset import layout, paths, rules
 from dipa_cli.errors import DatasetError
 
 SCHEMA_FILE = "dipa-dataset.schema.json"
@@ -32,9 +32,17 @@ def _validator():
 
 
 def schema_errors(meta) -> list[str]:
-    """Every schema violation of ``meta``, each as ``path: message``."""
+    """Every schema violation of ``meta``, each as ``path: message``, then (once it matches the
+    schema) the task name and operators that ``rules.provenance_problems`` refuses."""
     errors = sorted(_validator().iter_errors(meta), key=lambda e: list(e.absolute_path))
-    return [f"{'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors]
+    if errors:
+        return [f"{'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors]
+    problems = [f"task: {p}" for p in rules.provenance_problems(task_name=meta["task"]["name"])]
+    for i, entry in enumerate(meta["episodes"]):
+        operator = entry["operator"]
+        problems += [f"episodes/{i}: {p}" for p in rules.provenance_problems(operator_kind=operator["kind"],
+                                                                             operator_id=operator["id"])]
+    return problems
 
 
 def validate_sidecar(meta) -> None:

@@ -53,6 +53,8 @@ def spec_problems(spec: DatasetSpec) -> list[str]:
     problems = []
     if not (isinstance(spec.task_name, str) and spec.task_name):
         problems.append("the task name must be a non-empty string")
+    else:
+        problems += rules.provenance_problems(task_name=spec.task_name)
     if not isinstance(spec.task_config, dict):
         problems.append("the task configuration must be an object")
     if not (_is_int(spec.fps) and 1 <= spec.fps <= limits.MAX_FPS):

@@ -369,6 +369,7 @@ class DatasetWriter:
             if arr.shape != (t, width):
                 problems.append(f"{name} has shape {arr.shape}, expected ({t}, {width})")
         problems += self._takeover_shape_problems(ep, t, a)
+        problems += rules.provenance_problems(operator_kind=ep.operator_kind, operator_id=ep.operator_id)
         if not problems:
             cols = self._frame_columns(ep, index, 0)
             frame_rules = replace(frame_rules, num_episodes=index + 1, iterations={index: ep.iteration})

@@ -26,6 +26,7 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load as load_safetensors
 
+from dipa_cli import limits
 from dipa_cli.dataset import paths
 from dipa_cli.dataset.paths import check_name
 from dipa_cli.errors import DipaError
@@ -284,8 +285,6 @@ class LearnedSystem(Policy):
 SYSTEM_SCHEMA = "dipa-learned-system.schema.json"
 MAX_JSON_BYTES = 64 << 20
 """Larger JSON files are refused unread (a system.json of a 64×64 system is a few kB)."""
-MAX_NETWORK_BYTES = 1 << 30
-"""Networks whose float32 tensors would take more are refused unread."""
 MAX_HEADER_BYTES = 1 << 20
 """Largest safetensors header accepted (a dipa network's is a few hundred bytes)."""
 _SHOWN = 160
@@ -381,9 +380,9 @@ def _load_network(directory: Path, name: str, entry: dict[str, Any], state_names
         shapes[f"linears.{i}.weight"] = (fan_out, fan_in)
         shapes[f"linears.{i}.bias"] = (fan_out,)
     tensor_bytes = 4 * sum(math.prod(s) for s in shapes.values())
-    if tensor_bytes > MAX_NETWORK_BYTES:
+    if tensor_bytes > limits.MAX_NETWORK_BYTES:
         raise DipaError(f"{file}: {SYSTEM_FILE} declares {tensor_bytes} bytes of weights, more than "
-                        f"the {MAX_NETWORK_BYTES} dipa reads")
+                        f"the {limits.MAX_NETWORK_BYTES} dipa reads")
     data = paths.read_file(file, 8 + MAX_HEADER_BYTES + tensor_bytes,
                              missing=f"{file} is missing; {SYSTEM_FILE} names it")
     header = int.from_bytes(data[:8], "little") if len(data) >= 8 else -1

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from safetensors.torch import save as save_safetensors
 
+from dipa_cli import limits
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
@@ -378,6 +379,13 @@ def check_training(episodes: Sequence[Episode], task: Task, method: Method,
     if problems:
         more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
         raise DipaError("episodes do not fit the task, nothing trained: " + "; ".join(problems[:3]) + more)
+    for spec in network_specs(task, method):
+        dims = [len(spec.inputs), *config.hidden, len(spec.outputs)]
+        size = 4 * sum(a * b + b for a, b in zip(dims, dims[1:]))
+        if size > limits.MAX_NETWORK_BYTES:
+            raise DipaError(f"the {spec.name} network of hidden sizes {list(config.hidden)} would have {size} bytes "
+                            f"of weights, more than the {limits.MAX_NETWORK_BYTES} a checkpoint may hold; train "
+                            f"with a smaller --hidden")
     return resolve_device(config.device)
 
 

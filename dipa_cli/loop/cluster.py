@@ -54,11 +54,12 @@ _SET_FOLDER = re.compile(r"set-[0-9a-f]{16}")
 _SEED_FOLDER = re.compile(r"seed-(\d+)")
 
 
-def run_on_cluster(plan: list[tuple[RunSpec, RunConfig]], out: Path, config: RunConfig,
+def run_on_cluster(connection: tuple, plan: list[tuple[RunSpec, RunConfig]], out: Path, config: RunConfig,
                    report: Callable[[str], None]) -> tuple[dict, list[str], dict]:
-    """Every missing step of ``plan`` as Ray tasks; returns the seconds per step, the failed
-    runs' messages and what the cluster did (CPUs, steps per node, bytes sent and returned)."""
-    ray, connected_here = _connect(config.cluster)
+    """Every missing step of ``plan`` as Ray tasks on the cluster of ``connection`` (``connect``);
+    returns the seconds per step, the failed runs' messages and what the cluster did (CPUs, steps
+    per node, bytes sent and returned)."""
+    ray, connected_here = connection
     try:
         return _drive(ray, plan, out, config, report)
     finally:
@@ -66,7 +67,9 @@ def run_on_cluster(plan: list[tuple[RunSpec, RunConfig]], out: Path, config: Run
             ray.shutdown()
 
 
-def _connect(cluster: str):
+def connect(cluster: str) -> tuple:
+    """Ray, connected to the cluster ``--cluster`` names, and whether this call connected it; a
+    cluster that is not there is refused in one line."""
     try:
         import ray
     except ImportError:

@@ -23,7 +23,7 @@ from dipa_cli.artifacts import EXPERIMENT_TIMING
 from dipa_cli.dataset import paths
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
-from dipa_cli.loop.cluster import run_on_cluster
+from dipa_cli.loop.cluster import connect, run_on_cluster
 from dipa_cli.loop.plan import (STEPS, RunConfig, RunSpec, add_run_time, check_settings_unchanged, computes,
                                 missing_steps, plan_runs, read_experiment, read_preregistration, record_experiment,
                                 record_protocol, run_settings, run_step, run_steps_done, train_together)
@@ -125,6 +125,7 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
     planned = read_preregistration(preregistered) if preregistered is not None else None
     plan = plan_runs(configs)
     check_settings_unchanged(read_experiment(out), plan)
+    cluster = connect(configs[0].cluster) if configs[0].cluster else None  # before anything is recorded
     for config in configs:
         record_experiment(config)
     protocol = record_protocol(configs, planned, preregistered)
@@ -144,8 +145,8 @@ def run_experiment(configs: RunConfig | Sequence[RunConfig],
             progress(message, count, total)
 
     try:
-        if configs[0].cluster:
-            seconds, failures, execution = run_on_cluster(plan, out, configs[0], report)
+        if cluster:
+            seconds, failures, execution = run_on_cluster(cluster, plan, out, configs[0], report)
         else:
             seconds, failures, execution = _run_on_processes(plan, out, configs[0].workers, configs[0].stack, report)
     except KeyboardInterrupt:

@@ -153,7 +153,6 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
     configuration agree; every dataset is checked before any is written, and each gets its new
     set only once every dataset's seeds are written. Returns each dataset's results."""
     from dipa_cli.learning.checkpoints import check_writable, new_set, policies_dir
-    from dipa_cli.learning.train import TrainConfig, TrainJob, check_training, train_systems
 
     if len({Path(c.dataset).resolve() for c in configs}) != len(configs):
         raise DipaError("a dataset can be trained once per call")
@@ -165,6 +164,9 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
             if not config.force:
                 _check_not_built_on(ds, config.iteration)
             task, method = dataset_task_and_method(ds, config.method)
+            # torch, only once the cheap checks above passed
+            from dipa_cli.learning.train import TrainConfig, TrainJob, check_training, train_systems
+
             seeds = range(config.first_seed, config.first_seed + config.seeds)
             train_configs = [TrainConfig(seed=seed, **config.train) for seed in seeds]
             episodes = ds.episodes(range(1, config.iteration + 1))

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
+from dipa_cli.errors import DipaError
 from dipa_cli.methods import LEGACY_SIGMA_MASKS, canonical_sigma_mask
 from dipa_cli.operators import tlx
 from dipa_cli.report import claims, episodes, figures, intervals, provenance
@@ -238,6 +239,17 @@ def _dimension_table(runs: list[RunResult]) -> tuple[list[str], list[list[str]]]
     return header, rows
 
 
+def check_report_folder(out: Path) -> None:
+    """Refuse a report folder that is a file or holds anything but a report: a report is written
+    into a new folder, an empty one, or one a report was written into before (it has ``report.md``);
+    never into ``/``, a system folder or a folder of other files."""
+    if out.exists() and not out.is_dir():
+        raise DipaError(f"--out {out} is a file; name a folder for the report")
+    if out.is_dir() and not (out / "report.md").is_file() and any(out.iterdir()):
+        raise DipaError(f"--out {out} holds files and no report.md: it is not a report folder; name a new or "
+                        f"empty folder")
+
+
 def write_report(path: str | Path, out: str | Path | None = None, pdf: bool = False) -> dict[str, Path]:
     """Write ``report.md``, ``report.html`` and ``figures/*.png`` for the runs under ``path``
     (into ``out``; by default ``path/report``, or ``path/dipa/report`` when ``path`` is a dataset),
@@ -248,6 +260,7 @@ def write_report(path: str | Path, out: str | Path | None = None, pdf: bool = Fa
     if out is None:  # inside a dataset, beside its evaluations, where the manifest expects notes
         out = path / "dipa" / "report" if (path / "meta" / "dipa.json").exists() else path / "report"
     out = Path(out)
+    check_report_folder(out)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
 

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dipa_cli import limits
-from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, video
+from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, rules, video
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
@@ -72,7 +72,7 @@ class CollectConfig:
             if method.takeover is None:
                 raise DipaError(f"method {method.name} collects without takeover; a takeover margin or "
                                 f"hand-back steps do not apply")
-            self.takeover_config()
+            self._gate(method)  # checked at iteration 1 too, where no gate runs
         self.cameras = tuple(self.cameras)
         if len(set(self.cameras)) != len(self.cameras):
             raise DipaError(f"--camera names a camera twice: {','.join(self.cameras)}")
@@ -90,6 +90,9 @@ class CollectConfig:
         method = get_method(self.method)
         if method.takeover is None or self.iteration < 2:
             return None
+        return self._gate(method)
+
+    def _gate(self, method: Method) -> Takeover:
         return replace(method.takeover, **{k: v for k, v in (("margin", self.takeover_margin),
                                                                ("handback_steps", self.handback_steps))
                                             if v is not None})
@@ -163,10 +166,26 @@ def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tup
     elif camera_codec is not None and ds.camera_codec not in (None, camera_codec):
         problem = (f"{root} encodes its cameras with {ds.camera_codec}, not {camera_codec}; collect with "
                    f"--camera-codec {ds.camera_codec} (or without it), or use another --dataset")
+    else:
+        problem = _unreadable_video(ds)
     if problem:
         ds.close()
         raise DipaError(problem)
     return ds
+
+
+def _unreadable_video(ds: DipaDataset) -> str | None:
+    """The first video file of ``ds`` that does not open as a video, with what to do (``check_valid``
+    before an append reads no video; a collection would append to a dataset that no longer plays)."""
+    for key in ds.video_keys:
+        for number in layout.video_numbers(ds.root, key):
+            rel = layout.video_path(key, number).as_posix()
+            try:
+                video.probe(paths.inside(ds.root, rel, "the dataset"), rel)
+            except DatasetError as err:
+                return (f"{err}; nothing was recorded: restore the file from a copy, or drop the episodes that "
+                        f"play from it with `dipa dataset drop-episodes --dataset {ds.root}`")
+    return None
 
 
 def _describe_cameras(cameras: dict[str, tuple[int, int]]) -> str:
@@ -204,6 +223,9 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
     if unknown:
         raise DipaError(f"task {task.name} has no camera {unknown[0]!r}; its cameras: {', '.join(task.cameras) or 'none'}")
     operator = load_operator(config.operator, task, **config.operator_options)  # bad options: before any write
+    problems = rules.provenance_problems(operator_kind=operator.kind, operator_id=operator.id)
+    if problems:
+        raise DipaError(f"--operator {config.operator}: {problems[0]}")
     if config.takeover_config() is not None:
         check_gate_operator(operator)
     root = Path(config.dataset)

@@ -23,6 +23,7 @@ lerobot is imported only when an env is made.
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 import pkgutil
 import time
@@ -91,6 +92,10 @@ class LeRobotRobotTask(DeclaredTask):
 
     def __init__(self, *, robot: dict, home: dict | None = None, realtime: bool = True, reset_s: float = 0.0,
                  **declaration: Any):
+        try:  # load_task binds only this signature; the declaration's parameters are DeclaredTask's
+            inspect.signature(DeclaredTask).bind(**declaration)
+        except TypeError as err:
+            raise TaskConfigError(f"the task file: {err}") from None
         super().__init__(**declaration)
         self.reset_s = _number(reset_s, "reset_s")
         if not 0 <= self.reset_s <= 3600:
