@@ -258,6 +258,22 @@ def test_collect_records_cameras_and_refuses_changes(tmp_path):
     assert len(list((root / "data").rglob("*.parquet"))) == 2
 
 
+def test_collect_refuses_a_camera_dataset_whose_video_is_broken_before_recording(tmp_path):
+    root = tmp_path / "ds"
+    run = lambda: CliRunner().invoke(cli, ["collect", "--task", "reach", "--iter", "1", "--episodes", "1",  # noqa: E731
+                                           "--method", "bc", "--dataset", str(root), "--camera", "overview",
+                                           "--camera-size", "64x48"])
+    assert run().exit_code == 0
+    path = root / layout.video_path(KEY, 0)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    digest = tree_digest(root)
+    result = run()
+    lines = result.stderr.splitlines()
+    assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.output
+    assert "file-000.mp4" in lines[0] and "drop-episodes" in lines[0]
+    assert tree_digest(root) == digest
+
+
 def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path, capfd):
     from lerobot.datasets import LeRobotDataset
 

@@ -17,6 +17,9 @@ import os
 import shutil
 import signal
 import struct
+import subprocess
+import sys
+import tempfile
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +30,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -1111,3 +1116,34 @@ def test_an_odd_but_sound_recording_imports_into_a_valid_dataset(setup, template
     result = CliRunner().invoke(cli, ["import-mcap", "bad.mcap", "--dataset", "new", "--iter", "1"])
     assert result.exit_code == 0, result.output
     assert validate(ws / "new") == []
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.text(max_size=300))
+def test_a_name_is_refused_in_one_line_or_is_one_plain_entry_of_its_folder(name):
+    from dipa_cli.dataset.paths import NAME_MAX, check_name
+    from dipa_cli.errors import DatasetError
+
+    try:
+        check_name(name, "--name")
+    except DatasetError as err:
+        assert "\n" not in str(err)
+        return
+    assert name.isprintable() and "/" not in name and not name.startswith(".")
+    assert len(name.encode()) <= NAME_MAX
+    with tempfile.TemporaryDirectory() as folder:
+        (Path(folder) / name).mkdir()
+        assert [p.name for p in Path(folder).iterdir()] == [name]
+
+
+def test_train_refuses_a_dataset_that_records_no_method_before_importing_torch(template, tmp_path):
+    shutil.copytree(template / "ds", tmp_path / "ds")
+    sidecar(lambda m: m.update(method=None))(tmp_path)
+    code = ("import atexit, runpy, sys; atexit.register(lambda: print('torch imported:', 'torch' in sys.modules, "
+            "file=sys.stderr)); sys.argv[0] = 'dipa'; runpy.run_module('dipa_cli', run_name='__main__')")
+    proc = subprocess.run([sys.executable, "-c", code, "train", "--dataset", str(tmp_path / "ds"), "--iter", "1"],
+                          capture_output=True, text=True, timeout=120)
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 2, proc.stderr
+    assert lines[0].startswith("error: ") and "records no method" in lines[0]
+    assert lines[1] == "torch imported: False"

@@ -23,6 +23,7 @@ from safetensors.numpy import save as save_safetensors
 
 from conftest import tree_digest
 from dipa_cli.cli import cli
+from dipa_cli.errors import DipaError
 from dipa_cli.learning.checkpoints import _locked, load_set
 from dipa_cli.learning.system import sha256_hex
 from dipa_cli.loop.steps import TrainIterationConfig, train_iteration
@@ -175,6 +176,23 @@ def _bad_header(ds, outside):
     write_network(ds, data[:8] + b"{" + b"x" * (n - 1) + data[8 + n:])
 
 
+def _hidden_65536_by_64(ds, outside):
+    edit_system(ds, lambda m: m["networks"]["action"].update(hidden=[65536] * 64))
+
+
+def _deeply_nested_system_json(ds, outside):
+    (seed_dir(ds) / "system.json").write_text("[" * 100_000 + "]" * 100_000)
+    vouch(ds)
+
+
+def _file_dot_dot(ds, outside):
+    edit_system(ds, lambda m: m["networks"]["action"].update(file=".."))
+
+
+def _file_with_a_newline(ds, outside):
+    edit_system(ds, lambda m: m["networks"]["action"].update(file="action\n.safetensors"))
+
+
 def _truncated(ds, outside):
     write_network(ds, (seed_dir(ds) / "action.safetensors").read_bytes()[:-8])
 
@@ -273,6 +291,10 @@ HOSTILE = {
     _input_not_a_state: "inputs ['nowhere'] are not state names",
     _absurd_hidden_sizes: "more than the 1073741824 dipa reads",
     _absurd_header_length: "is not the safetensors file of the network",
+    _hidden_65536_by_64: "does not match dipa-learned-system.schema.json: networks/action/hidden",
+    _deeply_nested_system_json: "system.json",
+    _file_dot_dot: "is not a plain name",
+    _file_with_a_newline: "is not a plain name",
     _bad_header: "is not a readable safetensors file",
     _truncated: "is not the safetensors file of the network",
     _transposed_weight: "linears.0.weight is float32",
@@ -354,11 +376,23 @@ def test_an_evaluation_folder_that_is_a_link_is_refused(dataset_copy):
 
 # train checks everything before it changes anything ----------------------------------------
 
+def test_train_refuses_a_network_larger_than_a_checkpoint_may_hold(dataset_copy):
+    """The library call, without the option's bound: the network's own input and output widths count."""
+    ds, outside = dataset_copy
+    before = [tree_digest(ds), tree_digest(outside)]
+    with pytest.raises(DipaError, match="more than the 1073741824 a checkpoint may hold"):
+        train_iteration(TrainIterationConfig(dataset=ds, iteration=1, seeds=1, force=True,
+                                             train={"epochs": 1, "hidden": (65536, 4097)}))
+    assert [tree_digest(ds), tree_digest(outside)] == before
+
+
 @pytest.mark.parametrize("options, match", [
     (["--lr", "0"], "Invalid value for '--lr'"),
     (["--first-seed", "-1"], "Invalid value for '--first-seed'"),
     (["--val-fraction", "1"], "Invalid value for '--val-fraction'"),
     (["--device", "cuda"], "no CUDA device"),
+    (["--hidden", "65536,65536"], "a checkpoint may hold"),
+    (["--hidden", ",".join(["4"] * 17)], "up to 16 widths"),
 ])
 def test_train_with_bad_options_keeps_the_old_set(dataset_copy, options, match):
     ds, outside = dataset_copy
