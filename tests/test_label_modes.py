@@ -123,6 +123,15 @@ def test_modes_are_labelled_checked_against_the_cycle_and_trained_on(lerobot_dat
     (RULES.replace('cycle = ["move", "grasp", "carry"]', 'cycle = ["move", "lift"]'), "cycle must name"),
     ("fps = 3\n" + RULES, "may not declare fps"),
     (RULES.replace("max = -0.5", "max = nan"), "must be a finite number"),
+    (RULES.replace("max = -0.5", "max = -inf"), "must be a finite number"),
+    (RULES.replace("max = 0.5", "max = inf"), "must be a finite number"),
+    (RULES.replace('rate = "gripper"', 'rate = "__import__(\'os\').system(\'touch pwned\')"'),
+     "rate must name state dimensions"),
+    (RULES.replace('name = "gripper"', 'name = "{0.__class__.__mro__}"'), "{0.__class__.__mro__}"),
+    (RULES.replace('name = "grasp"', 'name = "${HOME}$(id)"'), "cycle must name"),
+    (RULES.replace('cycle = ["move", "grasp", "carry"]', "cycle = [\"move\"]")
+     + "".join(f'[[modes]]\nname = "extra{i}"\nmanual = true\n[[modes.when]]\nname = "x"\nmin = {i}\n'
+               for i in range(300)), "1 to 256 tables, got a list of 303"),
     ("modes = [", "is not valid TOML"),
 ])
 def test_bad_rules_are_one_line_and_write_nothing(lerobot_dataset, tmp_path, rules, message):
@@ -198,3 +207,16 @@ def test_a_mode_column_labels_the_modes_of_a_trainable_task(lerobot_dataset_with
 ])
 def test_bad_column_rules_are_one_line_and_write_nothing(lerobot_dataset_with_modes, tmp_path, rules, message):
     assert_refused(lerobot_dataset_with_modes[0], tmp_path, rules, message)
+
+
+@pytest.mark.parametrize("special", ["fifo", "/dev/zero"])
+def test_rules_that_are_not_a_regular_file_are_refused_unread(lerobot_dataset, tmp_path, special):
+    if special == "fifo":
+        import os
+
+        special = tmp_path / "rules.toml"
+        os.mkfifo(special)
+    result = CliRunner().invoke(cli, ["dataset", "label-modes", str(lerobot_dataset[0]), "--rules", str(special),
+                                      "--out", str(tmp_path / "labelled")])
+    assert result.exit_code == 2 and "not a regular file" in result.output, result.output
+    assert result.output.count("\n") == 1 and not (tmp_path / "labelled").exists()

@@ -49,9 +49,15 @@ import numpy as np
 from dipa_cli.limits import MAX_MODES, MAX_VECTOR_WIDTH
 from dipa_cli.tasks.base import Mode, Task, TaskConfigError
 
+
+def _shown(value) -> str:
+    """``value`` in a one-line message: a list by its length, anything else cut short."""
+    return f"a list of {len(value)}" if isinstance(value, list) else repr(value)[:80]
+
+
 def _names(value, what: str, *, allow_empty: bool = False) -> tuple[str, ...]:
     if not isinstance(value, list) or not (allow_empty or value) or len(value) > MAX_VECTOR_WIDTH:
-        raise TaskConfigError(f"{what} must be a list of 1 to {MAX_VECTOR_WIDTH} names, got {value!r}")
+        raise TaskConfigError(f"{what} must be a list of 1 to {MAX_VECTOR_WIDTH} names, got {_shown(value)}")
     for name in value:
         if not (isinstance(name, str) and 0 < len(name) <= 128 and name.isprintable() and "/" not in name):
             raise TaskConfigError(f"{what}: {name!r} is not a name (1 to 128 printable characters, no '/')")
@@ -169,7 +175,7 @@ class DeclaredTask(Task):
 
     def _parse_modes(self, modes) -> tuple[tuple[Mode, ...], list]:
         if not isinstance(modes, list) or not 1 <= len(modes) <= MAX_MODES:
-            raise TaskConfigError(f"modes must be a list of 1 to {MAX_MODES} tables, got {modes!r}")
+            raise TaskConfigError(f"modes must be a list of 1 to {MAX_MODES} tables, got {_shown(modes)}")
         table, motions = [], []
         for i, m in enumerate(modes):
             m = _table(m, f"modes[{i}]", {"name", "manual", "delta", "target"})
