@@ -11,8 +11,12 @@ from click.testing import CliRunner
 from dipa_cli.cli import cli
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.crossfit import crossfit_estimate, crossfit_sigma, train_fold_systems
-from dipa_cli.learning.disturbance import (predicted_modes_on_data, switch_diagnostics, update_disturbance,
-                                           wrong_mode_counts)
+from dipa_cli.learning.disturbance import (
+    predicted_modes_on_data,
+    switch_diagnostics,
+    update_disturbance,
+    wrong_mode_counts,
+)
 from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.methods import OR_DECODINGS, get_method, recorded_or_decoding
 from dipa_cli.report.document import write_report
@@ -179,8 +183,9 @@ def test_run_refuses_a_bad_method_entry_in_one_line(tmp_path, entry, message):
 
 
 def test_update_disturbance_refuses_an_unknown_decoding_in_one_line(tmp_path):
-    result = CliRunner().invoke(cli, ["update-disturbance", "--dataset", str(tmp_path), "--iter", "1",
-                                      "--decoding", "sideways"])
+    # given first, the decoding is checked before the folder (which, empty, is refused on its own)
+    result = CliRunner().invoke(cli, ["update-disturbance", "--decoding", "sideways", "--dataset", str(tmp_path),
+                                      "--iter", "1"])
     assert result.exit_code == 2 and result.stderr.startswith("error: ")
     assert len(result.stderr.strip().splitlines()) == 1 and "'sideways'" in result.stderr
 

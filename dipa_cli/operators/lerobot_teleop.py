@@ -9,10 +9,11 @@ Each step the teleoperator is read once (``get_action``). With ``absolute`` (a l
 action names the positions the operator wants, and the manual action is the change from where
 the robot is: ``teleop[name] - state[name]``; otherwise (a gamepad's or keyboard's deltas)
 it is ``scale * teleop[name]`` (0 where the device leaves the name out); either is clipped to
-the env's action space (the task's ``max_step``), so that the recorded action is what ran. ``keys`` maps an action name to the teleoperator's key for it
-where they differ. The switch, end and stop inputs are keys of the teleoperator's action, or of
-a second teleoperator's (``events``, e.g. ``{"type": "keyboard"}``: LeRobot's keyboard reports
-the keys held as action keys); a key counts when it is present and not false. A press of
+the env's action space (the task's ``max_step``), so that the recorded action is what ran.
+``keys`` maps an action name to the teleoperator's key for it where they differ. The switch,
+end and stop inputs are keys of the teleoperator's action, or of a second teleoperator's
+(``events``, e.g. ``{"type": "keyboard"}``: LeRobot's keyboard reports the keys held as action
+keys); a key counts when it is present and not false. A press of
 ``switch`` advances the mode once (the cycle's next); ``end`` ends the episode as it is (kept);
 ``stop`` ends it unrecorded and stops the collection, so the dataset holds every episode
 completed before; the collection then disconnects the teleoperators and the robot.
@@ -24,6 +25,15 @@ import numpy as np
 
 from dipa_cli.operators.base import Operator
 from dipa_cli.operators.registry import OperatorConfigError
+
+
+def _given(features: dict) -> list[str]:
+    """The keys of a teleoperator's action: its ``action_features``, or, where those are a
+    dataset feature (``dtype``, ``shape``, ``names``: LeRobot's keyboard end-effector
+    teleoperator), its names."""
+    if set(features) == {"dtype", "shape", "names"} and isinstance(features["names"], dict):
+        return list(features["names"])
+    return list(features)
 
 
 def _pressed(action: dict, key: str | None) -> bool:
@@ -91,10 +101,11 @@ class LeRobotTeleopOperator(Operator):
             if not device.is_connected:  # LeRobot's keyboard without a desktop session to listen to
                 raise OperatorConfigError(f"lerobot-teleop {role}: the {options['type']} teleoperator did not "
                                           f"connect (see LeRobot's log above)")
-        missing = [k for k in self._keys if k not in self._devices["teleop"].action_features]
+        given = _given(self._devices["teleop"].action_features)
+        missing = [k for k in self._keys if k not in given]
         if missing:
             raise OperatorConfigError(f"lerobot-teleop: the teleoperator gives no {missing[0]!r}; it gives "
-                                      f"{', '.join(self._devices['teleop'].action_features)} (map with keys)")
+                                      f"{', '.join(given)} (map with keys)")
 
     def close(self) -> None:
         for device in self._devices.values():

@@ -221,7 +221,8 @@ class DeclaredTask(Task):
         if cycle is None:
             return tuple(m.id for m in self._declared_modes)
         names = [m.name for m in self._declared_modes]
-        if not isinstance(cycle, list) or not cycle or any(c not in names for c in cycle) or len(set(cycle)) != len(cycle):
+        if (not isinstance(cycle, list) or not cycle or any(c not in names for c in cycle)
+                or len(set(cycle)) != len(cycle)):
             raise TaskConfigError(f"cycle must name each of some modes ({', '.join(names)}) once, got {cycle!r}")
         return tuple(names.index(c) for c in cycle)
 
