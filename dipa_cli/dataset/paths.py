@@ -19,7 +19,6 @@ from pathlib import Path, PurePosixPath
 from dipa_cli import limits
 from dipa_cli.errors import DatasetError
 
-
 NAME_MAX = 255
 """Bytes of one file or folder name on the file systems dipa writes to."""
 
