@@ -40,7 +40,8 @@ FINITE = (layout.STATE, layout.ENVIRONMENT_STATE, layout.ACTION, layout.DISTURBA
 
 TASK_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 """A task name as an entry point names a task: it is also part of default folder names."""
-MAX_OPERATOR_ID_CHARS = 256
+MAX_OPERATOR_ID_CHARS = 512
+"""Ids dipa derives hold a file name (``mcap:<recording>``, ``lerobot:<folder>``): up to 255 bytes and a prefix."""
 
 
 def provenance_problems(*, task_name=None, operator_kind=None, operator_id=None) -> list[str]:
