@@ -19,7 +19,8 @@ from torch import nn
 
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.lerobot_dipa.configuration_dipa import DipaConfig
-from dipa_cli.learning.system import MAX_NETWORK_BYTES, SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta, _validator
+from dipa_cli.learning.system import SYSTEM_SCHEMA, LearnedSystem, NumpyMLP, _check_meta, _validator
+from dipa_cli.limits import MAX_NETWORK_BYTES
 
 
 def network_dims(entry: dict) -> list[int]:
