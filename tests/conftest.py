@@ -3,7 +3,11 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import contextlib
 import hashlib
+import random
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -110,3 +114,29 @@ def lerobot_plugins(tmp_path) -> dict[str, str]:
     path = [str(site), *(str(p) for p in sorted(PLUGINS.iterdir())), str(PLUGINS.parent)]
     return {**os.environ, "PYTHONPATH": os.pathsep.join(path + [os.environ.get("PYTHONPATH", "")]),
             "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+@contextlib.contextmanager
+def virtual_display(screen: str = "1280x900x24"):
+    """A virtual X server (Xvfb) of its own; yields its name, e.g. ":4711", once xdotool
+    connects to it. The number is random: sessions sharing a machine share X's abstract socket
+    names, so a number that looks free (or one ``-displayfd`` picks) may be another's."""
+    for number in random.Random().sample(range(100, 30000), 5):
+        server = subprocess.Popen(["Xvfb", f":{number}", "-screen", "0", screen, "-nolisten", "tcp", "-noreset"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 20
+            while server.poll() is None and time.monotonic() < deadline:
+                if subprocess.run(["xdotool", "getmouselocation"], env={**os.environ, "DISPLAY": f":{number}"},
+                                  capture_output=True).returncode == 0:
+                    yield f":{number}"
+                    return
+                time.sleep(0.2)
+        finally:
+            server.terminate()
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+                server.wait()
+    pytest.fail("Xvfb did not start")

@@ -6,7 +6,6 @@ drives it in ``dipa collect``, ``lerobot-teleoperate`` and ``lerobot-record`` (u
 import importlib.util
 import json
 import os
-import random
 import shutil
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import virtual_display
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
 
@@ -149,23 +149,8 @@ def needs_x(test):
 
 @pytest.fixture
 def display():
-    """A virtual X display of its own: a random number, since machines shared by several sessions
-    share X's abstract socket names."""
-    for number in random.Random().sample(range(100, 30000), 5):
-        server = subprocess.Popen(["Xvfb", f":{number}", "-screen", "0", "640x480x24", "-nolisten", "tcp"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 20
-        while server.poll() is None and time.monotonic() < deadline:
-            if subprocess.run(["xdotool", "getmouselocation"], env={**os.environ, "DISPLAY": f":{number}"},
-                              capture_output=True).returncode == 0:
-                yield f":{number}"
-                server.terminate()
-                server.wait()
-                return
-            time.sleep(0.2)
-        server.kill()
-        server.wait()
-    pytest.fail("Xvfb did not start")
+    with virtual_display("640x480x24") as name:
+        yield name
 
 
 def keys(display, *args):

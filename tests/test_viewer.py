@@ -1,10 +1,11 @@
 """The human operator with MuJoCo's real viewer on a virtual X display (Xvfb), keys pressed
 through the window (xdotool): the collection records the presses and ends cleanly — exit 0,
 the summary line and nothing after it — however it ends and whatever keys are still arriving.
-A viewer torn down carelessly crashes only now and then, so the collection is repeated."""
+A viewer torn down carelessly crashes only now and then, so the collection is repeated. And
+what the overlay is given and draws: glyphs of MuJoCo's font only, lines that fit the window."""
 
+import json
 import os
-import select
 import shutil
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import virtual_display
 from dipa_cli.dataset import DipaDataset
 from dipa_cli.dataset.validate import validate
 from dipa_cli.rollout.seeding import episode_seed
@@ -31,21 +33,8 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def display():
-    """A fresh X server on a free display number; its name, e.g. ":3"."""
-    read, write = os.pipe()
-    server = subprocess.Popen(["Xvfb", "-displayfd", str(write), "-screen", "0", "1280x900x24", "-nolisten", "tcp",
-                               "-noreset"], pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(write)
-    try:
-        ready, _, _ = select.select([read], [], [], 30)
-        number = os.read(read, 32).decode().strip() if ready else ""
-        if not number:
-            pytest.fail("Xvfb did not start within 30 s")
-        yield f":{number}"
-    finally:
-        os.close(read)
-        server.terminate()
-        server.wait(timeout=10)
+    with virtual_display() as name:
+        yield name
 
 
 def initial_state(episode):
@@ -147,3 +136,95 @@ def test_a_viewer_collection_records_the_keys_and_ends_cleanly(display, tmp_path
         assert by_hand.sum() >= 2 and (~by_hand).any()
         assert keyed.action[by_hand].sum(axis=0).tolist() == [2.0, 0.0, 1.0]  # RIGHT twice, EQUAL once
         assert np.array_equal(keyed.state[0], initial_state(1))  # the redo starts from the episode's scene
+
+
+RECORD_OVERLAY = """
+import json, runpy, sys
+import mujoco.viewer
+
+record, sys.argv = sys.argv[1], ["dipa", *sys.argv[2:]]
+set_texts = mujoco.viewer.Handle.set_texts
+
+def recording(self, texts):
+    with open(record, "a") as out:
+        out.write(json.dumps({"texts": texts[2:], "width": self.viewport.width}) + "\\n")
+    set_texts(self, texts)
+
+mujoco.viewer.Handle.set_texts = recording
+runpy.run_module("dipa_cli", run_name="__main__")
+"""
+"""``python -c RECORD_OVERLAY FILE ARGS...``: ``dipa ARGS...`` with every overlay the real viewer is
+given appended to FILE, with the width of the window's scene in pixels at that moment."""
+
+
+def window_pixels(display, window) -> np.ndarray:
+    """The window's pixels as X shows them, (height, width, 3)."""
+    from PIL import ImageGrab
+
+    where = dict(line.split("=") for line in xdotool(display, "getwindowgeometry", "--shell", window).stdout.split())
+    x, y, width, height = (int(where[k]) for k in ("X", "Y", "WIDTH", "HEIGHT"))
+    return np.asarray(ImageGrab.grab(bbox=(x, y, x + width, y + height), xdisplay=display).convert("RGB"))
+
+
+def drawn_width(label: str, value: str, fontscale: int) -> int:
+    """How many pixels wide MuJoCo's overlay draws this line (label column and value column) in
+    MuJoCo's font at ``fontscale``: the rightmost lit column of it drawn offscreen."""
+    import mujoco
+
+    model = load_task("reach").make_env().unwrapped.model
+    model.vis.global_.offwidth, model.vis.global_.offheight = 4000, 100
+    gl = mujoco.GLContext(4000, 100)
+    gl.make_current()
+    try:
+        context = mujoco.MjrContext(model, fontscale)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, context)
+        rect = mujoco.MjrRect(0, 0, 4000, 100)
+        mujoco.mjr_rectangle(rect, 0, 0, 0, 1)
+        mujoco.mjr_overlay(mujoco.mjtFont.mjFONT_NORMAL, mujoco.mjtGridPos.mjGRID_TOPLEFT, rect, label, value, context)
+        pixels = np.zeros((100, 4000, 3), np.uint8)
+        mujoco.mjr_readPixels(pixels, None, rect, context)
+        lit = np.flatnonzero(pixels.max(axis=(0, 2)) > 0)
+        return int(lit[-1]) + 1 if lit.size else 0
+    finally:
+        gl.free()
+
+
+def test_the_real_viewer_is_given_ascii_overlay_lines_that_fit_its_window(display, tmp_path):
+    record = tmp_path / "overlay.jsonl"
+    env = {key: value for key, value in os.environ.items() if key != "WAYLAND_DISPLAY"}
+    env.update(DISPLAY=display, PYGLFW_LIBRARY_VARIANT="x11", HF_HUB_OFFLINE="1",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")])))
+    collection = subprocess.Popen([sys.executable, "-c", RECORD_OVERLAY, str(record), "collect", "--task", "reach",
+                                   "--iter", "1", "--episodes", "1", "--option", "max_steps=200", "--operator",
+                                   "human", "--dataset", str(tmp_path / "ds")],
+                                  env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        window = find_window(display, collection)
+        assert xdotool(display, "windowfocus", "--sync", window).returncode == 0
+        press(display, "space", "Right", pause=1.0)
+        screenshot = window_pixels(display, window)
+        press(display, "Escape", pause=0)
+        out, err = collection.communicate(timeout=60)
+    finally:
+        if collection.poll() is None:
+            collection.kill()
+            collection.wait()
+    assert collection.returncode == 0, err
+    shown = [json.loads(line) for line in record.read_text().splitlines()]
+    assert any("press Space" in value for entry in shown for value in entry["texts"][1].split("\n"))
+    assert any("you drive" in entry["texts"][1] for entry in shown)  # the episode's own overlay too
+    lines = {(label, value) for entry in shown
+             for label, value in zip(*(column.split("\n") for column in entry["texts"]))}
+    # every character one of the font's glyphs (32-126); others render as empty boxes
+    assert all(32 <= ord(c) <= 126 for line in lines for c in "".join(line)), sorted(lines)
+    width = min(entry["width"] for entry in shown)
+    # in MuJoCo's font at scale 150, which MuJoCo's viewer picks on a screen of ordinary pixel
+    # density: wider than the viewer draws them on Xvfb (the controls line: 764 px here, 647 in
+    # the window)
+    for label, value in lines:
+        assert drawn_width(label, value, 150) <= width, f"{label}: {value!r} runs past the window's {width} px"
+    # and in the window's own pixels: in the rows of the overlay's labels (lit near the left edge)
+    # the text ends well before the right edge, where a line too long would be cut
+    rows = screenshot[:, :40].max(axis=(1, 2)) > 60
+    lit = np.flatnonzero(screenshot[rows].max(axis=(0, 2)) > 60)
+    assert rows.sum() >= 20 and lit[-1] < screenshot.shape[1] - 20, (lit[-1], screenshot.shape)
