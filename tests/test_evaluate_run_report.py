@@ -401,3 +401,32 @@ def test_a_runs_seed_is_read_from_its_evaluations_not_its_folder_name(tmp_path):
     train_iteration(TrainIterationConfig(dataset=root, iteration=1, seeds=2, first_seed=4, train=TINY_TRAIN))
     evaluate(EvaluateConfig(dataset=root, iteration=1, episodes=2, seed=4, workers=1, name="both"))
     assert load_runs(root)[0].seed is None
+
+
+def test_a_cell_whose_every_test_episode_failed_is_said_how_they_ended(tmp_path):
+    from dipa_cli.report.results import load_results
+
+    out = tmp_path / "exp"
+    # three steps: too few to reach the button, so every test episode runs to the step limit
+    run_experiment(RunConfig(task="reach", methods=["dipa", "bc"], out=out, iterations=1, episodes=2, seeds=1,
+                             test_episodes=3, task_grid={"max_steps": [3]}, train=TINY_TRAIN, workers=1))
+    result = CliRunner().invoke(cli, ["report", "--experiment", str(out)])
+    assert result.exit_code == 0, result.output
+    runs, _ = load_results(out)
+    notes = [line for line in result.stdout.splitlines() if " at 0 %: " in line]
+    assert len(notes) == 2
+    for run, note in zip(sorted(runs, key=lambda r: r.method != "dipa"), notes):
+        _, metrics = run.final_evaluation()
+        steps = {e["steps"] for e in metrics["per_episode"]}
+        assert steps == {3} and not any(e["success"] or e["stalled"] for e in metrics["per_episode"])
+        assert note.startswith(f"{run.method} ({run.variant_title()}) at 0 %: all {metrics['episodes']} test "
+                               f"episodes of iteration 1 failed: {metrics['episodes']} ran to the step limit "
+                               f"(3 steps) without standing still for {metrics['stall_steps']} steps")
+        modes = run.failed_final_modes()
+        if run.method == "dipa":  # a method with modes: in which they ended
+            ended = ", ".join(f"{mode} {n}" for mode, n in sorted(modes.items(), key=lambda kv: -kv[1]))
+            assert note.endswith(f"; they ended in mode {ended}, "
+                                 f"{metrics['failed_with_wrong_switch'] or 'none'} after a wrong mode switch.")
+        else:
+            assert note.endswith("steps.")
+    assert all(note in (out / "report" / "report.md").read_text() for note in notes)

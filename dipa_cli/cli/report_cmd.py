@@ -52,7 +52,7 @@ def show_summary(path: Path) -> None:
     ``SUMMARY_COLUMNS`` that say something, those that fit, in that order."""
     import re
 
-    from dipa_cli.report.document import SUMMARY_HEADER, summary_rows
+    from dipa_cli.report.document import SUMMARY_HEADER, summary_rows, zero_success_notes
     from dipa_cli.report.results import load_results
     from dipa_cli.report.tables import format_table
 
@@ -74,3 +74,5 @@ def show_summary(path: Path) -> None:
         if name in ("method", "runs") or max(map(len, table.splitlines())) <= TERMINAL_WIDTH:
             chosen = trial
     click.echo(format_table([SUMMARY_HEADER[i] for i in chosen], [[row[i] for i in chosen] for row in rows]))
+    for note in zero_success_notes(runs):
+        click.echo(note)

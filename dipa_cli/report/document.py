@@ -75,6 +75,41 @@ def incomplete_note(runs: list[RunResult]) -> str:
             f"complete them.")
 
 
+def zero_success_notes(runs: list[RunResult]) -> list[str]:
+    """A sentence for each cell whose final test episodes all failed: how they ended (the stall
+    rule, the step limit), after how many steps, in which modes, and whether after a wrong switch,
+    from its runs' final evaluations and rollouts."""
+    notes = []
+    for label, variant, rs in report_cells(runs):
+        finals = [(r, r.final_evaluation()[1]) for r in rs if r.final_evaluation() is not None]
+        tests = [e for _, m in finals for e in m["per_episode"]]
+        if not tests or any(e["success"] for e in tests):
+            continue
+        stalled = [e["steps"] for e in tests if e.get("stalled")]
+        limit = [e["steps"] for e in tests if not e.get("stalled")]
+        rule = "/".join(str(n) for n in sorted({m.get("stall_steps") for _, m in finals if m.get("stall_steps")}))
+        ends = []
+        if stalled:
+            ends.append(f"{len(stalled)} stopped by the stall rule (standing still for {rule or 'some'} steps) "
+                        f"after {np.mean(stalled):.0f} steps on average")
+        if limit:
+            ends.append(f"{len(limit)} ran to the step limit ({'/'.join(map(str, sorted(set(limit))))} steps)"
+                        + (f" without standing still for {rule} steps" if rule else ""))
+        where = ""
+        if any(len(r.modes) > 1 for r, _ in finals):  # a method with modes: where its failures got stuck
+            modes: dict[str, int] = {}
+            for r, _ in finals:
+                for mode, n in r.failed_final_modes().items():
+                    modes[mode] = modes.get(mode, 0) + n
+            wrong = sum(m.get("failed_with_wrong_switch", 0) for _, m in finals)
+            ended = ", ".join(f"{mode} {n}" for mode, n in sorted(modes.items(), key=lambda kv: -kv[1]))
+            where = f"; they ended in mode {ended or '-'}, {wrong or 'none'} after a wrong mode switch"
+        iterations = "/".join(str(k) for k in sorted({m["iteration"] for _, m in finals}))
+        notes.append(f"{label} ({variant}) at 0 %: all {len(tests)} test episodes of iteration {iterations} failed: "
+                     f"{' and '.join(ends)}{where}.")
+    return notes
+
+
 def summary_rows(runs: list[RunResult]) -> list[list[str]]:
     rows = []
     for label, variant, rs in report_cells(runs):
@@ -298,6 +333,8 @@ def write_report(path: str | Path, out: str | Path | None = None, pdf: bool = Fa
                   "automatic one on automatic steps), not the paper's estimator predicted-manual.")
     if incomplete_note(runs):
         intro += " " + incomplete_note(runs)
+    for note in zero_success_notes(runs):
+        intro += " " + note
     if any(r.workload for r in runs):
         intro += (" NASA-TLX ratings are the workload people reported after collecting (`dipa collect --tlx`): "
                   "each scale from 0 (very low; for performance: perfect) to 100 (very high; failure), the raw TLX "
