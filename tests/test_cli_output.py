@@ -9,7 +9,8 @@ import pytest
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
-from dipa_cli.report.document import SUMMARY_HEADER
+from dipa_cli.report.document import SUMMARY_HEADER, zero_success_notes
+from dipa_cli.report.results import load_results
 from dipa_cli.tasks.registry import load_task
 
 
@@ -90,6 +91,8 @@ def test_run_and_report_end_with_the_summary_table(tmp_path):
                "--test-episodes", 1, "--epochs", 2, "--workers", 1, "--out", study).stdout
     table = out.splitlines()[1:]
     assert table[0].split("  ")[0] == SUMMARY_HEADER[0] and SUMMARY_HEADER[3] in table[0], out
-    assert len(table) == 3 and table[2].startswith("bc ")
+    # then a sentence on each cell whose every test episode failed, if any
+    notes = zero_success_notes(load_results(study)[0])
+    assert len(table) == 3 + len(notes) and table[2].startswith("bc ") and table[3:] == notes
     report = dipa("report", "--experiment", study).stdout
     assert report.splitlines()[2:] == table
