@@ -173,9 +173,8 @@ def claims_from_record(records) -> tuple[Claim, ...]:
             raise ValueError(f"{where} has an unknown key {unknown[0]!r}")
         if ("greater_low" in record) != ("lesser_low" in record):
             raise ValueError(f"{where}: a claim about drops names both greater_low and lesser_low")
-        cells = {key: _cell_from_record(record.get(key), f"{where}.{key}")
-                 for key in ("greater", "lesser", "greater_low", "lesser_low") if key in record or key in
-                 ("greater", "lesser")}
+        keys = ("greater", "lesser") + (("greater_low", "lesser_low") if "greater_low" in record else ())
+        cells = {key: _cell_from_record(record.get(key), f"{where}.{key}") for key in keys}
         out.append(Claim(record["name"], record["paper"], record["quantity"], **cells))
     return tuple(out)
 
