@@ -93,6 +93,8 @@ def test_run_and_report_end_with_the_summary_table(tmp_path):
     assert table[0].split("  ")[0] == SUMMARY_HEADER[0] and SUMMARY_HEADER[3] in table[0], out
     # then a sentence on each cell whose every test episode failed, if any
     notes = zero_success_notes(load_results(study)[0])
-    assert len(table) == 3 + len(notes) and table[2].startswith("bc ") and table[3:] == notes
+    assert table[2].startswith("bc ") and max(map(len, table)) <= 100
+    # each note wrapped to the terminal's 100 columns, its continuation lines indented
+    assert " ".join(line.strip() for line in table[3:]) == " ".join(notes)
     report = dipa("report", "--experiment", study).stdout
     assert report.splitlines()[2:] == table

@@ -413,7 +413,13 @@ def test_a_cell_whose_every_test_episode_failed_is_said_how_they_ended(tmp_path)
     result = CliRunner().invoke(cli, ["report", "--experiment", str(out)])
     assert result.exit_code == 0, result.output
     runs, _ = load_results(out)
-    notes = [line for line in result.stdout.splitlines() if " at 0 %: " in line]
+    joined: list[str] = []  # the notes come wrapped to the terminal, continuation lines indented
+    for line in result.stdout.splitlines():
+        if line.startswith("  ") and joined:
+            joined[-1] += " " + line.strip()
+        else:
+            joined.append(line)
+    notes = [line for line in joined if " at 0 %: " in line]
     assert len(notes) == 2
     for run, note in zip(sorted(runs, key=lambda r: r.method != "dipa"), notes):
         _, metrics = run.final_evaluation()

@@ -88,8 +88,9 @@ def test_a_study_summary_fits_a_terminal_of_100_columns(tmp_path):
     out = dipa("run", "--task", "pick_place", "--methods", "dipa,bc", "--iterations", 1, "--episodes", 1,
                "--runs", 1, "--test-episodes", 1, "--epochs", 2, "--workers", 1, "--option", "pace=fast",
                "--objects", 1, "--objects", 2, "--out", tmp_path / "study").stdout
-    table = out.splitlines()[1:]
-    assert len(table) == 2 + 4 and max(map(len, table)) <= 100, out
+    lines = out.splitlines()[1:]
+    table = lines[:2 + 4]  # header, rule, a row per cell; then a note on each cell at 0 %
+    assert max(map(len, lines)) <= 100, out
     variants = [line.split()[1:4] for line in table[2:]]
     assert variants == [["N", "=", "1"]] * 2 + [["N", "=", "2"]] * 2, out  # what differs, not the shared pace
     assert "(1 runs" not in out and "final success % [95 % interval]" in table[0]

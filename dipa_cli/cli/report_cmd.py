@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import click
@@ -76,4 +77,4 @@ def show_summary(path: Path) -> None:
             chosen = trial
     click.echo(format_table([SUMMARY_HEADER[i] for i in chosen], [[row[i] for i in chosen] for row in rows]))
     for note in zero_success_notes(runs):
-        click.echo(note)
+        click.echo(textwrap.fill(note, TERMINAL_WIDTH, subsequent_indent="  "))
