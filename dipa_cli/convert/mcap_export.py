@@ -37,7 +37,7 @@ from typing import Sequence
 
 import numpy as np
 
-from dipa_cli.dataset import layout
+from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.dataset import DipaDataset
 from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
 from dipa_cli.dataset.validate import check_valid
@@ -124,11 +124,7 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
 
     check_valid(root)  # an export must not carry over what validate rejects
     ds = DipaDataset.open(root)
-    out = Path(out)
-    if out.resolve().is_relative_to(ds.root.resolve()):
-        raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
-    if out.is_dir():
-        raise DatasetError(f"{out} is a folder; --out names the .mcap file to write")
+    out = paths.check_recording_target(out, ds.root, "--out names the .mcap file")
     wanted = set(range(ds.num_episodes)) if episodes is None else {int(e) for e in episodes}
     missing = sorted(e for e in wanted if not 0 <= e < ds.num_episodes)
     if missing:

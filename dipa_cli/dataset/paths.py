@@ -52,6 +52,18 @@ def inside(root: Path, relative: str | PurePosixPath, what: str) -> Path:
     return Path(root, *rel.parts)
 
 
+def check_recording_target(out: Path, root: Path, option: str) -> Path:
+    """``out``, the file a recording of the dataset at ``root`` is written to (``option`` says
+    which option names it, and what): refused inside the dataset, which it would change, and at
+    a folder."""
+    out = Path(out)
+    if out.resolve().is_relative_to(Path(root).resolve()):
+        raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
+    if out.is_dir():
+        raise DatasetError(f"{out} is a folder; {option} to write")
+    return out
+
+
 def check_no_links(root: Path, relative: PurePosixPath | Path, what: str) -> None:
     """Refuse when any existing part of ``root / relative`` below ``root`` is a symbolic link."""
     current = os.fspath(root)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.dataset import DipaDataset
+from dipa_cli.dataset import DipaDataset, paths
 from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
@@ -42,11 +42,7 @@ def save_episode_recording(root: str | Path, episode: int, out: str | Path) -> P
 
     check_valid(root)  # nothing is shown from what validate rejects
     ds = DipaDataset.open(root)
-    out = Path(out)
-    if out.resolve().is_relative_to(ds.root.resolve()):
-        raise DatasetError(f"{out} is inside the dataset {root}; write the recording elsewhere")
-    if out.is_dir():
-        raise DatasetError(f"{out} is a folder; --save names the .rrd file to write")
+    out = paths.check_recording_target(out, ds.root, "--save names the .rrd file")
     if not 0 <= episode < ds.num_episodes:
         raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {episode}")
     ep = next(e for e in ds.iter_episodes() if e.index == episode)
