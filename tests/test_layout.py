@@ -271,3 +271,25 @@ def test_upgrade_of_an_experiment_folder_refuses_a_linked_dataset_and_changes_no
     result = CliRunner().invoke(cli, ["dataset", "upgrade", "--experiment", str(experiment)])
     assert result.exit_code == 2 and "symbolic link" in result.output and "Traceback" not in result.output
     assert (tree_digest(experiment), tree_digest(elsewhere)) == before
+
+
+def test_a_no_pa_dataset_recorded_before_the_operator_style_is_continued_as_it_was_driven(tmp_path):
+    """Before ``operator_style`` existed the no-PA scripted operator walked the PA segments: a
+    dataset whose configuration lacks the option reads as ``pa_segments``, and collection asks
+    for that style instead of switching to the present default mid-dataset."""
+    task = load_task("pick_place", partial_automation=False, pace="fast", operator_style="pa_segments")
+    spec = DatasetSpec.from_task(task, method="bc")
+    older = {k: v for k, v in spec.task_config.items() if k != "operator_style"}
+    root = tmp_path / "older"
+    DipaDataset.create(root, DatasetSpec(**{**spec.__dict__, "task_config": older})).close()
+    assert json.loads((root / "meta/dipa.json").read_text())["task"]["config"] == older
+    assert DipaDataset.open(root).task_config == {**older, "operator_style": "pa_segments"}
+
+    collect = ["collect", "--task", "pick_place", "--method", "bc", "--option", "pace=fast", "--iter", 1,
+               "--episodes", 1, "--dataset", root]
+    code, _, err = run(*collect)
+    assert code == 2 and err.count("\n") == 1
+    assert '"pa_segments" there, "manual" asked' in err and "--option operator_style=pa_segments" in err
+    code, _, err = run(*collect, "--option", "operator_style=pa_segments")
+    assert code == 0, err
+    assert validate(root) == [] and DipaDataset.open(root).num_episodes == 1

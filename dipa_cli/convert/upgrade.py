@@ -99,7 +99,7 @@ def _upgraded_sidecar(root: Path, meta: dict) -> tuple[dict, dict]:
             raise DatasetError(f"{root / layout.SIDECAR} has no {key}; it is not a dipa dataset's metadata")
     task, environment, filled = meta["task"], [], {}
     if isinstance(task, dict) and task.get("name") in available_tasks() and isinstance(task.get("config"), dict):
-        filled = {k: v for k, v in task_class(task["name"]).options_added_later.items() if k not in task["config"]}
+        filled = task_class(task["name"]).implied_options(task["config"])
         task = {**task, "config": {**task["config"], **filled}}
         try:
             declared = task_from_config(task["name"], task["config"])

@@ -76,7 +76,11 @@ class DatasetMetadata:
 
     @property
     def task_config(self) -> dict:
-        return self.meta["task"]["config"]
+        """As recorded, with the options an older recording leaves out filled in
+        (``tasks.registry.stored_config``)."""
+        from dipa_cli.tasks.registry import stored_config
+
+        return stored_config(self.task_name, self.meta["task"]["config"])
 
     @property
     def method(self) -> str | None:

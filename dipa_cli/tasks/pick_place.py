@@ -163,6 +163,14 @@ class PickPlaceTask(ConstantAutomation, Task):
     variant_options = ("n_objects", "threshold", "pace")
 
     @classmethod
+    def implied_options(cls, config: dict[str, Any]) -> dict[str, Any]:
+        """No-PA datasets recorded before ``operator_style`` existed were driven ``pa_segments``."""
+        implied = super().implied_options(config)
+        if config.get("partial_automation") is False and "operator_style" not in config:
+            implied["operator_style"] = "pa_segments"
+        return implied
+
+    @classmethod
     def variant_title(cls, variant: dict[str, Any]) -> str:
         n, threshold, pace = (variant.get(key) for key in cls.variant_options)
         parts = []

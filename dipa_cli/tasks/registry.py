@@ -53,8 +53,18 @@ def load_task(name: str, **options: Any) -> Task:
     return task
 
 
+def stored_config(name: str, config: dict[str, Any]) -> dict[str, Any]:
+    """A stored ``Task.config`` as the installed task reads it: the options it leaves out filled in
+    with the values it was recorded with (``Task.implied_options``). Unchanged for a task not
+    installed here or a config that is not a mapping (the readers' checks refuse those)."""
+    if name not in _entry_points() or not isinstance(config, dict):
+        return config
+    implied = task_class(name).implied_options(config)
+    return {**config, **implied} if implied else config
+
+
 def task_from_config(name: str, config: Mapping[str, Any]) -> Task:
     """Rebuild a task from its name and a stored ``Task.config``."""
     if not isinstance(config, Mapping):
         raise TaskConfigError(f"task {name!r}: config must be a mapping, got {type(config).__name__}")
-    return load_task(name, **config)
+    return load_task(name, **stored_config(name, dict(config)))
