@@ -1,6 +1,6 @@
 """Does the evaluation's stall rule change any outcome? Re-evaluate stored runs without it.
 
-    python benchmarks/stall_check.py datasets/pick_place-study [--iteration 5]
+    python benchmarks/stall_check.py datasets/pick_place-study [--iteration 5] [--runs '*_bc_*']
 
 For every run folder of the experiment that has an evaluation of ``--iteration`` made with the
 stall rule, evaluate the same policies on the same test seeds with ``stall_steps=0`` and compare
@@ -27,11 +27,12 @@ def main() -> None:
     parser.add_argument("experiment", type=Path)
     parser.add_argument("--iteration", type=int, default=5)
     parser.add_argument("--workers", type=int)
+    parser.add_argument("--runs", default="*", help="only the run folders whose names match this pattern")
     args = parser.parse_args()
 
     label = f"iter-{args.iteration:03d}"
     episodes = stalled = differ = steps_with = steps_without = 0
-    runs = sorted(p for p in args.experiment.iterdir() if (evaluations_dir(p) / label / "metrics.json").exists())
+    runs = sorted(p for p in args.experiment.glob(args.runs) if (evaluations_dir(p) / label / "metrics.json").exists())
     with tempfile.TemporaryDirectory() as tmp:
         for run in runs:
             with_rule = json.loads((evaluations_dir(run) / label / "metrics.json").read_text())
