@@ -2,15 +2,15 @@
 undisturbed demonstrations it learns from.
 
     python benchmarks/bc_by_demonstrations.py [--out datasets/bc-by-demonstrations]
-        [--demonstrations 10,50,100,200] [--seeds 5] [--test-episodes 30]
+        [--demonstrations 10,50,100,200] [--seeds 5] [--test-episodes 30] [--operator-heights varied]
 
 BC's data at iteration k of Alg. 1 are the k·E undisturbed demonstrations of iterations 1..k, so
 one iteration of E·k demonstrations trains the same policy on as many. Each E is one experiment
-(``dipa run``: BC, pick-and-place N = 1, the paper's pace, ``operator_style=manual``, one
-iteration of E episodes, the studies' training: 300 epochs, patience 20) under ``--out``, each
-resumable; its report is written beside it. Prints, per E: runs, test successes of test
-episodes, the mean success over runs and its interval (the reports' two-stage bootstrap), and
-how many failed episodes stalled.
+(``dipa run``: BC, pick-and-place N = 1, the paper's pace, ``operator_style=manual`` with the
+``--operator-heights`` given, ``fixed`` by default; one iteration of E episodes; the studies'
+training, 300 epochs, patience 20) under ``--out``, each resumable; its report is written
+beside it. Prints, per E: runs, test successes of test episodes, the mean success over runs and
+its interval (the reports' two-stage bootstrap), and how many failed episodes stalled.
 """
 
 from __future__ import annotations
@@ -25,11 +25,13 @@ from dipa_cli.report.document import write_report
 from dipa_cli.report.intervals import interval
 
 
-def experiment(out: Path, demonstrations: int, seeds: int, test_episodes: int, workers: int | None) -> RunConfig:
+def experiment(out: Path, demonstrations: int, seeds: int, test_episodes: int, heights: str,
+               workers: int | None) -> RunConfig:
+    grid = {"n_objects": [1], "operator_style": ["manual"]} | ({} if heights == "fixed" else
+                                                                {"operator_heights": [heights]})
     return RunConfig(task="pick_place", methods=["bc"], out=out / f"demonstrations-{demonstrations}",
                      iterations=1, episodes=demonstrations, seeds=seeds, test_episodes=test_episodes,
-                     task_grid={"n_objects": [1], "operator_style": ["manual"]}, workers=workers,
-                     train={"epochs": 300, "patience": 20})
+                     task_grid=grid, workers=workers, train={"epochs": 300, "patience": 20})
 
 
 def outcomes(folder: Path) -> list[list[dict]]:
@@ -48,13 +50,14 @@ def main() -> None:
     parser.add_argument("--demonstrations", default="10,50,100,200")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--test-episodes", type=int, default=30)
+    parser.add_argument("--operator-heights", choices=["fixed", "varied"], default="fixed")
     parser.add_argument("--workers", type=int)
     args = parser.parse_args()
     counts = [int(n) for n in args.demonstrations.split(",")]
 
     rows = []
     for n in counts:
-        config = experiment(args.out, n, args.seeds, args.test_episodes, args.workers)
+        config = experiment(args.out, n, args.seeds, args.test_episodes, args.operator_heights, args.workers)
         summary = run_experiment(config, progress=lambda msg, done, total: print(f"[E={n} {done}/{total}] {msg}",
                                                                                flush=True))
         write_report(config.out)

@@ -183,3 +183,28 @@ def test_the_no_pa_operator_style_is_chosen_by_option_and_recorded_in_the_datase
                                        "--option", "operator_style=robot"])
     assert bad.exit_code == 2 and "operator_style must be one of manual, pa_segments" in bad.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_driving_by_hand_the_operator_hovers_at_one_height_or_at_one_drawn_per_episode(tmp_path):
+    """``--option operator_heights=varied``: the hover height on the way to the box is drawn per
+    episode (with ``fixed``, the default, it is the same in every one), every episode still
+    succeeds, and the configuration records the option only when it varies."""
+    common = ["collect", "--task", "pick_place", "--method", "bc", "--iter", "1", "--episodes", "4",
+              "--option", "pace=fast"]
+    hover = {}
+    for heights in ("fixed", "varied"):
+        root = tmp_path / heights
+        code, _, err = run(*common, "--dataset", root, "--option", f"operator_heights={heights}")
+        assert code == 0, err
+        ds = DipaDataset.open(root)
+        assert ds.task_config.get("operator_heights") == (None if heights == "fixed" else heights)
+        assert [e["success"] for e in ds.meta["episodes"]] == [True] * 4
+        # the gripper's height where it first passes X = 0, half way from its start to the box
+        hover[heights] = [float(e.state[np.argmax(e.state[:, 0] < 0.0), 2]) for e in ds.episodes()]
+    assert max(hover["fixed"]) - min(hover["fixed"]) < 0.01
+    assert max(hover["varied"]) - min(hover["varied"]) > 0.5
+
+    code, _, err = run(*common, "--dataset", tmp_path / "segments", "--option", "operator_style=pa_segments",
+                       "--option", "operator_heights=varied")
+    assert code == 2 and err.count("\n") == 1 and "operator_style=manual" in err
+    assert not (tmp_path / "segments").exists()

@@ -60,6 +60,11 @@ class Controller(abc.ABC):
 
     drives_by_hand: bool = False
     """Without partial automation, ``by_hand`` drives the whole task (no segments)."""
+    varies_by_episode: bool = False
+    """``start_episode`` draws something ``by_hand`` depends on that the state does not show."""
+
+    def start_episode(self, rng: np.random.Generator) -> None:
+        """Draw what varies from one episode to the next (nothing, unless ``varies_by_episode``)."""
 
     def by_hand(self, state: np.ndarray) -> np.ndarray:
         """The clean action at ``state`` of a person doing the whole task by hand: a pure
@@ -118,6 +123,9 @@ class PickPlaceController(Controller):
         self.task = task
         self.segment: int | None = None
         self.drives_by_hand = task.operator_style == "manual"
+        self.varies_by_episode = self.drives_by_hand and task.operator_heights == "varied"
+        self.hover_z, self.carry_z = self.HOVER_Z, self.CARRY_Z
+        """The heights ``by_hand`` hovers and carries at in this episode."""
         self._lowering = False
         self._targets = [tuple(target) for target in task.targets]
         first = task.state_names.index("object0.x")  # each box's x, y, z follow in the state
@@ -202,12 +210,16 @@ class PickPlaceController(Controller):
         self.start(segment)
         return True
 
+    def start_episode(self, rng: np.random.Generator) -> None:
+        if self.varies_by_episode:
+            self.hover_z, self.carry_z = (float(h) for h in rng.uniform(*pick_place.VARIED_HEIGHTS, size=2))
+
     def by_hand(self, state: np.ndarray) -> np.ndarray:
         """The whole task by hand, decided from the state alone, in the first of these cases:
 
         1. the box is low over its target: open in place (release);
         2. the fingers hold it: squeeze, lift it straight up to ``LIFT_BOTTOM``, then carry it
-           at ``CARRY_Z`` and lower it once aligned with its target;
+           at ``carry_z`` and lower it once aligned with its target;
         3. the fingertips are low around it: close in place (no motion); closed on nothing,
            rise without opening (so as not to close again at once);
         4. otherwise reach: open, rise clear before a long sideways move, hover and go down
@@ -252,7 +264,7 @@ class PickPlaceController(Controller):
             elif misalignment < self.PLACE_ABANDON:
                 z_goal = gz
             else:
-                z_goal = self.CARRY_Z
+                z_goal = self.carry_z
                 if bottom < self.LIFT_BOTTOM:
                     ex = ey = 0.0
             action[3] = -rate
@@ -265,15 +277,15 @@ class PickPlaceController(Controller):
                 if theta >= lo:
                     z_goal, action[3] = gz, -rate
                 else:
-                    z_goal = self.HOVER_Z
+                    z_goal = self.hover_z
             else:
-                z_goal = self.HOVER_Z
+                z_goal = self.hover_z
                 if theta < self.OPEN_THETA:
                     action[3] = rate
                 elif misalignment < self.REACH_LOWER:
                     z_goal = self.GRASP_Z
                     z_limit = limit * (1 - misalignment / self.REACH_LOWER)
-                elif misalignment < self.REACH_ABANDON and gz < self.HOVER_Z:
+                elif misalignment < self.REACH_ABANDON and gz < self.hover_z:
                     z_goal = gz
                 if misalignment > 2 * self.ARRIVED_X and gz < self.CLEAR_Z:
                     ex = ey = 0.0
@@ -346,6 +358,8 @@ class ScriptedOperator(Operator):
     def reset(self, state: np.ndarray, *, rng: np.random.Generator) -> None:
         self._segment = self._segments.cycle[0]
         self._controller.start(self._segment)
+        if self._by_hand:
+            self._controller.start_episode(rng)
 
     def next_mode(self, state: np.ndarray, mode: int) -> int:
         if not self._partial_automation:
@@ -371,9 +385,12 @@ class ScriptedOperator(Operator):
         """The controller's action in manual ``mode`` at ``state`` with its memory derived from
         the state (the controllers' ``derive_memory``), or None where the state does not
         determine that memory. Without partial automation: the action by hand where the
-        controller drives by hand (a function of the state), else None, since which segment
-        the operator walks is memory of the episode."""
+        controller drives by hand (a function of the state) with heights that do not vary by
+        episode, else None, since which segment the operator walks, or at which heights, is
+        memory of the episode."""
         if self._by_hand:
+            if self._controller.varies_by_episode:
+                return None  # the episode's heights are not in the state
             return self._controller_class(self._segments).by_hand(state)
         if not self.task.partial_automation:
             return None

@@ -94,6 +94,17 @@ grasp as one jump of the label). With partial automation the operator switches m
 option does not apply."""
 
 
+OPERATOR_HEIGHTS = ("fixed", "varied")
+"""Driving by hand (no partial automation, ``operator_style`` manual): the heights at which the
+scripted operator hovers on its way to a box and carries it. ``fixed``: the same in every
+episode (``HOVER_Z``, ``CARRY_Z`` of ``operators/scripted.py``), so that in undisturbed
+demonstrations a gripper below the hover height is only ever seen above a box, going down for
+it. ``varied``: drawn per episode, each uniform in ``VARIED_HEIGHTS``, as a person's vary from
+one demonstration to the next. Recorded in the task config only when ``varied``."""
+VARIED_HEIGHTS = (6.0, 9.0)
+"""cm of the gripper above the floor: from just over ``CLEAR_Z`` to 2 cm above the start."""
+
+
 def manual_step_limit(n_objects: int) -> int:
     """The default ``max_steps`` of the ``manual`` style at the paper's pace: every motion by
     hand at 0.5 cm per step takes about 250 steps per box (docs/tasks.md)."""
@@ -144,7 +155,9 @@ class PickPlaceTask(ConstantAutomation, Task):
     An episode succeeds when every box rests in the blue area (``resting_in_blue_area``).
     ``pace`` is the scripted operator's speed by hand (``PACES``); ``operator_style`` how it
     drives without partial automation (``OPERATOR_STYLES``; with it, the option is accepted
-    and left out of ``config``, which is as it was before the option). ``max_steps`` defaults
+    and left out of ``config``, which is as it was before the option); ``operator_heights``
+    whether, driving by hand, its hover and carry heights vary per episode
+    (``OPERATOR_HEIGHTS``; in ``config`` only without PA and when they do). ``max_steps`` defaults
     to ``fast_step_limit`` at the fast pace, at the paper's to ``manual_step_limit`` for the
     manual style without partial automation and to the registered limit otherwise.
     """
@@ -190,7 +203,8 @@ class PickPlaceTask(ConstantAutomation, Task):
                 "unit": dict(zip(task.action_names, task.action_units))["delta.x"]}
 
     def __init__(self, n_objects: int = 1, threshold: str = "xl", partial_automation: bool = True,
-                 pace: str = "paper", operator_style: str = "manual", max_steps: int | None = None):
+                 pace: str = "paper", operator_style: str = "manual", operator_heights: str = "fixed",
+                 max_steps: int | None = None):
         if type(n_objects) is not int or not 1 <= n_objects <= MAX_OBJECTS:
             raise TaskConfigError(f"n_objects must be 1, 2 or 3, got {n_objects!r}")
         if threshold not in THRESHOLDS:
@@ -202,8 +216,16 @@ class PickPlaceTask(ConstantAutomation, Task):
         if operator_style not in OPERATOR_STYLES:
             raise TaskConfigError(f"operator_style must be one of {', '.join(OPERATOR_STYLES)}, "
                                   f"got {operator_style!r}")
+        if operator_heights not in OPERATOR_HEIGHTS:
+            raise TaskConfigError(f"operator_heights must be one of {', '.join(OPERATOR_HEIGHTS)}, "
+                                  f"got {operator_heights!r}")
+        if operator_heights != "fixed" and partial_automation is False and operator_style != "manual":
+            raise TaskConfigError("operator_heights applies to the operator driving by hand "
+                                  "(operator_style=manual) only")
         self.env_id = f"dipa/PickPlace{n_objects}-v0"
         self.operator_style = operator_style
+        self.operator_heights = operator_heights
+        """Driving by hand, whether the operator's hover and carry heights vary (``OPERATOR_HEIGHTS``)."""
         """Without partial automation, how the scripted operator drives (``OPERATOR_STYLES``)."""
         by_hand = not partial_automation and operator_style == "manual"
         if max_steps is None:
@@ -237,6 +259,8 @@ class PickPlaceTask(ConstantAutomation, Task):
     @property
     def config(self) -> dict[str, Any]:
         style = {} if self._partial_automation else {"operator_style": self.operator_style}
+        if not self._partial_automation and self.operator_heights != "fixed":
+            style["operator_heights"] = self.operator_heights
         return {"n_objects": self.n_objects, "threshold": self.threshold,
                 "partial_automation": self._partial_automation, "pace": self.pace, **style,
                 "max_steps": self._max_steps}
