@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from dipa_cli.cli.options import IndexList, ModeLabelType
+from dipa_cli.cli.options import IndexList, ModeLabelType, TaskOptionsCommand, task_options
 
 DIR = click.Path(path_type=Path)
 
@@ -65,31 +65,68 @@ def validate_cmd(root: Path, show_all: bool):
     raise DatasetError(f"{root} is not valid: {problems[0]}{more}")
 
 
-@dataset.command(name="import-lerobot")
+def _import_task(task: str | None, task_file: Path | None, task_flags: dict, extra_options: tuple):
+    """The task ``--task``/``--task-file`` and the task options name, or None."""
+    from dipa_cli.cli.options import parse_task_options
+    from dipa_cli.convert.import_lerobot import load_import_task
+    from dipa_cli.rollout.task_file import read_task_file
+
+    options = parse_task_options(task_flags, extra_options)
+    if task is not None and task_file is not None:
+        raise click.UsageError("give one of --task and --task-file")
+    if task is None and task_file is None:
+        if options:
+            raise click.UsageError("task options configure the task of --task or --task-file; give one")
+        return None
+    if task_file is not None:
+        task, from_file = read_task_file(task_file)
+        options = from_file | options
+    return load_import_task(task, options)
+
+
+TASK = click.option("--task", help="The dipa task the data belongs to, e.g. reach (see `dipa tasks`); its "
+                                   "options as for collect.")
+TASK_FILE = click.option("--task-file", type=click.Path(path_type=Path),
+                         help="A task file (TOML, e.g. a robot's, docs/robots.md) the data belongs to.")
+
+
+@dataset.command(name="import-lerobot", cls=TaskOptionsCommand)
 @click.argument("source", type=DIR)
 @click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
+@TASK
+@TASK_FILE
+@task_options
 @click.option("--mode", "mode_table", type=ModeLabelType(), multiple=True,
               help="One mode of the table SOURCE's mode column is read with (repeatable, in mode order), "
-                   "e.g. 0=reach:manual.")
-@click.option("--mode-name", help="Without a mode column: the name of the one mode every step gets "
+                   "e.g. 0=reach:manual; with --task, NAME is one of the task's modes.")
+@click.option("--mode-name", help="Without a task or a mode column: the name of the one mode every step gets "
                                   "[default: manual].")
-@click.option("--task-name", help="Task name to record [default: imported].")
-def import_lerobot_cmd(source: Path, out: Path, mode_table: tuple, mode_name: str | None, task_name: str | None):
+@click.option("--task-name", help="Without --task: the name recorded for the data's task [default: imported].")
+def import_lerobot_cmd(source: Path, out: Path, task: str | None, task_file: Path | None, task_flags: dict,
+                       extra_options: tuple, mode_table: tuple, mode_name: str | None, task_name: str | None):
     """Copy a plain LeRobot v3.0 dataset into a new dipa one.
 
-    A mode column in SOURCE is kept, read with the mode table given by --mode (one per
-    value it holds; the k-th --mode becomes mode k, the cycle follows their order; a value
-    outside the table is refused). Without a mode column every step is labelled with one
-    manual mode: the setting DART and BC learn from. Either way each episode is iteration 1
-    with zero disturbance. SOURCE (a LeRobot dataset folder) is not modified. To train on a
-    mode column, give the automatic modes' motions too: `dipa dataset label-modes` with a
-    rules file whose modes each name their `column` value (docs/robots.md).
+    With --task (or --task-file) the data belongs to that dipa task: SOURCE must have its
+    state and action names and fps, and its mode column holds the task's mode ids (or values
+    --mode maps to the task's modes by name). The dataset then runs DIPA's loop: train (the
+    first `dipa train --method` records the method), update-disturbance, evaluate and, for a
+    task dipa can drive, collect. Without a mode column, a task of several modes is labelled
+    with `dipa dataset label-modes --task`.
+
+    Without a task, a mode column is read with the mode table given by --mode (the k-th
+    --mode becomes mode k, the cycle follows their order), or every step gets one manual
+    mode; such a dataset records no task and cannot be trained.
+
+    Camera features (observation.images.<camera>, video) and robot_type are kept; the video
+    files are copied, or encoded again when dipa does not write their codec. Each episode is
+    iteration 1 with zero disturbance. SOURCE is not modified.
 
     \b
     Examples:
-      dipa dataset import-lerobot ~/lerobot/pusht --out datasets/pusht --task-name pusht
-      dipa dataset import-lerobot ~/lerobot/reach --out datasets/reach \\
+      dipa dataset import-lerobot ~/lerobot/reach --out datasets/reach --task reach
+      dipa dataset import-lerobot ~/lerobot/my_arm --out datasets/my_arm --task-file my_arm.toml \\
           --mode 0=reach:manual --mode 1=press:auto
+      dipa train --dataset datasets/reach --iter 1 --method dipa
     """
     from dipa_cli.convert.import_lerobot import ModeLabel, import_lerobot
     from dipa_cli.errors import DatasetError
@@ -97,41 +134,67 @@ def import_lerobot_cmd(source: Path, out: Path, mode_table: tuple, mode_name: st
     if mode_table and mode_name is not None:
         raise DatasetError("--mode-name names the one mode of data without a mode column; with --mode, the "
                            "names come from --mode")
-    ds = import_lerobot(source, out, mode_name="manual" if mode_name is None else mode_name, task_name=task_name,
-                        mode_table=[ModeLabel(*row) for row in mode_table])
-    click.echo(f"{out}: imported {ds.num_episodes} episodes, {ds.num_frames} frames from {source}")
+    the_task = _import_task(task, task_file, task_flags, extra_options)
+    if the_task is not None and (mode_name is not None or task_name is not None):
+        raise DatasetError(f"--{'mode-name' if mode_name is not None else 'task-name'} is for data without a task; "
+                           f"with --task, the task names its modes")
+    result = import_lerobot(source, out, task=the_task, mode_name="manual" if mode_name is None else mode_name,
+                            task_name=task_name, mode_table=[ModeLabel(*row) for row in mode_table])
+    ds = result.dataset
+    _report_left_out(result.left_out)
+    click.echo(f"{out}: imported {ds.num_episodes} episodes, {ds.num_frames} frames from {source}"
+               + (f" for task {ds.task_name}" if the_task is not None else "") + _cameras_of(ds))
 
 
-@dataset.command(name="label-modes")
+def _cameras_of(ds) -> str:
+    return f", cameras {', '.join(ds.video_keys)}" if ds.video_keys else ""
+
+
+def _report_left_out(left_out: list[str]) -> None:
+    if left_out:
+        click.echo(f"not carried over: {', '.join(left_out)} (dipa keeps the state, the action, the mode and "
+                   f"the cameras)", err=True)
+
+
+@dataset.command(name="label-modes", cls=TaskOptionsCommand)
 @click.argument("source", type=DIR)
 @click.option("--rules", type=click.Path(path_type=Path), required=True,
               help="TOML file: the modes, their motions and cycle, and the conditions that label each mode.")
 @click.option("--out", type=DIR, required=True, help="New dipa dataset folder (must not exist).")
-def label_modes_cmd(source: Path, rules: Path, out: Path):
+@TASK
+@TASK_FILE
+@task_options
+def label_modes_cmd(source: Path, rules: Path, out: Path, task: str | None, task_file: Path | None,
+                    task_flags: dict, extra_options: tuple):
     """Label the modes of a plain LeRobot dataset by rules.
 
     Each frame gets the first mode whose conditions hold (a value's region, its rate of
     change such as a gripper closing, a speed threshold), else the mode without conditions;
     or, where every mode names its `column` value, the mode SOURCE's mode column gives.
     Episodes whose labels break the mode cycle are listed (episode, frame) and left out; the
-    rest become a dipa dataset of the declared task, iteration 1, which `dipa train --method
-    bcpa` trains on. The rules file's format is in docs/robots.md. SOURCE is not modified.
+    rest become a dipa dataset, iteration 1, of the task the rules declare, or with --task /
+    --task-file of that task (the rules then give only each mode's name and conditions).
+    Camera features and robot_type are kept. The rules file's format is in docs/robots.md.
+    SOURCE is not modified.
 
     \b
-    Example:
+    Examples:
       dipa dataset label-modes ~/lerobot/my_arm --rules modes.toml --out datasets/my_arm-modes
-      dipa train --dataset datasets/my_arm-modes --iter 1 --method bcpa
+      dipa dataset label-modes ~/lerobot/reach --rules reach-modes.toml --task reach --out datasets/reach
+      dipa train --dataset datasets/my_arm-modes --iter 1 --method dipa
     """
     from dipa_cli.convert.labelling import label_modes
     from dipa_cli.dataset.paths import read_toml
 
-    result = label_modes(source, read_toml(rules, "rules file"), out, rules_name=str(rules))
+    the_task = _import_task(task, task_file, task_flags, extra_options)
+    result = label_modes(source, read_toml(rules, "rules file"), out, rules_name=str(rules), task=the_task)
     for cycle_break in result.breaks:
         click.echo(f"left out: {cycle_break}", err=True)
     ds = result.dataset
+    _report_left_out(result.left_out)
     per_mode = ", ".join(f"{name} {n}" for name, n in result.frames_per_mode.items())
     click.echo(f"{out}: {ds.num_episodes} episodes, {ds.num_frames} frames labelled ({per_mode}); "
-               f"{len(result.breaks)} episodes broke the cycle and were left out")
+               f"{len(result.breaks)} episodes broke the cycle and were left out{_cameras_of(ds)}")
 
 
 @dataset.command(name="compact")

@@ -54,13 +54,13 @@ loop trains on (``dipa train --method bcpa``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dipa_cli.convert.import_lerobot import LeRobotSource, ModeLabel, read_lerobot, write_imported
+from dipa_cli.convert.import_lerobot import LeRobotSource, ModeLabel, check_fits_task, read_lerobot, write_imported
 from dipa_cli.dataset.dataset import DatasetSpec, DipaDataset
 from dipa_cli.errors import DatasetError
 
@@ -88,6 +88,8 @@ class Labelling:
     """The first break of each episode left out."""
     frames_per_mode: dict[str, int]
     """Frames of the kept episodes labelled with each mode."""
+    left_out: list[str]
+    """The source's features not carried over."""
 
 
 def _condition(source: LeRobotSource, fps: float, raw: Any, where: str):
@@ -143,12 +145,12 @@ def _runs_joined(labels: np.ndarray, min_run: int) -> np.ndarray:
     return out
 
 
-def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, rules_name: str) -> Labelling:
+def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, rules_name: str,
+                task=None) -> Labelling:
     """Label ``source``'s frames by ``rules`` (a parsed rules file, see the module docstring),
-    check them against the cycle and write the episodes that keep it to the new dataset ``out``."""
-    from dipa_cli.tasks.base import TaskConfigError
-    from dipa_cli.tasks.registry import load_task
-
+    check them against the cycle and write the episodes that keep it to the new dataset ``out``,
+    of the task the rules declare or of ``task`` (a configured dipa task, whose modes the rules
+    then only label)."""
     rules = dict(rules)
     min_run = rules.pop("min_run", 1)
     if type(min_run) is not int or min_run < 1:
@@ -157,36 +159,27 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
     if not isinstance(raw_modes, list) or not all(isinstance(m, dict) for m in raw_modes):
         raise DatasetError("the rules must declare the modes: [[modes]] tables with name and manual")
     column_values = _column_values(raw_modes)
-    read = (read_lerobot(source, out, relabel=True) if column_values is None else
-            read_lerobot(source, out, [ModeLabel(v, str(m.get("name")), bool(m.get("manual")))
-                                       for v, m in zip(column_values, raw_modes)]))
-    fps = read.fps if isinstance(read.fps, int) and read.fps > 0 else None
-    if fps is None:
-        raise DatasetError(f"{read.root}: meta/info.json gives no fps; rates need one")
-    declaration = {"fps": fps, "max_steps": max(len(s) for s, _ in read.episodes), **rules,
-                   "modes": [{k: v for k, v in m.items() if k not in ("when", "column")} for m in raw_modes],
-                   "state": {"robot": [n for n in read.state_names if n not in read.environment_state_names],
-                             "environment": read.environment_state_names},
-                   "action": {"names": read.action_names},
-                   "source": {"dataset": str(read.root.resolve()), "rules": rules_name,
-                              **({"when": [m.get("when") for m in raw_modes]} if column_values is None
-                                 else {"column": column_values}), "min_run": min_run}}
-    for key in ("state", "action", "fps", "source"):
-        if key in rules:
-            raise DatasetError(f"the rules may not declare {key}: it is the source dataset's")
-    try:
-        task = load_task("declared", **declaration)
-    except TaskConfigError as err:
-        raise DatasetError(f"the rules: {err}") from None
+    if task is None:
+        read, task = _read_declared(source, out, rules, raw_modes, column_values, min_run, rules_name)
+        mode_ids = list(range(len(raw_modes)))
+    else:
+        mode_ids = _task_mode_ids(task, rules, raw_modes)
+        read = (read_lerobot(source, out, relabel=True) if column_values is None else
+                read_lerobot(source, out, [ModeLabel(v, task.modes[i].name, task.modes[i].manual)
+                                           for v, i in zip(column_values, mode_ids)],
+                             mode_ids=dict(zip(column_values, mode_ids))))
+        check_fits_task(read, task)
+    fps = read.fps
     conditions, fallback = [], []
-    for mode, raw in zip(task.modes, raw_modes if column_values is None else ()):
+    for mode_id, raw in zip(mode_ids, raw_modes if column_values is None else ()):
+        name = task.modes[mode_id].name
         when = raw.get("when")
         if when is None:
-            fallback.append(mode.id)
+            fallback.append(mode_id)
             continue
         if not isinstance(when, list) or not when:
-            raise DatasetError(f"mode {mode.name}: when must be a list of conditions ([[modes.when]] tables)")
-        conditions.append((mode.id, [_condition(read, fps, c, f"mode {mode.name}") for c in when]))
+            raise DatasetError(f"mode {name}: when must be a list of conditions ([[modes.when]] tables)")
+        conditions.append((mode_id, [_condition(read, fps, c, f"mode {name}") for c in when]))
     if column_values is None and len(fallback) != 1:
         raise DatasetError(f"exactly one mode must have no conditions (the frames no other mode claims), "
                            f"got {len(fallback)}")
@@ -208,18 +201,66 @@ def label_modes(source: str | Path, rules: dict[str, Any], out: str | Path, *, r
             t = found
             breaks.append(CycleBreak(e, t, names[labels[t - 1]] if t else None, names[labels[t]]))
             continue
-        kept.append((state, action))
+        kept.append(e)
         modes.append(labels)
         for mode_id, n in zip(*np.unique(labels, return_counts=True)):
             counts[names[mode_id]] += int(n)
     if not kept:
         raise DatasetError(f"every episode breaks the cycle; the first: {breaks[0]}")
-    spec = DatasetSpec.from_task(task, method=None)
-    kept_source = LeRobotSource(root=read.root, fps=read.fps, state_names=read.state_names,
-                                action_names=read.action_names, episodes=kept,
-                                environment_state_names=read.environment_state_names)
-    ds = write_imported(kept_source, out, spec, modes)
-    return Labelling(dataset=ds, breaks=breaks, frames_per_mode=counts)
+    spec = replace(DatasetSpec.from_task(task), robot_type=read.robot_type or task.robot_type)
+    ds = write_imported(read.kept(kept), out, spec, modes)
+    return Labelling(dataset=ds, breaks=breaks, frames_per_mode=counts, left_out=read.left_out)
+
+
+def _read_declared(source, out, rules: dict, raw_modes: list[dict], column_values: list[int] | None, min_run: int,
+                   rules_name: str) -> tuple[LeRobotSource, Any]:
+    """The source read for rules that declare the task, and that ``declared`` task."""
+    from dipa_cli.tasks.base import TaskConfigError
+    from dipa_cli.tasks.registry import load_task
+
+    read = (read_lerobot(source, out, relabel=True) if column_values is None else
+            read_lerobot(source, out, [ModeLabel(v, str(m.get("name")), bool(m.get("manual")))
+                                       for v, m in zip(column_values, raw_modes)]))
+    fps = read.fps if isinstance(read.fps, int) and read.fps > 0 else None
+    if fps is None:
+        raise DatasetError(f"{read.root}: meta/info.json gives no fps; rates need one")
+    declaration = {"fps": fps, "max_steps": max(len(s) for s, _ in read.episodes), **rules,
+                   "modes": [{k: v for k, v in m.items() if k not in ("when", "column")} for m in raw_modes],
+                   "state": {"robot": [n for n in read.state_names if n not in read.environment_state_names],
+                             "environment": read.environment_state_names},
+                   "action": {"names": read.action_names},
+                   "source": {"dataset": str(read.root.resolve()), "rules": rules_name,
+                              **({"when": [m.get("when") for m in raw_modes]} if column_values is None
+                                 else {"column": column_values}), "min_run": min_run}}
+    for key in ("state", "action", "fps", "source"):
+        if key in rules:
+            raise DatasetError(f"the rules may not declare {key}: it is the source dataset's")
+    try:
+        return read, load_task("declared", **declaration)
+    except TaskConfigError as err:
+        raise DatasetError(f"the rules: {err}") from None
+
+
+def _task_mode_ids(task, rules: dict, raw_modes: list[dict]) -> list[int]:
+    """For rules that label the modes of a given task: each rules mode's id in the task (the
+    task declares everything else, so the rules give only ``min_run`` and, per mode, its
+    ``name`` and ``when`` or ``column``)."""
+    extra = sorted(set(rules) - {"modes"})
+    if extra:
+        raise DatasetError(f"with --task, the task declares {extra[0]}; the rules give only min_run and the modes' "
+                           f"name and when or column")
+    ids, names = [], {mode.name: mode.id for mode in task.modes}
+    for raw in raw_modes:
+        keys = sorted(set(raw) - {"name", "when", "column"})
+        if keys:
+            raise DatasetError(f"with --task, the task declares the modes; mode {raw.get('name')!r} of the rules may "
+                               f"give only name and when or column, not {keys[0]}")
+        if raw.get("name") not in names:
+            raise DatasetError(f"task {task.name} has no mode {raw.get('name')!r}; its modes: {', '.join(names)}")
+        ids.append(names[raw["name"]])
+    if len(set(ids)) != len(ids):
+        raise DatasetError("the rules name a mode twice")
+    return ids
 
 
 def _column_values(raw_modes: list[dict]) -> list[int] | None:

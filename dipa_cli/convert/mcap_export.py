@@ -108,7 +108,7 @@ def _write_metadata(writer, ds: DipaDataset, exported: list[dict]) -> None:
         "name": ds.task_name, "config": as_json(ds.task_config), "method": as_json(ds.method),
         "modes": as_json(ds.modes), "cycle": as_json(ds.cycle), "state_names": as_json(ds.state_names),
         "environment_state_names": as_json(ds.environment_state_names),
-        "action_names": as_json(ds.action_names), "fps": str(ds.fps),
+        "action_names": as_json(ds.action_names), "fps": str(ds.fps), "robot_type": as_json(ds.robot_type),
         **({"cameras": as_json({layout.camera_of(k): ds.camera_shape(k)[:2] for k in ds.video_keys})}
            if ds.video_keys else {})})
     writer.add_metadata("dipa.sigma_history", {"json": as_json(ds.sigma_history)})

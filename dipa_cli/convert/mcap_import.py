@@ -312,15 +312,21 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
 def _declared_environment(task: dict) -> list[str]:
     """For a recording exported before datasets split the state: the installed task's
     environment state names for its configuration (none for a task not installed here)."""
+    return list(_installed_task(task, "environment_state_names", ()))
+
+
+def _installed_task(task: dict, attribute: str, default):
+    """For a recording exported before dipa recorded it: ``attribute`` of the installed task
+    configured as recorded (``default`` for a task not installed here)."""
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import available_tasks, task_from_config
 
     if task["name"] not in available_tasks():
-        return []
+        return default
     try:
-        return list(task_from_config(task["name"], json.loads(task["config"])).environment_state_names)
+        return getattr(task_from_config(task["name"], json.loads(task["config"])), attribute)
     except TaskConfigError:
-        return []  # spec_problems reports the configuration
+        return default  # spec_problems reports the configuration
 
 
 def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
@@ -336,7 +342,9 @@ def recording_spec(metadata: dict[str, dict], path: Path) -> DatasetSpec:
                            action_names=json.loads(task["action_names"]), fps=int(task["fps"]),
                            method=json.loads(task["method"]),
                            environment_state_names=json.loads(task["environment_state_names"])
-                           if "environment_state_names" in task else _declared_environment(task))
+                           if "environment_state_names" in task else _declared_environment(task),
+                           robot_type=json.loads(task["robot_type"]) if "robot_type" in task
+                           else _installed_task(task, "robot_type", None))
     except (KeyError, ValueError, TypeError, RecursionError) as err:
         raise RecordingError(f"{path}: its dipa.task metadata is incomplete ({str(err)[:160]})") from None
     problems = spec_problems(spec)

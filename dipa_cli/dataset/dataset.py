@@ -118,6 +118,10 @@ class DipaDataset(DatasetMetadata):
         self._writing("record a disturbance level").set_sigma(iteration, sigma, full_covariance=full_covariance,
                                                               provenance=provenance)
 
+    def record_method(self, method: str) -> None:
+        """Record the method of a dataset that records none yet (chosen at its first training)."""
+        self._writing("record the method").record_method(method)
+
     def record_workload(self, entries: Sequence[dict]) -> None:
         """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
         self._writing("record workload ratings").record_workload(entries)

@@ -6,6 +6,7 @@ the Σ history, the task string). Nothing here reads or writes frames.
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -40,13 +41,16 @@ class DatasetSpec:
     """The dataset records who acted and the operator's intent (``layout.TAKEOVER_FEATURES``)."""
     environment_state_names: list[str] = field(default_factory=list)
     """The state names (in ``state_names`` order) stored as ``observation.environment_state``."""
+    robot_type: str | None = None
+    """LeRobot's ``robot_type`` in ``meta/info.json``: the robot that acts (``Task.robot_type``)."""
 
     @classmethod
     def from_task(cls, task, method: str | None = None, takeover: bool = False) -> "DatasetSpec":
         return cls(task_name=task.name, task_config=task.config, modes=[m.to_dict() for m in task.modes],
                    cycle=list(task.cycle), state_names=list(task.state_names),
                    action_names=list(task.action_names), fps=int(task.fps), method=method,
-                   environment_state_names=list(task.environment_state_names), takeover=takeover)
+                   environment_state_names=list(task.environment_state_names), takeover=takeover,
+                   robot_type=task.robot_type)
 
 
 def with_cameras(features: dict[str, dict], cameras: dict[str, tuple[int, int]]) -> dict[str, dict]:
@@ -116,7 +120,13 @@ class DatasetMetadata:
         return DatasetSpec(task_name=self.task_name, task_config=self.task_config, modes=self.modes,
                            cycle=self.cycle, state_names=self.state_names, action_names=self.action_names,
                            fps=self.fps, method=self.method, takeover=self.has_takeover,
-                           environment_state_names=self.environment_state_names)
+                           environment_state_names=self.environment_state_names, robot_type=self.robot_type)
+
+    @property
+    def robot_type(self) -> str | None:
+        """LeRobot's ``robot_type`` (``meta/info.json``), None where it records none."""
+        value = self.info.get("robot_type")
+        return value if isinstance(value, str) else None
 
     @property
     def video_keys(self) -> list[str]:
@@ -291,3 +301,16 @@ def check_is_dipa_dataset(root: Path) -> None:
         raise DatasetError(f"{root} is a plain LeRobot dataset ({what}); "
                            f"bring it in with `dipa dataset import-lerobot {root} --out DIR`")
     paths.check_no_links_under(root)
+
+
+def missing_task_advice(ds: DatasetMetadata) -> str | None:
+    """For a dataset imported without a task (``convert.import_lerobot``: its configuration names
+    its ``source`` and ``labelling``): what to run so that the loop can train on it; None for any
+    other dataset."""
+    source = ds.task_config.get("source") if isinstance(ds.task_config, dict) else None
+    if not isinstance(source, str) or "labelling" not in ds.task_config:
+        return None
+    quoted = shlex.quote(source)
+    return (f"{ds.root} records no task (it was imported without one); import it again for a task: "
+            f"`dipa dataset import-lerobot {quoted} --out DIR --task NAME` (or --task-file FILE), or label its "
+            f"modes: `dipa dataset label-modes {quoted} --rules FILE --out DIR`")

@@ -62,10 +62,18 @@ def spec_problems(spec: DatasetSpec) -> list[str]:
     if spec.method is not None and (not isinstance(spec.method, str) or spec.method not in METHODS):
         problems.append(f"unknown method {spec.method!r}; dipa knows {', '.join(METHODS)}")
     problems += _names_problems("state", spec.state_names) + _names_problems("action", spec.action_names)
+    problems += robot_type_problems(spec.robot_type)
     if not problems:
         problems += rules.environment_names_problems(spec.state_names, spec.environment_state_names)
     problems += rules.mode_table_problems(spec.modes, spec.cycle)
     return problems or _task_problems(spec)
+
+
+def robot_type_problems(robot_type) -> list[str]:
+    """LeRobot's ``robot_type``: null or a name of 1 to 128 printable characters."""
+    if robot_type is None or (isinstance(robot_type, str) and 0 < len(robot_type) <= 128 and robot_type.isprintable()):
+        return []
+    return [f"robot_type must be null or a name of 1 to 128 printable characters, got {str(robot_type)[:80]!r}"]
 
 
 def _task_problems(spec: DatasetSpec) -> list[str]:
@@ -137,6 +145,7 @@ def _info_problems(root: Path) -> list[str]:
     for key in ("total_episodes", "total_frames"):
         if not (_is_int(info.get(key)) and info[key] >= 0):
             problems.append(f"meta/info.json: {key} must be a non-negative integer, got {info.get(key)!r}")
+    problems += [f"meta/info.json: {p}" for p in robot_type_problems(info.get("robot_type"))]
     return problems + [f"meta/info.json: {p}" for p in template_problems(info)]
 
 

@@ -57,7 +57,7 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
     sidecar.validate_sidecar(meta)
     info = {
         "codebase_version": layout.CODEBASE_VERSION,
-        "robot_type": None,
+        "robot_type": spec.robot_type,
         "total_episodes": 0,
         "total_frames": 0,
         "total_tasks": 1,
@@ -214,6 +214,17 @@ class DatasetWriter:
         history = [e for e in self.ds.sigma_history if e["iteration"] != iteration] + [entry]
         history.sort(key=lambda e: e["iteration"])
         meta = dict(self.ds.meta, sigma_history=history)
+        sidecar.validate_sidecar(meta)
+        tx = Transaction(self.ds.root)
+        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+        tx.commit()
+        self.ds.meta = meta
+
+    def record_method(self, method: str) -> None:
+        """Record ``method`` in ``meta/dipa.json`` of a dataset that records none, in one commit."""
+        if self.ds.method is not None:
+            raise DatasetError(f"{self.ds.root} records method {self.ds.method} already")
+        meta = dict(self.ds.meta, method=method)
         sidecar.validate_sidecar(meta)
         tx = Transaction(self.ds.root)
         tx.stage_bytes(layout.SIDECAR, dumps_json(meta))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shlex
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -55,9 +56,16 @@ def dataset_task_and_method(ds: DipaDataset, method_name: str | None) -> tuple[o
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
+    from dipa_cli.dataset.metadata import missing_task_advice
+
+    advice = missing_task_advice(ds)
+    if advice:
+        raise DipaError(advice)
     name = method_name or ds.method
     if name is None:
-        raise DipaError(f"{ds.root} records no method; pass --method")
+        raise DipaError(f"{ds.root} records no method; choose one at its first training, which records it: "
+                        f"`dipa train --dataset {shlex.quote(str(ds.root))} --iter 1 --method dipa` "
+                        f"(see `dipa methods`)")
     if method_name and ds.method and method_name != ds.method:
         raise DipaError(f"{ds.root} was collected for {ds.method}, not {method_name}")
     try:
@@ -94,8 +102,6 @@ def _check_not_built_on(ds: DipaDataset, k: int) -> None:
 
 def _commands_to_collect(ds: DipaDataset, m: int) -> list[str]:
     """The dipa commands that collect iteration m of ``ds`` from where it stands."""
-    import shlex
-
     from dipa_cli.learning.checkpoints import set_seeds
 
     root = shlex.quote(str(ds.root))
@@ -198,8 +204,10 @@ def train_iterations(configs: Sequence[TrainIterationConfig],
                     results[position].append((result, staged))
                     if progress:
                         progress(result)
-        for config, (ds, *_) in zip(configs, prepared):
+        for config, (ds, _, method, *_) in zip(configs, prepared):
             ds.record_artifacts(policies_dir(ds.root, config.iteration))
+            if ds.method is None:  # a dataset imported or labelled: its first training chooses the method
+                ds.record_method(method.name)
     return [[replace(r, out_dir=staged.published / r.out_dir.name) for r, staged in done] for done in results]
 
 

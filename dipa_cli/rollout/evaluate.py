@@ -265,8 +265,13 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
 
+    from dipa_cli.dataset.metadata import missing_task_advice
+
     root = Path(config.dataset)
     ds = DipaDataset.open(root)
+    advice = missing_task_advice(ds)
+    if advice:
+        raise DipaError(advice)
     task_config = {**ds.task_config, **config.task_options}
     if config.lerobot_policy is not None:
         task_config = _without_partial_automation(task_config)

@@ -141,6 +141,12 @@ class Task(abc.ABC):
         return self.state_names
 
     @property
+    def robot_type(self) -> str | None:
+        """What LeRobot records as the dataset's ``robot_type`` (``meta/info.json``): the robot
+        that acts. A simulated task's is ``dipa_<task name>``, stable across its variants."""
+        return f"dipa_{self.name}"
+
+    @property
     def disturbance_bound(self) -> np.ndarray | None:
         """The largest |ε| per action dimension and step (float32, (A,)), or None for no bound
         beyond the env's action space. A robot's task file states it as a share of the workspace."""

@@ -302,6 +302,11 @@ class DeclaredTask(Task):
     def disturbance_bound(self) -> np.ndarray | None:
         return self._disturbance_bound
 
+    @property
+    def robot_type(self) -> str | None:
+        """None: a declaration names no robot (a labelled dataset keeps its source's)."""
+        return None
+
     def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
         if self.is_manual(mode):
             raise ValueError(f"mode {mode} ({self.modes[mode].name}) is manual")

@@ -114,6 +114,11 @@ class LeRobotRobotTask(DeclaredTask):
                 raise TaskConfigError(f"home.{name} = {value} is outside the limits")
         self._config.update(robot=robot, home=home or None, realtime=realtime, reset_s=reset_s or None)
 
+    @property
+    def robot_type(self) -> str:
+        """The robot's LeRobot type (``robot.type``), as ``lerobot-record`` records it."""
+        return self._config["robot"]["type"]
+
     def make_env(self, render_mode: str | None = None):
         return RobotEnv(self)
 
