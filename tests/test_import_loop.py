@@ -175,3 +175,22 @@ def test_every_dataset_dipa_writes_records_its_robot_type(tmp_path):
     task_file = Path(__file__).resolve().parents[1] / "plugins" / "lerobot_robot_dipa_sim" / "sim_arm.toml"
     name, options = read_task_file(task_file)
     assert load_task(name, **options).robot_type == "dipa_sim_arm"  # the robot's LeRobot type
+
+
+def test_a_camera_in_a_codec_dipa_does_not_write_is_encoded_again(source, tmp_path):
+    import shutil
+
+    other = tmp_path / "mpeg4"
+    shutil.copytree(source, other)
+    info = json.loads((other / "meta/info.json").read_text())
+    info["features"][CAMERA]["info"]["video.codec"] = "mpeg4"  # as LeRobot records a codec dipa does not write
+    (other / "meta/info.json").write_text(json.dumps(info))
+    out = tmp_path / "reencoded"
+    dipa("dataset", "import-lerobot", other, "--out", out, "--task", "reach")
+    assert validate(out) == []
+    copied = sorted(p.read_bytes() for p in (source / "videos").rglob("*.mp4"))
+    assert sorted(p.read_bytes() for p in (out / "videos").rglob("*.mp4")) != copied
+    ds = DipaDataset.open(out)
+    assert ds.camera_codec == "libsvtav1"
+    assert ds.episode_frames(ds.episodes()[1], CAMERA).shape == (FRAMES, SIDE, SIDE, 3)
+    assert LeRobotDataset("local/reencoded", root=out)[2 * FRAMES - 1][CAMERA].shape == (3, SIDE, SIDE)

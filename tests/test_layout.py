@@ -175,7 +175,7 @@ def test_import_lerobot_joins_the_robot_and_environment_state(tmp_path):
     out = tmp_path / "imported"
     sample = DipaDataset.open(SAMPLE)
     imported = import_lerobot(SAMPLE, out,
-                              mode_table=[ModeLabel(m["id"], m["name"], m["manual"]) for m in sample.modes])
+                              mode_table=[ModeLabel(m["id"], m["name"], m["manual"]) for m in sample.modes]).dataset
     assert imported.state_names == sample.state_names  # the robot's names first, as in the sample
     assert imported.environment_state_names == sample.environment_state_names
     np.testing.assert_array_equal(np.concatenate([e.state for e in imported.episodes()]),

@@ -48,7 +48,13 @@ in the table's order, whose conditions all hold, otherwise the one mode without 
 The labels are then checked against the cycle: an episode must begin in the cycle's first mode
 and go from each mode only to the next. Episodes that break it are reported (episode, frame,
 from, to) and left out; the others become a dipa dataset of the ``declared`` task, which the
-loop trains on (``dipa train --method bcpa``).
+loop trains on (``dipa train --method dipa``).
+
+With a task given (``label-modes --task`` / ``--task-file``: a dipa task or a robot's task file)
+the task declares the modes, their motions and the cycle, and the source must have its names and
+fps; the rules then give only ``min_run`` and, per mode of the task, its ``name`` and ``when`` or
+``column``. The result is a dataset of that task, which ``collect`` extends where the task has
+an env. Camera features and ``robot_type`` are kept either way (``import_lerobot``).
 """
 
 from __future__ import annotations
