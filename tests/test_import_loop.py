@@ -194,3 +194,32 @@ def test_a_camera_in_a_codec_dipa_does_not_write_is_encoded_again(source, tmp_pa
     assert ds.camera_codec == "libsvtav1"
     assert ds.episode_frames(ds.episodes()[1], CAMERA).shape == (FRAMES, SIDE, SIDE, 3)
     assert LeRobotDataset("local/reencoded", root=out)[2 * FRAMES - 1][CAMERA].shape == (3, SIDE, SIDE)
+
+
+def test_a_robot_s_recording_imported_for_its_task_file_trains(tmp_path):
+    """A recording of the simulated arm (its task file: a lerobot_robot task) imported with
+    --task-file: robot_type the robot's LeRobot type, the task file's task, and the loop's steps."""
+    task_file = Path(__file__).resolve().parents[1] / "plugins" / "lerobot_robot_dipa_sim" / "sim_arm.toml"
+    names = ["x.pos", "y.pos", "z.pos"]
+    features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": names},
+                "action": {"dtype": "float32", "shape": (3,), "names": names},
+                "mode": {"dtype": "int64", "shape": (1,), "names": None}}
+    source = tmp_path / "arm"
+    recording = LeRobotDataset.create("local/arm", fps=10, root=source, features=features, use_videos=False)
+    for _ in range(EPISODES):
+        position = np.array([0.0, 0.0, 8.0], np.float32)
+        for t in range(FRAMES):
+            action = np.array([0.5, 0.3, 0.0] if t < 10 else [0.0, 0.0, -0.75], np.float32)
+            recording.add_frame({"observation.state": position.copy(), "action": action, "task": "press",
+                                 "mode": np.array([int(t >= 10)], np.int64)})
+            position = position + action
+        recording.save_episode()
+    recording.finalize()
+    out = tmp_path / "arm-dipa"
+    dipa("dataset", "import-lerobot", source, "--out", out, "--task-file", task_file)
+    ds = DipaDataset.open(out)
+    assert ds.task_name == "lerobot_robot" and ds.task_config["robot"]["type"] == "dipa_sim_arm"
+    assert json.loads((out / "meta/info.json").read_text())["robot_type"] == "dipa_sim_arm"
+    dipa("train", "--dataset", out, "--iter", 1, "--method", "dipa", "--seeds", 1, "--epochs", 2, "--device", "cpu")
+    dipa("update-disturbance", "--dataset", out, "--iter", 1)
+    assert DipaDataset.open(out).sigma(2) is not None

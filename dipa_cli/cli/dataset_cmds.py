@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 
 import click
@@ -139,6 +140,7 @@ def import_lerobot_cmd(source: Path, out: Path, task: str | None, task_file: Pat
         raise DatasetError(f"--{'mode-name' if mode_name is not None else 'task-name'} is for data without a task; "
                            f"with --task, the task names its modes")
     result = import_lerobot(source, out, task=the_task, mode_name="manual" if mode_name is None else mode_name,
+                            task_option=f"--task-file {shlex.quote(str(task_file))}" if task_file else None,
                             task_name=task_name, mode_table=[ModeLabel(*row) for row in mode_table])
     ds = result.dataset
     _report_left_out(result.left_out)

@@ -21,6 +21,7 @@ its ``robot_type``. What else the source holds (other features) is listed in ``l
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -213,6 +214,8 @@ def read_lerobot(source: str | Path, out: str | Path, mode_table: Sequence[ModeL
         raise DatasetError(f"{source}/{layout.INFO}: {problems[0]}")
     cameras, reencode = _cameras(source, features)
     segments = DatasetReader(DatasetMetadata(source, info, {}), locked=True).video_segments() if cameras else {}
+    for path in {segment.path for per_key in segments.values() for segment in per_key.values()}:
+        video.check_file(path, str(source))  # refused before anything is copied
     columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.MODE] if with_modes else [])
     columns += [layout.ENVIRONMENT_STATE] if environment_dim else []
     carried = set(columns) | set(layout.LEROBOT_DEFAULT_FEATURES) | {layout.video_key(c) for c in cameras}
@@ -274,9 +277,9 @@ def write_imported(source: LeRobotSource, out: str | Path, spec: DatasetSpec, mo
                 ds.append_episodes(episodes)
             else:  # decoded a few episodes at a time
                 batch: list[Episode] = []
-                for ep, videos in zip(episodes, source.videos):
+                for e, (ep, videos) in enumerate(zip(episodes, source.videos)):
                     ep.images = {key: video.decode(segment, len(ep), source.fps, ds.camera_shape(key),
-                                                   f"{source.root}: episode {len(batch)}")
+                                                   f"{source.root}: episode {e}")
                                  for key, segment in videos.items()}
                     batch.append(ep)
                     if sum(len(e) for e in batch) * frame_bytes >= REENCODE_BYTES:
@@ -299,7 +302,7 @@ def load_import_task(name: str, options: dict):
         raise DatasetError(str(err)) from None
 
 
-def task_modes(source: Path, task, mode_table: Sequence[ModeLabel] | None) -> dict[int, int]:
+def task_modes(task, mode_table: Sequence[ModeLabel] | None) -> dict[int, int]:
     """Mode column value → the task's mode id: through ``mode_table``, whose names must be the
     task's modes (and manual where the task's are), or the task's own ids without one."""
     modes = {mode.name: mode for mode in task.modes}
@@ -331,21 +334,30 @@ def check_fits_task(read: LeRobotSource, task) -> None:
         raise DatasetError(f"{read.root} was recorded at {read.fps} fps, task {task.name} runs at {task.fps}")
 
 
-def import_lerobot(source: str | Path, out: str | Path, *, task=None, mode_name: str = "manual",
-                   task_name: str | None = None, mode_table: Sequence[ModeLabel] | None = None) -> ImportResult:
+@dataclass
+class ImportResult:
+    dataset: DipaDataset
+    left_out: list[str]
+    """The source's features not carried over."""
+
+
+def import_lerobot(source: str | Path, out: str | Path, *, task=None, task_option: str | None = None,
+                   mode_name: str = "manual", task_name: str | None = None,
+                   mode_table: Sequence[ModeLabel] | None = None) -> ImportResult:
     """A new dipa dataset at ``out`` with the episodes of the LeRobot dataset ``source``, of
-    ``task`` (a configured dipa task) or of none (see the module docstring); its ``mode``
-    column, if it has one, read through ``mode_table`` or as the task's mode ids, otherwise one
-    manual mode (named ``mode_name`` without a task)."""
+    ``task`` (a configured dipa task; ``task_option``: how the command line named it, for
+    messages) or of none (see the module docstring); its ``mode`` column, if it has one, read
+    through ``mode_table`` or as the task's mode ids, otherwise one manual mode (named
+    ``mode_name`` without a task)."""
     if task is not None:
-        read = read_lerobot(source, out, mode_table, mode_ids=task_modes(Path(source), task, mode_table))
+        read = read_lerobot(source, out, mode_table, mode_ids=task_modes(task, mode_table))
         check_fits_task(read, task)
         if read.modes is None and len(task.modes) > 1:
             raise DatasetError(f"{read.root} has no {layout.MODE} column and task {task.name} has "
                                f"{len(task.modes)} modes ({', '.join(m.name for m in task.modes)}); label them with "
-                               f"`dipa dataset label-modes {read.root} --rules FILE --task {task.name} --out {out}`")
+                               f"`dipa dataset label-modes {shlex.quote(str(read.root))} --rules FILE "
+                               f"{task_option or f'--task {task.name}'} --out {shlex.quote(str(out))}`")
         spec = replace(DatasetSpec.from_task(task), robot_type=read.robot_type or task.robot_type)
-        modes = read.modes
     else:
         read = read_lerobot(source, out, mode_table)
         if read.modes is not None:
@@ -358,14 +370,5 @@ def import_lerobot(source: str | Path, out: str | Path, *, task=None, mode_name:
                            modes=table, cycle=[m["id"] for m in table], state_names=read.state_names,
                            action_names=read.action_names, fps=read.fps,
                            environment_state_names=read.environment_state_names, robot_type=read.robot_type)
-        modes = read.modes
-    if modes is None:
-        modes = [np.zeros(len(state), np.int64) for state, _ in read.episodes]
+    modes = read.modes if read.modes is not None else [np.zeros(len(state), np.int64) for state, _ in read.episodes]
     return ImportResult(write_imported(read, out, spec, modes), read.left_out)
-
-
-@dataclass
-class ImportResult:
-    dataset: DipaDataset
-    left_out: list[str]
-    """The source's features not carried over."""
