@@ -223,3 +223,19 @@ def test_a_robot_s_recording_imported_for_its_task_file_trains(tmp_path):
     dipa("train", "--dataset", out, "--iter", 1, "--method", "dipa", "--seeds", 1, "--epochs", 2, "--device", "cpu")
     dipa("update-disturbance", "--dataset", out, "--iter", 1)
     assert DipaDataset.open(out).sigma(2) is not None
+
+
+def test_an_mcap_round_trip_keeps_the_robot_type(tmp_path):
+    import dataclasses
+
+    from dipa_cli.dataset import DatasetSpec, Episode
+    from dipa_cli.tasks.registry import load_task
+
+    spec = dataclasses.replace(DatasetSpec.from_task(load_task("reach"), method="dipa"), robot_type="my_reacher")
+    mode = (np.arange(12) >= 8).astype(np.int64)
+    with DipaDataset.create(tmp_path / "ds", spec) as ds:
+        ds.append_episodes([Episode(state=np.zeros((12, 5)), action=np.zeros((12, 3)),
+                                    disturbance=np.zeros((12, 3)), mode=mode, iteration=1)])
+    dipa("export-mcap", "--dataset", tmp_path / "ds", "--out", tmp_path / "rec.mcap")
+    dipa("import-mcap", tmp_path / "rec.mcap", "--dataset", tmp_path / "copy", "--iter", 1)
+    assert json.loads((tmp_path / "copy/meta/info.json").read_text())["robot_type"] == "my_reacher"
