@@ -154,8 +154,9 @@ def test_label_modes_keeps_the_camera_and_robot_type_of_a_declared_task(source, 
     assert info["robot_type"] == "my_reacher" and info["features"][CAMERA]["dtype"] == "video"
     dipa("train", "--dataset", out, "--iter", 1, "--method", "dipa", "--seeds", 1, "--epochs", 2, "--device", "cpu")
     dipa("update-disturbance", "--dataset", out, "--iter", 1)
-    assert "a declared task has no env to run" in refused("evaluate", "--dataset", out, "--iter", 1,
-                                                          "--test-episodes", 1)
+    message = refused("evaluate", "--dataset", out, "--iter", 1, "--test-episodes", 1)
+    assert "a declared task has no env to run" in message
+    assert f"`dipa dataset label-modes {source.resolve()} --rules {rules} --task-file TASK_FILE --out DIR`" in message
 
 
 def test_a_source_that_does_not_fit_the_task_is_refused_whole(source, tmp_path):

@@ -42,6 +42,7 @@ The options are the file's tables (see docs/robots.md for a full example)::
 from __future__ import annotations
 
 import math
+import shlex
 from typing import Any, ClassVar
 
 import numpy as np
@@ -329,5 +330,8 @@ class DeclaredTask(Task):
         return True
 
     def make_env(self, render_mode: str | None = None):
-        raise TaskConfigError("a declared task has no env to run; collect and evaluate on a robot task "
-                              "(see docs/robots.md)")
+        source = self._config["source"] or {}
+        dataset, rules = source.get("dataset", "SOURCE"), source.get("rules", "FILE")
+        raise TaskConfigError(f"a declared task has no env to run; to collect and evaluate, label the data for a "
+                              f"robot's task file: `dipa dataset label-modes {shlex.quote(str(dataset))} --rules "
+                              f"{shlex.quote(str(rules))} --task-file TASK_FILE --out DIR` (see docs/robots.md)")
