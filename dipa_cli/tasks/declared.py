@@ -42,6 +42,7 @@ The options are the file's tables (see docs/robots.md for a full example)::
 from __future__ import annotations
 
 import math
+import shlex
 from typing import Any, ClassVar
 
 import numpy as np
@@ -302,6 +303,11 @@ class DeclaredTask(Task):
     def disturbance_bound(self) -> np.ndarray | None:
         return self._disturbance_bound
 
+    @property
+    def robot_type(self) -> str | None:
+        """None: a declaration names no robot (a labelled dataset keeps its source's)."""
+        return None
+
     def auto_action(self, mode: int, state: np.ndarray) -> np.ndarray:
         if self.is_manual(mode):
             raise ValueError(f"mode {mode} ({self.modes[mode].name}) is manual")
@@ -324,5 +330,8 @@ class DeclaredTask(Task):
         return True
 
     def make_env(self, render_mode: str | None = None):
-        raise TaskConfigError("a declared task has no env to run; collect and evaluate on a robot task "
-                              "(see docs/robots.md)")
+        source = self._config["source"] or {}
+        dataset, rules = source.get("dataset", "SOURCE"), source.get("rules", "FILE")
+        raise TaskConfigError(f"a declared task has no env to run; to collect and evaluate, label the data for a "
+                              f"robot's task file: `dipa dataset label-modes {shlex.quote(str(dataset))} --rules "
+                              f"{shlex.quote(str(rules))} --task-file TASK_FILE --out DIR` (see docs/robots.md)")
