@@ -126,6 +126,8 @@ def test_a_task_s_modes_without_a_mode_column_are_labelled_by_label_modes(tmp_pa
     message = refused("dataset", "import-lerobot", source, "--out", out, "--task", "reach")
     assert "has no mode column and task reach has 2 modes" in message
     assert f"dipa dataset label-modes {source} --rules FILE --task reach --out {out}" in message
+    message = refused("dataset", "import-lerobot", source, "--out", out, "--task", "reach", "--option", "max_steps=90")
+    assert f"label-modes {source} --rules FILE --task reach --option max_steps=90 --out {out}" in message
     rules = tmp_path / "rules.toml"
     rules.write_text('[[modes]]\nname = "reach"\n[[modes]]\nname = "press"\n'
                      '[[modes.when]]\nrate = "finger.z"\nmax = -5.0\n')
@@ -170,6 +172,7 @@ def test_a_source_that_does_not_fit_the_task_is_refused_whole(source, tmp_path):
 def test_every_dataset_dipa_writes_records_its_robot_type(tmp_path):
     dipa("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", tmp_path / "sim")
     assert json.loads((tmp_path / "sim/meta/info.json").read_text())["robot_type"] == "dipa_reach"
+    assert "robot     dipa_reach" in dipa("dataset", "info", "--dataset", tmp_path / "sim").splitlines()
     from dipa_cli.rollout.task_file import read_task_file
     from dipa_cli.tasks.registry import load_task
 

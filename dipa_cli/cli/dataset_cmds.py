@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shlex
 from pathlib import Path
 
@@ -85,6 +86,18 @@ def _import_task(task: str | None, task_file: Path | None, task_flags: dict, ext
     return load_import_task(task, options)
 
 
+def _task_words(task: str | None, task_file: Path | None, task_flags: dict, extra_options: tuple) -> str | None:
+    """``--task``/``--task-file`` and the task options as a command line repeats them, or None."""
+    from dipa_cli.cli.options import parse_task_options
+
+    if task is None and task_file is None:
+        return None
+    named = ["--task-file", str(task_file)] if task_file is not None else ["--task", task]
+    for key, value in parse_task_options(task_flags, extra_options).items():
+        named += ["--option", f"{key}={value if isinstance(value, str) else json.dumps(value)}"]
+    return shlex.join(named)
+
+
 TASK = click.option("--task", help="The dipa task the data belongs to, e.g. reach (see `dipa tasks`); its "
                                    "options as for collect.")
 TASK_FILE = click.option("--task-file", type=click.Path(path_type=Path),
@@ -140,7 +153,7 @@ def import_lerobot_cmd(source: Path, out: Path, task: str | None, task_file: Pat
         raise DatasetError(f"--{'mode-name' if mode_name is not None else 'task-name'} is for data without a task; "
                            f"with --task, the task names its modes")
     result = import_lerobot(source, out, task=the_task, mode_name="manual" if mode_name is None else mode_name,
-                            task_option=f"--task-file {shlex.quote(str(task_file))}" if task_file else None,
+                            task_option=_task_words(task, task_file, task_flags, extra_options),
                             task_name=task_name, mode_table=[ModeLabel(*row) for row in mode_table])
     ds = result.dataset
     _report_left_out(result.left_out)

@@ -53,10 +53,9 @@ class TrainIterationConfig:
 
 def dataset_task_and_method(ds: DipaDataset, method_name: str | None) -> tuple[object, Method]:
     """The dataset's task (rebuilt from its stored configuration) and method."""
+    from dipa_cli.dataset.metadata import missing_task_advice
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
-
-    from dipa_cli.dataset.metadata import missing_task_advice
 
     advice = missing_task_advice(ds)
     if advice:

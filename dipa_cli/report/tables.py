@@ -66,6 +66,7 @@ def dataset_summary(ds) -> str:
         f"dataset   {ds.root}",
         f"task      {ds.task_name}  {ds.task_config}",
         f"method    {ds.method or '-'}",
+        f"robot     {ds.robot_type or '-'}",
         f"modes     {modes}; cycle {' → '.join(map(str, ds.cycle))}",
         f"state     {len(ds.state_names)} dims: {', '.join(ds.state_names)}",
         f"          scene: {', '.join(ds.environment_state_names) or 'none'} (observation.environment_state; "

@@ -261,11 +261,10 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
     training finishing meanwhile changes nothing); store metrics, with the set used, and
     rollouts; return the metrics."""
     from dipa_cli.dataset import DipaDataset
+    from dipa_cli.dataset.metadata import missing_task_advice
     from dipa_cli.learning.checkpoints import load_set
     from dipa_cli.tasks.base import TaskConfigError
     from dipa_cli.tasks.registry import load_task
-
-    from dipa_cli.dataset.metadata import missing_task_advice
 
     root = Path(config.dataset)
     ds = DipaDataset.open(root)
