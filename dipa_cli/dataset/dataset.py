@@ -79,7 +79,7 @@ class DipaDataset(DatasetMetadata):
             info, meta = load_metadata(root)
             writer.check_files(root, info)
             dataset = cls(root, info, meta, lock)
-            dataset.reader.check_frames()
+            dataset.writer.checked_files = dataset.reader.check_frames()
             dataset.writer._stats = dataset.load_stats()
             dataset.task_string()
         except BaseException:

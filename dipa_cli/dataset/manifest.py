@@ -3,7 +3,7 @@
 Covered, and required to be listed:
 
 - every file under ``data/``, ``meta/`` and ``videos/``, except the writer lock, the commit journal,
-  uncommitted temporary files and the manifest itself;
+  the record of checked files (``checked``), uncommitted temporary files and the manifest itself;
 - every file under ``dipa/policies/`` (checkpoints and cross-fitting models), recorded by
   ``DipaDataset.record_artifacts`` when training or the Σ update finishes under the lock.
 
@@ -30,7 +30,7 @@ from dipa_cli.errors import DatasetError
 FORMAT = "dipa-manifest"
 VERSION = 1
 RECORDED_ARTIFACTS = layout.ARTIFACTS_DIR / "policies"
-NOT_CONTENT = {str(layout.LOCK), str(layout.JOURNAL), str(layout.MANIFEST)}
+NOT_CONTENT = {str(layout.LOCK), str(layout.JOURNAL), str(layout.MANIFEST), str(layout.CHECKED)}
 _BLOCK = 1 << 20
 
 

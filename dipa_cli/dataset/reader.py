@@ -3,7 +3,8 @@
 Every data file is checked against ``rules`` before any of it is used (column dtypes and
 widths, finite values, modes of the table, disturbance only on manual steps, who acted,
 episode indices and iterations as ``meta/dipa.json`` records them), so nothing downstream —
-training, Σ, export, a merge, an append — sees a frame that ``validate`` would reject.
+training, Σ, export, a merge, an append — sees a frame that ``validate`` would reject. Before
+an append, a file that ``checked`` shows unchanged since it was checked here is not read again.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from dipa_cli.dataset import layout, paths, rules, stats, video
+from dipa_cli.dataset import checked, layout, paths, rules, stats, video
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.io_utils import column_to_numpy, read_parquet
 from dipa_cli.dataset.layout import state_split
@@ -39,28 +40,45 @@ class DatasetReader:
     def data_columns(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
         """Each data file's dipa columns as numpy (file path relative to the root, key → array),
         after the file passed every frame rule; a rule broken is a one-line ``DatasetError``."""
+        frame_rules = rules.FrameRules.of(self.metadata, recorded=self.recorded)
+        for path in layout.parquet_files(self.metadata.root, layout.DATA_DIR):
+            yield str(path.relative_to(self.metadata.root)), self._checked_columns(path, frame_rules)
+
+    def _checked_columns(self, path, frame_rules: rules.FrameRules) -> dict[str, np.ndarray]:
         ds = self.metadata
-        frame_rules = rules.FrameRules.of(ds, recorded=self.recorded)
         features = {k: f for k, f in frame_rules.features.items()
                     if k not in ("timestamp", "frame_index", "index", "task_index")}
-        for path in layout.parquet_files(ds.root, layout.DATA_DIR):
-            table = read_parquet(path, columns=list(features))
-            where = str(path.relative_to(ds.root))
-            problems = rules.column_problems(table, features, where)
-            cols = {} if problems else {k: column_to_numpy(table.column(k), frame_rules.width(k)) for k in features}
-            if not problems:
-                problems = (rules.frame_problems(cols, frame_rules, where)
-                            + rules.episode_problems(cols, frame_rules, where))
-            if problems:
-                raise DatasetError(f"{problems[0]}; nothing is trained, estimated, exported or appended from it "
-                                   f"— run `dipa dataset validate --dataset {ds.root}`")
-            yield where, cols
+        table = read_parquet(path, columns=list(features))
+        where = str(path.relative_to(ds.root))
+        problems = rules.column_problems(table, features, where)
+        cols = {} if problems else {k: column_to_numpy(table.column(k), frame_rules.width(k)) for k in features}
+        if not problems:
+            problems = (rules.frame_problems(cols, frame_rules, where)
+                        + rules.episode_problems(cols, frame_rules, where))
+        if problems:
+            raise DatasetError(f"{problems[0]}; nothing is trained, estimated, exported or appended from it "
+                               f"— run `dipa dataset validate --dataset {ds.root}`")
+        return cols
 
-    def check_frames(self) -> None:
-        """Read every data file once, as a writer does before it appends to them."""
+    def check_frames(self) -> dict[str, dict]:
+        """Check every data file, as a writer does before it appends to them, and return each
+        one's entry of the record of checked files (``checked``): a file the record shows
+        unchanged since it was checked here, under the same rules, is not read again."""
+        ds = self.metadata
+        frame_rules = rules.FrameRules.of(ds, recorded=self.recorded)
+        digest = checked.rules_digest(frame_rules)
+        entries = {}
         with self._snapshot():
-            for _ in self.data_columns():
-                pass
+            known = checked.load(ds.root) if self.recorded else {}
+            for path in layout.parquet_files(ds.root, layout.DATA_DIR):
+                rel = path.relative_to(ds.root).as_posix()
+                if rel in known and checked.still_holds(known[rel], path, digest, frame_rules):
+                    entries[rel] = known[rel]
+                    continue
+                stat = checked.fingerprint(path)
+                cols = self._checked_columns(path, frame_rules)
+                entries[rel] = checked.entry(stat, digest, cols["episode_index"], cols[layout.ITERATION])
+        return entries
 
     def iter_episodes(self, iterations: Sequence[int] | None = None) -> Iterator[Episode]:
         """Episodes as numpy arrays, in episode order, optionally only some iterations."""

@@ -3,7 +3,8 @@
 artifacts recorded — each change one atomic commit (``storage.Transaction``) that replaces the
 metadata's ``info``/``meta`` when it has landed. An episode passes ``rules`` before anything of
 it is written, and a writer opens only a dataset whose files all pass them (``check_files``,
-``DatasetReader.check_frames``)."""
+``DatasetReader.check_frames``, which reads again only the files not recorded as checked and
+unchanged since: ``checked``)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dipa_cli import limits
-from dipa_cli.dataset import layout, paths, rules, sidecar, stats, video
+from dipa_cli.dataset import checked, layout, paths, rules, sidecar, stats, video
 from dipa_cli.dataset.episode import Episode
 from dipa_cli.dataset.io_utils import (
     column_to_numpy,
@@ -100,6 +101,9 @@ class DatasetWriter:
         self._next_number: int | None = None
         self._next_video_number: dict[str, int] = {}
         self._stats: dict | None = None
+        self.checked_files: dict[str, dict] = {}
+        """The record of checked files (``checked``) as it stands: the entries of the data files
+        checked when the dataset was opened and of those committed since."""
 
     def close(self) -> None:
         self.lock.release()
@@ -279,6 +283,7 @@ class DatasetWriter:
             tx.stage_delete(layout.data_path(other))
             tx.stage_delete(layout.episodes_path(other))
         tx.commit()
+        self._record_checked(number, data, deleted=[other for other, _, _ in files[1:]])
         self._written = [(number, data, episodes)]
 
     def drop_episodes(self, episode_ids: Sequence[int]) -> None:
@@ -364,6 +369,19 @@ class DatasetWriter:
             raise
         tx.commit()
         self.ds.info, self.ds.meta, self._stats = info, meta, new_stats
+        self._record_checked(number, data, deleted=replaced)
+
+    def _record_checked(self, number: int, data: pa.Table, deleted: Sequence[int]) -> None:
+        """Add data file ``number``, just committed from checked episodes, to the record of
+        checked files (``checked``), without the files ``deleted`` in the same commit."""
+        gone = {layout.data_path(other).as_posix() for other in deleted}
+        rel = layout.data_path(number).as_posix()
+        self.checked_files = {path: e for path, e in self.checked_files.items() if path not in gone}
+        self.checked_files[rel] = checked.entry(checked.fingerprint(self.ds.root / rel),
+                                          checked.rules_digest(rules.FrameRules.of(self.ds)),
+                                          data.column("episode_index").to_numpy(),
+                                          data.column(layout.ITERATION).to_numpy())
+        checked.save(self.ds.root, self.checked_files)
 
     def _check_episode(self, ep: Episode, index: int, frame_rules: rules.FrameRules) -> None:
         """Refuse ``ep`` as episode ``index``, nothing written, unless its arrays have the
