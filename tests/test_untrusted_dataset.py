@@ -542,3 +542,113 @@ def test_a_sidecar_is_validated_once_per_content_and_again_when_it_changes(world
         with pytest.raises(DatasetError, match="does not match its schema"):
             DipaDataset.open(root)
     assert checked[1:] == [-1, -1]
+
+
+# A dataset changed in place after a writer checked it ---------------------------------------
+
+@pytest.fixture
+def read_files(monkeypatch):
+    """The data files a writer reads in full when it opens a dataset (``DatasetReader.check_frames``)."""
+    from dipa_cli.dataset.reader import DatasetReader
+
+    read, original = [], DatasetReader._checked_columns
+
+    def counted(self, path, frame_rules):
+        read.append(path.relative_to(self.metadata.root).as_posix())
+        return original(self, path, frame_rules)
+
+    monkeypatch.setattr(DatasetReader, "_checked_columns", counted)
+    return read
+
+
+def test_an_append_reads_again_only_the_files_not_checked_here_unchanged(tmp_path, spec, read_files):
+    root, rng = tmp_path / "ds", np.random.default_rng(0)
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episodes([make_episode(rng) for _ in range(3)])
+    with DipaDataset.open(root, write=True) as ds:
+        ds.append_episode(make_episode(rng))
+    with DipaDataset.open(root, write=True) as ds:
+        pass
+    assert read_files == []
+    shutil.copytree(root, tmp_path / "copy")  # a copy: new inodes and change times
+    with DipaDataset.open(tmp_path / "copy", write=True):
+        pass
+    assert read_files == [DATA_FILE, "data/chunk-000/file-001.parquet"]
+
+
+def sealed_uncompressed(root):
+    """A reach dataset collected here whose first data file a later collection checked and
+    recorded as checked, stored without compression so that a value can be changed in place."""
+    import pyarrow.parquet as pq
+
+    from dipa_cli.dataset import checked
+
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--episodes", 2, "--dataset", root)
+    assert code == 0, err
+    pq.write_table(pq.read_table(root / DATA_FILE), root / DATA_FILE, compression="none", use_dictionary=False)
+    code, _, err = run("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", root, "--seed", 1)
+    assert code == 0, err
+    assert checked.load(root)[DATA_FILE]["stat"] == checked.fingerprint(root / DATA_FILE)
+
+
+def nan_action_same_size(root):
+    import struct
+
+    import pyarrow.parquet as pq
+
+    path = root / DATA_FILE
+    row = pq.read_table(path).column("action")[0].as_py()
+    data = path.read_bytes()
+    at = data.index(struct.pack(f"<{len(row)}f", *row))  # the first step's action, as the page stores it
+    with open(path, "r+b") as f:  # in place: the same inode and size, other bytes
+        f.seek(at)
+        f.write(struct.pack("<f", float("nan")))
+    assert path.stat().st_size == len(data) and path.read_bytes() != data
+
+
+@pytest.mark.parametrize("tamper", [nan_actions, nan_action_same_size], ids=["rewritten", "same size, other bytes"])
+def test_a_data_file_changed_in_place_after_its_check_is_refused_by_collect(tmp_path, tamper, read_files):
+    root, sentinel = tmp_path / "reach", tmp_path / "home"
+    sentinel.mkdir()
+    sealed_uncompressed(root)
+    read_files.clear()
+    tamper(root)
+    assert_refused(("collect", "--task", "reach", "--iter", 1, "--episodes", 1, "--dataset", root), root, sentinel,
+                   expect="NaN or infinite")
+    assert read_files == [DATA_FILE]
+
+
+def test_metadata_changed_after_the_check_has_the_unchanged_data_checked_again(tmp_path, spec, read_files):
+    """The data file stays as it was; the mode table it was checked against does not."""
+    from dipa_cli.errors import DatasetError
+
+    root = tmp_path / "ds"
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episodes([make_episode(np.random.default_rng(0))])
+    meta = json.loads((root / layout.SIDECAR).read_text())
+    for mode in meta["modes"]:
+        mode["manual"] = not mode["manual"]  # the disturbance of the manual modes now lies on automatic ones
+    (root / layout.SIDECAR).write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="disturbance is non-zero on automatic steps"):
+        DipaDataset.open(root, write=True)
+    assert read_files == [DATA_FILE]
+
+
+@pytest.mark.parametrize("content", [b"{not json", b'{"format": "dipa-checked", "version": 1, "files": {"'
+                                     + DATA_FILE.encode() + b'": {"stat": [1, 2, 3, 4, 5], "rules": "x"}}}'],
+                         ids=["not JSON", "an entry of the wrong shape"])
+def test_a_malformed_record_of_checked_files_only_means_reading_everything(tmp_path, spec, read_files, content):
+    root = tmp_path / "ds"
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episodes([make_episode(np.random.default_rng(0))])
+    (root / layout.CHECKED).write_bytes(content)
+    with DipaDataset.open(root, write=True):
+        pass
+    assert read_files == [DATA_FILE]
+
+
+def test_a_folder_in_place_of_the_record_of_checked_files_is_one_line(world):
+    root, sentinel = world
+    (root / layout.CHECKED).unlink()
+    (root / layout.CHECKED).mkdir()
+    assert_refused(commands(root)["collect"], root, sentinel, expect="not a regular file")
