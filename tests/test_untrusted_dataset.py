@@ -618,18 +618,32 @@ def test_a_data_file_changed_in_place_after_its_check_is_refused_by_collect(tmp_
     assert read_files == [DATA_FILE]
 
 
-def test_metadata_changed_after_the_check_has_the_unchanged_data_checked_again(tmp_path, spec, read_files):
-    """The data file stays as it was; the mode table it was checked against does not."""
-    from dipa_cli.errors import DatasetError
-
-    root = tmp_path / "ds"
-    with DipaDataset.create(root, spec) as ds:
-        ds.append_episodes([make_episode(np.random.default_rng(0))])
-    meta = json.loads((root / layout.SIDECAR).read_text())
+def flip_manual_modes(meta):
     for mode in meta["modes"]:
         mode["manual"] = not mode["manual"]  # the disturbance of the manual modes now lies on automatic ones
+
+
+def move_episode_to_iteration_2(meta):
+    meta["episodes"][0]["iteration"] = 2
+
+
+@pytest.mark.parametrize("change, says", [
+    (flip_manual_modes, "disturbance is non-zero on automatic steps"),
+    (move_episode_to_iteration_2, "episode 0 is of iteration 1, meta/dipa.json records 2")])
+def test_metadata_changed_after_the_check_has_the_unchanged_data_checked_again(tmp_path, spec, read_files, change,
+                                                                               says):
+    """The data file stays as it was; what it was checked against does not."""
+    from dipa_cli.errors import DatasetError
+
+    root, rng = tmp_path / "ds", np.random.default_rng(0)
+    with DipaDataset.create(root, spec) as ds:
+        ds.append_episodes([make_episode(rng)])
+        ds.set_sigma(2, np.zeros(4), full_covariance=False, provenance={"source": "manual"})
+        ds.append_episodes([make_episode(rng, iteration=2)])
+    meta = json.loads((root / layout.SIDECAR).read_text())
+    change(meta)
     (root / layout.SIDECAR).write_text(json.dumps(meta))
-    with pytest.raises(DatasetError, match="disturbance is non-zero on automatic steps"):
+    with pytest.raises(DatasetError, match=says):
         DipaDataset.open(root, write=True)
     assert read_files == [DATA_FILE]
 
