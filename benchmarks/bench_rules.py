@@ -1,17 +1,29 @@
 """The dataset rules' share of `dipa collect` and `dipa train` time.
 
-A collection appending to a dataset reads and checks every data file already there before it
-appends (``DatasetReader.check_frames``), and checks each new episode (``_check_episode``);
-training checks each data file it reads (``rules.column_problems``, ``frame_problems``,
-``episode_problems``). This times the commands in-process and the rule calls inside them, and
-prints each command's total, the checks' time and their share side by side:
+A collection appending to a dataset checks the data files already there before it appends
+(``DatasetReader.check_frames``: every file's footer, and in full only the files that the record
+of checked files, ``dataset/checked.py``, does not show unchanged since they were checked here),
+checks each new episode (``_check_episode``) and records the file it commits as checked
+(``_record_checked``, and ``checked.save`` when it closes); training checks each data file it reads (``rules.column_problems``,
+``frame_problems``, ``episode_problems``). Each repeat runs one command in-process with the rule
+calls inside it timed, so the checks' time and the command's total come from the same run; the
+share printed is the median of the repeats' shares (with their range, the data files
+``check_frames`` read in full, and the median time of each check). Rows:
 
-    PYTHONPATH=$PWD python benchmarks/bench_rules.py [--existing 200] [--new 10] [--epochs 20]
+- ``collect +NEW to E``: a dataset of E episodes collected here, NEW more appended;
+- ``... (a copy)``: the same append to a copy of that dataset, whose files the record cannot vouch
+  for (new inodes and change times), so every one is read in full, as before the record existed;
+- ``train``: one seed on the dataset of the largest E.
+
+    PYTHONPATH=$PWD python benchmarks/bench_rules.py [--existing 50,200] [--new 10] [--epochs 20] [--repeats 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -19,7 +31,7 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
-from dipa_cli.dataset import reader, rules, writer
+from dipa_cli.dataset import checked, reader, rules, writer
 
 
 class Clock:
@@ -55,6 +67,11 @@ class Clock:
         self._restore.clear()
 
 
+COLLECT_CHECKS = [(writer, "check_files"), (reader.DatasetReader, "check_frames"),
+                  (writer.DatasetWriter, "_check_episode"), (writer.DatasetWriter, "_record_checked"), (checked, "save")]
+TRAIN_CHECKS = [(rules, "column_problems"), (rules, "frame_problems"), (rules, "episode_problems")]
+
+
 def dipa(*args) -> float:
     started = time.perf_counter()
     result = CliRunner().invoke(cli, [str(a) for a in args])
@@ -62,40 +79,67 @@ def dipa(*args) -> float:
     return time.perf_counter() - started
 
 
+def timed(args, checks) -> tuple[float, float, dict[str, float], int]:
+    """(total seconds, seconds in ``checks``, the same by check, data files read in full by
+    ``check_frames``) of one in-process run of ``dipa args``."""
+    clock, read = Clock(), []
+    for owner, name in checks:
+        clock.wrap(owner, name)
+    original = reader.DatasetReader._checked_columns
+    reader.DatasetReader._checked_columns = lambda *a: read.append(1) or original(*a)
+    try:
+        total = dipa(*args)
+    finally:
+        clock.unwrap()
+        reader.DatasetReader._checked_columns = original
+    return total, clock.seconds, clock.by_name, len(read)
+
+
+def collect(root: Path, episodes: int, seed: int) -> tuple:
+    return ("collect", "--task", "pick_place", "--objects", "1", "--iter", 1, "--dataset", root,
+            "--episodes", episodes, "--seed", seed)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--existing", type=int, default=200, help="episodes in the dataset before the collection")
+    parser.add_argument("--existing", default="50,200", help="episodes in the dataset before the collection")
     parser.add_argument("--new", type=int, default=10, help="episodes the timed collection appends")
     parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=5)
     options = parser.parse_args()
+    sizes = [int(n) for n in options.existing.split(",")]
+    load_before = os.getloadavg()
+    rows: dict[str, list[tuple]] = {}
     with tempfile.TemporaryDirectory() as folder:
-        root = Path(folder) / "pp"
-        collect = ("collect", "--task", "pick_place", "--objects", "1", "--iter", 1, "--dataset", root)
-        dipa(*collect, "--episodes", options.existing, "--seed", 0)
+        folder = Path(folder)
+        dipa(*collect(folder / "warm-up", 2, 0))  # imports, once for all rows
+        for repeat in range(options.repeats):
+            for existing in sizes:
+                root = folder / f"pp-{existing}-{repeat}"
+                dipa(*collect(root, existing, 0))
+                copy = folder / f"copy-{existing}-{repeat}"
+                shutil.copytree(root, copy)
+                rows.setdefault(f"collect +{options.new} to {existing}", []).append(
+                    timed(collect(root, options.new, 1), COLLECT_CHECKS))
+                rows.setdefault(f"collect +{options.new} to {existing} (a copy)", []).append(
+                    timed(collect(copy, options.new, 1), COLLECT_CHECKS))
+        train = ("train", "--dataset", folder / f"pp-{max(sizes)}-0", "--iter", 1, "--seeds", 1, "--epochs",
+                 options.epochs, "--device", "cpu")
+        dipa(*train[:8], 1, "--device", "cpu")  # torch's imports
+        rows[f"train {options.epochs} epochs on {max(sizes)}"] = [
+            timed(train, TRAIN_CHECKS) for _ in range(options.repeats)]
+    load_after = os.getloadavg()
 
-        rows = []
-        for name, args, wrapped in [
-            ("collect", (*collect, "--episodes", options.new, "--seed", 1),
-             [(reader.DatasetReader, "check_frames"), (writer.DatasetWriter, "_check_episode")]),
-            ("train", ("train", "--dataset", root, "--iter", 1, "--seeds", 1, "--epochs", options.epochs,
-                       "--device", "cpu"),
-             [(rules, "column_problems"), (rules, "frame_problems"), (rules, "episode_problems")]),
-        ]:
-            clock = Clock()
-            for owner, attribute in wrapped:
-                clock.wrap(owner, attribute)
-            try:
-                total = dipa(*args)
-            finally:
-                clock.unwrap()
-            rows.append((name, total, clock.seconds, clock.by_name))
-
-    print(f"dataset: pick_place N=1, {options.existing} episodes; collect appends {options.new}, "
-          f"train {options.epochs} epochs, 1 seed")
-    print(f"{'command':<8} {'total s':>9} {'checks s':>9} {'share':>7}  of which")
-    for name, total, checks, by_name in rows:
-        parts = ", ".join(f"{n} {s:.3f} s" for n, s in by_name.items())
-        print(f"{name:<8} {total:9.2f} {checks:9.3f} {100 * checks / total:6.2f}%  {parts}")
+    print(f"pick_place N=1, {options.repeats} repeats; load average (1, 5, 15 min) "
+          f"{' '.join(f'{x:.2f}' for x in load_before)} before, {' '.join(f'{x:.2f}' for x in load_after)} after, "
+          f"on {os.cpu_count()} cores")
+    print(f"{'command':<36} {'total s':>8} {'checks s':>9} {'share':>7} {'min-max':>13} {'read':>5}  of which (ms)")
+    for name, runs in rows.items():
+        shares = [100 * checks / total for total, checks, _, _ in runs]
+        parts = ", ".join(f"{n} {1000 * statistics.median(r[2].get(n, 0.0) for r in runs):.1f}" for n in runs[0][2])
+        print(f"{name:<36} {statistics.median(r[0] for r in runs):8.2f} {statistics.median(r[1] for r in runs):9.4f} "
+              f"{statistics.median(shares):6.2f}% {min(shares):5.2f}-{max(shares):5.2f}% "
+              f"{statistics.median(r[3] for r in runs):5g}  {parts}")
 
 
 if __name__ == "__main__":

@@ -101,16 +101,16 @@ def still_holds(e: dict, path: Path, digest: str, frame_rules: rules.FrameRules)
 
 
 def save(root: Path, entries: dict[str, dict]) -> None:
-    """Replace the record with ``entries`` (called by the writer after a commit of data files).
-    Its change time must come after every entry's for ``load`` to trust them, so on a file system
-    whose clock ticks coarsely it is written again in the next tick. A record that cannot be written
-    (disk full) costs the next append a full read, nothing else."""
+    """Replace the record with ``entries`` (the writer does when it closes, if it committed data
+    files). Its change time must come after every entry's for ``load`` to trust them, so on a file
+    system whose clock ticks coarsely it is written again in the next tick. A record that cannot be
+    written (disk full) costs the next append a full read, nothing else."""
     data = dumps_json({"format": FORMAT, "version": VERSION, "files": dict(sorted(entries.items()))}, indent=None)
     newest = max((e["stat"][4] for e in entries.values()), default=0)
     path = root / layout.CHECKED
     with contextlib.suppress(OSError):
-        for _ in range(20):
+        for _ in range(50):
             write_bytes_atomic(path, data)
             if os.stat(path).st_ctime_ns > newest:
                 return
-            time.sleep(0.002)
+            time.sleep(0.001)

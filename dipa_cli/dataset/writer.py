@@ -103,9 +103,12 @@ class DatasetWriter:
         self._stats: dict | None = None
         self.checked_files: dict[str, dict] = {}
         """The record of checked files (``checked``) as it stands: the entries of the data files
-        checked when the dataset was opened and of those committed since."""
+        checked when the dataset was opened and of those committed since, saved by ``close``."""
+        self._checked_changed = False
 
     def close(self) -> None:
+        if self._checked_changed:  # once per writer, not per commit: saving may wait for the clock's next tick
+            checked.save(self.ds.root, self.checked_files)
         self.lock.release()
 
     def append_episode(self, episode: Episode) -> int:
@@ -381,7 +384,7 @@ class DatasetWriter:
                                           checked.rules_digest(rules.FrameRules.of(self.ds)),
                                           data.column("episode_index").to_numpy(),
                                           data.column(layout.ITERATION).to_numpy())
-        checked.save(self.ds.root, self.checked_files)
+        self._checked_changed = True
 
     def _check_episode(self, ep: Episode, index: int, frame_rules: rules.FrameRules) -> None:
         """Refuse ``ep`` as episode ``index``, nothing written, unless its arrays have the
