@@ -8,7 +8,8 @@ checks each new episode (``_check_episode``) and records the file it commits as 
 ``frame_problems``, ``episode_problems``). Each repeat runs one command in-process with the rule
 calls inside it timed, so the checks' time and the command's total come from the same run; the
 share printed is the median of the repeats' shares (with their range, the data files
-``check_frames`` read in full, and the median time of each check). Rows:
+``check_frames`` read in full, and the median time of each check). Shares are of CPU time (the
+process's, the checks' in it), which a busy machine does not inflate, and of wall-clock time. Rows:
 
 - ``collect +NEW to E``: a dataset of E episodes collected here, NEW more appended;
 - ``... (a copy)``: the same append to a copy of that dataset, whose files the record cannot vouch
@@ -26,6 +27,7 @@ import shutil
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from click.testing import CliRunner
@@ -35,10 +37,13 @@ from dipa_cli.dataset import checked, reader, rules, writer
 
 
 class Clock:
-    """Wraps functions so that the time spent in them (outermost calls only) adds up."""
+    """Wraps functions so that the time spent in them (outermost calls only) adds up: wall-clock
+    seconds, and CPU seconds of this process (on a busy machine a process waits for a core for
+    milliseconds at a time, and whichever function it was in when it waited pays for it)."""
 
     def __init__(self):
         self.seconds = 0.0
+        self.cpu_seconds = 0.0
         self.by_name: dict[str, float] = {}
         self._depth = 0
         self._restore = []
@@ -48,14 +53,15 @@ class Clock:
 
         def timed(*args, **kwargs):
             self._depth += 1
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.process_time()
             try:
                 return original(*args, **kwargs)
             finally:
                 self._depth -= 1
                 if self._depth == 0:
-                    spent = time.perf_counter() - started
-                    self.seconds += spent
+                    spent = time.process_time() - cpu_started
+                    self.seconds += time.perf_counter() - started
+                    self.cpu_seconds += spent
                     self.by_name[name] = self.by_name.get(name, 0.0) + spent
 
         setattr(owner, name, timed)
@@ -72,27 +78,39 @@ COLLECT_CHECKS = [(writer, "check_files"), (reader.DatasetReader, "check_frames"
 TRAIN_CHECKS = [(rules, "column_problems"), (rules, "frame_problems"), (rules, "episode_problems")]
 
 
-def dipa(*args) -> float:
-    started = time.perf_counter()
+def dipa(*args) -> tuple[float, float]:
+    """Wall-clock and CPU seconds of one in-process run of ``dipa args``."""
+    started, cpu_started = time.perf_counter(), time.process_time()
     result = CliRunner().invoke(cli, [str(a) for a in args])
     assert result.exit_code == 0, result.output
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu_started
 
 
-def timed(args, checks) -> tuple[float, float, dict[str, float], int]:
-    """(total seconds, seconds in ``checks``, the same by check, data files read in full by
-    ``check_frames``) of one in-process run of ``dipa args``."""
+@dataclass
+class Run:
+    wall: float
+    cpu: float
+    checks_wall: float
+    checks_cpu: float
+    by_check: dict[str, float]
+    """CPU seconds of each check."""
+    read: int
+    """Data files ``check_frames`` read in full."""
+
+
+def timed(args, checks) -> Run:
+    """One in-process run of ``dipa args`` with the functions ``checks`` timed."""
     clock, read = Clock(), []
     for owner, name in checks:
         clock.wrap(owner, name)
     original = reader.DatasetReader._checked_columns
     reader.DatasetReader._checked_columns = lambda *a: read.append(1) or original(*a)
     try:
-        total = dipa(*args)
+        wall, cpu = dipa(*args)
     finally:
         clock.unwrap()
         reader.DatasetReader._checked_columns = original
-    return total, clock.seconds, clock.by_name, len(read)
+    return Run(wall, cpu, clock.seconds, clock.cpu_seconds, clock.by_name, len(read))
 
 
 def collect(root: Path, episodes: int, seed: int) -> tuple:
@@ -109,7 +127,7 @@ def main() -> None:
     options = parser.parse_args()
     sizes = [int(n) for n in options.existing.split(",")]
     load_before = os.getloadavg()
-    rows: dict[str, list[tuple]] = {}
+    rows: dict[str, list[Run]] = {}
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         dipa(*collect(folder / "warm-up", 2, 0))  # imports, once for all rows
@@ -133,14 +151,17 @@ def main() -> None:
     print(f"pick_place N=1, {options.repeats} repeats; load average (1, 5, 15 min) "
           f"{' '.join(f'{x:.2f}' for x in load_before)} before, {' '.join(f'{x:.2f}' for x in load_after)} after, "
           f"on {os.cpu_count()} cores")
-    print(f"{'command':<36} {'total s':>8} {'checks s':>9} {'share':>7} {'min-max':>13} {'read':>5}  of which (ms)")
+    print(f"{'command':<36} {'wall s':>6} {'CPU s':>6} {'checks':>7} {'CPU share':>10} {'min-max':>12} "
+          f"{'wall share':>10} {'read':>4}  of which (CPU ms)")
     for name, runs in rows.items():
-        shares = [100 * checks / total for total, checks, _, _ in runs]
-        parts = ", ".join(f"{n} {1000 * statistics.median(r[2].get(n, 0.0) for r in runs):.1f}" for n in runs[0][2])
-        print(f"{name:<36} {statistics.median(r[0] for r in runs):8.2f} {statistics.median(r[1] for r in runs):9.4f} "
-              f"{statistics.median(shares):6.2f}% {min(shares):5.2f}-{max(shares):5.2f}% "
-              f"{statistics.median(r[3] for r in runs):5g}  {parts}")
-
+        cpu_shares = [100 * r.checks_cpu / r.cpu for r in runs]
+        parts = ", ".join(f"{n} {1000 * statistics.median(r.by_check.get(n, 0.0) for r in runs):.1f}"
+                          for n in runs[0].by_check)
+        print(f"{name:<36} {statistics.median(r.wall for r in runs):6.2f} {statistics.median(r.cpu for r in runs):6.2f} "
+              f"{statistics.median(r.checks_cpu for r in runs):7.4f} {statistics.median(cpu_shares):9.2f}% "
+              f"{min(cpu_shares):5.2f}-{max(cpu_shares):5.2f}% "
+              f"{statistics.median(100 * r.checks_wall / r.wall for r in runs):9.2f}% "
+              f"{statistics.median(r.read for r in runs):4g}  {parts}")
 
 if __name__ == "__main__":
     main()
