@@ -1050,6 +1050,31 @@ LABEL = ("dataset", "label-modes", "plain", "--out", "new", "--rules")
 probe("label-modes with a FIFO for the rules", *LABEL, "rules.toml", setup=fifo_at("rules.toml"))
 probe("label-modes with /dev/zero for the rules", *LABEL, "/dev/zero")
 
+# /proc: a folder of the kernel's, files that say they are empty and may block or give without end
+for proc in ("/proc", "/proc/self"):
+    for command, args in [("collect", (*COLLECT, "--dataset", proc)),
+                          ("train", ("train", "--dataset", proc, "--iter", 1, "--seeds", 1, "--epochs", 1)),
+                          ("update-disturbance", ("update-disturbance", "--dataset", proc, "--iter", 1)),
+                          ("evaluate", ("evaluate", "--dataset", proc, "--iter", 1, "--test-episodes", 1)),
+                          ("report", ("report", "--dataset", proc)),
+                          ("report --experiment", ("report", "--experiment", proc)),
+                          ("export-mcap", ("export-mcap", "--dataset", proc, "--out", "out.mcap")),
+                          ("import-mcap", ("import-mcap", "rec.mcap", "--dataset", proc, "--iter", 1)),
+                          ("view", ("view", "--dataset", proc, "--episode", 0, "--save", "x.rrd")),
+                          ("validate", ("dataset", "validate", "--dataset", proc))]:
+        probe(f"{command} with --dataset {proc}", *args)
+    for command, args in [("export-mcap", ("export-mcap", "--dataset", "ds", "--out", proc)),
+                          ("view --save", (*VIEW, proc)), ("run", (*RUN, "--out", proc))]:
+        probe(f"{command} onto {proc}", *args)
+probe("report onto /proc/self", "report", "--dataset", "ds", "--out", "/proc/self", says="--out")
+for name, target in [("a file of /proc", "/proc/version"), ("a new file in /proc", "/proc/dipa-probe")]:
+    probe(f"export-mcap onto {name}", *EXPORT[:4], target, says="cannot be written")
+    probe(f"view saved onto {name}", *VIEW, target, says="cannot be written")
+probe("import-mcap a file of /proc", "import-mcap", "/proc/version", "--dataset", "new", "--iter", 1,
+      says="is empty")
+probe("import-mcap an empty file", "import-mcap", "empty.mcap", "--dataset", "new", "--iter", 1,
+      setup=write("empty.mcap", b""), says="is empty")
+
 
 # The check ---------------------------------------------------------------------------------
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from dipa_cli.dataset import layout, paths
 from dipa_cli.dataset.dataset import DipaDataset
-from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
+from dipa_cli.dataset.storage import new_temporary
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError
 
@@ -131,9 +131,7 @@ def export_mcap(root: str | Path, out: str | Path, episodes: Sequence[int] | Non
         raise DatasetError(f"{root} has episodes 0..{ds.num_episodes - 1}; no episode {missing[0]}")
     modes = {m["id"]: m for m in ds.modes}
     entries = {e["episode_index"]: e for e in ds.episodes_meta}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_siblings(out)
-    tmp = tmp_name(out)
+    tmp = new_temporary(out)
     exported = []
     try:
         with open(tmp, "wb") as f:

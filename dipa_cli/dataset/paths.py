@@ -91,17 +91,22 @@ def links_under(root: Path) -> list[Path]:
 
 def check_regular_file(path: Path) -> Path:
     """``path`` when it is a regular file, refused in one line before anything opens it when it is
-    a link, a FIFO (opening one blocks until a writer comes), a device or a folder. For the files
-    a library opens by name (parquet, mp4, safetensors, MCAP); ``read_file`` checks its own."""
+    a link, a FIFO (opening one blocks until a writer comes), a device, a folder or empty. For the
+    files a library opens by name (parquet, mp4, safetensors, MCAP: none is valid empty, and a file
+    under /proc that says it is empty may block or consume what it gives, as /proc/kmsg does);
+    ``read_file`` checks its own."""
     try:
-        mode = os.lstat(path).st_mode
+        info = os.lstat(path)
     except FileNotFoundError:
         raise DatasetError(f"{path} is missing") from None
     except OSError as err:
         raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
-    if stat.S_ISLNK(mode):
+    if stat.S_ISLNK(info.st_mode):
         raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links (copy the file in instead)")
-    _check_regular_mode(path, mode)
+    _check_regular_mode(path, info.st_mode)
+    if info.st_size == 0:
+        raise DatasetError(f"{path} is empty (0 bytes, as the kernel's files under /proc say they are); "
+                           f"nothing was read")
     return path
 
 
@@ -138,6 +143,8 @@ def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
         os.close(fd)
         _check_regular_mode(path, info.st_mode)
     with os.fdopen(fd, "rb") as f:
+        if info.st_size == 0:  # not read: a file under /proc says it is empty and may give endless bytes
+            return b""
         if info.st_size > limit:
             raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
                                f"kind may have; refused unread")

@@ -50,6 +50,20 @@ def tmp_name(final: Path) -> Path:
     return final.with_name(f"{final.name}{layout.TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
+def new_temporary(final: Path) -> Path:
+    """A new, empty temporary sibling of ``final`` (``tmp_name``) to write it under, those of killed
+    writers swept first: made before anything is written, so that a folder where no file can be
+    made (``/proc``, one below a file) is said in one line naming ``final``."""
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        sweep_stale_siblings(final)
+        tmp = tmp_name(final)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+    except OSError as err:
+        raise DatasetError(f"{final} cannot be written there: {err.strerror or err}") from None
+    return tmp
+
+
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     """Replace ``path`` with ``data`` in one step (for files outside a multi-file commit)."""
     path.parent.mkdir(parents=True, exist_ok=True)

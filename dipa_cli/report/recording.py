@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from dipa_cli.dataset import DipaDataset, paths
-from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
+from dipa_cli.dataset.storage import new_temporary
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 
@@ -53,10 +53,8 @@ def save_episode_recording(root: str | Path, episode: int, out: str | Path) -> P
               "iteration": np.full(len(ep), ep.iteration)}
     frames = np.arange(len(ep))
     times = [rr.TimeColumn("frame_index", sequence=frames), rr.TimeColumn("timestamp", duration=frames / ds.fps)]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_siblings(out)
-    tmp = tmp_name(out)
     rec = rr.RecordingStream("dipa", recording_id=f"{ds.root.name}/episode_{episode}", send_properties=False)
+    tmp = new_temporary(out)
     try:
         rec.save(tmp)
         rec.send_blueprint(rrb.Blueprint(rrb.Grid(
