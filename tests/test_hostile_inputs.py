@@ -956,6 +956,10 @@ for name, data_path in [("pointing outside", "../sentinel/chunk-{chunk_index:03d
               setup=info(lambda i, t=data_path: i.update(data_path=t)), says="expected LeRobot's")
 probe("validate with a video_path template pointing outside", *VALIDATE,
       setup=info(lambda i: i.update(video_path="../../{video_key}.mp4")), says="expected LeRobot's")
+for key, outside in [("data_path", "../sentinel/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"),
+                     ("video_path", "../../{video_key}.mp4")]:
+    probe(f"adopt a folder whose {key} template points outside", *ADOPT,
+          setup=edit_json(PLAIN_INFO, lambda i, k=key, t=outside: i.update({k: t})), says="expected LeRobot's")
 
 for name, change, says in [("of version 99", lambda m: m.update(version=99), "version 99"),
                            ("listing a size of 10**30", lambda m: next(iter(m["files"].values())).update(size=10**30),
