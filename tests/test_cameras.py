@@ -687,3 +687,47 @@ def test_adopt_after_lerobots_edits_of_a_camera_dataset(tmp_path, spec):
     adopt(plain, [src])
     assert validate(plain) == [] and verify(plain).problems == []
     assert DipaDataset.open(plain).video_keys == [] and not list(plain.rglob("*.mp4"))
+
+
+def sizes_or_digests(root) -> dict[str, object]:
+    """``tree_digest`` without reading files over 1 MiB (a sparse 5 GiB file among them): their
+    size and modification time instead."""
+    found = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != ".dipa.lock":
+            st = p.stat()
+            found[str(p.relative_to(root))] = ((st.st_size, st.st_mtime_ns) if st.st_size > 1 << 20
+                                               else hashlib.sha256(p.read_bytes()).hexdigest())
+    return found
+
+
+def not_mp4(path):
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 40)
+
+
+def sparse_5_gib(path):
+    with open(path, "wb") as f:
+        f.truncate(5 << 30)  # holes: no block of it is written, nor may any be read
+
+
+@pytest.mark.parametrize("damage, says", [(not_mp4, "is not an MP4 video"),
+                                          (sparse_5_gib, "refused unread")], ids=["not mp4", "sparse 5 GiB"])
+@pytest.mark.parametrize("command", ["collect", "validate", "export-mcap"])
+def test_a_video_file_that_is_not_one_is_refused_in_one_line_unread(tmp_path, damage, says, command):
+    import time
+
+    root = tmp_path / "ds"
+    camera = ["--camera", "overview", "--camera-size", "64x48"]
+    collect = ["collect", "--task", "reach", "--iter", "1", "--episodes", "1", "--method", "bc", "--dataset", str(root)]
+    assert CliRunner().invoke(cli, collect + camera).exit_code == 0
+    damage(root / layout.video_path(KEY, 0))
+    args = {"collect": collect + camera, "validate": ["dataset", "validate", "--dataset", str(root)],
+            "export-mcap": ["export-mcap", "--dataset", str(root), "--out", str(tmp_path / "out.mcap")]}[command]
+    before = sizes_or_digests(root)
+    started = time.monotonic()
+    result = CliRunner().invoke(cli, args)
+    assert time.monotonic() - started < 20
+    lines = result.stderr.splitlines()
+    assert result.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.output
+    assert says in lines[0] and "file-000.mp4" in lines[0], lines[0]
+    assert sizes_or_digests(root) == before and not (tmp_path / "out.mcap").exists()

@@ -209,13 +209,17 @@ def check_file(path: Path, where: str) -> None:
 
 
 def probe(path: Path, where: str) -> tuple[int, int, float]:
-    """(width, height, duration in seconds) of the first video stream of ``path``."""
+    """(width, height, duration in seconds) of the first video stream of ``path``, an MP4 file."""
     import av
 
     check_file(path, where)
     try:
         with av.open(str(path)) as container:
-            if not container.streams.video:
+            if "mp4" not in container.format.name.split(","):  # FFmpeg opens images and raw streams too
+                raise DatasetError(f"{where}: {path} is not an MP4 video (FFmpeg reads it as "
+                                   f"{container.format.name})")
+            if not container.streams.video or not (container.streams.video[0].width > 0
+                                                   and container.streams.video[0].height > 0):
                 raise DatasetError(f"{where}: {path} holds no video stream")
             stream = container.streams.video[0]
             if stream.duration is not None:
