@@ -1,10 +1,11 @@
 """The dataset rules' share of `dipa collect` and `dipa train` time.
 
-A collection appending to a dataset checks the data files already there before it appends
-(``DatasetReader.check_frames``: every file's footer, and in full only the files that the record
-of checked files, ``dataset/checked.py``, does not show unchanged since they were checked here),
-checks each new episode (``_check_episode``) and records the file it commits as checked
-(``_record_checked``, and ``checked.save`` when it closes); training checks each data file it reads (``rules.column_problems``,
+A collection appending to a dataset checks the files already there before it appends
+(``check_files``: every data and episodes file's footer; ``DatasetReader.check_frames``: the
+frames, read in full only from the files that the record of checked files, ``dataset/checked.py``,
+does not show unchanged since they were checked here), checks each new episode (``_check_episode``)
+and records the file it commits as checked (``_record_checked``, and ``checked.save`` when it
+closes); training checks each data file it reads (``rules.column_problems``,
 ``frame_problems``, ``episode_problems``). Each repeat runs one command in-process with the rule
 calls inside it timed, so the checks' time and the command's total come from the same run; the
 share printed is the median of the repeats' shares (with their range, the data files
@@ -74,7 +75,8 @@ class Clock:
 
 
 COLLECT_CHECKS = [(writer, "check_files"), (reader.DatasetReader, "check_frames"),
-                  (writer.DatasetWriter, "_check_episode"), (writer.DatasetWriter, "_record_checked"), (checked, "save")]
+                  (writer.DatasetWriter, "_check_episode"), (writer.DatasetWriter, "_record_checked"),
+                  (checked, "save")]
 TRAIN_CHECKS = [(rules, "column_problems"), (rules, "frame_problems"), (rules, "episode_problems")]
 
 
@@ -157,7 +159,8 @@ def main() -> None:
         cpu_shares = [100 * r.checks_cpu / r.cpu for r in runs]
         parts = ", ".join(f"{n} {1000 * statistics.median(r.by_check.get(n, 0.0) for r in runs):.1f}"
                           for n in runs[0].by_check)
-        print(f"{name:<36} {statistics.median(r.wall for r in runs):6.2f} {statistics.median(r.cpu for r in runs):6.2f} "
+        print(f"{name:<36} {statistics.median(r.wall for r in runs):6.2f} "
+              f"{statistics.median(r.cpu for r in runs):6.2f} "
               f"{statistics.median(r.checks_cpu for r in runs):7.4f} {statistics.median(cpu_shares):9.2f}% "
               f"{min(cpu_shares):5.2f}-{max(cpu_shares):5.2f}% "
               f"{statistics.median(100 * r.checks_wall / r.wall for r in runs):9.2f}% "
