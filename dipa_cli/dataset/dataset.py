@@ -64,7 +64,8 @@ class DipaDataset(DatasetMetadata):
         """Open for reading, or with ``write`` for appending (the writer lock is taken, an
         interrupted commit finished and leftovers swept). Either way the folder is checked
         first: no links, metadata of the right types and sizes; a writer also checks that
-        every data file is present, readable and passes the frame rules (``rules``)."""
+        every data file is present, readable and passes the frame rules (``rules``), reading
+        again only the files that ``checked`` does not show unchanged since their check here."""
         root = Path(root)
         check_is_dipa_dataset(root)
         if not write:

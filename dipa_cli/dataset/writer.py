@@ -381,9 +381,9 @@ class DatasetWriter:
         rel = layout.data_path(number).as_posix()
         self.checked_files = {path: e for path, e in self.checked_files.items() if path not in gone}
         self.checked_files[rel] = checked.entry(checked.fingerprint(self.ds.root / rel),
-                                          checked.rules_digest(rules.FrameRules.of(self.ds)),
-                                          data.column("episode_index").to_numpy(),
-                                          data.column(layout.ITERATION).to_numpy())
+                                                checked.rules_digest(rules.FrameRules.of(self.ds)),
+                                                data.column("episode_index").to_numpy(),
+                                                data.column(layout.ITERATION).to_numpy())
         self._checked_changed = True
 
     def _check_episode(self, ep: Episode, index: int, frame_rules: rules.FrameRules) -> None:
