@@ -956,6 +956,10 @@ for name, data_path in [("pointing outside", "../sentinel/chunk-{chunk_index:03d
               setup=info(lambda i, t=data_path: i.update(data_path=t)), says="expected LeRobot's")
 probe("validate with a video_path template pointing outside", *VALIDATE,
       setup=info(lambda i: i.update(video_path="../../{video_key}.mp4")), says="expected LeRobot's")
+for key, outside in [("data_path", "../sentinel/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"),
+                     ("video_path", "../../{video_key}.mp4")]:
+    probe(f"adopt a folder whose {key} template points outside", *ADOPT,
+          setup=edit_json(PLAIN_INFO, lambda i, k=key, t=outside: i.update({k: t})), says="expected LeRobot's")
 
 for name, change, says in [("of version 99", lambda m: m.update(version=99), "version 99"),
                            ("listing a size of 10**30", lambda m: next(iter(m["files"].values())).update(size=10**30),
@@ -1049,6 +1053,31 @@ probe("collect with /dev/zero for the task file", "collect", "--task-file", "/de
 LABEL = ("dataset", "label-modes", "plain", "--out", "new", "--rules")
 probe("label-modes with a FIFO for the rules", *LABEL, "rules.toml", setup=fifo_at("rules.toml"))
 probe("label-modes with /dev/zero for the rules", *LABEL, "/dev/zero")
+
+# /proc: a folder of the kernel's, files that say they are empty and may block or give without end
+for proc in ("/proc", "/proc/self"):
+    for command, args in [("collect", (*COLLECT, "--dataset", proc)),
+                          ("train", ("train", "--dataset", proc, "--iter", 1, "--seeds", 1, "--epochs", 1)),
+                          ("update-disturbance", ("update-disturbance", "--dataset", proc, "--iter", 1)),
+                          ("evaluate", ("evaluate", "--dataset", proc, "--iter", 1, "--test-episodes", 1)),
+                          ("report", ("report", "--dataset", proc)),
+                          ("report --experiment", ("report", "--experiment", proc)),
+                          ("export-mcap", ("export-mcap", "--dataset", proc, "--out", "out.mcap")),
+                          ("import-mcap", ("import-mcap", "rec.mcap", "--dataset", proc, "--iter", 1)),
+                          ("view", ("view", "--dataset", proc, "--episode", 0, "--save", "x.rrd")),
+                          ("validate", ("dataset", "validate", "--dataset", proc))]:
+        probe(f"{command} with --dataset {proc}", *args)
+    for command, args in [("export-mcap", ("export-mcap", "--dataset", "ds", "--out", proc)),
+                          ("view --save", (*VIEW, proc)), ("run", (*RUN, "--out", proc))]:
+        probe(f"{command} onto {proc}", *args)
+probe("report onto /proc/self", "report", "--dataset", "ds", "--out", "/proc/self", says="--out")
+for name, target in [("a file of /proc", "/proc/version"), ("a new file in /proc", "/proc/dipa-probe")]:
+    probe(f"export-mcap onto {name}", *EXPORT[:4], target, says="cannot be written")
+    probe(f"view saved onto {name}", *VIEW, target, says="cannot be written")
+probe("import-mcap a file of /proc", "import-mcap", "/proc/version", "--dataset", "new", "--iter", 1,
+      says="is empty")
+probe("import-mcap an empty file", "import-mcap", "empty.mcap", "--dataset", "new", "--iter", 1,
+      setup=write("empty.mcap", b""), says="is empty")
 
 
 # The check ---------------------------------------------------------------------------------
