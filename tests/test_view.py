@@ -9,6 +9,7 @@ from click.testing import CliRunner
 from conftest import tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset
+from test_cameras import KEY, camera_dataset
 
 rr = pytest.importorskip("rerun")
 
@@ -49,6 +50,38 @@ def test_view_saves_state_action_mode_disturbance_and_iteration(tmp_path, spec, 
     switches = [0] + (np.flatnonzero(np.diff(ep.mode)) + 1).tolist()
     assert entities["/mode_changes"]["frame_index"] == switches
     assert entities["/mode_changes"]["TextLog:text"][1] == ["mode 1 reach (manual)"]
+    assert not any("images" in path for path in entities)  # no cameras, no image entities
+
+
+def test_view_shows_the_camera_frames_lerobot_decodes_beside_the_series(tmp_path, spec):
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "ds"
+    episodes = camera_dataset(root, spec, seeds=[0, 1, 2], commits=2)  # episode 1: second in its file
+    before = tree_digest(root)
+    out = tmp_path / "ep1.rrd"
+    result = CliRunner().invoke(cli, ["view", "--dataset", str(root), "--episode", "1", "--save", str(out)])
+    assert result.exit_code == 0, result.output
+    assert tree_digest(root) == before
+
+    entities = read_recording(out)
+    camera = entities[f"/{KEY}"]
+    ep = episodes[1]
+    assert camera["frame_index"] == entities["/mode"]["frame_index"] == list(range(len(ep)))
+    assert camera["timestamp"] == entities["/mode"]["timestamp"]
+    ((image_format,),) = camera["Image:format"]
+    assert (image_format["width"], image_format["height"]) == (64, 48)
+    shown = np.array(camera["Image:buffer"], np.uint8).reshape(len(ep), 48, 64, 3)
+
+    lerobot = LeRobotDataset("local/cameras", root=root)
+    first = lerobot.meta.episodes["dataset_from_index"][1]
+    oracle = np.stack([np.rint(lerobot[i][KEY].numpy().transpose(1, 2, 0) * 255).astype(np.uint8)
+                       for i in range(first, first + len(ep))])
+    np.testing.assert_array_equal(shown, oracle)
+    # the episode's own frames, not its neighbour's in the same file
+    assert np.abs(shown.astype(int) - ep.images[KEY]).mean() < 3
+    neighbour = episodes[0].images[KEY]
+    assert np.abs(shown[:len(neighbour)].astype(int) - neighbour).mean() > 10
 
 
 def test_view_refusals_write_nothing(tmp_path, spec, episodes):

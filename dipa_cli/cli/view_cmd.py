@@ -19,7 +19,9 @@ def view(root: Path, episode: int, out: Path):
     The recording holds the state, the clean action, the
     disturbance, the mode (with a log of mode changes) and the iteration per frame, on the
     frame_index and timestamp timelines: what lerobot-dataset-viz, which shows only action
-    and state, leaves out. Open it with `rerun FILE.rrd`. Needs `pip install 'dipa[view]'`.
+    and state, leaves out; and, beside them, the frames of each camera the dataset records,
+    decoded as LeRobot decodes them. Open it with `rerun FILE.rrd`. Needs
+    `pip install 'dipa[view]'`.
 
     \b
     Example:

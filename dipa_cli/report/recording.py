@@ -3,10 +3,12 @@ leaves out: LeRobot's viewer logs only the action, ``observation.state``, camera
 done/reward/success, with no way to add columns, so the mode, the disturbance ε and the
 iteration of a dipa dataset are not seen there.
 
-Entities (time series on the timelines ``frame_index`` and ``timestamp``): ``state`` and
-``action`` (the clean action) and ``disturbance``, one series per named dimension; ``mode``
-(the mode id) and ``iteration``; ``mode_changes``, a text log naming each mode as it starts.
-Needs the ``view`` extra (``pip install 'dipa[view]'``).
+Entities (on the timelines ``frame_index`` and ``timestamp``): ``state`` and ``action`` (the
+clean action) and ``disturbance``, one series per named dimension; ``mode`` (the mode id) and
+``iteration``; ``mode_changes``, a text log naming each mode as it starts; and each camera of
+the dataset under its feature key (``observation.images.<name>``, as ``lerobot-dataset-viz``
+names it), its frames as LeRobot decodes them from the episode's span of the video file, shown
+beside the time series. Needs the ``view`` extra (``pip install 'dipa[view]'``).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dipa_cli.dataset import DipaDataset, paths
+from dipa_cli.dataset import DipaDataset, layout, paths
 from dipa_cli.dataset.storage import sweep_stale_siblings, tmp_name
 from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
@@ -51,6 +53,7 @@ def save_episode_recording(root: str | Path, episode: int, out: str | Path) -> P
     names = {"state": ds.state_names, "action": ds.action_names, "disturbance": ds.action_names}
     values = {"state": ep.state, "action": ep.action, "disturbance": ep.disturbance, "mode": ep.mode,
               "iteration": np.full(len(ep), ep.iteration)}
+    cameras = {key: ds.episode_frames(ep, key) for key in ds.video_keys}  # decoded before anything is written
     frames = np.arange(len(ep))
     times = [rr.TimeColumn("frame_index", sequence=frames), rr.TimeColumn("timestamp", duration=frames / ds.fps)]
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -59,9 +62,16 @@ def save_episode_recording(root: str | Path, episode: int, out: str | Path) -> P
     rec = rr.RecordingStream("dipa", recording_id=f"{ds.root.name}/episode_{episode}", send_properties=False)
     try:
         rec.save(tmp)
-        rec.send_blueprint(rrb.Blueprint(rrb.Grid(
-            *[rrb.TimeSeriesView(origin=key, name=key) for key in VECTORS + SCALARS],
-            rrb.TextLogView(origin=MODE_CHANGES, name="mode changes"))))
+        series = rrb.Grid(*[rrb.TimeSeriesView(origin=key, name=key) for key in VECTORS + SCALARS],
+                          rrb.TextLogView(origin=MODE_CHANGES, name="mode changes"))
+        views = [rrb.Spatial2DView(origin=key, name=layout.camera_of(key)) for key in cameras]
+        rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*views), series, column_shares=[1, 2])
+                                         if views else series))
+        for key, shots in cameras.items():
+            height, width = shots.shape[1:3]
+            rec.log(key, rr.Image.from_fields(format=rr.components.ImageFormat(
+                width=width, height=height, color_model="RGB", channel_datatype="U8")), static=True)
+            rec.send_columns(key, indexes=times, columns=rr.Image.columns(buffer=shots.reshape(len(shots), -1)))
         for key in VECTORS:
             rec.log(key, rr.SeriesLines(names=names[key]), static=True)
             rec.send_columns(key, indexes=times, columns=rr.Scalars.columns(scalars=values[key].astype(np.float64)))
