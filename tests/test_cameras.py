@@ -3,6 +3,7 @@ that carries a dataset (validate, verify, merge, drop-episodes) carrying them to
 
 import hashlib
 import json
+import os
 import shutil
 
 import numpy as np
@@ -13,7 +14,7 @@ from click.testing import CliRunner
 from conftest import make_episode, tree_digest
 from dipa_cli.cli import cli
 from dipa_cli.convert.merge import merge_datasets
-from dipa_cli.dataset import DatasetSpec, DipaDataset, layout
+from dipa_cli.dataset import DatasetSpec, DipaDataset, layout, video
 from dipa_cli.dataset.validate import validate
 from dipa_cli.dataset.verify import verify
 
@@ -320,6 +321,27 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path, capfd):
     segment = video.VideoSegment(path, len(rendered[0]) / 10, (len(rendered[0]) + len(rendered[1])) / 10)
     second = video.decode(segment, len(rendered[1]), 10, (48, 64, 3), "test")
     assert frame_errors(second, rendered[1]).max() < MAX_MEAN_ABS_ERROR
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to compare against one")
+@pytest.mark.parametrize("codec", video.CODECS)
+def test_a_video_file_is_the_same_whatever_cores_the_encoder_may_use(tmp_path, codec):
+    """x264 and x265 take their number of threads from the cores the process may use unless
+    told (as many as the frame's rows allow: 128 rows allow x264 more than one), and write a
+    different stream for each."""
+    frames = [synthetic_frames(24, seed, shape=(128, 128)) for seed in range(2)]
+    allowed = os.sched_getaffinity(0)
+    files = []
+    try:
+        for cores in (allowed, {min(allowed)}):  # the encoding process inherits the affinity
+            os.sched_setaffinity(0, cores)
+            folder = tmp_path / str(len(cores))
+            folder.mkdir()
+            path, _ = video.encode(frames, 10, folder, codec)
+            files.append(path.read_bytes())
+    finally:
+        os.sched_setaffinity(0, allowed)
+    assert files[0] == files[1]
 
 
 def test_merge_refuses_datasets_of_different_camera_codecs(tmp_path, spec):

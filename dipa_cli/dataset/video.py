@@ -77,10 +77,21 @@ def encoder_config(codec: str):
     return RGBEncoderConfig(vcodec=codec)
 
 
+ENCODER_THREADS = {"h264": 1, "hevc": 1}
+"""LeRobot's ``encoder_threads`` for a codec: x264 and x265 write a different stream for each
+number of threads and by default take it from the cores the process may use, so one thread
+makes a file the same on every machine; and x264 in one thread takes less CPU time (at
+128×128 about 0.2 ms a frame against 0.26-0.44 in its default threads, measured on 2 cores).
+SVT-AV1 writes the same stream whatever its number of threads, and in one it takes more CPU
+time: left at its default."""
+
+
 def encoder_settings(codec: str) -> dict:
-    """``encoder_config(codec)`` as the codec, pixel format and codec options PyAV takes."""
+    """``encoder_config(codec)`` as the codec, pixel format and codec options PyAV takes (with
+    ``ENCODER_THREADS``)."""
     config = encoder_config(codec)
-    return {"vcodec": config.vcodec, "pix_fmt": config.pix_fmt, "options": config.get_codec_options(as_strings=True)}
+    return {"vcodec": config.vcodec, "pix_fmt": config.pix_fmt,
+            "options": config.get_codec_options(ENCODER_THREADS.get(codec), as_strings=True)}
 
 
 def codec_of(feature: dict) -> str | None:
@@ -114,6 +125,7 @@ class BackgroundEncoder:
         self._process: subprocess.Popen | None = None
         self._path: Path | None = None
         self._blocks = 0
+        self._start()  # its imports run beside the caller's first episode
 
     def add(self, frames: np.ndarray) -> None:
         if self._process is None:

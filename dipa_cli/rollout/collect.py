@@ -311,7 +311,6 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
           video.scratch_folder() if config.cameras else contextlib.nullcontext() as scratch):
         drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
         codec = config.camera_codec or ds.camera_codec or video.DEFAULT_CODEC
-        streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch), codec) if config.cameras else None
         sigma = sigma_for_iteration(ds, config.iteration, method)
         disturbance = Disturbance(sigma if method.disturbance else None, len(task.action_names))
         commit_each = operator.commits_each_episode
@@ -320,7 +319,10 @@ def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
         pending: list[Episode] = []
         frames = successes = manual = committed = operator_steps = 0
         started = last_commit = time.perf_counter()
+        streams = None
         try:
+            if config.cameras:
+                streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch), codec)
             operator.attach(env, iteration=config.iteration, sigma=np.asarray(sigma))
             j = already
             while j < already + config.episodes:
