@@ -14,9 +14,10 @@ end, handing them to the encoding process, the operator and the rest of the loop
 the encoder at a commit, the commit itself — parquet, metadata, video files —, creating and
 compacting the dataset), the CPU time of both processes per frame, and the encoding process's
 CPU split into encoding and statistics (the same frames encoded again in this process). With no
-core free, the ratio is at most the floor's CPU time over collect's (both processes'); with a
-core free for the encoder, at most the floor's wall time over the collecting process's. The
-load average is printed before and after: the ratio is only comparable with one as loaded.
+core to spare the ratio is about the floor's CPU time over collect's (both processes'); with a
+core free for the encoder, about the floor's over the collecting process's: both printed, since
+they depend less on what else runs than the wall time does. The load average is printed before
+and after: the ratio is only comparable with one measured as loaded.
 
     MUJOCO_GL=egl python benchmarks/bench_camera.py [--objects 1] [--episodes 10] [--size 128x128] [--repeats 3]
         [--codecs libsvtav1,h264]
@@ -53,14 +54,14 @@ CAMERA = "overview"
 
 
 def with_dataset(root: Path, options: dict, episodes: int, size: tuple[int, int],
-                 codec: str) -> tuple[int, float, float]:
-    """(frames, seconds, CPU seconds of the encoding processes) of one collection."""
+                 codec: str) -> tuple[int, float, float, float]:
+    """(frames, seconds, CPU seconds of this process and of the encoding processes) of one collection."""
     shutil.rmtree(root, ignore_errors=True)
-    children = _children_cpu()
+    own, children = _self_cpu(), _children_cpu()
     start = time.perf_counter()
     summary = collect(CollectConfig(task="pick_place", iteration=1, dataset=root, episodes=episodes,
                                     task_options=options, cameras=(CAMERA,), camera_size=size, camera_codec=codec))
-    return summary.frames, time.perf_counter() - start, _children_cpu() - children
+    return summary.frames, time.perf_counter() - start, _self_cpu() - own, _children_cpu() - children
 
 
 TIMED = {  # part of the loop → (module or class, function)
@@ -165,9 +166,9 @@ def print_breakdown(parts: dict, codecs: list[str]) -> None:
         both = parts[codec]["cpu"] + parts[codec]["children cpu"]
         print(f"  {codec}: the encoding process's work, done here: encoding {1000 * encode:.3f} ms/frame, statistics "
               f"{1000 * stats_cpu:.3f}; the rest of its CPU is its start and moving the frames")
-        print(f"  {codec}: ratio at most {floor['cpu'] / both:.2f} with no core free (CPU: floor over both processes), "
-              f"{floor['total'] / (parts[codec]['total'] - parts[codec]['waiting for the encoder at a commit']):.2f} "
-              f"with a core free for the encoder (wall: floor over the collecting process without its waits)")
+        print(f"  {codec}: CPU time of the floor over collect's: {floor['cpu'] / both:.2f} counting both processes "
+              f"(the ratio with no core to spare), {floor['cpu'] / parts[codec]['cpu']:.2f} counting the collecting "
+              f"process only (the ratio with a core free for the encoder)")
 
 
 def _self_cpu() -> float:
@@ -196,13 +197,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         with_dataset(Path(tmp) / "warm", options, 1, size, codecs[0])
         floor_rates, collect_rates = [], {codec: [] for codec in codecs}
+        floor_cpu, collect_cpu = [], {codec: [] for codec in codecs}
         encoder_ms = {codec: [] for codec in codecs}
         for _ in range(args.repeats):
+            own = _self_cpu()
             steps, seconds = env_only(task, args.episodes, (CAMERA,), size)
             floor_rates.append(steps / seconds)
+            floor_cpu.append((_self_cpu() - own) / steps)
             for codec in codecs:
-                frames, seconds, encoder_cpu = with_dataset(Path(tmp) / "ds", options, args.episodes, size, codec)
+                frames, seconds, own, encoder_cpu = with_dataset(Path(tmp) / "ds", options, args.episodes, size, codec)
                 collect_rates[codec].append(frames / seconds)
+                collect_cpu[codec].append((own + encoder_cpu) / frames)
                 encoder_ms[codec].append(1000 * encoder_cpu / frames)
         parts = {"env + render": breakdown(lambda: env_only(task, args.episodes, (CAMERA,), size)[0])}
         for codec in codecs:
@@ -220,7 +225,8 @@ def main() -> None:
         print(f"dipa collect --camera-codec {codec:9s} {rate:6.0f} steps/s   (each repeat: "
               f"{[round(r) for r in collect_rates[codec]]}); "
               f"encoder CPU {statistics.median(encoder_ms[codec]):.2f} ms/frame")
-        print(f"  ratio collect / env + render:  {rate / floor:6.2f}  (target >= 0.8)")
+        print(f"  ratio collect / env + render:  {rate / floor:6.2f}  (target >= 0.8); CPU time per frame, "
+              f"env + render over collect (both processes): {statistics.median(floor_cpu) / statistics.median(collect_cpu[codec]):.2f}")
     print_breakdown(parts, codecs)
 
 
