@@ -326,9 +326,9 @@ def test_collect_with_h264_keeps_the_codec_and_refuses_another(tmp_path, capfd):
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to compare against one")
 @pytest.mark.parametrize("codec", video.CODECS)
 def test_a_video_file_is_the_same_whatever_cores_the_encoder_may_use(tmp_path, codec):
-    """x264 and x265 take their number of threads from the cores the process may use unless
-    told (as many as the frame's rows allow: 128 rows allow x264 more than one), and write a
-    different stream for each."""
+    """x264 takes its number of threads from the cores the process may use unless told (as many
+    as the frame's rows allow: 128 rows allow more than one), and writes a different stream for
+    each; x265 writes a different one for each number of threads too."""
     frames = [synthetic_frames(24, seed, shape=(128, 128)) for seed in range(2)]
     allowed = os.sched_getaffinity(0)
     files = []

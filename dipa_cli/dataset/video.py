@@ -78,12 +78,12 @@ def encoder_config(codec: str):
 
 
 ENCODER_THREADS = {"h264": 1, "hevc": 1}
-"""LeRobot's ``encoder_threads`` for a codec: x264 and x265 write a different stream for each
-number of threads and by default take it from the cores the process may use, so one thread
-makes a file the same on every machine; and x264 in one thread takes less CPU time (at
-128×128 about 0.2 ms a frame against 0.26-0.44 in its default threads, measured on 2 cores).
-SVT-AV1 writes the same stream whatever its number of threads, and in one it takes more CPU
-time: left at its default."""
+"""LeRobot's ``encoder_threads`` for a codec. x264 and x265 write a different stream for each
+number of threads, and x264 by default takes it from the cores the process may use: in one
+thread a file is the same on every machine, and x264 takes less CPU time (at 128×128 about
+0.2 ms a frame against 0.26-0.44 in its default threads, measured on 2 cores). SVT-AV1 writes
+the same stream whatever its number of threads, and takes more CPU time in one: left at its
+default."""
 
 
 def encoder_settings(codec: str) -> dict:
