@@ -225,8 +225,9 @@ def main() -> None:
         print(f"dipa collect --camera-codec {codec:9s} {rate:6.0f} steps/s   (each repeat: "
               f"{[round(r) for r in collect_rates[codec]]}); "
               f"encoder CPU {statistics.median(encoder_ms[codec]):.2f} ms/frame")
+        cpu_ratio = statistics.median(floor_cpu) / statistics.median(collect_cpu[codec])
         print(f"  ratio collect / env + render:  {rate / floor:6.2f}  (target >= 0.8); CPU time per frame, "
-              f"env + render over collect (both processes): {statistics.median(floor_cpu) / statistics.median(collect_cpu[codec]):.2f}")
+              f"env + render over collect (both processes): {cpu_ratio:.2f}")
     print_breakdown(parts, codecs)
 
 

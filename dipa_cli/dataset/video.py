@@ -64,7 +64,8 @@ CODECS = ("libsvtav1", "h264", "hevc")
 """The software encoders LeRobot's writer offers (``VideoEncoderConfig.vcodec``)."""
 DEFAULT_CODEC = "libsvtav1"
 """LeRobot's default: AV1. Of the three it keeps renders closest and costs the most to encode
-(at 128×128, about 2.1 ms of CPU a frame against 0.8 for h264, measured here)."""
+(at 128×128, 0.7-0.8 ms of CPU a frame against 0.15-0.2 for h264 in one thread, measured on
+two loaded cores by ``benchmarks/bench_camera.py``)."""
 
 
 def encoder_config(codec: str):
