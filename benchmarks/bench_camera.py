@@ -78,6 +78,9 @@ TIMED = {  # part of the loop → (module or class, function)
 }
 IN_EPISODE = ("env step", "render", "frames stacked at an episode's end")
 """The parts of ``TIMED`` inside an episode (``run_operator_episode``)."""
+REST = "the rest (env made, operator, folders...)"
+"""Outside the episodes and ``TIMED``: the env and its renderer made and closed, the operator
+attached, the scratch folder, the frames ``breakdown`` keeps."""
 CAPTURED_EPISODES = 4
 """Episodes whose frames ``breakdown(keep_frames=True)`` keeps for ``encoder_split``."""
 
@@ -117,7 +120,7 @@ def breakdown(run, keep_frames: bool = False) -> dict:
     in_episode = sum(spent[k] for k in IN_EPISODE)
     out = {name: spent[name] / n for name in TIMED}
     out["operator and the rest of the loop"] = (spent["episode"] - in_episode) / n
-    out["everything else"] = (total - spent["episode"] - sum(spent[k] for k in TIMED if k not in IN_EPISODE)) / n
+    out[REST] = (total - spent["episode"] - sum(spent[k] for k in TIMED if k not in IN_EPISODE)) / n
     out["total"], out["cpu"], out["children cpu"] = total / n, cpu / n, children / n
     if keep_frames:
         out["frames"] = frames
@@ -154,7 +157,7 @@ def print_breakdown(parts: dict, codecs: list[str]) -> None:
     columns = ["env + render", *codecs]
     print("\nwhere the time goes, ms per frame (one more run of each, timed part by part):")
     print(f"  {'':42s}" + "".join(f"{c:>14s}" for c in columns))
-    rows = [*TIMED, "operator and the rest of the loop", "everything else", "total"]
+    rows = [*TIMED, "operator and the rest of the loop", REST, "total"]
     for row in rows:
         label = "total (wall)" if row == "total" else row
         print(f"  {label:42s}" + "".join(f"{1000 * parts[c][row]:14.3f}" for c in columns))
