@@ -1,0 +1,296 @@
+"""Every command that writes, killed with SIGKILL at random moments: nothing committed is lost,
+nothing outside the folders it writes changes, and the next command — validate, then the same
+command again — works or says in one ``error:`` line how to repair.
+
+Each case runs once uninterrupted on a fresh copy of a small workspace, counting the file system
+changes it makes (renames, replacements, deletions) and timing itself. Then, on another fresh
+copy, it is killed at a moment drawn from a seeded generator: in even rounds at one of those
+changes (a power cut at that point of a commit), in odd rounds after a delay within its running
+time. ``DIPA_KILL_ROUNDS`` (default 1) sets the rounds per case; ``DIPA_KILL_SEED`` the seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dipa_cli.cli import cli
+from dipa_cli.dataset import DipaDataset, layout
+from dipa_cli.dataset.verify import verify
+
+ROUNDS = int(os.environ.get("DIPA_KILL_ROUNDS", "1"))
+SEED = int(os.environ.get("DIPA_KILL_SEED", "0"))
+FORMAT_1 = Path(__file__).parent / "data" / "format-1-before-pace"
+
+# A dipa command that kills itself at its n-th file system change (0: never) and writes how many
+# it made to COUNT_FILE when it exits.
+CHILD = textwrap.dedent("""
+    import atexit, os, signal, sys
+    kill_at, count_file, calls = int(os.environ["KILL_AT"]), os.environ["COUNT_FILE"], [0]
+
+    def counted(call):
+        def change(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] == kill_at:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return call(*args, **kwargs)
+        return change
+
+    for name in ("replace", "rename", "unlink", "rmdir"):
+        setattr(os, name, counted(getattr(os, name)))
+    atexit.register(lambda: open(count_file, "w").write(str(calls[0])))
+    sys.argv[0] = "dipa"
+    from dipa_cli.cli import main
+    main()
+""")
+
+REACH = ("--task", "reach", "--iter", 1, "--commit-every", 0)
+LABEL_RULES = """\
+cycle = ["reach", "press"]
+[[modes]]
+name = "reach"
+manual = true
+column = 0
+[[modes]]
+name = "press"
+manual = false
+column = 1
+delta = { "delta.z" = -0.5 }
+"""
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    args: tuple
+    writes: tuple[str, ...]
+    """What the command may change, relative to the workspace; everything else must stay as it was."""
+    dataset: str | None = None
+    """A dataset it writes in place: its committed episodes must survive."""
+    dropped: tuple[int, ...] = ()
+    """Episodes the command removes from ``dataset``."""
+    fixed_by: str | None = None
+    """The dataset is not valid before the command, which makes it valid (adopt, upgrade)."""
+    adds: int = 0
+    """Episodes the command appends to ``dataset``."""
+
+
+CASES = [
+    Case("collect", ("collect", *REACH, "--episodes", 2, "--dataset", "ds"), ("ds",), "ds", adds=2),
+    Case("collect a new dataset", ("collect", *REACH, "--episodes", 2, "--dataset", "new"), ("new",)),
+    Case("camera collect", ("collect", *REACH, "--episodes", 2, "--dataset", "cam", "--camera", "overview",
+                            "--camera-size", "32x32", "--camera-codec", "h264"), ("cam",), "cam", adds=2),
+    Case("compact", ("dataset", "compact", "--dataset", "multi"), ("multi",), "multi"),
+    Case("drop-episodes", ("dataset", "drop-episodes", "--dataset", "ds", "--episode-ids", "1"), ("ds",), "ds",
+         dropped=(1,)),
+    Case("update-disturbance", ("update-disturbance", "--dataset", "ds", "--iter", 1), ("ds",), "ds"),
+    Case("evaluate", ("evaluate", "--dataset", "ds", "--iter", 1, "--test-episodes", 1, "--workers", 1),
+         ("ds",), "ds"),
+    Case("train", ("train", "--dataset", "ds", "--iter", 1, "--seeds", 1, "--epochs", 2, "--device", "cpu"),
+         ("ds",), "ds"),
+    Case("export-mcap", ("export-mcap", "--dataset", "ds", "--out", "out.mcap"), ("out.mcap",)),
+    Case("import-mcap", ("import-mcap", "rec.mcap", "--dataset", "imp", "--iter", 1), ("imp",)),
+    Case("adopt", ("dataset", "adopt", "--dataset", "plain", "--from", "ds"), ("plain",), "plain",
+         fixed_by="adopt"),
+    Case("label-modes", ("dataset", "label-modes", "plain", "--rules", "rules.toml", "--out", "labelled"),
+         ("labelled",)),
+    Case("upgrade", ("dataset", "upgrade", "--dataset", "old"), ("old",), "old", fixed_by="upgrade"),
+    Case("run", ("run", "--task", "reach", "--methods", "bc", "--iterations", 1, "--episodes", 2, "--runs", 1,
+                 "--test-episodes", 1, "--epochs", 1, "--workers", 1, "--stack", 1, "--out", "exp"), ("exp",)),
+]
+
+
+def invoke(*args):
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    return result.exit_code, result.stdout, result.stderr
+
+
+def spawn(ws: Path, args, kill_at: int = 0) -> subprocess.Popen:
+    env = {**os.environ, "KILL_AT": str(kill_at), "COUNT_FILE": str(ws.parent / f"{ws.name}.count"),
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.Popen([sys.executable, "-c", CHILD, *map(str, args)], cwd=ws, env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, str]:
+    _, err = proc.communicate(timeout=timeout)
+    with_children(proc, signal.SIGKILL)  # what a power cut would stop too: encoders, workers
+    return proc.returncode, err
+
+
+def with_children(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def one_error_line(code: int, err: str) -> bool:
+    return code == 2 and err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+def temporaries_of(ws: Path, targets: tuple[str, ...]) -> list[str]:
+    """The temporaries a killed command leaves beside what it writes (``storage.tmp_name``,
+    ``storage.new_folder``), which the next one sweeps."""
+    return sorted(p.name for p in ws.iterdir()
+                  if any(p.name.lstrip(".").startswith(f"{t}{layout.TMP_MARK}") for t in targets))
+
+
+def digest(ws: Path, skip: tuple[str, ...]) -> dict[str, str]:
+    """sha256 of every file of the workspace outside ``skip`` and their temporaries."""
+    out, temporaries = {}, set(temporaries_of(ws, skip))
+    for p in sorted(ws.rglob("*")):
+        rel = p.relative_to(ws)
+        if rel.parts[0] in skip or rel.parts[0] in temporaries or not p.is_file():
+            continue
+        out[str(rel)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def episodes_of(root: Path) -> list[str]:
+    """One hash per committed episode: its frames and what ``meta/dipa.json`` records of it."""
+    hashes = []
+    for ep in DipaDataset.open(root).episodes():
+        h = hashlib.sha256()
+        for values in (ep.state, ep.action, ep.disturbance, ep.mode):
+            h.update(np.ascontiguousarray(values).tobytes())
+        h.update(repr((ep.iteration, ep.seed, ep.success, ep.operator_kind, ep.operator_id)).encode())
+        hashes.append(h.hexdigest())
+    return hashes
+
+
+def sigmas_of(root: Path) -> dict:
+    return {e["iteration"]: e for e in DipaDataset.open(root).meta["sigma_history"]}
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> Path:
+    """A reach dataset of one trained iteration (``ds``), its MCAP export, a camera dataset, a
+    dataset of two data files (``multi``), a
+    copy of ``ds`` as LeRobot's editing tools leave it (``plain``), a format 1 dataset and a
+    sentinel folder."""
+    ws = tmp_path_factory.mktemp("kills") / "template"
+    ws.mkdir()
+    for args in (("collect", *REACH, "--episodes", 3, "--dataset", ws / "ds"),
+                 ("train", "--dataset", ws / "ds", "--iter", 1, "--seeds", 1, "--epochs", 2, "--device", "cpu"),
+                 ("export-mcap", "--dataset", ws / "ds", "--out", ws / "rec.mcap"),
+                 ("collect", *REACH, "--episodes", 1, "--dataset", ws / "cam", "--camera", "overview",
+                  "--camera-size", "32x32", "--camera-codec", "h264"),
+                 *[("collect", *REACH, "--episodes", 1, "--seed", seed, "--dataset", ws / "multi") for seed in (1, 2)]):
+        code, _, err = invoke(*args)
+        assert code == 0, (args, err)
+    shutil.copytree(ws / "ds", ws / "plain", ignore=shutil.ignore_patterns("dipa", ".dipa.lock"))
+    (ws / "plain/meta/dipa.json").unlink()
+    (ws / "plain/meta/manifest.json").unlink()
+    shutil.copytree(FORMAT_1, ws / "old")
+    (ws / "rules.toml").write_text(LABEL_RULES)
+    (ws / "sentinel").mkdir()
+    (ws / "sentinel/notes.txt").write_text("keep me\n")
+    return ws
+
+
+def fresh(template: Path, tmp_path: Path, name: str) -> Path:
+    ws = tmp_path / name
+    shutil.copytree(template, ws, symlinks=True)
+    return ws
+
+
+def committed(ws: Path, case: Case) -> dict:
+    if case.dataset is None or case.fixed_by:
+        return {}
+    root = ws / case.dataset
+    return {"episodes": episodes_of(root), "sigmas": sigmas_of(root)}
+
+
+def check_after(ws: Path, case: Case, before: dict, outside: dict, runs: int) -> str:
+    """What a killed (or finished) command left: the same outside its folders, each folder it
+    writes valid (or absent, when it makes it anew), every committed episode and Σ kept, at most
+    the episodes of ``runs`` calls added. Returns
+    how the dataset came out: "unchanged", "changed" or "absent"."""
+    assert digest(ws, case.writes) == outside, "a file outside the command's folders changed"
+    for rel in case.writes:
+        target = ws / rel
+        if rel.endswith(".mcap"):
+            continue  # a recording: written whole or not at all, checked by the command that reads it
+        if not target.exists():
+            assert case.dataset is None, f"{rel} is gone"
+            return "absent"
+        datasets = [target] if (target / "meta").exists() else [p.parents[1] for p in target.rglob("meta/info.json")]
+        for root in datasets:
+            code, out, err = invoke("dataset", "validate", "--dataset", root)
+            if case.fixed_by and code == 2:  # not made valid yet: validate says in one line what fixes it
+                assert one_error_line(code, err) and case.fixed_by in err, err
+                return "unchanged"
+            assert code == 0, (root, out, err)
+            assert verify(root).problems == [], root
+    if not before:
+        return "changed"
+    root = ws / case.dataset
+    after = episodes_of(root)
+    if case.adds:
+        assert after[:len(before["episodes"])] == before["episodes"], "a committed episode changed"
+        assert len(after) <= len(before["episodes"]) + runs * case.adds
+    else:
+        outcomes = [before["episodes"]]  # the command not done, done once, ... ``runs`` times
+        for _ in range(runs if case.dropped else 0):
+            outcomes.append([h for i, h in enumerate(outcomes[-1]) if i not in case.dropped])
+        assert after in outcomes, "a committed episode changed or went"
+    assert {k: v for k, v in sigmas_of(root).items() if k in before["sigmas"]} == before["sigmas"]
+    return "unchanged" if after == before["episodes"] else "changed"
+
+
+def run_to_the_end(ws: Path, case: Case) -> tuple[int, str]:
+    return finish(spawn(ws, case.args))
+
+
+def kill_round(ws: Path, case: Case, rng: np.random.Generator, changes: int, seconds: float, by_change: bool):
+    """Run ``case`` on ``ws`` and kill it (at a drawn file system change, or after a drawn
+    delay); returns whether the kill came before the command ended."""
+    if by_change:
+        proc = spawn(ws, case.args, kill_at=int(rng.integers(1, changes + 1)))
+        code, _ = finish(proc)
+    else:
+        proc = spawn(ws, case.args)
+        try:
+            proc.wait(timeout=float(rng.uniform(0, seconds)))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        code, _ = finish(proc)
+    return code == -signal.SIGKILL
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_killed_at_random_moments_then_validate_and_run_again(template, tmp_path, case):
+    ws = fresh(template, tmp_path, "calibrate")
+    started = time.monotonic()
+    code, err = run_to_the_end(ws, case)
+    seconds = time.monotonic() - started
+    assert code == 0, err
+    changes = int((tmp_path / "calibrate.count").read_text())
+    assert changes > 0
+    rng = np.random.default_rng([SEED, CASES.index(case)])
+    kills = 0
+    for round_ in range(ROUNDS):
+        ws = fresh(template, tmp_path, f"round-{round_}")
+        before, outside = committed(ws, case), digest(ws, case.writes)
+        kills += kill_round(ws, case, rng, changes, seconds, by_change=round_ % 2 == 0)
+        check_after(ws, case, before, outside, runs=1)
+        code, err = run_to_the_end(ws, case)  # the same command again
+        assert code == 0 or one_error_line(code, err), err
+        check_after(ws, case, before, outside, runs=2)
+        if code == 0:
+            assert temporaries_of(ws, case.writes) == [], "the next command left the killed one's temporaries"
+        shutil.rmtree(ws)
+    print(f"{case.name}: {ROUNDS} rounds, {kills} killed before the end, {changes} file system changes")
