@@ -28,6 +28,7 @@ from click.testing import CliRunner
 
 from dipa_cli.cli import cli
 from dipa_cli.dataset import DipaDataset, layout
+from dipa_cli.dataset.storage import WriterLock
 from dipa_cli.dataset.verify import verify
 
 ROUNDS = int(os.environ.get("DIPA_KILL_ROUNDS", "1"))
@@ -294,3 +295,49 @@ def test_killed_at_random_moments_then_validate_and_run_again(template, tmp_path
             assert temporaries_of(ws, case.writes) == [], "the next command left the killed one's temporaries"
         shutil.rmtree(ws)
     print(f"{case.name}: {ROUNDS} rounds, {kills} killed before the end, {changes} file system changes")
+
+
+# Two writers at once ---------------------------------------------------------------------------
+
+def collect_args(root: Path, seed: int, episodes: int = 3) -> list[str]:
+    return [sys.executable, "-m", "dipa_cli", "collect", *map(str, REACH), "--episodes", str(episodes),
+            "--seed", str(seed), "--dataset", str(root)]
+
+
+def test_a_collect_that_finds_another_creating_the_dataset_leaves_it_alone(tmp_path):
+    """What the second of two collects started on a new folder at once meets: the first holds the
+    writer lock and has staged its first commit. It is refused in one line naming the first, which
+    it does not delete (it once took the folder for its own and removed it)."""
+    root = tmp_path / "new"
+    (root / "meta").mkdir(parents=True)
+    lock = WriterLock(root)
+    lock.acquire()
+    staged = root / "meta" / f"info.json{layout.TMP_MARK}{os.getpid()}-0000abcd"
+    staged.write_text("{}")
+    try:
+        code, _, err = invoke("collect", *REACH, "--episodes", 1, "--dataset", root)
+        assert one_error_line(code, err) and "is being written by process" in err, err
+        assert staged.exists() and (root / layout.LOCK).exists()
+    finally:
+        lock.release()
+
+
+def test_two_collects_at_once_lose_nothing(tmp_path):
+    """Two collects started together, on a new folder and then on the dataset it became: one
+    records and the other is refused in one line (or both record, one after the other); the
+    dataset holds every episode of each that succeeded."""
+    for round_ in range(max(2, ROUNDS)):
+        root = tmp_path / f"round-{round_}" / "ds"
+        root.parent.mkdir()
+        recorded = 0
+        for step in range(2):
+            procs = [subprocess.Popen(collect_args(root, 2 * step + i), stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.PIPE, text=True) for i in range(2)]
+            results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+            assert any(code == 0 for code, _ in results), results
+            for code, err in results:
+                assert code == 0 or (one_error_line(code, err) and "is being written by" in err), err
+            recorded += 3 * sum(code == 0 for code, _ in results)
+            code, out, err = invoke("dataset", "validate", "--dataset", root)
+            assert code == 0, (out, err)
+            assert DipaDataset.open(root).num_episodes == recorded

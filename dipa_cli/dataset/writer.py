@@ -32,7 +32,7 @@ from dipa_cli.dataset.io_utils import (
 from dipa_cli.dataset.layout import dipa_features, state_split
 from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, utc_now, with_cameras
 from dipa_cli.dataset.reader import DatasetReader
-from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json
+from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.errors import DatasetError
 
 
@@ -47,8 +47,7 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
         if layout.camera_of(layout.video_key(name)) is None:
             raise DatasetError(f"camera name {name!r} is not letters, digits, '_' and '-'")
         video.check_frame_size(width, height)
-    if (root / layout.INFO).exists() or (root.exists() and any(root.iterdir())):
-        raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
+    _check_new_folder(root)
     if spec.fps <= 0:
         raise DatasetError(f"fps must be positive, got {spec.fps}")
     meta = sidecar.new_sidecar(spec)
@@ -73,8 +72,10 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
     }
     root.mkdir(parents=True, exist_ok=True)
     lock = WriterLock(root)
-    lock.acquire()
+    lock.acquire()  # another process creating the same dataset holds it: refused, naming that process
     try:
+        roll_forward(root)  # what a killed creation left
+        _check_new_folder(root)  # another creation may have ended between the check above and the lock
         tx = Transaction(root)
         write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
         tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
@@ -85,6 +86,19 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
         raise
     return info, meta, lock
 
+
+def _check_new_folder(root: Path) -> None:
+    """Refuse a folder that holds a dataset or anything but what a creation holds before its commit
+    lands (the writer lock, temporaries, a journal): a creation killed before its end, or under way."""
+    if not root.exists():
+        return
+    meta = root / "meta"
+    leftovers = ({"meta"} >= {p.name for p in root.iterdir()} and not (root / layout.INFO).exists()
+                 and (not meta.exists() or (meta.is_dir() and not meta.is_symlink() and all(
+                     p.name in (layout.LOCK.name, layout.JOURNAL.name) or layout.TMP_MARK in p.name
+                     for p in meta.iterdir()))))
+    if not leftovers:
+        raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
 
 
 class DatasetWriter:

@@ -18,6 +18,7 @@ import numpy as np
 from dipa_cli import limits
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, rules, video
 from dipa_cli.dataset.validate import check_valid
+from dipa_cli.dataset.storage import recover_if_unlocked
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, Takeover, get_method
@@ -141,6 +142,8 @@ def open_for_collection(root: Path, task, method: Method, cameras: dict[str, tup
     (height, width)) when it does not exist; refuses a dataset recorded for another task
     configuration, method, set of cameras or camera codec."""
     cameras = cameras or {}
+    if not (root / layout.INFO).exists() and (root / layout.JOURNAL).is_file():
+        recover_if_unlocked(root)  # a creation killed after its commit landed: the dataset is there
     if not (root / layout.INFO).exists():
         return DipaDataset.create(root, DatasetSpec.from_task(task, method=method.name,
                                                               takeover=method.takeover is not None),
@@ -232,14 +235,16 @@ def collect(config: CollectConfig, progress: Callable[[Episode, int], None] | No
         check_gate_operator(operator)
     root = Path(config.dataset)
     undo = None if (root / layout.INFO).exists() else undo_new_folder(root)
+    # only a dataset this call created is its to take back: another collect may be creating the same one
+    created: list[bool] = []
     try:
-        return _collect(config, method, task, operator, root, progress)
+        return _collect(config, method, task, operator, root, progress, created)
     except TaskConfigError as err:  # a robot that does not match its task file
-        if undo and not _holds_episodes(root):
+        if undo and created and not _holds_episodes(root):
             undo()
         raise DipaError(str(err)) from None
     except BaseException:
-        if undo and not _holds_episodes(root):
+        if undo and created and not _holds_episodes(root):
             undo()
         raise
 
@@ -303,12 +308,16 @@ def _holds_episodes(root: Path) -> bool:
 
 
 def _collect(config: CollectConfig, method: Method, task, operator, root: Path,
-             progress: Callable[[Episode, int], None] | None) -> CollectSummary:
+             progress: Callable[[Episode, int], None] | None, created: list[bool]) -> CollectSummary:
+    """``collect`` once the options are checked; appends to ``created`` once it has created the dataset."""
     takeover = config.takeover_config()
     width, height = config.camera_size
+    new = not (root / layout.INFO).exists()
     with (open_for_collection(root, task, method, {name: (height, width) for name in config.cameras},
                               config.camera_codec) as ds,
           video.scratch_folder() if config.cameras else contextlib.nullcontext() as scratch):
+        if new:
+            created.append(True)
         drivers = _driving_systems(ds, config.iteration, task) if takeover else ()
         codec = config.camera_codec or ds.camera_codec or video.DEFAULT_CODEC
         streams = CameraStreams(ds.video_keys, ds.fps, Path(scratch), codec) if config.cameras else None
