@@ -23,13 +23,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
 from dipa_cli.cli import cli
-from dipa_cli.dataset import DipaDataset, layout
+from dipa_cli.convert import mcap_import
+from dipa_cli.convert.mcap_import import dipa_export_mapping
+from dipa_cli.dataset import DipaDataset, layout, video
+from dipa_cli.dataset.io_utils import read_parquet
 from dipa_cli.dataset.storage import WriterLock
 from dipa_cli.dataset.verify import verify
+from dipa_cli.errors import DatasetError
 
 ROUNDS = int(os.environ.get("DIPA_KILL_ROUNDS", "1"))
 SEED = int(os.environ.get("DIPA_KILL_SEED", "0"))
@@ -341,3 +347,88 @@ def test_two_collects_at_once_lose_nothing(tmp_path):
             code, out, err = invoke("dataset", "validate", "--dataset", root)
             assert code == 0, (out, err)
             assert DipaDataset.open(root).num_episodes == recorded
+
+
+# A link swapped in between a check and the use ------------------------------------------------
+
+SWAPPER = textwrap.dedent("""
+    import os, sys, time
+    path, genuine, outside, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    link, copy = path + ".swap-link", path + ".swap-file"
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        os.symlink(outside, link)
+        os.replace(link, path)
+        os.link(genuine, copy)
+        os.replace(copy, path)
+""")
+
+
+def read_while_swapped(path: Path, outside: Path, read, seconds: float = 1.5) -> tuple[list, int]:
+    """Call ``read()`` over and over while another process replaces ``path`` by a link to
+    ``outside`` and back as fast as it can; returns what the reads returned and how many were
+    refused for the link."""
+    genuine = path.parent.parent / f"genuine-{path.name}"  # outside the dataset's folders that are read
+    os.link(path, genuine)
+    swapper = subprocess.Popen([sys.executable, "-c", SWAPPER, str(path), str(genuine), str(outside), str(seconds)])
+    results, refused = [], 0
+    try:
+        while swapper.poll() is None:
+            try:
+                results.append(read())
+            except DatasetError as err:
+                assert "symbolic link" in str(err) or "is missing" in str(err), err
+                refused += 1
+    finally:
+        swapper.wait()
+        os.replace(genuine, path)
+    return results, refused
+
+
+def outside_copy(source: Path, tmp_path: Path, change) -> Path:
+    """A file of the same kind as ``source`` with other content, outside the dataset."""
+    outside = tmp_path / "outside" / source.name
+    outside.parent.mkdir(exist_ok=True)
+    change(source, outside)
+    return outside
+
+
+def test_a_data_file_swapped_for_a_link_after_its_check_is_never_read_through(template, tmp_path):
+    """A reader opens a data file once and checks the opened file: a link put in its place
+    after a check by name cannot make it read a file outside the dataset (it once checked the
+    name, then opened the name again)."""
+    root = fresh(template, tmp_path, "ws") / "ds"
+    path = root / "data/chunk-000/file-000.parquet"
+    genuine = pq.read_table(path)
+
+    def scaled(source, outside):
+        table = pq.read_table(source)
+        column = table.schema.get_field_index("index")
+        pq.write_table(table.set_column(column, "index", pa.array(np.arange(table.num_rows) + 10**6)), outside)
+
+    outside = outside_copy(path, tmp_path, scaled)
+    results, refused = read_while_swapped(path, outside, lambda: read_parquet(path))
+    assert results and refused, (len(results), refused)  # both sides of the swap were met
+    assert all(table.equals(genuine) for table in results), "a read went through the link"
+
+
+def test_a_video_swapped_for_a_link_after_its_check_is_never_read_through(template, tmp_path):
+    root = fresh(template, tmp_path, "ws") / "cam"
+    (path,) = (root / "videos").rglob("*.mp4")
+    outside = outside_copy(path, tmp_path, lambda source, out: shutil.copy(
+        tmp_path / "ws/rec.mcap", out))  # not a video: a read through the link fails as unreadable
+    results, refused = read_while_swapped(path, outside, lambda: video.probe(path, "the test"))
+    assert results and refused, (len(results), refused)
+    assert set(results) == {video.probe(path, "the test")}
+
+
+def test_a_recording_swapped_for_a_link_after_its_check_is_never_read_through(template, tmp_path):
+    ws = fresh(template, tmp_path, "ws")
+    (ws / "in").mkdir()
+    path = ws / "in/rec.mcap"
+    shutil.copy(ws / "rec.mcap", path)
+    outside = outside_copy(path, tmp_path, lambda source, out: out.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64))
+    results, refused = read_while_swapped(path, outside, lambda: mcap_import._read(path, lambda m: dipa_export_mapping()))
+    assert results and refused, (len(results), refused)
+    assert {len(messages[mcap_import.dipa_export_mapping().topics[0]]) for messages, _, _ in results} == {
+        len(mcap_import._read(path, lambda m: dipa_export_mapping())[0][dipa_export_mapping().topics[0]])}

@@ -22,7 +22,7 @@ import io
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, BinaryIO, Callable, Sequence
 
 import numpy as np
 
@@ -249,13 +249,17 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
           ) -> tuple[dict[str, list[tuple[int, Any]]], dict[str, dict], Mapping]:
     """The metadata records, the mapping ``choose`` picks for them, and the decoded messages
     per mapped topic as (log time, message) in log-time order."""
+    with paths.open_regular(Path(path)) as f:  # opened once: what was checked is what is read
+        return _read_from(f, path, choose)
+
+
+def _read_from(f: BinaryIO, path: Path, choose: Callable[[dict[str, dict]], Mapping]
+               ) -> tuple[dict[str, list[tuple[int, Any]]], dict[str, dict], Mapping]:
     from mcap.reader import make_reader
 
     damaged = f"{path} is not a complete MCAP file (truncated or damaged"
-    paths.check_regular_file(Path(path))
     try:
-        with open(path, "rb") as f:
-            metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
     except OSError:
         raise
     except Exception as err:
@@ -273,29 +277,29 @@ def _read(path: Path, choose: Callable[[dict[str, dict]], Mapping]
         factories.append(DecoderFactory())
     messages: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=factories)
-            summary = reader.get_summary()
-            if summary is None:
-                raise RecordingError(f"{damaged}: it has no summary section)")
-            unpacked = sum(c.uncompressed_size for c in summary.chunk_indexes)
-            if unpacked > limits.MAX_RECORDING_BYTES:
-                raise RecordingError(f"{path} unpacks to {unpacked} bytes; dipa reads recordings of at most "
-                                     f"{limits.MAX_RECORDING_BYTES}")
-            channels = {c.topic: c for c in summary.channels.values()}
-            absent = [t for t in topics if t not in channels]
-            if absent:
-                have = ", ".join(sorted(channels)[:12]) or "none"
-                raise RecordingError(f"{path} has no topic {absent[0]} (its topics: {have})")
-            want = ENCODINGS[mapping.encoding]
-            for topic in topics:
-                got = channels[topic].message_encoding
-                if got != want:
-                    raise RecordingError(f"{path}: topic {topic} has message encoding {got!r}, but the mapping "
-                                         f"says {mapping.encoding} ({want}); dipa reads "
-                                         + ", ".join(f"{k} ({v})" for k, v in ENCODINGS.items()))
-            for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
-                messages[channel.topic].append((message.log_time, decoded))
+        f.seek(0)
+        reader = make_reader(f, decoder_factories=factories)
+        summary = reader.get_summary()
+        if summary is None:
+            raise RecordingError(f"{damaged}: it has no summary section)")
+        unpacked = sum(c.uncompressed_size for c in summary.chunk_indexes)
+        if unpacked > limits.MAX_RECORDING_BYTES:
+            raise RecordingError(f"{path} unpacks to {unpacked} bytes; dipa reads recordings of at most "
+                                 f"{limits.MAX_RECORDING_BYTES}")
+        channels = {c.topic: c for c in summary.channels.values()}
+        absent = [t for t in topics if t not in channels]
+        if absent:
+            have = ", ".join(sorted(channels)[:12]) or "none"
+            raise RecordingError(f"{path} has no topic {absent[0]} (its topics: {have})")
+        want = ENCODINGS[mapping.encoding]
+        for topic in topics:
+            got = channels[topic].message_encoding
+            if got != want:
+                raise RecordingError(f"{path}: topic {topic} has message encoding {got!r}, but the mapping "
+                                     f"says {mapping.encoding} ({want}); dipa reads "
+                                     + ", ".join(f"{k} ({v})" for k, v in ENCODINGS.items()))
+        for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics, log_time_order=True):
+            messages[channel.topic].append((message.log_time, decoded))
     except (RecordingError, OSError):
         raise
     except (json.JSONDecodeError, UnicodeDecodeError) as err:

@@ -35,14 +35,14 @@ def column_to_numpy(column: pa.ChunkedArray | pa.Array, width: int | None) -> np
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     """``pq.read_table`` with unreadable or incomplete files, and missing columns, reported as
     a ``DatasetError``."""
-    paths.check_regular_file(path)
     try:
-        metadata = pq.read_metadata(path)
-        size = _decoded_bytes(metadata)
-        if size > limits.MAX_DECODED_BYTES:
-            raise DatasetError(f"{path} declares {metadata.num_rows} rows, {size} bytes once decoded (more than "
-                               f"the {limits.MAX_DECODED_BYTES} one file may take); it was not read")
-        return pq.read_table(path, columns=columns)
+        with paths.open_regular(path) as f:  # opened once: what was checked is what is read
+            metadata = pq.read_metadata(f)
+            size = _decoded_bytes(metadata)
+            if size > limits.MAX_DECODED_BYTES:
+                raise DatasetError(f"{path} declares {metadata.num_rows} rows, {size} bytes once decoded (more "
+                                   f"than the {limits.MAX_DECODED_BYTES} one file may take); it was not read")
+            return pq.read_table(f, columns=columns)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(f"{path} cannot be read: {str(err).splitlines()[0]}") from None
 

@@ -15,6 +15,7 @@ import os
 import stat
 import tomllib
 from pathlib import Path, PurePosixPath
+from typing import BinaryIO
 
 from dipa_cli import limits
 from dipa_cli.errors import DatasetError
@@ -120,9 +121,11 @@ def check_no_links_under(root: Path) -> None:
                            f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
 
 
-def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
-    """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
-    would block), or over ``limit`` bytes."""
+def open_regular(path: Path, *, missing: str | None = None) -> BinaryIO:
+    """``path`` opened for reading, refused when it is a link, not a regular file (a FIFO would
+    block) or a device: opened once and the opened file checked (``fstat``), so a link swapped in
+    after a check by name cannot lead elsewhere. Libraries that take a file object read this one;
+    those that take only a name get ``fd_path`` of it."""
     try:
         # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses it
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
@@ -133,13 +136,26 @@ def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
             raise DatasetError(f"{path} is a symbolic link; a dataset may not hold links "
                                f"(copy the file in instead)") from None
         raise DatasetError(f"{path} cannot be read: {err.strerror}") from None
-    info = os.fstat(fd)
-    if not stat.S_ISREG(info.st_mode):
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
         os.close(fd)
-        _check_regular_mode(path, info.st_mode)
-    with os.fdopen(fd, "rb") as f:
-        if info.st_size > limit:
-            raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
+        _check_regular_mode(path, mode)
+    return os.fdopen(fd, "rb")
+
+
+def fd_path(f: BinaryIO) -> str:
+    """A name of the file ``f`` has open (Linux's ``/proc/self/fd``), for a library that opens
+    files only by name: it names the opened file, whatever the path now holds."""
+    return f"/proc/self/fd/{f.fileno()}"
+
+
+def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
+    """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
+    would block), or over ``limit`` bytes."""
+    with open_regular(path, missing=missing) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise DatasetError(f"{path} is {size} bytes, more than the {limit} a file of its "
                                f"kind may have; refused unread")
         data = f.read(limit + 1)
     if len(data) > limit:

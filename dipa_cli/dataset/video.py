@@ -20,6 +20,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -196,25 +197,34 @@ def info(path: Path) -> dict:
     return get_video_info(path, video_encoder=encoder_config(codec))
 
 
-def check_file(path: Path, where: str) -> None:
-    """Refuse a video file that is a link, not a regular file, or larger than a video may be."""
+@contextlib.contextmanager
+def open_video(path: Path, where: str) -> Iterator[str]:
+    """A name of the video file ``path`` opened once (``paths.open_regular``: refused when it is a
+    link or not a regular file), for PyAV and LeRobot, which open files by name; refused too when
+    it is larger than a video may be."""
     try:
-        paths.check_regular_file(path)
+        f = paths.open_regular(path)
     except DatasetError as err:
         raise DatasetError(f"{where}: {err}") from None
-    st = os.lstat(path)
-    if st.st_size > limits.MAX_VIDEO_BYTES:
-        raise DatasetError(f"{where}: {path} is {st.st_size} bytes, more than the {limits.MAX_VIDEO_BYTES} "
-                           f"a video file may have; refused unread")
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limits.MAX_VIDEO_BYTES:
+            raise DatasetError(f"{where}: {path} is {size} bytes, more than the {limits.MAX_VIDEO_BYTES} "
+                               f"a video file may have; refused unread")
+        yield paths.fd_path(f)
 
 
 def probe(path: Path, where: str) -> tuple[int, int, float]:
     """(width, height, duration in seconds) of the first video stream of ``path``."""
+    with open_video(path, where) as name:
+        return _probe(name, path, where)
+
+
+def _probe(name: str, path: Path, where: str) -> tuple[int, int, float]:
     import av
 
-    check_file(path, where)
     try:
-        with av.open(str(path)) as container:
+        with av.open(name) as container:
             if not container.streams.video:
                 raise DatasetError(f"{where}: {path} holds no video stream")
             stream = container.streams.video[0]
@@ -234,17 +244,18 @@ def decode(segment: VideoSegment, length: int, fps: int, shape: tuple[int, int, 
     decoder at the timestamps LeRobot asks for."""
     from lerobot.datasets.video_utils import FrameTimestampError, decode_video_frames
 
-    width, height, _ = probe(segment.path, where)
-    if (height, width, 3) != tuple(shape):
-        raise DatasetError(f"{where}: {segment.path} has {width}×{height} frames, the feature says "
-                           f"{shape[1]}×{shape[0]}")
-    timestamps = [segment.from_timestamp + i / fps for i in range(length)]
-    try:
-        frames = decode_video_frames(segment.path, timestamps, TIMESTAMP_TOLERANCE_S, backend="pyav",
-                                     return_uint8=True)
-    except (FrameTimestampError, OSError, ValueError) as err:
-        raise DatasetError(f"{where}: {segment.path} lacks frames of the episode "
-                           f"({str(err).splitlines()[0]})") from None
+    with open_video(segment.path, where) as name:
+        width, height, _ = _probe(name, segment.path, where)
+        if (height, width, 3) != tuple(shape):
+            raise DatasetError(f"{where}: {segment.path} has {width}×{height} frames, the feature says "
+                               f"{shape[1]}×{shape[0]}")
+        timestamps = [segment.from_timestamp + i / fps for i in range(length)]
+        try:
+            frames = decode_video_frames(name, timestamps, TIMESTAMP_TOLERANCE_S, backend="pyav",
+                                         return_uint8=True)
+        except (FrameTimestampError, OSError, ValueError) as err:
+            raise DatasetError(f"{where}: {segment.path} lacks frames of the episode "
+                               f"({str(err).splitlines()[0]})") from None
     return frames.permute(0, 2, 3, 1).numpy()
 
 

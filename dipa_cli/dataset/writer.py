@@ -484,7 +484,8 @@ def check_files(root: Path, info: dict) -> None:
                 raise DatasetError(f"{path} is not a LeRobot file name (chunk-CCC/file-FFF.parquet); "
                                    f"LeRobot would read it as data — move it out of the dataset")
             try:
-                rows[folder][number] = pq.read_metadata(paths.check_regular_file(path)).num_rows
+                with paths.open_regular(path) as f:
+                    rows[folder][number] = pq.read_metadata(f).num_rows
             except (pa.ArrowException, OSError, DatasetError) as err:
                 raise DatasetError(f"{path} cannot be read ({str(err).splitlines()[0]}); nothing was written "
                                    f"— restore the file from a copy (`dipa dataset verify`)") from None
