@@ -4,6 +4,7 @@ library function; errors become one line on stderr and exit status 2, here and o
 from __future__ import annotations
 
 import difflib
+import errno
 import os
 import signal
 import sys
@@ -25,6 +26,13 @@ VOCABULARY = {
     "--experiment": "a dipa run folder",
 }
 """The options whose names people mix up (``--iters``, ``--episode``), with what each means."""
+
+
+_KEPT = "; what was committed before is kept"
+_NO_ROOM = {errno.ENOSPC: f" — the disk is full: free some space and run the command again{_KEPT}",
+            errno.EDQUOT: f" — over the disk quota: free some space and run the command again{_KEPT}",
+            errno.EFBIG: f" — a file would pass the size this process or file system allows{_KEPT}"}
+"""Advice after a write that found no room; every write of a dataset is a commit that lands whole or not at all."""
 
 
 class DipaGroup(click.Group):
@@ -67,7 +75,8 @@ class DipaGroup(click.Group):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             sys.exit(141)
         except OSError as err:
-            click.echo(f"error: {err.strerror or err}{f': {err.filename}' if err.filename else ''}", err=True)
+            advice = _NO_ROOM.get(err.errno, "")
+            click.echo(f"error: {err.strerror or err}{f': {err.filename}' if err.filename else ''}{advice}", err=True)
             sys.exit(2)
         except Exception as err:
             if type(err).__module__ == "mujoco" and "OpenGL" in str(err):

@@ -21,6 +21,7 @@ commit, never a commit half-landed.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -182,6 +183,15 @@ class Transaction:
         self._deletes: list[str] = []
         self._entries: dict[str, dict] = {}  # manifest entries of content staged as bytes
         self._recorded: list[Path] = []
+        self._landed = False
+
+    def __enter__(self) -> "Transaction":
+        return self
+
+    def __exit__(self, kind, *_) -> None:
+        """A block that fails while staging (a full disk, a refused value) leaves no temporaries."""
+        if kind is not None:
+            self.abort()
 
     def stage_path(self, relative: Path) -> Path:
         """A temporary path to write the new content of ``relative`` into."""
@@ -211,16 +221,14 @@ class Transaction:
         except BaseException:
             self.abort()
             raise
-        landed = False
         try:
             with committing(self.root):
                 write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
-                landed = True
+                self._landed = True
                 # no sweep for leftovers here: the writer swept them when it opened the dataset
                 _apply(self.root, journal)
         except BaseException:
-            if not landed:  # after the commit point the journal owns the temporaries
-                self.abort()
+            self.abort()
             raise
 
     def _stage_manifest(self) -> None:
@@ -243,6 +251,8 @@ class Transaction:
         self._renames.insert(0, self._renames.pop())  # first: the last rename (info.json) marks a dataset
 
     def abort(self) -> None:
+        if self._landed:  # after the commit point the journal owns the temporaries
+            return
         for tmp, _ in self._renames:
             (self.root / tmp).unlink(missing_ok=True)
         self._renames.clear()
@@ -381,8 +391,11 @@ class WriterLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-        except PermissionError:
-            raise DatasetError(f"{self.root} is read-only here; it cannot be written") from None
+        except OSError as err:
+            if err.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise
+            raise DatasetError(f"{self.root} is read-only here ({err.strerror}); it cannot be written — "
+                               f"copy it to a folder you can write to") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -76,11 +76,11 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
     try:
         roll_forward(root)  # what a killed creation left
         _check_new_folder(root)  # another creation may have ended between the check above and the lock
-        tx = Transaction(root)
-        write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.stage_bytes(layout.INFO, dumps_json(info))  # info.json last: it marks a dataset
-        tx.commit()
+        with Transaction(root) as tx:
+            write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.stage_bytes(layout.INFO, dumps_json(info))  # info.json last: it marks a dataset
+            tx.commit()
     except BaseException:
         lock.release()
         raise
@@ -229,18 +229,18 @@ class DatasetWriter:
         history.sort(key=lambda e: e["iteration"])
         meta = dict(self.ds.meta, sigma_history=history)
         sidecar.validate_sidecar(meta)
-        tx = Transaction(self.ds.root)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.commit()
         self.ds.meta = meta
 
     def record_workload(self, entries: Sequence[dict]) -> None:
         """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
         meta = dict(self.ds.meta, workload=self.ds.workload + [dict(e) for e in entries])
         sidecar.validate_sidecar(meta)
-        tx = Transaction(self.ds.root)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.commit()
         self.ds.meta = meta
 
     def record_artifacts(self, folder: Path) -> None:
@@ -286,13 +286,13 @@ class DatasetWriter:
                            ("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
             episodes = episodes.set_column(episodes.schema.get_field_index(col), col,
                                            pa.array(np.full(episodes.num_rows, value, np.int64)))
-        tx = Transaction(self.ds.root)
-        write_data_file(data, tx.stage_path(layout.data_path(number)))
-        write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
-        for other, _, _ in files[1:]:
-            tx.stage_delete(layout.data_path(other))
-            tx.stage_delete(layout.episodes_path(other))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            write_data_file(data, tx.stage_path(layout.data_path(number)))
+            write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
+            for other, _, _ in files[1:]:
+                tx.stage_delete(layout.data_path(other))
+                tx.stage_delete(layout.episodes_path(other))
+            tx.commit()
         self._written = [(number, data, episodes)]
 
     def drop_episodes(self, episode_ids: Sequence[int]) -> None:
@@ -359,8 +359,7 @@ class DatasetWriter:
         """One commit of data and episodes file ``number`` with the statistics, sidecar and
         info.json that describe the dataset after it; files ``replaced`` are deleted in it,
         ``videos`` ((final path, source, move or copy)) added, ``dropped_videos`` deleted."""
-        tx = Transaction(self.ds.root)
-        try:
+        with Transaction(self.ds.root) as tx:
             write_data_file(data, tx.stage_path(layout.data_path(number)))
             write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
             for other in replaced:
@@ -373,10 +372,7 @@ class DatasetWriter:
             tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
             tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
             tx.stage_bytes(layout.INFO, dumps_json(info))
-        except BaseException:
-            tx.abort()
-            raise
-        tx.commit()
+            tx.commit()
         self.ds.info, self.ds.meta, self._stats = info, meta, new_stats
 
     def _check_episode(self, ep: Episode, index: int, frame_rules: rules.FrameRules) -> None:
