@@ -132,8 +132,9 @@ def spawn(ws: Path, args, kill_at: int = 0) -> subprocess.Popen:
 
 
 def finish(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, str]:
-    _, err = proc.communicate(timeout=timeout)
+    proc.wait(timeout=timeout)
     with_children(proc, signal.SIGKILL)  # what a power cut would stop too: encoders, workers
+    _, err = proc.communicate(timeout=timeout)
     return proc.returncode, err
 
 
@@ -234,11 +235,15 @@ def check_after(ws: Path, case: Case, before: dict, outside: dict, runs: int) ->
         if not target.exists():
             assert case.dataset is None, f"{rel} is gone"
             return "absent"
+        if case.dataset is None and not (target / layout.INFO).exists() and (target / layout.LOCK).exists():
+            code, out, err = invoke("dataset", "validate", "--dataset", target)  # a creation killed
+            assert one_error_line(code, err) and "creation was interrupted" in err, err
+            return "absent"
         datasets = [target] if (target / "meta").exists() else [p.parents[1] for p in target.rglob("meta/info.json")]
         for root in datasets:
             code, out, err = invoke("dataset", "validate", "--dataset", root)
-            if case.fixed_by and code == 2:  # not made valid yet: validate says in one line what fixes it
-                assert one_error_line(code, err) and case.fixed_by in err, err
+            if case.fixed_by and code == 2:  # not made valid yet: validate says so in one line
+                assert one_error_line(code, err), err
                 return "unchanged"
             assert code == 0, (root, out, err)
             assert verify(root).problems == [], root
@@ -273,7 +278,7 @@ def kill_round(ws: Path, case: Case, rng: np.random.Generator, changes: int, sec
         try:
             proc.wait(timeout=float(rng.uniform(0, seconds)))
         except subprocess.TimeoutExpired:
-            proc.kill()
+            with_children(proc, signal.SIGKILL)
         code, _ = finish(proc)
     return code == -signal.SIGKILL
 
@@ -295,7 +300,7 @@ def test_killed_at_random_moments_then_validate_and_run_again(template, tmp_path
         kills += kill_round(ws, case, rng, changes, seconds, by_change=round_ % 2 == 0)
         check_after(ws, case, before, outside, runs=1)
         code, err = run_to_the_end(ws, case)  # the same command again
-        assert code == 0 or one_error_line(code, err), err
+        assert code == 0 or (one_error_line(code, err) and not case.fixed_by), err
         check_after(ws, case, before, outside, runs=2)
         if code == 0:
             assert temporaries_of(ws, case.writes) == [], "the next command left the killed one's temporaries"

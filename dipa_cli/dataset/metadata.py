@@ -274,6 +274,9 @@ def check_is_dipa_dataset(root: Path) -> None:
     paths.check_no_links(root, layout.INFO, "the dataset")
     info_path = root / layout.INFO
     if not info_path.exists():
+        if (root / layout.LOCK).is_file() and not paths.links_under(root / "meta"):
+            raise DatasetError(f"{root} holds a dataset whose creation was interrupted (no meta/info.json yet); "
+                               f"run the command that creates it again, or remove the folder")
         if (root / "meta" / "info.json").exists() or (root / "meta").exists():
             raise DatasetError(f"{root} has no meta/info.json: not a LeRobot dataset")
         raise DatasetError(f"{root} is not a dataset (no meta/info.json)")

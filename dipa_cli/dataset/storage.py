@@ -41,7 +41,8 @@ _TMP_SUFFIX = re.compile(rf"{re.escape(layout.TMP_MARK)}(\d+)-[0-9a-f]{{8}}$")
 _COMMITTED_FILES = re.compile(
     r"^(meta/(info\.json|stats\.json|dipa\.json|manifest\.json|tasks\.parquet)"
     r"|(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
-    r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
+    r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4"
+    r"|dipa/policies/iter-\d{3,}/current\.json)$")  # a checkpoint set's switch lands with its manifest entries
 _DELETABLE_FILES = re.compile(r"^((data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
                               r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
 
@@ -238,15 +239,15 @@ class Transaction:
         elif self._reseal:
             files = {rel: e for rel, e in files.items() if manifest.is_recorded_artifact(rel)}
             files |= manifest.scan(self.root, artifacts=False)
-        for tmp, final in self._renames:
-            files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
-        for rel in self._deletes:
-            files.pop(rel, None)
-        for folder in self._recorded:
+        for folder in self._recorded:  # first: a file staged in a recorded folder is listed as staged
             prefix = f"{folder.as_posix()}/"
             files = {rel: e for rel, e in files.items() if not rel.startswith(prefix)}
             files |= {rel: manifest.file_entry(self.root / rel)
                       for rel in manifest.files_under(self.root, folder) if manifest.is_covered(rel)}
+        for tmp, final in self._renames:
+            files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
+        for rel in self._deletes:
+            files.pop(rel, None)
         self.stage_path(layout.MANIFEST).write_bytes(manifest.encode(files))
         self._renames.insert(0, self._renames.pop())  # first: the last rename (info.json) marks a dataset
 

@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Callable
 
 from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.dataset.storage import reading
@@ -39,19 +41,56 @@ def _compare(root: Path) -> VerifyReport:
     report.problems += [f"link: {link.relative_to(root)} (a dataset may not hold links; nothing behind it was read)"
                         for link in paths.links_under(root)]
     present = set(manifest.files_under(root, Path(".")))
+    stale = _stale_checkpoints(root)
+
+    def problem(text: str, rel: str) -> None:
+        if stale(rel):
+            report.notes.append(f"{text} — in a checkpoint set that is not current (replaced, or left by a "
+                                f"killed training); nothing reads it and the next training removes it")
+        else:
+            report.problems.append(text)
+
     for rel, want in files.items():
         path = root / rel
         if rel not in present:
-            report.problems.append(f"missing: {rel}")
+            problem(f"missing: {rel}", rel)
             continue
         size = path.stat().st_size
         if size < want["size"]:
-            report.problems.append(f"truncated: {rel} ({size} of {want['size']} bytes)")
+            problem(f"truncated: {rel} ({size} of {want['size']} bytes)", rel)
         elif size != want["size"] or manifest.file_entry(path)["sha256"] != want["sha256"]:
-            report.problems.append(f"altered: {rel} (content differs from the manifest)")
+            problem(f"altered: {rel} (content differs from the manifest)", rel)
     for rel in sorted(present - set(files)):
         if manifest.is_covered(rel):
-            report.problems.append(f"unlisted: {rel}")
+            problem(f"unlisted: {rel}", rel)
         elif rel not in manifest.NOT_CONTENT and not manifest.is_temporary(PurePosixPath(rel)):
             report.notes.append(f"unlisted (not covered by the manifest): {rel}")
     return report
+
+
+_CHECKPOINT = re.compile(r"dipa/policies/(iter-\d{3,})/((set|seed)-[0-9a-f]+)/.+")
+
+
+def _stale_checkpoints(root: Path) -> Callable[[str], bool]:
+    """Whether a file is in a checkpoint folder its iteration's ``current.json`` does not name
+    (a replaced set, one a killed training renamed into place before its switch, a seed folder
+    of the layout before sets): what the next training removes. An iteration without a
+    readable ``current.json`` has none."""
+    current: dict[str, str | None] = {}
+
+    def stale(rel: str) -> bool:
+        match = _CHECKPOINT.fullmatch(rel)
+        if not match:
+            return False
+        iteration = match.group(1)
+        if iteration not in current:
+            path = root / manifest.RECORDED_ARTIFACTS / iteration / "current.json"
+            try:
+                pointer = paths.read_json(path) if path.exists() else None
+            except DatasetError:
+                pointer = None
+            name = pointer.get("set") if isinstance(pointer, dict) else None
+            current[iteration] = name if isinstance(name, str) else None
+        return current[iteration] is not None and match.group(2) != current[iteration]
+
+    return stale

@@ -9,8 +9,9 @@ training, read as untrusted input (a dataset may come from another machine).
 Writing (``new_set``, under the dataset's writer lock): a training writes every seed into a
 staging folder ``dipa/.staging-iter-003-set.tmp-<hex>/`` (outside ``dipa/policies/``, which the
 content manifest covers), renames it to ``set-<id>`` once every seed is written, then replaces
-``current.json`` (``os.replace``). A reader finds the old set or the new one: never a mix, never
-none.
+``current.json`` in one commit with the manifest's entries of the new set (``storage.Transaction``).
+A reader finds the old set or the new one: never a mix, never none; ``verify`` checks only the
+set ``current.json`` names (another is one replaced, or one a killed training left).
 
 Reading (``load_set``) holds a shared ``flock`` on the iteration folder while it resolves
 ``current.json`` and loads every seed; the systems then live in memory. A replaced set is
@@ -37,7 +38,7 @@ from typing import Any, Iterator
 from dipa_cli.artifacts import POLICIES_DIR
 from dipa_cli.dataset import layout, manifest, paths
 from dipa_cli.dataset.paths import check_name, check_no_links
-from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
+from dipa_cli.dataset.storage import Transaction, dumps_json
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.system import MAX_JSON_BYTES, SYSTEM_FILE, LearnedSystem, parse_json, sha256_hex
 
@@ -209,7 +210,12 @@ class SetBuilder:
         os.rename(self.staging, folder / name)
         pointer = {"format": SET_FORMAT, "version": SET_FORMAT_VERSION, "iteration": self.iteration,
                    "set": name, "seeds": seeds}
-        write_bytes_atomic(folder / CURRENT_FILE, dumps_json(pointer))  # the switch
+        # the switch, in one commit with the manifest's entries of the new set: a process killed
+        # at any point leaves a dataset that verifies (a set that is not current is not checked)
+        with Transaction(self.root) as tx:
+            tx.record(folder.relative_to(self.root))
+            tx.stage_bytes((folder / CURRENT_FILE).relative_to(self.root), dumps_json(pointer))
+            tx.commit()
         self.published = folder / name
         _sweep_iteration(folder, keep=name)
 
