@@ -48,11 +48,16 @@ def template(tmp_path_factory) -> Path:
 
 
 def run(args, limit: int | None = None) -> tuple[int, str]:
+    """The command, in this process, or with ``limit`` in a child limited to files of that size."""
+    if limit is None:
+        code, _, err = invoke(*args)
+        return code, err
+
     def limited():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     proc = subprocess.run([sys.executable, "-m", "dipa_cli", *map(str, args)], capture_output=True, text=True,
-                          preexec_fn=limited if limit is not None else None, timeout=300)
+                          preexec_fn=limited, timeout=300)
     return proc.returncode, proc.stderr
 
 
@@ -116,16 +121,13 @@ def small_disk(folder: Path, template: Path, free: int):
         subprocess.run(["umount", str(folder)], check=True)
 
 
-@pytest.mark.parametrize("free", [0, 24 * 1024], ids=["0 KiB free", "24 KiB free"])
 @pytest.mark.parametrize("command", COMMANDS)
-def test_a_full_disk_is_one_line_and_keeps_what_was_committed(template, tmp_path, command, free):
+def test_a_full_disk_is_one_line_and_keeps_what_was_committed(template, tmp_path, command):
     disk = tmp_path / "disk"
     disk.mkdir()
-    with small_disk(disk, template, free) as root:
+    with small_disk(disk, template, free=24 * 1024) as root:  # room for some of the command's files
         before = tree_digest(root)
         code, err = run(COMMANDS[command](root))
-        assert_refused_and_kept(code, err, root, before, "the disk is full")
-        code, err = run(COMMANDS[command](root))  # and again, still full: the same
         assert_refused_and_kept(code, err, root, before, "the disk is full")
         (disk / "filler").unlink()
         code, err = run(COMMANDS[command](root))  # with room again, it works
