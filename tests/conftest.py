@@ -43,19 +43,29 @@ def episodes() -> list[Episode]:
 def kill_at_replace(n: int) -> None:
     """Make this process kill itself with SIGKILL at its n-th ``os.replace`` (0: never), as a
     power cut at that point of a commit would stop it: for the children of the crash tests."""
+    kill_at_file_change(n, ("replace",))
+
+
+def kill_at_file_change(n: int, calls=("replace", "rename", "unlink", "rmdir"), count_file: str | None = None) -> None:
+    """Make this process kill itself with SIGKILL at its n-th call of any of ``os``'s ``calls``
+    (0: never); with ``count_file``, write there how many it made when it exits."""
+    import atexit
     import signal
 
-    if not n:
-        return
-    real_replace, calls = os.replace, [0]
+    made = [0]
 
-    def replace(src, dst):
-        calls[0] += 1
-        if calls[0] == n:
-            os.kill(os.getpid(), signal.SIGKILL)
-        real_replace(src, dst)
+    def counted(call):
+        def change(*args, **kwargs):
+            made[0] += 1
+            if made[0] == n:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return call(*args, **kwargs)
+        return change
 
-    os.replace = replace
+    for name in calls:
+        setattr(os, name, counted(getattr(os, name)))
+    if count_file:
+        atexit.register(lambda: Path(count_file).write_text(str(made[0])))
 
 
 def tree_digest(root: Path) -> dict[str, str]:

@@ -44,24 +44,14 @@ FORMAT_1 = Path(__file__).parent / "data" / "format-1-before-pace"
 # A dipa command that kills itself at its n-th file system change (0: never) and writes how many
 # it made to COUNT_FILE when it exits.
 CHILD = textwrap.dedent("""
-    import atexit, os, signal, sys
-    kill_at, count_file, calls = int(os.environ["KILL_AT"]), os.environ["COUNT_FILE"], [0]
-
-    def counted(call):
-        def change(*args, **kwargs):
-            calls[0] += 1
-            if calls[0] == kill_at:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return call(*args, **kwargs)
-        return change
-
-    for name in ("replace", "rename", "unlink", "rmdir"):
-        setattr(os, name, counted(getattr(os, name)))
-    atexit.register(lambda: open(count_file, "w").write(str(calls[0])))
+    import os, sys
+    sys.path.insert(0, {tests!r})
+    from conftest import kill_at_file_change
+    kill_at_file_change(int(os.environ["KILL_AT"]), count_file=os.environ["COUNT_FILE"])
     sys.argv[0] = "dipa"
     from dipa_cli.cli import main
     main()
-""")
+""").format(tests=os.path.dirname(__file__))
 
 REACH = ("--task", "reach", "--iter", 1, "--commit-every", 0)
 LABEL_RULES = """\
@@ -357,11 +347,10 @@ def test_two_collects_at_once_lose_nothing(tmp_path):
 # A link swapped in between a check and the use ------------------------------------------------
 
 SWAPPER = textwrap.dedent("""
-    import os, sys, time
-    path, genuine, outside, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    import os, sys
+    path, genuine, outside, stop = sys.argv[1:]
     link, copy = path + ".swap-link", path + ".swap-file"
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    while not os.path.exists(stop):
         os.symlink(outside, link)
         os.replace(link, path)
         os.link(genuine, copy)
@@ -369,22 +358,25 @@ SWAPPER = textwrap.dedent("""
 """)
 
 
-def read_while_swapped(path: Path, outside: Path, read, seconds: float = 1.5) -> tuple[list, int]:
+def read_while_swapped(path: Path, outside: Path, read, enough: int = 10, timeout: float = 60) -> tuple[list, int]:
     """Call ``read()`` over and over while another process replaces ``path`` by a link to
-    ``outside`` and back as fast as it can; returns what the reads returned and how many were
-    refused for the link."""
+    ``outside`` and back as fast as it can, until ``enough`` reads found each (or ``timeout``);
+    returns what the reads returned and how many were refused for the link."""
     genuine = path.parent.parent / f"genuine-{path.name}"  # outside the dataset's folders that are read
+    stop = path.parent.parent / "stop-swapping"
     os.link(path, genuine)
-    swapper = subprocess.Popen([sys.executable, "-c", SWAPPER, str(path), str(genuine), str(outside), str(seconds)])
+    swapper = subprocess.Popen([sys.executable, "-c", SWAPPER, str(path), str(genuine), str(outside), str(stop)])
     results, refused = [], 0
+    deadline = time.monotonic() + timeout
     try:
-        while swapper.poll() is None:
+        while (len(results) < enough or refused < enough) and time.monotonic() < deadline:
             try:
                 results.append(read())
             except DatasetError as err:
                 assert "symbolic link" in str(err) or "is missing" in str(err), err
                 refused += 1
     finally:
+        stop.touch()
         swapper.wait()
         os.replace(genuine, path)
     return results, refused
@@ -433,7 +425,11 @@ def test_a_recording_swapped_for_a_link_after_its_check_is_never_read_through(te
     path = ws / "in/rec.mcap"
     shutil.copy(ws / "rec.mcap", path)
     outside = outside_copy(path, tmp_path, lambda source, out: out.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64))
-    results, refused = read_while_swapped(path, outside, lambda: mcap_import._read(path, lambda m: dipa_export_mapping()))
+    topic = dipa_export_mapping().topics[0]
+
+    def messages() -> int:
+        return len(mcap_import._read(path, lambda metadata: dipa_export_mapping())[0][topic])
+
+    results, refused = read_while_swapped(path, outside, messages)
     assert results and refused, (len(results), refused)
-    assert {len(messages[mcap_import.dipa_export_mapping().topics[0]]) for messages, _, _ in results} == {
-        len(mcap_import._read(path, lambda m: dipa_export_mapping())[0][dipa_export_mapping().topics[0]])}
+    assert set(results) == {messages()}

@@ -17,8 +17,8 @@ import numpy as np
 
 from dipa_cli import limits
 from dipa_cli.dataset import DatasetSpec, DipaDataset, Episode, layout, paths, rules, video
-from dipa_cli.dataset.validate import check_valid
 from dipa_cli.dataset.storage import recover_if_unlocked
+from dipa_cli.dataset.validate import check_valid
 from dipa_cli.errors import DatasetError, DipaError
 from dipa_cli.limits import check_range
 from dipa_cli.methods import Method, Takeover, get_method
