@@ -92,7 +92,7 @@ def read_only(folder: Path):
     try:
         yield
     finally:
-        subprocess.run(["umount", str(folder)], check=True)
+        unmount(folder)
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -118,7 +118,13 @@ def small_disk(folder: Path, template: Path, free: int):
             os.posix_fallocate(f.fileno(), 0, max(avail - free, 1))
         yield folder / "ds"
     finally:
-        subprocess.run(["umount", str(folder)], check=True)
+        unmount(folder)
+
+
+def unmount(folder: Path) -> None:
+    """Unmount ``folder``; lazily when a file in it is still open (so that a failing test leaves no mount)."""
+    if subprocess.run(["umount", str(folder)], capture_output=True).returncode != 0:
+        subprocess.run(["umount", "-l", str(folder)], check=True)
 
 
 @pytest.mark.parametrize("command", COMMANDS)
