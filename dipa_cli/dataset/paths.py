@@ -15,6 +15,7 @@ import os
 import stat
 import tomllib
 from pathlib import Path, PurePosixPath
+from typing import BinaryIO
 
 from dipa_cli import limits
 from dipa_cli.errors import DatasetError
@@ -125,9 +126,13 @@ def check_no_links_under(root: Path) -> None:
                            f"(copy the files in instead){f' ({len(links) - 1} more)' if len(links) > 1 else ''}")
 
 
-def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
-    """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
-    would block), or over ``limit`` bytes."""
+def open_regular(path: Path, *, missing: str | None = None, empty: bool = False) -> BinaryIO:
+    """``path`` opened for reading, refused when it is a link, not a regular file (a FIFO would
+    block), a device, or empty unless ``empty`` (no parquet, mp4, safetensors or MCAP file is
+    valid empty, and a file under /proc that says it is empty may block or consume what it
+    gives): opened once and the opened file checked (``fstat``), so a link swapped in after a
+    check by name cannot lead elsewhere. Libraries that take a file object read this one; those
+    that take only a name get ``fd_path`` of it."""
     try:
         # O_NONBLOCK: opening a FIFO must not wait for a writer; fstat then refuses it
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
@@ -142,11 +147,29 @@ def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
     if not stat.S_ISREG(info.st_mode):
         os.close(fd)
         _check_regular_mode(path, info.st_mode)
-    with os.fdopen(fd, "rb") as f:
-        if info.st_size == 0:  # not read: a file under /proc says it is empty and may give endless bytes
+    if info.st_size == 0 and not empty:
+        os.close(fd)
+        raise DatasetError(f"{path} is empty (0 bytes, as the kernel's files under /proc say they are); "
+                           f"nothing was read")
+    return os.fdopen(fd, "rb")
+
+
+def fd_path(f: BinaryIO) -> str:
+    """A name of the file ``f`` has open (Linux's ``/proc/self/fd``), for a library that opens
+    files only by name: it names the opened file, whatever the path now holds."""
+    return f"/proc/self/fd/{f.fileno()}"
+
+
+def read_file(path: Path, limit: int, *, missing: str | None = None) -> bytes:
+    """The bytes of ``path``, refused unread when it is a link, not a regular file (a FIFO
+    would block), or over ``limit`` bytes; an empty file is not read (``b""``: a file under
+    /proc says it is empty and may give endless bytes)."""
+    with open_regular(path, missing=missing, empty=True) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
             return b""
-        if info.st_size > limit:
-            raise DatasetError(f"{path} is {info.st_size} bytes, more than the {limit} a file of its "
+        if size > limit:
+            raise DatasetError(f"{path} is {size} bytes, more than the {limit} a file of its "
                                f"kind may have; refused unread")
         data = f.read(limit + 1)
     if len(data) > limit:

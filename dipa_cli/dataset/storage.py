@@ -21,6 +21,7 @@ commit, never a commit half-landed.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -40,7 +41,8 @@ _TMP_SUFFIX = re.compile(rf"{re.escape(layout.TMP_MARK)}(\d+)-[0-9a-f]{{8}}$")
 _COMMITTED_FILES = re.compile(
     r"^(meta/(info\.json|stats\.json|dipa\.json|manifest\.json|tasks\.parquet)"
     r"|(data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
-    r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
+    r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4"
+    r"|dipa/policies/iter-\d{3,}/current\.json)$")  # a checkpoint set's switch lands with its manifest entries
 _DELETABLE_FILES = re.compile(r"^((data|meta/episodes)/chunk-\d{3,}/file-\d{3,}\.parquet"
                               r"|videos/observation\.images\.[A-Za-z0-9_-]+/chunk-\d{3,}/file-\d{3,}\.mp4)$")
 
@@ -196,6 +198,15 @@ class Transaction:
         self._deletes: list[str] = []
         self._entries: dict[str, dict] = {}  # manifest entries of content staged as bytes
         self._recorded: list[Path] = []
+        self._landed = False
+
+    def __enter__(self) -> "Transaction":
+        return self
+
+    def __exit__(self, kind, *_) -> None:
+        """A block that fails while staging (a full disk, a refused value) leaves no temporaries."""
+        if kind is not None:
+            self.abort()
 
     def stage_path(self, relative: Path) -> Path:
         """A temporary path to write the new content of ``relative`` into."""
@@ -225,16 +236,14 @@ class Transaction:
         except BaseException:
             self.abort()
             raise
-        landed = False
         try:
             with committing(self.root):
                 write_bytes_atomic(self.root / layout.JOURNAL, dumps_json(journal))
-                landed = True
+                self._landed = True
                 # no sweep for leftovers here: the writer swept them when it opened the dataset
                 _apply(self.root, journal)
         except BaseException:
-            if not landed:  # after the commit point the journal owns the temporaries
-                self.abort()
+            self.abort()
             raise
 
     def _stage_manifest(self) -> None:
@@ -244,19 +253,21 @@ class Transaction:
         elif self._reseal:
             files = {rel: e for rel, e in files.items() if manifest.is_recorded_artifact(rel)}
             files |= manifest.scan(self.root, artifacts=False)
-        for tmp, final in self._renames:
-            files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
-        for rel in self._deletes:
-            files.pop(rel, None)
-        for folder in self._recorded:
+        for folder in self._recorded:  # first: a file staged in a recorded folder is listed as staged
             prefix = f"{folder.as_posix()}/"
             files = {rel: e for rel, e in files.items() if not rel.startswith(prefix)}
             files |= {rel: manifest.file_entry(self.root / rel)
                       for rel in manifest.files_under(self.root, folder) if manifest.is_covered(rel)}
+        for tmp, final in self._renames:
+            files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
+        for rel in self._deletes:
+            files.pop(rel, None)
         self.stage_path(layout.MANIFEST).write_bytes(manifest.encode(files))
         self._renames.insert(0, self._renames.pop())  # first: the last rename (info.json) marks a dataset
 
     def abort(self) -> None:
+        if self._landed:  # after the commit point the journal owns the temporaries
+            return
         for tmp, _ in self._renames:
             (self.root / tmp).unlink(missing_ok=True)
         self._renames.clear()
@@ -395,8 +406,11 @@ class WriterLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-        except PermissionError:
-            raise DatasetError(f"{self.root} is read-only here; it cannot be written") from None
+        except OSError as err:
+            if err.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise
+            raise DatasetError(f"{self.root} is read-only here ({err.strerror}); it cannot be written — "
+                               f"copy it to a folder you can write to") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

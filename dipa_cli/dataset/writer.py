@@ -33,7 +33,7 @@ from dipa_cli.dataset.io_utils import (
 from dipa_cli.dataset.layout import dipa_features, state_split
 from dipa_cli.dataset.metadata import DatasetMetadata, DatasetSpec, utc_now, with_cameras
 from dipa_cli.dataset.reader import DatasetReader
-from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json
+from dipa_cli.dataset.storage import Transaction, WriterLock, dumps_json, roll_forward
 from dipa_cli.errors import DatasetError
 
 
@@ -48,8 +48,7 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
         if layout.camera_of(layout.video_key(name)) is None:
             raise DatasetError(f"camera name {name!r} is not letters, digits, '_' and '-'")
         video.check_frame_size(width, height)
-    if (root / layout.INFO).exists() or (root.exists() and any(root.iterdir())):
-        raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
+    _check_new_folder(root)
     if spec.fps <= 0:
         raise DatasetError(f"fps must be positive, got {spec.fps}")
     meta = sidecar.new_sidecar(spec)
@@ -74,18 +73,33 @@ def create(root: str | Path, spec: DatasetSpec, *, task_string: str | None = Non
     }
     root.mkdir(parents=True, exist_ok=True)
     lock = WriterLock(root)
-    lock.acquire()
+    lock.acquire()  # another process creating the same dataset holds it: refused, naming that process
     try:
-        tx = Transaction(root)
-        write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.stage_bytes(layout.INFO, dumps_json(info))  # info.json last: it marks a dataset
-        tx.commit()
+        roll_forward(root)  # what a killed creation left
+        _check_new_folder(root)  # another creation may have ended between the check above and the lock
+        with Transaction(root) as tx:
+            write_tasks(tx.stage_path(layout.TASKS), task_string or spec.task_name)
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.stage_bytes(layout.INFO, dumps_json(info))  # info.json last: it marks a dataset
+            tx.commit()
     except BaseException:
         lock.release()
         raise
     return info, meta, lock
 
+
+def _check_new_folder(root: Path) -> None:
+    """Refuse a folder that holds a dataset or anything but what a creation holds before its commit
+    lands (the writer lock, temporaries, a journal): a creation killed before its end, or under way."""
+    if not root.exists():
+        return
+    meta = root / "meta"
+    leftovers = ({"meta"} >= {p.name for p in root.iterdir()} and not (root / layout.INFO).exists()
+                 and (not meta.exists() or (meta.is_dir() and not meta.is_symlink() and all(
+                     p.name in (layout.LOCK.name, layout.JOURNAL.name) or layout.TMP_MARK in p.name
+                     for p in meta.iterdir()))))
+    if not leftovers:
+        raise DatasetError(f"{root} already exists and is not empty; open it or choose another folder")
 
 
 class DatasetWriter:
@@ -222,9 +236,9 @@ class DatasetWriter:
         history.sort(key=lambda e: e["iteration"])
         meta = dict(self.ds.meta, sigma_history=history)
         sidecar.validate_sidecar(meta)
-        tx = Transaction(self.ds.root)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.commit()
         self.ds.meta = meta
 
     def record_method(self, method: str) -> None:
@@ -233,18 +247,18 @@ class DatasetWriter:
             raise DatasetError(f"{self.ds.root} records method {self.ds.method} already")
         meta = dict(self.ds.meta, method=method)
         sidecar.validate_sidecar(meta)
-        tx = Transaction(self.ds.root)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.commit()
         self.ds.meta = meta
 
     def record_workload(self, entries: Sequence[dict]) -> None:
         """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
         meta = dict(self.ds.meta, workload=self.ds.workload + [dict(e) for e in entries])
         sidecar.validate_sidecar(meta)
-        tx = Transaction(self.ds.root)
-        tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
+            tx.commit()
         self.ds.meta = meta
 
     def record_artifacts(self, folder: Path) -> None:
@@ -290,13 +304,13 @@ class DatasetWriter:
                            ("meta/episodes/chunk_index", chunk), ("meta/episodes/file_index", file)):
             episodes = episodes.set_column(episodes.schema.get_field_index(col), col,
                                            pa.array(np.full(episodes.num_rows, value, np.int64)))
-        tx = Transaction(self.ds.root)
-        write_data_file(data, tx.stage_path(layout.data_path(number)))
-        write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
-        for other, _, _ in files[1:]:
-            tx.stage_delete(layout.data_path(other))
-            tx.stage_delete(layout.episodes_path(other))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            write_data_file(data, tx.stage_path(layout.data_path(number)))
+            write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
+            for other, _, _ in files[1:]:
+                tx.stage_delete(layout.data_path(other))
+                tx.stage_delete(layout.episodes_path(other))
+            tx.commit()
         self._record_checked(number, data, deleted=[other for other, _, _ in files[1:]])
         self._written = [(number, data, episodes)]
 
@@ -364,8 +378,7 @@ class DatasetWriter:
         """One commit of data and episodes file ``number`` with the statistics, sidecar and
         info.json that describe the dataset after it; files ``replaced`` are deleted in it,
         ``videos`` ((final path, source, move or copy)) added, ``dropped_videos`` deleted."""
-        tx = Transaction(self.ds.root)
-        try:
+        with Transaction(self.ds.root) as tx:
             write_data_file(data, tx.stage_path(layout.data_path(number)))
             write_episodes_file(episodes, tx.stage_path(layout.episodes_path(number)))
             for other in replaced:
@@ -378,10 +391,7 @@ class DatasetWriter:
             tx.stage_bytes(layout.STATS, dumps_json(stats.to_json(new_stats), indent=None))
             tx.stage_bytes(layout.SIDECAR, dumps_json(meta, indent=None))
             tx.stage_bytes(layout.INFO, dumps_json(info))
-        except BaseException:
-            tx.abort()
-            raise
-        tx.commit()
+            tx.commit()
         self.ds.info, self.ds.meta, self._stats = info, meta, new_stats
         self._record_checked(number, data, deleted=replaced)
 
@@ -502,7 +512,8 @@ def check_files(root: Path, info: dict) -> None:
                 raise DatasetError(f"{path} is not a LeRobot file name (chunk-CCC/file-FFF.parquet); "
                                    f"LeRobot would read it as data — move it out of the dataset")
             try:
-                rows[folder][number] = pq.read_metadata(paths.check_regular_file(path)).num_rows
+                with paths.open_regular(path) as f:
+                    rows[folder][number] = pq.read_metadata(f).num_rows
             except (pa.ArrowException, OSError, DatasetError) as err:
                 raise DatasetError(f"{path} cannot be read ({str(err).splitlines()[0]}); nothing was written "
                                    f"— restore the file from a copy (`dipa dataset verify`)") from None
