@@ -206,14 +206,16 @@ def test_run_resumes_after_a_kill_with_the_same_results(tmp_path):
     args = ["run", "--task", "reach", "--methods", "dipa", "--iterations", "2", "--episodes", "2", "--runs", "1",
             "--test-episodes", "2", "--epochs", "5", "--patience", "5", "--workers", "1"]
     env = dict(os.environ, HF_HUB_OFFLINE="1")
+    # the workers inherit stderr: communicate() returns once every process of the run has exited,
+    # so that none still holds a dataset's writer lock when the run resumes
     proc = subprocess.Popen([sys.executable, "-m", "dipa_cli", *args, "--out", str(tmp_path / "killed")],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     marker = tmp_path / "killed" / "reach_dipa_seed-0" / "dipa" / "policies" / "iter-001"
     deadline = time.time() + 120
     while not (marker / "current.json").exists() and time.time() < deadline:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    proc.communicate(timeout=120)
     result = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "killed")])
     assert result.exit_code == 0, result.output
     result = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "clean")])

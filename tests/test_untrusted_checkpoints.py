@@ -513,14 +513,17 @@ def kill_training_after_its_first_seed(ds: Path) -> None:
     """``train --seeds 3`` in a subprocess, SIGKILLed once its first seed is written."""
     args = [sys.executable, "-m", "dipa_cli", "train", "--dataset", str(ds), "--iter", "1", "--seeds", "3", "--force",
             "--epochs", "3000", "--patience", "3000"]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     first_seed = str(ds / "dipa" / ".staging-iter-001-set.tmp-*" / "seed-0" / "system.json")
     deadline = time.time() + 120
     while not glob.glob(first_seed) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert glob.glob(first_seed), "the training ended before its first seed was seen"
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:  # it ended by itself: the assertion below says how
+        pass
+    _, err = proc.communicate(timeout=120)
+    assert glob.glob(first_seed), f"the training ended before its first seed was seen: {err.decode()[-500:]}"
     assert not glob.glob(str(ds / "dipa" / ".staging-iter-001-set.tmp-*" / "seed-2" / "system.json"))
 
 
