@@ -105,6 +105,19 @@ def test_a_read_only_dataset_is_refused_in_one_line(template, tmp_path, command)
     assert_refused_and_kept(code, err, root, before, "is read-only here")
 
 
+def test_evaluate_on_a_read_only_dataset_is_refused_before_its_episodes(template, tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(template, root)
+    code, _, err = invoke(*COMMANDS["train"](root))
+    assert code == 0, err
+    before = tree_digest(root)
+    with read_only(root):
+        code, out, err = invoke("evaluate", "--dataset", root, "--iter", "1", "--test-episodes", "2", "--workers", "1")
+    assert code == 2 and err.count("\n") == 1 and "is read-only here" in err, err
+    assert "episode" not in out  # refused before any test episode ran
+    assert tree_digest(root) == before
+
+
 @contextlib.contextmanager
 def small_disk(folder: Path, template: Path, free: int):
     """``template`` copied onto a tmpfs at ``folder`` with ``free`` bytes left on it."""

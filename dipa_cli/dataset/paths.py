@@ -111,6 +111,17 @@ def check_regular_file(path: Path) -> Path:
     return path
 
 
+def check_can_write(root: Path, target: Path) -> None:
+    """Refuse, before any work is done for it, a ``target`` under ``root`` (a file or folder to
+    be made) whose nearest existing folder cannot be written: a read-only copy or mount."""
+    folder = target
+    while not os.path.lexists(folder) and folder != root and folder != folder.parent:
+        folder = folder.parent
+    if not os.access(folder, os.W_OK):
+        raise DatasetError(f"{root} is read-only here; {target.relative_to(root)} cannot be written — "
+                           f"copy it to a folder you can write to")
+
+
 def _check_regular_mode(path: Path, mode: int) -> None:
     if not stat.S_ISREG(mode):
         kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"

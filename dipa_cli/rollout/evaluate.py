@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dipa_cli.artifacts import METRICS_FILE, ROLLOUTS_FILE, EvaluationMetrics, evaluations_dir
-from dipa_cli.dataset.paths import check_name, check_no_links
+from dipa_cli.dataset.paths import check_can_write, check_name, check_no_links
 from dipa_cli.dataset.storage import dumps_json, write_bytes_atomic
 from dipa_cli.errors import DipaError
 from dipa_cli.learning.policy import Policy
@@ -290,6 +290,7 @@ def evaluate(config: EvaluateConfig, progress: Callable[[dict], None] | None = N
         workers = 1 if task.single_env else config.workers or os.cpu_count() or 1
     out = evaluations_dir(root) / check_name(label, "evaluation name")
     check_no_links(root, out.relative_to(root), "evaluation")
+    check_can_write(root, out)  # before the episodes run, not after
     # Several workers: each seed's episodes split in as many jobs, so every core is busy even
     # with one seed. One: one job per seed. A job steps its episodes together (_run_episodes).
     per_job = -(-config.episodes // workers)
