@@ -215,7 +215,8 @@ def read_lerobot(source: str | Path, out: str | Path, mode_table: Sequence[ModeL
     cameras, reencode = _cameras(source, features)
     segments = DatasetReader(DatasetMetadata(source, info, {}), locked=True).video_segments() if cameras else {}
     for path in {segment.path for per_key in segments.values() for segment in per_key.values()}:
-        video.check_file(path, str(source))  # refused before anything is copied
+        with video.open_video(path, str(source)):  # refused before anything is copied
+            pass
     columns = [layout.STATE, layout.ACTION, "episode_index"] + ([layout.MODE] if with_modes else [])
     columns += [layout.ENVIRONMENT_STATE] if environment_dim else []
     carried = set(columns) | set(layout.LEROBOT_DEFAULT_FEATURES) | {layout.video_key(c) for c in cameras}
