@@ -166,3 +166,20 @@ def test_paired_sigma_claims_compare_per_seed():
     by_name = {v.claim.name: v for v in decide(runs)}
     v = by_name["Σ: DIPA > DIPA(-) at N = 3"]
     assert v.comparison.paired and v.verdict == HELD and v.comparison.unpaired.verdict == UNRESOLVED
+
+
+def test_runs_of_another_operator_are_another_cell():
+    """Runs whose operator drove with varied heights are neither taken by the paper's cells nor
+    merged with fixed-height runs in the report's tables."""
+    from dipa_cli.tasks.pick_place import PickPlaceTask
+
+    fixed = fake_run("bc", 1, 0, [1] * 30)
+    varied = fake_run("bc", 1, 1, [1] * 30)
+    varied.task_config["operator_heights"] = "varied"
+    assert Cell("bc", 1).holds(fixed) and not Cell("bc", 1).holds(varied)
+    assert Cell("bc", 1, operator_heights="varied").holds(varied)
+    assert fixed.variant_title() == "N = 1, threshold XL"
+    assert varied.variant_title() == "N = 1, threshold XL, varied heights"
+    assert fixed.variant() != varied.variant()
+    segments = PickPlaceTask.variant_title({"n_objects": 1, "operator_style": "pa_segments"})
+    assert segments == "N = 1, operator walking PA's segments"

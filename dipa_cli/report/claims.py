@@ -44,6 +44,8 @@ class Cell:
     threshold: str = "xl"
     pace: str = "paper"
     task: str = "pick_place"
+    operator_heights: str = "fixed"
+    """Driving by hand, whether the operator's heights varied (``pick_place.OPERATOR_HEIGHTS``)."""
 
     def holds(self, run: RunResult) -> bool:
         if run.label != self.method or run.task != self.task:
@@ -51,7 +53,8 @@ class Cell:
         return self.task != "pick_place" or (
             run.task_config.get("n_objects") == self.n_objects
             and run.task_config.get("threshold", "xl") == self.threshold
-            and run.task_config.get("pace", "paper") == self.pace)
+            and run.task_config.get("pace", "paper") == self.pace
+            and run.task_config.get("operator_heights", "fixed") == self.operator_heights)
 
     def __str__(self) -> str:
         if self.task != "pick_place":
@@ -134,7 +137,7 @@ RESULTS_DOC = {"pick_place": "docs/results-pick-place.md", "soil_flatten": "docs
 
 
 QUANTITIES = (SUCCESS, EARLY_SUCCESS, SIGMA)
-_CELL_KEYS = {"method": str, "n_objects": int, "threshold": str, "pace": str, "task": str}
+_CELL_KEYS = {"method": str, "n_objects": int, "threshold": str, "pace": str, "task": str, "operator_heights": str}
 _MAX_COMPARISONS, _MAX_TEXT = 100, 500
 
 
@@ -155,7 +158,7 @@ def claims_from_record(records) -> tuple[Claim, ...]:
     """The comparisons a pre-registered protocol lists (``loop.run.read_preregistration``): each
     ``{"name", "paper", "quantity", "greater", "lesser"}`` and, for a claim about drops,
     ``"greater_low"`` and ``"lesser_low"``; a cell is ``{"method": run label, "n_objects", "threshold",
-    "pace", "task"}`` (``Cell``'s fields). Raises ValueError naming the first thing wrong."""
+    "pace", "task", "operator_heights"}`` (``Cell``'s fields). Raises ValueError naming the first thing wrong."""
     if not isinstance(records, list) or not 0 < len(records) <= _MAX_COMPARISONS:
         raise ValueError(f"\"comparisons\" must be a list of 1 to {_MAX_COMPARISONS} comparisons")
     out = []

@@ -173,7 +173,7 @@ class PickPlaceTask(ConstantAutomation, Task):
              TaskFlag("--threshold", "threshold", "Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, "
                       "X_S -15 cm).", "Pick-and-place: where the automatic lift ends (X_L +15, X_M 0, X_S -15 cm); "
                       "repeat for several.", choices=tuple(THRESHOLDS)))
-    variant_options = ("n_objects", "threshold", "pace")
+    variant_options = ("n_objects", "threshold", "pace", "operator_style", "operator_heights")
 
     @classmethod
     def implied_options(cls, config: dict[str, Any]) -> dict[str, Any]:
@@ -185,7 +185,7 @@ class PickPlaceTask(ConstantAutomation, Task):
 
     @classmethod
     def variant_title(cls, variant: dict[str, Any]) -> str:
-        n, threshold, pace = (variant.get(key) for key in cls.variant_options)
+        n, threshold, pace, style, heights = (variant.get(key) for key in cls.variant_options)
         parts = []
         if n is not None:
             parts.append(f"N = {n}")
@@ -193,6 +193,10 @@ class PickPlaceTask(ConstantAutomation, Task):
             parts.append(f"threshold {threshold.upper()}")
         if pace is not None and pace != "paper":
             parts.append(f"{pace} pace")
+        if style == "pa_segments":
+            parts.append("operator walking PA's segments")
+        if heights == "varied":
+            parts.append("varied heights")
         return ", ".join(parts) or "all runs"
 
     @classmethod
