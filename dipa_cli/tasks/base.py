@@ -59,13 +59,6 @@ class Task(abc.ABC):
     """Options the task gained after datasets were first recorded, each with the value those
     older datasets were recorded with (a config that lacks the option meant this value);
     ``dipa dataset upgrade`` writes them into such datasets' configuration."""
-
-    @classmethod
-    def implied_options(cls, config: dict[str, Any]) -> dict[str, Any]:
-        """The options a stored ``config`` leaves out, each with the value it was recorded with
-        (by default ``options_added_later``); readers of a dataset see its configuration with
-        them filled in, so that an older recording is continued and judged as it was made."""
-        return {k: v for k, v in cls.options_added_later.items() if k not in config}
     judge: ClassVar[str | None] = None
     """The operator (a name in the ``dipa.operators`` group) whose mode choice in every visited
     state judges the learned system's switches in evaluation; its ``next_mode`` must depend on
@@ -84,6 +77,13 @@ class Task(abc.ABC):
     def variant_title(cls, variant: dict[str, Any]) -> str:
         """How the report names a cell: ``variant`` holds ``variant_options``' values (None: unset)."""
         return ", ".join(f"{key} = {value}" for key, value in variant.items() if value is not None) or "all runs"
+
+    @classmethod
+    def implied_options(cls, config: dict[str, Any]) -> dict[str, Any]:
+        """The options a stored ``config`` leaves out, each with the value it was recorded with
+        (by default ``options_added_later``); readers of a dataset see its configuration with
+        them filled in, so that an older recording is continued and judged as it was made."""
+        return {k: v for k, v in cls.options_added_later.items() if k not in config}
 
     @classmethod
     def drawing(cls, config: dict[str, Any]) -> dict[str, Any]:

@@ -102,7 +102,7 @@ demonstrations a gripper below the hover height is only ever seen above a box, g
 it. ``varied``: drawn per episode, each uniform in ``VARIED_HEIGHTS``, as a person's vary from
 one demonstration to the next. Recorded in the task config only when ``varied``."""
 VARIED_HEIGHTS = (6.0, 9.0)
-"""cm of the gripper above the floor: from just over ``CLEAR_Z`` to 2 cm above the start."""
+"""cm of the gripper above the floor: from just over ``CLEAR_Z`` (5 cm) to 1 cm above where it starts."""
 
 
 def manual_step_limit(n_objects: int) -> int:
@@ -228,9 +228,9 @@ class PickPlaceTask(ConstantAutomation, Task):
                                   "(operator_style=manual) only")
         self.env_id = f"dipa/PickPlace{n_objects}-v0"
         self.operator_style = operator_style
+        """Without partial automation, how the scripted operator drives (``OPERATOR_STYLES``)."""
         self.operator_heights = operator_heights
         """Driving by hand, whether the operator's hover and carry heights vary (``OPERATOR_HEIGHTS``)."""
-        """Without partial automation, how the scripted operator drives (``OPERATOR_STYLES``)."""
         by_hand = not partial_automation and operator_style == "manual"
         if max_steps is None:
             max_steps = (fast_step_limit(n_objects) if pace == "fast"
