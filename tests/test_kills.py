@@ -82,6 +82,8 @@ class Case:
     """The dataset is not valid before the command, which makes it valid (adopt, upgrade)."""
     adds: int = 0
     """Episodes the command appends to ``dataset``."""
+    estimates: int | None = None
+    """The Σ iteration the command estimates again: afterwards the old estimate or the new one."""
 
 
 CASES = [
@@ -93,6 +95,8 @@ CASES = [
     Case("drop-episodes", ("dataset", "drop-episodes", "--dataset", "ds", "--episode-ids", "1"), ("ds",), "ds",
          dropped=(1,)),
     Case("update-disturbance", ("update-disturbance", "--dataset", "ds", "--iter", 1), ("ds",), "ds"),
+    Case("update-disturbance --held-out again", ("update-disturbance", "--dataset", "held", "--iter", 1, "--held-out",
+                                                 "--folds", 3), ("held",), "held", estimates=2),
     Case("evaluate", ("evaluate", "--dataset", "ds", "--iter", 1, "--test-episodes", 1, "--workers", 1),
          ("ds",), "ds"),
     Case("train", ("train", "--dataset", "ds", "--iter", 1, "--seeds", 1, "--epochs", 2, "--device", "cpu"),
@@ -175,7 +179,8 @@ def sigmas_of(root: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def template(tmp_path_factory) -> Path:
-    """A reach dataset of one trained iteration (``ds``), its MCAP export, a camera dataset, a
+    """A reach dataset of one trained iteration (``ds``) and a copy with a held-out Σ estimate
+    (``held``), its MCAP export, a camera dataset, a
     dataset of two data files (``multi``), a
     copy of ``ds`` as LeRobot's editing tools leave it (``plain``), a format 1 dataset and a
     sentinel folder."""
@@ -189,6 +194,9 @@ def template(tmp_path_factory) -> Path:
                  *[("collect", *REACH, "--episodes", 1, "--seed", seed, "--dataset", ws / "multi") for seed in (1, 2)]):
         code, _, err = invoke(*args)
         assert code == 0, (args, err)
+    shutil.copytree(ws / "ds", ws / "held")
+    code, _, err = invoke("update-disturbance", "--dataset", ws / "held", "--iter", 1, "--held-out", "--folds", 2)
+    assert code == 0, err  # a cross-fitting folder that the case's estimate replaces
     shutil.copytree(ws / "ds", ws / "plain", ignore=shutil.ignore_patterns("dipa", ".dipa.lock"))
     (ws / "plain/meta/dipa.json").unlink()
     (ws / "plain/meta/manifest.json").unlink()
@@ -249,7 +257,11 @@ def check_after(ws: Path, case: Case, before: dict, outside: dict, runs: int) ->
         for _ in range(runs if case.dropped else 0):
             outcomes.append([h for i, h in enumerate(outcomes[-1]) if i not in case.dropped])
         assert after in outcomes, "a committed episode changed or went"
-    assert {k: v for k, v in sigmas_of(root).items() if k in before["sigmas"]} == before["sigmas"]
+    sigmas = sigmas_of(root)
+    kept = {k: v for k, v in before["sigmas"].items() if k != case.estimates}
+    assert {k: v for k, v in sigmas.items() if k in kept} == kept
+    if case.estimates is not None:
+        assert case.estimates in sigmas  # the old estimate or the new one, never none
     return "unchanged" if after == before["episodes"] else "changed"
 
 
@@ -433,3 +445,36 @@ def test_a_recording_swapped_for_a_link_after_its_check_is_never_read_through(te
     results, refused = read_while_swapped(path, outside, messages)
     assert results and refused, (len(results), refused)
     assert set(results) == {messages()}
+
+
+# update-disturbance --held-out, killed right after its new cross-fitting folder took the old one's
+# place and before the manifest lists it: the moment the drawn kills above seldom hit.
+AFTER_CROSSFIT = textwrap.dedent("""
+    import os, signal, sys
+    rename = os.rename
+    def rename_then_die(src, dst, *args, **kwargs):
+        rename(src, dst, *args, **kwargs)
+        if str(dst).endswith(os.sep + "crossfit"):
+            os.kill(os.getpid(), signal.SIGKILL)
+    os.rename = rename_then_die
+    sys.argv[0] = "dipa"
+    from dipa_cli.cli import main
+    main()
+""")
+
+
+def test_a_held_out_estimate_killed_once_its_folder_is_in_place_leaves_a_dataset_that_verifies(template, tmp_path):
+    ws = fresh(template, tmp_path, "ws")
+    # three folds where the template's estimate had two: other fold systems replace the old ones
+    args = ("update-disturbance", "--dataset", ws / "held", "--iter", 1, "--held-out", "--folds", 3)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", AFTER_CROSSFIT, *map(str, args)], env=env, capture_output=True,
+                          text=True, timeout=300, start_new_session=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    report = verify(ws / "held")
+    assert report.problems == [] and any("cross-fitting folder" in note for note in report.notes)
+    code, _, err = invoke(*args)  # run again: it records the folder
+    assert code == 0, err
+    report = verify(ws / "held")
+    assert report.problems == [] and not any("cross-fitting folder" in note for note in report.notes)

@@ -127,6 +127,10 @@ class DipaDataset(DatasetMetadata):
         """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
         self._writing("record workload ratings").record_workload(entries)
 
+    def forget_artifacts(self, folder: Path) -> None:
+        """See ``DatasetWriter.forget_artifacts``."""
+        self._writing("forget artifacts").forget_artifacts(folder)
+
     def record_artifacts(self, folder: Path) -> None:
         """List the files now under ``folder`` in the content manifest, in one commit."""
         self._writing("record artifacts").record_artifacts(folder)

@@ -198,6 +198,7 @@ class Transaction:
         self._deletes: list[str] = []
         self._entries: dict[str, dict] = {}  # manifest entries of content staged as bytes
         self._recorded: list[Path] = []
+        self._forgotten: list[Path] = []
         self._landed = False
 
     def __enter__(self) -> "Transaction":
@@ -227,6 +228,11 @@ class Transaction:
         """List the files under ``folder`` in the manifest as they are now (they were written
         outside any transaction, e.g. checkpoints); entries of files gone from it are dropped."""
         self._recorded.append(Path(folder))
+
+    def forget(self, folder: Path) -> None:
+        """Drop the manifest's entries of the files under ``folder``, which stay where they are
+        (``verify`` then notes them as unlisted): before a folder is replaced outside any commit."""
+        self._forgotten.append(Path(folder))
 
     def commit(self) -> None:
         try:
@@ -258,6 +264,8 @@ class Transaction:
             files = {rel: e for rel, e in files.items() if not rel.startswith(prefix)}
             files |= {rel: manifest.file_entry(self.root / rel)
                       for rel in manifest.files_under(self.root, folder) if manifest.is_covered(rel)}
+        for folder in self._forgotten:
+            files = {rel: e for rel, e in files.items() if not rel.startswith(f"{folder.as_posix()}/")}
         for tmp, final in self._renames:
             files[final] = self._entries.get(final) or manifest.file_entry(self.root / tmp)
         for rel in self._deletes:
@@ -274,6 +282,7 @@ class Transaction:
         self._deletes.clear()
         self._entries.clear()
         self._recorded.clear()
+        self._forgotten.clear()
 
 
 def check_journal(root: Path, journal, *, staged: bool = False) -> None:

@@ -61,7 +61,10 @@ def _compare(root: Path) -> VerifyReport:
         elif size != want["size"] or manifest.file_entry(path)["sha256"] != want["sha256"]:
             problem(f"altered: {rel} (content differs from the manifest)", rel)
     for rel in sorted(present - set(files)):
-        if manifest.is_covered(rel):
+        if _CROSSFIT.fullmatch(rel):
+            report.notes.append(f"unlisted: {rel} — in a cross-fitting folder that an interrupted held-out Σ "
+                                f"update put in place; only that update reads it, and running it again records it")
+        elif manifest.is_covered(rel):
             problem(f"unlisted: {rel}", rel)
         elif rel not in manifest.NOT_CONTENT and not manifest.is_temporary(PurePosixPath(rel)):
             report.notes.append(f"unlisted (not covered by the manifest): {rel}")
@@ -69,6 +72,10 @@ def _compare(root: Path) -> VerifyReport:
 
 
 _CHECKPOINT = re.compile(r"dipa/policies/(iter-\d{3,})/((set|seed)-[0-9a-f]+)/.+")
+_CROSSFIT = re.compile(r"dipa/policies/iter-\d{3,}/crossfit/.+")
+"""A held-out Σ update drops its cross-fitting folder's entries before it replaces the folder
+(``checkpoints.new_crossfit``) and records the new one after: killed between, the files are
+unlisted, never altered."""
 
 
 def _stale_checkpoints(root: Path) -> Callable[[str], bool]:

@@ -261,6 +261,14 @@ class DatasetWriter:
             tx.commit()
         self.ds.meta = meta
 
+    def forget_artifacts(self, folder: Path) -> None:
+        """Drop the content manifest's entries of the files under ``folder`` (in ``dipa/``), in one
+        commit, before the folder is replaced outside a commit: a process killed while replacing it
+        leaves files ``verify`` notes as unlisted, not files it calls altered."""
+        with Transaction(self.ds.root) as tx:
+            tx.forget(Path(folder).relative_to(self.ds.root))
+            tx.commit()
+
     def record_artifacts(self, folder: Path) -> None:
         """List the files now under ``folder`` (in ``dipa/``, written outside commits, e.g. by
         training) in the content manifest, in one commit."""

@@ -33,7 +33,7 @@ import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from dipa_cli.artifacts import POLICIES_DIR
 from dipa_cli.dataset import layout, manifest, paths
@@ -236,9 +236,11 @@ def new_set(root: Path, iteration: int) -> Iterator[SetBuilder]:
 
 
 @contextlib.contextmanager
-def new_crossfit(root: Path, iteration: int) -> Iterator[Path]:
+def new_crossfit(root: Path, iteration: int, before_replacing: Callable[[Path], None]) -> Iterator[Path]:
     """A staging folder for fold systems, put in place of ``iter-<k>/crossfit`` when the block
-    ends without an error (only the Σ update, under the writer lock, reads it)."""
+    ends without an error (only the Σ update, under the writer lock, reads it);
+    ``before_replacing(folder)`` is called first when there is a folder to replace (to drop its
+    manifest entries)."""
     check_writable(root, iteration)
     staging = _staging(root, iteration, CROSSFIT_DIR)
     replaced = _staging(root, iteration, f"{CROSSFIT_DIR}-replaced")
@@ -248,6 +250,7 @@ def new_crossfit(root: Path, iteration: int) -> Iterator[Path]:
         final = policies_dir(root, iteration) / CROSSFIT_DIR
         final.parent.mkdir(parents=True, exist_ok=True)
         if os.path.lexists(final):
+            before_replacing(final)
             os.rename(final, replaced)
         os.rename(staging, final)
     finally:

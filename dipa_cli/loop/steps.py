@@ -289,7 +289,7 @@ def update_disturbance_iteration(config: DisturbanceConfig):
         if config.held_out:
             train_config = _training_config_of(policy_set.systems[0])
             sweep_leftovers(ds)
-            with new_crossfit(ds.root, config.iteration) as staging:
+            with new_crossfit(ds.root, config.iteration, before_replacing=ds.forget_artifacts) as staging:
                 estimate = crossfit_sigma(ds.episodes(range(1, config.iteration + 1)), task, method, train_config,
                                           staging, seeds=policy_set.seeds, folds=config.folds,
                                           score_iteration=config.iteration, mask=config.mask,
