@@ -235,6 +235,10 @@ class DatasetWriter:
         history = [e for e in self.ds.sigma_history if e["iteration"] != iteration] + [entry]
         history.sort(key=lambda e: e["iteration"])
         meta = dict(self.ds.meta, sigma_history=history)
+        self._commit_sidecar(meta)
+
+    def _commit_sidecar(self, meta: dict) -> None:
+        """``meta`` as ``meta/dipa.json``, checked, in one commit."""
         sidecar.validate_sidecar(meta)
         with Transaction(self.ds.root) as tx:
             tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
@@ -246,20 +250,12 @@ class DatasetWriter:
         if self.ds.method is not None:
             raise DatasetError(f"{self.ds.root} records method {self.ds.method} already")
         meta = dict(self.ds.meta, method=method)
-        sidecar.validate_sidecar(meta)
-        with Transaction(self.ds.root) as tx:
-            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-            tx.commit()
-        self.ds.meta = meta
+        self._commit_sidecar(meta)
 
     def record_workload(self, entries: Sequence[dict]) -> None:
         """Add ``workload`` entries (``tlx.workload_entry``) to ``meta/dipa.json`` in one commit."""
         meta = dict(self.ds.meta, workload=self.ds.workload + [dict(e) for e in entries])
-        sidecar.validate_sidecar(meta)
-        with Transaction(self.ds.root) as tx:
-            tx.stage_bytes(layout.SIDECAR, dumps_json(meta))
-            tx.commit()
-        self.ds.meta = meta
+        self._commit_sidecar(meta)
 
     def forget_artifacts(self, folder: Path) -> None:
         """Drop the content manifest's entries of the files under ``folder`` (in ``dipa/``), in one
@@ -272,9 +268,9 @@ class DatasetWriter:
     def record_artifacts(self, folder: Path) -> None:
         """List the files now under ``folder`` (in ``dipa/``, written outside commits, e.g. by
         training) in the content manifest, in one commit."""
-        tx = Transaction(self.ds.root)
-        tx.record(Path(folder).relative_to(self.ds.root))
-        tx.commit()
+        with Transaction(self.ds.root) as tx:
+            tx.record(Path(folder).relative_to(self.ds.root))
+            tx.commit()
 
     def compact(self) -> None:
         """Merge the files this writer appended into one data and one episodes file, as
