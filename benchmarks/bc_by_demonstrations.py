@@ -16,13 +16,12 @@ its interval (the reports' two-stage bootstrap), and how many failed episodes st
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from dipa_cli.artifacts import evaluations_dir
 from dipa_cli.loop.run import RunConfig, run_experiment
 from dipa_cli.report.document import write_report
 from dipa_cli.report.intervals import interval
+from dipa_cli.report.results import load_results
 
 
 def experiment(out: Path, demonstrations: int, seeds: int, test_episodes: int, heights: str,
@@ -36,12 +35,8 @@ def experiment(out: Path, demonstrations: int, seeds: int, test_episodes: int, h
 
 def outcomes(folder: Path) -> list[list[dict]]:
     """Per run of the experiment, its test episodes of iteration 1."""
-    runs = []
-    for run in sorted(p for p in folder.iterdir() if p.is_dir()):
-        metrics = evaluations_dir(run) / "iter-001" / "metrics.json"
-        if metrics.exists():
-            runs.append(json.loads(metrics.read_text())["per_episode"])
-    return runs
+    runs, _ = load_results(folder)
+    return [run.evaluations["iter-001"]["per_episode"] for run in runs if "iter-001" in run.evaluations]
 
 
 def main() -> None:
